@@ -1,0 +1,1 @@
+"""The `ers` command line: a thin shell over `pipelines`."""

@@ -1,0 +1,3 @@
+from ers_cli.main import main
+
+main()

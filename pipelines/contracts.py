@@ -1,0 +1,367 @@
+"""The Parquet contracts between stages: schemas, validation on read, atomic writes.
+
+This module is the one place where the column names and types of `frames`, `windows`, `sets`,
+`membership`, `metrics` and `window_metrics` are written down (see DESIGN.md). Stages may add
+columns; they never rename or reinterpret these. Every stage reads through `read_table`, which
+validates against the schema and names the file and column on failure, and writes through
+`write_table`, which never leaves a half-written file behind.
+"""
+
+from __future__ import annotations
+
+import glob as _glob
+import io
+import os
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import BinaryIO
+
+import polars as pl
+
+from pipelines.errors import InputError
+
+STDIO = "-"
+
+MODES = ("lane_keep", "lane_change")
+SPLITS = ("train", "test")
+BLINKERS = ("none", "left", "right")
+STATUSES = ("optimal", "time_limit", "heuristic")
+MODE_SOURCES = ("oracle", "predicted")
+FEATURE_PREFIX = "f_"
+
+
+@dataclass(frozen=True)
+class Contract:
+    """A table's required columns, their types, which may hold nulls, and allowed values."""
+
+    name: str
+    columns: dict[str, pl.DataType]
+    nullable: frozenset[str] = frozenset()
+    allowed: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    prefixed: dict[str, pl.DataType] = field(default_factory=dict)
+    sort_by: tuple[str, ...] = ()
+
+    @property
+    def file_name(self) -> str:
+        return f"{self.name}.parquet"
+
+
+_F64 = pl.Float64()
+_STR = pl.String()
+_LIST_F64 = pl.List(pl.Float64())
+
+FRAMES = Contract(
+    "frames",
+    {
+        "log_id": _STR,
+        "agent_id": _STR,
+        "driver_id": _STR,
+        "is_ego": pl.Boolean(),
+        "t": _F64,
+        "x": _F64,
+        "y": _F64,
+        "heading": _F64,
+        "speed": _F64,
+        "blinker": _STR,
+        "lane": pl.Int32(),
+    },
+    nullable=frozenset({"driver_id", "blinker", "lane"}),
+    allowed={"blinker": BLINKERS},
+    sort_by=("log_id", "agent_id", "t"),
+)
+
+WINDOWS = Contract(
+    "windows",
+    {
+        "window_id": _STR,
+        "log_id": _STR,
+        "agent_id": _STR,
+        "driver_id": _STR,
+        "t0": _F64,
+        "mode": _STR,
+        "split": _STR,
+        "dt": _F64,
+        "x": _LIST_F64,
+        "y": _LIST_F64,
+        "v0": _F64,
+    },
+    nullable=frozenset({"driver_id"}),
+    allowed={"mode": MODES, "split": SPLITS},
+    prefixed={FEATURE_PREFIX: _F64},
+    sort_by=("window_id",),
+)
+
+SETS = Contract(
+    "sets",
+    {
+        "mode": _STR,
+        "alpha": _F64,
+        "method": _STR,
+        "n_train": pl.Int64(),
+        "n_kept": pl.Int64(),
+        "dt": _F64,
+        "lower_x": _LIST_F64,
+        "upper_x": _LIST_F64,
+        "lower_y": _LIST_F64,
+        "upper_y": _LIST_F64,
+        "objective": _F64,
+        "bound": _F64,
+        "gap": _F64,
+        "status": _STR,
+        "seconds": _F64,
+    },
+    allowed={"status": STATUSES},
+    sort_by=("mode", "alpha"),
+)
+
+MEMBERSHIP = Contract(
+    "membership",
+    {"mode": _STR, "alpha": _F64, "window_id": _STR, "kept": pl.Boolean()},
+    sort_by=("mode", "alpha", "window_id"),
+)
+
+METRICS = Contract(
+    "metrics",
+    {
+        "mode": _STR,
+        "alpha": _F64,
+        "mode_source": _STR,
+        "n_test": pl.Int64(),
+        "accuracy": _F64,
+        "precision": _F64,
+        "cumulative_error": _F64,
+        "baseline_accuracy": _F64,
+        "baseline_precision": _F64,
+    },
+    nullable=frozenset({"accuracy", "precision", "cumulative_error",
+                        "baseline_accuracy", "baseline_precision"}),
+    allowed={"mode_source": MODE_SOURCES},
+    sort_by=("mode", "mode_source", "alpha"),
+)
+
+WINDOW_METRICS = Contract(
+    "windows",
+    {
+        "window_id": _STR,
+        "mode": _STR,
+        "alpha": _F64,
+        "mode_source": _STR,
+        "inside": pl.Boolean(),
+        "first_exit_step": pl.Int64(),
+        "cumulative_error": _F64,
+    },
+    nullable=frozenset({"first_exit_step"}),
+    allowed={"mode_source": MODE_SOURCES},
+    sort_by=("mode_source", "mode", "alpha", "window_id"),
+)
+
+
+def empty(contract: Contract) -> pl.DataFrame:
+    """A zero-row frame with the contract's columns, for stages that find nothing to emit."""
+    return pl.DataFrame(schema=contract.columns)
+
+
+# ---------------------------------------------------------------------------------------------
+# validation
+
+
+def validate(df: pl.DataFrame, contract: Contract, source: str | Path = "<memory>") -> pl.DataFrame:
+    """Check and normalise `df` against `contract`; return it with the contract's exact dtypes.
+
+    Integer columns may arrive as any integer type and float columns as any numeric type (other
+    tools write them so); they are cast losslessly. Anything else is an `InputError` naming
+    `source` and the column.
+    """
+    missing = [c for c in contract.columns if c not in df.columns]
+    if missing:
+        raise InputError(
+            f"{contract.name} table lacks column(s) {', '.join(missing)}; "
+            f"it has: {', '.join(df.columns) or 'none'}",
+            file=source,
+            column=missing[0],
+        )
+    casts = []
+    for name, dtype in contract.columns.items():
+        casts.append(_cast_column(df, name, dtype, contract, source))
+    for prefix, dtype in contract.prefixed.items():
+        for name in df.columns:
+            if name.startswith(prefix) and name not in contract.columns:
+                casts.append(_cast_column(df, name, dtype, contract, source))
+    out = df.with_columns(casts) if casts else df
+    for name in contract.columns:
+        if name in contract.nullable:
+            continue
+        nulls = out.get_column(name).null_count()
+        if nulls:
+            row = out.get_column(name).is_null().arg_true()[0]
+            raise InputError(f"{nulls} null value(s) where none are allowed", file=source,
+                             row=int(row), column=name)
+    for name, values in contract.allowed.items():
+        col = out.get_column(name)
+        bad = col.is_not_null() & ~col.is_in(list(values))
+        if bad.any():
+            row = int(bad.arg_true()[0])
+            raise InputError(
+                f"unknown value {col[row]!r}; expected one of {', '.join(values)}",
+                file=source, row=row, column=name,
+            )
+    return out
+
+
+def _cast_column(df, name, dtype, contract, source) -> pl.Expr:
+    have = df.schema[name]
+    if have == dtype:
+        return pl.col(name)
+    ok = (
+        (dtype.is_numeric() and (have.is_numeric() or have == pl.Null))
+        or (isinstance(dtype, pl.List) and isinstance(have, (pl.List, pl.Array))
+            and (have.inner.is_numeric()))
+        or (dtype == pl.String() and have in (pl.Categorical(), pl.Null, pl.String()))
+        or (dtype == pl.Boolean() and have == pl.Null)
+        or (dtype.is_integer() and have.is_integer())
+    )
+    if dtype.is_integer() and have.is_float():
+        ok = False
+    if not ok:
+        raise InputError(
+            f"{contract.name} column has type {have}, expected {dtype}", file=source, column=name
+        )
+    return pl.col(name).cast(dtype)
+
+
+def feature_columns(df: pl.DataFrame | pl.LazyFrame) -> list[str]:
+    """The environment-feature columns (`f_*`) of a windows table, in table order."""
+    names = df.collect_schema().names() if isinstance(df, pl.LazyFrame) else df.columns
+    return [c for c in names if c.startswith(FEATURE_PREFIX)]
+
+
+# ---------------------------------------------------------------------------------------------
+# reading
+
+
+def resolve_parquet(source: str | Path, contract: Contract | None = None) -> list[Path]:
+    """Files behind `source`: a Parquet file, a folder (searched recursively) or a glob.
+
+    For a folder that holds `<contract>.parquet` at its top, that file alone is the table, so a
+    stage folder with side tables (`sets/membership.parquet`) reads as its main table.
+    """
+    path = Path(source)
+    if path.is_file():
+        return [path]
+    if path.is_dir():
+        if contract is not None and (path / contract.file_name).is_file():
+            return [path / contract.file_name]
+        files = sorted(p for p in path.rglob("*.parquet") if not p.name.startswith("."))
+        if not files:
+            raise InputError("folder holds no .parquet files", file=path)
+        return files
+    matches = sorted(Path(p) for p in _glob.glob(str(source), recursive=True))
+    files = [p for p in matches if p.is_file()]
+    if files:
+        return files
+    raise InputError("no such file or folder", file=source)
+
+
+def read_table(source: str | Path, contract: Contract, *, columns: list[str] | None = None
+               ) -> pl.DataFrame:
+    """Read and validate one contract table from a file, folder, glob or `-` (stdin)."""
+    if str(source) == STDIO:
+        data = sys.stdin.buffer.read()
+        if not data:
+            raise InputError("no Parquet data on stdin", file="<stdin>")
+        return _read_one(io.BytesIO(data), "<stdin>", contract, columns)
+    files = resolve_parquet(source, contract)
+    frames = [_read_one(f, str(f), contract, columns) for f in files]
+    return pl.concat(frames, how="diagonal_relaxed") if len(frames) > 1 else frames[0]
+
+
+def _read_one(src, label: str, contract: Contract, columns: list[str] | None) -> pl.DataFrame:
+    try:
+        df = pl.read_parquet(src, columns=columns)
+    except pl.exceptions.ColumnNotFoundError as exc:
+        raise InputError(f"missing column: {exc}", file=label) from None
+    except Exception as exc:  # polars raises several kinds for damaged files
+        raise InputError(f"not a readable Parquet file ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else ''})", file=label) from None
+    if columns is not None:
+        sub = Contract(contract.name, {c: t for c, t in contract.columns.items() if c in columns},
+                       contract.nullable, {c: v for c, v in contract.allowed.items()
+                                           if c in columns})
+        return validate(df, sub, label)
+    return validate(df, contract, label)
+
+
+def read_parquet_metadata(path: str | Path) -> dict[str, str]:
+    """The key-value metadata a stage wrote into a Parquet file (provenance, derived flags)."""
+    import pyarrow.parquet as pq
+
+    meta = pq.read_schema(path).metadata or {}
+    return {k.decode(): v.decode() for k, v in meta.items() if not k.startswith(b"ARROW")}
+
+
+# ---------------------------------------------------------------------------------------------
+# writing
+
+
+def write_table(df: pl.DataFrame, dest: str | Path | BinaryIO, contract: Contract,
+                metadata: dict[str, str] | None = None) -> Path | None:
+    """Write a contract table to `dest`: a binary stream, a `.parquet` file, or a folder.
+
+    A folder gets `<contract>.parquet` inside it. The write is atomic: readers see the old file
+    or the new one, never a half-written one. Returns the file written (None for a stream).
+    """
+    df = validate(df, contract, "<output>")
+    if contract.sort_by:
+        df = df.sort(list(contract.sort_by))
+    if hasattr(dest, "write"):
+        buf = io.BytesIO()
+        df.write_parquet(buf, metadata=metadata)
+        dest.write(buf.getvalue())
+        dest.flush()
+        return None
+    if str(dest) == STDIO:
+        raise ValueError("pass a binary stream, not '-', to write to stdout")
+    path = output_file(dest, contract)
+    write_parquet_atomic(df, path, metadata=metadata)
+    return path
+
+
+def output_file(dest: str | Path, contract: Contract) -> Path:
+    """Where `write_table` puts `contract` for `dest` (a `.parquet` file or a folder)."""
+    dest = Path(dest)
+    return dest if dest.suffix == ".parquet" else dest / contract.file_name
+
+
+def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
+                         metadata: dict[str, str] | None = None) -> None:
+    """Write `df` to `path` through a temporary file in the same folder, fsync, rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            df.write_parquet(fh, metadata=metadata)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_bytes_atomic(data: bytes, path: str | Path) -> None:
+    """Atomic write of an arbitrary file (JSON, PNG, HTML) beside Parquet outputs."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
