@@ -1,0 +1,41 @@
+"""`ers run`: the whole pipeline from one TOML config."""
+
+from __future__ import annotations
+
+import click
+
+from ers_cli.options import common_options, console, default, settings
+from pipelines import config as cfg
+from pipelines.run import run_pipeline
+
+
+@click.command("run")
+@click.argument("config_file", required=False, type=click.Path(dir_okay=False))
+@click.option("-o", "--output", default=default("run", "output"), show_default=True,
+              help="Run folder (one subfolder per stage).")
+@click.option("-i", "--input", "inputs", multiple=True,
+              help="Logs to ingest instead of the config's [run] inputs (repeatable).")
+@common_options("run")
+@click.pass_context
+def command(ctx, config_file, output, inputs, config_path, seed, jobs, quiet, as_json):
+    """Run ingest -> segment -> train -> fit -> evaluate -> report from one config.
+
+    With no CONFIG_FILE, runs configs/default.toml on the bundled sample_data/ into ./ers-out/.
+    A config may also be given as --config; flags override its values.
+
+    \b
+    Example:
+      ers run                       # bundled sample -> ers-out/report/index.html
+    """
+    if config_file and config_path:
+        raise click.UsageError("give the config either as an argument or with --config")
+    ctx.params["config_path"] = config_file or config_path
+    s = settings(ctx, "run", output=output, seed=seed, jobs=jobs)
+    conf = s["_config"]
+    conf["seed"], conf["jobs"] = s["seed"], s["jobs"]
+    out = s["output"]
+    if ctx.params["config_path"] and ctx.get_parameter_source("output").name == "DEFAULT":
+        out = conf["run"]["output"]
+    with console(quiet, as_json) as con:
+        summary = run_pipeline(conf, out, inputs=list(inputs) or None)
+        con.result(summary, f"report: {summary['report']}")

@@ -1,0 +1,120 @@
+"""The whole pipeline from one config: ingest -> segment -> train -> fit -> evaluate -> report.
+
+Each stage writes its own folder under the run directory through the same library functions the
+single-stage commands use, so `ers run` and a hand-typed chain of commands give the same files.
+A rerun rewrites every stage; each file is replaced atomically.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from pipelines import config as cfg
+from pipelines import contracts
+from pipelines.errors import UsageError
+
+log = logging.getLogger("ers")
+
+STAGES = ("ingest", "segment", "train", "fit", "evaluate", "report")
+
+
+def resolve_inputs(conf: dict[str, Any], inputs: list[str] | None) -> list[str]:
+    """Inputs given on the command line, else the config's, relative to the config file."""
+    if inputs:
+        return list(inputs)
+    base = Path(conf["_path"]).parent if "_path" in conf else cfg.PROJECT_ROOT
+    out = []
+    for item in conf["run"]["inputs"]:
+        p = Path(item)
+        out.append(str(p if p.is_absolute() else base / p))
+    return out
+
+
+def run_pipeline(conf: dict[str, Any], out_dir: str | Path, inputs: list[str] | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Run every stage with the settings in `conf` (a merged config, see `config.load_config`)."""
+    from pipelines.ers import fit_sets
+    from pipelines.evaluate import evaluate, write_evaluation
+    from pipelines.ingest import ingest
+    from pipelines.intent import train_intent
+    from pipelines.report import build_report
+    from pipelines.segment import segment
+
+    out = Path(out_dir)
+    sources = resolve_inputs(conf, inputs)
+    if not sources:
+        raise UsageError("no inputs to ingest: give paths or set [run] inputs in the config")
+    seed, jobs = conf["seed"], conf["jobs"]
+    summary: dict[str, Any] = {"output": str(out), "stages": {}}
+    started = time.perf_counter()
+
+    def stage(i: int, name: str) -> float:
+        log.info(f"[{i}/{len(STAGES)}] {name}")
+        if progress:
+            progress(i - 1, len(STAGES))
+        return time.perf_counter()
+
+    t = stage(1, "ingest")
+    ing = conf["ingest"]
+    summary["stages"]["ingest"] = ingest(sources, out / "frames", mapping=ing["mapping"],
+                                         fmt=ing["format"], on_error=ing["on_error"], jobs=jobs)
+    _done("ingest", t, summary)
+
+    t = stage(2, "segment")
+    frames = contracts.read_table(out / "frames", contracts.FRAMES)
+    seg = conf["segment"]
+    windows = segment(frames, horizon=seg["horizon"], dt=seg["dt"], stride=seg["stride"],
+                      test_fraction=seg["test_fraction"], split_by=seg["split_by"],
+                      max_gap=seg["max_gap"], neighbour_radius=seg["neighbour_radius"], seed=seed)
+    contracts.write_table(windows, out / "windows", contracts.WINDOWS)
+    summary["stages"]["segment"] = {"windows": windows.height}
+    _done("segment", t, summary)
+
+    t = stage(3, "train")
+    tr = conf["train"]
+    model, intent_metrics, intent_summary = train_intent(
+        windows, frames=frames, classifier=tr["classifier"], cv_folds=tr["cv_folds"], seed=seed)
+    model.save(out / "intent", metrics=intent_metrics, summary=intent_summary)
+    summary["stages"]["train"] = intent_summary
+    _done("train", t, summary)
+
+    t = stage(4, "fit")
+    fit = conf["fit"]
+    sets, membership = fit_sets(windows, alphas=fit["alphas"], method=fit["method"],
+                                weights=tuple(fit["weights"]), time_limit=fit["time_limit"],
+                                mip_gap=fit["mip_gap"], jobs=jobs, seed=seed)
+    contracts.write_table(sets, out / "sets", contracts.SETS)
+    contracts.write_table(membership, out / "sets", contracts.MEMBERSHIP)
+    summary["stages"]["fit"] = {"sets": sets.height,
+                                "optimal": int((sets["status"] == "optimal").sum()),
+                                "max_gap": float(sets["gap"].max())}
+    _done("fit", t, summary)
+
+    t = stage(5, "evaluate")
+    ev = conf["evaluate"]
+    metrics, window_metrics, eval_summary = evaluate(
+        windows, sets, model=model, split=ev["split"],
+        lateral_acceleration=ev["lateral_acceleration"], baseline_draws=ev["baseline_draws"],
+        seed=seed)
+    write_evaluation(out / "metrics", metrics, window_metrics)
+    summary["stages"]["evaluate"] = eval_summary
+    _done("evaluate", t, summary)
+
+    t = stage(6, "report")
+    index = build_report(out, out / "report")
+    summary["report"] = str(index)
+    _done("report", t, summary)
+    if progress:
+        progress(len(STAGES), len(STAGES))
+    summary["seconds"] = round(time.perf_counter() - started, 2)
+    return summary
+
+
+def _done(name: str, started: float, summary: dict[str, Any]) -> None:
+    seconds = time.perf_counter() - started
+    summary.setdefault("seconds_per_stage", {})[name] = round(seconds, 2)
+    log.info(f"      {name} done in {seconds:.1f} s")
