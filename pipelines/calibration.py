@@ -1,0 +1,121 @@
+"""Promises about new trajectories: split-conformal inflation of a tube and scenario bounds.
+
+alpha in the ERS problem is a fraction of the *training* trajectories; nothing in the solve says
+how often a new trajectory will stay inside. Two complementary answers live here.
+
+*Split conformal.* Fit the tube on one part of the training windows, score every trajectory of a
+disjoint calibration part by how far (in per-step scale units) the tube must grow to contain it,
+and inflate the tube by the ceil((n+1) alpha)-th smallest score. If calibration and future
+trajectories are exchangeable, P(new trajectory inside) >= alpha (Vovk et al. 2005; Lei et al.
+2018, "Distribution-free predictive inference for regression", JASA, Thm 2.2 for the split form).
+
+*Scenario theory.* For a tube fitted on N samples with k discarded and s support trajectories,
+the wait-and-judge bound of Campi & Garatti (2018, "Wait-and-judge scenario optimization", Math.
+Programming 167:155-189, Thm. 1) with complexity k + s gives the violation probability epsilon
+that holds with confidence 1 - beta. The docs (docs/calibration.md) state both assumptions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq
+from scipy.special import gammaln, logsumexp
+
+from pipelines.errors import UsageError
+
+SCALE_FLOOR = 0.05  # metres; keeps the score finite where the tube has zero width (t = 0)
+TOUCH_TOLERANCE = 1e-9  # metres; a kept trajectory this close to a bound supports it
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A conformally inflated tube and what it was calibrated on."""
+
+    lower: np.ndarray  # (T+1, 2)
+    upper: np.ndarray  # (T+1, 2)
+    quantile: float  # inflation in scale units (may be negative: the tube shrinks)
+    n_cal: int
+
+
+def score_scale(lower: np.ndarray, upper: np.ndarray, floor: float = SCALE_FLOOR) -> np.ndarray:
+    """Per-step, per-coordinate unit of the score: the tube's half-width plus a floor.
+
+    Growing every box by the same multiple of its own half-width keeps scores comparable along
+    the horizon: a metre at t = 0.5 s (a narrow box) weighs more than a metre at t = 5 s.
+    """
+    return 0.5 * (upper - lower) + floor
+
+
+def conformity_scores(X: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                      scale: np.ndarray) -> np.ndarray:
+    """For each trajectory, the smallest q with lower - q*scale <= x <= upper + q*scale."""
+    excess = np.maximum(lower[None] - X, X - upper[None]) / scale[None]
+    return excess.reshape(len(X), -1).max(axis=1)
+
+
+def conformal_quantile(scores: np.ndarray, alpha: float) -> float:
+    """The ceil((n+1) alpha)-th smallest score; +inf when too few scores to promise alpha."""
+    n = len(scores)
+    if n == 0:
+        raise UsageError("conformal calibration needs at least one calibration trajectory")
+    rank = math.ceil((n + 1) * alpha - 1e-9)
+    if rank > n:
+        return math.inf
+    return float(np.sort(scores)[rank - 1])
+
+
+def calibrate(X_cal: np.ndarray, lower: np.ndarray, upper: np.ndarray, alpha: float,
+              floor: float = SCALE_FLOOR) -> Calibration:
+    """Inflate (or shrink) the tube so that it holds a new trajectory with probability >= alpha.
+
+    A shrink is capped at the tube's centre line so that boxes never invert.
+    """
+    scale = score_scale(lower, upper, floor)
+    scores = conformity_scores(np.asarray(X_cal, dtype=np.float64), lower, upper, scale)
+    q = conformal_quantile(scores, alpha)
+    if math.isinf(q):
+        return Calibration(np.full_like(lower, -np.inf), np.full_like(upper, np.inf), q,
+                           len(scores))
+    q_eff = max(q, -float((0.5 * (upper - lower) / scale).min()))
+    return Calibration(lower - q_eff * scale, upper + q_eff * scale, q, len(scores))
+
+
+def support_count(X_kept: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                  tol: float = TOUCH_TOLERANCE) -> int:
+    """Kept trajectories that attain some bound of the tube after t = 0 (its support)."""
+    X = np.asarray(X_kept)[:, 1:]
+    touch = (np.abs(X - lower[None, 1:]) <= tol) | (np.abs(X - upper[None, 1:]) <= tol)
+    return int(touch.reshape(len(X), -1).any(axis=1).sum())
+
+
+def violation_bound(n: int, complexity: int, beta: float = 1e-3) -> float:
+    """epsilon(k) of wait-and-judge: P(violation > epsilon(k)) <= beta for complexity k of n.
+
+    epsilon(k) = 1 - t(k), t(k) the root in (0, 1) of
+    (beta / n) * sum_{m=k}^{n-1} C(m, k) t^(m-k) = C(n, k) t^(n-k); epsilon(n) = 1.
+    """
+    if not 0.0 < beta < 1.0:
+        raise UsageError(f"beta must be in (0, 1), got {beta}")
+    if n <= 0 or complexity < 0:
+        raise UsageError(f"need n > 0 and complexity >= 0, got n={n}, complexity={complexity}")
+    k = int(complexity)
+    if k >= n:
+        return 1.0
+    m = np.arange(k, n)
+    log_c_mk = gammaln(m + 1) - gammaln(k + 1) - gammaln(m - k + 1)
+    log_c_nk = gammaln(n + 1) - gammaln(k + 1) - gammaln(n - k + 1)
+    log_lead = math.log(beta / n)
+
+    def f(log_t: float) -> float:
+        return log_lead + logsumexp(log_c_mk + (m - k) * log_t) - (log_c_nk + (n - k) * log_t)
+
+    # f -> +inf as t -> 0 and f(1) = log(beta (n-k) / (n (k+1))) < 0: one root in between.
+    hi = 0.0
+    lo = -1.0
+    while f(lo) < 0:
+        lo *= 2.0
+    log_t = brentq(f, lo, hi, xtol=1e-14, rtol=1e-12)
+    return float(-math.expm1(log_t))
