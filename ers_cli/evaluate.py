@@ -1,0 +1,66 @@
+"""`ers evaluate`: accuracy, precision and cumulative error of the sets on held-out windows."""
+
+from __future__ import annotations
+
+import click
+
+from ers_cli.options import common_options, console, default, output_option, settings
+from pipelines import contracts
+from pipelines.errors import UsageError
+
+
+@click.command("evaluate")
+@click.argument("windows")
+@click.option("--sets", "sets_path", required=True, help="Sets folder (or sets.parquet) of `ers fit`.")
+@click.option("--model", "model_dir", default=None,
+              help="Intent model folder of `ers train`; adds the `predicted` rows.")
+@output_option(help="Metrics folder: metrics.parquet + windows.parquet ('-': metrics on stdout).")
+@click.option("--split", type=click.Choice(contracts.SPLITS), default=default("evaluate", "split"),
+              show_default=True, help="Windows to score.")
+@click.option("--lateral-acceleration", type=click.FloatRange(min=0),
+              default=default("evaluate", "lateral_acceleration"), show_default=True,
+              help="Bound (m/s^2) of the constant-speed reachable tube R(v0) behind precision.")
+@click.option("--baseline-draws", type=click.IntRange(min=0),
+              default=default("evaluate", "baseline_draws"), show_default=True,
+              help="Seeded random subsets per mode for the uniform baseline (0 = none).")
+@click.option("--tolerance", type=click.FloatRange(min=0), default=default("evaluate", "tolerance"),
+              show_default=True, help="Distance (m) outside a box that still counts as inside.")
+@common_options("evaluate", json_help="Print the headline numbers as JSON on stdout.")
+@click.pass_context
+def command(ctx, windows, sets_path, model_dir, output, split, lateral_acceleration,
+            baseline_draws, tolerance, config_path, seed, jobs, quiet, as_json):
+    """Score each mode's sets on held-out windows against the uniform baseline.
+
+    Rows per mode, alpha and mode source: `oracle` uses the labelled mode's set, `predicted`
+    (with --model) the set of the mode the intent classifier predicts at the window start.
+
+    \b
+    Example:
+      ers evaluate out/windows --sets out/sets --model out/intent -o out/metrics
+    """
+    s = settings(ctx, "evaluate", split=split, lateral_acceleration=lateral_acceleration,
+                 baseline_draws=baseline_draws, tolerance=tolerance, seed=seed, jobs=jobs)
+    with console(quiet, as_json) as con:
+        from pipelines.evaluate import evaluate, write_evaluation
+
+        win = contracts.read_table(windows, contracts.WINDOWS)
+        sets = contracts.read_table(sets_path, contracts.SETS)
+        model = None
+        if model_dir is not None:
+            try:
+                from pipelines.intent import load_model
+            except ImportError:
+                raise UsageError("--model needs pipelines.intent, which this install lacks") from None
+            model = load_model(model_dir)
+        metrics, window_metrics, summary = evaluate(
+            win, sets, model=model, split=s["split"],
+            lateral_acceleration=s["lateral_acceleration"], baseline_draws=s["baseline_draws"],
+            seed=s["seed"], tolerance=s["tolerance"])
+        if output == "-":
+            contracts.write_table(metrics, con.stdout, contracts.METRICS)
+            where = "stdout"
+        else:
+            where = str(write_evaluation(output, metrics, window_metrics))
+        summary["output"] = where
+        con.result(summary, f"scored {sum(summary['n_test'].values())} {s['split']} windows "
+                            f"over {metrics.height} (mode, alpha, source) rows; wrote {where}")

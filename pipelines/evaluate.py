@@ -1,0 +1,542 @@
+"""Held-out evaluation of fitted sets: accuracy, precision, cumulative error, uniform baseline.
+
+The paper validates an ERS as a predictor: does a held-out trajectory stay inside the tube of its
+mode (accuracy), how much smaller is the tube than a generic physical reachable set (precision),
+and how far outside does it stray (cumulative error). These numbers only mean something against
+a baseline, so the same metrics are computed for tubes built from training subsets drawn
+uniformly at random at the same alpha. Definitions, units and the reachable tube R(v0) are
+written down in docs/metrics.md.
+
+Everything is vectorised over windows; the baseline uses one random permutation per draw, whose
+prefixes are uniform random subsets of every size at once, so its cost does not grow with the
+number of alphas.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from pipelines import config, contracts
+from pipelines.errors import InputError, UsageError
+
+log = logging.getLogger("ers")
+
+SOURCES = contracts.MODE_SOURCES  # ("oracle", "predicted")
+_CHUNK = 4096  # windows per block: keeps the (chunk, T+1, 2) temporaries in cache
+# The baseline curve is also evaluated on a dense alpha grid, so that an ERS can be compared
+# with the baseline at equal precision (the trade-off reading of the paper's figure). The tiny
+# first value keeps one trajectory: a zero-width tube, precision 1.
+_DENSE_ALPHAS = np.concatenate([[1e-12], np.linspace(0.01, 1.0, 100)])
+
+
+@dataclass(frozen=True)
+class _Tube:
+    mode: str
+    alpha: float
+    lower: np.ndarray  # (T+1, 2)
+    upper: np.ndarray  # (T+1, 2)
+    weights: tuple[float, float]
+    dt: float
+    n_train: int
+
+    @property
+    def size(self) -> float:
+        w = np.asarray(self.weights)
+        return float(self.dt * ((self.upper - self.lower) * w).sum())
+
+
+# ---------------------------------------------------------------------------------------------
+# the constant-speed reachable tube
+
+
+def reachable_box(v0: np.ndarray, t: np.ndarray, lateral_acceleration: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Axis-aligned box of the positions reachable at time t at constant speed v0.
+
+    The vehicle starts at the origin heading along +x and may steer with curvature at most
+    k = a_lat / v0^2 (lateral acceleration v^2 k bounded by a_lat). After arc length s = v0 t its
+    heading phi(sigma) obeys |phi(sigma)| <= k sigma, and each extreme is reached by turning at
+    full curvature until the extreme heading is met, then holding it:
+
+      x_max = s
+      x_min = sin(k s) / k            if k s <= pi,  else -(s - pi / k)
+      y_max = (1 - cos(k s)) / k      if k s <= pi/2, else 1/k + (s - pi / (2k))
+      y_min = -y_max
+
+    Returns (x_min, x_max, y_max), each of shape broadcast(v0[:, None], t[None, :]).
+    """
+    v = np.asarray(v0, dtype=np.float64)[:, None]
+    t = np.asarray(t, dtype=np.float64)[None, :]
+    s = v * t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = lateral_acceleration / (v * v)
+        ks = k * s
+        x_turn = np.where(ks <= math.pi, np.sin(ks) / k, -(s - math.pi / k))
+        y_turn = np.where(ks <= math.pi / 2, (1.0 - np.cos(ks)) / k, 1.0 / k + s - math.pi / (2 * k))
+    # Straight-line limits where the curvature bound is zero (a_lat = 0) or the speed is zero.
+    x_min = np.where(np.isfinite(x_turn), x_turn, s)
+    y_max = np.where(np.isfinite(y_turn), y_turn, 0.0)
+    x_min = np.where(s > 0, x_min, 0.0)
+    y_max = np.where(s > 0, y_max, 0.0)
+    x_max = np.broadcast_to(s, x_min.shape)
+    return x_min, np.array(x_max), y_max
+
+
+def reachable_size(v0: np.ndarray, steps: int, dt: float, lateral_acceleration: float,
+                   weights: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
+    """size(R(v0)) per start speed, with the Riemann sum the solver uses for its tubes."""
+    t = np.arange(steps) * dt
+    x_min, x_max, y_max = reachable_box(v0, t, lateral_acceleration)
+    return dt * (weights[0] * (x_max - x_min).sum(axis=1) + weights[1] * (2 * y_max).sum(axis=1))
+
+
+# ---------------------------------------------------------------------------------------------
+# containment of trajectories in one tube
+
+
+def containment(X: np.ndarray, lower: np.ndarray, upper: np.ndarray, tolerance: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per trajectory of X (n, T+1, 2): inside, first exit step (-1 when inside), cumulative error.
+
+    A step is inside when both coordinates lie in their interval widened by `tolerance`; the
+    distance of a step that is inside counts as 0, so `inside` and `cumulative_error == 0` agree.
+    """
+    n = X.shape[0]
+    inside = np.empty(n, dtype=bool)
+    first = np.empty(n, dtype=np.int64)
+    cum = np.empty(n, dtype=np.float64)
+    for start in range(0, n, _CHUNK):
+        block = X[start:start + _CHUNK]
+        ex = np.maximum(lower - block, block - upper)
+        np.maximum(ex, 0.0, out=ex)
+        out = (ex > tolerance).any(axis=2)
+        dist = np.sqrt(ex[..., 0] ** 2 + ex[..., 1] ** 2)
+        dist[~out] = 0.0
+        stop = start + block.shape[0]
+        cum[start:stop] = dist.sum(axis=1)
+        ins = ~out.any(axis=1)
+        inside[start:stop] = ins
+        first[start:stop] = np.where(ins, -1, out.argmax(axis=1))
+    return inside, first, cum
+
+
+# ---------------------------------------------------------------------------------------------
+# the public entry point
+
+
+def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, split: str = "test",
+             lateral_acceleration: float | None = None, baseline_draws: int | None = None,
+             seed: int = 0, tolerance: float | None = None
+             ) -> tuple[pl.DataFrame, pl.DataFrame, dict[str, Any]]:
+    """Score the sets on the `split` windows: metrics per (mode, alpha, mode_source).
+
+    `oracle` rows score each window with the set of its labelled mode; `predicted` rows (only
+    with a `model`) with the set of the mode `model.predict` gives at the window start. Both are
+    grouped by the labelled mode, as in the paper's per-mode table. Options left as None take
+    their values from `[evaluate]` in configs/default.toml.
+
+    Returns `(metrics_df, window_metrics_df, summary)`, matching `contracts.METRICS` and
+    `contracts.WINDOW_METRICS` (plus extra columns, see docs/metrics.md).
+    """
+    started = time.perf_counter()
+    conf = config.defaults()["evaluate"]
+    a_lat = float(conf["lateral_acceleration"] if lateral_acceleration is None
+                  else lateral_acceleration)
+    draws = int(conf["baseline_draws"] if baseline_draws is None else baseline_draws)
+    tol = float(conf["tolerance"] if tolerance is None else tolerance)
+    if a_lat < 0 or not math.isfinite(a_lat):
+        raise UsageError(f"lateral_acceleration must be a finite number >= 0, got {a_lat}")
+    if draws < 0:
+        raise UsageError(f"baseline_draws must be >= 0, got {draws}")
+    if tol < 0:
+        raise UsageError(f"tolerance must be >= 0, got {tol}")
+
+    windows = contracts.validate(windows, contracts.WINDOWS, "<windows>")
+    sets = contracts.validate(sets, contracts.SETS, "<sets>")
+    if sets.height == 0:
+        raise InputError("sets table holds no rows", file="<sets>")
+    tubes = _tubes(sets)
+    steps = next(iter(tubes.values())).lower.shape[0]
+    dt = next(iter(tubes.values())).dt
+
+    test = windows.filter(pl.col("split") == split)
+    if test.height == 0:
+        raise InputError(f"no windows with split == {split!r} "
+                         f"(splits present: {sorted(windows['split'].unique().to_list())})",
+                         file="<windows>", column="split")
+    X = _trajectories(test, steps, dt, "<windows>")
+    true_mode = test["mode"].to_numpy().astype(str)
+    modes_with_sets = sorted({m for m, _ in tubes})
+    for mode in sorted(set(true_mode) - set(modes_with_sets)):
+        log.warning("no set for mode %s: its %d %s windows are not scored", mode,
+                    int((true_mode == mode).sum()), split)
+
+    assigned = {"oracle": true_mode}
+    if model is not None:
+        pred = np.asarray(model.predict(test)).astype(str)
+        if pred.shape != (test.height,):
+            raise UsageError(f"intent model returned {pred.shape} predictions for "
+                             f"{test.height} windows")
+        unknown = sorted(set(pred) - set(contracts.MODES))
+        if unknown:
+            raise UsageError(f"intent model predicts unknown mode(s) {unknown}")
+        assigned["predicted"] = pred
+
+    v0 = test["v0"].to_numpy()
+    r_size = {w: reachable_size(v0, steps, dt, a_lat, w) for w in {t.weights for t in tubes.values()}}
+
+    window_parts, metric_rows = [], []
+    results: dict[tuple[str, float], tuple[np.ndarray, ...]] = {}
+    for (mode, alpha), tube in tubes.items():
+        need = np.zeros(test.height, dtype=bool)
+        for src_modes in assigned.values():
+            need |= src_modes == mode
+        full_inside = np.zeros(test.height, dtype=bool)
+        full_first = np.full(test.height, -1, dtype=np.int64)
+        full_cum = np.zeros(test.height)
+        if need.any():
+            ins, first, cum = containment(X[need], tube.lower, tube.upper, tol)
+            full_inside[need], full_first[need], full_cum[need] = ins, first, cum
+        rs = r_size[tube.weights]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            prec = np.where(rs > 0, 1.0 - tube.size / rs, np.nan)
+        results[(mode, alpha)] = (full_inside, full_first, full_cum, prec)
+
+    ids = test["window_id"].to_numpy()
+    for source, src_modes in assigned.items():
+        for (group, alpha) in tubes:
+            rows = np.flatnonzero(true_mode == group)
+            if rows.size == 0:
+                continue
+            used = src_modes[rows]
+            missing = sorted({m for m in set(used) if (m, alpha) not in tubes})
+            if missing:
+                raise InputError(
+                    f"sets hold no tube for mode {missing[0]} at alpha {alpha:g}, which the "
+                    f"intent model predicts for {int((used == missing[0]).sum())} {group} windows",
+                    file="<sets>", column="mode")
+            ins = np.empty(rows.size, dtype=bool)
+            first = np.empty(rows.size, dtype=np.int64)
+            cum = np.empty(rows.size)
+            prec = np.empty(rows.size)
+            for m in set(used):
+                sel = used == m
+                r = results[(m, alpha)]
+                ins[sel], first[sel], cum[sel], prec[sel] = (r[0][rows[sel]], r[1][rows[sel]],
+                                                             r[2][rows[sel]], r[3][rows[sel]])
+            window_parts.append(pl.DataFrame({
+                "window_id": ids[rows],
+                "mode": np.full(rows.size, group),
+                "alpha": np.full(rows.size, alpha),
+                "mode_source": np.full(rows.size, source),
+                "inside": ins,
+                "first_exit_step": pl.Series(first, dtype=pl.Int64),
+                "cumulative_error": cum,
+                "precision": prec,
+                "used_mode": used,
+            }).with_columns(pl.when(pl.col("first_exit_step") >= 0)
+                            .then(pl.col("first_exit_step")).otherwise(None)
+                            .alias("first_exit_step")))
+            valid = np.isfinite(prec)
+            metric_rows.append({
+                "mode": group, "alpha": alpha, "mode_source": source, "n_test": int(rows.size),
+                "accuracy": float(ins.mean()),
+                "precision": float(prec[valid].mean()) if valid.any() else None,
+                "cumulative_error": float(cum.mean()),
+                "n_train": tubes[(group, alpha)].n_train,
+                "set_size": tubes[(group, alpha)].size,
+                "mode_agreement": float((used == group).mean()),
+            })
+
+    metrics = pl.DataFrame(metric_rows, schema_overrides={"precision": pl.Float64})
+    base = _baseline(windows, test, X, assigned, tubes, r_size, draws, seed, tol)
+    metrics = _attach_baseline(metrics, base)
+    metrics = contracts.validate(metrics, contracts.METRICS).sort(list(contracts.METRICS.sort_by))
+    window_metrics = contracts.validate(pl.concat(window_parts), contracts.WINDOW_METRICS)
+    window_metrics = window_metrics.sort(list(contracts.WINDOW_METRICS.sort_by))
+    summary = _summary(metrics, split, draws, a_lat, tol, time.perf_counter() - started)
+    return metrics, window_metrics, summary
+
+
+def write_evaluation(out_dir: str | Path, metrics: pl.DataFrame, window_metrics: pl.DataFrame
+                     ) -> Path:
+    """Write `OUT/windows.parquet` then `OUT/metrics.parquet`, each atomically; returns the latter.
+
+    The main table goes last, so a reader that finds metrics.parquet finds its details too.
+    """
+    out = Path(out_dir)
+    contracts.write_table(window_metrics, out / "windows.parquet", contracts.WINDOW_METRICS)
+    return contracts.write_table(metrics, out / "metrics.parquet", contracts.METRICS)
+
+
+# ---------------------------------------------------------------------------------------------
+# inputs
+
+
+def _tubes(sets: pl.DataFrame) -> dict[tuple[str, float], _Tube]:
+    has_w = "weights_x" in sets.columns and "weights_y" in sets.columns
+    lengths = set()
+    dts = set()
+    tubes = {}
+    for i, row in enumerate(sets.iter_rows(named=True)):
+        arrs = []
+        for name in ("lower_x", "upper_x", "lower_y", "upper_y"):
+            vals = row[name]
+            if vals is None or any(v is None for v in vals):
+                raise InputError("tube bound is null", file="<sets>", row=i, column=name)
+            arrs.append(np.asarray(vals, dtype=np.float64))
+        if len({a.size for a in arrs}) != 1:
+            raise InputError("tube bounds differ in length", file="<sets>", row=i, column="upper_x")
+        lower = np.stack([arrs[0], arrs[2]], axis=1)
+        upper = np.stack([arrs[1], arrs[3]], axis=1)
+        if not (np.isfinite(lower).all() and np.isfinite(upper).all()):
+            raise InputError("tube bound holds NaN or infinity", file="<sets>", row=i,
+                             column="lower_x")
+        if (lower > upper).any():
+            raise InputError("a lower bound exceeds its upper bound", file="<sets>", row=i,
+                             column="lower_x")
+        w = (float(row["weights_x"]), float(row["weights_y"])) if has_w else (1.0, 1.0)
+        key = (row["mode"], float(row["alpha"]))
+        if key in tubes:
+            raise InputError(f"two sets for mode {key[0]} at alpha {key[1]:g}", file="<sets>",
+                             row=i, column="alpha")
+        lengths.add(lower.shape[0])
+        dts.add(round(float(row["dt"]), 9))
+        tubes[key] = _Tube(key[0], key[1], lower, upper, w, float(row["dt"]),
+                           int(row["n_train"]))
+    if len(lengths) > 1 or len(dts) > 1:
+        raise InputError(f"sets mix horizons (lengths {sorted(lengths)}, dt {sorted(dts)}); "
+                         "evaluate one horizon at a time", file="<sets>", column="dt")
+    return dict(sorted(tubes.items(), key=lambda kv: (kv[0][0], -kv[0][1])))
+
+
+def _trajectories(df: pl.DataFrame, steps: int, dt: float, source: str) -> np.ndarray:
+    """The windows' x, y lists as an (n, steps, 2) array, refusing any that do not fit the sets."""
+    bad_dt = (df["dt"] - dt).abs() > 1e-9
+    if bad_dt.any():
+        row = int(bad_dt.arg_true()[0])
+        raise InputError(f"window step {df['dt'][row]:g} s differs from the sets' {dt:g} s",
+                         file=source, row=row, column="dt")
+    cols = []
+    for name in ("x", "y"):
+        lens = df[name].list.len()
+        bad = lens != steps
+        if bad.any():
+            row = int(bad.arg_true()[0])
+            raise InputError(f"window has {lens[row]} points, the sets have {steps}",
+                             file=source, row=row, column=name)
+        flat = df[name].explode().to_numpy().astype(np.float64, copy=False)
+        arr = flat.reshape(df.height, steps)
+        nonfinite = ~np.isfinite(arr).all(axis=1)
+        if nonfinite.any():
+            raise InputError("window holds null, NaN or infinite positions", file=source,
+                             row=int(np.argmax(nonfinite)), column=name)
+        cols.append(arr)
+    return np.stack(cols, axis=2)
+
+
+# ---------------------------------------------------------------------------------------------
+# the uniform baseline
+
+
+def _n_keep(alpha: np.ndarray, n: int) -> np.ndarray:
+    return np.clip(np.ceil(alpha * n - 1e-9).astype(np.int64), 1, n)
+
+
+def _baseline(windows, test, X, assigned, tubes, r_size, draws, seed, tol):
+    """Mean and std over `draws` of the metrics of tubes over uniformly random training subsets.
+
+    Per mode and draw, one random permutation of the mode's training trajectories; the subset
+    at alpha is its first ceil(alpha n) members. A test window lies inside the prefix tube of
+    length k iff, at every coordinate, some member at or below its value (+tol) and some member
+    at or above it (-tol) are among the first k; the earliest such member per side is a prefix
+    minimum of permutation ranks over the sorted coordinate values, so each window needs one
+    look-up per coordinate and draw, whatever the number of alphas.
+
+    Returns {(source, group): (grid, acc_mean, acc_std, prec_mean, prec_std)} or {} without draws.
+    """
+    if draws == 0:
+        return {}
+    true_mode = assigned["oracle"]
+    groups = sorted(set(true_mode) & {m for m, _ in tubes})
+    set_alphas = np.array(sorted({a for _, a in tubes}))
+    grid = np.unique(np.concatenate([set_alphas, _DENSE_ALPHAS]))
+    n_test = X.shape[0]
+    flat_test = X.reshape(n_test, -1)
+    train = windows.filter(pl.col("split") == "train")
+    acc = {}  # (source, group) -> (draws, grid) counts inside
+    psum = {}  # (source, group) -> (draws, grid) sum of size/R over valid windows
+    usable = {}  # (source, group) -> whether every mode it uses has training windows
+    nvalid = {}
+    for source in assigned:
+        for g in groups:
+            acc[(source, g)] = np.zeros((draws, grid.size))
+            psum[(source, g)] = np.zeros((draws, grid.size))
+            usable[(source, g)] = True
+    for mode in sorted({m for m, _ in tubes}):
+        mode_tubes = [t for (m, _), t in tubes.items() if m == mode]
+        weights = mode_tubes[0].weights
+        dt = mode_tubes[0].dt
+        need = np.zeros(n_test, dtype=bool)
+        for src_modes in assigned.values():
+            need |= (src_modes == mode) & np.isin(true_mode, groups)
+        rows_tr = train.filter(pl.col("mode") == mode)
+        if rows_tr.height == 0:
+            log.warning("no training windows of mode %s: no uniform baseline for it", mode)
+            for source, src_modes in assigned.items():
+                for g in groups:
+                    if ((src_modes == mode) & (true_mode == g)).any():
+                        usable[(source, g)] = False
+            continue
+        if rows_tr.height != mode_tubes[0].n_train:
+            log.warning("mode %s: the windows hold %d training windows, the sets say n_train=%d",
+                        mode, rows_tr.height, mode_tubes[0].n_train)
+        Xtr = _trajectories(rows_tr, X.shape[1], dt, "<windows>").reshape(rows_tr.height, -1)
+        n, C = Xtr.shape
+        kgrid = _n_keep(grid, n) - 1  # prefix length k -> index k - 1
+        idx_need = np.flatnonzero(need)
+        order = np.argsort(Xtr, axis=0, kind="stable")
+        sorted_vals = np.take_along_axis(Xtr, order, axis=0)
+        V = flat_test[idx_need]
+        low_idx = np.empty(V.shape, dtype=np.int64)
+        high_idx = np.empty(V.shape, dtype=np.int64)
+        for c in range(C):
+            low_idx[:, c] = np.searchsorted(sorted_vals[:, c], V[:, c] + tol, side="right")
+            high_idx[:, c] = np.searchsorted(sorted_vals[:, c], V[:, c] - tol, side="left")
+        offset = (np.arange(C) * (n + 1))[None, :]
+        low_idx += offset
+        high_idx += offset
+        wvec = np.tile(np.asarray(weights, dtype=np.float64), X.shape[1]) * dt
+        # Per (source, group): positions in idx_need and their 1/size(R) for precision.
+        members = {}
+        for source, src_modes in assigned.items():
+            for g in groups:
+                sel = (src_modes[idx_need] == mode) & (true_mode[idx_need] == g)
+                if not sel.any():
+                    continue
+                rs = r_size[weights][idx_need[sel]]
+                valid = rs > 0
+                members[(source, g)] = (np.flatnonzero(sel),
+                                        float((1.0 / rs[valid]).sum()) if valid.any() else 0.0)
+        rng = np.random.default_rng(np.random.SeedSequence([seed, contracts.MODES.index(mode)
+                                                           if mode in contracts.MODES else 99]))
+        low_tab = np.empty((C, n + 1), dtype=np.int64)
+        high_tab = np.empty((C, n + 1), dtype=np.int64)
+        low_tab[:, 0] = n
+        high_tab[:, n] = n
+        for d in range(draws):
+            perm = rng.permutation(n)
+            rank = np.empty(n, dtype=np.int64)
+            rank[perm] = np.arange(n)
+            rs_sorted = rank[order]  # (n, C): rank of the i-th smallest value of coordinate c
+            low_tab[:, 1:] = np.minimum.accumulate(rs_sorted, axis=0).T
+            high_tab[:, :n] = np.minimum.accumulate(rs_sorted[::-1], axis=0)[::-1].T
+            need_rank = np.maximum(low_tab.take(low_idx), high_tab.take(high_idx)).max(axis=1)
+            Xp = Xtr[perm]
+            sizes = (np.maximum.accumulate(Xp, axis=0) - np.minimum.accumulate(Xp, axis=0)) @ wvec
+            for key, (pos, inv_r) in members.items():
+                counts = np.bincount(need_rank[pos], minlength=n + 1).cumsum()
+                acc[key][d] += counts[kgrid]
+                psum[key][d] += sizes[kgrid] * inv_r
+    out = {}
+    for source in assigned:
+        for g in groups:
+            key = (source, g)
+            if not usable[key]:
+                continue
+            rows = true_mode == g
+            n_g = int(rows.sum())
+            rs_all = r_size[tubes[next(k for k in tubes if k[0] == g)].weights][rows]
+            nvalid[key] = int((rs_all > 0).sum())
+            a = acc[key] / n_g
+            p = 1.0 - psum[key] / nvalid[key] if nvalid[key] else np.full_like(a, np.nan)
+            ddof = 1 if draws > 1 else 0
+            out[key] = (grid, a.mean(0), a.std(0, ddof=ddof), p.mean(0), p.std(0, ddof=ddof))
+    return out
+
+
+def _attach_baseline(metrics: pl.DataFrame, base: dict) -> pl.DataFrame:
+    cols = {k: [] for k in ("baseline_accuracy", "baseline_accuracy_std", "baseline_precision",
+                            "baseline_precision_std", "baseline_accuracy_at_precision")}
+    for row in metrics.iter_rows(named=True):
+        b = base.get((row["mode_source"], row["mode"]))
+        if b is None:
+            for v in cols.values():
+                v.append(None)
+            continue
+        grid, am, asd, pm, psd = b
+        i = int(np.argmin(np.abs(grid - row["alpha"])))
+        cols["baseline_accuracy"].append(float(am[i]))
+        cols["baseline_accuracy_std"].append(float(asd[i]))
+        cols["baseline_precision"].append(float(pm[i]))
+        cols["baseline_precision_std"].append(float(psd[i]))
+        if row["precision"] is None or not np.isfinite(pm).all():
+            cols["baseline_accuracy_at_precision"].append(None)
+        else:
+            # Baseline precision falls as alpha grows; np.interp wants it increasing.
+            order = np.argsort(pm, kind="stable")
+            cols["baseline_accuracy_at_precision"].append(
+                float(np.interp(row["precision"], pm[order], am[order])))
+    return metrics.with_columns([pl.Series(k, v, dtype=pl.Float64) for k, v in cols.items()])
+
+
+# ---------------------------------------------------------------------------------------------
+# the headline
+
+
+def beats_baseline(metrics: pl.DataFrame) -> dict[str, dict[str, dict[str, bool | None]]]:
+    """Per mode and source, over every alpha < 1: does the ERS beat the uniform baseline?
+
+    `accuracy` / `precision` compare at equal alpha; `tradeoff` compares accuracy at equal
+    precision (the baseline curve interpolated at the ERS's precision), the paper's reading of
+    its accuracy/precision figure. None when there is no baseline or no alpha < 1.
+    """
+    out: dict[str, dict[str, dict[str, bool | None]]] = {}
+    sub = metrics.filter(pl.col("alpha") < 1.0 - 1e-12)
+    for (mode, source), part in sub.group_by(["mode", "mode_source"], maintain_order=True):
+        out.setdefault(mode, {})[source] = {
+            "accuracy": _all_greater(part, "accuracy", "baseline_accuracy"),
+            "precision": _all_greater(part, "precision", "baseline_precision"),
+            "tradeoff": _all_greater(part, "accuracy", "baseline_accuracy_at_precision"),
+        }
+    return out
+
+
+def _all_greater(part: pl.DataFrame, a: str, b: str) -> bool | None:
+    if b not in part.columns:
+        return None
+    pair = part.select(a, b).drop_nulls()
+    if pair.height == 0 or pair.height < part.height:
+        return None
+    return bool((pair[a] > pair[b]).all())
+
+
+def _summary(metrics, split, draws, a_lat, tol, seconds) -> dict[str, Any]:
+    table = {}
+    for row in metrics.iter_rows(named=True):
+        table.setdefault(row["mode"], {}).setdefault(row["mode_source"], []).append({
+            k: row[k] for k in ("alpha", "n_test", "accuracy", "precision", "cumulative_error",
+                                "baseline_accuracy", "baseline_precision")})
+    n_test = {}
+    for row in metrics.filter(pl.col("mode_source") == "oracle").unique("mode").iter_rows(
+            named=True):
+        n_test[row["mode"]] = row["n_test"]
+    return {
+        "split": split,
+        "n_test": n_test,
+        "sources": sorted(metrics["mode_source"].unique().to_list()),
+        "lateral_acceleration": a_lat,
+        "baseline_draws": draws,
+        "tolerance": tol,
+        "beats_baseline": beats_baseline(metrics),
+        "metrics": table,
+        "seconds": round(seconds, 3),
+    }
