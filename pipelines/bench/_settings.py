@@ -1,0 +1,63 @@
+"""What one `ers bench` invocation runs: the `[bench]` config, shrunk by `--quick`, then flags."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any
+
+from pipelines.errors import UsageError
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    repeats: int
+    time_limit: float
+    mip_gap: float
+    distribution_n: int
+    distribution_alphas: tuple[float, ...]
+    sigma_n: int
+    timing_n: tuple[int, ...]
+    timing_k: tuple[int, ...]
+    timing_steps: int
+    extended_n: tuple[int, ...]
+    extended_alphas: tuple[float, ...]
+    nested_n: int
+    nested_alphas: tuple[float, ...]
+    max_combinations: int
+    quick: bool = False
+
+
+def resolve_settings(section: dict[str, Any], *, quick: bool = False,
+                     **explicit: Any) -> BenchSettings:
+    """`[bench]` values, overlaid with `[bench.quick]` when `quick`, then the flags in `explicit`."""
+    values = {k: v for k, v in section.items() if k != "quick"}
+    if quick:
+        values.update(section.get("quick", {}))
+    values.update({k: v for k, v in explicit.items() if v is not None})
+    names = {f.name for f in fields(BenchSettings)} - {"quick"}
+    missing = names - set(values)
+    if missing:
+        raise UsageError(f"[bench] lacks {', '.join(sorted(missing))}")
+    try:
+        out = {}
+        for f in fields(BenchSettings):
+            if f.name == "quick":
+                continue
+            v = values[f.name]
+            if str(f.type).startswith("tuple"):
+                cast = int if "int" in str(f.type) else float
+                out[f.name] = tuple(cast(x) for x in v)
+            else:
+                out[f.name] = {"int": int, "float": float}[str(f.type)](v)
+    except (TypeError, ValueError) as exc:
+        raise UsageError(f"[bench] {f.name} = {values[f.name]!r}: {exc}") from None
+    s = BenchSettings(**out, quick=quick)
+    if s.repeats < 1:
+        raise UsageError(f"bench repeats must be >= 1, got {s.repeats}")
+    if s.time_limit <= 0:
+        raise UsageError(f"bench time_limit must be positive, got {s.time_limit}")
+    for name in ("distribution_alphas", "extended_alphas", "nested_alphas"):
+        bad = [a for a in getattr(s, name) if not 0.0 < a <= 1.0]
+        if bad:
+            raise UsageError(f"[bench] {name}: alpha must be in (0, 1], got {bad[0]}")
+    return s
