@@ -1,0 +1,68 @@
+"""`ers segment`: maneuver windows with modes, environment features and a train/test split."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from ers_cli.options import common_options, console, default, output_option, settings
+from pipelines import contracts
+
+
+@click.command("segment")
+@click.argument("frames")
+@output_option(help="Windows folder (gets windows.parquet), a .parquet file, or '-' for stdout.")
+@click.option("--horizon", type=float, default=default("segment", "horizon"), show_default=True,
+              help="Window length (s).")
+@click.option("--dt", type=float, default=default("segment", "dt"), show_default=True,
+              help="Resampling step (s).")
+@click.option("--stride", type=float, default=default("segment", "stride"), show_default=True,
+              help="Spacing of lane-keeping window starts (s).")
+@click.option("--test-fraction", type=float, default=default("segment", "test_fraction"),
+              show_default=True, help="Share of drivers (or logs) held out for testing.")
+@click.option("--split-by", type=click.Choice(["driver", "log"]),
+              default=default("segment", "split_by"), show_default=True,
+              help="What the train/test split keeps together.")
+@click.option("--max-gap", type=float, default=default("segment", "max_gap"), show_default=True,
+              help="A log gap longer than this (s) ends a window; it is never bridged.")
+@click.option("--neighbour-radius", type=float, default=default("segment", "neighbour_radius"),
+              show_default=True, help="Surrounding vehicles considered for features (m).")
+@common_options("segment")
+@click.pass_context
+def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, max_gap,
+            neighbour_radius, config_path, seed, jobs, quiet, as_json):
+    """Cut blinker-labelled maneuver windows, in the ego frame, from frames.
+
+    FRAMES is a frames folder, Parquet file, glob, or '-' (Parquet on stdin). The mode rule
+    and the features are described in docs/segmentation.md.
+
+    \b
+    Example:
+      ers segment out/frames -o out/windows
+      ers segment out/frames -o - | duckdb -c "SELECT mode, count(*) FROM read_parquet('/dev/stdin') GROUP BY 1"
+    """
+    s = settings(ctx, "segment", horizon=horizon, dt=dt, stride=stride,
+                 test_fraction=test_fraction, split_by=split_by, max_gap=max_gap,
+                 neighbour_radius=neighbour_radius, seed=seed, jobs=jobs)
+    with console(quiet, as_json) as con:
+        from pipelines.segment import segment
+
+        df = contracts.read_table(frames, contracts.FRAMES)
+        windows = segment(df, horizon=s["horizon"], dt=s["dt"], stride=s["stride"],
+                          test_fraction=s["test_fraction"], split_by=s["split_by"],
+                          max_gap=s["max_gap"], neighbour_radius=s["neighbour_radius"],
+                          seed=s["seed"], settle_offset=s["settle_offset"],
+                          blinker_lookback=s["blinker_lookback"], ttc_cap=s["ttc_cap"],
+                          headway_cap=s["headway_cap"])
+        options = {k: s[k] for k in ("horizon", "dt", "stride", "test_fraction", "split_by",
+                                     "max_gap", "neighbour_radius", "settle_offset",
+                                     "blinker_lookback", "ttc_cap", "headway_cap")}
+        meta = {"ers.segment": json.dumps(options)}
+        path = contracts.write_table(windows, con.sink(output), contracts.WINDOWS, metadata=meta)
+        counts = {f"{m}/{sp}": n for m, sp, n in
+                  windows.group_by("mode", "split").len().sort("mode", "split").iter_rows()}
+        summary = {"windows": windows.height, "counts": counts, "frames": df.height,
+                   "output": str(path) if path else "stdout"}
+        con.result(summary, f"wrote {windows.height} windows ({counts}) to "
+                            f"{path if path else 'stdout'}")

@@ -1,0 +1,80 @@
+"""`ers train`: the intent classifier theta(e, E), with its held-out metrics."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from ers_cli.options import common_options, console, default, output_option, settings
+from pipelines import contracts
+from pipelines.errors import UsageError
+
+
+@click.command("train")
+@click.argument("windows")
+@output_option(help="Model folder: model.json + *.skops, metrics.parquet, metrics.json.")
+@click.option("--frames", "frames_path", default=None,
+              help="Frames of `ers ingest`; adds the lead time and false alarms per step.")
+@click.option("--classifier", type=click.Choice(["svm", "logreg", "gbm", "auto"]),
+              default=default("train", "classifier"), show_default=True,
+              help="Model family; auto picks the best by grouped CV.")
+@click.option("--cv-folds", type=click.IntRange(min=2), default=default("train", "cv_folds"),
+              show_default=True, help="Grouped CV folds on the train split.")
+@click.option("--per-driver", is_flag=True,
+              help="Also fit one model per train driver (pooled model as fallback).")
+@common_options("train")
+@click.pass_context
+def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver, config_path,
+            seed, jobs, quiet, as_json):
+    """Train the mode classifier on the train split and score it on the test split.
+
+    The metrics (accuracy, balanced accuracy, F1, ROC AUC, confusion matrix and, with
+    --frames, the detection lead time and false alarms per minute) are defined in
+    docs/intent.md.
+
+    \b
+    Example:
+      ers train out/windows -o out/intent --frames out/frames
+    """
+    s = settings(ctx, "train", classifier=classifier, cv_folds=cv_folds, seed=seed, jobs=jobs)
+    if output == "-":
+        raise UsageError("a model is a folder of files; give -o a folder, not '-'")
+    with console(quiet, as_json) as con:
+        from pipelines.intent import train_intent
+        from pipelines.segment import segment_options
+
+        win = contracts.read_table(windows, contracts.WINDOWS)
+        seg = _segment_settings(windows, s["_config"])
+        frames = None if frames_path is None else contracts.read_table(frames_path,
+                                                                       contracts.FRAMES)
+        model, metrics, summary = train_intent(
+            win, frames=frames, classifier=s["classifier"], cv_folds=s["cv_folds"],
+            seed=s["seed"], per_driver=per_driver, cv_max_samples=s["cv_max_samples"],
+            early_tolerance=s["early_tolerance"], segment_settings=segment_options(**seg))
+        path = model.save(output, metrics=metrics, summary=summary)
+        row = metrics.row(0, named=True)
+        text = (f"{summary['classifier']}: test accuracy {_fmt(row['accuracy'])}, balanced "
+                f"{_fmt(row['balanced_accuracy'])}")
+        if row["lead_time_median"] is not None or row["false_alarms_per_minute"] is not None:
+            text += (f", median lead {_fmt(row['lead_time_median'])} s, "
+                     f"{_fmt(row['false_alarms_per_minute'])} false alarms/min")
+        summary["output"] = str(Path(path).parent)
+        con.result(summary, f"{text}; wrote {Path(path).parent}")
+
+
+def _segment_settings(windows: str, conf: dict) -> dict:
+    """The segment settings the windows were cut with (their Parquet metadata), else config."""
+    seg = dict(conf.get("segment", {}))
+    try:
+        files = contracts.resolve_parquet(windows, contracts.WINDOWS) if windows != "-" else []
+        meta = contracts.read_parquet_metadata(files[0]) if files else {}
+        seg.update(json.loads(meta.get("ers.segment", "{}")))
+    except (OSError, ValueError):
+        pass
+    return seg
+
+
+def _fmt(value) -> str:
+    return "n/a" if value is None else f"{value:.3f}"

@@ -1,0 +1,450 @@
+"""The intent classifier theta(e_k, E): which mode a driver is in, from the environment alone.
+
+Trained on the `f_*` features of the windows' train split, with hyper-parameters (and, for
+`auto`, the model family) chosen by cross-validation grouped by driver, so a score never comes
+from a driver the model has seen. Evaluated on the held-out split twice: per window (accuracy,
+balanced accuracy, F1, ROC AUC, confusion matrix) and, given the frames, per time step (how long
+before the lane crossing it first says `lane_change`, and how often it says so during lane
+keeping). The rules of the time-step evaluation are in docs/intent.md.
+
+Models persist without pickle: skops files loaded with an explicit trusted-type list, beside a
+`model.json` whose `format_version` `load_model` checks before anything else.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from pipelines import __version__, contracts
+from pipelines.config import defaults
+from pipelines.errors import InputError, UsageError
+from pipelines.segment import segment_options, split_groups, timeline
+
+log = logging.getLogger("ers")
+
+FORMAT_VERSION = 1
+MODEL_FILE = "model.json"
+CLASSIFIERS = ("svm", "logreg", "gbm")
+CLASSES = ("lane_keep", "lane_change")
+#: the only non-default types a model file may hold (skops refuses everything else)
+TRUSTED_TYPES = ["sklearn.ensemble._hist_gradient_boosting.predictor.TreePredictor"]
+#: a per-driver model needs at least this many train windows of each mode
+MIN_PER_DRIVER = 5
+
+
+#: `MODEL/metrics.parquet`: one row per predictor (see docs/intent.md)
+METRICS_SCHEMA = {
+    "predictor": pl.String(), "classifier": pl.String(), "n_train": pl.Int64(),
+    "n_test": pl.Int64(), "cv_balanced_accuracy": pl.Float64(), "accuracy": pl.Float64(),
+    "balanced_accuracy": pl.Float64(), "f1": pl.Float64(), "roc_auc": pl.Float64(),
+    "tn": pl.Int64(), "fp": pl.Int64(), "fn": pl.Int64(), "tp": pl.Int64(),
+    "lane_changes": pl.Int64(), "detected": pl.Int64(), "lead_time_median": pl.Float64(),
+    "lead_time_p10": pl.Float64(), "lead_time_p90": pl.Float64(), "false_alarms": pl.Int64(),
+    "lane_keep_minutes": pl.Float64(), "false_alarms_per_minute": pl.Float64(),
+    "lane_keep_alarm_fraction": pl.Float64(),
+}
+
+
+def _families(seed: int) -> dict[str, tuple[Any, list[dict[str, list]]]]:
+    """Each classifier family: an estimator and the (small, capped) grid its CV searches."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import Pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    svm = Pipeline([("scale", StandardScaler()),
+                    ("clf", SVC(kernel="rbf", class_weight="balanced", random_state=seed))])
+    logreg = Pipeline([("scale", StandardScaler()),
+                       ("clf", LogisticRegression(class_weight="balanced", max_iter=2000))])
+    gbm = HistGradientBoostingClassifier(class_weight="balanced", max_iter=150,
+                                         early_stopping=False, random_state=seed)
+    return {
+        "svm": (svm, [{"clf__kernel": ["rbf"], "clf__C": [1.0, 10.0],
+                       "clf__gamma": ["scale"]},
+                      {"clf__kernel": ["linear"], "clf__C": [1.0]}]),
+        "logreg": (logreg, [{"clf__C": [0.1, 1.0, 10.0]}]),
+        "gbm": (gbm, [{"learning_rate": [0.1], "max_leaf_nodes": [15, 31]}]),
+    }
+
+
+class IntentModel:
+    """A fitted mode classifier: a pooled model and optional per-driver models.
+
+    `predict` uses a row's driver model when there is one for its `driver_id`, else the pooled
+    model; both read the `f_*` columns named in `features`, in that order.
+    """
+
+    def __init__(self, *, classifier: str, params: dict[str, Any], features: list[str],
+                 pooled: Any, drivers: dict[str, Any] | None = None):
+        self.classifier = classifier
+        self.params = params
+        self.features = list(features)
+        self.pooled = pooled
+        self.drivers = dict(drivers or {})
+
+    def _matrix(self, df: pl.DataFrame, source: str = "<windows>") -> np.ndarray:
+        missing = [c for c in self.features if c not in df.columns]
+        if missing:
+            raise InputError(f"the model needs feature column(s) {', '.join(missing)}",
+                             file=source, column=missing[0])
+        X = df.select([pl.col(c).cast(pl.Float64) for c in self.features]).to_numpy()
+        bad = ~np.isfinite(X)
+        if bad.any():
+            row, col = np.argwhere(bad)[0]
+            raise InputError("feature value is null, NaN or infinite", file=source,
+                             row=int(row), column=self.features[col])
+        return X
+
+    def decision(self, df: pl.DataFrame, *, per_driver: bool = True) -> np.ndarray:
+        """A score per row, larger meaning `lane_change`; its sign gives the prediction."""
+        X = self._matrix(df)
+        out = _score(self.pooled, X)
+        if per_driver and self.drivers and "driver_id" in df.columns:
+            drivers = np.asarray(df["driver_id"].to_list(), dtype=object)
+            for driver, est in self.drivers.items():
+                rows = np.flatnonzero(drivers == driver)
+                if len(rows):
+                    out[rows] = _score(est, X[rows])
+        return out
+
+    def predict(self, windows: pl.DataFrame, *, per_driver: bool = True) -> np.ndarray:
+        """The predicted mode (`lane_keep` / `lane_change`) of each row of `windows`."""
+        X = self._matrix(windows)
+        pred = _predict(self.pooled, X)
+        if per_driver and self.drivers and "driver_id" in windows.columns:
+            drivers = np.asarray(windows["driver_id"].to_list(), dtype=object)
+            for driver, est in self.drivers.items():
+                rows = np.flatnonzero(drivers == driver)
+                if len(rows):
+                    pred[rows] = _predict(est, X[rows])
+        return np.asarray(CLASSES, dtype=object)[pred.astype(int)].astype(str)
+
+    # -- persistence ------------------------------------------------------------------------
+
+    def save(self, out_dir: str | Path, *, metrics: pl.DataFrame | None = None,
+             summary: dict[str, Any] | None = None) -> Path:
+        """Write the model (skops files + `model.json`) and, when given, the metrics beside it.
+
+        Every file is written atomically and `model.json`, which names the others, last, so a
+        reader never sees a model that points at missing files.
+        """
+        import skops.io as sio
+
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        files = {"pooled": "pooled.skops"}
+        contracts.write_bytes_atomic(sio.dumps(self.pooled), out / files["pooled"])
+        driver_files = {}
+        for i, (driver, est) in enumerate(sorted(self.drivers.items())):
+            name = f"driver-{i:03d}.skops"
+            contracts.write_bytes_atomic(sio.dumps(est), out / name)
+            driver_files[driver] = name
+        if metrics is not None:
+            contracts.write_parquet_atomic(metrics, out / "metrics.parquet")
+        if summary is not None:
+            contracts.write_bytes_atomic(
+                (json.dumps(summary, indent=2, default=_jsonable) + "\n").encode(),
+                out / "metrics.json")
+        doc = {
+            "format": "ers-intent-model",
+            "format_version": FORMAT_VERSION,
+            "ers_version": __version__,
+            "classifier": self.classifier,
+            "params": self.params,
+            "features": self.features,
+            "classes": list(CLASSES),
+            "pooled": files["pooled"],
+            "drivers": driver_files,
+            "trusted_types": TRUSTED_TYPES,
+        }
+        contracts.write_bytes_atomic((json.dumps(doc, indent=2, default=_jsonable) + "\n")
+                                     .encode(), out / MODEL_FILE)
+        return out / MODEL_FILE
+
+
+def load_model(model_dir: str | Path) -> IntentModel:
+    """Read a model saved by `IntentModel.save`, refusing other format versions.
+
+    Loading never executes code from the files: skops reconstructs only default-trusted
+    scikit-learn/numpy types plus `TRUSTED_TYPES`, and refuses anything else.
+    """
+    import zipfile
+
+    import skops.io as sio
+    from skops.io.exceptions import UntrustedTypesFoundException
+
+    path = Path(model_dir)
+    meta_path = path / MODEL_FILE if path.is_dir() or not path.suffix else path
+    try:
+        doc = json.loads(meta_path.read_text())
+    except FileNotFoundError:
+        raise InputError("no intent model here (model.json missing)", file=meta_path) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"model.json is not valid JSON ({exc})", file=meta_path) from None
+    if not isinstance(doc, dict) or doc.get("format") != "ers-intent-model":
+        raise InputError("not an ers intent model file", file=meta_path)
+    version = doc.get("format_version")
+    if version != FORMAT_VERSION:
+        raise InputError(f"model format version {version!r} is not supported; this ers reads "
+                         f"version {FORMAT_VERSION} (retrain with `ers train`)", file=meta_path,
+                         column="format_version")
+    base = meta_path.parent
+
+    def one(name: str) -> Any:
+        file = base / name
+        try:
+            return sio.load(file, trusted=TRUSTED_TYPES)
+        except FileNotFoundError:
+            raise InputError("model file missing", file=file) from None
+        except (UntrustedTypesFoundException, zipfile.BadZipFile, ValueError, KeyError,
+                TypeError, AttributeError, OSError) as exc:
+            raise InputError(f"refusing to load model file ({type(exc).__name__}: {exc})",
+                             file=file) from None
+
+    try:
+        return IntentModel(classifier=doc["classifier"], params=doc.get("params", {}),
+                           features=doc["features"], pooled=one(doc["pooled"]),
+                           drivers={d: one(n) for d, n in doc.get("drivers", {}).items()})
+    except KeyError as exc:
+        raise InputError(f"model.json lacks key {exc}", file=meta_path) from None
+
+
+def _score(est: Any, X: np.ndarray) -> np.ndarray:
+    if hasattr(est, "decision_function"):
+        return np.asarray(est.decision_function(X), dtype=float)
+    return np.asarray(est.predict_proba(X)[:, 1], dtype=float) - 0.5
+
+
+def _predict(est: Any, X: np.ndarray) -> np.ndarray:
+    return np.asarray(est.predict(X)).astype(int)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if hasattr(value, "item"):
+        return value.item()
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    return str(value)
+
+
+# ---------------------------------------------------------------------------------------------
+# training
+
+
+def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
+                 classifier: str = "auto", cv_folds: int = 5, seed: int = 0,
+                 per_driver: bool = False, cv_max_samples: int | None = None,
+                 early_tolerance: float | None = None,
+                 segment_settings: dict[str, Any] | None = None
+                 ) -> tuple[IntentModel, pl.DataFrame, dict[str, Any]]:
+    """Fit theta on the train split, score it on the test split; see the module docstring.
+
+    Returns the model, a metrics table (one row per predictor: `pooled`, and `per_driver` when
+    asked) and a JSON-able summary including the CV scores of every candidate. The lead-time
+    evaluation (needs `frames`) rebuilds the per-step timeline with `segment_settings` (default:
+    the `[segment]` config with the windows' `dt`).
+    """
+    from sklearn.base import clone
+
+    started = time.perf_counter()
+    conf = defaults()["train"]
+    cv_max_samples = conf["cv_max_samples"] if cv_max_samples is None else cv_max_samples
+    early_tolerance = conf["early_tolerance"] if early_tolerance is None else early_tolerance
+    if classifier not in (*CLASSIFIERS, "auto"):
+        raise UsageError(f"unknown classifier {classifier!r}; expected one of "
+                         f"{', '.join(CLASSIFIERS)}, auto")
+    if cv_folds < 2:
+        raise UsageError(f"cv_folds must be at least 2, got {cv_folds}")
+    features = contracts.feature_columns(windows)
+    if not features:
+        raise InputError("windows carry no f_* feature columns; run `ers segment`",
+                         file="<windows>")
+    train = windows.filter(pl.col("split") == "train")
+    test = windows.filter(pl.col("split") == "test")
+    y_train = (train["mode"] == "lane_change").to_numpy().astype(int)
+    if y_train.sum() == 0 or y_train.sum() == len(y_train):
+        raise InputError("the train split needs windows of both modes (lane_keep and "
+                         "lane_change)", file="<windows>", column="mode")
+    probe = IntentModel(classifier="", params={}, features=features, pooled=None)
+    X_train = probe._matrix(train)
+    groups = np.asarray(split_groups(train, "driver").to_list(), dtype=object)
+
+    cv_rows = _cv_subsample(y_train, cv_max_samples, seed)
+    families = _families(seed)
+    names = list(CLASSIFIERS) if classifier == "auto" else [classifier]
+    cv_results, best = [], None
+    for name in names:
+        est, grid = families[name]
+        score, params, table = _grid_search(est, grid, X_train[cv_rows], y_train[cv_rows],
+                                            groups[cv_rows], cv_folds, seed)
+        cv_results.extend({"classifier": name, **row} for row in table)
+        log.info("intent: %s best CV balanced accuracy %.3f with %s", name, score, params)
+        if best is None or score > best[0] + 1e-12:
+            best = (score, name, params)
+    cv_score, chosen, params = best
+    pooled = clone(families[chosen][0]).set_params(**params).fit(X_train, y_train)
+
+    drivers = {}
+    if per_driver:
+        train_drivers = np.asarray(train["driver_id"].to_list(), dtype=object)
+        for driver in sorted({d for d in train_drivers if d is not None}):
+            rows = np.flatnonzero(train_drivers == driver)
+            counts = np.bincount(y_train[rows], minlength=2)
+            if counts.min() < MIN_PER_DRIVER:
+                log.info("intent: driver %s has too few windows of one mode (%d/%d); uses the "
+                         "pooled model", driver, counts[0], counts[1])
+                continue
+            drivers[driver] = clone(families[chosen][0]).set_params(**params).fit(
+                X_train[rows], y_train[rows])
+    model = IntentModel(classifier=chosen, params=params, features=features, pooled=pooled,
+                        drivers=drivers)
+
+    tl = None
+    if frames is not None and test.height:
+        opts = dict(segment_settings or segment_options())
+        opts["dt"] = float(windows["dt"][0])
+        tl = timeline(frames, **opts, egos=test.select("log_id", "agent_id"))
+    rows = []
+    predictors = [("pooled", False)] + ([("per_driver", True)] if per_driver else [])
+    for label, use_drivers in predictors:
+        row = {"predictor": label, "classifier": chosen, "n_train": train.height,
+               "n_test": test.height, "cv_balanced_accuracy": cv_score}
+        row.update(_window_metrics(model, test, use_drivers))
+        row.update(_step_metrics(model, tl, use_drivers, early_tolerance))
+        rows.append(row)
+    metrics = pl.DataFrame(rows, schema=METRICS_SCHEMA)
+    summary = {
+        "classifier": chosen, "params": params, "features": features,
+        "per_driver_models": sorted(drivers), "cv_folds": cv_folds,
+        "cv_samples": len(cv_rows), "cv": cv_results,
+        "metrics": {r["predictor"]: {k: v for k, v in r.items() if k != "predictor"}
+                    for r in rows},
+        "seconds": round(time.perf_counter() - started, 3),
+    }
+    return model, metrics, summary
+
+
+def _cv_subsample(y: np.ndarray, cap: int, seed: int) -> np.ndarray:
+    """All lane_change rows and a seeded sample of lane_keep rows, at most `cap` in total."""
+    change = np.flatnonzero(y == 1)
+    keep = np.flatnonzero(y == 0)
+    room = max(cap - len(change), len(change))
+    if len(keep) > room:
+        keep = np.sort(np.random.default_rng(seed).choice(keep, size=room, replace=False))
+    return np.sort(np.concatenate([change, keep]))
+
+
+def _grid_search(est, grid, X, y, groups, folds, seed):
+    """Grouped, stratified CV over `grid`; returns (best score, best params, all rows)."""
+    from sklearn.model_selection import GridSearchCV, StratifiedGroupKFold, StratifiedKFold
+
+    n_groups = len(set(groups.tolist()))
+    minority = int(min(np.bincount(y, minlength=2)))
+    if n_groups >= 2:
+        n_splits = max(2, min(folds, n_groups))
+        cv = StratifiedGroupKFold(n_splits=n_splits, shuffle=True, random_state=seed)
+    else:
+        log.warning("intent: one driver in the train split; CV is not grouped")
+        cv = StratifiedKFold(n_splits=max(2, min(folds, minority)), shuffle=True,
+                             random_state=seed)
+    search = GridSearchCV(est, grid, scoring="balanced_accuracy", cv=cv, refit=False,
+                          error_score=0.0)
+    search.fit(X, y, groups=groups)
+    res = search.cv_results_
+    table = [{"params": p, "balanced_accuracy": float(s)}
+             for p, s in zip(res["params"], res["mean_test_score"])]
+    i = int(np.nanargmax(res["mean_test_score"]))
+    return float(res["mean_test_score"][i]), dict(res["params"][i]), table
+
+
+def _window_metrics(model: IntentModel, test: pl.DataFrame, per_driver: bool) -> dict:
+    from sklearn.metrics import (
+        accuracy_score,
+        balanced_accuracy_score,
+        confusion_matrix,
+        f1_score,
+        roc_auc_score,
+    )
+
+    keys = ("accuracy", "balanced_accuracy", "f1", "roc_auc")
+    if test.height == 0:
+        return {**{k: None for k in keys}, "tn": None, "fp": None, "fn": None, "tp": None}
+    y = (test["mode"] == "lane_change").to_numpy().astype(int)
+    pred = (model.predict(test, per_driver=per_driver) == "lane_change").astype(int)
+    tn, fp, fn, tp = confusion_matrix(y, pred, labels=[0, 1]).ravel().tolist()
+    both = 0 < y.sum() < len(y)
+    return {
+        "accuracy": float(accuracy_score(y, pred)),
+        "balanced_accuracy": float(balanced_accuracy_score(y, pred)) if both else None,
+        "f1": float(f1_score(y, pred, zero_division=0.0)),
+        "roc_auc": float(roc_auc_score(y, model.decision(test, per_driver=per_driver)))
+        if both else None,
+        "tn": tn, "fp": fp, "fn": fn, "tp": tp,
+    }
+
+
+def _step_metrics(model: IntentModel, tl, per_driver: bool, early_tolerance: float) -> dict:
+    """Lead time and false alarms over every time step of the test split's ego agents."""
+    empty = {"lane_changes": None, "detected": None, "lead_time_median": None,
+             "lead_time_p10": None, "lead_time_p90": None, "false_alarms": None,
+             "lane_keep_minutes": None, "false_alarms_per_minute": None,
+             "lane_keep_alarm_fraction": None}
+    if tl is None or tl.rows.height == 0:
+        return empty
+    rows = tl.rows
+    dt = tl.dt
+    alarm = model.predict(rows, per_driver=per_driver) == "lane_change"
+    seg = rows["seg"].to_numpy()
+    k = rows["k"].to_numpy()
+    t = rows["t"].to_numpy()
+    state = rows["state"].to_numpy()
+    n = rows.height
+    idx = np.arange(n)
+    same_prev = np.concatenate([[False], seg[1:] == seg[:-1]])
+    run_start = alarm & ~(same_prev & np.roll(alarm, 1))
+    early = round(early_tolerance / dt)
+
+    changing = state == "lane_change"
+    nxt = np.minimum.accumulate(np.where(changing, idx, n)[::-1])[::-1]
+    nxt_c = np.minimum(nxt, n - 1)
+    soon = (nxt < n) & (seg[nxt_c] == seg) & (k[nxt_c] - k <= early)
+    false = run_start & (state == "lane_keep") & ~soon
+    minutes = float((state == "lane_keep").sum() * dt / 60.0)
+
+    leads = []
+    eps = tl.episodes.filter((pl.col("kind") == "signalled") & pl.col("k_cross").is_not_null())
+    key = {(s, kk): i for i, (s, kk) in enumerate(zip(seg.tolist(), k.tolist()))}
+    for s, ko, kc, ke in eps.select("seg", "k_onset", "k_cross", "k_end").iter_rows():
+        lo = next((key[(s, kk)] for kk in range(ko - early, ko + 1) if (s, kk) in key), None)
+        hi = key.get((s, ke))
+        if lo is None or hi is None:
+            continue
+        hits = np.flatnonzero(alarm[lo:hi + 1])
+        leads.append(t[key[(s, kc)]] - t[lo + hits[0]] if len(hits) else -math.inf)
+    arr = np.asarray(leads, dtype=float)
+
+    def pct(q: float) -> float | None:
+        if not len(arr):
+            return None
+        v = float(np.percentile(arr, q, method="inverted_cdf"))
+        return v if math.isfinite(v) else None
+
+    return {
+        "lane_changes": len(arr), "detected": int(np.isfinite(arr).sum()),
+        "lead_time_median": pct(50), "lead_time_p10": pct(10), "lead_time_p90": pct(90),
+        "false_alarms": int(false.sum()), "lane_keep_minutes": minutes,
+        "false_alarms_per_minute": float(false.sum() / minutes) if minutes > 0 else None,
+        "lane_keep_alarm_fraction": float(alarm[state == "lane_keep"].mean())
+        if (state == "lane_keep").any() else None,
+    }
