@@ -1,0 +1,44 @@
+"""`ers ingest`: CSV and MCAP driving logs into frames Parquet files (one per log)."""
+
+from __future__ import annotations
+
+import click
+
+from ers_cli.options import common_options, console, default, output_option, settings
+
+
+@click.command("ingest")
+@click.argument("inputs", nargs=-1, required=True)
+@output_option(help="Frames folder; one <log_id>.parquet per log (the folder is ingest's own).")
+@click.option("--mapping", default=default("ingest", "mapping"), show_default=True,
+              help="Preset name (configs/sources/*.toml) or a mapping TOML file; auto picks "
+                   "the simulator preset by format.")
+@click.option("--format", "format", type=click.Choice(["auto", "csv", "mcap"]),
+              default=default("ingest", "format"), show_default=True,
+              help="Input format; auto = by file suffix (or magic bytes for stdin).")
+@click.option("--on-error", "on_error", type=click.Choice(["fail", "skip"]),
+              default=default("ingest", "on_error"), show_default=True,
+              help="fail: a bad log stops the run and nothing is written; skip: write the "
+                   "others and list the bad ones.")
+@common_options("ingest")
+@click.pass_context
+def command(ctx, inputs, output, mapping, format, on_error, config_path, seed, jobs, quiet,
+            as_json):
+    """Read driving logs (files, folders, globs or - for stdin) into frames Parquet.
+
+    \b
+    Example:
+      ers ingest logs/ -o out/frames
+      ers ingest 'us101/*.csv' --mapping ngsim -o out/frames --jobs 2 --json
+    """
+    s = settings(ctx, "ingest", mapping=mapping, format=format, on_error=on_error, seed=seed,
+                 jobs=jobs)
+    from pipelines.ingest import ingest
+
+    with console(quiet, as_json) as con, con.progress("ingest") as progress:
+        summary = ingest(list(inputs), output, mapping=s["mapping"], fmt=s["format"],
+                         on_error=s["on_error"], jobs=s["jobs"], progress=progress,
+                         backwards_tolerance=s["backwards_tolerance"], prefer=s["prefer"])
+        skipped = f", skipped {len(summary['skipped'])}" if summary["skipped"] else ""
+        con.result(summary, f"wrote {summary['written']} log(s), {summary['rows']} rows to "
+                            f"{summary['output']}{skipped}")

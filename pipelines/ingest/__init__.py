@@ -1,0 +1,248 @@
+"""`ingest`: driving logs (CSV, MCAP) in, one frames Parquet file per log out.
+
+The output folder is owned by ingest. Every log is first written to a staging folder beside
+it; only when the run succeeds (every log, or with `on_error="skip"` every log that could be
+read) are the files renamed into place, one atomic rename each, and Parquet files left in the
+folder from earlier runs (recognised by our metadata marker) are removed. A failing run with
+`on_error="fail"` leaves the folder exactly as it was.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from pathlib import Path
+
+from pipelines import config, contracts
+from pipelines.errors import InputError, UsageError
+from pipelines.ingest import frames
+from pipelines.ingest._source import MCAP_MAGIC, Source, resolve_inputs
+from pipelines.ingest.mapping import Mapping, load_mapping, preset_names
+
+__all__ = ["choose_mapping", "ingest", "load_mapping", "preset_names"]
+
+log = logging.getLogger("ers")
+
+AUTO_PRESETS = {"csv": "sim-csv", "mcap": "sim-mcap"}
+_SIM_TOPIC = "/ego/state"
+
+
+def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "auto",
+           on_error: str = "fail", jobs: int = 1,
+           progress: Callable[[int, int], None] | None = None,
+           backwards_tolerance: float | None = None, prefer: str | None = None) -> dict:
+    """Ingest every log behind `inputs` into `out_dir/<log_id>.parquet`; return a summary.
+
+    `inputs` are files, folders (recursive), globs or `-` (stdin). `mapping` is a preset name,
+    a mapping file, or `auto` (our simulator's presets, recognised by header or topic).
+    `on_error="skip"` writes the logs that can be read and lists the others under `skipped`.
+    """
+    if on_error not in ("fail", "skip"):
+        raise UsageError(f"on_error {on_error!r}: expected fail or skip")
+    conf = config.defaults()["ingest"]
+    tolerance = conf["backwards_tolerance"] if backwards_tolerance is None else backwards_tolerance
+    prefer = conf["prefer"] if prefer is None else prefer
+    out = Path(out_dir)
+    if str(out_dir) == contracts.STDIO:
+        raise UsageError("ingest writes a folder of Parquet files; '-' (stdout) is not possible")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{out}: exists and is not a folder")
+    fixed = None if mapping == "auto" else load_mapping(mapping)
+    if fixed is not None and fmt != "auto" and fixed.format != fmt:
+        raise UsageError(f"mapping {fixed.name!r} is for {fixed.format}, but --format is {fmt}")
+    sources, ignored = resolve_inputs(list(inputs), fmt if fixed is None else fixed.format,
+                                      prefer)
+    for item in ignored:
+        log.info("ignoring %s (%s)", item["source"], item["reason"])
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.ingest-", dir=out.parent))
+    try:
+        results = _run_all(sources, fixed, staging, tolerance, on_error, jobs, progress)
+        return _publish(results, out, on_error, ignored)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def choose_mapping(source: Source) -> Mapping:
+    """The simulator preset that fits `source`, or an `InputError` listing the presets."""
+    if source.fmt == "csv":
+        from pipelines.ingest._csv import header
+
+        have = header(source)
+        if set(contracts.FRAMES.columns) <= set(have):
+            return load_mapping(AUTO_PRESETS["csv"])
+        raise InputError(f"no preset recognised for this CSV (header: {', '.join(have)}); "
+                         f"choose one with --mapping: {', '.join(preset_names())}, or a "
+                         f"mapping file (docs/mappings.md)", file=source.label)
+    if source.path is None or _has_topic(source.path, _SIM_TOPIC):
+        return load_mapping(AUTO_PRESETS["mcap"])
+    raise InputError(f"no preset recognised for this MCAP (no {_SIM_TOPIC} topic); choose one "
+                     f"with --mapping: {', '.join(preset_names())}, or a mapping file "
+                     f"(docs/mappings.md)", file=source.label)
+
+
+def _has_topic(path: str, topic: str) -> bool:
+    """Whether the MCAP's summary lists `topic`; files without a summary are given the benefit
+    of the doubt (the reader then reports a missing topic precisely)."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                raise InputError("not an MCAP file (bad magic bytes)", file=path, offset=0)
+            fh.seek(0)
+            summary = make_reader(fh).get_summary()
+    except InputError:
+        raise
+    except Exception:  # noqa: BLE001
+        return True
+    if summary is None:
+        return True
+    return any(c.topic == topic for c in summary.channels.values())
+
+
+def _one(index: int, source: Source, mapping: Mapping | None, staging: str,
+         tolerance: float) -> dict:
+    """Read, normalise and stage one log; bad input comes back as an error entry."""
+    try:
+        spec = mapping or choose_mapping(source)
+        if spec.format != source.fmt:
+            raise InputError(f"mapping {spec.name!r} reads {spec.format}, but this is "
+                             f"{source.fmt}", file=source.label)
+        if spec.format == "csv":
+            from pipelines.ingest._csv import read_csv
+
+            raw = read_csv(source, spec)
+        else:
+            from pipelines.ingest._mcap import read_mcap
+
+            raw = read_mcap(source, spec)
+        df, stats = frames.normalise(raw, spec, backwards_tolerance=tolerance)
+        path = Path(staging) / f"{index}.parquet"
+        frames.write_frames(df, path, stats)
+        return {"index": index, "stats": stats, "staged": str(path)}
+    except (InputError, UsageError) as exc:
+        return {"index": index, "source": source.label, "error": str(exc),
+                "usage": isinstance(exc, UsageError)}
+
+
+def _run_all(sources, mapping, staging, tolerance, on_error, jobs, progress) -> list[dict]:
+    total = len(sources)
+    done = 0
+    results: list[dict] = []
+
+    def finished(result: dict) -> bool:
+        nonlocal done
+        done += 1
+        results.append(result)
+        if "error" in result:
+            log.warning("%s: %s", "skipped" if on_error == "skip" else "failed",
+                        result["error"])
+        if progress is not None:
+            progress(done, total)
+        return "error" in result and (on_error == "fail" or result["usage"])
+
+    if progress is not None:
+        progress(0, total)
+    local = [(i, s) for i, s in enumerate(sources) if s.path is None]
+    pooled = [(i, s) for i, s in enumerate(sources) if s.path is not None]
+    for i, s in local:
+        if finished(_one(i, s, mapping, str(staging), tolerance)):
+            return results
+    if jobs <= 1 or len(pooled) <= 1:
+        for i, s in pooled:
+            if finished(_one(i, s, mapping, str(staging), tolerance)):
+                return results
+        return sorted(results, key=lambda r: r["index"])
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    with _env(POLARS_MAX_THREADS=str(threads)), ProcessPoolExecutor(
+            max_workers=min(jobs, len(pooled)),
+            mp_context=multiprocessing.get_context("spawn")) as pool:
+        pending = {pool.submit(_one, i, s, mapping, str(staging), tolerance) for i, s in pooled}
+        while pending:
+            over, pending = wait(pending, return_when=FIRST_EXCEPTION)
+            stop = False
+            for fut in over:
+                stop = finished(fut.result()) or stop
+            if stop:
+                for fut in pending:
+                    fut.cancel()
+                return results
+    return sorted(results, key=lambda r: r["index"])
+
+
+@contextlib.contextmanager
+def _env(**values: str):
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _publish(results: list[dict], out: Path, on_error: str, ignored: list[dict]) -> dict:
+    """Move staged logs into `out` and drop our stale files, or raise the first error."""
+    failures = [r for r in results if "error" in r]
+    usage = [r for r in failures if r["usage"]]
+    if usage:
+        raise UsageError(usage[0]["error"])
+    if failures and on_error == "fail":
+        raise InputError(failures[0]["error"])
+    good = [r for r in results if "error" not in r]
+    owner: dict[str, str] = {}
+    logs, skipped = [], [{"source": r["source"], "error": r["error"]} for r in failures]
+    for r in good:
+        log_id = r["stats"]["log_id"]
+        if log_id in owner:
+            msg = (f"{r['stats']['source']}: log id {log_id!r} is also produced by "
+                   f"{owner[log_id]}; give each log its own id (or ingest one of them)")
+            if on_error == "fail":
+                raise InputError(msg)
+            skipped.append({"source": r["stats"]["source"], "error": msg})
+            continue
+        owner[log_id] = r["stats"]["source"]
+        logs.append(r)
+    if not logs:
+        raise InputError(f"no log could be ingested ({len(skipped)} skipped): "
+                         f"{skipped[0]['error'] if skipped else 'no input'}")
+    out.mkdir(parents=True, exist_ok=True)
+    written = set()
+    for r in logs:
+        name = f"{r['stats']['log_id']}.parquet"
+        os.replace(r["staged"], out / name)
+        written.add(name)
+    removed = []
+    for p in sorted(out.glob("*.parquet")):
+        if p.name in written:
+            continue
+        try:
+            marker = contracts.read_parquet_metadata(p).get(frames.MARKER_KEY)
+        except Exception:  # noqa: BLE001
+            marker = None
+        if marker == frames.MARKER:
+            p.unlink()
+            removed.append(p.name)
+    stats = [r["stats"] for r in logs]
+    if removed:
+        log.info("removed %d stale file(s) from %s", len(removed), out)
+    return {
+        "output": str(out),
+        "logs": stats,
+        "written": len(stats),
+        "rows": sum(s["rows"] for s in stats),
+        "skipped": skipped,
+        "ignored": ignored,
+        "removed": removed,
+    }

@@ -1,0 +1,313 @@
+"""MCAP reader: streams records once, decodes only the mapped topics, builds columns in chunks.
+
+One sequential pass with `mcap.stream_reader.StreamReader` serves files and pipes alike
+(stdin is never seekable), keeps memory to one chunk of decoded rows at a time, and lets a
+counting stream name the byte offset of whatever is truncated or corrupt. Decoders plug in
+through mcap's `DecoderFactory`: JSON here, ROS 2 CDR and protobuf from their packages.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from typing import Any
+
+import polars as pl
+from mcap.decoder import DecoderFactory
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+from pipelines.errors import InputError
+from pipelines.ingest._source import Raw, Source
+from pipelines.ingest.mapping import TIME_UNITS, Mapping, Topic
+
+CHUNK_ROWS = 65536
+_STR_FIELDS = ("agent_id", "blinker")
+
+
+class JsonDecoderFactory(DecoderFactory):
+    """`message_encoding == "json"`: the payload is one UTF-8 JSON document."""
+
+    def decoder_for(self, message_encoding, schema):
+        return json.loads if message_encoding == "json" else None
+
+
+def _factories() -> list[DecoderFactory]:
+    from mcap_protobuf.decoder import DecoderFactory as ProtobufFactory
+    from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+    return [JsonDecoderFactory(), Ros2Factory(), ProtobufFactory()]
+
+
+class _Counting:
+    """A stream wrapper that knows how many bytes were consumed (for error offsets)."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self.n = 0
+
+    def read(self, size: int = -1) -> bytes:
+        data = self._stream.read(size)
+        self.n += len(data)
+        return data
+
+
+# ---------------------------------------------------------------------------------------------
+# field access
+
+
+def _getter(path: str) -> Callable[[Any], Any]:
+    keys = tuple(path.split("."))
+
+    def get(msg):
+        for k in keys:
+            msg = msg[k] if type(msg) is dict else getattr(msg, k)
+        return msg
+
+    return get
+
+
+def _stamp_ns(value: Any) -> int:
+    """A ROS/Foxglove/protobuf time struct (`sec`+`nanosec`, `sec`+`nsec`, `seconds`+`nanos`)."""
+    if type(value) is dict:
+        sec = value.get("sec", value.get("seconds"))
+        nsec = value.get("nanosec", value.get("nsec", value.get("nanos", 0)))
+    else:
+        sec = getattr(value, "sec", None)
+        if sec is None:
+            sec = getattr(value, "seconds", None)
+        nsec = getattr(value, "nanosec", None)
+        if nsec is None:
+            nsec = getattr(value, "nsec", getattr(value, "nanos", 0))
+    if sec is None:
+        raise TypeError(f"not a time struct (sec/nanosec): {value!r}"[:120])
+    return int(sec) * 1_000_000_000 + int(nsec)
+
+
+def _time_getter(path: str, mapping: Mapping) -> Callable[[Any, Message], int]:
+    if path == "@log_time":
+        return lambda msg, rec: rec.log_time
+    if path == "@publish_time":
+        return lambda msg, rec: rec.publish_time
+    get = _getter(path)
+    if mapping.time_unit == "ros":
+        return lambda msg, rec: _stamp_ns(get(msg))
+    scale = (1.0 / mapping.rate_hz if mapping.time_unit == "frame"
+             else TIME_UNITS[mapping.time_unit]) * 1e9
+    return lambda msg, rec: round(float(get(msg)) * scale)
+
+
+def _agent_id(value: Any) -> str:
+    if isinstance(value, str):
+        return value
+    if isinstance(value, (bytes, bytearray)):
+        return value.hex()
+    if hasattr(value, "uuid"):
+        value = value.uuid
+    if isinstance(value, (list, tuple)) or hasattr(value, "__len__") and not isinstance(value,
+                                                                                        dict):
+        try:
+            return bytes(int(v) & 0xFF for v in value).hex()
+        except (TypeError, ValueError):
+            pass
+    return str(value)
+
+
+def _string(value: Any) -> str | None:
+    return None if value is None else str(value)
+
+
+class _Columns:
+    """Rows of one topic role, flushed to a polars frame every `CHUNK_ROWS` rows."""
+
+    def __init__(self, names: list[str]):
+        self.names = names
+        self.rows: list[tuple] = []
+        self.parts: list[pl.DataFrame] = []
+        self.count = 0
+
+    def flush(self, label: str) -> None:
+        if not self.rows:
+            return
+        cols = list(zip(*self.rows))
+        series = []
+        for name, values in zip(self.names, cols):
+            if name == "t" or name == "_loc":
+                dtype = pl.Int64()
+            elif name in _STR_FIELDS:
+                dtype = pl.String()
+            else:
+                dtype = pl.Float64()
+            try:
+                series.append(pl.Series(name, values, dtype=dtype, strict=True))
+            except (TypeError, ValueError, pl.exceptions.PolarsError):
+                bad = next(i for i, v in enumerate(values) if v is not None and
+                           not isinstance(v, (int, float)))
+                raise InputError(f"non-numeric value {values[bad]!r}", file=label,
+                                 offset=cols[-1][bad], column=name) from None
+        self.parts.append(pl.DataFrame(series))
+        self.count += len(self.rows)
+        self.rows = []
+
+    def frame(self, label: str) -> pl.DataFrame | None:
+        self.flush(label)
+        if not self.parts:
+            return None
+        return pl.concat(self.parts) if len(self.parts) > 1 else self.parts[0]
+
+
+def _handler(topic: Topic, mapping: Mapping, cols: _Columns, label: str):
+    """A function(decoded, record, offset) appending the rows one message yields."""
+    t_get = _time_getter(topic.fields["t"], mapping)
+    names = [n for n in topic.fields if n != "t"]
+    getters = []
+    for n in names:
+        g = _getter(topic.fields[n])
+        if n == "agent_id":
+            getters.append(lambda m, g=g: _agent_id(g(m)))
+        elif n == "blinker":
+            getters.append(lambda m, g=g: _string(g(m)))
+        else:
+            getters.append(g)
+    cols.names = ["t", *names, "_loc"]
+    rows = cols.rows
+
+    if topic.role == "objects":
+        list_get = _getter(topic.list) if topic.list else (lambda m: m)
+
+        def handle(msg, rec, where):
+            t = t_get(msg, rec)
+            for obj in list_get(msg):
+                rows.append((t, *[g(obj) for g in getters], where))
+    else:
+        def handle(msg, rec, where):
+            rows.append((t_get(msg, rec), *[g(msg) for g in getters], where))
+
+    return handle
+
+
+# ---------------------------------------------------------------------------------------------
+# reading
+
+
+def read_mcap(source: Source, mapping: Mapping) -> Raw:
+    """Stream one MCAP log into a `Raw` table (t in integer nanoseconds)."""
+    label = source.label
+    by_topic = {t.topic: t for t in mapping.topics.values()}
+    builders = {role: _Columns([]) for role in mapping.topics}
+    handlers = {role: _handler(t, mapping, builders[role], label)
+                for role, t in mapping.topics.items()}
+    factories = _factories()
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, tuple[Callable, Callable, str]] = {}
+    all_topics: dict[str, str] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    stream = _Counting(source.open())
+    records = StreamReader(stream, validate_crcs=True).records
+    where = 0
+    before = 0
+    try:
+        while True:
+            before = stream.n
+            try:
+                rec = next(records)
+            except StopIteration:
+                break
+            if stream.n != before:
+                where = before
+            kind = type(rec)
+            if kind is Message:
+                entry = channels.get(rec.channel_id)
+                if entry is None:
+                    continue
+                decode, handle, topic, role_rows = entry
+                try:
+                    msg = decode(rec.data)
+                except Exception as exc:  # noqa: BLE001
+                    raise InputError(f"topic {topic}: cannot decode message "
+                                     f"({type(exc).__name__}: {_first(exc)})", file=label,
+                                     offset=where) from None
+                try:
+                    handle(msg, rec, where)
+                except (KeyError, AttributeError, IndexError) as exc:
+                    raise InputError(f"topic {topic}: message lacks field {_first(exc)}; "
+                                     f"check the mapping's field paths", file=label,
+                                     offset=where) from None
+                except (TypeError, ValueError) as exc:
+                    raise InputError(f"topic {topic}: bad value ({_first(exc)})", file=label,
+                                     offset=where) from None
+                if len(role_rows.rows) >= CHUNK_ROWS:
+                    role_rows.flush(label)
+            elif kind is Channel:
+                all_topics[rec.topic] = rec.message_encoding
+                spec = by_topic.get(rec.topic)
+                if spec is not None:
+                    channels[rec.id] = (_decoder(rec, schemas, factories, label, where),
+                                        handlers[spec.role], rec.topic, builders[spec.role])
+            elif kind is Schema:
+                schemas[rec.id] = rec
+            elif kind is Metadata:
+                metadata[rec.name] = dict(rec.metadata)
+    except InputError:
+        raise
+    except Exception as exc:  # mcap, zstd, lz4 and struct raise many kinds for damaged data  # noqa: BLE001
+        what = "truncated" if type(exc).__name__ == "EndOfFile" else "corrupt"
+        raise InputError(f"{what} MCAP ({type(exc).__name__}: {_first(exc) or 'no detail'})",
+                         file=label, offset=before if what == "corrupt" else stream.n) from None
+    finally:
+        close = getattr(stream._stream, "close", None)
+        if close is not None and source.path is not None:
+            close()
+
+    for role, spec in mapping.topics.items():
+        if spec.topic not in all_topics and spec.required:
+            have = ", ".join(sorted(all_topics)) or "none"
+            raise InputError(f"topic '{spec.topic}' ({role}) is not in the file; its topics: "
+                             f"{have}", file=label)
+    parts = []
+    ego = builders["ego"].frame(label) if "ego" in builders else None
+    if ego is not None:
+        ego = ego.with_columns(pl.lit(mapping.ego.agent_id).alias("agent_id"),
+                               pl.lit(True).alias("_ego_topic"))
+        if mapping.ego.select == "topic":
+            ego = ego.with_columns(pl.lit(True).alias("is_ego"))
+        parts.append(ego)
+    objects = builders["objects"].frame(label) if "objects" in builders else None
+    if objects is not None:
+        objects = objects.with_columns(pl.lit(False).alias("_ego_topic"))
+        if mapping.ego.select == "topic":
+            objects = objects.with_columns(pl.lit(False).alias("is_ego"))
+        parts.append(objects)
+    if not parts:
+        raise InputError("no messages on the mapped topics ("
+                         f"{', '.join(t.topic for t in mapping.topics.values())})", file=label)
+    frame = pl.concat(parts, how="diagonal") if len(parts) > 1 else parts[0]
+    signal = builders["signal"].frame(label) if "signal" in builders else None
+    fields = set(frame.columns) - {"_loc"}
+    if signal is not None:
+        fields.add("blinker")
+    return Raw(frame=frame, label=label, log_id=source.resolve_ref(mapping.log_id, metadata),
+               driver_id=source.resolve_ref(mapping.driver_id, metadata),
+               fields=frozenset(fields), signal=signal, t_unit="ns")
+
+
+def _decoder(channel: Channel, schemas, factories, label: str, where: int):
+    schema = schemas.get(channel.schema_id)
+    for factory in factories:
+        try:
+            decode = factory.decoder_for(channel.message_encoding, schema)
+        except Exception as exc:  # noqa: BLE001
+            raise InputError(f"topic {channel.topic}: unusable schema "
+                             f"{getattr(schema, 'name', '?')!r} ({_first(exc)})", file=label,
+                             offset=where) from None
+        if decode is not None:
+            return decode
+    enc = getattr(schema, "encoding", "none")
+    raise InputError(f"topic {channel.topic}: unknown message encoding "
+                     f"{channel.message_encoding!r} (schema encoding {enc!r}); ers reads json, "
+                     f"cdr (ROS 2 ros2msg) and protobuf", file=label, offset=where)
+
+
+def _first(exc: BaseException) -> str:
+    text = str(exc)
+    return text.splitlines()[0] if text else ""

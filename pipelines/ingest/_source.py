@@ -1,0 +1,211 @@
+"""Input logs: what a user names on the command line, resolved to one `Source` per log, and
+the `Raw` table every reader hands to `frames.normalise`.
+
+A folder is searched recursively for `*.csv`, `*.csv.gz` and `*.mcap` (hidden files and
+folders are skipped). When one folder holds the same log in two formats (the simulator writes
+`subj01_sess1.csv` and `subj01_sess1.mcap`), only the preferred format is read, so a session
+is never ingested twice; the other file is listed as ignored.
+"""
+
+from __future__ import annotations
+
+import glob as _glob
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import polars as pl
+
+from pipelines.errors import InputError, UsageError
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+STDIN = "-"
+SUFFIXES = {".csv": "csv", ".csv.gz": "csv", ".mcap": "mcap"}
+
+
+@dataclass(frozen=True)
+class Source:
+    """One input log: a file, or stdin (`data` holds a CSV read whole; MCAP streams)."""
+
+    path: str | None
+    fmt: str
+    label: str
+    data: bytes | None = None
+    head: bytes = b""
+
+    @property
+    def stem(self) -> str:
+        if self.path is None:
+            return "stdin"
+        name = Path(self.path).name
+        for suffix in sorted(SUFFIXES, key=len, reverse=True):
+            if name.endswith(suffix):
+                return name[: -len(suffix)]
+        return Path(name).stem
+
+    def resolve_ref(self, ref, metadata: dict[str, dict[str, str]] | None = None) -> str | None:
+        """The value of a per-log `Ref` that does not need the table itself."""
+        if ref.kind == "file":
+            return self.stem
+        if ref.kind == "value":
+            return ref.arg
+        if ref.kind == "metadata":
+            record, _, key = ref.arg.partition(".")
+            value = (metadata or {}).get(record, {}).get(key)
+            if value is None:
+                have = ", ".join(f"{r}.{k}" for r, kv in (metadata or {}).items() for k in kv)
+                raise InputError(f"no metadata '{ref.arg}' in the MCAP; it has: "
+                                 f"{have or 'none'}", file=self.label)
+            return value
+        return None
+
+    def open(self):
+        """A binary stream of the log's bytes (stdin keeps the bytes already sniffed)."""
+        if self.path is None:
+            return _Prefixed(self.head, sys.stdin.buffer)
+        return open(self.path, "rb")
+
+
+class _Prefixed:
+    """A read-only stream: `head` then the rest of `stream`, with full reads like a file."""
+
+    def __init__(self, head: bytes, stream):
+        self._head = head
+        self._stream = stream
+
+    def read(self, n: int = -1) -> bytes:
+        if n is None or n < 0:
+            out, self._head = self._head + self._stream.read(), b""
+            return out
+        out = self._head[:n]
+        self._head = self._head[n:]
+        while len(out) < n:
+            more = self._stream.read(n - len(out))
+            if not more:
+                break
+            out += more
+        return out
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class Raw:
+    """A log as read, in source units, before normalisation.
+
+    `frame` holds `agent_id`, `t` and whatever state fields the source maps; `signal` (MCAP) a
+    separate `t, blinker` table joined onto the ego rows by time. Row `i` of either table came
+    from line `i + row_base` (CSV) or from the record at byte offset `_loc[i]` (MCAP).
+    """
+
+    frame: pl.DataFrame
+    label: str
+    log_id: str | None
+    driver_id: str | None
+    fields: frozenset[str]
+    row_base: int | None = None
+    signal: pl.DataFrame | None = None
+    t_unit: str = "s"
+    stats: dict = field(default_factory=dict)
+
+    def where(self, i: int, table: pl.DataFrame | None = None) -> dict:
+        """`InputError` keywords locating row `i` of `table` (default: the frame)."""
+        table = self.frame if table is None else table
+        if self.row_base is not None:
+            return {"row": int(i) + self.row_base}
+        return {"offset": int(table.get_column("_loc")[int(i)])}
+
+
+def _format_of(path: Path, fmt: str) -> str | None:
+    if fmt != "auto":
+        return fmt
+    name = path.name.lower()
+    for suffix, kind in SUFFIXES.items():
+        if name.endswith(suffix):
+            return kind
+    try:
+        with path.open("rb") as fh:
+            return "mcap" if fh.read(len(MCAP_MAGIC)) == MCAP_MAGIC else "csv"
+    except OSError as exc:
+        raise InputError(f"cannot read ({exc.strerror})", file=path) from None
+
+
+def _scan_folder(folder: Path, fmt: str) -> list[Path]:
+    found = []
+    for p in folder.rglob("*"):
+        rel = p.relative_to(folder).parts
+        if any(part.startswith(".") for part in rel) or not p.is_file():
+            continue
+        kind = next((k for s, k in SUFFIXES.items() if p.name.lower().endswith(s)), None)
+        if kind is not None and fmt in ("auto", kind):
+            found.append(p)
+    return sorted(found)
+
+
+def resolve_inputs(inputs: list[str], fmt: str = "auto", prefer: str = "csv"
+                   ) -> tuple[list[Source], list[dict]]:
+    """Sources behind the user's INPUT arguments, and the files left out as duplicates."""
+    if fmt not in ("auto", "csv", "mcap"):
+        raise UsageError(f"format {fmt!r}: expected auto, csv or mcap")
+    if not inputs:
+        raise UsageError("no input given")
+    paths: list[Path] = []
+    sources: list[Source] = []
+    for item in inputs:
+        item = str(item)
+        if item == STDIN:
+            if any(s.path is None for s in sources):
+                raise UsageError("'-' (stdin) may be given only once")
+            sources.append(_stdin_source(fmt))
+            continue
+        p = Path(item)
+        if p.is_dir():
+            got = _scan_folder(p, fmt)
+            if not got:
+                raise InputError("folder holds no .csv, .csv.gz or .mcap files", file=p)
+            paths.extend(got)
+        elif p.is_file():
+            paths.append(p)
+        else:
+            matches = sorted(Path(m) for m in _glob.glob(item, recursive=True))
+            files = [m for m in matches if m.is_file()]
+            for m in matches:
+                if m.is_dir():
+                    files.extend(_scan_folder(m, fmt))
+            if not files:
+                raise InputError("no such file or folder, and no glob match", file=item)
+            paths.extend(files)
+    seen: set[Path] = set()
+    unique = []
+    for p in paths:
+        key = p.resolve()
+        if key not in seen:
+            seen.add(key)
+            unique.append(p)
+    chosen: dict[tuple[Path, str], Source] = {}
+    ignored = []
+    for p in unique:
+        kind = _format_of(p, fmt)
+        src = Source(str(p), kind, str(p))
+        key = (p.resolve().parent, src.stem)
+        other = chosen.get(key)
+        if other is None:
+            chosen[key] = src
+            continue
+        keep, drop = (src, other) if src.fmt == prefer and other.fmt != prefer else (other, src)
+        chosen[key] = keep
+        ignored.append({"source": drop.label, "reason": f"same log as {keep.label}"})
+    sources.extend(chosen.values())
+    return sources, ignored
+
+
+def _stdin_source(fmt: str) -> Source:
+    stream = sys.stdin.buffer
+    head = stream.read(len(MCAP_MAGIC))
+    if not head:
+        raise InputError("empty file: nothing on stdin", file="<stdin>")
+    kind = fmt if fmt != "auto" else ("mcap" if head == MCAP_MAGIC else "csv")
+    if kind == "csv":
+        return Source(None, "csv", "<stdin>", data=head + stream.read())
+    return Source(None, "mcap", "<stdin>", head=head)
