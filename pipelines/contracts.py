@@ -297,7 +297,7 @@ def read_parquet_metadata(path: str | Path) -> dict[str, str]:
     """The key-value metadata a stage wrote into a Parquet file (provenance, derived flags)."""
     import pyarrow.parquet as pq
 
-    meta = pq.read_schema(path).metadata or {}
+    meta = pq.read_metadata(path).metadata or {}  # file key-value metadata (polars writes here)
     return {k.decode(): v.decode() for k, v in meta.items() if not k.startswith(b"ARROW")}
 
 
