@@ -25,10 +25,14 @@ from pipelines.errors import UsageError
               help="Seeded random subsets per mode for the uniform baseline (0 = none).")
 @click.option("--tolerance", type=click.FloatRange(min=0), default=default("evaluate", "tolerance"),
               show_default=True, help="Distance (m) outside a box that still counts as inside.")
+@click.option("--baseline-windows", type=click.IntRange(min=0),
+              default=default("evaluate", "baseline_windows"), show_default=True,
+              help="At most this many test windows per mode (seeded sample) enter the baseline; "
+                   "0 = all.")
 @common_options("evaluate", json_help="Print the headline numbers as JSON on stdout.")
 @click.pass_context
 def command(ctx, windows, sets_path, model_dir, output, split, lateral_acceleration,
-            baseline_draws, tolerance, config_path, seed, jobs, quiet, as_json):
+            baseline_draws, tolerance, baseline_windows, config_path, seed, jobs, quiet, as_json):
     """Score each mode's sets on held-out windows against the uniform baseline.
 
     Rows per mode, alpha and mode source: `oracle` uses the labelled mode's set, `predicted`
@@ -39,7 +43,8 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
       ers evaluate out/windows --sets out/sets --model out/intent -o out/metrics
     """
     s = settings(ctx, "evaluate", split=split, lateral_acceleration=lateral_acceleration,
-                 baseline_draws=baseline_draws, tolerance=tolerance, seed=seed, jobs=jobs)
+                 baseline_draws=baseline_draws, tolerance=tolerance,
+                 baseline_windows=baseline_windows, seed=seed, jobs=jobs)
     with console(quiet, as_json) as con:
         from pipelines.evaluate import evaluate, write_evaluation
 
@@ -55,7 +60,8 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
         metrics, window_metrics, summary = evaluate(
             win, sets, model=model, split=s["split"],
             lateral_acceleration=s["lateral_acceleration"], baseline_draws=s["baseline_draws"],
-            seed=s["seed"], tolerance=s["tolerance"])
+            seed=s["seed"], tolerance=s["tolerance"],
+            baseline_windows=s["baseline_windows"])
         if output == "-":
             contracts.write_table(metrics, con.stdout, contracts.METRICS)
             where = "stdout"

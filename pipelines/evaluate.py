@@ -94,37 +94,61 @@ def reachable_size(v0: np.ndarray, steps: int, dt: float, lateral_acceleration: 
                    weights: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
     """size(R(v0)) per start speed, with the Riemann sum the solver uses for its tubes."""
     t = np.arange(steps) * dt
-    x_min, x_max, y_max = reachable_box(v0, t, lateral_acceleration)
-    return dt * (weights[0] * (x_max - x_min).sum(axis=1) + weights[1] * (2 * y_max).sum(axis=1))
+    v0 = np.asarray(v0, dtype=np.float64)
+    out = np.empty(v0.shape[0])
+    for start in range(0, v0.shape[0], _CHUNK):
+        x_min, x_max, y_max = reachable_box(v0[start:start + _CHUNK], t, lateral_acceleration)
+        out[start:start + _CHUNK] = dt * (weights[0] * (x_max - x_min).sum(axis=1)
+                                          + weights[1] * (2 * y_max).sum(axis=1))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
-# containment of trajectories in one tube
+# containment of trajectories in tubes
 
 
 def containment(X: np.ndarray, lower: np.ndarray, upper: np.ndarray, tolerance: float
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per trajectory of X (n, T+1, 2): inside, first exit step (-1 when inside), cumulative error.
+    """Per trajectory of X (n, T+1, 2) against one tube: inside, first exit step (-1 when
+    inside), cumulative error. See `containment_many`."""
+    ins, first, cum = containment_many(np.ascontiguousarray(X[..., 0]),
+                                       np.ascontiguousarray(X[..., 1]),
+                                       lower[None], upper[None], tolerance)
+    return ins[0], first[0], cum[0]
+
+
+def containment_many(Xx: np.ndarray, Xy: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                     tolerance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trajectories (x and y arrays, n x (T+1)) against A tubes (lower/upper A x (T+1) x 2).
 
     A step is inside when both coordinates lie in their interval widened by `tolerance`; the
-    distance of a step that is inside counts as 0, so `inside` and `cumulative_error == 0` agree.
+    distance of a step that is inside counts as 0, so `inside` and `cumulative_error == 0`
+    agree. Returns (inside, first_exit_step with -1 when inside, cumulative_error), each A x n.
+    Windows are taken in blocks that stay in cache while every tube is checked.
     """
-    n = X.shape[0]
-    inside = np.empty(n, dtype=bool)
-    first = np.empty(n, dtype=np.int64)
-    cum = np.empty(n, dtype=np.float64)
+    n = Xx.shape[0]
+    A = lower.shape[0]
+    inside = np.empty((A, n), dtype=bool)
+    first = np.empty((A, n), dtype=np.int64)
+    cum = np.empty((A, n), dtype=np.float64)
     for start in range(0, n, _CHUNK):
-        block = X[start:start + _CHUNK]
-        ex = np.maximum(lower - block, block - upper)
-        np.maximum(ex, 0.0, out=ex)
-        out = (ex > tolerance).any(axis=2)
-        dist = np.sqrt(ex[..., 0] ** 2 + ex[..., 1] ** 2)
-        dist[~out] = 0.0
-        stop = start + block.shape[0]
-        cum[start:stop] = dist.sum(axis=1)
-        ins = ~out.any(axis=1)
-        inside[start:stop] = ins
-        first[start:stop] = np.where(ins, -1, out.argmax(axis=1))
+        stop = min(n, start + _CHUNK)
+        bx, by = Xx[start:stop], Xy[start:stop]
+        for a in range(A):
+            ex = np.maximum(lower[a, :, 0] - bx, bx - upper[a, :, 0])
+            np.maximum(ex, 0.0, out=ex)
+            ey = np.maximum(lower[a, :, 1] - by, by - upper[a, :, 1])
+            np.maximum(ey, 0.0, out=ey)
+            out = np.maximum(ex, ey) > tolerance
+            ex *= ex
+            ey *= ey
+            ex += ey
+            np.sqrt(ex, out=ex)
+            ex *= out
+            cum[a, start:stop] = ex.sum(axis=1)
+            ins = ~out.any(axis=1)
+            inside[a, start:stop] = ins
+            first[a, start:stop] = np.where(ins, -1, out.argmax(axis=1))
     return inside, first, cum
 
 
@@ -134,7 +158,7 @@ def containment(X: np.ndarray, lower: np.ndarray, upper: np.ndarray, tolerance: 
 
 def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, split: str = "test",
              lateral_acceleration: float | None = None, baseline_draws: int | None = None,
-             seed: int = 0, tolerance: float | None = None
+             seed: int = 0, tolerance: float | None = None, baseline_windows: int | None = None
              ) -> tuple[pl.DataFrame, pl.DataFrame, dict[str, Any]]:
     """Score the sets on the `split` windows: metrics per (mode, alpha, mode_source).
 
@@ -152,118 +176,144 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, sp
                   else lateral_acceleration)
     draws = int(conf["baseline_draws"] if baseline_draws is None else baseline_draws)
     tol = float(conf["tolerance"] if tolerance is None else tolerance)
+    cap = int(conf["baseline_windows"] if baseline_windows is None else baseline_windows)
     if a_lat < 0 or not math.isfinite(a_lat):
         raise UsageError(f"lateral_acceleration must be a finite number >= 0, got {a_lat}")
     if draws < 0:
         raise UsageError(f"baseline_draws must be >= 0, got {draws}")
-    if tol < 0:
-        raise UsageError(f"tolerance must be >= 0, got {tol}")
+    if tol < 0 or not math.isfinite(tol):
+        raise UsageError(f"tolerance must be a finite number >= 0, got {tol}")
+    if cap < 0:
+        raise UsageError(f"baseline_windows must be >= 0 (0 = all), got {cap}")
 
     windows = contracts.validate(windows, contracts.WINDOWS, "<windows>")
     sets = contracts.validate(sets, contracts.SETS, "<sets>")
     if sets.height == 0:
         raise InputError("sets table holds no rows", file="<sets>")
     tubes = _tubes(sets)
-    steps = next(iter(tubes.values())).lower.shape[0]
-    dt = next(iter(tubes.values())).dt
+    first_tube = next(iter(tubes.values()))
+    steps, dt = first_tube.lower.shape[0], first_tube.dt
 
-    test = windows.filter(pl.col("split") == split)
+    test = windows.filter(pl.col("split") == split).sort("window_id")
     if test.height == 0:
         raise InputError(f"no windows with split == {split!r} "
                          f"(splits present: {sorted(windows['split'].unique().to_list())})",
                          file="<windows>", column="split")
     X = _trajectories(test, steps, dt, "<windows>")
-    true_mode = test["mode"].to_numpy().astype(str)
-    modes_with_sets = sorted({m for m, _ in tubes})
-    for mode in sorted(set(true_mode) - set(modes_with_sets)):
-        log.warning("no set for mode %s: its %d %s windows are not scored", mode,
-                    int((true_mode == mode).sum()), split)
+    names = list(contracts.MODES)  # mode codes index this list
+    true_code = _codes(test["mode"], names)
+    set_modes = sorted({m for m, _ in tubes})
+    for mode in sorted(set(test["mode"].unique().to_list()) - set(set_modes)):
+        log.warning("no set for mode %s: its %s windows are not scored", mode, split)
 
-    assigned = {"oracle": true_mode}
+    assigned = {"oracle": true_code}
     if model is not None:
         pred = np.asarray(model.predict(test)).astype(str)
         if pred.shape != (test.height,):
             raise UsageError(f"intent model returned {pred.shape} predictions for "
                              f"{test.height} windows")
-        unknown = sorted(set(pred) - set(contracts.MODES))
+        unknown = sorted(set(np.unique(pred)) - set(names))
         if unknown:
             raise UsageError(f"intent model predicts unknown mode(s) {unknown}")
-        assigned["predicted"] = pred
+        assigned["predicted"] = _codes(pl.Series(pred), names)
 
     v0 = test["v0"].to_numpy()
     r_size = {w: reachable_size(v0, steps, dt, a_lat, w) for w in {t.weights for t in tubes.values()}}
 
-    window_parts, metric_rows = [], []
+    # Every (window, mode) pair some source needs, scored against all of the mode's alphas.
     results: dict[tuple[str, float], tuple[np.ndarray, ...]] = {}
-    for (mode, alpha), tube in tubes.items():
+    for mode in set_modes:
+        code = names.index(mode)
         need = np.zeros(test.height, dtype=bool)
-        for src_modes in assigned.values():
-            need |= src_modes == mode
-        full_inside = np.zeros(test.height, dtype=bool)
-        full_first = np.full(test.height, -1, dtype=np.int64)
-        full_cum = np.zeros(test.height)
-        if need.any():
-            ins, first, cum = containment(X[need], tube.lower, tube.upper, tol)
-            full_inside[need], full_first[need], full_cum[need] = ins, first, cum
-        rs = r_size[tube.weights]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            prec = np.where(rs > 0, 1.0 - tube.size / rs, np.nan)
-        results[(mode, alpha)] = (full_inside, full_first, full_cum, prec)
+        for src in assigned.values():
+            need |= src == code
+        keys = [k for k in tubes if k[0] == mode]
+        lo = np.stack([tubes[k].lower for k in keys])
+        hi = np.stack([tubes[k].upper for k in keys])
+        rows = np.flatnonzero(need)
+        ins, first, cum = containment_many(np.ascontiguousarray(X[rows, :, 0]),
+                                           np.ascontiguousarray(X[rows, :, 1]), lo, hi, tol)
+        for i, key in enumerate(keys):
+            full = (np.zeros(test.height, dtype=bool), np.full(test.height, -1, dtype=np.int64),
+                    np.zeros(test.height))
+            full[0][rows], full[1][rows], full[2][rows] = ins[i], first[i], cum[i]
+            rs = r_size[tubes[key].weights]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                prec = np.where(rs > 0, 1.0 - tubes[key].size / rs, np.nan)
+            results[key] = (*full, prec)
 
-    ids = test["window_id"].to_numpy()
-    for source, src_modes in assigned.items():
-        for (group, alpha) in tubes:
-            rows = np.flatnonzero(true_mode == group)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in (
+        "rows", "mode", "alpha", "source", "inside", "first", "cum", "prec", "used")}
+    metric_rows = []
+    for s_i, (source, src) in enumerate(assigned.items()):
+        for group in set_modes:
+            rows = np.flatnonzero(true_code == names.index(group))
             if rows.size == 0:
                 continue
-            used = src_modes[rows]
-            missing = sorted({m for m in set(used) if (m, alpha) not in tubes})
-            if missing:
-                raise InputError(
-                    f"sets hold no tube for mode {missing[0]} at alpha {alpha:g}, which the "
-                    f"intent model predicts for {int((used == missing[0]).sum())} {group} windows",
-                    file="<sets>", column="mode")
-            ins = np.empty(rows.size, dtype=bool)
-            first = np.empty(rows.size, dtype=np.int64)
-            cum = np.empty(rows.size)
-            prec = np.empty(rows.size)
-            for m in set(used):
-                sel = used == m
-                r = results[(m, alpha)]
-                ins[sel], first[sel], cum[sel], prec[sel] = (r[0][rows[sel]], r[1][rows[sel]],
-                                                             r[2][rows[sel]], r[3][rows[sel]])
-            window_parts.append(pl.DataFrame({
-                "window_id": ids[rows],
-                "mode": np.full(rows.size, group),
-                "alpha": np.full(rows.size, alpha),
-                "mode_source": np.full(rows.size, source),
-                "inside": ins,
-                "first_exit_step": pl.Series(first, dtype=pl.Int64),
-                "cumulative_error": cum,
-                "precision": prec,
-                "used_mode": used,
-            }).with_columns(pl.when(pl.col("first_exit_step") >= 0)
-                            .then(pl.col("first_exit_step")).otherwise(None)
-                            .alias("first_exit_step")))
-            valid = np.isfinite(prec)
-            metric_rows.append({
-                "mode": group, "alpha": alpha, "mode_source": source, "n_test": int(rows.size),
-                "accuracy": float(ins.mean()),
-                "precision": float(prec[valid].mean()) if valid.any() else None,
-                "cumulative_error": float(cum.mean()),
-                "n_train": tubes[(group, alpha)].n_train,
-                "set_size": tubes[(group, alpha)].size,
-                "mode_agreement": float((used == group).mean()),
-            })
+            used = src[rows]
+            for alpha in sorted(a for m, a in tubes if m == group):
+                missing = sorted({names[c] for c in np.unique(used) if (names[c], alpha)
+                                  not in tubes})
+                if missing:
+                    count = int((used == names.index(missing[0])).sum())
+                    raise InputError(
+                        f"sets hold no tube for mode {missing[0]} at alpha {alpha:g}, which the "
+                        f"intent model predicts for {count} {group} windows",
+                        file="<sets>", column="mode")
+                cols = [np.empty(rows.size, dtype=d) for d in (bool, np.int64, float, float)]
+                for c in np.unique(used):
+                    sel = used == c
+                    r = results[(names[c], alpha)]
+                    for out, res in zip(cols, r):
+                        out[sel] = res[rows[sel]]
+                ins, first, cum, prec = cols
+                for k, v in (("rows", rows), ("inside", ins), ("first", first), ("cum", cum),
+                             ("prec", prec), ("used", used)):
+                    parts[k].append(v)
+                parts["mode"].append(np.full(rows.size, names.index(group), dtype=np.int64))
+                parts["alpha"].append(np.full(rows.size, alpha))
+                parts["source"].append(np.full(rows.size, s_i, dtype=np.int64))
+                valid = np.isfinite(prec)
+                metric_rows.append({
+                    "mode": group, "alpha": alpha, "mode_source": source,
+                    "n_test": int(rows.size), "accuracy": float(ins.mean()),
+                    "precision": float(prec[valid].mean()) if valid.any() else None,
+                    "cumulative_error": float(cum.mean()),
+                    "n_train": tubes[(group, alpha)].n_train,
+                    "set_size": tubes[(group, alpha)].size,
+                    "mode_agreement": float((used == names.index(group)).mean()),
+                })
 
     metrics = pl.DataFrame(metric_rows, schema_overrides={"precision": pl.Float64})
-    base = _baseline(windows, test, X, assigned, tubes, r_size, draws, seed, tol)
+    base = _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap)
     metrics = _attach_baseline(metrics, base)
     metrics = contracts.validate(metrics, contracts.METRICS).sort(list(contracts.METRICS.sort_by))
-    window_metrics = contracts.validate(pl.concat(window_parts), contracts.WINDOW_METRICS)
-    window_metrics = window_metrics.sort(list(contracts.WINDOW_METRICS.sort_by))
+    window_metrics = _window_frame(test["window_id"], parts, list(assigned), names)
     summary = _summary(metrics, split, draws, a_lat, tol, time.perf_counter() - started)
     return metrics, window_metrics, summary
+
+
+def _codes(series: pl.Series, names: list[str]) -> np.ndarray:
+    return series.cast(pl.Enum(names)).to_physical().to_numpy().astype(np.int64)
+
+
+def _window_frame(ids: pl.Series, parts: dict[str, list[np.ndarray]], sources: list[str],
+                  names: list[str]) -> pl.DataFrame:
+    """The per-window table, built in contract order (source, mode, alpha, window_id)."""
+    cat = {k: np.concatenate(v) if v else np.empty(0) for k, v in parts.items()}
+    first = pl.Series("first_exit_step", cat["first"].astype(np.int64))
+    df = pl.DataFrame({
+        "window_id": ids.gather(cat["rows"].astype(np.int64)),
+        "mode": pl.Series(names).gather(cat["mode"].astype(np.int64)),
+        "alpha": cat["alpha"].astype(np.float64),
+        "mode_source": pl.Series(sources).gather(cat["source"].astype(np.int64)),
+        "inside": cat["inside"].astype(bool),
+        "first_exit_step": first,
+        "cumulative_error": cat["cum"].astype(np.float64),
+        "precision": cat["prec"].astype(np.float64),
+        "used_mode": pl.Series(names).gather(cat["used"].astype(np.int64)),
+    }).with_columns(pl.when(first >= 0).then(first).otherwise(None).alias("first_exit_step"))
+    return df  # already in contract order: sources, then sorted modes, alphas, window ids
 
 
 def write_evaluation(out_dir: str | Path, metrics: pl.DataFrame, window_metrics: pl.DataFrame
@@ -351,95 +401,89 @@ def _n_keep(alpha: np.ndarray, n: int) -> np.ndarray:
     return np.clip(np.ceil(alpha * n - 1e-9).astype(np.int64), 1, n)
 
 
-def _baseline(windows, test, X, assigned, tubes, r_size, draws, seed, tol):
+def _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap):
     """Mean and std over `draws` of the metrics of tubes over uniformly random training subsets.
 
     Per mode and draw, one random permutation of the mode's training trajectories; the subset
     at alpha is its first ceil(alpha n) members. A test window lies inside the prefix tube of
     length k iff, at every coordinate, some member at or below its value (+tol) and some member
-    at or above it (-tol) are among the first k; the earliest such member per side is a prefix
-    minimum of permutation ranks over the sorted coordinate values, so each window needs one
-    look-up per coordinate and draw, whatever the number of alphas.
+    at or above it (-tol) are among the first k. Over the coordinate's sorted training values
+    the earliest such member is a prefix (suffix) minimum of permutation ranks, a table built
+    once per draw; each window then needs one look-up per coordinate and draw, whatever the
+    number of alphas. With `cap` > 0, at most `cap` windows per labelled mode (a seeded
+    sample) enter the baseline.
 
-    Returns {(source, group): (grid, acc_mean, acc_std, prec_mean, prec_std)} or {} without draws.
+    Returns {(source, group): (grid, acc_mean, acc_std, prec_mean, prec_std)}; {} without draws.
     """
     if draws == 0:
         return {}
-    true_mode = assigned["oracle"]
-    groups = sorted(set(true_mode) & {m for m, _ in tubes})
-    set_alphas = np.array(sorted({a for _, a in tubes}))
-    grid = np.unique(np.concatenate([set_alphas, _DENSE_ALPHAS]))
-    n_test = X.shape[0]
-    flat_test = X.reshape(n_test, -1)
+    true_code = assigned["oracle"]
+    set_modes = sorted({m for m, _ in tubes})
+    groups = [names.index(g) for g in set_modes if (true_code == names.index(g)).any()]
+    in_base = np.zeros(true_code.size, dtype=bool)
+    sampler = np.random.default_rng(np.random.SeedSequence([seed, 7919]))
+    for g in groups:
+        rows = np.flatnonzero(true_code == g)
+        if cap and rows.size > cap:
+            rows = np.sort(sampler.choice(rows, cap, replace=False))
+        in_base[rows] = True
+    grid = np.unique(np.concatenate([[a for _, a in tubes], _DENSE_ALPHAS]))
+    flat_test = X.reshape(X.shape[0], -1)
     train = windows.filter(pl.col("split") == "train")
-    acc = {}  # (source, group) -> (draws, grid) counts inside
-    psum = {}  # (source, group) -> (draws, grid) sum of size/R over valid windows
-    usable = {}  # (source, group) -> whether every mode it uses has training windows
-    nvalid = {}
-    for source in assigned:
-        for g in groups:
-            acc[(source, g)] = np.zeros((draws, grid.size))
-            psum[(source, g)] = np.zeros((draws, grid.size))
-            usable[(source, g)] = True
-    for mode in sorted({m for m, _ in tubes}):
+    acc = {(s, g): np.zeros((draws, grid.size)) for s in assigned for g in groups}
+    psum = {(s, g): np.zeros((draws, grid.size)) for s in assigned for g in groups}
+    usable = dict.fromkeys(acc, True)
+    for mode in set_modes:
+        code = names.index(mode)
         mode_tubes = [t for (m, _), t in tubes.items() if m == mode]
-        weights = mode_tubes[0].weights
-        dt = mode_tubes[0].dt
-        need = np.zeros(n_test, dtype=bool)
-        for src_modes in assigned.values():
-            need |= (src_modes == mode) & np.isin(true_mode, groups)
+        weights, dt = mode_tubes[0].weights, mode_tubes[0].dt
+        need = np.zeros(true_code.size, dtype=bool)
+        for src in assigned.values():
+            need |= (src == code) & in_base
+        if not need.any():
+            continue
         rows_tr = train.filter(pl.col("mode") == mode)
         if rows_tr.height == 0:
-            log.warning("no training windows of mode %s: no uniform baseline for it", mode)
-            for source, src_modes in assigned.items():
-                for g in groups:
-                    if ((src_modes == mode) & (true_mode == g)).any():
-                        usable[(source, g)] = False
+            log.warning("no training windows of mode %s: no uniform baseline through it", mode)
+            for key in acc:
+                if ((assigned[key[0]] == code) & (true_code == key[1]) & in_base).any():
+                    usable[key] = False
             continue
         if rows_tr.height != mode_tubes[0].n_train:
             log.warning("mode %s: the windows hold %d training windows, the sets say n_train=%d",
                         mode, rows_tr.height, mode_tubes[0].n_train)
         Xtr = _trajectories(rows_tr, X.shape[1], dt, "<windows>").reshape(rows_tr.height, -1)
         n, C = Xtr.shape
-        kgrid = _n_keep(grid, n) - 1  # prefix length k -> index k - 1
+        kgrid = _n_keep(grid, n) - 1  # prefix of length k -> index k - 1
         idx_need = np.flatnonzero(need)
-        order = np.argsort(Xtr, axis=0, kind="stable")
-        sorted_vals = np.take_along_axis(Xtr, order, axis=0)
-        V = flat_test[idx_need]
-        low_idx = np.empty(V.shape, dtype=np.int64)
-        high_idx = np.empty(V.shape, dtype=np.int64)
-        for c in range(C):
-            low_idx[:, c] = np.searchsorted(sorted_vals[:, c], V[:, c] + tol, side="right")
-            high_idx[:, c] = np.searchsorted(sorted_vals[:, c], V[:, c] - tol, side="left")
-        offset = (np.arange(C) * (n + 1))[None, :]
-        low_idx += offset
-        high_idx += offset
+        order_t = np.ascontiguousarray(np.argsort(Xtr, axis=0, kind="stable").T)  # (C, n)
+        look = _side_lookup(np.take_along_axis(Xtr, order_t.T, axis=0),
+                            np.ascontiguousarray(flat_test[idx_need].T), tol)
         wvec = np.tile(np.asarray(weights, dtype=np.float64), X.shape[1]) * dt
-        # Per (source, group): positions in idx_need and their 1/size(R) for precision.
         members = {}
-        for source, src_modes in assigned.items():
-            for g in groups:
-                sel = (src_modes[idx_need] == mode) & (true_mode[idx_need] == g)
-                if not sel.any():
-                    continue
+        for key in acc:
+            sel = (assigned[key[0]][idx_need] == code) & (true_code[idx_need] == key[1])
+            if sel.any():
                 rs = r_size[weights][idx_need[sel]]
-                valid = rs > 0
-                members[(source, g)] = (np.flatnonzero(sel),
-                                        float((1.0 / rs[valid]).sum()) if valid.any() else 0.0)
-        rng = np.random.default_rng(np.random.SeedSequence([seed, contracts.MODES.index(mode)
-                                                           if mode in contracts.MODES else 99]))
-        low_tab = np.empty((C, n + 1), dtype=np.int64)
-        high_tab = np.empty((C, n + 1), dtype=np.int64)
-        low_tab[:, 0] = n
-        high_tab[:, n] = n
+                members[key] = (np.flatnonzero(sel), float((1.0 / rs[rs > 0]).sum()))
+        rng = np.random.default_rng(np.random.SeedSequence([seed, code]))
+        low = np.empty((C, n + 1), dtype=np.int32)
+        high = np.empty((C, n + 1), dtype=np.int32)
+        low[:, 0] = n
+        high[:, n] = n
+        comb = np.zeros(C * (n + 1) + 1, dtype=np.int32)  # last slot: 0, for looked-aside cells
         for d in range(draws):
             perm = rng.permutation(n)
-            rank = np.empty(n, dtype=np.int64)
-            rank[perm] = np.arange(n)
-            rs_sorted = rank[order]  # (n, C): rank of the i-th smallest value of coordinate c
-            low_tab[:, 1:] = np.minimum.accumulate(rs_sorted, axis=0).T
-            high_tab[:, :n] = np.minimum.accumulate(rs_sorted[::-1], axis=0)[::-1].T
-            need_rank = np.maximum(low_tab.take(low_idx), high_tab.take(high_idx)).max(axis=1)
+            rank = np.empty(n, dtype=np.int32)
+            rank[perm] = np.arange(n, dtype=np.int32)
+            rs_sorted = rank[order_t]  # (C, n): rank of the i-th smallest value per coordinate
+            np.minimum.accumulate(rs_sorted, axis=1, out=low[:, 1:])
+            high[:, :n] = np.minimum.accumulate(rs_sorted[:, ::-1], axis=1)[:, ::-1]
+            np.maximum(low, high, out=comb[:-1].reshape(C, n + 1))
+            need_rank = comb.take(look.index).max(axis=0)
+            if look.cells.size:
+                ties = np.maximum(low.ravel().take(look.low), high.ravel().take(look.high))
+                np.maximum.at(need_rank, look.cells, ties)
             Xp = Xtr[perm]
             sizes = (np.maximum.accumulate(Xp, axis=0) - np.minimum.accumulate(Xp, axis=0)) @ wvec
             for key, (pos, inv_r) in members.items():
@@ -447,20 +491,52 @@ def _baseline(windows, test, X, assigned, tubes, r_size, draws, seed, tol):
                 acc[key][d] += counts[kgrid]
                 psum[key][d] += sizes[kgrid] * inv_r
     out = {}
-    for source in assigned:
-        for g in groups:
-            key = (source, g)
-            if not usable[key]:
-                continue
-            rows = true_mode == g
-            n_g = int(rows.sum())
-            rs_all = r_size[tubes[next(k for k in tubes if k[0] == g)].weights][rows]
-            nvalid[key] = int((rs_all > 0).sum())
-            a = acc[key] / n_g
-            p = 1.0 - psum[key] / nvalid[key] if nvalid[key] else np.full_like(a, np.nan)
-            ddof = 1 if draws > 1 else 0
-            out[key] = (grid, a.mean(0), a.std(0, ddof=ddof), p.mean(0), p.std(0, ddof=ddof))
+    ddof = 1 if draws > 1 else 0
+    for key, inside_counts in acc.items():
+        if not usable[key]:
+            continue
+        rows = (true_code == key[1]) & in_base
+        group_w = next(t.weights for (m, _), t in tubes.items() if names.index(m) == key[1])
+        n_valid = int((r_size[group_w][rows] > 0).sum())
+        a = inside_counts / int(rows.sum())
+        p = 1.0 - psum[key] / n_valid if n_valid else np.full_like(a, np.nan)
+        out[(key[0], names[key[1]])] = (grid, a.mean(0), a.std(0, ddof=ddof), p.mean(0),
+                                        p.std(0, ddof=ddof))
     return out
+
+
+@dataclass(frozen=True)
+class _Lookup:
+    index: np.ndarray  # (C, J) flat index into the combined (C, n+1) table (+1 zero slot)
+    cells: np.ndarray  # windows (positions in J) of cells whose two sides differ (ties)
+    low: np.ndarray  # their flat index into the low-side table
+    high: np.ndarray  # and into the high-side table
+
+
+def _side_lookup(sorted_vals: np.ndarray, Vt: np.ndarray, tol: float) -> _Lookup:
+    """Where each test value sits among the training values of its coordinate.
+
+    Low side = training values <= v + tol (the first `a` sorted ones), high side = values
+    >= v - tol (from sorted position `b` on). Without training values within tol of v, a == b
+    and one combined table entry serves both sides; ties are looked up on the side.
+    """
+    n, C = sorted_vals.shape
+    J = Vt.shape[1]
+    a = np.empty((C, J), dtype=np.int64)
+    b = np.empty((C, J), dtype=np.int64)
+    for c in range(C):
+        col = sorted_vals[:, c]
+        a[c] = np.searchsorted(col, Vt[c] + tol, side="right")
+        b[c] = np.searchsorted(col, Vt[c] - tol, side="left")
+    offset = (np.arange(C, dtype=np.int64) * (n + 1))[:, None]
+    tie = a != b
+    # Both sides hold every training value: its earliest member is rank 0, never binding.
+    tie_trivial = tie & (a == n) & (b == 0)
+    side = tie & ~tie_trivial
+    index = a + offset
+    index[tie] = C * (n + 1)
+    cs, js = np.nonzero(side)
+    return _Lookup(index, js, a[cs, js] + cs * (n + 1), b[cs, js] + cs * (n + 1))
 
 
 def _attach_baseline(metrics: pl.DataFrame, base: dict) -> pl.DataFrame:
