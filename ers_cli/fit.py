@@ -1,0 +1,82 @@
+"""`ers fit`: the ERS of every mode and alpha of a windows table's training split."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ers_cli.options import common_options, console, default, output_option, parse_floats, settings
+from pipelines import contracts
+from pipelines.errors import UsageError
+
+_METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
+
+
+@click.command("fit")
+@click.argument("windows")
+@output_option(help="Output folder for sets.parquet and membership.parquet "
+                    "('-' writes sets.parquet to stdout).")
+@click.option("--alpha", "alphas", type=str, default=None,
+              help="Comma-separated kept fractions. [default: "
+                   + ",".join(f"{a:g}" for a in default("fit", "alphas")) + "]")
+@click.option("--method", type=click.Choice(_METHODS), default=default("fit", "method"),
+              show_default=True, help="Solver.")
+@click.option("--time-limit", type=click.FloatRange(min=0, min_open=True),
+              default=default("fit", "time_limit"), show_default=True,
+              help="Seconds per solve; then the best set found and its certified gap.")
+@click.option("--mip-gap", type=click.FloatRange(min=0),
+              default=default("fit", "mip_gap"), show_default=True,
+              help="Relative gap at which a solve counts as optimal.")
+@click.option("--weights", type=str, default=None,
+              help="w_x,w_y of the tube size. [default: "
+                   + ",".join(f"{w:g}" for w in default("fit", "weights")) + "]")
+@click.option("--mode", type=click.Choice(contracts.MODES), default=None,
+              help="Fit only this mode.")
+@common_options("fit")
+@click.pass_context
+def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, mode,
+            config_path, seed, jobs, quiet, as_json):
+    """Fit the smallest tubes holding a fraction alpha of each mode's training windows.
+
+    Every set carries a proven lower bound and its gap; a time limit gives the best set
+    found, status time_limit, never a silent approximation.
+
+    \b
+    Example:
+      ers fit out/windows -o out/sets --alpha 1.0,0.9,0.5 --time-limit 30
+    """
+    s = settings(ctx, "fit", alphas=parse_floats(alphas, "--alpha"), method=method,
+                 time_limit=time_limit, mip_gap=mip_gap,
+                 weights=parse_floats(weights, "--weights"), seed=seed, jobs=jobs)
+    if s["alphas"] is None:
+        s["alphas"] = s["_config"]["fit"]["alphas"]
+    if s["weights"] is None:
+        s["weights"] = s["_config"]["fit"]["weights"]
+    if len(s["weights"]) != 2:
+        raise UsageError(f"--weights takes two numbers w_x,w_y, got {s['weights']}")
+    with console(quiet, as_json) as con:
+        df = contracts.read_table(windows, contracts.WINDOWS)
+        source = "<stdin>" if windows == "-" else str(windows)
+        with con.progress("fitting") as progress:
+            from pipelines.ers import fit_sets
+
+            sets, membership = fit_sets(
+                df, alphas=s["alphas"], method=s["method"], weights=s["weights"],
+                time_limit=s["time_limit"], mip_gap=s["mip_gap"], mode=mode, jobs=s["jobs"],
+                progress=progress, seed=s["seed"], source=source)
+        if output == "-":
+            with con.stdout as fh:
+                contracts.write_table(sets, fh, contracts.SETS)
+            path = "<stdout>"
+        else:
+            out = Path(output)
+            if out.suffix == ".parquet":
+                raise UsageError("-o takes a folder (it holds sets.parquet and membership.parquet)")
+            contracts.write_table(membership, out, contracts.MEMBERSHIP)
+            path = contracts.write_table(sets, out, contracts.SETS)
+        worst = float(sets.get_column("gap").max())
+        con.result({"sets": sets.height, "modes": sorted(set(sets.get_column("mode"))),
+                    "optimal": int((sets.get_column("status") == "optimal").sum()),
+                    "max_gap": worst, "output": str(path)},
+                   f"wrote {sets.height} sets to {path} (max gap {worst:.2g})")

@@ -1,0 +1,48 @@
+"""The problem as the solvers see it: N points in D weighted coordinates, sorted once.
+
+Step 0 is zero for every trajectory and coordinates of zero weight or zero spread never change
+the size, so they are dropped. What remains is min sum_d c_d (max_S v_d - min_S v_d).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Coords:
+    V: np.ndarray  # (N, D) values
+    c: np.ndarray  # (D,) cost of one unit of width
+    order: np.ndarray  # (D, N) trajectory index by ascending value
+    S: np.ndarray  # (D, N) sorted values
+    rank: np.ndarray  # (N, D) position of trajectory i in coordinate d's order (0-based)
+
+    @property
+    def n(self) -> int:
+        return self.V.shape[0]
+
+    @property
+    def d(self) -> int:
+        return self.V.shape[1]
+
+    def size(self, kept: np.ndarray) -> float:
+        """Tube size of a kept mask (the objective, without the coordinates dropped as inert)."""
+        sub = self.V[kept]
+        return float(((sub.max(axis=0) - sub.min(axis=0)) * self.c).sum())
+
+
+def make_coords(X: np.ndarray, dt: float, weights: tuple[float, float]) -> Coords:
+    n = X.shape[0]
+    w = np.asarray(weights, dtype=np.float64)
+    V = X[:, 1:, :].reshape(n, -1)
+    c = np.tile(w * dt, X.shape[1] - 1)
+    live = (c > 0) & (V.max(axis=0) > V.min(axis=0))
+    V = np.ascontiguousarray(V[:, live])
+    c = c[live]
+    order = np.argsort(V, axis=0, kind="stable").T.copy()
+    S = np.take_along_axis(V, order.T, axis=0).T.copy()
+    rank = np.empty((n, V.shape[1]), dtype=np.int64)
+    rank[order.T, np.arange(V.shape[1])[None, :]] = np.arange(n)[:, None]
+    return Coords(V, c, order, S, rank)

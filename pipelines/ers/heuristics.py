@@ -1,0 +1,137 @@
+"""Primal heuristics: good kept sets fast, the incumbents that exact search starts from.
+
+Greedy peeling removes, one at a time, the trajectory whose removal shrinks the tube most
+(only a trajectory that alone holds a tube edge can shrink it). Swap search then exchanges a
+kept edge trajectory for a rejected one while that pays. Both work on `Coords`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipelines.ers._coords import Coords
+
+
+def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
+         record: dict[int, np.ndarray] | None = None) -> np.ndarray:
+    """Greedy peeling from `kept` (default: everything) down to K kept trajectories.
+
+    `record`, when given, maps sizes of interest to the mask seen at that size, so one peel
+    serves a whole alpha grid.
+    """
+    n, d = C.n, C.d
+    kept = np.ones(n, dtype=bool) if kept is None else kept.copy()
+    count = int(kept.sum())
+    if record is not None and count in record:
+        record[count] = kept.copy()
+    if d == 0:
+        idx = np.flatnonzero(kept)[K:]
+        kept[idx] = False
+        if record is not None:
+            for m in record:
+                if m <= count and record[m] is None:
+                    record[m] = kept.copy()
+        return kept
+    ar = np.arange(d)
+    order, S, c = C.order, C.S, C.c
+
+    def down(p):
+        while True:
+            m = ~kept[order[ar, np.maximum(p, 0)]] & (p > 0)
+            if not m.any():
+                return p
+            p = p - m
+
+    def up(p):
+        while True:
+            m = ~kept[order[ar, np.minimum(p, n - 1)]] & (p < n - 1)
+            if not m.any():
+                return p
+            p = p + m
+
+    hi = down(np.full(d, n - 1))
+    lo = up(np.zeros(d, dtype=np.int64))
+    hi2 = down(hi - 1)
+    lo2 = up(lo + 1)
+    while count > K:
+        ti, bi = order[ar, hi], order[ar, lo]
+        gain = np.bincount(ti, weights=c * (S[ar, hi] - S[ar, hi2]), minlength=n)
+        gain += np.bincount(bi, weights=c * (S[ar, lo2] - S[ar, lo]), minlength=n)
+        edges = np.bincount(ti, minlength=n) + np.bincount(bi, minlength=n)
+        gain[~kept] = -1.0
+        best = gain.max()
+        cand = np.flatnonzero(gain >= best - 1e-12 * max(best, 1.0))
+        i = int(cand[np.argmax(edges[cand])])
+        kept[i] = False
+        count -= 1
+        if record is not None and count in record:
+            record[count] = kept.copy()
+        if count <= 1:
+            continue
+        hi = down(hi)
+        lo = up(lo)
+        hi2 = down(np.minimum(hi2, hi - 1))
+        lo2 = up(np.maximum(lo2, lo + 1))
+    return kept
+
+
+def _extremes(C: Coords, kept: np.ndarray):
+    """Per coordinate: max, its owner, second max; min, owner, second min (over kept)."""
+    idx = np.flatnonzero(kept)
+    sub = C.V[idx]
+    ar = np.arange(C.d)
+    ia = sub.argmax(axis=0)
+    ib = sub.argmin(axis=0)
+    hi = sub[ia, ar]
+    lo = sub[ib, ar]
+    if len(idx) > 1:
+        tmp = sub.copy()
+        tmp[ia, ar] = -np.inf
+        hi2 = tmp.max(axis=0)
+        tmp[ia, ar] = sub[ia, ar]
+        tmp[ib, ar] = np.inf
+        lo2 = tmp.min(axis=0)
+    else:
+        hi2, lo2 = hi.copy(), lo.copy()
+    return hi, idx[ia], hi2, lo, idx[ib], lo2
+
+
+def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = None,
+                max_rounds: int = 200) -> np.ndarray:
+    """Best-improvement 1-for-1 exchanges between kept edge trajectories and rejected ones.
+
+    `allowed` restricts which trajectories may enter (the nested sweep's search region).
+    """
+    kept = kept.copy()
+    if C.d == 0 or kept.all():
+        return kept
+    V, c = C.V, C.c
+    for _ in range(max_rounds):
+        hi, ti, hi2, lo, bi, lo2 = _extremes(C, kept)
+        out = ~kept if allowed is None else (~kept & allowed)
+        rej = np.flatnonzero(out)
+        if len(rej) == 0:
+            break
+        gain_hi = np.bincount(ti, weights=c * (hi - hi2), minlength=C.n)
+        gain_lo = np.bincount(bi, weights=c * (lo2 - lo), minlength=C.n)
+        gain = gain_hi + gain_lo
+        edge = np.flatnonzero(gain > 0)
+        if len(edge) == 0:
+            break
+        Vr = V[rej]
+        best = (1e-9 * float((c * (hi - lo)).sum()), -1, -1)
+        for i in edge[np.argsort(-gain[edge])]:
+            if gain[i] <= best[0]:
+                break
+            h = np.where(ti == i, hi2, hi)
+            lw = np.where(bi == i, lo2, lo)
+            add = (np.maximum(Vr - h, 0.0) + np.maximum(lw - Vr, 0.0)) @ c
+            j = int(np.argmin(add))
+            delta = gain[i] - add[j]
+            if delta > best[0]:
+                best = (delta, int(i), int(rej[j]))
+        if best[1] < 0:
+            break
+        kept[best[1]] = False
+        kept[best[2]] = True
+    return kept

@@ -1,0 +1,135 @@
+"""`fit_sets`: the ERS of every mode and alpha over the training split of a windows table."""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+import polars as pl
+
+from pipelines import contracts
+from pipelines.errors import InputError, UsageError
+from pipelines.ers.problem import ORIGIN_TOLERANCE, Tube
+from pipelines.ers.solve import fit_grid
+
+log = logging.getLogger("ers")
+DT_TOLERANCE = 1e-9
+
+
+def mode_trajectories(windows: pl.DataFrame, mode: str, source: str = "<windows>"
+                      ) -> tuple[np.ndarray, float, list[str]]:
+    """(X, dt, window_ids) of one mode's rows, refusing rows the solver cannot compare."""
+    df = windows.filter(pl.col("mode") == mode)
+    ids = df.get_column("window_id").to_list()
+    lens_x = df.get_column("x").list.len().to_numpy()
+    lens_y = df.get_column("y").list.len().to_numpy()
+    want = int(lens_x[0])
+    for name, lens in (("x", lens_x), ("y", lens_y)):
+        bad = np.flatnonzero(lens != want)
+        if len(bad):
+            r = int(bad[0])
+            raise InputError(f"window {ids[r]!r} of mode {mode} has {int(lens[r])} steps in "
+                             f"'{name}', others have {want}; a mode's windows must share one "
+                             f"length", file=source, column=name)
+    if want < 2:
+        raise InputError(f"windows of mode {mode} have fewer than 2 steps", file=source,
+                         column="x")
+    dts = df.get_column("dt").to_numpy()
+    bad = np.flatnonzero(np.abs(dts - dts[0]) > DT_TOLERANCE * max(1.0, abs(dts[0])))
+    if len(bad):
+        r = int(bad[0])
+        raise InputError(f"window {ids[r]!r} of mode {mode} has dt {dts[r]}, others {dts[0]}; "
+                         f"a mode's windows must share one step length", file=source,
+                         column="dt")
+    if not dts[0] > 0:
+        raise InputError(f"dt must be positive, got {dts[0]}", file=source, column="dt")
+    X = np.empty((df.height, want, 2))
+    X[:, :, 0] = np.asarray(df.get_column("x").list.to_array(want).to_numpy(), dtype=np.float64)
+    X[:, :, 1] = np.asarray(df.get_column("y").list.to_array(want).to_numpy(), dtype=np.float64)
+    finite = np.isfinite(X).all(axis=(1, 2))
+    if not finite.all():
+        r = int(np.argmin(finite))
+        col = "x" if not np.isfinite(X[r, :, 0]).all() else "y"
+        raise InputError(f"window {ids[r]!r} holds NaN or infinite positions", file=source,
+                         column=col)
+    off = np.abs(X[:, 0, :]).max(axis=1) > ORIGIN_TOLERANCE
+    if off.any():
+        r = int(np.argmax(off))
+        raise InputError(f"window {ids[r]!r} does not start at the origin "
+                         f"({X[r, 0, 0]:.3g}, {X[r, 0, 1]:.3g}); windows must be in the ego "
+                         f"frame", file=source, column="x")
+    return X, float(dts[0]), ids
+
+
+def _fit_mode(args):
+    X, dt, alphas, kw = args
+    return fit_grid(X, alphas, dt=dt, **kw)
+
+
+def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1.0, 1.0),
+             time_limit: float = 60.0, mip_gap: float = 1e-6, mode: str | None = None,
+             jobs: int = 1, progress=None, seed: int = 0, source: str = "<windows>"
+             ) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """(sets, membership) tables per the contracts, one set per (mode, alpha) of the train split."""
+    alphas = [float(a) for a in alphas]
+    if not alphas:
+        raise UsageError("no alpha given")
+    for a in alphas:
+        if not 0.0 < a <= 1.0:
+            raise UsageError(f"alpha must be in (0, 1], got {a}")
+    if len(set(alphas)) != len(alphas):
+        raise UsageError(f"alpha values repeat: {alphas}")
+    if mode is not None and mode not in contracts.MODES:
+        raise UsageError(f"unknown mode {mode!r}; expected one of {', '.join(contracts.MODES)}")
+    train = windows.filter(pl.col("split") == "train")
+    if mode is not None:
+        train = train.filter(pl.col("mode") == mode)
+    modes = [m for m in contracts.MODES if (train.get_column("mode") == m).any()]
+    if not modes:
+        what = f"mode {mode}" if mode else "any mode"
+        raise InputError(f"no training windows of {what}", file=source, column="split")
+    data = [mode_trajectories(train, m, source) for m in modes]
+    kw = {"weights": tuple(weights), "method": method, "time_limit": time_limit, "mip_gap": mip_gap,
+              "seed": seed}
+    total = len(modes) * len(alphas)
+    results: list[list[Tube]] = []
+    if jobs > 1 and len(modes) > 1:
+        with ProcessPoolExecutor(max_workers=min(jobs, len(modes))) as pool:
+            futures = [pool.submit(_fit_mode, (X, dt, alphas, kw)) for X, dt, _ in data]
+            for j, fut in enumerate(futures):
+                results.append(fut.result())
+                if progress:
+                    progress((j + 1) * len(alphas), total)
+    else:
+        for j, (X, dt, _) in enumerate(data):
+            base = j * len(alphas)
+
+            def step(done, _total, base=base):
+                if progress:
+                    progress(base + done, total)
+
+            results.append(fit_grid(X, alphas, dt=dt, progress=step, **kw))
+    set_rows, mem_rows = [], []
+    for m, (X, dt, ids), tubes in zip(modes, data, results):
+        for a, tube in zip(alphas, tubes):
+            set_rows.append({
+                "mode": m, "alpha": a, "method": method, "n_train": X.shape[0],
+                "n_kept": tube.n_kept, "dt": dt,
+                "lower_x": tube.lower[:, 0].tolist(), "upper_x": tube.upper[:, 0].tolist(),
+                "lower_y": tube.lower[:, 1].tolist(), "upper_y": tube.upper[:, 1].tolist(),
+                "objective": tube.objective, "bound": tube.bound, "gap": tube.gap,
+                "status": tube.status, "seconds": tube.seconds, "nodes": tube.nodes,
+                "weights_x": float(weights[0]), "weights_y": float(weights[1]),
+            })
+            mem_rows.append(pl.DataFrame({
+                "mode": [m] * len(ids), "alpha": [a] * len(ids), "window_id": ids,
+                "kept": tube.kept.tolist()}))
+            log.info("%s alpha=%.2f: kept %d/%d, size %.4g, gap %.2g, %s, %.2fs", m, a,
+                     tube.n_kept, X.shape[0], tube.objective, tube.gap, tube.status,
+                     tube.seconds)
+    sets = pl.DataFrame(set_rows, schema_overrides={
+        "n_train": pl.Int64, "n_kept": pl.Int64, "nodes": pl.Int64,
+        **{c: pl.List(pl.Float64) for c in ("lower_x", "upper_x", "lower_y", "upper_y")}})
+    membership = pl.concat(mem_rows)
+    return sets, membership

@@ -1,0 +1,161 @@
+"""`fit_tube` and `fit_grid`: one entry point per question, every answer with its certificate.
+
+Every method returns a `Tube` whose bound is a proven lower bound on the unrestricted optimum
+at its alpha, so `gap` is honest whichever method produced the set. Grids are solved in order
+of decreasing alpha: a peel from the full set yields incumbents for every alpha at once, and
+each optimum seeds the next, smaller one.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from pipelines.errors import UsageError
+from pipelines.ers._coords import Coords, make_coords
+from pipelines.ers.bounds import separable_bound
+from pipelines.ers.exact import solve_rank_milp
+from pipelines.ers.heuristics import peel, swap_search
+from pipelines.ers.problem import Tube, check_trajectories, n_keep, relative_gap, tube_of, tube_size
+
+METHODS = ("exact", "greedy", "nested", "paper-milp", "leave-k-out")
+
+
+def _check_method(method: str) -> None:
+    if method not in METHODS:
+        raise UsageError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+
+
+def _baseline(method: str):
+    try:
+        from pipelines.ers import baselines
+        fn = getattr(baselines, "paper_milp" if method == "paper-milp" else "leave_k_out")
+    except (ImportError, AttributeError):
+        raise UsageError(f"method {method!r} is not available in this build") from None
+    return fn
+
+
+def _tube(X, dt, weights, kept, bound, status, seconds, nodes, method, mip_gap) -> Tube:
+    lower, upper = tube_of(X, kept)
+    objective = tube_size(lower, upper, dt, weights)
+    bound = float(min(max(bound, 0.0), objective))
+    gap = relative_gap(objective, bound)
+    if status != "time_limit" and gap <= mip_gap:
+        status = "optimal"
+    return Tube(lower, upper, kept.copy(), objective, bound, gap, status, seconds, nodes, method)
+
+
+def _check_weights(weights) -> tuple[float, float]:
+    w = tuple(float(v) for v in weights)
+    if len(w) != 2 or any(not np.isfinite(v) or v < 0 for v in w):
+        raise UsageError(f"weights must be two finite non-negative numbers, got {weights}")
+    return w
+
+
+def _solve_one(C: Coords, K: int, start: np.ndarray | None, *, method: str, time_limit: float,
+               mip_gap: float, seed: int, allowed: np.ndarray | None = None
+               ) -> tuple[np.ndarray, float, str, int]:
+    """(kept, bound, status, nodes) on prepared coordinates."""
+    n = C.n
+    forbidden = None if allowed is None else ~allowed
+    if K >= n or C.d == 0:
+        kept = np.ones(n, dtype=bool) if start is None or K >= n else start
+        if C.d == 0:
+            kept = np.zeros(n, dtype=bool)
+            kept[np.flatnonzero(allowed if allowed is not None else np.ones(n, bool))[:K]] = True
+        return kept, C.size(kept), "optimal", 0
+    if start is None or start.sum() < K:
+        base = allowed if allowed is not None else None
+        start = peel(C, K, base)
+    elif start.sum() > K:
+        start = peel(C, K, start)
+    kept = swap_search(C, start, allowed=allowed)
+    bound = separable_bound(C, K)
+    obj = C.size(kept)
+    if method == "greedy" or relative_gap(obj, bound) <= mip_gap:
+        return kept, bound, "heuristic", 0
+    kept_m, bound_m, nodes, finished = solve_rank_milp(
+        C, K, kept, time_limit=time_limit, mip_gap=mip_gap, seed=seed, forbidden=forbidden)
+    if allowed is None:
+        bound = max(bound, bound_m)
+    return kept_m, bound, ("optimal" if finished else "time_limit"), nodes
+
+
+def fit_tube(X, alpha: float, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "exact",
+             time_limit: float = 60.0, mip_gap: float = 1e-6, warm_start=None,
+             seed: int = 0) -> Tube:
+    """The smallest tube holding at least ceil(alpha N) of the trajectories X (N, T+1, 2)."""
+    _check_method(method)
+    weights = _check_weights(weights)
+    X = check_trajectories(X)
+    if method in ("paper-milp", "leave-k-out"):
+        fn = _baseline(method)
+        if method == "paper-milp":
+            return fn(X, alpha, dt=dt, weights=weights, time_limit=time_limit, mip_gap=mip_gap)
+        return fn(X, alpha, dt=dt, weights=weights)
+    return fit_grid(X, [alpha], dt=dt, weights=weights, method=method, time_limit=time_limit,
+                    mip_gap=mip_gap, warm_start=warm_start, seed=seed)[0]
+
+
+def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "exact",
+             time_limit: float = 60.0, mip_gap: float = 1e-6, warm_start=None, seed: int = 0,
+             progress=None) -> list[Tube]:
+    """One tube per alpha (returned in the order given), solved from the largest alpha down.
+
+    `nested` searches each alpha inside the previous one's kept set (the paper's sweep), so the
+    sets are nested; its bound is still one for the unrestricted problem.
+    """
+    _check_method(method)
+    weights = _check_weights(weights)
+    X = check_trajectories(X)
+    alphas = [float(a) for a in alphas]
+    if not alphas:
+        raise UsageError("no alpha given")
+    n = X.shape[0]
+    Ks = [n_keep(a, n) for a in alphas]
+    if dt <= 0 or not np.isfinite(dt):
+        raise UsageError(f"dt must be positive, got {dt}")
+    out: list[Tube | None] = [None] * len(alphas)
+    order = sorted(range(len(alphas)), key=lambda i: -alphas[i])
+    if method in ("paper-milp", "leave-k-out"):
+        for done, i in enumerate(order):
+            out[i] = fit_tube(X, alphas[i], dt=dt, weights=weights, method=method,
+                              time_limit=time_limit, mip_gap=mip_gap, seed=seed)
+            if progress:
+                progress(done + 1, len(order))
+        return out  # type: ignore[return-value]
+    C = make_coords(X, dt, weights)
+    t_prep = time.perf_counter()
+    record = {K: None for K in set(Ks)}
+    if warm_start is None:
+        peel(C, min(Ks), record=record)
+    t_prep = time.perf_counter() - t_prep
+    prev: np.ndarray | None = None
+    for done, i in enumerate(order):
+        t0 = time.perf_counter()
+        K = Ks[i]
+        if warm_start is not None:
+            start = np.asarray(warm_start, dtype=bool)
+            if start.shape != (n,):
+                raise UsageError(f"warm_start must be a boolean mask of length {n}")
+        else:
+            start = record[K]
+            if prev is not None and prev.sum() >= K:
+                alt = peel(C, K, prev)
+                if start is None or C.size(alt) < C.size(start):
+                    start = alt
+        allowed = prev if (method == "nested" and prev is not None) else None
+        if allowed is not None:
+            start = peel(C, K, prev)
+        kept, bound, status, nodes = _solve_one(
+            C, K, start, method="greedy" if method == "greedy" else "exact",
+            time_limit=time_limit, mip_gap=mip_gap, seed=seed, allowed=allowed)
+        if method == "greedy" or (method == "nested" and allowed is not None):
+            status = "heuristic" if status != "time_limit" else status
+        seconds = time.perf_counter() - t0 + (t_prep if done == 0 else 0.0)
+        out[i] = _tube(X, dt, weights, kept, bound, status, seconds, nodes, method, mip_gap)
+        prev = kept
+        if progress:
+            progress(done + 1, len(order))
+    return out  # type: ignore[return-value]

@@ -1,0 +1,141 @@
+"""The solver against brute force on small instances, and its guarantees on the Tube."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from pipelines.errors import InputError, UsageError
+from pipelines.ers import EmpiricalReachableSet, fit_grid, fit_tube, n_keep, tube_of, tube_size
+from pipelines.ers.instances import heavy_tailed, lane_keeping
+
+TOL = 1e-7
+
+
+def brute_force(X, K, dt, weights):
+    best = math.inf
+    for comb in itertools.combinations(range(X.shape[0]), K):
+        lo, hi = tube_of(X, np.isin(np.arange(X.shape[0]), comb))
+        best = min(best, tube_size(lo, hi, dt, weights))
+    return best
+
+
+@st.composite
+def instances(draw):
+    n = draw(st.integers(2, 9))
+    steps = draw(st.integers(1, 4))
+    kind = draw(st.sampled_from(["random", "ties", "duplicates", "collinear", "constant_y"]))
+    seed = draw(st.integers(0, 2**31 - 1))
+    rng = np.random.default_rng(seed)
+    X = np.zeros((n, steps + 1, 2))
+    X[:, 1:, :] = rng.normal(size=(n, steps, 2)) * rng.uniform(0.1, 3.0)
+    if kind == "ties":
+        X = np.round(X)
+    elif kind == "duplicates":
+        X[rng.integers(0, n, n // 2)] = X[0]
+    elif kind == "collinear":
+        X[:, :, 1] = 0.5 * X[:, :, 0]
+    elif kind == "constant_y":
+        X[:, :, 1] = 0.0
+    X[:, 0, :] = 0.0
+    weights = draw(st.sampled_from([(1.0, 1.0), (1.0, 0.0), (0.3, 2.0)]))
+    return X, weights
+
+
+def _check_tube(X, tube, K, dt, weights):
+    assert tube.n_kept >= K
+    lo, hi = tube_of(X, tube.kept)
+    np.testing.assert_allclose(tube.lower, lo)
+    np.testing.assert_allclose(tube.upper, hi)
+    assert abs(tube.objective - tube_size(lo, hi, dt, weights)) <= TOL
+    assert tube.bound <= tube.objective + TOL
+    assert tube.status in ("optimal", "time_limit", "heuristic")
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(instances())
+def test_every_method_against_brute_force(inst):
+    X, weights = inst
+    n = X.shape[0]
+    alphas = [K / n for K in range(1, n + 1)]
+    Ks = [n_keep(a, n) for a in alphas]
+    assert Ks == list(range(1, n + 1))
+    opt = [brute_force(X, K, 0.1, weights) for K in Ks]
+    for method in ("exact", "greedy", "nested"):
+        tubes = fit_grid(X, alphas, dt=0.1, weights=weights, method=method)
+        for K, best, tube in zip(Ks, opt, tubes):
+            _check_tube(X, tube, K, 0.1, weights)
+            assert tube.bound <= best + TOL * max(1.0, best)
+            assert tube.objective >= best - TOL * max(1.0, best)
+            if method == "exact":
+                assert tube.objective == pytest.approx(best, rel=1e-6, abs=TOL)
+                assert tube.status == "optimal"
+        if method == "nested":
+            for bigger, smaller in zip(tubes[::-1], tubes[::-1][1:]):
+                assert not (smaller.kept & ~bigger.kept).any()
+
+
+@pytest.mark.parametrize("make", [lane_keeping, heavy_tailed])
+def test_exact_beats_or_matches_greedy_and_certifies(make):
+    X = make(40, 10, seed=5)
+    for a in (0.9, 0.7):
+        ex = fit_tube(X, a, method="exact")
+        gr = fit_tube(X, a, method="greedy")
+        assert ex.status == "optimal" and ex.gap <= 1e-6
+        assert ex.objective <= gr.objective + TOL
+        assert gr.bound <= ex.objective + TOL
+        assert ex.n_kept == math.ceil(a * 40)
+
+
+def test_alpha_one_keeps_everything():
+    X = lane_keeping(15, 5, seed=1)
+    t = fit_tube(X, 1.0)
+    assert t.kept.all() and t.gap == 0.0 and t.status == "optimal"
+
+
+def test_time_limit_reports_certified_gap():
+    X = lane_keeping(120, 30, seed=2)
+    t = fit_tube(X, 0.3, time_limit=0.2)
+    _check_tube(X, t, n_keep(0.3, 120), 0.1, (1.0, 1.0))
+    assert t.status in ("time_limit", "optimal")
+    assert 0.0 <= t.gap <= 1.0
+
+
+@pytest.mark.parametrize("bad, msg", [
+    ("nan", "NaN"), ("origin", "origin"), ("shape", "shape")])
+def test_bad_trajectories_are_refused(bad, msg):
+    X = lane_keeping(6, 4, seed=0)
+    if bad == "nan":
+        X[2, 3, 1] = np.nan
+    elif bad == "origin":
+        X[4, 0, 0] = 1.0
+    else:
+        X = X[:, :, 0]
+    with pytest.raises(InputError, match=msg):
+        fit_tube(X, 0.5)
+
+
+def test_bad_options_are_refused():
+    X = lane_keeping(6, 4, seed=0)
+    with pytest.raises(UsageError):
+        fit_tube(X, 0.0)
+    with pytest.raises(UsageError):
+        fit_tube(X, 0.5, method="magic")
+    with pytest.raises(UsageError):
+        fit_tube(X, 0.5, weights=(1.0, -1.0))
+
+
+def test_estimator_contains_its_kept_trajectories():
+    X = lane_keeping(30, 8, seed=3)
+    est = EmpiricalReachableSet(alpha=0.8).fit(X)
+    assert est.contains(X[est.kept_]).all()
+    assert est.kept_.sum() == 24
+    assert est.tube_.status == "optimal"
+    far = X[:1].copy()
+    far[0, 1:, 1] += 100.0
+    assert not est.contains(far)[0]

@@ -1,0 +1,90 @@
+"""`ers fit` through the real CLI on a real windows Parquet file."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+
+from pipelines import contracts
+from pipelines.ers.instances import lane_keeping
+
+
+def _windows(path, *, n_keep=24, n_change=14, steps=12, mutate=None):
+    rows = []
+    for mode, n, seed in (("lane_keep", n_keep, 1), ("lane_change", n_change, 2)):
+        X = lane_keeping(n, steps, seed=seed)
+        for i, tr in enumerate(X):
+            rows.append({"window_id": f"{mode}-{i:03d}", "log_id": "log0", "agent_id": "ego",
+                             "driver_id": f"d{i % 4}", "t0": float(i), "mode": mode,
+                             "split": "test" if i % 5 == 0 else "train", "dt": 0.1,
+                             "x": tr[:, 0].tolist(), "y": tr[:, 1].tolist(), "v0": 25.0, "f_gap": 10.0})
+    df = pl.DataFrame(rows)
+    if mutate:
+        df = mutate(df)
+    return contracts.write_table(df, path, contracts.WINDOWS)
+
+
+def test_fit_writes_sets_and_membership(ers, tmp_path):
+    win = _windows(tmp_path / "windows")
+    out = tmp_path / "sets"
+    proc = ers("fit", win, "-o", out, "--alpha", "1.0,0.9,0.6", "--json")
+    summary = json.loads(proc.stdout)
+    assert summary["sets"] == 6 and summary["optimal"] == 6
+    sets = contracts.read_table(out, contracts.SETS)
+    mem = contracts.read_table(out / "membership.parquet", contracts.MEMBERSHIP)
+    windows = pl.read_parquet(win)
+    for row in sets.iter_rows(named=True):
+        train = windows.filter((pl.col("mode") == row["mode"]) & (pl.col("split") == "train"))
+        assert row["n_train"] == train.height
+        assert row["n_kept"] >= np.ceil(row["alpha"] * train.height - 1e-9)
+        assert row["bound"] <= row["objective"] + 1e-9
+        kept_ids = mem.filter((pl.col("mode") == row["mode"]) & (pl.col("alpha") == row["alpha"])
+                              & pl.col("kept")).get_column("window_id")
+        assert kept_ids.len() == row["n_kept"]
+        kept = train.filter(pl.col("window_id").is_in(kept_ids.implode()))
+        xs = np.array(kept.get_column("x").to_list())
+        np.testing.assert_allclose(row["upper_x"], xs.max(axis=0))
+        np.testing.assert_allclose(row["lower_x"], xs.min(axis=0))
+    assert mem.height == 3 * windows.filter(pl.col("split") == "train").height
+
+
+def test_fit_pipes_parquet_with_clean_stdout(ers, tmp_path):
+    win = _windows(tmp_path / "windows")
+    proc = ers("fit", "-", "-o", "-", "--alpha", "0.8", "--mode", "lane_keep",
+               stdin=win.read_bytes())
+    assert proc.stdout[:4] == b"PAR1"
+    sets = pl.read_parquet(io.BytesIO(proc.stdout))
+    assert sets.height == 1 and sets["mode"][0] == "lane_keep"
+    assert sets["status"][0] == "optimal"
+
+
+@pytest.mark.parametrize("mutate, needle", [
+    (lambda df: df.with_columns(
+        pl.when(pl.col("window_id") == "lane_keep-003")
+        .then(pl.col("x").list.slice(0, 5)).otherwise(pl.col("x")).alias("x")), "lane_keep-003"),
+    (lambda df: df.with_columns(
+        pl.when(pl.col("window_id") == "lane_keep-004").then(0.2).otherwise(pl.col("dt"))
+        .alias("dt")), "dt"),
+    (lambda df: df.with_columns(
+        pl.when(pl.col("window_id") == "lane_keep-006")
+        .then(pl.col("y").list.eval(pl.element() + 1.0)).otherwise(pl.col("y")).alias("y")),
+     "origin"),
+])
+def test_fit_refuses_bad_windows(ers, tmp_path, mutate, needle):
+    win = _windows(tmp_path / "windows", mutate=mutate)
+    out = tmp_path / "sets"
+    proc = ers("fit", win, "-o", out, "--alpha", "0.9", expect=2)
+    assert needle in proc.stderr.decode()
+    assert not out.exists()
+
+
+def test_fit_refuses_bad_options(ers, tmp_path):
+    win = _windows(tmp_path / "windows")
+    proc = ers("fit", win, "-o", tmp_path / "s", "--alpha", "1.5", expect=2)
+    assert "alpha" in proc.stderr.decode()
+    proc = ers("fit", win, "-o", tmp_path / "s", "--weights", "1", expect=2)
+    assert "weights" in proc.stderr.decode()
