@@ -53,10 +53,11 @@ def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, m
                           test_fraction=s["test_fraction"], split_by=s["split_by"],
                           max_gap=s["max_gap"], neighbour_radius=s["neighbour_radius"],
                           seed=s["seed"], settle_offset=s["settle_offset"],
+                          settle_lateral_speed=s["settle_lateral_speed"],
                           blinker_lookback=s["blinker_lookback"], ttc_cap=s["ttc_cap"],
                           headway_cap=s["headway_cap"])
         options = {k: s[k] for k in ("horizon", "dt", "stride", "test_fraction", "split_by",
-                                     "max_gap", "neighbour_radius", "settle_offset",
+                                     "max_gap", "neighbour_radius", "settle_offset", "settle_lateral_speed",
                                      "blinker_lookback", "ttc_cap", "headway_cap")}
         meta = {"ers.segment": json.dumps(options)}
         path = contracts.write_table(windows, con.sink(output), contracts.WINDOWS, metadata=meta)

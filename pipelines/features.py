@@ -1,11 +1,11 @@
 """Environment features e_k of an ego agent at any lattice time: the classifier's view of a scene.
 
 The frames carry no map, so the lane geometry is estimated from the traffic itself (see
-docs/segmentation.md, "Lane geometry"): per log a road axis (principal direction of every agent's
-positions, oriented along the mean heading), and per lane index a centre line and a direction
-(the median lateral position and circular-mean heading of the agents driving in that lane, in
-25 m bins along the axis, with a per-lane fallback for thin bins). Every feature is float64 and
-never NaN: a missing neighbour is a presence flag of 0 with documented sentinel values, so the
+docs/segmentation.md, "Lane geometry"): per log a road axis (principal direction of the
+positions within each stretch an agent drives in one lane, oriented along the mean heading), and
+per lane index a centre line and a direction (the median lateral position and circular-mean
+heading of the agents driving in that lane, in 25 m bins along the axis, with a per-lane
+fallback for bins seen by fewer than 5 passages). Every feature is float64 and never NaN: a missing neighbour is a presence flag of 0 with documented sentinel values, so the
 same columns mean the same thing at every time step and in every log.
 
 The blinker is deliberately not a feature: the paper's theta(e_k, E) infers the mode from the
@@ -21,9 +21,12 @@ import polars as pl
 
 log = logging.getLogger("ers")
 
-#: length of a road-axis bin for the lane centre lines (m), and the samples a bin needs to count
+#: length of a road-axis bin for the lane centre lines (m); a bin counts only with this many
+#: samples from this many distinct passages (agent and segment), else the lane-wide estimate is
+#: used, so that no vehicle ever defines the centre of its own lane
 BIN_LENGTH = 25.0
 MIN_BIN_SAMPLES = 10
+MIN_BIN_PASSAGES = 5
 #: span (s) of the backward difference that estimates acceleration (causal: past samples only)
 ACCEL_SPAN = 0.5
 #: floor of the speed a time headway divides by (m/s), so standing traffic stays finite
@@ -71,13 +74,20 @@ def road_frame(lattice: pl.DataFrame) -> pl.DataFrame:
             pl.when(pl.col("log_id").is_in(missing)).then(pl.lit(0, pl.Int32))
             .otherwise(pl.col("lane")).alias("lane"))
 
-    axes = lat.group_by("log_id").agg(
-        _mx=pl.col("x").mean(), _my=pl.col("y").mean(),
-        _cxx=(pl.col("x") - pl.col("x").mean()).pow(2).mean(),
-        _cyy=(pl.col("y") - pl.col("y").mean()).pow(2).mean(),
-        _cxy=((pl.col("x") - pl.col("x").mean()) * (pl.col("y") - pl.col("y").mean())).mean(),
+    # The axis is the principal direction of positions *within* each stretch an agent drives
+    # in one lane, so lane offsets and lane changes do not tilt it.
+    stretch = ["log_id", "agent_id", "seg", "lane"]
+    dev = lat.select(
+        "log_id", "heading",
+        _dx=pl.col("x") - pl.col("x").mean().over(stretch),
+        _dy=pl.col("y") - pl.col("y").mean().over(stretch),
+    )
+    axes = dev.group_by("log_id").agg(
+        _cxx=pl.col("_dx").pow(2).mean(), _cyy=pl.col("_dy").pow(2).mean(),
+        _cxy=(pl.col("_dx") * pl.col("_dy")).mean(),
         _hd=pl.arctan2(pl.col("heading").sin().mean(), pl.col("heading").cos().mean()),
-    ).with_columns(
+    ).join(lat.group_by("log_id").agg(_mx=pl.col("x").mean(), _my=pl.col("y").mean()),
+           on="log_id").with_columns(
         _pca=0.5 * pl.arctan2(2 * pl.col("_cxy"), pl.col("_cxx") - pl.col("_cyy")),
         _spread=pl.col("_cxx") + pl.col("_cyy"),
     ).with_columns(
@@ -105,7 +115,9 @@ def road_frame(lattice: pl.DataFrame) -> pl.DataFrame:
         _bd=pl.col("d").median(),
         _bdir=pl.arctan2(pl.col("_hrel").sin().mean(), pl.col("_hrel").cos().mean()),
         _bn=pl.len(),
-    ).filter(pl.col("_bn") >= MIN_BIN_SAMPLES).drop("_bn")
+        _bp=pl.struct("agent_id", "seg").n_unique(),
+    ).filter((pl.col("_bn") >= MIN_BIN_SAMPLES) & (pl.col("_bp") >= MIN_BIN_PASSAGES)
+             ).drop("_bn", "_bp")
 
     present = lanes.select("log_id", "lane", pl.lit(1.0).alias("_e"))
     lat = (

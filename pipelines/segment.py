@@ -131,8 +131,8 @@ def _empty_lattice() -> pl.DataFrame:
 
 
 def timeline(frames: pl.DataFrame, *, dt: float, max_gap: float, neighbour_radius: float,
-             settle_offset: float, blinker_lookback: float, ttc_cap: float,
-             headway_cap: float, egos: pl.DataFrame | None = None, **_ignored) -> Timeline:
+             settle_offset: float, settle_lateral_speed: float, blinker_lookback: float,
+             ttc_cap: float, headway_cap: float, egos: pl.DataFrame | None = None, **_ignored) -> Timeline:
     """Resample, estimate the road, compute features and label the state of every ego step.
 
     `egos`, when given, is a frame of `(log_id, agent_id)` pairs to restrict the ego agents to
@@ -147,13 +147,14 @@ def timeline(frames: pl.DataFrame, *, dt: float, max_gap: float, neighbour_radiu
     ego = environment_features(ego, lattice, dt=dt, neighbour_radius=neighbour_radius,
                                ttc_cap=ttc_cap, headway_cap=headway_cap)
     state, episodes = _label(ego, dt=dt, settle_offset=settle_offset,
+                             settle_lateral_speed=settle_lateral_speed,
                              blinker_lookback=blinker_lookback)
     rows = ego.with_columns(state=pl.Series(np.asarray(STATE_NAMES)[state]))
     return Timeline(rows, episodes, dt)
 
 
-def _label(ego: pl.DataFrame, *, dt: float, settle_offset: float, blinker_lookback: float
-           ) -> tuple[np.ndarray, pl.DataFrame]:
+def _label(ego: pl.DataFrame, *, dt: float, settle_offset: float, settle_lateral_speed: float,
+           blinker_lookback: float) -> tuple[np.ndarray, pl.DataFrame]:
     """The state of each ego step and the table of maneuvers (rule: docs/segmentation.md)."""
     n = ego.height
     state = np.zeros(n, dtype=np.int8)
@@ -163,7 +164,8 @@ def _label(ego: pl.DataFrame, *, dt: float, settle_offset: float, blinker_lookba
     lane = ego["lane"].fill_null(-10**6).to_numpy().astype(np.int64)
     blink = ego["blinker"].replace_strict(_BLINKER_CODE, default=-1,
                                           return_dtype=pl.Int8).to_numpy()
-    settled = np.abs(ego["lane_offset"].to_numpy()) <= settle_offset
+    settled = ((np.abs(ego["lane_offset"].to_numpy()) <= settle_offset)
+               & (np.abs(ego["f_lateral_speed"].to_numpy()) <= settle_lateral_speed))
     same_prev = np.concatenate([[False], seg[1:] == seg[:-1]])
     idx = np.arange(n)
 
@@ -268,20 +270,25 @@ def _episodes_frame(ego, kinds, on_rows, cross_rows, end_rows) -> pl.DataFrame:
 
 def segment(frames: pl.DataFrame, *, horizon: float, dt: float, stride: float,
             test_fraction: float, split_by: str, max_gap: float, neighbour_radius: float,
-            seed: int, settle_offset: float | None = None, blinker_lookback: float | None = None,
+            seed: int, settle_offset: float | None = None,
+            settle_lateral_speed: float | None = None, blinker_lookback: float | None = None,
             ttc_cap: float | None = None, headway_cap: float | None = None) -> pl.DataFrame:
     """Cut maneuver windows (contract `WINDOWS`) from frames, with features and a split.
 
-    Unset rule constants (`settle_offset`, `blinker_lookback`, `ttc_cap`, `headway_cap`) come
-    from `configs/default.toml`.
+    Unset rule constants (`settle_offset`, `settle_lateral_speed`, `blinker_lookback`,
+    `ttc_cap`, `headway_cap`) come from `configs/default.toml`.
     """
     _check(horizon=horizon, dt=dt, stride=stride, test_fraction=test_fraction,
            split_by=split_by, max_gap=max_gap, neighbour_radius=neighbour_radius)
-    opts = segment_options(settle_offset=settle_offset, blinker_lookback=blinker_lookback,
-                           ttc_cap=ttc_cap, headway_cap=headway_cap)
+    opts = segment_options(settle_offset=settle_offset,
+                           settle_lateral_speed=settle_lateral_speed,
+                           blinker_lookback=blinker_lookback, ttc_cap=ttc_cap,
+                           headway_cap=headway_cap)
     tl = timeline(frames, dt=dt, max_gap=max_gap, neighbour_radius=neighbour_radius,
-                  settle_offset=opts["settle_offset"], blinker_lookback=opts["blinker_lookback"],
-                  ttc_cap=opts["ttc_cap"], headway_cap=opts["headway_cap"])
+                  settle_offset=opts["settle_offset"],
+                  settle_lateral_speed=opts["settle_lateral_speed"],
+                  blinker_lookback=opts["blinker_lookback"], ttc_cap=opts["ttc_cap"],
+                  headway_cap=opts["headway_cap"])
     return windows_from_timeline(tl, horizon=horizon, dt=dt, stride=stride,
                                  test_fraction=test_fraction, split_by=split_by, seed=seed)
 

@@ -1,0 +1,241 @@
+"""Segmentation: resampling, the mode rule, the ego-frame transform, gaps, splits, the CLI."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import polars as pl
+import pytest
+from _scenes import Car, Change, Scene, frames, many
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipelines import contracts
+from pipelines.errors import UsageError
+from pipelines.segment import resample, segment, segment_options, timeline
+
+OPTS = segment_options()
+ARGS = {k: OPTS[k] for k in ("horizon", "dt", "stride", "test_fraction", "split_by", "max_gap",
+                             "neighbour_radius")}
+
+
+def cut(df: pl.DataFrame, **over) -> pl.DataFrame:
+    return segment(df, **{**ARGS, "seed": 0, **over})
+
+
+def labelled_scene() -> Scene:
+    return Scene(duration=60, changes=[Change(10, 1), Change(30, 0, blinker=False),
+                                       Change(45, 1, aborted=True)],
+                 cars=[Car("c1", 40, 0, 15.0), Car("c2", -20, 1, 20.0)])
+
+
+def test_windows_match_contract_and_start_at_origin():
+    w = cut(frames(labelled_scene()))
+    contracts.validate(w, contracts.WINDOWS)
+    steps = round(ARGS["horizon"] / ARGS["dt"]) + 1
+    assert w["x"].list.len().unique().to_list() == [steps]
+    assert w["y"].list.len().unique().to_list() == [steps]
+    assert (w["x"].list.first() == 0).all() and (w["y"].list.first() == 0).all()
+    assert w["window_id"].n_unique() == w.height
+    assert w["window_id"][0] == "log-a/ego/0.00"
+    feats = w.select(contracts.feature_columns(w)).to_numpy()
+    assert np.isfinite(feats).all()
+
+
+def test_mode_rule_on_hand_built_changes():
+    df = frames(labelled_scene())
+    tl = timeline(df, **OPTS)
+    kinds = tl.episodes["kind"].to_list()
+    assert kinds == ["signalled", "unsignalled", "aborted"]
+    sig = tl.episodes.row(0, named=True)
+    # the crossing is where y passes 3.7 m; the change settles within 0.5 m of 5.55 m
+    assert sig["t_onset"] == pytest.approx(10.0)
+    assert 12.5 < sig["t_cross"] < 14.5
+    assert sig["t_end"] <= 15.5 + 1e-9
+
+    w = cut(df)
+    change = w.filter(pl.col("mode") == "lane_change")
+    # one window per signalled change at the blinker onset, and one for the aborted change
+    assert change["t0"].to_list() == pytest.approx([10.0, 45.0])
+    assert change["y"][0][-1] > 3.0             # the signalled change ends one lane left
+    assert abs(change["y"][1][-1]) < 0.1        # the aborted one stays in its lane
+    keep = w.filter(pl.col("mode") == "lane_keep")
+    assert keep.height > 10
+    horizon = ARGS["horizon"]
+    unsig = tl.episodes.row(1, named=True)
+    for lo, hi in [(sig["t_onset"], sig["t_end"]), (unsig["t_onset"], unsig["t_end"]),
+                   (45.0, 46.9)]:
+        overlap = keep.filter((pl.col("t0") <= hi) & (pl.col("t0") + horizon >= lo))
+        assert overlap.height == 0, (lo, hi, overlap["t0"].to_list())
+    # lane keeping windows are strided on the absolute time lattice
+    assert all(abs(t / OPTS["stride"] - round(t / OPTS["stride"])) < 1e-9 for t in keep["t0"])
+    # every lane keeping window stays in its lane
+    assert keep["y"].list.eval(pl.element().abs().max()).explode().max() < 0.5
+
+
+def test_lane_change_without_blinker_gives_no_window_and_no_lane_keep_overlap():
+    df = frames(Scene(duration=40, changes=[Change(15, 1, blinker=False)]))
+    w = cut(df)
+    assert (w["mode"] == "lane_keep").all()
+    assert w["y"].list.eval(pl.element().abs().max()).explode().max() < 0.5
+
+
+def test_blinker_switched_off_without_change_is_one_lane_change_window():
+    w = cut(frames(Scene(duration=40, changes=[Change(15, 1, aborted=True)])))
+    change = w.filter(pl.col("mode") == "lane_change")
+    assert change["t0"].to_list() == pytest.approx([15.0])
+
+
+def test_unknown_blinker_labels_only_lane_keeping():
+    df = frames(Scene(duration=40, changes=[Change(15, 1)])).with_columns(
+        blinker=pl.lit(None, pl.String))
+    w = cut(df)
+    assert (w["mode"] == "lane_keep").all()
+    assert w["y"].list.eval(pl.element().abs().max()).explode().max() < 0.5
+
+
+def _transform(df: pl.DataFrame, angle: float, tx: float, ty: float) -> pl.DataFrame:
+    c, s = math.cos(angle), math.sin(angle)
+    return df.with_columns(
+        x=c * pl.col("x") - s * pl.col("y") + tx,
+        y=s * pl.col("x") + c * pl.col("y") + ty,
+        heading=pl.arctan2((pl.col("heading") + angle).sin(), (pl.col("heading") + angle).cos()),
+    )
+
+
+SMALL = frames(Scene(duration=24, changes=[Change(6, 1)],
+                     cars=[Car("c1", 30, 0, 14.0), Car("c2", -15, 1, 21.0)]))
+SMALL_WINDOWS = cut(SMALL)
+
+
+@settings(max_examples=15, deadline=None)
+@given(angle=st.floats(-math.pi, math.pi), tx=st.floats(-1e4, 1e4), ty=st.floats(-1e4, 1e4))
+def test_windows_invariant_under_rotation_and_translation(angle, tx, ty):
+    moved = cut(_transform(SMALL, angle, tx, ty))
+    ref = SMALL_WINDOWS
+    assert moved["window_id"].to_list() == ref["window_id"].to_list()
+    assert moved["mode"].to_list() == ref["mode"].to_list()
+    for col in ("x", "y"):
+        a = np.vstack(moved[col].to_list())
+        b = np.vstack(ref[col].to_list())
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    feats = contracts.feature_columns(ref)
+    np.testing.assert_allclose(moved.select(feats).to_numpy(), ref.select(feats).to_numpy(),
+                               atol=1e-5)
+
+
+def test_gaps_end_windows_and_are_never_bridged():
+    df = frames(Scene(duration=50))
+    # a 4 s hole, after which positions restart near the origin (a new scenario)
+    df = df.filter((pl.col("t") < 20) | (pl.col("t") >= 24)).with_columns(
+        x=pl.when(pl.col("t") >= 24).then(pl.col("x") - 500).otherwise(pl.col("x")))
+    w = cut(df)
+    spans = w.filter((pl.col("t0") < 20) & (pl.col("t0") + ARGS["horizon"] > 19.9))
+    assert spans.height == 0
+    steps = np.diff(np.vstack(w["x"].to_list()), axis=1)
+    assert np.abs(steps).max() < 2.5         # 18 m/s * 0.1 s; a bridged reset would jump
+    assert w.filter(pl.col("t0") >= 24).height > 0
+
+
+def test_short_gaps_are_interpolated():
+    df = frames(Scene(duration=20))
+    holed = df.filter(~((pl.col("t") > 9.95) & (pl.col("t") < 10.25)))   # 0.4 s gap
+    a, b = cut(df), cut(holed)
+    assert a["window_id"].to_list() == b["window_id"].to_list()
+    np.testing.assert_allclose(np.vstack(a["x"].to_list()), np.vstack(b["x"].to_list()),
+                               atol=1e-9)
+
+
+def test_resample_irregular_input_onto_the_lattice():
+    df = frames(Scene(duration=10, rate=20.0))
+    rng = np.random.default_rng(3)
+    jitter = df.with_columns(t=pl.col("t") + pl.Series(rng.uniform(-0.01, 0.01, df.height)))
+    lat = resample(jitter, dt=0.1, max_gap=0.5)
+    assert np.allclose(np.diff(lat["t"].to_numpy()), 0.1)
+    np.testing.assert_allclose(lat["x"].to_numpy(), 18.0 * lat["t"].to_numpy(), atol=0.4)
+
+
+def _fleet(n_drivers: int = 6) -> pl.DataFrame:
+    return many([Scene(log_id=f"log-{d}-{j}", driver_id=f"d{d}", duration=15,
+                       changes=[Change(4, 1)] if j == 0 else [])
+                 for d in range(n_drivers) for j in range(2)])
+
+
+def test_split_is_grouped_and_deterministic():
+    df = _fleet()
+    a = cut(df, seed=1)
+    b = cut(df.sample(fraction=1.0, shuffle=True, seed=9), seed=1)
+    assert a.sort("window_id")["split"].to_list() == b.sort("window_id")["split"].to_list()
+    per = a.group_by("driver_id").agg(pl.col("split").n_unique().alias("n"))
+    assert (per["n"] == 1).all()
+    n_test = a.filter(pl.col("split") == "test")["driver_id"].n_unique()
+    assert n_test == round(ARGS["test_fraction"] * 6)
+    splits = {tuple(cut(df, seed=s).group_by("driver_id").agg(pl.col("split").first())
+                    .sort("driver_id")["split"]) for s in range(6)}
+    assert len(splits) > 1
+    by_log = cut(df, split_by="log", seed=1)
+    per_log = by_log.group_by("log_id").agg(pl.col("split").n_unique().alias("n"))
+    assert (per_log["n"] == 1).all()
+
+
+def test_reruns_are_identical():
+    df = _fleet(3)
+    assert cut(df).equals(cut(df))
+
+
+def test_bad_options_are_usage_errors():
+    with pytest.raises(UsageError):
+        cut(SMALL, horizon=0)
+    with pytest.raises(UsageError):
+        cut(SMALL, split_by="weather")
+    with pytest.raises(UsageError):
+        cut(SMALL, test_fraction=1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+
+
+@pytest.fixture
+def frames_dir(tmp_path):
+    out = tmp_path / "frames"
+    out.mkdir()
+    df = _fleet(4)
+    for log_id in df["log_id"].unique().sort():
+        df.filter(pl.col("log_id") == log_id).write_parquet(out / f"{log_id}.parquet")
+    return out
+
+
+def test_cli_segment_writes_windows(ers, frames_dir, tmp_path):
+    out = tmp_path / "windows"
+    proc = ers("segment", frames_dir, "-o", out, "--json", "--stride", "1.0")
+    import json
+
+    summary = json.loads(proc.stdout)
+    w = contracts.read_table(out, contracts.WINDOWS)
+    assert summary["windows"] == w.height > 0
+    assert set(w["mode"]) == {"lane_keep", "lane_change"}
+    assert (out / "windows.parquet").is_file()
+    meta = contracts.read_parquet_metadata(out / "windows.parquet")
+    assert json.loads(meta["ers.segment"])["stride"] == 1.0
+
+
+def test_cli_segment_pipes(ers, frames_dir):
+    data = pl.read_parquet(sorted(frames_dir.glob("*.parquet")))
+    buf = io.BytesIO()
+    data.write_parquet(buf)
+    proc = ers("segment", "-", "-o", "-", "-q", stdin=buf.getvalue())
+    w = pl.read_parquet(io.BytesIO(proc.stdout))
+    contracts.validate(w, contracts.WINDOWS)
+    assert w.height > 0
+
+
+def test_cli_segment_bad_input_exits_2_without_output(ers, tmp_path):
+    bad = tmp_path / "bad.parquet"
+    frames(Scene(duration=10)).drop("heading").write_parquet(bad)
+    out = tmp_path / "w"
+    proc = ers("segment", bad, "-o", out, expect=2)
+    assert b"heading" in proc.stderr
+    assert not out.exists()
