@@ -61,7 +61,9 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
             win, sets, model=model, split=s["split"],
             lateral_acceleration=s["lateral_acceleration"], baseline_draws=s["baseline_draws"],
             seed=s["seed"], tolerance=s["tolerance"],
-            baseline_windows=s["baseline_windows"])
+            baseline_windows=s["baseline_windows"], windows_source=windows,
+            sets_source=str(contracts.resolve_parquet(sets_path, contracts.SETS)[0])
+            if sets_path != "-" else "<stdin>")
         if output == "-":
             contracts.write_table(metrics, con.stdout, contracts.METRICS)
             where = "stdout"

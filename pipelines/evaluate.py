@@ -158,14 +158,16 @@ def containment_many(Xx: np.ndarray, Xy: np.ndarray, lower: np.ndarray, upper: n
 
 def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, split: str = "test",
              lateral_acceleration: float | None = None, baseline_draws: int | None = None,
-             seed: int = 0, tolerance: float | None = None, baseline_windows: int | None = None
+             seed: int = 0, tolerance: float | None = None, baseline_windows: int | None = None,
+             windows_source: str = "<windows>", sets_source: str = "<sets>"
              ) -> tuple[pl.DataFrame, pl.DataFrame, dict[str, Any]]:
     """Score the sets on the `split` windows: metrics per (mode, alpha, mode_source).
 
     `oracle` rows score each window with the set of its labelled mode; `predicted` rows (only
     with a `model`) with the set of the mode `model.predict` gives at the window start. Both are
     grouped by the labelled mode, as in the paper's per-mode table. Options left as None take
-    their values from `[evaluate]` in configs/default.toml.
+    their values from `[evaluate]` in configs/default.toml. `windows_source` / `sets_source`
+    name the inputs in error messages.
 
     Returns `(metrics_df, window_metrics_df, summary)`, matching `contracts.METRICS` and
     `contracts.WINDOW_METRICS` (plus extra columns, see docs/metrics.md).
@@ -186,11 +188,11 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, sp
     if cap < 0:
         raise UsageError(f"baseline_windows must be >= 0 (0 = all), got {cap}")
 
-    windows = contracts.validate(windows, contracts.WINDOWS, "<windows>")
-    sets = contracts.validate(sets, contracts.SETS, "<sets>")
+    windows = contracts.validate(windows, contracts.WINDOWS, windows_source)
+    sets = contracts.validate(sets, contracts.SETS, sets_source)
     if sets.height == 0:
-        raise InputError("sets table holds no rows", file="<sets>")
-    tubes = _tubes(sets)
+        raise InputError("sets table holds no rows", file=sets_source)
+    tubes = _tubes(sets, sets_source)
     first_tube = next(iter(tubes.values()))
     steps, dt = first_tube.lower.shape[0], first_tube.dt
 
@@ -198,8 +200,8 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, sp
     if test.height == 0:
         raise InputError(f"no windows with split == {split!r} "
                          f"(splits present: {sorted(windows['split'].unique().to_list())})",
-                         file="<windows>", column="split")
-    X = _trajectories(test, steps, dt, "<windows>")
+                         file=windows_source, column="split")
+    X = _trajectories(test, steps, dt, windows_source)
     names = list(contracts.MODES)  # mode codes index this list
     true_code = _codes(test["mode"], names)
     set_modes = sorted({m for m, _ in tubes})
@@ -259,7 +261,7 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, sp
                     raise InputError(
                         f"sets hold no tube for mode {missing[0]} at alpha {alpha:g}, which the "
                         f"intent model predicts for {count} {group} windows",
-                        file="<sets>", column="mode")
+                        file=sets_source, column="mode")
                 cols = [np.empty(rows.size, dtype=d) for d in (bool, np.int64, float, float)]
                 for c in np.unique(used):
                     sel = used == c
@@ -285,7 +287,8 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, sp
                 })
 
     metrics = pl.DataFrame(metric_rows, schema_overrides={"precision": pl.Float64})
-    base = _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap)
+    base = _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap,
+                     windows_source)
     metrics = _attach_baseline(metrics, base)
     metrics = contracts.validate(metrics, contracts.METRICS).sort(list(contracts.METRICS.sort_by))
     window_metrics = _window_frame(test["window_id"], parts, list(assigned), names)
@@ -331,7 +334,7 @@ def write_evaluation(out_dir: str | Path, metrics: pl.DataFrame, window_metrics:
 # inputs
 
 
-def _tubes(sets: pl.DataFrame) -> dict[tuple[str, float], _Tube]:
+def _tubes(sets: pl.DataFrame, source: str) -> dict[tuple[str, float], _Tube]:
     has_w = "weights_x" in sets.columns and "weights_y" in sets.columns
     lengths = set()
     dts = set()
@@ -341,22 +344,22 @@ def _tubes(sets: pl.DataFrame) -> dict[tuple[str, float], _Tube]:
         for name in ("lower_x", "upper_x", "lower_y", "upper_y"):
             vals = row[name]
             if vals is None or any(v is None for v in vals):
-                raise InputError("tube bound is null", file="<sets>", row=i, column=name)
+                raise InputError("tube bound is null", file=source, row=i, column=name)
             arrs.append(np.asarray(vals, dtype=np.float64))
         if len({a.size for a in arrs}) != 1:
-            raise InputError("tube bounds differ in length", file="<sets>", row=i, column="upper_x")
+            raise InputError("tube bounds differ in length", file=source, row=i, column="upper_x")
         lower = np.stack([arrs[0], arrs[2]], axis=1)
         upper = np.stack([arrs[1], arrs[3]], axis=1)
         if not (np.isfinite(lower).all() and np.isfinite(upper).all()):
-            raise InputError("tube bound holds NaN or infinity", file="<sets>", row=i,
+            raise InputError("tube bound holds NaN or infinity", file=source, row=i,
                              column="lower_x")
         if (lower > upper).any():
-            raise InputError("a lower bound exceeds its upper bound", file="<sets>", row=i,
+            raise InputError("a lower bound exceeds its upper bound", file=source, row=i,
                              column="lower_x")
         w = (float(row["weights_x"]), float(row["weights_y"])) if has_w else (1.0, 1.0)
         key = (row["mode"], float(row["alpha"]))
         if key in tubes:
-            raise InputError(f"two sets for mode {key[0]} at alpha {key[1]:g}", file="<sets>",
+            raise InputError(f"two sets for mode {key[0]} at alpha {key[1]:g}", file=source,
                              row=i, column="alpha")
         lengths.add(lower.shape[0])
         dts.add(round(float(row["dt"]), 9))
@@ -364,7 +367,7 @@ def _tubes(sets: pl.DataFrame) -> dict[tuple[str, float], _Tube]:
                            int(row["n_train"]))
     if len(lengths) > 1 or len(dts) > 1:
         raise InputError(f"sets mix horizons (lengths {sorted(lengths)}, dt {sorted(dts)}); "
-                         "evaluate one horizon at a time", file="<sets>", column="dt")
+                         "evaluate one horizon at a time", file=source, column="dt")
     return dict(sorted(tubes.items(), key=lambda kv: (kv[0][0], -kv[0][1])))
 
 
@@ -401,7 +404,7 @@ def _n_keep(alpha: np.ndarray, n: int) -> np.ndarray:
     return np.clip(np.ceil(alpha * n - 1e-9).astype(np.int64), 1, n)
 
 
-def _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap):
+def _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap, source):
     """Mean and std over `draws` of the metrics of tubes over uniformly random training subsets.
 
     Per mode and draw, one random permutation of the mode's training trajectories; the subset
@@ -452,7 +455,7 @@ def _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap)
         if rows_tr.height != mode_tubes[0].n_train:
             log.warning("mode %s: the windows hold %d training windows, the sets say n_train=%d",
                         mode, rows_tr.height, mode_tubes[0].n_train)
-        Xtr = _trajectories(rows_tr, X.shape[1], dt, "<windows>").reshape(rows_tr.height, -1)
+        Xtr = _trajectories(rows_tr, X.shape[1], dt, source).reshape(rows_tr.height, -1)
         n, C = Xtr.shape
         kgrid = _n_keep(grid, n) - 1  # prefix of length k -> index k - 1
         idx_need = np.flatnonzero(need)
