@@ -142,9 +142,8 @@ def _run_all(sources, mapping, staging, tolerance, on_error, jobs, progress) -> 
         nonlocal done
         done += 1
         results.append(result)
-        if "error" in result:
-            log.warning("%s: %s", "skipped" if on_error == "skip" else "failed",
-                        result["error"])
+        if "error" in result and on_error == "skip" and not result["usage"]:
+            log.warning("skipped: %s", result["error"])
         if progress is not None:
             progress(done, total)
         return "error" in result and (on_error == "fail" or result["usage"])

@@ -199,7 +199,8 @@ class _Table:
 
     def sub(self, key: str) -> _Table:
         self.used.add(key)
-        return _Table(self.data.get(key, {}), self.key(key), self.origin)
+        where = key if not self.where else f"{self.where}.{key}"
+        return _Table(self.data.get(key, {}), where, self.origin)
 
     def key(self, key: str) -> str:
         return f"'{key}'" if not self.where else f"'{key}' in [{self.where}]"
