@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import re
 
+import numpy as np
 import polars as pl
 
 from pipelines import __version__, contracts
@@ -52,23 +53,17 @@ def normalise(raw: Raw, mapping: Mapping, *, backwards_tolerance: float
         scale = 1.0 / mapping.rate_hz if raw.t_unit == "frame" else TIME_UNITS[raw.t_unit]
         df = df.with_columns(((t - t.min()) * scale).alias("t"))
 
-    late = t < t.cum_max().over("agent_id")
-    too_late = t < t.cum_max().over("agent_id") - backwards_tolerance
-    flags = df.select(late.sum().alias("late"), too_late.arg_true().first().alias("bad"))
-    out_of_order = int(flags["late"][0])
-    if flags["bad"][0] is not None:
-        i = int(flags["bad"][0])
+    behind = (t.cum_max().over("agent_id") - t).alias("behind")
+    lag = df.select(behind)["behind"]
+    out_of_order = int((lag > 0).sum())
+    if out_of_order and lag.max() > backwards_tolerance:
+        i = int((lag > backwards_tolerance).arg_true()[0])
         agent = df["agent_id"][i]
         raise InputError(f"time goes backwards for agent {agent!r} by more than the "
                          f"{backwards_tolerance:g} s tolerance (t = {df['t'][i]:.6g} s after a "
                          f"later timestamp)", file=label, **raw.where(i), column="t")
 
-    keep = [c for c in df.columns if not c.startswith("_")]
-    df = df.select(keep)
-    if out_of_order:
-        df = df.sort(["agent_id", "t"], maintain_order=True)
-    else:
-        df = df.sort("agent_id", maintain_order=True)
+    df = _sort(df.select([c for c in df.columns if not c.startswith("_")]), out_of_order)
     same = (pl.col("agent_id") == pl.col("agent_id").shift(1)) & (t == t.shift(1))
     dup = df.select(same.fill_null(False).alias("dup"))["dup"]
     duplicates = int(dup.sum())
@@ -121,9 +116,15 @@ def metadata(stats: dict) -> dict[str, str]:
     }
 
 
-def write_frames(df: pl.DataFrame, path, stats: dict):
-    """Write one log's frames atomically, validated against the contract."""
-    return contracts.write_table(df, path, contracts.FRAMES, metadata=metadata(stats))
+def write_frames(df: pl.DataFrame, path, stats: dict) -> None:
+    """Write one log's frames atomically, validated against the contract.
+
+    `normalise` already sorted the rows by (agent_id, t) within the one log, which is the
+    contract's order; `contracts.write_table` would sort again, which costs as much as the
+    Parquet write itself for large logs, so this validates and writes atomically directly.
+    """
+    df = contracts.validate(df, contracts.FRAMES, "<output>")
+    contracts.write_parquet_atomic(df, path, metadata=metadata(stats))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -152,39 +153,59 @@ def _check_values(raw: Raw, df: pl.DataFrame) -> None:
                          **raw.where(i), column=name)
 
 
-def _decode_blinker(raw: Raw, table: pl.DataFrame, mapping: Mapping,
-                    ) -> pl.Expr:
-    """`blinker` as none/left/right/null, refusing values the encoding does not know."""
+def _decode_blinker(raw: Raw, table: pl.DataFrame, mapping: Mapping) -> pl.Expr:
+    """`blinker` as none/left/right/null, refusing values the encoding does not know.
+
+    Logs hold a handful of distinct values in millions of rows, so each distinct value is
+    decoded once in Python and the column is mapped in one pass.
+    """
     spec = mapping.blinker
-    text = pl.col("blinker").cast(pl.String).str.strip_chars().str.to_lowercase()
-    text = pl.when(text == "").then(None).otherwise(text)
-    if spec.encoding in ("integer", "autoware", "bitmask"):
-        num = text.cast(pl.Float64, strict=False)
-        is_int = num.is_not_null() & (num == num.floor())
-        as_int = pl.when(is_int).then(num.cast(pl.Int64)).otherwise(None)
-    if spec.encoding == "bitmask":
-        left = as_int.floordiv(2 ** spec.left_bit) % 2 == 1
-        right = as_int.floordiv(2 ** spec.right_bit) % 2 == 1
-        decoded = (pl.when(as_int.is_null()).then(None)
-                   .when(left & ~right).then(pl.lit("left"))
-                   .when(right & ~left).then(pl.lit("right"))
-                   .otherwise(pl.lit("none")))
-        known = text.is_null() | as_int.is_not_null()
-    else:
-        key = as_int.cast(pl.String) if spec.encoding in ("integer", "autoware") else text
-        lookup = {v: state for state, values in spec.values.items() for v in values}
-        decoded = key.replace_strict(lookup, default=None, return_dtype=pl.String)
-        known = text.is_null() | key.is_in(list(lookup))
-    bad = table.select((~known).fill_null(True).arg_true().first())[0, 0]
-    if bad is not None and spec.unknown == "error":
-        value = table["blinker"][int(bad)]
+    col = table.get_column("blinker")
+    lookup = {v: state for state, values in spec.values.items() for v in values}
+    decoded: dict = {}
+    unknown = []
+    for value in col.unique().to_list():
+        state, ok = _blinker_state(value, spec, lookup)
+        decoded[value] = state
+        if not ok:
+            unknown.append(value)
+    if unknown and spec.unknown == "error":
+        bad = int(col.is_in(unknown).arg_true()[0])
         expected = ("integers" if spec.encoding == "bitmask" else
                     ", ".join(repr(v) for v in sorted({v for vs in spec.values.values()
                                                        for v in vs})))
-        raise InputError(f"unknown blinker value {value!r} for encoding '{spec.encoding}'; "
+        raise InputError(f"unknown blinker value {col[bad]!r} for encoding '{spec.encoding}'; "
                          f"expected {expected}", file=raw.label, **raw.where(bad, table),
                          column="blinker")
-    return decoded.alias("blinker")
+    keys = [k for k in decoded if k is not None]
+    return (pl.col("blinker").replace_strict(keys, [decoded[k] for k in keys], default=None,
+                                             return_dtype=pl.String).alias("blinker"))
+
+
+def _blinker_state(value, spec, lookup) -> tuple[str | None, bool]:
+    """(decoded state, known?) of one raw blinker value."""
+    if value is None:
+        return None, True
+    text = str(value).strip().lower()
+    if text == "":
+        return None, True
+    if spec.encoding == "string":
+        return lookup.get(text), text in lookup
+    try:
+        num = float(text)
+    except ValueError:
+        return None, False
+    if num != math.floor(num):
+        return None, False
+    num = int(num)
+    if spec.encoding == "bitmask":
+        if num < 0:
+            return None, False
+        left, right = (num >> spec.left_bit) & 1, (num >> spec.right_bit) & 1
+        return ("left" if left and not right else "right" if right and not left
+                else "none"), True
+    key = str(num)
+    return lookup.get(key), key in lookup
 
 
 def _join_signal(raw: Raw, mapping: Mapping, df: pl.DataFrame) -> pl.DataFrame:
@@ -227,6 +248,21 @@ def _renumber_lanes(raw: Raw, df: pl.DataFrame, mapping: Mapping) -> pl.Expr:
 # units, conventions, motion
 
 
+def _sort(df: pl.DataFrame, by_time: bool) -> pl.DataFrame:
+    """Stable sort by (agent_id, t), keeping file order among equal keys (so the first of a
+    set of duplicates survives). Agent ids are few: sorting their integer ranks is several
+    times faster than sorting the strings."""
+    agent = df.get_column("agent_id")
+    key = agent.cast(pl.Enum(agent.unique().sort())).to_physical().to_numpy()
+    if by_time:
+        order = np.lexsort((df.get_column("t").to_numpy(), key))
+    else:
+        order = np.argsort(key, kind="stable")
+    if np.all(order[1:] > order[:-1]):
+        return df
+    return df[order]
+
+
 def _convert_units(df: pl.DataFrame, mapping: Mapping) -> pl.DataFrame:
     length = LENGTH_UNITS[mapping.length_unit]
     speed = SPEED_UNITS[mapping.speed_unit]
@@ -262,8 +298,9 @@ def _heading(df: pl.DataFrame, mapping: Mapping) -> pl.Expr:
         # velocity may be in the body frame (ROS Odometry): only use it when no heading exists
         if h is None:
             h = from_velocity
-    motion = _motion_heading()
-    h = motion if h is None else pl.coalesce(h, motion)
+    if h is None or df.select(h.null_count()).item():
+        motion = _motion_heading()
+        h = motion if h is None else pl.coalesce(h, motion)
     return _wrap(h.fill_null(0.0)).alias("heading")
 
 
@@ -283,6 +320,8 @@ def _speed(df: pl.DataFrame) -> pl.Expr:
     if {"vx", "vy"} <= cols:
         v = (pl.col("vx").pow(2) + pl.col("vy").pow(2)).sqrt()
         s = v if s is None else pl.coalesce(s, v)
+    if s is not None and not df.select(s.null_count()).item():
+        return s.alias("speed")
     dist = ((pl.col("x").shift(-1) - pl.col("x")).pow(2)
             + (pl.col("y").shift(-1) - pl.col("y")).pow(2)).sqrt()
     dt = pl.col("t").shift(-1) - pl.col("t")

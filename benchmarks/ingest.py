@@ -1,0 +1,176 @@
+"""Ingest throughput, against the targets of issue 4.
+
+1. CSV: `ingest` of one frames CSV vs a bare polars `read_csv` + `write_parquet` of the same
+   file, in the same run (target: ingest at >= half the bare throughput).
+2. MCAP JSON: messages per second through `ingest` of one sim-layout MCAP, on one core
+   (target: >= 100k msg/s); and the bare `mcap` stream reader + `json.loads` over the same file.
+3. Jobs: 8 CSV logs with `jobs=2` vs `jobs=1` (target: >= 1.7x on 2 cores).
+
+    python benchmarks/ingest.py --csv-mb 200 --mcap-steps 40000 --logs 8 --log-mb 25
+
+Files are generated in a temporary folder (or --work) and removed afterwards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from pipelines.ingest import ingest
+
+
+def make_csv(path: Path, megabytes: float, agents: int = 20, seed: int = 0) -> int:
+    """A sim-layout frames CSV of about `megabytes`; returns its row count."""
+    rows = int(megabytes * 1e6 / 95)
+    steps = max(1, rows // agents)
+    rng = np.random.default_rng(seed)
+    t = np.repeat(np.arange(steps) / 10.0, agents)
+    agent = np.tile(np.arange(agents), steps)
+    n = t.size
+    blinker = np.where(agent == 0, rng.choice(["none", "left", "right"], n, p=[.9, .05, .05]),
+                       "")
+    df = pl.DataFrame({
+        "log_id": "subj01_sess1", "driver_id": "subj01",
+        "agent_id": np.where(agent == 0, "ego", np.char.add("car", agent.astype(str))),
+        "is_ego": np.where(agent == 0, "true", "false"),
+        "t": t, "x": 20.0 * t + 7.0 * agent, "y": rng.normal(0, 1, n),
+        "heading": rng.normal(0, 0.05, n), "speed": rng.normal(20, 2, n),
+        "blinker": blinker, "lane": agent % 3,
+    })
+    df.write_csv(path, float_precision=6)
+    return n
+
+
+def make_mcap(path: Path, steps: int, objects: int = 8) -> int:
+    """A sim-layout MCAP (JSON, zstd chunks); returns the number of messages."""
+    from mcap.writer import Writer
+
+    def schema(name):
+        return json.dumps({"title": name, "type": "object"}).encode()
+
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        ego = w.register_channel("/ego/state", "json",
+                                 w.register_schema("ers.EgoState", "jsonschema",
+                                                   schema("ers.EgoState")))
+        sig = w.register_channel("/ego/turn_signal", "json",
+                                 w.register_schema("ers.TurnSignal", "jsonschema",
+                                                   schema("ers.TurnSignal")))
+        obj = w.register_channel("/traffic/objects", "json",
+                                 w.register_schema("ers.TrackedObjects", "jsonschema",
+                                                   schema("ers.TrackedObjects")))
+        for k in range(steps):
+            ns = 1_700_000_000_000_000_000 + k * 100_000_000
+            stamp = {"sec": ns // 10**9, "nanosec": ns % 10**9}
+            x = 2.0 * k
+            w.add_message(ego, ns, json.dumps({"stamp": stamp, "x": x, "y": math.sin(k / 50),
+                                               "heading": 0.01, "speed": 20.0,
+                                               "lane": 1}).encode(), ns)
+            w.add_message(sig, ns, json.dumps({"stamp": stamp, "state": "none"}).encode(), ns)
+            w.add_message(obj, ns, json.dumps({"stamp": stamp, "objects": [
+                {"id": f"car{j}", "x": x + 10 * j, "y": 3.5 * (j % 3), "heading": 0.0,
+                 "speed": 19.0, "lane": j % 3} for j in range(objects)]}).encode(), ns)
+        w.add_metadata("session", {"log_id": "subj01_sess1", "driver_id": "subj01",
+                                   "simulator": "ers", "seed": "0"})
+        w.finish()
+    return 3 * steps
+
+
+def timed(fn):
+    start = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - start, out
+
+
+def bench_csv(work: Path, megabytes: float) -> dict:
+    src = work / "csv" / "subj01_sess1.csv"
+    src.parent.mkdir(parents=True)
+    rows = make_csv(src, megabytes)
+    size = src.stat().st_size
+    bare, _ = timed(lambda: pl.read_csv(src).write_parquet(work / "bare.parquet"))
+    ours, _ = timed(lambda: ingest([str(src)], work / "frames_csv"))
+    bare2, _ = timed(lambda: pl.read_csv(src).write_parquet(work / "bare.parquet"))
+    bare = min(bare, bare2)
+    return {"csv_mb": size / 1e6, "rows": rows, "bare_s": bare, "ingest_s": ours,
+            "bare_mb_s": size / 1e6 / bare, "ingest_mb_s": size / 1e6 / ours,
+            "ratio": bare / ours}
+
+
+def bench_mcap(work: Path, steps: int) -> dict:
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    src = work / "mcap" / "subj01_sess1.mcap"
+    src.parent.mkdir(parents=True)
+    messages = make_mcap(src, steps)
+
+    def bare():
+        n = 0
+        with src.open("rb") as fh:
+            for rec in StreamReader(fh).records:
+                if type(rec) is Message:
+                    json.loads(rec.data)
+                    n += 1
+        return n
+
+    bare_s, n = timed(bare)
+    assert n == messages
+    ours, summary = timed(lambda: ingest([str(src)], work / "frames_mcap"))
+    return {"mcap_mb": src.stat().st_size / 1e6, "messages": messages,
+            "rows": summary["rows"], "ingest_s": ours, "msgs_per_s": messages / ours,
+            "bare_decode_msgs_per_s": messages / bare_s}
+
+
+def bench_jobs(work: Path, logs: int, megabytes: float) -> dict:
+    folder = work / "many"
+    folder.mkdir()
+    for i in range(logs):
+        make_csv(folder / f"subj{i:02d}_sess1.csv", megabytes, seed=i)
+    one, _ = timed(lambda: ingest([str(folder)], work / "frames_j1", jobs=1))
+    two, _ = timed(lambda: ingest([str(folder)], work / "frames_j2", jobs=2))
+    return {"logs": logs, "log_mb": megabytes, "jobs1_s": one, "jobs2_s": two,
+            "speedup": one / two}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--csv-mb", type=float, default=200.0)
+    ap.add_argument("--mcap-steps", type=int, default=40000)
+    ap.add_argument("--logs", type=int, default=8)
+    ap.add_argument("--log-mb", type=float, default=25.0)
+    ap.add_argument("--work", type=Path, default=None)
+    ap.add_argument("--only", choices=["csv", "mcap", "jobs"], default=None)
+    args = ap.parse_args(argv)
+    work = Path(tempfile.mkdtemp(prefix="ers-bench-ingest-", dir=args.work))
+    results = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, "
+                          f"Python {platform.python_version()}, polars {pl.__version__}"}
+    try:
+        if args.only in (None, "csv"):
+            results["csv"] = bench_csv(work, args.csv_mb)
+        if args.only in (None, "mcap"):
+            results["mcap"] = bench_mcap(work, args.mcap_steps)
+        if args.only in (None, "jobs"):
+            results["jobs"] = bench_jobs(work, args.logs, args.log_mb)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    json.dump(results, sys.stdout, indent=2, default=float)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
