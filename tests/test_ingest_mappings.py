@@ -276,6 +276,17 @@ def test_foxglove_pose_json_and_protobuf(tmp_path, encoding):
     assert df["speed"].to_list() == pytest.approx([40.0] * 20)
 
 
+def test_mcap_rows_are_built_in_chunks_without_loss(tmp_path, monkeypatch):
+    from pipelines.ingest import _mcap
+
+    write_sim_mcap(tmp_path / "logs", traffic=3)
+    ingest([str(tmp_path / "logs")], tmp_path / "whole")
+    monkeypatch.setattr(_mcap, "CHUNK_ROWS", 7)
+    summary = ingest([str(tmp_path / "logs")], tmp_path / "chunked")
+    assert summary["rows"] == 60 * 4
+    assert read_frames(tmp_path / "chunked").equals(read_frames(tmp_path / "whole"))
+
+
 def test_lz4_and_unchunked_mcap(tmp_path):
     from mcap.writer import CompressionType
 

@@ -147,7 +147,7 @@ class _Columns:
                                  offset=cols[-1][bad], column=name) from None
         self.parts.append(pl.DataFrame(series))
         self.count += len(self.rows)
-        self.rows = []
+        self.rows.clear()  # in place: the message handler holds this very list
 
     def frame(self, label: str) -> pl.DataFrame | None:
         self.flush(label)
