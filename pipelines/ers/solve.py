@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from pipelines.errors import UsageError
+from pipelines.ers._bnb import branch_and_bound
 from pipelines.ers._coords import Coords, make_coords
 from pipelines.ers.bounds import separable_bound
 from pipelines.ers.exact import solve_rank_milp
@@ -54,8 +55,8 @@ def _check_weights(weights) -> tuple[float, float]:
 
 
 def _solve_one(C: Coords, K: int, start: np.ndarray | None, *, method: str, time_limit: float,
-               mip_gap: float, seed: int, allowed: np.ndarray | None = None
-               ) -> tuple[np.ndarray, float, str, int]:
+               mip_gap: float, seed: int, allowed: np.ndarray | None = None,
+               engine: str = "bnb") -> tuple[np.ndarray, float, str, int]:
     """(kept, bound, status, nodes) on prepared coordinates."""
     n = C.n
     forbidden = None if allowed is None else ~allowed
@@ -75,8 +76,13 @@ def _solve_one(C: Coords, K: int, start: np.ndarray | None, *, method: str, time
     obj = C.size(kept)
     if method == "greedy" or relative_gap(obj, bound) <= mip_gap:
         return kept, bound, "heuristic", 0
-    kept_m, bound_m, nodes, finished = solve_rank_milp(
-        C, K, kept, time_limit=time_limit, mip_gap=mip_gap, seed=seed, forbidden=forbidden)
+    if engine == "highs":
+        kept_m, bound_m, nodes, finished = solve_rank_milp(
+            C, K, kept, time_limit=time_limit, mip_gap=mip_gap, seed=seed, forbidden=forbidden)
+    else:
+        kept_m, bound_m, nodes, finished = branch_and_bound(
+            C, K, kept, time_limit=time_limit, mip_gap=mip_gap, forbidden=forbidden,
+            floor=bound if allowed is None else -np.inf)
     if allowed is None:
         bound = max(bound, bound_m)
     return kept_m, bound, ("optimal" if finished else "time_limit"), nodes

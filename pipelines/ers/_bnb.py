@@ -1,0 +1,122 @@
+"""Branch and bound on trajectories with Lagrangian (min cut) bounds.
+
+Each node fixes some trajectories in or out; its bound is the Lagrangian dual of the rank
+formulation under those fixings (equal to the LP bound, found by a handful of min cuts instead
+of a simplex solve). The cut sets either side of the optimal multiplier are near-feasible
+kept sets; peeling the larger one to K and swap search turn them into incumbents.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import time
+
+import numpy as np
+
+from pipelines.ers._coords import Coords
+from pipelines.ers._lagrange import Lagrangian
+from pipelines.ers._rank_milp import build
+from pipelines.ers.heuristics import peel, swap_search
+
+
+def _grow(C: Coords, kept: np.ndarray, K: int, allowed: np.ndarray) -> np.ndarray:
+    """Add the cheapest trajectories one by one until K are kept."""
+    kept = kept.copy()
+    while kept.sum() < K:
+        sub = C.V[kept]
+        hi, lo = sub.max(axis=0), sub.min(axis=0)
+        cand = np.flatnonzero(allowed & ~kept)
+        add = (np.maximum(C.V[cand] - hi, 0) + np.maximum(lo - C.V[cand], 0)) @ C.c
+        kept[cand[int(np.argmin(add))]] = True
+    return kept
+
+
+def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: float,
+                     mip_gap: float, forbidden: np.ndarray | None = None, floor: float = -np.inf,
+                     max_nodes: int = 1_000_000):
+    """(kept, bound, nodes, finished): best-first search; `floor` is a bound known already.
+
+    The bound returned is the smallest bound of any node left open or pruned only by the gap
+    tolerance, so it is a proven lower bound on the optimum of the allowed region.
+    """
+    t0 = time.perf_counter()
+    n = C.n
+    allowed0 = np.ones(n, bool) if forbidden is None else ~forbidden
+    model = build(C, K, window_rows=False)
+    best = incumbent.copy()
+    ub = C.size(best)
+    counter = itertools.count()
+    heap = [(floor, next(counter), np.zeros(n, bool), ~allowed0)]
+    nodes = 0
+    finished = True
+    pruned_floor = np.inf  # bounds of nodes pruned only because they were within tolerance
+
+    def tol() -> float:
+        return mip_gap * max(ub, 1e-12)
+
+    def try_primal(S, allowed):
+        nonlocal best, ub
+        if S.sum() >= K:
+            cand = peel(C, K, S)
+        elif S.sum() > 0:
+            cand = _grow(C, S, K, allowed)
+        else:
+            return
+        cand = swap_search(C, cand, allowed=allowed)
+        val = C.size(cand)
+        if val < ub - 1e-12:
+            best, ub = cand, val
+
+    def prune(bound: float) -> bool:
+        nonlocal pruned_floor
+        if bound >= ub:
+            return True
+        if bound >= ub - tol():
+            pruned_floor = min(pruned_floor, bound)
+            return True
+        return False
+
+    while heap:
+        parent_bound, _, forced, forb = heapq.heappop(heap)
+        if prune(parent_bound):
+            continue
+        if time.perf_counter() - t0 > time_limit or nodes >= max_nodes:
+            heapq.heappush(heap, (parent_bound, next(counter), forced, forb))
+            finished = False
+            break
+        nodes += 1
+        lag = Lagrangian(C, K, forbidden=forb, forced=forced, model=model)
+        bound, _lam, s_lo, s_hi = lag.dual()
+        if not np.isfinite(bound) and bound > 0:
+            continue  # infeasible under the fixings
+        bound = max(bound, parent_bound)
+        allowed = ~forb
+        try_primal(s_hi, allowed)
+        if s_lo is not s_hi:
+            try_primal(s_lo, allowed)
+        if int(s_hi.sum()) == K and not np.isinf(bound):
+            bound = max(bound, C.size(s_hi))  # the cut set is optimal for this node
+        if prune(bound):
+            continue
+        frac = np.flatnonzero(s_hi & ~s_lo & ~forced)
+        if len(frac) == 0:
+            frac = np.flatnonzero(s_hi & ~forced)
+        if len(frac) == 0:
+            frac = np.flatnonzero(allowed & ~forced)
+        if len(frac) == 0:
+            continue
+        # branch on the fractional trajectory that widens the tube of s_lo the most
+        sub = C.V[s_lo] if s_lo.any() else C.V[s_hi]
+        hi, lo = sub.max(axis=0), sub.min(axis=0)
+        add = (np.maximum(C.V[frac] - hi, 0) + np.maximum(lo - C.V[frac], 0)) @ C.c
+        i = int(frac[int(np.argmax(add))])
+        f_out = forb.copy()
+        f_out[i] = True
+        f_in = forced.copy()
+        f_in[i] = True
+        heapq.heappush(heap, (bound, next(counter), forced, f_out))
+        heapq.heappush(heap, (bound, next(counter), f_in, forb))
+    bounds = [b for b, *_ in heap] if not finished else []
+    bound = min([ub, pruned_floor, *bounds])
+    return best, max(bound, floor) if bound > -np.inf else floor, nodes, finished
