@@ -42,7 +42,7 @@ def make_csv(path: Path, megabytes: float, agents: int = 20, seed: int = 0) -> i
     blinker = np.where(agent == 0, rng.choice(["none", "left", "right"], n, p=[.9, .05, .05]),
                        "")
     df = pl.DataFrame({
-        "log_id": "subj01_sess1", "driver_id": "subj01",
+        "log_id": path.stem, "driver_id": path.stem.split("_")[0],
         "agent_id": np.where(agent == 0, "ego", np.char.add("car", agent.astype(str))),
         "is_ego": np.where(agent == 0, "true", "false"),
         "t": t, "x": 20.0 * t + 7.0 * agent, "y": rng.normal(0, 1, n),
