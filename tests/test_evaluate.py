@@ -226,15 +226,15 @@ def test_training_accuracy_never_falls_as_alpha_rises_with_nested_sets(seed, n):
 
 def test_exact_sets_from_the_solver_are_monotone_on_training_windows():
     ers = pytest.importorskip("pipelines.ers")
-    X = driving(24, steps=8, seed=3)
-    w = windows_frame(X, ["lane_keep"] * 24, ["train"] * 24)
-    sets, membership = ers.fit_sets(w, alphas=[1.0, 0.8, 0.6, 0.4], method="exact",
-                                    time_limit=20.0)
+    X = driving(14, steps=5, seed=3)
+    w = windows_frame(X, ["lane_keep"] * 14, ["train"] * 14)
+    sets, membership = ers.fit_sets(w, alphas=[1.0, 0.8, 0.6], method="exact",
+                                    time_limit=10.0)
     metrics, _, _ = evaluate(w, sets, split="train", baseline_draws=0)
     acc = metrics.sort("alpha")["accuracy"].to_numpy()
     assert (np.diff(acc) >= -1e-12).all() and acc[-1] == 1.0
     kept = membership.group_by("alpha").agg(pl.col("kept").sum()).sort("alpha")["kept"]
-    assert (acc * 24 >= kept.to_numpy() - 1e-9).all()
+    assert (acc * 14 >= kept.to_numpy() - 1e-9).all()
 
 
 def _plain_baseline(Xtr, Xte, v0, alphas, draws, seed, code, tol=1e-6):

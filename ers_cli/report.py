@@ -1,0 +1,41 @@
+"""`ers report`: HTML + Markdown + PNG/SVG figures for a run directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ers_cli.options import common_options, console, output_option, settings
+
+
+@click.command("report")
+@click.argument("run_dir")
+@output_option(help="Report folder (replaced whole): index.html, report.md, figures/.")
+@common_options("report", json_help="Print the report's files and headline verdicts as JSON.")
+@click.pass_context
+def command(ctx, run_dir, output, config_path, seed, jobs, quiet, as_json):
+    """Write the paper-style report of a run folder (sets and metrics required).
+
+    Sections whose inputs are missing (frames, windows, intent, membership) are skipped with a
+    note. The HTML embeds its figures, so it opens anywhere as one file.
+
+    \b
+    Example:
+      ers report out/ -o out/report
+    """
+    if output == "-":
+        raise click.BadParameter("the report is a folder; give a path", param_hint="-o")
+    settings(ctx, "report", seed=seed, jobs=jobs)
+    with console(quiet, as_json) as con:
+        from pipelines import contracts
+        from pipelines.evaluate import beats_baseline
+        from pipelines.report import build_report
+
+        index = build_report(run_dir, output)
+        figures = sorted(p.name for p in (Path(output) / "figures").glob("*.png"))
+        metrics = contracts.read_table(Path(run_dir) / "metrics" / "metrics.parquet",
+                                       contracts.METRICS)
+        con.result({"index": str(index), "markdown": str(Path(output) / "report.md"),
+                    "figures": figures, "beats_baseline": beats_baseline(metrics)},
+                   f"wrote {index} ({len(figures)} figures)")

@@ -1,0 +1,265 @@
+"""The run report: the paper's table and figures for whatever a run directory holds.
+
+`build_report(run_dir, out_dir)` reads a run directory (docs/architecture.md), writes
+`index.html` (self-contained: figures embedded as data URIs), `report.md` (linking the PNGs) and
+`figures/*.png|svg`, and returns the path of `index.html`. Sets and metrics are required; every
+other section is skipped, with a note, when its input is missing. The report folder is built
+beside the target and swapped in at the end, so a rerun replaces it whole and a failure leaves
+the previous report as it was.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import logging
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pipelines import __version__, config, contracts
+from pipelines.errors import UsageError
+from pipelines.evaluate import beats_baseline
+from pipelines.report import figures, tables
+from pipelines.report._inputs import RunInputs, load_run
+
+log = logging.getLogger("ers")
+
+__all__ = ["build_report"]
+
+
+@dataclass
+class _Section:
+    title: str
+    text: list[str] = field(default_factory=list)
+    tables: list[tables.Table] = field(default_factory=list)
+    figures: list[str] = field(default_factory=list)  # figure names (without extension)
+
+
+def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
+    """Write the report of `run_dir` into `out_dir` (replaced whole); return `index.html`."""
+    conf = config.defaults().get("report", {})
+    tube_alphas = [float(a) for a in conf.get("tube_alphas", [1.0, 0.8, 0.5, 0.2])]
+    max_traj = int(conf.get("max_trajectories", 300))
+    run = load_run(run_dir)
+    out = Path(out_dir)
+    _check_replaceable(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        rendered: dict[str, tuple[bytes, bytes]] = {}
+        sections = _sections(run, rendered, tube_alphas, max_traj)
+        for name, (png, svg) in rendered.items():
+            contracts.write_bytes_atomic(png, staging / "figures" / f"{name}.png")
+            contracts.write_bytes_atomic(svg, staging / "figures" / f"{name}.svg")
+        title = f"ers report: {run.run_dir.resolve().name}"
+        contracts.write_bytes_atomic(_html(title, sections, rendered).encode(),
+                                     staging / "index.html")
+        contracts.write_bytes_atomic(_markdown(title, sections).encode(), staging / "report.md")
+        _swap(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return out / "index.html"
+
+
+# ---------------------------------------------------------------------------------------------
+# content
+
+
+def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]], tube_alphas,
+              max_traj) -> list[_Section]:
+    def add(sec: _Section, name: str, fig) -> None:
+        if fig is None:
+            return
+        rendered[name] = figures.render(fig)
+        sec.figures.append(name)
+
+    metrics, sets = run.metrics, run.sets
+    modes = sorted(set(metrics["mode"].unique().to_list()) | set(sets["mode"].unique()
+                                                                 .to_list()))
+    out: list[_Section] = []
+
+    head = _Section("Headline")
+    verdict = beats_baseline(metrics)
+    for mode in modes:
+        for source, v in verdict.get(mode, {}).items():
+            head.text.append(_verdict_sentence(mode, source, v))
+    if not head.text:
+        head.text.append("No alpha below 1 was evaluated, so there is nothing to compare with "
+                         "the uniform baseline.")
+    head.text.append("Accuracy = share of held-out windows that stay inside their tube at every "
+                     "step; precision = 1 − size(ERS) / size(R(v₀)), R(v₀) the constant-speed "
+                     "reachable tube; cumulative error = summed distance outside the tube (m). "
+                     "Definitions: docs/metrics.md.")
+    out.append(head)
+
+    data = _Section("Dataset")
+    if run.windows is not None or run.frames_summary is not None:
+        data.tables.append(tables.dataset(run.windows, run.frames_summary))
+        add(data, "dataset", figures.dataset(run.windows))
+    _note_missing(data, run, ("frames", "windows"))
+    out.append(data)
+
+    res = _Section("Results per mode")
+    res.text.append("Rows per alpha, as in the paper's table. `predicted` rows use the set of "
+                    "the mode the intent classifier predicts at the window start, grouped by the "
+                    "labelled mode.")
+    for mode in sorted(metrics["mode"].unique().to_list()):
+        res.tables.append(tables.results(metrics, mode))
+    out.append(res)
+
+    trade = _Section("Accuracy / precision trade-off")
+    trade.text.append("The ERS curve should lie above the dashed uniform-rejection baseline: at "
+                      "equal precision, more held-out windows inside.")
+    add(trade, "tradeoff", figures.tradeoff(metrics))
+    out.append(trade)
+
+    area = _Section("Area reduction by rejection ratio")
+    area.text.append("The paper's typical-set reading: a steep start means a few outlying "
+                     "trajectories inflate the set; where the curve turns linear, rejection only "
+                     "trims the boundary of typical behaviour.")
+    add(area, "area_reduction", figures.area_reduction(sets))
+    out.append(area)
+
+    tube = _Section("Tubes over the training trajectories")
+    for mode in sorted(sets["mode"].unique().to_list()):
+        add(tube, f"tubes_{mode}", figures.tubes(sets, mode, tube_alphas, run.windows,
+                                                 run.membership, max_traj))
+    _note_missing(tube, run, ("windows", "membership"))
+    out.append(tube)
+
+    sol = _Section("Solver")
+    sol.tables.append(tables.solver(sets))
+    add(sol, "solver", figures.solver(sets))
+    worst = sets.sort("gap", descending=True).row(0, named=True)
+    sol.text.append(f"{(sets['status'] == 'optimal').sum()} of {sets.height} sets proven optimal; "
+                    f"largest certified gap {worst['gap']:.2e} ({figures.mode_label(worst['mode'])}"
+                    f", alpha {worst['alpha']:g}).")
+    out.append(sol)
+
+    intent = _Section("Intent classifier")
+    if run.intent_metrics is not None and run.intent_metrics.height:
+        intent.tables.append(tables.intent(run.intent_metrics))
+        add(intent, "intent_confusion", figures.confusion(run.intent_metrics))
+        add(intent, "intent_lead_time", figures.lead_time(run.intent_metrics,
+                                                          _lead_times(run.intent_summary)))
+    _note_missing(intent, run, ("intent",))
+    out.append(intent)
+
+    settings = _Section("Provenance")
+    meta = contracts.read_parquet_metadata(run.run_dir / "metrics" / "metrics.parquet")
+    settings.text.append(f"Run folder: {run.run_dir}. ers {__version__}.")
+    if meta:
+        settings.text.append("Evaluation settings: " + ", ".join(
+            f"{k} = {v}" for k, v in sorted(meta.items()) if k.startswith("ers.")) + ".")
+    out.append(settings)
+    return out
+
+
+def _verdict_sentence(mode: str, source: str, v: dict) -> str:
+    def word(x):
+        return {True: "yes", False: "no", None: "not evaluated"}[x]
+
+    return (f"{figures.mode_label(mode)} ({source} mode), over every alpha < 1 — precision beats "
+            f"the uniform baseline: {word(v['precision'])}; accuracy beats it at equal alpha: "
+            f"{word(v['accuracy'])}; accuracy beats it at equal precision (trade-off curve): "
+            f"{word(v['tradeoff'])}.")
+
+
+def _note_missing(sec: _Section, run: RunInputs, keys) -> None:
+    for k in keys:
+        if k in run.missing:
+            sec.text.append(f"Skipped {k}: {run.missing[k]} in the run folder.")
+    if not sec.tables and not sec.figures and not sec.text:
+        sec.text.append("Nothing to show.")
+
+
+def _lead_times(summary: dict | None) -> list[float] | None:
+    """A per-lane-change list of lead times, if the intent stage recorded one anywhere."""
+    if not isinstance(summary, dict):
+        return None
+    stack = [summary]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, dict):
+            for k, v in node.items():
+                if "lead_times" in str(k) and isinstance(v, list) and v and \
+                        all(isinstance(x, (int, float)) or x is None for x in v):
+                    return v
+                stack.append(v)
+    return None
+
+
+# ---------------------------------------------------------------------------------------------
+# rendering
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;max-width:1200px;
+margin:2em auto;padding:0 1em;color:#222;line-height:1.45}
+h1{font-size:1.6em}h2{font-size:1.25em;border-bottom:1px solid #ddd;padding-bottom:.2em;
+margin-top:2em}table{border-collapse:collapse;margin:1em 0;font-size:.85em}
+th,td{border:1px solid #ccc;padding:.25em .6em;text-align:right}th{background:#f3f3f3}
+caption{caption-side:top;text-align:left;font-style:italic;padding:.3em 0}
+figure{margin:1em 0}img{max-width:100%;height:auto}figcaption{font-size:.8em;color:#555}
+"""
+
+
+def _html(title: str, sections: list[_Section], rendered: dict[str, tuple[bytes, bytes]]
+          ) -> str:
+    parts = [(f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+              f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>"),
+             f"<h1>{html.escape(title)}</h1>"]
+    for sec in sections:
+        parts.append(f"<h2>{html.escape(sec.title)}</h2>")
+        parts += [f"<p>{html.escape(t)}</p>" for t in sec.text]
+        parts += [t.html() for t in sec.tables]
+        for name in sec.figures:
+            data = base64.b64encode(rendered[name][0]).decode()
+            parts.append(f"<figure><img alt='{html.escape(name)}' "
+                         f"src='data:image/png;base64,{data}'><figcaption>"
+                         f"<a href='figures/{name}.png'>PNG</a> · "
+                         f"<a href='figures/{name}.svg'>SVG</a></figcaption></figure>")
+    parts.append("</body></html>\n")
+    return "\n".join(parts)
+
+
+def _markdown(title: str, sections: list[_Section]) -> str:
+    lines = [f"# {title}", ""]
+    for sec in sections:
+        lines += [f"## {sec.title}", ""]
+        for t in sec.text:
+            lines += [t, ""]
+        for t in sec.tables:
+            lines += [t.markdown(), ""]
+        for name in sec.figures:
+            lines += [f"![{name}](figures/{name}.png)", ""]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# replacing the folder
+
+
+def _check_replaceable(out: Path) -> None:
+    """Refuse to replace a folder that is not a previous report (a typo must not delete data)."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise UsageError(f"{out}: exists and is not a folder")
+    entries = {p.name for p in out.iterdir()}
+    if entries and not ({"index.html", "report.md"} & entries):
+        raise UsageError(f"{out}: folder exists and is not an ers report; refusing to replace it")
+
+
+def _swap(staging: Path, out: Path) -> None:
+    """Put `staging` in place of `out`; the old report (if any) is removed only afterwards."""
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+        os.replace(out, old / "report")
+    os.replace(staging, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

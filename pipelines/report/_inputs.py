@@ -1,0 +1,88 @@
+"""What a run directory holds, read once: each piece optional except sets and metrics."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import polars as pl
+
+from pipelines import contracts
+from pipelines.errors import InputError
+
+log = logging.getLogger("ers")
+
+
+@dataclass
+class RunInputs:
+    run_dir: Path
+    sets: pl.DataFrame
+    metrics: pl.DataFrame
+    membership: pl.DataFrame | None = None
+    windows: pl.DataFrame | None = None
+    window_metrics: pl.DataFrame | None = None
+    frames_summary: dict[str, Any] | None = None
+    intent_metrics: pl.DataFrame | None = None
+    intent_summary: dict[str, Any] | None = None
+    missing: dict[str, str] = field(default_factory=dict)  # piece -> why it is absent
+
+
+def load_run(run_dir: str | Path) -> RunInputs:
+    """Read `run_dir`; sets and metrics are required, the rest is skipped (and noted) if absent."""
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise InputError("no such run folder", file=run)
+    sets_dir, metrics_dir = run / "sets", run / "metrics"
+    for need in (sets_dir / "sets.parquet", metrics_dir / "metrics.parquet"):
+        if not need.is_file():
+            raise InputError(f"run folder lacks {need.relative_to(run)} (run `ers fit` and "
+                             "`ers evaluate` into it first)", file=run)
+    out = RunInputs(run, contracts.read_table(sets_dir / "sets.parquet", contracts.SETS),
+                    contracts.read_table(metrics_dir / "metrics.parquet", contracts.METRICS))
+    out.membership = _optional(out, "membership", sets_dir / "membership.parquet",
+                               contracts.MEMBERSHIP)
+    out.window_metrics = _optional(out, "per-window metrics", metrics_dir / "windows.parquet",
+                                   contracts.WINDOW_METRICS)
+    out.windows = _optional(out, "windows", run / "windows", contracts.WINDOWS)
+    frames = run / "frames"
+    if frames.is_dir() and any(frames.rglob("*.parquet")):
+        files = contracts.resolve_parquet(frames, contracts.FRAMES)
+        lf = pl.scan_parquet(files)
+        agg = lf.select(pl.len().alias("rows"), pl.col("log_id").n_unique().alias("logs"),
+                        pl.col("driver_id").drop_nulls().n_unique().alias("drivers"),
+                        (pl.col("t").max() - pl.col("t").min()).alias("span")).collect()
+        per_log = lf.group_by("log_id").agg((pl.col("t").max() - pl.col("t").min())
+                                            .alias("d")).collect()
+        out.frames_summary = {"rows": int(agg["rows"][0]), "logs": int(agg["logs"][0]),
+                              "drivers": int(agg["drivers"][0]),
+                              "hours": float(per_log["d"].sum()) / 3600.0,
+                              "files": len(files)}
+    else:
+        out.missing["frames"] = "no frames/ folder"
+    intent = run / "intent"
+    if (intent / "metrics.parquet").is_file():
+        # The classifier's figures are a side section: a damaged file is noted, not fatal.
+        try:
+            out.intent_metrics = pl.read_parquet(intent / "metrics.parquet")
+        except (OSError, pl.exceptions.PolarsError) as exc:
+            out.missing["intent"] = f"unreadable intent/metrics.parquet ({type(exc).__name__})"
+            log.warning("report: %s", out.missing["intent"])
+        if (intent / "metrics.json").is_file():
+            try:
+                out.intent_summary = json.loads((intent / "metrics.json").read_text())
+            except (OSError, ValueError) as exc:
+                log.warning("report: intent/metrics.json unreadable (%s)", exc)
+    else:
+        out.missing["intent"] = "no intent/metrics.parquet"
+    return out
+
+
+def _optional(out: RunInputs, label: str, path: Path, contract) -> pl.DataFrame | None:
+    if not path.exists():
+        out.missing[label] = f"no {path.relative_to(out.run_dir)}"
+        log.info("report: %s missing, its section is skipped", path)
+        return None
+    return contracts.read_table(path, contract)

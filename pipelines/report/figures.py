@@ -1,0 +1,327 @@
+"""The report's figures, each a matplotlib `Figure` built without pyplot.
+
+Figures are made with the object API and the Agg canvas, so building a report never touches a
+display, global pyplot state or an interactive backend (batch jobs, servers, threads). Each
+function returns None when its inputs are absent, and the report says so instead.
+"""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import polars as pl
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch, Rectangle
+
+ORACLE = "#1f77b4"
+PREDICTED = "#ff7f0e"
+BASELINE = "#555555"
+KEPT = "#7f7f7f"
+REJECTED = "#d62728"
+TUBE = "#1f77b4"
+STATUS_COLOURS = {"optimal": "#2ca02c", "time_limit": "#ff7f0e", "heuristic": "#7f7f7f"}
+MODE_LABELS = {"lane_keep": "lane keeping", "lane_change": "lane changing"}
+
+
+def _figure(width: float, height: float) -> Figure:
+    fig = Figure(figsize=(width, height), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def render(fig: Figure) -> tuple[bytes, bytes]:
+    """PNG and SVG bytes of `fig`, free of timestamps so reruns give identical files."""
+    png, svg = io.BytesIO(), io.BytesIO()
+    fig.savefig(png, format="png", metadata={"Software": None})
+    fig.set_layout_engine("none")  # keep the laid-out positions; layout is most of the cost
+    import matplotlib
+
+    with matplotlib.rc_context({"svg.hashsalt": "ers-report"}):
+        fig.savefig(svg, format="svg", metadata={"Date": None, "Creator": None})
+    return png.getvalue(), svg.getvalue()
+
+
+def mode_label(mode: str) -> str:
+    return MODE_LABELS.get(mode, mode)
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluation
+
+
+def tradeoff(metrics: pl.DataFrame) -> Figure | None:
+    """Accuracy against precision per mode: ERS (oracle, predicted) and the uniform baseline."""
+    modes = sorted(metrics["mode"].unique().to_list())
+    if not modes:
+        return None
+    fig = _figure(5.0 * len(modes), 4.4)
+    axes = fig.subplots(1, len(modes), squeeze=False)[0]
+    for ax, mode in zip(axes, modes):
+        part = metrics.filter(pl.col("mode") == mode).sort("alpha", descending=True)
+        for source, colour in (("oracle", ORACLE), ("predicted", PREDICTED)):
+            sub = part.filter(pl.col("mode_source") == source)
+            if sub.height == 0:
+                continue
+            ax.plot(sub["precision"], sub["accuracy"], "-o", color=colour, ms=4,
+                    label=f"ERS, {source} mode")
+            if source == "oracle":
+                for a, p, acc in sub.select("alpha", "precision", "accuracy").iter_rows():
+                    if p is not None:
+                        ax.annotate(f"{a:g}", (p, acc), textcoords="offset points",
+                                    xytext=(4, 3), fontsize=7, color=colour)
+        base = part.filter(pl.col("mode_source") == "oracle").drop_nulls("baseline_accuracy")
+        if base.height:
+            xerr = base["baseline_precision_std"] if "baseline_precision_std" in base.columns \
+                else None
+            yerr = base["baseline_accuracy_std"] if "baseline_accuracy_std" in base.columns \
+                else None
+            ax.errorbar(base["baseline_precision"], base["baseline_accuracy"], xerr=xerr,
+                        yerr=yerr, fmt="--s", color=BASELINE, ms=3, lw=1.2, capsize=2,
+                        label="uniform random rejection (mean ± std)")
+        ax.set_title(mode_label(mode))
+        ax.set_xlabel("precision  1 − size(ERS) / size(R(v₀))")
+        ax.set_ylabel("accuracy (share of test windows inside)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower left")
+    fig.suptitle("Accuracy / precision trade-off (labels: alpha)", fontsize=10)
+    return fig
+
+
+def area_reduction(sets: pl.DataFrame) -> Figure | None:
+    """(size(alpha=1) − size(alpha)) / size(alpha=1) against the rejection ratio 1 − alpha."""
+    fig = _figure(5.5, 4.2)
+    ax = fig.subplots()
+    drawn = False
+    for mode in sorted(sets["mode"].unique().to_list()):
+        part = sets.filter(pl.col("mode") == mode).sort("alpha", descending=True)
+        top = part.row(0, named=True)
+        if top["objective"] <= 0:
+            continue
+        alpha = part["alpha"].to_numpy()
+        size = part["objective"].to_numpy()
+        reduction = (top["objective"] - size) / top["objective"]
+        label = mode_label(mode) + ("" if top["alpha"] == 1.0 else f" (vs alpha={top['alpha']:g})")
+        ax.plot(1.0 - alpha, reduction, "-o", ms=4, label=label)
+        drawn = True
+    if not drawn:
+        return None
+    ax.plot([0, 1], [0, 1], ":", color=BASELINE, lw=1, label="linear (uniform data)")
+    ax.set_xlabel("rejection ratio 1 − alpha")
+    ax.set_ylabel("normalised area reduction")
+    ax.set_xlim(-0.02, 1.0)
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Area reduction by rejection ratio (typical set: where it flattens)", fontsize=9)
+    return fig
+
+
+def _bounds(row: dict) -> tuple[np.ndarray, ...]:
+    return tuple(np.asarray(row[k], dtype=float) for k in ("lower_x", "upper_x", "lower_y",
+                                                          "upper_y"))
+
+
+def tubes(sets: pl.DataFrame, mode: str, alphas: list[float], windows: pl.DataFrame | None,
+          membership: pl.DataFrame | None, max_trajectories: int, seed: int = 0
+          ) -> Figure | None:
+    """The tubes at several alphas over the mode's training trajectories, rejected in red."""
+    part = sets.filter(pl.col("mode") == mode)
+    if part.height == 0:
+        return None
+    have = np.array(sorted(part["alpha"].unique().to_list(), reverse=True))
+    shown = []
+    for a in alphas:
+        best = float(have[np.argmin(np.abs(have - a))])
+        if best not in shown:
+            shown.append(best)
+    train = None
+    if windows is not None:
+        train = windows.filter((pl.col("split") == "train") & (pl.col("mode") == mode)) \
+            .sort("window_id")
+        if train.height > max_trajectories:
+            rng = np.random.default_rng(seed)
+            pick = np.sort(rng.choice(train.height, max_trajectories, replace=False))
+            train = train[pick]
+    fig = _figure(3.6 * len(shown), 6.2)
+    axes = fig.subplots(2, len(shown), squeeze=False)
+    dt = float(part["dt"][0])
+    for col, alpha in enumerate(shown):
+        row = part.filter(pl.col("alpha") == alpha).row(0, named=True)
+        lx, ux, ly, uy = _bounds(row)
+        t = np.arange(lx.size) * dt
+        ax_xy, ax_ty = axes[0, col], axes[1, col]
+        boxes = [Rectangle((lx[i], ly[i]), ux[i] - lx[i], uy[i] - ly[i]) for i in range(lx.size)]
+        # The tube goes over the trajectories so that it stays visible among many red lines.
+        ax_xy.add_collection(PatchCollection(boxes, facecolor=TUBE, alpha=0.25, edgecolor=TUBE,
+                                             linewidth=0.4, zorder=4))
+        ax_ty.fill_between(t, ly, uy, color=TUBE, alpha=0.25, lw=0, zorder=4)
+        ax_ty.plot(t, ly, color=TUBE, lw=1.0, zorder=5)
+        ax_ty.plot(t, uy, color=TUBE, lw=1.0, zorder=5)
+        n_rej = None
+        if train is not None and train.height:
+            X = np.array(train["x"].to_list(), dtype=float)
+            Y = np.array(train["y"].to_list(), dtype=float)
+            kept = np.ones(train.height, dtype=bool)
+            if membership is not None:
+                mem = membership.filter((pl.col("mode") == mode) & (pl.col("alpha") == alpha))
+                lookup = dict(zip(mem["window_id"].to_list(), mem["kept"].to_list()))
+                kept = np.array([lookup.get(w, True) for w in train["window_id"].to_list()])
+            n_rej = int((~kept).sum())
+            for mask, colour, lw, z in ((kept, KEPT, 0.5, 3), (~kept, REJECTED, 0.6, 2)):
+                if not mask.any():
+                    continue
+                ax_xy.add_collection(LineCollection(np.stack([X[mask], Y[mask]], axis=2),
+                                                    colors=colour, linewidths=lw, alpha=0.6,
+                                                    zorder=z))
+                ts = np.broadcast_to(t, X[mask].shape)
+                ax_ty.add_collection(LineCollection(np.stack([ts, Y[mask]], axis=2),
+                                                    colors=colour, linewidths=lw, alpha=0.6,
+                                                    zorder=z))
+        ax_xy.autoscale_view()
+        ax_ty.autoscale_view()
+        kept_txt = f"kept {row['n_kept']}/{row['n_train']}"
+        shown_txt = "" if n_rej is None else f", {n_rej} drawn in red"
+        ax_xy.set_title(f"alpha = {alpha:g} ({kept_txt}{shown_txt})", fontsize=8)
+        ax_xy.set_xlabel("x (m, along the start heading)")
+        ax_ty.set_xlabel("time since window start (s)")
+        if col == 0:
+            ax_xy.set_ylabel("y (m, to the left)")
+            ax_ty.set_ylabel("y (m, to the left)")
+        for ax in (ax_xy, ax_ty):
+            ax.grid(alpha=0.3)
+    note = "" if train is not None else " (no windows table: tubes only)"
+    fig.suptitle(f"ERS tubes, {mode_label(mode)}: training trajectories kept (grey) and "
+                 f"rejected (red){note}", fontsize=10)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# solver, intent, data
+
+
+def solver(sets: pl.DataFrame) -> Figure | None:
+    """Solve time and certified gap of every set, coloured by status."""
+    if sets.height == 0:
+        return None
+    part = sets.sort(["mode", "alpha"], descending=[False, True])
+    labels = [f"{mode_label(m)}\n{a:g}" for m, a in part.select("mode", "alpha").iter_rows()]
+    pos = np.arange(part.height)
+    colours = [STATUS_COLOURS.get(s, "#000000") for s in part["status"]]
+    fig = _figure(max(6.0, 0.45 * part.height + 2), 5.2)
+    ax_t, ax_g = fig.subplots(2, 1, sharex=True)
+    ax_t.bar(pos, part["seconds"].to_numpy(), color=colours)
+    ax_t.set_ylabel("solve time (s)")
+    ax_t.set_yscale("symlog", linthresh=0.01)
+    gap = np.maximum(part["gap"].fill_null(np.nan).to_numpy(), 1e-12)
+    ax_g.bar(pos, gap, color=colours)
+    ax_g.set_yscale("log")
+    ax_g.set_ylabel("certified gap (objective − bound) / objective")
+    ax_g.set_xticks(pos, labels, fontsize=6, rotation=90)
+    ax_g.set_xlabel("mode, alpha")
+    ax_t.legend(handles=[Patch(color=c, label=s) for s, c in STATUS_COLOURS.items()
+                         if s in set(part["status"])], fontsize=7)
+    methods = ", ".join(sorted(set(part["method"])))
+    fig.suptitle(f"Solver per set (method: {methods}; gaps below 1e-12 drawn at 1e-12)",
+                 fontsize=10)
+    for ax in (ax_t, ax_g):
+        ax.grid(alpha=0.3, axis="y")
+    return fig
+
+
+def confusion(intent_metrics: pl.DataFrame) -> Figure | None:
+    """Confusion matrix of the intent classifier on the test windows, per predictor."""
+    need = {"tn", "fp", "fn", "tp"}
+    if intent_metrics is None or not need <= set(intent_metrics.columns):
+        return None
+    rows = intent_metrics.drop_nulls(list(need))
+    if rows.height == 0:
+        return None
+    fig = _figure(3.4 * rows.height, 3.4)
+    axes = fig.subplots(1, rows.height, squeeze=False)[0]
+    for ax, row in zip(axes, rows.iter_rows(named=True)):
+        m = np.array([[row["tn"], row["fp"]], [row["fn"], row["tp"]]], dtype=float)
+        ax.imshow(m, cmap="Blues")
+        for i in range(2):
+            for j in range(2):
+                share = m[i, j] / m[i].sum() if m[i].sum() else 0.0
+                ax.text(j, i, f"{int(m[i, j])}\n({share:.0%})", ha="center", va="center",
+                        fontsize=9, color="white" if m[i, j] > m.max() / 2 else "black")
+        ax.set_xticks([0, 1], ["lane keeping", "lane changing"], fontsize=8)
+        ax.set_yticks([0, 1], ["lane keeping", "lane changing"], fontsize=8)
+        ax.set_xlabel("predicted mode")
+        ax.set_ylabel("labelled mode")
+        ax.set_title(str(row.get("predictor", "")), fontsize=9)
+    fig.suptitle("Intent classifier on the test windows", fontsize=10)
+    return fig
+
+
+def lead_time(intent_metrics: pl.DataFrame, lead_times: list[float] | None) -> Figure | None:
+    """Detection lead time before the lane crossing: histogram, else the 10/50/90 percentiles."""
+    fig = _figure(5.5, 3.4)
+    ax = fig.subplots()
+    if lead_times:
+        arr = np.asarray([v for v in lead_times if v is not None], dtype=float)
+        finite = arr[np.isfinite(arr)]
+        if finite.size:
+            ax.hist(finite, bins=min(30, max(5, finite.size // 5)), color=ORACLE)
+            ax.axvline(float(np.median(finite)), color="black", ls="--", lw=1,
+                       label=f"median {np.median(finite):.2f} s")
+            ax.set_ylabel("lane changes")
+            ax.legend(fontsize=8)
+            ax.set_title(f"{finite.size} detected of {arr.size} lane changes", fontsize=9)
+        else:
+            return None
+    else:
+        need = {"lead_time_p10", "lead_time_median", "lead_time_p90"}
+        if intent_metrics is None or not need <= set(intent_metrics.columns):
+            return None
+        rows = intent_metrics.drop_nulls(["lead_time_median"])
+        if rows.height == 0:
+            return None
+        for i, row in enumerate(rows.iter_rows(named=True)):
+            lo, med, hi = row["lead_time_p10"], row["lead_time_median"], row["lead_time_p90"]
+            lo = med if lo is None else lo
+            hi = med if hi is None else hi
+            ax.plot([lo, hi], [i, i], color=ORACLE, lw=3, solid_capstyle="butt")
+            ax.plot([med], [i], "o", color="black")
+            det = row.get("detected")
+            tot = row.get("lane_changes")
+            ax.annotate(f"median {med:.2f} s" + (f", {det}/{tot} detected" if tot else ""),
+                        (med, i), textcoords="offset points", xytext=(0, 8), ha="center",
+                        fontsize=8)
+        ax.set_yticks(range(rows.height), rows["predictor"].to_list()
+                      if "predictor" in rows.columns else [""] * rows.height)
+        ax.set_ylim(-0.7, rows.height - 0.3)
+        ax.set_title("10th–90th percentile (bar) and median (dot)", fontsize=9)
+    ax.axvline(0.0, color=REJECTED, lw=0.8)
+    ax.set_xlabel("lead time before the lane crossing (s); negative = after")
+    ax.grid(alpha=0.3)
+    fig.suptitle("Lane-change detection lead time", fontsize=10)
+    return fig
+
+
+def dataset(windows: pl.DataFrame) -> Figure | None:
+    """Windows per mode and split."""
+    if windows is None or windows.height == 0:
+        return None
+    counts = windows.group_by(["mode", "split"]).len()
+    modes = sorted(counts["mode"].unique().to_list())
+    fig = _figure(5.0, 3.2)
+    ax = fig.subplots()
+    width = 0.38
+    for k, (split, colour) in enumerate((("train", ORACLE), ("test", PREDICTED))):
+        vals = [int(counts.filter((pl.col("mode") == m) & (pl.col("split") == split))["len"]
+                    .sum()) for m in modes]
+        bars = ax.bar(np.arange(len(modes)) + (k - 0.5) * width, vals, width, color=colour,
+                      label=split)
+        ax.bar_label(bars, fontsize=8)
+    ax.set_xticks(range(len(modes)), [mode_label(m) for m in modes])
+    ax.set_ylabel("windows")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y")
+    ax.set_title("Maneuver windows per mode and split", fontsize=10)
+    return fig

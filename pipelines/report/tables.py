@@ -1,0 +1,114 @@
+"""The report's tables as plain rows, rendered to HTML and to Markdown from the same data."""
+
+from __future__ import annotations
+
+import html
+import math
+from dataclasses import dataclass
+
+import polars as pl
+
+from pipelines.report.figures import mode_label
+
+
+@dataclass
+class Table:
+    header: list[str]
+    rows: list[list[str]]
+    caption: str = ""
+
+    def html(self) -> str:
+        head = "".join(f"<th>{html.escape(h)}</th>" for h in self.header)
+        body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>"
+                       for row in self.rows)
+        cap = f"<caption>{html.escape(self.caption)}</caption>" if self.caption else ""
+        return f"<table>{cap}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+    def markdown(self) -> str:
+        def cell(c: str) -> str:
+            return c.replace("|", "\\|")
+
+        lines = ["| " + " | ".join(cell(h) for h in self.header) + " |",
+                 "|" + "|".join("---" for _ in self.header) + "|"]
+        lines += ["| " + " | ".join(cell(c) for c in row) + " |" for row in self.rows]
+        if self.caption:
+            lines = [f"*{self.caption}*", ""] + lines
+        return "\n".join(lines)
+
+
+def fmt(value, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "—"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def _pm(mean, std) -> str:
+    if mean is None:
+        return "—"
+    return fmt(mean) if std is None else f"{fmt(mean)} ± {fmt(std)}"
+
+
+def results(metrics: pl.DataFrame, mode: str) -> Table:
+    """The paper's table for one mode: alpha | accuracy | precision | cumulative error."""
+    part = metrics.filter(pl.col("mode") == mode)
+    sources = [s for s in ("oracle", "predicted") if s in set(part["mode_source"])]
+    header = ["alpha"]
+    for s in sources:
+        header += [f"accuracy ({s})", f"precision ({s})", f"cum. error m ({s})"]
+    header += ["baseline accuracy", "baseline precision", "n test"]
+    rows = []
+    for alpha in sorted(part["alpha"].unique().to_list(), reverse=True):
+        at = part.filter(pl.col("alpha") == alpha)
+        row = [f"{alpha:.2f}"]
+        for s in sources:
+            r = at.filter(pl.col("mode_source") == s)
+            if r.height == 0:
+                row += ["—"] * 3
+                continue
+            r0 = r.row(0, named=True)
+            row += [fmt(r0["accuracy"], 2), fmt(r0["precision"], 2),
+                    fmt(r0["cumulative_error"], 2)]
+        o = at.filter(pl.col("mode_source") == "oracle").row(0, named=True)
+        row += [_pm(o["baseline_accuracy"], o.get("baseline_accuracy_std")),
+                _pm(o["baseline_precision"], o.get("baseline_precision_std")), str(o["n_test"])]
+        rows.append(row)
+    return Table(header, rows, f"{mode_label(mode)}: held-out metrics per alpha (baseline: "
+                               "uniform random rejection, mean ± std over draws)")
+
+
+def solver(sets: pl.DataFrame) -> Table:
+    part = sets.sort(["mode", "alpha"], descending=[False, True])
+    rows = [[mode_label(r["mode"]), f"{r['alpha']:.2f}", r["method"], f"{r['n_kept']}/{r['n_train']}",
+             fmt(r["objective"], 2), fmt(r["bound"], 2), f"{r['gap']:.2e}", r["status"],
+             fmt(r["seconds"], 2)] for r in part.iter_rows(named=True)]
+    return Table(["mode", "alpha", "method", "kept/train", "size (m·s)", "bound", "gap",
+                  "status", "seconds"], rows, "Every fitted set with its certificate")
+
+
+def intent(intent_metrics: pl.DataFrame) -> Table:
+    keys = [c for c in ("predictor", "classifier", "n_train", "n_test", "accuracy",
+                        "balanced_accuracy", "f1", "roc_auc", "lead_time_p10",
+                        "lead_time_median", "lead_time_p90", "detected", "lane_changes",
+                        "false_alarms_per_minute") if c in intent_metrics.columns]
+    rows = [[fmt(r[k]) for k in keys] for r in intent_metrics.iter_rows(named=True)]
+    return Table(keys, rows, "Intent classifier on the test split (lead times in s)")
+
+
+def dataset(windows: pl.DataFrame | None, frames_summary: dict | None) -> Table:
+    rows = []
+    if frames_summary:
+        rows += [["logs", str(frames_summary["logs"])],
+                 ["drivers (frames)", str(frames_summary["drivers"])],
+                 ["frames (rows)", str(frames_summary["rows"])],
+                 ["hours of driving", fmt(frames_summary["hours"], 2)]]
+    if windows is not None:
+        rows += [["logs with windows", str(windows["log_id"].n_unique())],
+                 ["drivers with windows", str(windows["driver_id"].drop_nulls().n_unique())]]
+        counts = windows.group_by(["mode", "split"]).len().sort(["mode", "split"])
+        for m, s, n in counts.iter_rows():
+            rows.append([f"windows: {mode_label(m)}, {s}", str(n)])
+        rows.append(["window horizon (s)",
+                     fmt(float((windows["x"].list.len()[0] - 1) * windows["dt"][0]), 1)])
+    return Table(["quantity", "value"], rows, "Dataset")

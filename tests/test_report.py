@@ -1,0 +1,153 @@
+"""`ers report` through the CLI on a real run folder: every figure a valid PNG (and SVG), the
+HTML self-contained with no missing file, sections skipped when their input is absent, and the
+report folder replaced whole on a rerun."""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from test_evaluate import driving, nested_tubes, sets_frame, windows_frame
+
+from pipelines import contracts
+from pipelines.evaluate import evaluate, write_evaluation
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+ALPHAS = [1.0, 0.8, 0.6, 0.4, 0.2]
+
+
+def _membership(X, mode, ids, alphas):
+    score = np.abs(X - np.median(X, axis=0)).sum(axis=(1, 2))
+    order = np.argsort(score, kind="stable")
+    rows = []
+    for a in alphas:
+        k = max(1, int(np.ceil(a * len(X) - 1e-9)))
+        kept = np.zeros(len(X), dtype=bool)
+        kept[order[:k]] = True
+        rows += [{"mode": mode, "alpha": a, "window_id": w, "kept": bool(f)}
+                 for w, f in zip(ids, kept)]
+    return rows
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A run folder written by the real stages (sets by pointwise min/max of nested subsets)."""
+    root = tmp_path_factory.mktemp("run")
+    keep, change = driving(60, steps=10, seed=1), driving(60, steps=10, seed=2, lateral=3.5)
+    X = np.concatenate([keep, change])
+    modes = ["lane_keep"] * 60 + ["lane_change"] * 60
+    splits = (["train"] * 40 + ["test"] * 20) * 2
+    ids = [f"w{i:04d}" for i in range(120)]
+    w = windows_frame(X, modes, splits, ids=ids)
+    rng = np.random.default_rng(0)
+    w = w.with_columns(f_gap=pl.Series(np.where(np.array(modes) == "lane_change", 1.0, 0.0)
+                                       + rng.normal(0, 0.3, 120)),
+                       driver_id=pl.Series([f"d{i % 4}" for i in range(120)]))
+    contracts.write_table(w, root / "windows", contracts.WINDOWS)
+    sets = sets_frame({**nested_tubes(keep[:40], "lane_keep", ALPHAS),
+                       **nested_tubes(change[:40], "lane_change", ALPHAS)})
+    contracts.write_table(sets, root / "sets", contracts.SETS)
+    mem = pl.DataFrame(_membership(keep[:40], "lane_keep", ids[:40], ALPHAS)
+                       + _membership(change[:40], "lane_change", ids[60:100], ALPHAS))
+    contracts.write_table(mem, root / "sets" / "membership.parquet", contracts.MEMBERSHIP)
+    model = None
+    try:
+        from pipelines.intent import train_intent
+    except ImportError:
+        train_intent = None
+    if train_intent is not None:
+        model, im, isum = train_intent(w, classifier="logreg", cv_folds=2, seed=0)
+        model.save(root / "intent", metrics=im, summary=isum)
+    metrics, per_window, _ = evaluate(w, sets, model=model, baseline_draws=20)
+    write_evaluation(root / "metrics", metrics, per_window)
+    return root
+
+
+def _check_report(report: Path) -> str:
+    index = report / "index.html"
+    page = index.read_text()
+    figures = sorted((report / "figures").glob("*.png"))
+    assert figures, "no figures written"
+    for png in figures:
+        assert png.read_bytes()[:8] == PNG_MAGIC, png
+        svg = png.with_suffix(".svg")
+        assert svg.is_file() and b"<svg" in svg.read_bytes()[:2000], svg
+    refs = re.findall(r"""(?:src|href)=['"]([^'"]+)['"]""", page)
+    assert refs
+    for ref in refs:
+        if ref.startswith("data:image/png;base64,"):
+            assert base64.b64decode(ref.split(",", 1)[1])[:8] == PNG_MAGIC
+        else:
+            assert not re.match(r"^[a-z]+://", ref), f"external reference {ref}"
+            assert (report / ref).is_file(), f"index.html references missing {ref}"
+    embedded = sum(r.startswith("data:image/png") for r in refs)
+    assert embedded == len(figures)
+    md = (report / "report.md").read_text()
+    for link in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md):
+        assert (report / link).is_file(), link
+    return page
+
+
+def test_report_through_the_cli_has_every_figure_and_no_missing_file(ers, run_dir, tmp_path):
+    out = tmp_path / "report"
+    proc = ers("report", run_dir, "-o", out, "--json")
+    summary = json.loads(proc.stdout)
+    assert Path(summary["index"]) == out / "index.html"
+    page = _check_report(out)
+    names = {p.stem for p in (out / "figures").glob("*.png")}
+    assert {"tradeoff", "area_reduction", "tubes_lane_keep", "tubes_lane_change", "solver",
+            "dataset"} <= names
+    assert set(summary["beats_baseline"]) == {"lane_keep", "lane_change"}
+    for mode in ("lane keeping", "lane changing"):
+        assert f"{mode} (oracle mode), over every alpha &lt; 1" in page
+    md = (out / "report.md").read_text()
+    assert "| alpha | accuracy (oracle) | precision (oracle) | cum. error m (oracle)" in md
+    if (run_dir / "intent").is_dir():
+        assert "intent_confusion" in names
+        assert "predicted" in md
+
+    # A rerun replaces the folder whole: nothing stale survives, nothing is left beside it.
+    (out / "figures" / "stale.png").write_bytes(PNG_MAGIC)
+    ers("report", run_dir, "-o", out, "-q")
+    assert not (out / "figures" / "stale.png").exists()
+    assert (out / "report.md").read_text() == md
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
+
+
+def test_report_without_optional_inputs_skips_those_sections(ers, run_dir, tmp_path):
+    bare = tmp_path / "bare"
+    (bare / "sets").mkdir(parents=True)
+    (bare / "metrics").mkdir()
+    shutil.copy(run_dir / "sets" / "sets.parquet", bare / "sets")
+    shutil.copy(run_dir / "metrics" / "metrics.parquet", bare / "metrics")
+    out = tmp_path / "report"
+    ers("report", bare, "-o", out, "-q")
+    page = _check_report(out)
+    assert "Skipped windows" in page and "Skipped intent" in page
+    assert "Skipped frames" in page
+    assert (out / "figures" / "tubes_lane_keep.png").is_file()  # tubes alone, no trajectories
+
+
+def test_report_refuses_to_replace_a_folder_that_is_not_a_report(ers, run_dir, tmp_path):
+    precious = tmp_path / "data"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("keep me")
+    proc = ers("report", run_dir, "-o", precious, expect=2)
+    assert "not an ers report" in proc.stderr.decode()
+    assert (precious / "notes.txt").read_text() == "keep me"
+
+
+def test_report_without_metrics_exits_2_with_one_line(ers, run_dir, tmp_path):
+    bare = tmp_path / "bare"
+    (bare / "sets").mkdir(parents=True)
+    shutil.copy(run_dir / "sets" / "sets.parquet", bare / "sets")
+    proc = ers("report", bare, "-o", tmp_path / "report", expect=2)
+    lines = proc.stderr.decode().strip().splitlines()
+    assert len(lines) == 1 and "metrics" in lines[0]
+    assert not (tmp_path / "report").exists()
