@@ -95,9 +95,9 @@ def sample_batch(rng: np.random.Generator, subject: Subject, n: int, rate_hz: fl
     v_init = np.column_stack([vdes + u(-6.0, -1.0, n), u(12.0, 22.0, n),
                               np.where(second, u(11.0, 15.0, n), u(12.0, 22.0, n))])
     slows = rng.random(n) < 0.85
-    v_final = np.column_stack([np.where(slows, u(10.0, 14.0, n), u(16.0, 24.0, n)),
-                               u(10.0, 24.0, n),
-                               np.where(second, u(10.0, 15.0, n), u(10.0, 24.0, n))])
+    v_final = np.column_stack([np.where(slows, u(11.0, 14.5, n), u(16.0, 24.0, n)),
+                               u(11.0, 24.0, n),
+                               np.where(second, u(11.0, 15.0, n), u(11.0, 24.0, n))])
     t_change = u(0.0, 12.0, (n, N_TRAFFIC))
     ramp_time = np.maximum(np.abs(v_final - v_init) / u(0.4, 1.5, (n, N_TRAFFIC)), 0.1)
     ego_x0 = u(0.0, 2.0, n)
