@@ -68,7 +68,7 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
             contracts.write_table(metrics, con.stdout, contracts.METRICS)
             where = "stdout"
         else:
-            where = str(write_evaluation(output, metrics, window_metrics))
+            where = str(write_evaluation(output, metrics, window_metrics, summary))
         summary["output"] = where
         con.result(summary, f"scored {sum(summary['n_test'].values())} {s['split']} windows "
                             f"over {metrics.height} (mode, alpha, source) rows; wrote {where}")

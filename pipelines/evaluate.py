@@ -286,6 +286,9 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, sp
                     "mode_agreement": float((used == names.index(group)).mean()),
                 })
 
+    if not metric_rows:
+        raise InputError(f"no {split} window has a mode the sets cover ({', '.join(set_modes)})",
+                         file=windows_source, column="mode")
     metrics = pl.DataFrame(metric_rows, schema_overrides={"precision": pl.Float64})
     base = _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap,
                      windows_source)
@@ -293,6 +296,7 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, sp
     metrics = contracts.validate(metrics, contracts.METRICS).sort(list(contracts.METRICS.sort_by))
     window_metrics = _window_frame(test["window_id"], parts, list(assigned), names)
     summary = _summary(metrics, split, draws, a_lat, tol, time.perf_counter() - started)
+    summary.update(baseline_windows=cap, seed=seed)
     return metrics, window_metrics, summary
 
 
@@ -319,15 +323,26 @@ def _window_frame(ids: pl.Series, parts: dict[str, list[np.ndarray]], sources: l
     return df  # already in contract order: sources, then sorted modes, alphas, window ids
 
 
-def write_evaluation(out_dir: str | Path, metrics: pl.DataFrame, window_metrics: pl.DataFrame
-                     ) -> Path:
+def write_evaluation(out_dir: str | Path, metrics: pl.DataFrame, window_metrics: pl.DataFrame,
+                     summary: dict[str, Any] | None = None) -> Path:
     """Write `OUT/windows.parquet` then `OUT/metrics.parquet`, each atomically; returns the latter.
 
     The main table goes last, so a reader that finds metrics.parquet finds its details too.
+    With `summary` (from `evaluate`), the settings go into the Parquet key-value metadata as
+    `ers.<name>`, so the numbers carry how they were made.
     """
     out = Path(out_dir)
-    contracts.write_table(window_metrics, out / "windows.parquet", contracts.WINDOW_METRICS)
-    return contracts.write_table(metrics, out / "metrics.parquet", contracts.METRICS)
+    meta = None
+    if summary is not None:
+        meta = {f"ers.{k}": str(summary[k]) for k in _SETTINGS if k in summary}
+    contracts.write_table(window_metrics, out / "windows.parquet", contracts.WINDOW_METRICS,
+                          metadata=meta)
+    return contracts.write_table(metrics, out / "metrics.parquet", contracts.METRICS,
+                                 metadata=meta)
+
+
+_SETTINGS = ("split", "lateral_acceleration", "baseline_draws", "baseline_windows", "tolerance",
+             "seed")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -358,6 +373,9 @@ def _tubes(sets: pl.DataFrame, source: str) -> dict[tuple[str, float], _Tube]:
                              column="lower_x")
         w = (float(row["weights_x"]), float(row["weights_y"])) if has_w else (1.0, 1.0)
         key = (row["mode"], float(row["alpha"]))
+        if key[0] not in contracts.MODES:
+            raise InputError(f"unknown mode {key[0]!r}; expected one of "
+                             f"{', '.join(contracts.MODES)}", file=source, row=i, column="mode")
         if key in tubes:
             raise InputError(f"two sets for mode {key[0]} at alpha {key[1]:g}", file=source,
                              row=i, column="alpha")
