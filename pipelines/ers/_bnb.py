@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from pipelines.ers._coords import Coords
-from pipelines.ers._lagrange import Lagrangian
+from pipelines.ers._lagrange import CutEngine, dual
 from pipelines.ers._rank_milp import build
 from pipelines.ers.heuristics import peel, swap_search
 
@@ -43,11 +43,11 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     t0 = time.perf_counter()
     n = C.n
     allowed0 = np.ones(n, bool) if forbidden is None else ~forbidden
-    model = build(C, K, window_rows=False)
+    engine = CutEngine(C, K, build(C, K, window_rows=False))
     best = incumbent.copy()
     ub = C.size(best)
     counter = itertools.count()
-    heap = [(floor, next(counter), np.zeros(n, bool), ~allowed0)]
+    heap = [(floor, next(counter), np.zeros(n, bool), ~allowed0, None)]
     nodes = 0
     finished = True
     pruned_floor = np.inf  # bounds of nodes pruned only because they were within tolerance
@@ -78,16 +78,15 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
         return False
 
     while heap:
-        parent_bound, _, forced, forb = heapq.heappop(heap)
+        parent_bound, _, forced, forb, lam_hint = heapq.heappop(heap)
         if prune(parent_bound):
             continue
         if time.perf_counter() - t0 > time_limit or nodes >= max_nodes:
-            heapq.heappush(heap, (parent_bound, next(counter), forced, forb))
+            heapq.heappush(heap, (parent_bound, next(counter), forced, forb, lam_hint))
             finished = False
             break
         nodes += 1
-        lag = Lagrangian(C, K, forbidden=forb, forced=forced, model=model)
-        bound, _lam, s_lo, s_hi = lag.dual()
+        bound, lam, s_lo, s_hi = dual(engine, forced, forb, lam_hint=lam_hint)
         if not np.isfinite(bound) and bound > 0:
             continue  # infeasible under the fixings
         bound = max(bound, parent_bound)
@@ -115,8 +114,8 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
         f_out[i] = True
         f_in = forced.copy()
         f_in[i] = True
-        heapq.heappush(heap, (bound, next(counter), forced, f_out))
-        heapq.heappush(heap, (bound, next(counter), f_in, forb))
+        heapq.heappush(heap, (bound, next(counter), forced, f_out, lam))
+        heapq.heappush(heap, (bound, next(counter), f_in, forb, lam))
     bounds = [b for b, *_ in heap] if not finished else []
     bound = min([ub, pruned_floor, *bounds])
     return best, max(bound, floor) if bound > -np.inf else floor, nodes, finished

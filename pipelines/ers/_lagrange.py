@@ -5,6 +5,11 @@ closed sets of the rank formulation (kept trajectory => its rank links), a max-w
 i.e. one s-t min cut. The dual function L(lam) = offset + lam K + min(...) is concave and
 piecewise linear; its maximum equals the LP relaxation's bound, and the minimal minimisers
 S(lam) grow with lam, each an exact optimum for its own size |S(lam)|.
+
+One graph serves every multiplier and every branch-and-bound node: lam and the fixings only
+change the terminal capacities of the trajectory nodes, and Boykov-Kolmogorov max flow reuses
+its search trees across such changes (Kohli and Torr's dynamic cuts), several times faster
+than a fresh cut.
 """
 
 from __future__ import annotations
@@ -16,93 +21,147 @@ from pipelines.ers._coords import Coords
 from pipelines.ers._rank_milp import RankModel, build
 
 
-class Lagrangian:
-    """Min cuts of one rank model; forbidden / forced trajectories fixed by column bounds."""
+class CutEngine:
+    """Min cuts of one rank model under changing multiplier and fixings."""
 
-    def __init__(self, C: Coords, K: int, *, forbidden: np.ndarray | None = None,
-                 forced: np.ndarray | None = None, model: RankModel | None = None):
-        self.C = C
-        self.K = K
+    def __init__(self, C: Coords, K: int, model: RankModel | None = None):
         m = model if model is not None else build(C, K, window_rows=False)
-        self.model = m
-        n = C.n
-        self.n = n
-        lo = m.col_lo[:n].copy()
-        up = m.col_up[:n].copy()
-        if forbidden is not None:
-            up[forbidden] = 0.0
-            lo[forbidden] = 0.0
-        if forced is not None:
-            lo[forced & (up > 0)] = 1.0
-        self.fixed_in = lo > 0.5
-        self.fixed_out = up < 0.5
-        self.free = ~self.fixed_in & ~self.fixed_out
-        # two-entry rows of the model are implications x - y <= 0: edge x -> y, infinite
-        rows = len(m.row_lo) - 1  # last row is the cardinality row
-        a = m.index[: 2 * rows : 2]
-        b = m.index[1 : 2 * rows : 2]
-        self.big = float(m.cost.sum() + 1.0) * 4.0 + 1.0
-        self.edges = (a.astype(np.int32), b.astype(np.int32))
+        self.C, self.K, self.model = C, K, m
+        self.n = n = C.n
+        rows = len(m.row_lo) - 1  # two-entry rows are implications x - y <= 0: edge x -> y
+        a = m.index[: 2 * rows : 2].astype(np.int32)
+        b = m.index[1 : 2 * rows : 2].astype(np.int32)
         self.cost = m.cost
-        self.n_col = m.n_col
+        self.big = float(m.cost.sum()) * 4.0 + 1.0
+        self.always = m.col_lo[:n] > 0.5  # kept in every optimum (no rank link to pay for)
+        self._edges = (a, b)
+        self.cuts = 0
+        self.rebuilds = 0
+        self._nodes = np.arange(m.n_col, dtype=np.int32)
+        self._reset()
 
-    def _graph(self):
-        g = maxflow.Graph[float](self.n_col, len(self.edges[0]))
-        g.add_nodes(self.n_col)
-        a, b = self.edges
+    def _reset(self) -> None:
+        m, n = self.model, self.n
+        a, b = self._edges
+        g = maxflow.Graph[float](m.n_col, len(a))
+        g.add_nodes(m.n_col)
         g.add_edges(a, b, np.full(len(a), self.big), np.zeros(len(a)))
-        return g
+        chain = self._nodes[n:]
+        g.add_grid_tedges(chain, np.zeros(len(chain)), self.cost[n:])
+        self.g = g
+        self.net = np.zeros(n)  # source minus sink capacity of each trajectory node
+        self.tot_s = np.zeros(n)  # capacities added so far, source and sink side
+        self.tot_t = np.zeros(n)
+        self.fresh = True
 
-    def cut(self, lam: float) -> tuple[float, np.ndarray, np.ndarray]:
-        """(value of min f(S) - lam|S| incl. offset, kept mask, column selection)."""
-        g = self._graph()
+    def cut(self, lam: float, forced: np.ndarray, forbidden: np.ndarray
+            ) -> tuple[float, np.ndarray]:
+        """(min over closed sets of offset + cost - lam |S|, the minimal minimiser's kept mask)."""
         n = self.n
-        src = np.zeros(self.n_col)
-        snk = self.cost.copy()
-        src[:n][self.free] = lam
-        src[:n][self.fixed_in] = self.big
-        snk[:n][self.fixed_out] = self.big
-        nodes = np.arange(self.n_col, dtype=np.int32)
-        g.add_grid_tedges(nodes, src, snk)
-        g.maxflow()
-        sel = ~g.get_grid_segments(nodes)
-        kept = sel[:n].copy()
+        want = np.full(n, float(lam))
+        want[forced | self.always] = self.big
+        want[forbidden] = 0.0
+        for attempt in range(2):
+            reuse = not self.fresh
+            delta = want - self.net
+            ch = np.flatnonzero(delta != 0.0).astype(np.int32)
+            if len(ch):
+                d = delta[ch]
+                ds, dt = np.maximum(d, 0.0), np.maximum(-d, 0.0)
+                self.g.add_grid_tedges(ch, ds, dt)
+                self.tot_s[ch] += ds
+                self.tot_t[ch] += dt
+                if reuse:
+                    self.g.mark_grid_nodes(ch)
+                self.net = want
+            flow = self.g.maxflow(reuse_trees=reuse)
+            self.fresh = False
+            self.cuts += 1
+            sel = ~self.g.get_grid_segments(self._nodes)
+            # nodes in neither search tree are reported on the source side; a forbidden
+            # trajectory among them has no profit and is dropped (the cut stays minimal)
+            sel[:n] &= ~forbidden
+            kept = sel[:n]
+            # max flow = min cut certifies the cut; tree reuse after capacity changes can
+            # leave a stale segmentation, and then a fresh graph decides
+            cut = (float(self.tot_s[~kept].sum()) + float(self.tot_t[kept].sum())
+                   + float(self.cost[n:][sel[n:]].sum()))
+            if not reuse or abs(cut - flow) <= 1e-9 * max(1.0, abs(flow)):
+                break
+            self.rebuilds += 1
+            self._reset()
+        kept = kept.copy()
         value = self.model.offset + float(self.cost[sel].sum()) - lam * float(kept.sum())
-        return value, kept, sel
+        return value, kept
 
-    def dual(self, *, lam_hint: float | None = None, max_iter: int = 60):
-        """Maximise L over lam. Returns (bound, lam, S_below, S_above): the nested cut sets
-        either side of the optimal multiplier (|S_below| <= K <= |S_above|)."""
-        K = self.K
-        v0, s_lo, _ = self.cut(0.0)
-        f_lo, n_lo = v0, int(s_lo.sum())
-        if n_lo >= K:
-            return v0, 0.0, s_lo, s_lo
-        lam_hi = self.big / 8.0
-        vh, s_hi, _ = self.cut(lam_hi)
-        n_hi = int(s_hi.sum())
-        f_hi = vh + lam_hi * n_hi
-        if n_hi < K:  # infeasible under the fixings
-            return np.inf, lam_hi, s_hi, s_hi
-        f_lo = v0  # at lam = 0 the value is f(S_lo)
-        best = (-np.inf, 0.0)
-        for _ in range(max_iter):
-            if n_hi == n_lo:
+
+def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
+         lam_hint: float | None = None, max_iter: int = 60):
+    """Maximise L over lam under the fixings.
+
+    Returns (bound, lam, S_below, S_above): the nested cut sets either side of the optimal
+    multiplier (|S_below| <= K <= |S_above|); bound is +inf when the fixings are infeasible.
+    """
+    K = engine.K
+    n_allowed = int((~forbidden).sum())
+    if n_allowed < K:
+        empty = np.zeros(engine.n, bool)
+        return np.inf, 0.0, empty, empty
+
+    def at(lam):
+        v, s = engine.cut(lam, forced, forbidden)
+        ns = int(s.sum())
+        return v, s, ns, v + lam * ns  # value, set, size, f(S) (model value of S)
+
+    lo = hi = None
+    if lam_hint is not None and lam_hint > 0:
+        v, s, ns, fs = at(lam_hint)
+        if ns == K:
+            return v + lam_hint * K, lam_hint, s, s
+        if ns > K:
+            hi = (lam_hint, s, ns, fs)
+        else:
+            lo = (lam_hint, s, ns, fs)
+    if lo is None:
+        lam = 0.0 if hi is None else hi[0] * 0.5
+        while True:
+            v, s, ns, fs = at(lam)
+            if ns <= K or lam == 0.0:
                 break
-            lam = (f_hi - f_lo) / (n_hi - n_lo)
-            v, s, _ = self.cut(lam)
-            ns = int(s.sum())
-            fs = v + lam * ns
-            L = v + lam * K
-            if L > best[0]:
-                best = (L, lam)
-            line = f_lo - lam * n_lo + lam * K  # both lines meet here
-            if v >= f_lo - lam * n_lo - 1e-12 * max(1.0, abs(line)):
+            hi = (lam, s, ns, fs)
+            lam = 0.0 if lam < 1e-9 else lam * 0.25
+        if ns >= K:  # even lam = 0 keeps K: the minimal closure is optimal
+            return fs, lam, s, s
+        lo = (lam, s, ns, fs)
+    if hi is None:
+        lam = max(lo[0] * 2.0, 1e-3)
+        while True:
+            v, s, ns, fs = at(lam)
+            if ns >= K or lam >= engine.big:
                 break
-            if ns >= K:
-                s_hi, f_hi, n_hi = s, fs, ns
-                if ns == K:
-                    break
-            else:
-                s_lo, f_lo, n_lo = s, fs, ns
-        return best[0], best[1], s_lo, s_hi
+            lo = (lam, s, ns, fs)
+            lam = min(lam * 4.0, engine.big)
+        if ns < K:
+            empty = np.zeros(engine.n, bool)
+            return np.inf, lam, empty, empty
+        if ns == K:
+            return fs, lam, s, s
+        hi = (lam, s, ns, fs)
+    best = (-np.inf, lo[0])
+    for _ in range(max_iter):
+        (_, _, n_lo, f_lo), (_, _, n_hi, f_hi) = lo, hi
+        lam = (f_hi - f_lo) / (n_hi - n_lo)
+        line = f_lo + lam * (K - n_lo)
+        v, s, ns, fs = at(lam)
+        L = v + lam * K
+        if L > best[0]:
+            best = (L, lam)
+        if ns == K:
+            return L, lam, s, s
+        if L >= line - 1e-12 * max(1.0, abs(line)):
+            break
+        if ns > K:
+            hi = (lam, s, ns, fs)
+        else:
+            lo = (lam, s, ns, fs)
+    return best[0], best[1], lo[1], hi[1]
