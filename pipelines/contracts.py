@@ -334,6 +334,16 @@ def output_file(dest: str | Path, contract: Contract) -> Path:
     return dest if dest.suffix == ".parquet" else dest / contract.file_name
 
 
+def _file_mode() -> int:
+    """The mode a plain `open()` would give a new file (mkstemp's 0600 honours no umask)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+_FILE_MODE = _file_mode()
+
+
 def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
                          metadata: dict[str, str] | None = None) -> None:
     """Write `df` to `path` through a temporary file in the same folder, fsync, rename."""
@@ -341,6 +351,7 @@ def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as fh:
             df.write_parquet(fh, metadata=metadata)
             fh.flush()
@@ -357,6 +368,7 @@ def write_bytes_atomic(data: bytes, path: str | Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
