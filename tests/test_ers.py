@@ -99,11 +99,22 @@ def test_alpha_one_keeps_everything():
 
 
 def test_time_limit_reports_certified_gap():
-    X = lane_keeping(120, 30, seed=2)
-    t = fit_tube(X, 0.3, time_limit=0.2)
-    _check_tube(X, t, n_keep(0.3, 120), 0.1, (1.0, 1.0))
+    X = lane_keeping(300, 30, seed=2)
+    t = fit_tube(X, 0.7, time_limit=0.05)
+    _check_tube(X, t, n_keep(0.7, 300), 0.1, (1.0, 1.0))
     assert t.status in ("time_limit", "optimal")
     assert 0.0 <= t.gap <= 1.0
+    assert t.seconds < 5.0
+
+
+def test_small_alpha_on_many_trajectories_reports_its_gap():
+    X = lane_keeping(120, 30, seed=2)
+    t = fit_tube(X, 0.3, time_limit=5.0)
+    _check_tube(X, t, n_keep(0.3, 120), 0.1, (1.0, 1.0))
+    greedy = fit_tube(X, 0.3, method="greedy")
+    assert t.objective <= greedy.objective + TOL
+    assert t.status in ("heuristic", "time_limit", "optimal")
+    assert t.gap == pytest.approx((t.objective - t.bound) / t.objective)
 
 
 @pytest.mark.parametrize("bad, msg", [

@@ -19,6 +19,8 @@ from pipelines.ers._lagrange import CutEngine, dual
 from pipelines.ers._rank_milp import build
 from pipelines.ers.heuristics import peel, swap_search
 
+WEAK_MIN_N = 40  # below this many trajectories the search finishes even on weak bounds
+
 
 def _grow(C: Coords, kept: np.ndarray, K: int, allowed: np.ndarray) -> np.ndarray:
     """Add the cheapest trajectories one by one until K are kept."""
@@ -34,8 +36,12 @@ def _grow(C: Coords, kept: np.ndarray, K: int, allowed: np.ndarray) -> np.ndarra
 
 def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: float,
                      mip_gap: float, forbidden: np.ndarray | None = None, floor: float = -np.inf,
-                     max_nodes: int = 1_000_000):
-    """(kept, bound, nodes, finished): best-first search; `floor` is a bound known already.
+                     give_up_weak: bool = True, max_nodes: int = 1_000_000):
+    """(kept, bound, nodes, outcome): best-first search; `floor` is a bound known already.
+
+    outcome is `optimal`, `time_limit`, or `weak_bound` when the root bound is no better than
+    `floor`, K < N/2 and N > WEAK_MIN_N: there the Lagrangian stays weak all the way down and
+    the search would only burn its time limit.
 
     The bound returned is the smallest bound of any node left open or pruned only by the gap
     tolerance, so it is a proven lower bound on the optimum of the allowed region.
@@ -86,10 +92,17 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
             finished = False
             break
         nodes += 1
-        bound, lam, s_lo, s_hi = dual(engine, forced, forb, lam_hint=lam_hint)
+        bound, lam, s_lo, s_hi = dual(engine, forced, forb, lam_hint=lam_hint,
+                                      enough=ub - tol())
         if not np.isfinite(bound) and bound > 0:
             continue  # infeasible under the fixings
+        if nodes == 1 and give_up_weak and bound <= floor and K < n / 2 and n > WEAK_MIN_N:
+            # the Lagrangian is no stronger than the bound already known (small K): search
+            # on it cannot close the gap, so leave the incumbent and the known bound
+            return best, floor, nodes, "weak_bound"
         bound = max(bound, parent_bound)
+        if prune(bound):
+            continue
         allowed = ~forb
         try_primal(s_hi, allowed)
         if s_lo is not s_hi:
@@ -105,11 +118,13 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
             frac = np.flatnonzero(allowed & ~forced)
         if len(frac) == 0:
             continue
-        # branch on the fractional trajectory that widens the tube of s_lo the most
+        # branch on the fractional trajectory of median widening cost: extreme ones are
+        # settled by their own bounds, median ones split the search most evenly (measured
+        # against widest-first and cheapest-first in benchmarks/solver.py instances)
         sub = C.V[s_lo] if s_lo.any() else C.V[s_hi]
         hi, lo = sub.max(axis=0), sub.min(axis=0)
         add = (np.maximum(C.V[frac] - hi, 0) + np.maximum(lo - C.V[frac], 0)) @ C.c
-        i = int(frac[int(np.argmax(add))])
+        i = int(frac[np.argsort(add, kind="stable")[len(add) // 2]])
         f_out = forb.copy()
         f_out[i] = True
         f_in = forced.copy()
@@ -118,4 +133,5 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
         heapq.heappush(heap, (bound, next(counter), f_in, forb, lam))
     bounds = [b for b, *_ in heap] if not finished else []
     bound = min([ub, pruned_floor, *bounds])
-    return best, max(bound, floor) if bound > -np.inf else floor, nodes, finished
+    bound = max(bound, floor) if bound > -np.inf else floor
+    return best, bound, nodes, "optimal" if finished else "time_limit"

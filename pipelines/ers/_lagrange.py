@@ -96,11 +96,12 @@ class CutEngine:
 
 
 def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
-         lam_hint: float | None = None, max_iter: int = 60):
+         lam_hint: float | None = None, enough: float = np.inf, max_iter: int = 60):
     """Maximise L over lam under the fixings.
 
     Returns (bound, lam, S_below, S_above): the nested cut sets either side of the optimal
     multiplier (|S_below| <= K <= |S_above|); bound is +inf when the fixings are infeasible.
+    The search stops as soon as a bound reaches `enough` (the node can be pruned).
     """
     K = engine.K
     n_allowed = int((~forbidden).sum())
@@ -116,7 +117,7 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
     lo = hi = None
     if lam_hint is not None and lam_hint > 0:
         v, s, ns, fs = at(lam_hint)
-        if ns == K:
+        if ns == K or v + lam_hint * K >= enough:
             return v + lam_hint * K, lam_hint, s, s
         if ns > K:
             hi = (lam_hint, s, ns, fs)
@@ -156,7 +157,7 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
         L = v + lam * K
         if L > best[0]:
             best = (L, lam)
-        if ns == K:
+        if ns == K or L >= enough:
             return L, lam, s, s
         if L >= line - 1e-12 * max(1.0, abs(line)):
             break

@@ -135,3 +135,45 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
         kept[best[1]] = False
         kept[best[2]] = True
     return kept
+
+
+def grow(C: Coords, K: int, seed: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
+    """From the `seed` mask, add the trajectory that widens the tube least until K are kept."""
+    kept = seed.copy()
+    pool = np.ones(C.n, bool) if allowed is None else allowed.copy()
+    sub = C.V[kept]
+    hi, lo = sub.max(axis=0), sub.min(axis=0)
+    cand = np.flatnonzero(pool & ~kept)
+    Vc = C.V[cand]
+    for _ in range(K - int(kept.sum())):
+        add = (np.maximum(Vc - hi, 0.0) + np.maximum(lo - Vc, 0.0)) @ C.c
+        j = int(np.argmin(add))
+        kept[cand[j]] = True
+        hi = np.maximum(hi, Vc[j])
+        lo = np.minimum(lo, Vc[j])
+        cand = np.delete(cand, j)
+        Vc = np.delete(Vc, j, axis=0)
+    return kept
+
+
+def seeds(C: Coords, count: int, allowed: np.ndarray | None = None) -> np.ndarray:
+    """Central trajectories: smallest weighted L1 distance to the coordinatewise median."""
+    pool = np.flatnonzero(np.ones(C.n, bool) if allowed is None else allowed)
+    V = C.V[pool]
+    dist = np.abs(V - np.median(V, axis=0)) @ C.c
+    return pool[np.argsort(dist)[:count]]
+
+
+def multi_start(C: Coords, K: int, *, starts: int = 8, allowed: np.ndarray | None = None,
+                incumbent: np.ndarray | None = None) -> np.ndarray:
+    """Best of growth from several central seeds, each polished by swap search."""
+    best = incumbent
+    best_val = np.inf if best is None else C.size(best)
+    for s in seeds(C, starts, allowed):
+        m = np.zeros(C.n, bool)
+        m[s] = True
+        cand = swap_search(C, grow(C, K, m, allowed), allowed=allowed)
+        v = C.size(cand)
+        if v < best_val - 1e-12:
+            best, best_val = cand, v
+    return best

@@ -15,12 +15,13 @@ import numpy as np
 from pipelines.errors import UsageError
 from pipelines.ers._bnb import branch_and_bound
 from pipelines.ers._coords import Coords, make_coords
-from pipelines.ers.bounds import separable_bound
+from pipelines.ers.bounds import lagrangian_bound, separable_bound
 from pipelines.ers.exact import solve_rank_milp
-from pipelines.ers.heuristics import peel, swap_search
+from pipelines.ers.heuristics import multi_start, peel, swap_search
 from pipelines.ers.problem import Tube, check_trajectories, n_keep, relative_gap, tube_of, tube_size
 
 METHODS = ("exact", "greedy", "nested", "paper-milp", "leave-k-out")
+MULTI_START_BELOW = 0.6  # below this kept fraction peeling alone gives poor incumbents
 
 
 def _check_method(method: str) -> None:
@@ -54,38 +55,47 @@ def _check_weights(weights) -> tuple[float, float]:
     return w
 
 
-def _solve_one(C: Coords, K: int, start: np.ndarray | None, *, method: str, time_limit: float,
+def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: float,
                mip_gap: float, seed: int, allowed: np.ndarray | None = None,
                engine: str = "bnb") -> tuple[np.ndarray, float, str, int]:
-    """(kept, bound, status, nodes) on prepared coordinates."""
+    """(kept, bound, status, nodes) on prepared coordinates; `starts` are masks to peel from."""
+    t0 = time.perf_counter()
     n = C.n
     forbidden = None if allowed is None else ~allowed
-    if K >= n or C.d == 0:
-        kept = np.ones(n, dtype=bool) if start is None or K >= n else start
-        if C.d == 0:
-            kept = np.zeros(n, dtype=bool)
-            kept[np.flatnonzero(allowed if allowed is not None else np.ones(n, bool))[:K]] = True
-        return kept, C.size(kept), "optimal", 0
-    if start is None or start.sum() < K:
-        base = allowed if allowed is not None else None
-        start = peel(C, K, base)
-    elif start.sum() > K:
-        start = peel(C, K, start)
-    kept = swap_search(C, start, allowed=allowed)
+    pool = np.ones(n, bool) if allowed is None else allowed
+    if C.d == 0:
+        kept = np.zeros(n, dtype=bool)
+        kept[np.flatnonzero(pool)[:K]] = True
+        return kept, 0.0, "optimal", 0
+    if K >= n:
+        return np.ones(n, dtype=bool), C.size(np.ones(n, dtype=bool)), "optimal", 0
+    kept, obj = None, np.inf
+    for start in [pool, *starts]:
+        if start is None or start.sum() < K or (start & ~pool).any():
+            continue
+        cand = swap_search(C, peel(C, K, start), allowed=allowed)
+        val = C.size(cand)
+        if val < obj - 1e-12:
+            kept, obj = cand, val
+    if method != "greedy" and K <= MULTI_START_BELOW * n:
+        kept = multi_start(C, K, starts=8, allowed=allowed, incumbent=kept)
+        obj = C.size(kept)
     bound = separable_bound(C, K)
-    obj = C.size(kept)
     if method == "greedy" or relative_gap(obj, bound) <= mip_gap:
         return kept, bound, "heuristic", 0
+    left = max(time_limit - (time.perf_counter() - t0), 1e-3)
     if engine == "highs":
         kept_m, bound_m, nodes, finished = solve_rank_milp(
-            C, K, kept, time_limit=time_limit, mip_gap=mip_gap, seed=seed, forbidden=forbidden)
+            C, K, kept, time_limit=left, mip_gap=mip_gap, seed=seed, forbidden=forbidden)
+        outcome = "optimal" if finished else "time_limit"
     else:
-        kept_m, bound_m, nodes, finished = branch_and_bound(
-            C, K, kept, time_limit=time_limit, mip_gap=mip_gap, forbidden=forbidden,
+        kept_m, bound_m, nodes, outcome = branch_and_bound(
+            C, K, kept, time_limit=left, mip_gap=mip_gap, forbidden=forbidden,
             floor=bound if allowed is None else -np.inf)
     if allowed is None:
         bound = max(bound, bound_m)
-    return kept_m, bound, ("optimal" if finished else "time_limit"), nodes
+    status = {"optimal": "optimal", "time_limit": "time_limit"}.get(outcome, "heuristic")
+    return kept_m, bound, status, nodes
 
 
 def fit_tube(X, alpha: float, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "exact",
@@ -132,34 +142,28 @@ def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "e
                 progress(done + 1, len(order))
         return out  # type: ignore[return-value]
     C = make_coords(X, dt, weights)
-    t_prep = time.perf_counter()
-    record = {K: None for K in set(Ks)}
-    if warm_start is None:
-        peel(C, min(Ks), record=record)
-    t_prep = time.perf_counter() - t_prep
+    start_mask = None
+    if warm_start is not None:
+        start_mask = np.asarray(warm_start, dtype=bool)
+        if start_mask.shape != (n,):
+            raise UsageError(f"warm_start must be a boolean mask of length {n}")
     prev: np.ndarray | None = None
     for done, i in enumerate(order):
         t0 = time.perf_counter()
         K = Ks[i]
-        if warm_start is not None:
-            start = np.asarray(warm_start, dtype=bool)
-            if start.shape != (n,):
-                raise UsageError(f"warm_start must be a boolean mask of length {n}")
-        else:
-            start = record[K]
-            if prev is not None and prev.sum() >= K:
-                alt = peel(C, K, prev)
-                if start is None or C.size(alt) < C.size(start):
-                    start = alt
-        allowed = prev if (method == "nested" and prev is not None) else None
-        if allowed is not None:
-            start = peel(C, K, prev)
+        nested = method == "nested" and prev is not None
+        allowed = prev if nested else None
+        starts = [prev] + ([start_mask] if start_mask is not None else [])
         kept, bound, status, nodes = _solve_one(
-            C, K, start, method="greedy" if method == "greedy" else "exact",
+            C, K, starts, method="greedy" if method == "greedy" else "exact",
             time_limit=time_limit, mip_gap=mip_gap, seed=seed, allowed=allowed)
-        if method == "greedy" or (method == "nested" and allowed is not None):
-            status = "heuristic" if status != "time_limit" else status
-        seconds = time.perf_counter() - t0 + (t_prep if done == 0 else 0.0)
+        if nested:
+            # the restricted optimum proves nothing about the unrestricted problem
+            bound = max(separable_bound(C, K), lagrangian_bound(C, K))
+            status = "time_limit" if status == "time_limit" else "heuristic"
+        elif method == "greedy":
+            status = "heuristic"
+        seconds = time.perf_counter() - t0
         out[i] = _tube(X, dt, weights, kept, bound, status, seconds, nodes, method, mip_gap)
         prev = kept
         if progress:
