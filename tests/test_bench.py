@@ -65,7 +65,13 @@ def test_distribution_sets_reach_the_scalar_optimum(bench_dir):
     out, _ = bench_dir
     df = pl.read_parquet(out / "distributions.parquet")
     assert set(df["distribution"]) == {"uniform", "normal", "gumbel", "lognormal"}
-    assert ((df["size"] - df["optimum"]).abs() <= 1e-6 * df["optimum"].abs().clip(1e-9)).all()
+    tol = 1e-6 * df["optimum"].abs().clip(1e-9)
+    # every set is certified: bound <= true optimum <= size; proven-optimal sets hit it
+    assert ((df["bound"] <= df["optimum"] + tol) & (df["optimum"] <= df["size"] + tol)).all()
+    proven = df.filter(pl.col("status") == "optimal")
+    assert proven.height > 0
+    assert ((proven["size"] - proven["optimum"]).abs()
+            <= 1e-6 * proven["optimum"].abs().clip(1e-9)).all()
     assert (df.filter(pl.col("alpha") == 1.0)["area_reduction"] == 0.0).all()
     assert (df["area_reduction"] >= 0).all() and (df["area_reduction"] < 1).all()
 

@@ -22,13 +22,21 @@ Fit = Callable[..., Tube]
 
 
 @lru_cache(maxsize=1)
-def exact_fit() -> Fit | None:
+def _entry_points() -> tuple[Fit, Callable[..., list[Tube]]] | None:
     try:
-        from pipelines.ers import fit_tube
-    except ImportError as exc:
-        log.warning("exact solver unavailable (%s); benchmarks run without it", exc)
-        return None
-    return fit_tube
+        from pipelines.ers import fit_grid, fit_tube
+    except ImportError:
+        try:  # the package's __init__ may not re-export them yet
+            from pipelines.ers.solve import fit_grid, fit_tube
+        except ImportError as exc:
+            log.warning("exact solver unavailable (%s); benchmarks run without it", exc)
+            return None
+    return fit_tube, fit_grid
+
+
+def exact_fit() -> Fit | None:
+    found = _entry_points()
+    return None if found is None else found[0]
 
 
 def single_fit() -> Fit:
@@ -53,16 +61,19 @@ def fit_one(method: str, X: np.ndarray, alpha: float, *, dt: float, time_limit: 
 
 
 def fit_alpha_grid(X: np.ndarray, alphas: Sequence[float], *, dt: float, time_limit: float,
-                   mip_gap: float) -> list[Tube]:
-    """The exact solver's whole-grid entry point, results in the order of `alphas`."""
-    try:
-        from pipelines.ers import fit_grid
-    except ImportError:
-        fit = exact_fit() or paper_milp
-        return [fit(X, a, dt=dt, weights=(1.0, 1.0), time_limit=time_limit, mip_gap=mip_gap)
-                for a in alphas]
-    out = fit_grid(X, list(alphas), dt=dt, weights=(1.0, 1.0), time_limit=time_limit,
-                   mip_gap=mip_gap)
+                   mip_gap: float, method: str = "exact") -> list[Tube] | None:
+    """The solver's whole-grid entry point, results in the order of `alphas`.
+
+    Without the exact solver, `exact` falls back to the paper's MILP alpha by alpha; any other
+    method is then unavailable (None).
+    """
+    found = _entry_points()
+    if found is None:
+        if method != "exact":
+            return None
+        return [paper_milp(X, a, dt=dt, time_limit=time_limit, mip_gap=mip_gap) for a in alphas]
+    out = found[1](X, list(alphas), dt=dt, weights=(1.0, 1.0), method=method,
+                   time_limit=time_limit, mip_gap=mip_gap)
     if isinstance(out, Mapping):
         return [out[a] for a in alphas]
     return list(out)

@@ -8,6 +8,8 @@ ratio `1 - alpha` shows where rejecting more stops paying (the paper's Figure "C
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 import polars as pl
 
@@ -50,13 +52,18 @@ def run(section: Section, s: BenchSettings, seed: int, progress=None) -> pl.Data
 
 def _report(section: Section, df: pl.DataFrame, s: BenchSettings, seed: int) -> None:
     err = ((df["size"] - df["optimum"]).abs() / df["optimum"].clip(lower_bound=1e-12)).max()
+    off = df.filter(pl.col("status") != "optimal")
+    unproven = (f" ({off.height} sets not proven optimal, largest certified gap "
+                f"{off['gap'].max():.1%}, at alpha {off.sort('gap')['alpha'][-1]:g})"
+                if off.height else "")
     section.text(
         f"N = {s.distribution_n} samples per draw, {s.repeats} draws per distribution, seed "
         f"{seed}; {df.height} sets fitted with `{df['method'][0]}`. Each sample is a one-step "
         f"trajectory (origin, then (0, value)) with dt = 1, so a set's size is its interval "
         f"length. Largest relative difference to the scalar optimum (shortest interval holding "
         f"ceil(alpha N) samples): {err:.2e}; statuses: "
-        f"{', '.join(sorted(set(df['status'])))}."
+        f"{', '.join(f'{k} {v}' for k, v in sorted(Counter(df['status']).items()))}"
+        f"{unproven}."
     )
     summary = (df.group_by("distribution", "alpha")
                .agg(pl.col("area_reduction").mean().alias("mean"),

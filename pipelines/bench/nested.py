@@ -43,21 +43,33 @@ def run(section: Section, s: BenchSettings, seed: int, progress=None) -> pl.Data
     alphas = sorted(set(s.nested_alphas), reverse=True)
     X = lane_keeping(s.nested_n, s.timing_steps, dt=DT, seed=instance_seed(seed, s.nested_n))
     kw = {"dt": DT, "weights": (1.0, 1.0), "time_limit": s.time_limit, "mip_gap": s.mip_gap}
-    chained = chained_sweep(fit, X, alphas, **kw)
+    start = time.perf_counter()
+    product = fit_alpha_grid(X, alphas, dt=DT, time_limit=s.time_limit, mip_gap=s.mip_gap,
+                             method="nested")
+    if product is not None:  # the product's own chained sweep (`ers fit --method nested`)
+        chained = [(a, t, t.kept) for a, t in zip(alphas, product)]
+        chained_impl = "fit_grid(method='nested')"
+    else:
+        chained = chained_sweep(fit, X, alphas, **kw)
+        chained_impl = "chained_sweep over the paper's MILP"
+    chained_total = time.perf_counter() - start
     if progress:
         progress(1, 3)
+    start = time.perf_counter()
     independent = [fit(X, a, **kw) for a in alphas]
+    independent_total = time.perf_counter() - start
     if progress:
         progress(2, 3)
     start = time.perf_counter()
     grid = fit_alpha_grid(X, alphas, dt=DT, time_limit=s.time_limit, mip_gap=s.mip_gap)
-    grid_seconds = time.perf_counter() - start
+    grid_total = time.perf_counter() - start
     if progress:
         progress(3, 3)
     rows = []
     for (alpha, c, _), e, g in zip(chained, independent, grid):
         rows.append({
             "n": s.nested_n, "steps": s.timing_steps, "alpha": alpha, "method": e.method,
+            "chained_impl": chained_impl,
             "chained_size": c.objective, "chained_seconds": c.seconds, "chained_status": c.status,
             "independent_size": e.objective, "independent_bound": e.bound,
             "independent_seconds": e.seconds, "independent_status": e.status,
@@ -66,19 +78,20 @@ def run(section: Section, s: BenchSettings, seed: int, progress=None) -> pl.Data
             "gap_to_bound": (c.objective - e.bound) / c.objective if c.objective > 0 else 0.0,
         })
     df = pl.DataFrame(rows)
-    nested_ok = all(set(np.flatnonzero(b)) <= set(np.flatnonzero(a))
-                    for (_, _, a), (_, _, b) in itertools.pairwise(chained))
-    _report(section, df, s, seed, grid_seconds, nested_ok)
+    nested_ok = all(not (b & ~a).any() for (_, _, a), (_, _, b) in itertools.pairwise(chained))
+    totals = {"chained": chained_total, "independent": independent_total, "grid": grid_total}
+    _report(section, df, s, seed, totals, nested_ok, chained_impl)
     return df
 
 
-def _report(section, df, s, seed, grid_seconds, nested_ok) -> None:
-    tc, ti = df["chained_seconds"].sum(), df["independent_seconds"].sum()
+def _report(section, df, s, seed, totals, nested_ok, chained_impl) -> None:
+    tc, ti = totals["chained"], totals["independent"]
     section.text(
         f"Lane-keeping-like trajectories, N = {s.nested_n}, {s.timing_steps} steps, seed {seed}, "
-        f"solver `{df['method'][0]}`, limit {s.time_limit:g} s per solve. Chained sweep "
-        f"{tc:.3g} s in total, independent solves {ti:.3g} s (ratio independent / chained "
-        f"{ti / max(tc, 1e-9):.2f}), the solver's grid entry point {grid_seconds:.3g} s. "
+        f"limit {s.time_limit:g} s per solve. Chained sweep: {chained_impl}; independent: "
+        f"`{df['method'][0]}` alpha by alpha. Wall time of the whole grid: chained {tc:.3g} s, "
+        f"independent {ti:.3g} s (ratio independent / chained {ti / max(tc, 1e-9):.2f}), the "
+        f"exact grid entry point `fit_grid` {totals['grid']:.3g} s. "
         f"Chained sets nested: {'yes' if nested_ok else 'NO'}; largest size gap of the chained "
         f"sweep to the optimum: {df['size_gap'].max():.2%}."
     )
