@@ -51,8 +51,10 @@ def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver,
                                                                        contracts.FRAMES)
         model, metrics, summary = train_intent(
             win, frames=frames, classifier=s["classifier"], cv_folds=s["cv_folds"],
-            seed=s["seed"], per_driver=per_driver, cv_max_samples=s["cv_max_samples"],
-            early_tolerance=s["early_tolerance"], segment_settings=segment_options(**seg))
+            seed=s["seed"], per_driver=per_driver, max_train_samples=s["max_train_samples"],
+            early_tolerance=s["early_tolerance"], detector_min_lead=s["detector_min_lead"],
+            max_tuning_steps=s["max_tuning_steps"],
+            segment_settings=segment_options(**seg))
         path = model.save(output, metrics=metrics, summary=summary)
         row = metrics.row(0, named=True)
         text = (f"{summary['classifier']}: test accuracy {_fmt(row['accuracy'])}, balanced "

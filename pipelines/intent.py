@@ -49,7 +49,9 @@ METRICS_SCHEMA = {
     "lane_changes": pl.Int64(), "detected": pl.Int64(), "lead_time_median": pl.Float64(),
     "lead_time_p10": pl.Float64(), "lead_time_p90": pl.Float64(), "false_alarms": pl.Int64(),
     "lane_keep_minutes": pl.Float64(), "false_alarms_per_minute": pl.Float64(),
-    "lane_keep_alarm_fraction": pl.Float64(),
+    "lane_keep_alarm_fraction": pl.Float64(), "raw_lead_time_median": pl.Float64(),
+    "raw_false_alarms_per_minute": pl.Float64(), "alarm_threshold": pl.Float64(),
+    "alarm_hold_s": pl.Float64(),
 }
 
 
@@ -65,14 +67,14 @@ def _families(seed: int) -> dict[str, tuple[Any, list[dict[str, list]]]]:
                     ("clf", SVC(kernel="rbf", class_weight="balanced", random_state=seed))])
     logreg = Pipeline([("scale", StandardScaler()),
                        ("clf", LogisticRegression(class_weight="balanced", max_iter=2000))])
-    gbm = HistGradientBoostingClassifier(class_weight="balanced", max_iter=150,
+    gbm = HistGradientBoostingClassifier(class_weight="balanced", max_iter=40,
                                          early_stopping=False, random_state=seed)
     return {
         "svm": (svm, [{"clf__kernel": ["rbf"], "clf__C": [1.0, 10.0],
                        "clf__gamma": ["scale"]},
                       {"clf__kernel": ["linear"], "clf__C": [1.0]}]),
         "logreg": (logreg, [{"clf__C": [0.1, 1.0, 10.0]}]),
-        "gbm": (gbm, [{"learning_rate": [0.1], "max_leaf_nodes": [15, 31]}]),
+        "gbm": (gbm, [{"learning_rate": [0.2], "max_leaf_nodes": [15]}]),
     }
 
 
@@ -84,12 +86,16 @@ class IntentModel:
     """
 
     def __init__(self, *, classifier: str, params: dict[str, Any], features: list[str],
-                 pooled: Any, drivers: dict[str, Any] | None = None):
+                 pooled: Any, drivers: dict[str, Any] | None = None, dt: float = 0.1,
+                 alarm_threshold: float = 0.0, alarm_hold: int = 1):
         self.classifier = classifier
         self.params = params
         self.features = list(features)
         self.pooled = pooled
         self.drivers = dict(drivers or {})
+        self.dt = dt
+        self.alarm_threshold = alarm_threshold
+        self.alarm_hold = alarm_hold
 
     def _matrix(self, df: pl.DataFrame, source: str = "<windows>") -> np.ndarray:
         missing = [c for c in self.features if c not in df.columns]
@@ -162,6 +168,8 @@ class IntentModel:
             "params": self.params,
             "features": self.features,
             "classes": list(CLASSES),
+            "dt": self.dt,
+            "detector": {"threshold": self.alarm_threshold, "hold_steps": self.alarm_hold},
             "pooled": files["pooled"],
             "drivers": driver_files,
             "trusted_types": TRUSTED_TYPES,
@@ -211,9 +219,13 @@ def load_model(model_dir: str | Path) -> IntentModel:
                              file=file) from None
 
     try:
+        detector = doc.get("detector", {})
         return IntentModel(classifier=doc["classifier"], params=doc.get("params", {}),
                            features=doc["features"], pooled=one(doc["pooled"]),
-                           drivers={d: one(n) for d, n in doc.get("drivers", {}).items()})
+                           drivers={d: one(n) for d, n in doc.get("drivers", {}).items()},
+                           dt=float(doc.get("dt", 0.1)),
+                           alarm_threshold=float(detector.get("threshold", 0.0)),
+                           alarm_hold=int(detector.get("hold_steps", 1)))
     except KeyError as exc:
         raise InputError(f"model.json lacks key {exc}", file=meta_path) from None
 
@@ -244,9 +256,9 @@ def _jsonable(value: Any) -> Any:
 
 def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
                  classifier: str = "auto", cv_folds: int = 5, seed: int = 0,
-                 per_driver: bool = False, cv_max_samples: int | None = None,
-                 early_tolerance: float | None = None,
-                 segment_settings: dict[str, Any] | None = None
+                 per_driver: bool = False, max_train_samples: int | None = None,
+                 early_tolerance: float | None = None, detector_min_lead: float | None = None,
+                 max_tuning_steps: int | None = None, segment_settings: dict[str, Any] | None = None
                  ) -> tuple[IntentModel, pl.DataFrame, dict[str, Any]]:
     """Fit theta on the train split, score it on the test split; see the module docstring.
 
@@ -255,12 +267,30 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
     evaluation (needs `frames`) rebuilds the per-step timeline with `segment_settings` (default:
     the `[segment]` config with the windows' `dt`).
     """
+    from threadpoolctl import threadpool_limits
+
+    # One BLAS/OpenMP thread: scikit-learn's OpenMP models (gradient boosting) slow down by an
+    # order of magnitude when their threads compete with other processes for a few cores.
+    with threadpool_limits(limits=1):
+        return _train(windows, frames=frames, classifier=classifier, cv_folds=cv_folds,
+                      seed=seed, per_driver=per_driver, max_train_samples=max_train_samples,
+                      early_tolerance=early_tolerance, detector_min_lead=detector_min_lead,
+                      max_tuning_steps=max_tuning_steps, segment_settings=segment_settings)
+
+
+def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
+           early_tolerance, detector_min_lead, max_tuning_steps, segment_settings):
     from sklearn.base import clone
 
     started = time.perf_counter()
     conf = defaults()["train"]
-    cv_max_samples = conf["cv_max_samples"] if cv_max_samples is None else cv_max_samples
+    if max_train_samples is None:
+        max_train_samples = conf["max_train_samples"]
     early_tolerance = conf["early_tolerance"] if early_tolerance is None else early_tolerance
+    if detector_min_lead is None:
+        detector_min_lead = conf["detector_min_lead"]
+    if max_tuning_steps is None:
+        max_tuning_steps = conf["max_tuning_steps"]
     if classifier not in (*CLASSIFIERS, "auto"):
         raise UsageError(f"unknown classifier {classifier!r}; expected one of "
                          f"{', '.join(CLASSIFIERS)}, auto")
@@ -280,20 +310,21 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
     X_train = probe._matrix(train)
     groups = np.asarray(split_groups(train, "driver").to_list(), dtype=object)
 
-    cv_rows = _cv_subsample(y_train, cv_max_samples, seed)
+    fit_rows = _subsample(y_train, max_train_samples, seed)
     families = _families(seed)
     names = list(CLASSIFIERS) if classifier == "auto" else [classifier]
     cv_results, best = [], None
     for name in names:
         est, grid = families[name]
-        score, params, table = _grid_search(est, grid, X_train[cv_rows], y_train[cv_rows],
-                                            groups[cv_rows], cv_folds, seed)
+        score, params, table = _grid_search(est, grid, X_train[fit_rows],
+                                            y_train[fit_rows], groups[fit_rows], cv_folds, seed)
         cv_results.extend({"classifier": name, **row} for row in table)
         log.info("intent: %s best CV balanced accuracy %.3f with %s", name, score, params)
         if best is None or score > best[0] + 1e-12:
             best = (score, name, params)
     cv_score, chosen, params = best
-    pooled = clone(families[chosen][0]).set_params(**params).fit(X_train, y_train)
+    pooled = clone(families[chosen][0]).set_params(**params).fit(X_train[fit_rows],
+                                                                 y_train[fit_rows])
 
     drivers = {}
     if per_driver:
@@ -308,26 +339,49 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
             drivers[driver] = clone(families[chosen][0]).set_params(**params).fit(
                 X_train[rows], y_train[rows])
     model = IntentModel(classifier=chosen, params=params, features=features, pooled=pooled,
-                        drivers=drivers)
+                        drivers=drivers, dt=float(windows["dt"][0]))
 
-    tl = None
+    steps_test = None
     if frames is not None and test.height:
         opts = dict(segment_settings or segment_options())
         opts["dt"] = float(windows["dt"][0])
-        tl = timeline(frames, **opts, egos=test.select("log_id", "agent_id"))
+        tl = timeline(frames, **opts, egos=windows.select("log_id", "agent_id"))
+        split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
+        steps_train = _Steps(tl, split_of, "train", early_tolerance,
+                             max_steps=max_tuning_steps, seed=seed)
+        steps_test = _Steps(tl, split_of, "test", early_tolerance)
+        oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
+                                  y_train[fit_rows], groups[fit_rows], steps_train, cv_folds,
+                                  seed)
+        model.alarm_threshold, model.alarm_hold, tuning = _tune_detector(
+            oof, steps_train, detector_min_lead)
+        log.info("intent: detector threshold %.3f, hold %d step(s) (train out-of-fold: %s)",
+                 model.alarm_threshold, model.alarm_hold, tuning)
+    else:
+        tuning = None
     rows = []
     predictors = [("pooled", False)] + ([("per_driver", True)] if per_driver else [])
     for label, use_drivers in predictors:
         row = {"predictor": label, "classifier": chosen, "n_train": train.height,
                "n_test": test.height, "cv_balanced_accuracy": cv_score}
         row.update(_window_metrics(model, test, use_drivers))
-        row.update(_step_metrics(model, tl, use_drivers, early_tolerance))
+        if steps_test is None:
+            row.update(_Steps.empty())
+        else:
+            score = model.decision(steps_test.rows, per_driver=use_drivers)
+            row.update(steps_test.evaluate(steps_test.alarms(score, model.alarm_threshold,
+                                                             model.alarm_hold)))
+            raw = steps_test.evaluate(score > 0)
+            row.update({"raw_" + k: raw[k] for k in ("lead_time_median",
+                                                     "false_alarms_per_minute")})
+        row.update(alarm_threshold=model.alarm_threshold,
+                   alarm_hold_s=model.alarm_hold * model.dt)
         rows.append(row)
     metrics = pl.DataFrame(rows, schema=METRICS_SCHEMA)
     summary = {
         "classifier": chosen, "params": params, "features": features,
         "per_driver_models": sorted(drivers), "cv_folds": cv_folds,
-        "cv_samples": len(cv_rows), "cv": cv_results,
+        "cv_samples": len(fit_rows), "cv": cv_results, "detector_tuning": tuning,
         "metrics": {r["predictor"]: {k: v for k, v in r.items() if k != "predictor"}
                     for r in rows},
         "seconds": round(time.perf_counter() - started, 3),
@@ -335,7 +389,7 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
     return model, metrics, summary
 
 
-def _cv_subsample(y: np.ndarray, cap: int, seed: int) -> np.ndarray:
+def _subsample(y: np.ndarray, cap: int, seed: int) -> np.ndarray:
     """All lane_change rows and a seeded sample of lane_keep rows, at most `cap` in total."""
     change = np.flatnonzero(y == 1)
     keep = np.flatnonzero(y == 0)
@@ -394,57 +448,149 @@ def _window_metrics(model: IntentModel, test: pl.DataFrame, per_driver: bool) ->
     }
 
 
-def _step_metrics(model: IntentModel, tl, per_driver: bool, early_tolerance: float) -> dict:
-    """Lead time and false alarms over every time step of the test split's ego agents."""
-    empty = {"lane_changes": None, "detected": None, "lead_time_median": None,
-             "lead_time_p10": None, "lead_time_p90": None, "false_alarms": None,
-             "lane_keep_minutes": None, "false_alarms_per_minute": None,
-             "lane_keep_alarm_fraction": None}
-    if tl is None or tl.rows.height == 0:
-        return empty
-    rows = tl.rows
-    dt = tl.dt
-    alarm = model.predict(rows, per_driver=per_driver) == "lane_change"
-    seg = rows["seg"].to_numpy()
-    k = rows["k"].to_numpy()
-    t = rows["t"].to_numpy()
-    state = rows["state"].to_numpy()
-    n = rows.height
-    idx = np.arange(n)
-    same_prev = np.concatenate([[False], seg[1:] == seg[:-1]])
-    run_start = alarm & ~(same_prev & np.roll(alarm, 1))
-    early = round(early_tolerance / dt)
+class _Steps:
+    """The per-step truth of some ego agents, and the lead-time / false-alarm rules on it."""
 
-    changing = state == "lane_change"
-    nxt = np.minimum.accumulate(np.where(changing, idx, n)[::-1])[::-1]
-    nxt_c = np.minimum(nxt, n - 1)
-    soon = (nxt < n) & (seg[nxt_c] == seg) & (k[nxt_c] - k <= early)
-    false = run_start & (state == "lane_keep") & ~soon
-    minutes = float((state == "lane_keep").sum() * dt / 60.0)
+    def __init__(self, tl, split_of: pl.DataFrame, split: str, early_tolerance: float,
+                 max_steps: int | None = None, seed: int = 0):
+        egos = split_of.filter(pl.col("split") == split).select("log_id", "agent_id")
+        self.rows = tl.rows.join(egos, on=["log_id", "agent_id"], how="semi")
+        if max_steps is not None and self.rows.height > max_steps:
+            # whole segments, drawn by seed, so runs and lane changes stay intact
+            sizes = self.rows.group_by("seg").len().sort("seg")
+            order = np.random.default_rng(seed).permutation(sizes.height)
+            total = np.cumsum(sizes["len"].to_numpy()[order])
+            chosen = sizes["seg"].to_numpy()[order[: max(1, np.searchsorted(total, max_steps))]]
+            self.rows = self.rows.filter(pl.col("seg").is_in(chosen.tolist()))
+        self.dt = tl.dt
+        rows = self.rows
+        n = self.n = rows.height
+        self.seg = rows["seg"].to_numpy()
+        self.t = rows["t"].to_numpy()
+        k = rows["k"].to_numpy()
+        self.state = rows["state"].to_numpy()
+        self.same_prev = np.concatenate([[False], self.seg[1:] == self.seg[:-1]])
+        early = round(early_tolerance / tl.dt)
+        idx = np.arange(n)
+        changing = self.state == "lane_change"
+        nxt = np.minimum.accumulate(np.where(changing, idx, n)[::-1])[::-1]
+        nxt_c = np.minimum(nxt, max(n - 1, 0))
+        soon = (nxt < n) & (self.seg[nxt_c] == self.seg) & (k[nxt_c] - k <= early)
+        self.may_start_false = (self.state == "lane_keep") & ~soon
+        self.keep_minutes = float((self.state == "lane_keep").sum() * tl.dt / 60.0)
 
-    leads = []
-    eps = tl.episodes.filter((pl.col("kind") == "signalled") & pl.col("k_cross").is_not_null())
-    key = {(s, kk): i for i, (s, kk) in enumerate(zip(seg.tolist(), k.tolist()))}
-    for s, ko, kc, ke in eps.select("seg", "k_onset", "k_cross", "k_end").iter_rows():
-        lo = next((key[(s, kk)] for kk in range(ko - early, ko + 1) if (s, kk) in key), None)
-        hi = key.get((s, ke))
-        if lo is None or hi is None:
+        eps = tl.episodes.filter((pl.col("kind") == "signalled")
+                                 & pl.col("k_cross").is_not_null()
+                                 & pl.col("seg").is_in(rows["seg"].unique().to_list()))
+        key = rows.select("seg", "k").with_row_index("_r")
+        lo = eps.select("seg", k=pl.max_horizontal(pl.col("k_onset") - early, 0),
+                        _ko=pl.col("k_onset"))
+        # the search starts `early` steps before the onset, or at the segment start
+        seg_first = key.group_by("seg").agg(pl.col("k").min().alias("_k0"))
+        lo = lo.join(seg_first, on="seg").with_columns(k=pl.max_horizontal("k", "_k0"))
+        self.lo = lo.join(key, on=["seg", "k"], how="left")["_r"].to_numpy()
+        self.hi = eps.select("seg", k=pl.col("k_end")).join(key, on=["seg", "k"],
+                                                             how="left")["_r"].to_numpy()
+        self.cross = eps.select("seg", k=pl.col("k_cross")).join(
+            key, on=["seg", "k"], how="left")["_r"].to_numpy()
+
+    @staticmethod
+    def empty() -> dict:
+        keys = ("lane_changes", "detected", "lead_time_median", "lead_time_p10",
+                "lead_time_p90", "false_alarms", "lane_keep_minutes", "false_alarms_per_minute",
+                "lane_keep_alarm_fraction", "raw_lead_time_median",
+                "raw_false_alarms_per_minute")
+        return dict.fromkeys(keys)
+
+    def alarms(self, score: np.ndarray, threshold: float, hold: int) -> np.ndarray:
+        """Causal alarms: the score above `threshold` for `hold` consecutive steps."""
+        above = score > threshold
+        if hold <= 1:
+            return above
+        idx = np.arange(self.n)
+        start = above & ~(self.same_prev & np.roll(above, 1))
+        since = idx - np.maximum.accumulate(np.where(start, idx, 0))
+        return above & (since >= hold - 1)
+
+    def evaluate(self, alarm: np.ndarray) -> dict:
+        n = self.n
+        run_start = alarm & ~(self.same_prev & np.roll(alarm, 1))
+        false = int((run_start & self.may_start_false).sum())
+        idx = np.arange(n)
+        next_alarm = np.minimum.accumulate(np.where(alarm, idx, n)[::-1])[::-1]
+        ok = ~(np.isnan(self.lo.astype(float)) | np.isnan(self.hi.astype(float)))
+        lo = self.lo[ok].astype(np.int64)
+        hi = self.hi[ok].astype(np.int64)
+        cross = self.cross[ok].astype(np.int64)
+        first = next_alarm[lo] if len(lo) else np.zeros(0, dtype=np.int64)
+        hit = first <= hi
+        leads = np.where(hit, self.t[cross] - self.t[np.minimum(first, n - 1)], -math.inf)
+
+        def pct(q: float) -> float | None:
+            if not len(leads):
+                return None
+            v = float(np.percentile(leads, q, method="inverted_cdf"))
+            return round(v, 6) if math.isfinite(v) else None
+
+        keep = self.state == "lane_keep"
+        return {
+            "lane_changes": len(leads), "detected": int(hit.sum()),
+            "lead_time_median": pct(50), "lead_time_p10": pct(10), "lead_time_p90": pct(90),
+            "false_alarms": false, "lane_keep_minutes": self.keep_minutes,
+            "false_alarms_per_minute": false / self.keep_minutes if self.keep_minutes else None,
+            "lane_keep_alarm_fraction": float(alarm[keep].mean()) if keep.any() else None,
+        }
+
+
+def _out_of_fold_scores(est, params, features, X, y, groups, steps: _Steps, folds: int,
+                        seed: int) -> np.ndarray:
+    """Decision scores of the train split's steps from models that never saw their driver."""
+    from sklearn.base import clone
+    from sklearn.model_selection import StratifiedGroupKFold
+
+    step_groups = np.asarray(split_groups(steps.rows, "driver").to_list(), dtype=object)
+    names = sorted(set(groups.tolist()))
+    Xs = steps.rows.select(features).to_numpy()
+    scores = np.zeros(steps.n)
+    if len(names) < 2:
+        log.warning("intent: one train driver; the detector is tuned in-sample")
+        return _score(clone(est).set_params(**params).fit(X, y), Xs)
+    cv = StratifiedGroupKFold(n_splits=max(2, min(folds, len(names))), shuffle=True,
+                              random_state=seed)
+    for fit_idx, held_idx in cv.split(X, y, groups):
+        held = set(groups[held_idx].tolist())
+        rows = np.flatnonzero(np.isin(step_groups, list(held)))
+        if not len(rows) or len(set(y[fit_idx].tolist())) < 2:
             continue
-        hits = np.flatnonzero(alarm[lo:hi + 1])
-        leads.append(t[key[(s, kc)]] - t[lo + hits[0]] if len(hits) else -math.inf)
-    arr = np.asarray(leads, dtype=float)
+        fitted = clone(est).set_params(**params).fit(X[fit_idx], y[fit_idx])
+        scores[rows] = _score(fitted, Xs[rows])
+    return scores
 
-    def pct(q: float) -> float | None:
-        if not len(arr):
-            return None
-        v = float(np.percentile(arr, q, method="inverted_cdf"))
-        return v if math.isfinite(v) else None
 
-    return {
-        "lane_changes": len(arr), "detected": int(np.isfinite(arr).sum()),
-        "lead_time_median": pct(50), "lead_time_p10": pct(10), "lead_time_p90": pct(90),
-        "false_alarms": int(false.sum()), "lane_keep_minutes": minutes,
-        "false_alarms_per_minute": float(false.sum() / minutes) if minutes > 0 else None,
-        "lane_keep_alarm_fraction": float(alarm[state == "lane_keep"].mean())
-        if (state == "lane_keep").any() else None,
-    }
+def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float
+                   ) -> tuple[float, int, dict[str, Any]]:
+    """Threshold and hold with the fewest false alarms whose median lead is at least `min_lead`.
+
+    Candidates: thresholds at high quantiles of the lane-keeping scores (and 0, the
+    classifier's own boundary), holds of 1 to 5 steps. When no candidate reaches `min_lead`
+    the one with the longest median lead wins (fewest false alarms among equals).
+    """
+    keep = score[steps.state == "lane_keep"]
+    if not len(keep) or steps.keep_minutes == 0:
+        return 0.0, 1, {"reason": "no lane keeping steps to tune on"}
+    qs = (0.9, 0.95, 0.98, 0.99, 0.995, 0.998, 0.999)
+    thresholds = sorted({0.0, *(float(np.quantile(keep, q)) for q in qs)})
+    best = None
+    for th in thresholds:
+        for hold in (1, 2, 3, 5):
+            res = steps.evaluate(steps.alarms(score, th, hold))
+            fa = res["false_alarms_per_minute"] or 0.0
+            lead = res["lead_time_median"]
+            lead = -math.inf if lead is None else lead
+            key = (lead >= min_lead, -fa if lead >= min_lead else lead, -fa)
+            if best is None or key > best[0]:
+                best = (key, th, hold, res)
+    _, th, hold, res = best
+    info = {"min_lead_time": min_lead, "false_alarms_per_minute": res[
+        "false_alarms_per_minute"], "lead_time_median": res["lead_time_median"]}
+    return round(th, 6), hold, info
