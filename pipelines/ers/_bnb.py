@@ -20,6 +20,8 @@ from pipelines.ers._rank_milp import build
 from pipelines.ers.heuristics import peel, swap_search
 
 WEAK_MIN_N = 40  # below this many trajectories the search finishes even on weak bounds
+WEAK_FRACTION = 0.25  # share of the time limit after which a search still at its floor stops
+WEAK_SECONDS = 5.0  # ... but never before this many seconds (or the time limit)
 
 
 def _grow(C: Coords, kept: np.ndarray, K: int, allowed: np.ndarray) -> np.ndarray:
@@ -39,9 +41,10 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
                      give_up_weak: bool = True, max_nodes: int = 1_000_000):
     """(kept, bound, nodes, outcome): best-first search; `floor` is a bound known already.
 
-    outcome is `optimal`, `time_limit`, or `weak_bound` when the root bound is no better than
-    `floor`, K < N/2 and N > WEAK_MIN_N: there the Lagrangian stays weak all the way down and
-    the search would only burn its time limit.
+    outcome is `optimal`, `time_limit`, or `weak_bound` when, a quarter of the time limit in
+    (at least WEAK_SECONDS),
+    the search's bound is still no better than `floor` (N > WEAK_MIN_N): the Lagrangian is weak
+    at small K and the rest of the time limit would be burnt for nothing.
 
     The bound returned is the smallest bound of any node left open or pruned only by the gap
     tolerance, so it is a proven lower bound on the optimum of the allowed region.
@@ -87,7 +90,13 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
         parent_bound, _, forced, forb, lam_hint = heapq.heappop(heap)
         if prune(parent_bound):
             continue
-        if time.perf_counter() - t0 > time_limit or nodes >= max_nodes:
+        elapsed = time.perf_counter() - t0
+        if give_up_weak and n > WEAK_MIN_N and parent_bound <= floor \
+                and elapsed > min(max(WEAK_FRACTION * time_limit, WEAK_SECONDS), time_limit):
+            # a share of the time spent and the search bound still no better than the one
+            # known before it (small K, where the Lagrangian is weak): stop, keep the floor
+            return best, floor, nodes, "weak_bound"
+        if elapsed > time_limit or nodes >= max_nodes:
             heapq.heappush(heap, (parent_bound, next(counter), forced, forb, lam_hint))
             finished = False
             break
@@ -96,10 +105,6 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
                                       enough=ub - tol())
         if not np.isfinite(bound) and bound > 0:
             continue  # infeasible under the fixings
-        if nodes == 1 and give_up_weak and bound <= floor and K < n / 2 and n > WEAK_MIN_N:
-            # the Lagrangian is no stronger than the bound already known (small K): search
-            # on it cannot close the gap, so leave the incumbent and the known bound
-            return best, floor, nodes, "weak_bound"
         bound = max(bound, parent_bound)
         if prune(bound):
             continue

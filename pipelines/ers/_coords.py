@@ -18,6 +18,8 @@ class Coords:
     order: np.ndarray  # (D, N) trajectory index by ascending value
     S: np.ndarray  # (D, N) sorted values
     rank: np.ndarray  # (N, D) position of trajectory i in coordinate d's order (0-based)
+    comp: np.ndarray | None = None  # (D,) 0 for x, 1 for y
+    step: np.ndarray | None = None  # (D,) time step of the coordinate
 
     @property
     def n(self) -> int:
@@ -38,6 +40,8 @@ def make_coords(X: np.ndarray, dt: float, weights: tuple[float, float]) -> Coord
     w = np.asarray(weights, dtype=np.float64)
     V = X[:, 1:, :].reshape(n, -1)
     c = np.tile(w * dt, X.shape[1] - 1)
+    comp = np.tile(np.array([0, 1]), X.shape[1] - 1)
+    step = np.repeat(np.arange(1, X.shape[1]), 2)
     live = (c > 0) & (V.max(axis=0) > V.min(axis=0))
     V = np.ascontiguousarray(V[:, live])
     c = c[live]
@@ -45,4 +49,4 @@ def make_coords(X: np.ndarray, dt: float, weights: tuple[float, float]) -> Coord
     S = np.take_along_axis(V, order.T, axis=0).T.copy()
     rank = np.empty((n, V.shape[1]), dtype=np.int64)
     rank[order.T, np.arange(V.shape[1])[None, :]] = np.arange(n)[:, None]
-    return Coords(V, c, order, S, rank)
+    return Coords(V, c, order, S, rank, comp[live], step[live])

@@ -15,7 +15,7 @@ import numpy as np
 from pipelines.errors import UsageError
 from pipelines.ers._bnb import branch_and_bound
 from pipelines.ers._coords import Coords, make_coords
-from pipelines.ers.bounds import lagrangian_bound, separable_bound
+from pipelines.ers.bounds import aggregated_bound, lagrangian_bound, separable_bound
 from pipelines.ers.exact import solve_rank_milp
 from pipelines.ers.heuristics import multi_start, peel, swap_search
 from pipelines.ers.problem import Tube, check_trajectories, n_keep, relative_gap, tube_of, tube_size
@@ -81,6 +81,8 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
         kept = multi_start(C, K, starts=8, allowed=allowed, incumbent=kept)
         obj = C.size(kept)
     bound = separable_bound(C, K)
+    if method != "greedy" and K < n / 2 and relative_gap(obj, bound) > mip_gap:
+        bound = max(bound, aggregated_bound(C, K, ub=obj))
     if method == "greedy" or relative_gap(obj, bound) <= mip_gap:
         return kept, bound, "heuristic", 0
     left = max(time_limit - (time.perf_counter() - t0), 1e-3)
