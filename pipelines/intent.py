@@ -13,6 +13,7 @@ Models persist without pickle: skops files loaded with an explicit trusted-type 
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -51,7 +52,7 @@ METRICS_SCHEMA = {
     "lane_keep_minutes": pl.Float64(), "false_alarms_per_minute": pl.Float64(),
     "lane_keep_alarm_fraction": pl.Float64(), "raw_lead_time_median": pl.Float64(),
     "raw_false_alarms_per_minute": pl.Float64(), "alarm_threshold": pl.Float64(),
-    "alarm_hold_s": pl.Float64(),
+    "alarm_hold_s": pl.Float64(), "alarm_release_s": pl.Float64(),
 }
 
 
@@ -87,7 +88,7 @@ class IntentModel:
 
     def __init__(self, *, classifier: str, params: dict[str, Any], features: list[str],
                  pooled: Any, drivers: dict[str, Any] | None = None, dt: float = 0.1,
-                 alarm_threshold: float = 0.0, alarm_hold: int = 1):
+                 alarm_threshold: float = 0.0, alarm_hold: int = 1, alarm_release: int = 0):
         self.classifier = classifier
         self.params = params
         self.features = list(features)
@@ -96,6 +97,7 @@ class IntentModel:
         self.dt = dt
         self.alarm_threshold = alarm_threshold
         self.alarm_hold = alarm_hold
+        self.alarm_release = alarm_release
 
     def _matrix(self, df: pl.DataFrame, source: str = "<windows>") -> np.ndarray:
         missing = [c for c in self.features if c not in df.columns]
@@ -134,6 +136,18 @@ class IntentModel:
                     pred[rows] = _predict(est, X[rows])
         return np.asarray(CLASSES, dtype=object)[pred.astype(int)].astype(str)
 
+    def alarms(self, steps: pl.DataFrame, score: np.ndarray | None = None) -> np.ndarray:
+        """The online detector over consecutive time steps (rows sorted by `seg`, `k`).
+
+        An alarm rises once the decision score has stayed above `alarm_threshold` for
+        `alarm_hold` steps and falls `alarm_release` steps after it drops; the three values are
+        tuned out-of-fold on the train split (docs/intent.md).
+        """
+        if score is None:
+            score = self.decision(steps)
+        return detector_alarms(score, steps["seg"].to_numpy(), self.alarm_threshold,
+                               self.alarm_hold, self.alarm_release)
+
     # -- persistence ------------------------------------------------------------------------
 
     def save(self, out_dir: str | Path, *, metrics: pl.DataFrame | None = None,
@@ -169,7 +183,8 @@ class IntentModel:
             "features": self.features,
             "classes": list(CLASSES),
             "dt": self.dt,
-            "detector": {"threshold": self.alarm_threshold, "hold_steps": self.alarm_hold},
+            "detector": {"threshold": self.alarm_threshold, "hold_steps": self.alarm_hold,
+                         "release_steps": self.alarm_release},
             "pooled": files["pooled"],
             "drivers": driver_files,
             "trusted_types": TRUSTED_TYPES,
@@ -225,7 +240,8 @@ def load_model(model_dir: str | Path) -> IntentModel:
                            drivers={d: one(n) for d, n in doc.get("drivers", {}).items()},
                            dt=float(doc.get("dt", 0.1)),
                            alarm_threshold=float(detector.get("threshold", 0.0)),
-                           alarm_hold=int(detector.get("hold_steps", 1)))
+                           alarm_hold=int(detector.get("hold_steps", 1)),
+                           alarm_release=int(detector.get("release_steps", 0)))
     except KeyError as exc:
         raise InputError(f"model.json lacks key {exc}", file=meta_path) from None
 
@@ -353,10 +369,11 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
                                   y_train[fit_rows], groups[fit_rows], steps_train, cv_folds,
                                   seed)
-        model.alarm_threshold, model.alarm_hold, tuning = _tune_detector(
+        model.alarm_threshold, model.alarm_hold, model.alarm_release, tuning = _tune_detector(
             oof, steps_train, detector_min_lead)
-        log.info("intent: detector threshold %.3f, hold %d step(s) (train out-of-fold: %s)",
-                 model.alarm_threshold, model.alarm_hold, tuning)
+        log.info("intent: detector threshold %.3f, hold %d, release %d step(s) (train "
+                 "out-of-fold: %s)", model.alarm_threshold, model.alarm_hold,
+                 model.alarm_release, tuning)
     else:
         tuning = None
     rows = []
@@ -369,13 +386,13 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
             row.update(_Steps.empty())
         else:
             score = model.decision(steps_test.rows, per_driver=use_drivers)
-            row.update(steps_test.evaluate(steps_test.alarms(score, model.alarm_threshold,
-                                                             model.alarm_hold)))
+            row.update(steps_test.evaluate(model.alarms(steps_test.rows, score)))
             raw = steps_test.evaluate(score > 0)
             row.update({"raw_" + k: raw[k] for k in ("lead_time_median",
                                                      "false_alarms_per_minute")})
         row.update(alarm_threshold=model.alarm_threshold,
-                   alarm_hold_s=model.alarm_hold * model.dt)
+                   alarm_hold_s=model.alarm_hold * model.dt,
+                   alarm_release_s=model.alarm_release * model.dt)
         rows.append(row)
     metrics = pl.DataFrame(rows, schema=METRICS_SCHEMA)
     summary = {
@@ -448,6 +465,25 @@ def _window_metrics(model: IntentModel, test: pl.DataFrame, per_driver: bool) ->
     }
 
 
+def detector_alarms(score: np.ndarray, seg: np.ndarray, threshold: float, hold: int,
+                    release: int) -> np.ndarray:
+    """The online detector over consecutive steps (grouped by `seg`): see `_Steps.alarms`."""
+    n = len(score)
+    idx = np.arange(n)
+    same_prev = np.concatenate([[False], seg[1:] == seg[:-1]]) if n else np.zeros(0, bool)
+    above = score > threshold
+    if hold > 1:
+        start = above & ~(same_prev & np.roll(above, 1))
+        since = idx - np.maximum.accumulate(np.where(start, idx, 0))
+        above &= since >= hold - 1
+    if release > 0 and n:
+        last = np.maximum.accumulate(np.where(above, idx, -1))
+        ok = last >= 0
+        lastc = np.maximum(last, 0)
+        above = ok & (seg[lastc] == seg) & (idx - lastc <= release)
+    return above
+
+
 class _Steps:
     """The per-step truth of some ego agents, and the lead-time / false-alarm rules on it."""
 
@@ -502,15 +538,12 @@ class _Steps:
                 "raw_false_alarms_per_minute")
         return dict.fromkeys(keys)
 
-    def alarms(self, score: np.ndarray, threshold: float, hold: int) -> np.ndarray:
-        """Causal alarms: the score above `threshold` for `hold` consecutive steps."""
-        above = score > threshold
-        if hold <= 1:
-            return above
-        idx = np.arange(self.n)
-        start = above & ~(self.same_prev & np.roll(above, 1))
-        since = idx - np.maximum.accumulate(np.where(start, idx, 0))
-        return above & (since >= hold - 1)
+    def alarms(self, score: np.ndarray, threshold: float, hold: int, release: int = 0
+               ) -> np.ndarray:
+        """Causal alarms: on once the score has been above `threshold` for `hold` consecutive
+        steps, and kept on for `release` steps after that stops (so one flickering episode is
+        one alarm)."""
+        return detector_alarms(score, self.seg, threshold, hold, release)
 
     def evaluate(self, alarm: np.ndarray) -> dict:
         n = self.n
@@ -568,29 +601,28 @@ def _out_of_fold_scores(est, params, features, X, y, groups, steps: _Steps, fold
 
 
 def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float
-                   ) -> tuple[float, int, dict[str, Any]]:
+                   ) -> tuple[float, int, int, dict[str, Any]]:
     """Threshold and hold with the fewest false alarms whose median lead is at least `min_lead`.
 
     Candidates: thresholds at high quantiles of the lane-keeping scores (and 0, the
-    classifier's own boundary), holds of 1 to 5 steps. When no candidate reaches `min_lead`
+    classifier's own boundary), holds of 1 to 5 steps, releases of 0 to 10 steps. When no candidate reaches `min_lead`
     the one with the longest median lead wins (fewest false alarms among equals).
     """
     keep = score[steps.state == "lane_keep"]
     if not len(keep) or steps.keep_minutes == 0:
-        return 0.0, 1, {"reason": "no lane keeping steps to tune on"}
+        return 0.0, 1, 0, {"reason": "no lane keeping steps to tune on"}
     qs = (0.9, 0.95, 0.98, 0.99, 0.995, 0.998, 0.999)
     thresholds = sorted({0.0, *(float(np.quantile(keep, q)) for q in qs)})
     best = None
-    for th in thresholds:
-        for hold in (1, 2, 3, 5):
-            res = steps.evaluate(steps.alarms(score, th, hold))
-            fa = res["false_alarms_per_minute"] or 0.0
-            lead = res["lead_time_median"]
-            lead = -math.inf if lead is None else lead
-            key = (lead >= min_lead, -fa if lead >= min_lead else lead, -fa)
-            if best is None or key > best[0]:
-                best = (key, th, hold, res)
-    _, th, hold, res = best
+    for th, hold, release in itertools.product(thresholds, (1, 2, 3, 5), (0, 5, 10)):
+        res = steps.evaluate(steps.alarms(score, th, hold, release))
+        fa = res["false_alarms_per_minute"] or 0.0
+        lead = res["lead_time_median"]
+        lead = -math.inf if lead is None else lead
+        key = (lead >= min_lead, -fa if lead >= min_lead else lead, -fa, -release)
+        if best is None or key > best[0]:
+            best = (key, th, hold, release, res)
+    _, th, hold, release, res = best
     info = {"min_lead_time": min_lead, "false_alarms_per_minute": res[
         "false_alarms_per_minute"], "lead_time_median": res["lead_time_median"]}
-    return round(th, 6), hold, info
+    return round(th, 6), hold, release, info

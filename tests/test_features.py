@@ -1,0 +1,112 @@
+"""Environment features on hand-built scenes: gaps, TTC, headway, presence, lanes, no NaN."""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+import pytest
+from _scenes import CENTRES, Car, Change, Scene, frames
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipelines.features import feature_names
+from pipelines.segment import segment_options, timeline
+
+OPTS = segment_options()
+RADIUS, CAP = OPTS["neighbour_radius"], OPTS["ttc_cap"]
+
+
+def at(df: pl.DataFrame, t: float) -> dict:
+    rows = timeline(df, **OPTS).rows
+    return rows.filter((pl.col("t") - t).abs() < 1e-6).row(0, named=True)
+
+
+def scene() -> Scene:
+    # ego in lane 0 at 20 m/s; lead 40 m ahead at 15 m/s; left-rear 20 m behind at 25 m/s;
+    # a left car 80 m ahead is outside the 50 m radius
+    return Scene(duration=12, speed=20.0, cars=[
+        Car("lead", 40.0, 0, 15.0), Car("left_rear", -20.0, 1, 25.0),
+        Car("far", 80.0, 1, 20.0)])
+
+
+def test_hand_built_scene_gaps_ttc_headway():
+    r = at(frames(scene()), 0.0)
+    assert r["f_speed"] == pytest.approx(20.0)
+    assert r["f_lead_present"] == 1.0
+    assert r["f_lead_gap"] == pytest.approx(40.0, abs=1e-6)
+    assert r["f_lead_rel_speed"] == pytest.approx(-5.0)
+    assert r["f_lead_ttc"] == pytest.approx(8.0)
+    assert r["f_lead_headway"] == pytest.approx(2.0)
+    assert r["f_left_rear_present"] == 1.0
+    assert r["f_left_rear_gap"] == pytest.approx(20.0, abs=1e-6)
+    assert r["f_left_rear_rel_speed"] == pytest.approx(5.0)
+    assert r["f_left_rear_ttc"] == pytest.approx(4.0)
+    assert r["f_left_rear_headway"] == pytest.approx(20.0 / 25.0)
+    # absent neighbours: flag 0 and the documented sentinels
+    assert r["f_left_lead_present"] == 0.0
+    assert r["f_left_lead_gap"] == RADIUS
+    assert r["f_left_lead_ttc"] == CAP
+    assert r["f_left_lead_rel_speed"] == 0.0
+    assert r["f_right_lead_present"] == 0.0 and r["f_right_rear_present"] == 0.0
+    assert r["f_left_lane"] == 1.0 and r["f_right_lane"] == 0.0
+    assert abs(r["f_lane_offset"]) < 1e-6 and abs(r["f_heading_rel"]) < 1e-9
+
+
+def test_ttc_is_capped_and_closing_matters():
+    df = frames(Scene(duration=6, speed=20.0, cars=[Car("lead", 30.0, 0, 25.0)]))
+    r = at(df, 0.0)
+    assert r["f_lead_ttc"] == CAP                  # opening gap: not closing
+    df = frames(Scene(duration=6, speed=20.0, cars=[Car("lead", 45.0, 0, 19.0)]))
+    assert at(df, 0.0)["f_lead_ttc"] == CAP        # 45 s > cap
+
+
+def test_lateral_offset_from_estimated_lane_centres():
+    s = Scene(duration=12, cars=[Car(f"c{i}", 30.0 * i - 60, i % 2, 18.0) for i in range(6)])
+    df = frames(s).with_columns(
+        y=pl.when(pl.col("is_ego")).then(pl.col("y") + 0.4).otherwise(pl.col("y")))
+    r = at(df, 2.0)
+    assert r["f_lane_offset"] == pytest.approx(0.4, abs=0.05)
+
+
+def test_missing_lanes_are_filled_from_the_nearest_centre():
+    s = Scene(duration=8, cars=[Car("a", 20.0, 1, 18.0), Car("b", -30.0, 0, 18.0),
+                                Car("c", -45.0, 1, 18.0)])
+    df = frames(s).with_columns(
+        lane=pl.when(pl.col("agent_id") == "a").then(None).otherwise(pl.col("lane")))
+    r = at(df, 1.0)
+    assert r["f_left_lead_present"] == 1.0      # "a" (no lane index) sits on lane 1's centre
+
+
+def test_blinker_is_not_a_feature():
+    assert not any("blink" in name for name in feature_names())
+    df = frames(Scene(duration=20, changes=[Change(5, 1)], cars=[Car("a", 30, 0, 15.0)]))
+    quiet = df.with_columns(blinker=pl.lit("none"))
+    a = timeline(df, **OPTS).rows.select(feature_names())
+    b = timeline(quiet, **OPTS).rows.select(feature_names())
+    assert a.equals(b)
+
+
+@settings(max_examples=12, deadline=None)
+@given(speed=st.floats(0.0, 35.0), cars=st.lists(
+    st.tuples(st.floats(-80, 80), st.integers(0, 1), st.floats(0.0, 35.0)), max_size=4),
+    null_lanes=st.booleans(), null_blinker=st.booleans())
+def test_features_are_never_nan(speed, cars, null_lanes, null_blinker):
+    s = Scene(duration=3, speed=speed,
+              cars=[Car(f"c{i}", x, lane, v) for i, (x, lane, v) in enumerate(cars)])
+    df = frames(s)
+    if null_lanes:
+        df = df.with_columns(lane=pl.lit(None, pl.Int32))
+    if null_blinker:
+        df = df.with_columns(blinker=pl.lit(None, pl.String))
+    rows = timeline(df, **OPTS).rows
+    values = rows.select(feature_names()).to_numpy()
+    assert values.shape[0] == 30
+    assert np.isfinite(values).all()
+    assert set(rows.select(pl.col("^f_.*_present$")).to_numpy().ravel()) <= {0.0, 1.0}
+
+
+def test_lane_centres_are_where_the_traffic_drives():
+    s = Scene(duration=10, cars=[Car(f"c{i}", 15.0 * i - 40, i % 2, 18.0) for i in range(6)])
+    rows = timeline(frames(s), **OPTS).rows
+    assert rows["f_lane_offset"].abs().max() < 1e-6
+    assert CENTRES[0] == pytest.approx(1.85)

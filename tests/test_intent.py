@@ -1,0 +1,216 @@
+"""The intent classifier: training, metrics, the online detector, persistence without pickle."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+
+import numpy as np
+import polars as pl
+import pytest
+from _scenes import Car, Change, Scene, frames, many
+
+from pipelines import contracts
+from pipelines.errors import InputError, UsageError
+from pipelines.intent import (
+    FORMAT_VERSION,
+    IntentModel,
+    _Steps,
+    detector_alarms,
+    load_model,
+    train_intent,
+)
+from pipelines.segment import segment, segment_options, timeline
+
+OPTS = segment_options()
+ARGS = {k: OPTS[k] for k in ("horizon", "dt", "stride", "test_fraction", "split_by", "max_gap",
+                             "neighbour_radius")}
+
+
+def fleet(drivers: int = 6, scenes_each: int = 4) -> pl.DataFrame:
+    """Drivers who overtake a slow lead and keep their lane behind a fast one."""
+    rng = np.random.default_rng(5)
+    scenes = []
+    for d in range(drivers):
+        for j in range(scenes_each):
+            overtake = j % 2 == 0
+            cars = [Car("lead", 55.0 + rng.uniform(-5, 5), 0, 12.0 if overtake else 19.0)]
+            changes = [Change(7.0 + rng.uniform(0, 2), 1)] if overtake else []
+            scenes.append(Scene(log_id=f"L{d}-{j}", driver_id=f"D{d}", duration=25,
+                                changes=changes, cars=cars))
+    return many(scenes)
+
+
+@pytest.fixture(scope="module")
+def data():
+    df = fleet()
+    return df, segment(df, **ARGS, seed=0)
+
+
+@pytest.fixture(scope="module")
+def trained(data):
+    df, w = data
+    return train_intent(w, frames=df, classifier="logreg", cv_folds=3, seed=0)
+
+
+def test_train_reports_window_and_step_metrics(data, trained):
+    _, w = data
+    _, metrics, summary = trained
+    row = metrics.row(0, named=True)
+    n_test = w.filter(pl.col("split") == "test").height
+    assert row["predictor"] == "pooled" and row["n_test"] == n_test
+    assert row["tn"] + row["fp"] + row["fn"] + row["tp"] == n_test
+    assert 0.9 <= row["accuracy"] <= 1.0
+    assert row["roc_auc"] > 0.9
+    assert row["lane_changes"] == w.filter((pl.col("split") == "test")
+                                           & (pl.col("mode") == "lane_change")).height
+    assert row["lane_keep_minutes"] > 0 and row["false_alarms"] >= 0
+    assert summary["classifier"] == "logreg"
+    assert {c["classifier"] for c in summary["cv"]} == {"logreg"}
+    json.dumps(summary, default=str)
+
+
+def test_auto_picks_a_family_by_grouped_cv(data):
+    _, w = data
+    _, metrics, summary = train_intent(w, classifier="auto", cv_folds=3, seed=0)
+    assert {c["classifier"] for c in summary["cv"]} == {"svm", "logreg", "gbm"}
+    best = max(summary["cv"], key=lambda c: c["balanced_accuracy"])
+    assert summary["classifier"] == best["classifier"]
+    assert metrics["lead_time_median"].is_null().all()      # no frames, no step metrics
+
+
+def test_round_trip_without_pickle(tmp_path, data, trained):
+    _, w = data
+    model = trained[0]
+    model.save(tmp_path / "m", metrics=trained[1], summary=trained[2])
+    names = sorted(p.name for p in (tmp_path / "m").iterdir())
+    assert names == ["metrics.json", "metrics.parquet", "model.json", "pooled.skops"]
+    with zipfile.ZipFile(tmp_path / "m" / "pooled.skops") as z:
+        assert "schema.json" in z.namelist()
+        assert not any(n.endswith((".pkl", ".pickle")) for n in z.namelist())
+    doc = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert doc["format_version"] == FORMAT_VERSION
+    loaded = load_model(tmp_path / "m")
+    assert (loaded.predict(w) == model.predict(w)).all()
+    np.testing.assert_array_equal(loaded.decision(w), model.decision(w))
+    assert (loaded.alarm_threshold, loaded.alarm_hold, loaded.alarm_release) == \
+        (model.alarm_threshold, model.alarm_hold, model.alarm_release)
+    assert set(model.predict(w)) <= {"lane_keep", "lane_change"}
+
+
+def test_other_format_versions_are_refused(tmp_path, trained):
+    trained[0].save(tmp_path / "m")
+    meta = tmp_path / "m" / "model.json"
+    doc = json.loads(meta.read_text())
+    doc["format_version"] = FORMAT_VERSION + 1
+    meta.write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="format version"):
+        load_model(tmp_path / "m")
+
+
+def test_untrusted_types_are_refused(tmp_path, trained):
+    import skops.io as sio
+    from sklearn.preprocessing import FunctionTransformer
+
+    trained[0].save(tmp_path / "m")
+    (tmp_path / "m" / "pooled.skops").write_bytes(sio.dumps(FunctionTransformer(func=print)))
+    with pytest.raises(InputError, match="refusing"):
+        load_model(tmp_path / "m")
+    with pytest.raises(InputError, match="model.json"):
+        load_model(tmp_path / "nowhere")
+
+
+def test_missing_feature_column_is_named(data, trained):
+    _, w = data
+    with pytest.raises(InputError, match="f_lead_ttc"):
+        trained[0].predict(w.drop("f_lead_ttc"))
+
+
+def test_one_mode_only_is_refused(data):
+    _, w = data
+    with pytest.raises(InputError, match="both modes"):
+        train_intent(w.filter(pl.col("mode") == "lane_keep"), classifier="logreg")
+    with pytest.raises(UsageError):
+        train_intent(w, classifier="forest")
+
+
+def test_per_driver_models_fall_back_to_pooled(tmp_path):
+    df = fleet(drivers=2, scenes_each=24)
+    w = segment(df, **{**ARGS, "split_by": "log"}, seed=0)
+    model, metrics, summary = train_intent(w, classifier="logreg", cv_folds=3,
+                                           per_driver=True)
+    assert metrics["predictor"].to_list() == ["pooled", "per_driver"]
+    assert summary["per_driver_models"]
+    model.save(tmp_path / "m")
+    again = load_model(tmp_path / "m")
+    assert sorted(again.drivers) == summary["per_driver_models"]
+    unknown = w.with_columns(driver_id=pl.lit("stranger"))
+    assert (again.predict(unknown) == again.predict(unknown, per_driver=False)).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# the per-step rules, with constant classifiers
+
+
+def _constant_model(value: int) -> IntentModel:
+    from sklearn.dummy import DummyClassifier
+
+    est = DummyClassifier(strategy="constant", constant=value).fit(np.zeros((2, 1)), [0, 1])
+    return IntentModel(classifier="dummy", params={}, features=["f_speed"], pooled=est)
+
+
+def _steps() -> _Steps:
+    df = frames(Scene(duration=40, changes=[Change(10, 1)]))
+    tl = timeline(df, **OPTS)
+    split_of = pl.DataFrame({"log_id": ["log-a"], "agent_id": ["ego"], "split": ["test"]})
+    return _Steps(tl, split_of, "test", early_tolerance=2.0), tl
+
+
+def test_lead_time_and_false_alarms_of_an_always_on_classifier():
+    steps, tl = _steps()
+    ep = tl.episodes.row(0, named=True)
+    res = steps.evaluate(_constant_model(1).alarms(steps.rows))
+    assert res["lane_changes"] == 1 and res["detected"] == 1
+    # credited from 2 s before the blinker onset, never earlier
+    assert res["lead_time_median"] == pytest.approx(ep["t_cross"] - (ep["t_onset"] - 2.0))
+    assert res["false_alarms"] == 1      # the one run starts at t = 0, 10 s before the onset
+    assert res["lane_keep_alarm_fraction"] == 1.0
+
+
+def test_a_silent_classifier_misses_and_never_alarms():
+    steps, _ = _steps()
+    res = steps.evaluate(_constant_model(0).alarms(steps.rows))
+    assert res["detected"] == 0 and res["lead_time_median"] is None
+    assert res["false_alarms"] == 0 and res["false_alarms_per_minute"] == 0.0
+
+
+def test_detector_hold_and_release():
+    score = np.array([0, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 1], dtype=float)
+    seg = np.array([0] * 10 + [1, 1])
+    assert detector_alarms(score, seg, 0.5, 1, 0).tolist() == (score > 0.5).tolist()
+    held = detector_alarms(score, seg, 0.5, 3, 0).astype(int).tolist()
+    assert held == [0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0]
+    kept = detector_alarms(score, seg, 0.5, 2, 2).astype(int).tolist()
+    assert kept == [0, 0, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0]   # never across a segment boundary
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+
+
+def test_cli_train_end_to_end(ers, tmp_path, data):
+    df, _ = data
+    df.write_parquet(tmp_path / "frames.parquet")
+    ers("segment", tmp_path / "frames.parquet", "-o", tmp_path / "w", "-q")
+    proc = ers("train", tmp_path / "w", "-o", tmp_path / "m", "--frames",
+               tmp_path / "frames.parquet", "--classifier", "logreg", "--cv-folds", "3",
+               "--json")
+    summary = json.loads(proc.stdout)
+    assert summary["classifier"] == "logreg"
+    metrics = pl.read_parquet(tmp_path / "m" / "metrics.parquet")
+    assert metrics.height == 1 and metrics["lead_time_median"].is_not_null().all()
+    model = load_model(tmp_path / "m")
+    w = contracts.read_table(tmp_path / "w", contracts.WINDOWS)
+    assert len(model.predict(w)) == w.height
+    proc = ers("train", tmp_path / "w", "-o", "-", expect=2)
+    assert b"folder" in proc.stderr
