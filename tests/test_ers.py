@@ -109,7 +109,7 @@ def test_time_limit_reports_certified_gap():
 
 def test_small_alpha_on_many_trajectories_reports_its_gap():
     X = lane_keeping(120, 30, seed=2)
-    t = fit_tube(X, 0.3, time_limit=5.0)
+    t = fit_tube(X, 0.3, time_limit=2.0)
     _check_tube(X, t, n_keep(0.3, 120), 0.1, (1.0, 1.0))
     greedy = fit_tube(X, 0.3, method="greedy")
     assert t.objective <= greedy.objective + TOL

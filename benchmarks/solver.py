@@ -1,0 +1,215 @@
+"""Run the ERS methods side by side on generated instances; write docs/benchmarks-solver.md.
+
+    python benchmarks/solver.py [speedup n500 n200 grid lanechange ...] [--time-limit S]
+        [--grid-time-limit S] [--paper-time-limit S] [--quick] [--doc PATH]
+
+Instances: lane-keeping-like (smooth curves of 50 steps, correlated noise, a few outliers),
+heavy-tailed (Student-t spreads) and, for `lanechange`, the simulator's lane-change windows
+(`ers simulate` -> `ingest` -> `segment`, generated into a temporary folder). One process, one
+solve at a time: the machine is shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipelines.errors import UsageError
+from pipelines.ers import fit_grid, fit_tube, n_keep
+from pipelines.ers._coords import make_coords
+from pipelines.ers.instances import heavy_tailed, lane_keeping
+from pipelines.ers.solve import _solve_one
+
+ROOT = Path(__file__).resolve().parent.parent
+GRID = [1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1]
+ROWS: list[dict] = []
+
+
+def _row(scenario, instance, n, alpha, method, tube=None, **extra):
+    r = {"scenario": scenario, "instance": instance, "N": n, "alpha": alpha,
+         "k": n - n_keep(alpha, n), "method": method}
+    if tube is not None:
+        r.update(objective=tube.objective, bound=tube.bound, gap=tube.gap, status=tube.status,
+                 seconds=tube.seconds, nodes=tube.nodes)
+    r.update(extra)
+    ROWS.append(r)
+    print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                   for k, v in r.items()), file=sys.stderr, flush=True)
+    return r
+
+
+def rank_milp(X, alpha, time_limit):
+    """The plain rank MILP in HiGHS (same heuristics and warm start), for comparison."""
+    from pipelines.ers.problem import relative_gap
+
+    t0 = time.perf_counter()
+    C = make_coords(X, 0.1, (1.0, 1.0))
+    K = n_keep(alpha, X.shape[0])
+    kept, bound, status, nodes = _solve_one(C, K, [], method="exact", time_limit=time_limit,
+                                            mip_gap=1e-6, seed=0, engine="highs")
+    obj = C.size(kept)
+    return {"objective": obj, "bound": bound, "gap": relative_gap(obj, bound),
+            "status": status, "seconds": time.perf_counter() - t0, "nodes": nodes}
+
+
+def speedup(args):
+    X = lane_keeping(100, 50, seed=11)
+    ks = [1, 5, 10] if args.quick else list(range(1, 11))
+    for k in ks:
+        alpha = (100 - k) / 100
+        ex = fit_tube(X, alpha, time_limit=args.time_limit)
+        try:
+            pm = fit_tube(X, alpha, method="paper-milp", time_limit=args.paper_time_limit)
+        except UsageError as exc:  # baselines missing: compare against the rank MILP only
+            pm = None
+            print(f"paper-milp unavailable: {exc}", file=sys.stderr)
+        rm = rank_milp(X, alpha, args.paper_time_limit)
+        _row("speedup", "lane-keeping", 100, alpha, "exact", ex)
+        if pm is not None:
+            _row("speedup", "lane-keeping", 100, alpha, "paper-milp", pm,
+                 speedup=pm.seconds / max(ex.seconds, 1e-9),
+                 agrees=abs(pm.objective - ex.objective) <= 1e-6 * max(1.0, ex.objective))
+        _row("speedup", "lane-keeping", 100, alpha, "rank-milp (HiGHS)", None, **rm,
+             speedup=rm["seconds"] / max(ex.seconds, 1e-9))
+
+
+def single(args, scenario, n, alpha, with_rank=True):
+    for name, make in (("lane-keeping", lane_keeping), ("heavy-tailed", heavy_tailed)):
+        X = make(n, 50, seed=12)
+        ex = fit_tube(X, alpha, time_limit=args.time_limit)
+        gr = fit_tube(X, alpha, method="greedy")
+        _row(scenario, name, n, alpha, "exact", ex)
+        _row(scenario, name, n, alpha, "greedy", gr)
+        if with_rank and not args.quick:
+            rm = rank_milp(X, alpha, args.paper_time_limit)
+            _row(scenario, name, n, alpha, "rank-milp (HiGHS)", None, **rm)
+
+
+def grid(args, X=None, instance="lane-keeping", scenario="grid"):
+    if X is None:
+        X = lane_keeping(1000, 50, seed=13)
+    n = X.shape[0]
+    for method in ("exact", "nested", "greedy"):
+        t0 = time.perf_counter()
+        tubes = fit_grid(X, GRID, method=method, time_limit=args.grid_time_limit)
+        total = time.perf_counter() - t0
+        for a, t in zip(GRID, tubes):
+            _row(scenario, instance, n, a, method, t)
+        _row(scenario, instance, n, float("nan"), f"{method} (whole grid)", None,
+             seconds=total, gap=max(t.gap for t in tubes),
+             status=f"{sum(t.status == 'optimal' for t in tubes)}/{len(tubes)} optimal")
+        if args.quick:
+            break
+
+
+def lanechange(args):
+    import polars as pl
+
+    from pipelines.ers.sets import mode_trajectories
+
+    with tempfile.TemporaryDirectory() as tmp:
+        from click.testing import CliRunner
+
+        from ers_cli.main import cli
+
+        runner = CliRunner()
+        for cmd in (["simulate", "-o", f"{tmp}/logs", "--subjects", "4", "--lane-changes", "300",
+                     "--formats", "csv", "-q"],
+                    ["ingest", f"{tmp}/logs", "-o", f"{tmp}/frames", "-q"],
+                    ["segment", f"{tmp}/frames", "-o", f"{tmp}/windows", "-q"]):
+            res = runner.invoke(cli, cmd)
+            if res.exit_code != 0:
+                print(f"lanechange: {' '.join(cmd[:1])} failed: {res.output}", file=sys.stderr)
+                return
+        df = pl.read_parquet(f"{tmp}/windows/windows.parquet").filter(pl.col("split") == "train")
+    X, _, _ = mode_trajectories(df, "lane_change")
+    grid(args, X, instance=f"simulated lane change (N={X.shape[0]})", scenario="lanechange")
+
+
+def _fmt(v, key):
+    if v is None or (isinstance(v, float) and np.isnan(v)):
+        return ""
+    if key == "gap":
+        return f"{v:.1e}"
+    if key == "seconds":
+        return f"{v:.2f}"
+    if key == "speedup":
+        return f"{v:.0f}x"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def write_doc(path: Path, argv: list[str]) -> None:
+    cols = ["scenario", "instance", "N", "alpha", "k", "method", "objective", "bound", "gap",
+            "status", "seconds", "nodes", "speedup", "agrees"]
+    lines = [
+        "# ERS solver benchmarks",
+        "",
+        f"Command: `python benchmarks/solver.py {' '.join(argv)}`  ",
+        (f"Machine: {platform.platform()}, {os.cpu_count()} cores (shared), Python "
+        f"{platform.python_version()}, HiGHS {_highs_version()}; "
+        f"{_dt.datetime.now().strftime('%Y-%m-%d %H:%M')}."),
+        "",
+        ("`exact` is the default method (Lagrangian min-cut branch and bound, see "
+        "docs/solver.md); `rank-milp (HiGHS)` is the rank formulation handed to HiGHS with the "
+        "same warm start; `paper-milp` the paper's big-M MILP. Seconds are per solve; gap = "
+        "(objective - bound) / objective with a proven bound."),
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
+    for r in ROWS:
+        lines.append("| " + " | ".join(_fmt(r.get(c), c) for c in cols) + " |")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _highs_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("highspy")
+    except ImportError:
+        return "?"
+
+
+SCENARIOS = {
+    "speedup": speedup,
+    "n500": lambda a: single(a, "n500", 500, 0.9),
+    "n200": lambda a: single(a, "n200", 200, 0.5),
+    "grid": grid,
+    "lanechange": lanechange,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("which", nargs="*", default=list(SCENARIOS), help=", ".join(SCENARIOS))
+    p.add_argument("--time-limit", type=float, default=60.0, help="exact, per solve")
+    p.add_argument("--grid-time-limit", type=float, default=10.0, help="per solve in grids")
+    p.add_argument("--paper-time-limit", type=float, default=120.0,
+                   help="paper-milp and rank-milp, per solve")
+    p.add_argument("--quick", action="store_true", help="fewer k values and methods")
+    p.add_argument("--doc", default=str(ROOT / "docs" / "benchmarks-solver.md"))
+    args = p.parse_args(argv)
+    unknown = [w for w in args.which if w not in SCENARIOS]
+    if unknown:
+        p.error(f"unknown scenario(s) {unknown}; choose from {', '.join(SCENARIOS)}")
+    for name in args.which:
+        SCENARIOS[name](args)
+    write_doc(Path(args.doc), argv)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
