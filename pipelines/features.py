@@ -144,7 +144,7 @@ def _fill_lanes(lat: pl.DataFrame, lanes: pl.DataFrame) -> pl.DataFrame:
     nulls = lat.filter(pl.col("lane").is_null()).select("_row", "log_id", "d")
     nearest = (
         nulls.join(lanes.select("log_id", pl.col("lane").alias("_near"), "_cd"), on="log_id")
-        .sort("_row", (pl.col("d") - pl.col("_cd")).abs())
+        .sort("_row", (pl.col("d") - pl.col("_cd")).abs(), "_near")
         .group_by("_row", maintain_order=True).first()
         .select("_row", "_near")
     )
@@ -201,7 +201,7 @@ def environment_features(ego: pl.DataFrame, scene: pl.DataFrame, *, dt: float,
             side = pl.col("_ds") < 0
         nearest = (
             pairs.filter((pl.col("_rel") == rel) & side)
-            .sort("_eid", pl.col("_ds").abs())
+            .sort("_eid", pl.col("_ds").abs(), "_oid")
             .group_by("_eid", maintain_order=True).first()
             .select("_eid", _gap=pl.col("_ds").abs(), _nv=pl.col("_ov"))
         )

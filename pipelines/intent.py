@@ -490,7 +490,7 @@ class _Steps:
     def __init__(self, tl, split_of: pl.DataFrame, split: str, early_tolerance: float,
                  max_steps: int | None = None, seed: int = 0):
         egos = split_of.filter(pl.col("split") == split).select("log_id", "agent_id")
-        self.rows = tl.rows.join(egos, on=["log_id", "agent_id"], how="semi")
+        self.rows = tl.rows.join(egos, on=["log_id", "agent_id"], how="semi").sort("seg", "k")
         if max_steps is not None and self.rows.height > max_steps:
             # whole segments, drawn by seed, so runs and lane changes stay intact
             sizes = self.rows.group_by("seg").len().sort("seg")
@@ -523,12 +523,16 @@ class _Steps:
                         _ko=pl.col("k_onset"))
         # the search starts `early` steps before the onset, or at the segment start
         seg_first = key.group_by("seg").agg(pl.col("k").min().alias("_k0"))
-        lo = lo.join(seg_first, on="seg").with_columns(k=pl.max_horizontal("k", "_k0"))
-        self.lo = lo.join(key, on=["seg", "k"], how="left")["_r"].to_numpy()
-        self.hi = eps.select("seg", k=pl.col("k_end")).join(key, on=["seg", "k"],
-                                                             how="left")["_r"].to_numpy()
-        self.cross = eps.select("seg", k=pl.col("k_cross")).join(
-            key, on=["seg", "k"], how="left")["_r"].to_numpy()
+        lo = lo.join(seg_first, on="seg", how="left", maintain_order="left").with_columns(
+            k=pl.max_horizontal("k", "_k0"))
+
+        def row_of(steps: pl.DataFrame) -> np.ndarray:
+            return steps.join(key, on=["seg", "k"], how="left",
+                              maintain_order="left")["_r"].to_numpy()
+
+        self.lo = row_of(lo.select("seg", "k"))
+        self.hi = row_of(eps.select("seg", k=pl.col("k_end")))
+        self.cross = row_of(eps.select("seg", k=pl.col("k_cross")))
 
     @staticmethod
     def empty() -> dict:

@@ -143,7 +143,7 @@ def timeline(frames: pl.DataFrame, *, dt: float, max_gap: float, neighbour_radiu
     ego = lattice.filter(pl.col("is_ego"))
     if egos is not None:
         ego = ego.join(egos.select("log_id", "agent_id").unique(), on=["log_id", "agent_id"],
-                       how="semi")
+                       how="semi").sort("seg", "k")
     ego = environment_features(ego, lattice, dt=dt, neighbour_radius=neighbour_radius,
                                ttc_cap=ttc_cap, headway_cap=headway_cap)
     state, episodes = _label(ego, dt=dt, settle_offset=settle_offset,
