@@ -88,3 +88,15 @@ def test_fit_refuses_bad_options(ers, tmp_path):
     assert "alpha" in proc.stderr.decode()
     proc = ers("fit", win, "-o", tmp_path / "s", "--weights", "1", expect=2)
     assert "weights" in proc.stderr.decode()
+
+
+def test_parallel_modes_give_the_same_sets(tmp_path):
+    from pipelines.ers import fit_sets
+
+    win = contracts.read_table(_windows(tmp_path / "windows"), contracts.WINDOWS)
+    one, mem_one = fit_sets(win, alphas=[1.0, 0.7], method="exact", jobs=1)
+    two, mem_two = fit_sets(win, alphas=[1.0, 0.7], method="exact", jobs=2)
+    key = ["mode", "alpha"]
+    assert one.sort(key)["objective"].to_list() == two.sort(key)["objective"].to_list()
+    assert mem_one.sort([*key, "window_id"])["kept"].to_list() == \
+        mem_two.sort([*key, "window_id"])["kept"].to_list()

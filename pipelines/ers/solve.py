@@ -69,6 +69,11 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
         return kept, 0.0, "optimal", 0
     if K >= n:
         return np.ones(n, dtype=bool), C.size(np.ones(n, dtype=bool)), "optimal", 0
+    if K == n - 1 and allowed is None:
+        # one rejection: the removal gains of the edge trajectories are exact, so the best
+        # single removal is the optimum (the first peeling step computes exactly that)
+        kept = peel(C, K)
+        return kept, C.size(kept), "optimal", 0
     kept, obj = None, np.inf
     for start in [pool, *starts]:
         if start is None or start.sum() < K or (start & ~pool).any():
