@@ -68,7 +68,7 @@ def _families(seed: int) -> dict[str, tuple[Any, list[dict[str, list]]]]:
                     ("clf", SVC(kernel="rbf", class_weight="balanced", random_state=seed))])
     logreg = Pipeline([("scale", StandardScaler()),
                        ("clf", LogisticRegression(class_weight="balanced", max_iter=2000))])
-    gbm = HistGradientBoostingClassifier(class_weight="balanced", max_iter=40,
+    gbm = HistGradientBoostingClassifier(class_weight="balanced", max_iter=40, max_bins=63,
                                          early_stopping=False, random_state=seed)
     return {
         "svm": (svm, [{"clf__kernel": ["rbf"], "clf__C": [1.0, 10.0],
@@ -330,12 +330,16 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     families = _families(seed)
     names = list(CLASSIFIERS) if classifier == "auto" else [classifier]
     cv_results, best = [], None
+    timings = {}
     for name in names:
+        tick = time.perf_counter()
         est, grid = families[name]
         score, params, table = _grid_search(est, grid, X_train[fit_rows],
                                             y_train[fit_rows], groups[fit_rows], cv_folds, seed)
         cv_results.extend({"classifier": name, **row} for row in table)
-        log.info("intent: %s best CV balanced accuracy %.3f with %s", name, score, params)
+        timings[f"cv_{name}"] = round(time.perf_counter() - tick, 3)
+        log.info("intent: %s best CV balanced accuracy %.3f with %s (%.1f s)", name, score,
+                 params, timings[f"cv_{name}"])
         if best is None or score > best[0] + 1e-12:
             best = (score, name, params)
     cv_score, chosen, params = best
@@ -358,6 +362,7 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                         drivers=drivers, dt=float(windows["dt"][0]))
 
     steps_test = None
+    tick = time.perf_counter()
     if frames is not None and test.height:
         opts = dict(segment_settings or segment_options())
         opts["dt"] = float(windows["dt"][0])
@@ -371,9 +376,10 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                                   seed)
         model.alarm_threshold, model.alarm_hold, model.alarm_release, tuning = _tune_detector(
             oof, steps_train, detector_min_lead)
+        timings["detector_tuning"] = round(time.perf_counter() - tick, 3)
         log.info("intent: detector threshold %.3f, hold %d, release %d step(s) (train "
-                 "out-of-fold: %s)", model.alarm_threshold, model.alarm_hold,
-                 model.alarm_release, tuning)
+                 "out-of-fold: %s; %.1f s)", model.alarm_threshold, model.alarm_hold,
+                 model.alarm_release, tuning, timings["detector_tuning"])
     else:
         tuning = None
     rows = []
@@ -401,6 +407,7 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         "cv_samples": len(fit_rows), "cv": cv_results, "detector_tuning": tuning,
         "metrics": {r["predictor"]: {k: v for k, v in r.items() if k != "predictor"}
                     for r in rows},
+        "timings": timings,
         "seconds": round(time.perf_counter() - started, 3),
     }
     return model, metrics, summary

@@ -1,0 +1,132 @@
+"""Segmentation throughput and intent-classifier figures, against the targets of issue 5.
+
+1. Throughput (always): `segment` on generated frames (target: 1 million frames < 10 s). The
+   frames are a fleet of logs on a straight two-lane road at 10 Hz, one ego and three traffic
+   cars per log, ego lane changes every ~40 s (blinker 1.5 s before a 4 s move) and a 4 s gap
+   between scenarios.
+2. Intent (with `--frames DIR`, e.g. `ers simulate` + `ers ingest` output): `segment`, then
+   `train_intent` with the frames, on held-out drivers (targets: test accuracy >= 0.9, median
+   lead time >= 1.0 s, < 1 false alarm per 10 minutes of lane keeping).
+
+    /work/venv/bin/python benchmarks/segment.py [--frames-count 1000000] [--repeat 3]
+        [--frames DIR] [--classifier auto]
+
+Figures go to docs/benchmarks-intent.md with the command that produced them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+import polars as pl
+
+from pipelines import contracts
+from pipelines.segment import segment, segment_options
+
+ARGS = ("horizon", "dt", "stride", "test_fraction", "split_by", "max_gap", "neighbour_radius")
+
+
+def fleet(n_frames: int, seed: int = 0) -> pl.DataFrame:
+    """At least `n_frames` frames: logs of 4 agents x 4680 steps, scenarios of 56 s + a gap."""
+    rng = np.random.default_rng(seed)
+    agents, steps, rate = 4, 5000, 10.0
+    t = np.arange(steps) / rate
+    scenario = (t // 60).astype(int)
+    keep = (t % 60) < 56                         # a 4 s hole between scenarios
+    t = t[keep]
+    scenario = scenario[keep]
+    local = t - scenario * 60
+    n_logs = max(1, math.ceil(n_frames / (agents * len(t))))
+    parts = []
+    for log in range(n_logs):
+        speed = rng.uniform(15, 20)
+        # one ego lane change per scenario, direction alternating lane 0 -> 1 -> 0
+        onset = rng.uniform(10, 40, scenario.max() + 1)
+        frac = np.clip((local - (onset[scenario] + 1.5)) / 4.0, 0, 1)
+        shape = 0.5 - 0.5 * np.cos(math.pi * frac)
+        up = scenario % 2 == 0
+        clean = np.where(up, 1.85 + 3.7 * shape, 5.55 - 3.7 * shape)
+        heading = np.gradient(clean, t) / speed
+        y = clean + rng.normal(0, 0.01, len(t))
+        blink_on = (local >= onset[scenario]) & (frac < 1)
+        blinker = np.where(blink_on, np.where(up, "left", "right"), "none")
+        x = speed * local
+        log_id = f"log{log:04d}"
+        cols = {
+            "log_id": [log_id] * len(t), "agent_id": ["ego"] * len(t),
+            "driver_id": [f"driver{log % 10}"] * len(t), "is_ego": np.ones(len(t), bool),
+            "t": t, "x": x, "y": y, "heading": heading, "speed": np.full(len(t), speed),
+            "blinker": blinker, "lane": (y >= 3.7).astype(np.int32),
+        }
+        parts.append(pl.DataFrame(cols))
+        for a in range(agents - 1):
+            lane = a % 2
+            v = rng.uniform(12, 22)
+            parts.append(pl.DataFrame({
+                "log_id": [log_id] * len(t), "agent_id": [f"car{a}"] * len(t),
+                "driver_id": [None] * len(t), "is_ego": np.zeros(len(t), bool), "t": t,
+                "x": rng.uniform(-40, 60) + v * local, "y": np.full(len(t), 1.85 + 3.7 * lane),
+                "heading": np.zeros(len(t)), "speed": np.full(len(t), v),
+                "blinker": [None] * len(t), "lane": np.full(len(t), lane, np.int32),
+            }, schema_overrides={"driver_id": pl.String, "blinker": pl.String}))
+    return contracts.validate(pl.concat(parts), contracts.FRAMES)
+
+
+def throughput(n_frames: int, repeat: int) -> dict:
+    df = fleet(n_frames)
+    opts = segment_options()
+    args = {k: opts[k] for k in ARGS}
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        windows = segment(df, **args, seed=0)
+        times.append(time.perf_counter() - start)
+    counts = dict(windows.group_by("mode").len().iter_rows())
+    return {"frames": df.height, "windows": windows.height, "modes": counts,
+            "seconds": [round(s, 3) for s in times], "best_s": round(min(times), 3),
+            "frames_per_s": round(df.height / min(times))}
+
+
+def intent(frames_dir: str, classifier: str) -> dict:
+    from pipelines.intent import train_intent
+
+    frames = contracts.read_table(frames_dir, contracts.FRAMES)
+    opts = segment_options()
+    start = time.perf_counter()
+    windows = segment(frames, **{k: opts[k] for k in ARGS}, seed=0)
+    seg_s = time.perf_counter() - start
+    start = time.perf_counter()
+    _, metrics, summary = train_intent(windows, frames=frames, classifier=classifier, seed=0)
+    train_s = time.perf_counter() - start
+    row = metrics.row(0, named=True)
+    return {"frames": frames.height, "windows": windows.height,
+            "modes": {f"{m}/{s}": n for m, s, n in
+                      windows.group_by("mode", "split").len().sort("mode", "split").iter_rows()},
+            "segment_s": round(seg_s, 2), "train_s": round(train_s, 2),
+            "classifier": summary["classifier"], "params": summary["params"],
+            "detector_tuning": summary["detector_tuning"],
+            "metrics": {k: v for k, v in row.items() if k != "predictor"}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames-count", type=int, default=1_000_000)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--frames", default=None, help="frames folder for the intent figures")
+    ap.add_argument("--classifier", default="auto")
+    ap.add_argument("--skip-throughput", action="store_true")
+    a = ap.parse_args()
+    out = {}
+    if not a.skip_throughput:
+        out["throughput"] = throughput(a.frames_count, a.repeat)
+    if a.frames:
+        out["intent"] = intent(a.frames, a.classifier)
+    print(json.dumps(out, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
