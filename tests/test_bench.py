@@ -1,4 +1,4 @@
-"""`ers bench` end to end at tiny sizes: every sub-benchmark writes its table, figures and report."""
+"""`ers bench` end to end at tiny sizes: each sub-benchmark writes its table, figures, report."""
 
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ from pipelines.errors import UsageError
 from pipelines.ers.baselines import paper_milp
 from pipelines.ers.instances import lane_keeping
 
-PROVENANCE = {"cores", "cpu_model", "ers_version", "highspy_version", "numpy_version", "seed"}
+PROVENANCE = {"cores", "cpu_model", "ers_version", "ers_commit", "highspy_version", "numpy_version",
+              "seed"}
 FIGURES = {
     "distributions": ["distributions_sets.png", "distributions_area.png"],
     "sigma": ["sigma_sets.png"],

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
 from functools import lru_cache
 from importlib.metadata import PackageNotFoundError, version
 
@@ -35,6 +36,7 @@ def machine_info() -> dict[str, str | int]:
     except PackageNotFoundError:  # a source build without metadata
         highs = getattr(highspy, "__version__", "unknown")
     return {
+        "ers_commit": _revision(),
         "cores": int(cores),
         "cpu_model": cpu,
         "python": platform.python_version(),
@@ -44,6 +46,21 @@ def machine_info() -> dict[str, str | int]:
     }
 
 
+def _revision() -> str:
+    """The git commit of the source tree (with `+dirty` if files differ), or `unknown`."""
+    from pipelines.config import PROJECT_ROOT
+
+    try:
+        head = subprocess.run(["git", "-C", str(PROJECT_ROOT), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, timeout=5, check=True).stdout
+        dirty = subprocess.run(["git", "-C", str(PROJECT_ROOT), "status", "--porcelain",
+                                "--untracked-files=no", "--", "pipelines"],
+                               capture_output=True, text=True, timeout=5, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head.strip() + ("+dirty" if dirty.strip() else "")
+
+
 def with_provenance(df: pl.DataFrame, seed: int) -> pl.DataFrame:
     """`df` with the machine, versions and seed as constant columns (queryable in DuckDB)."""
     info = machine_info()
@@ -51,6 +68,7 @@ def with_provenance(df: pl.DataFrame, seed: int) -> pl.DataFrame:
         pl.lit(info["cores"], dtype=pl.Int64).alias("cores"),
         pl.lit(info["cpu_model"]).alias("cpu_model"),
         pl.lit(info["ers_version"]).alias("ers_version"),
+        pl.lit(info["ers_commit"]).alias("ers_commit"),
         pl.lit(info["highspy_version"]).alias("highspy_version"),
         pl.lit(info["numpy_version"]).alias("numpy_version"),
         pl.lit(seed, dtype=pl.Int64).alias("seed"),
@@ -59,5 +77,6 @@ def with_provenance(df: pl.DataFrame, seed: int) -> pl.DataFrame:
 
 def machine_line() -> str:
     i = machine_info()
-    return (f"{i['cores']} cores, {i['cpu_model']}; Python {i['python']}, ers {i['ers_version']}, "
+    return (f"{i['cores']} cores, {i['cpu_model']}; Python {i['python']}, ers {i['ers_version']} "
+            f"({i['ers_commit']}), "
             f"highspy {i['highspy_version']}, numpy {i['numpy_version']}")

@@ -29,7 +29,7 @@ class BenchSettings:
 
 def resolve_settings(section: dict[str, Any], *, quick: bool = False,
                      **explicit: Any) -> BenchSettings:
-    """`[bench]` values, overlaid with `[bench.quick]` when `quick`, then the flags in `explicit`."""
+    """`[bench]`, overlaid with `[bench.quick]` when `quick`, then the flags in `explicit`."""
     values = {k: v for k, v in section.items() if k != "quick"}
     if quick:
         values.update(section.get("quick", {}))

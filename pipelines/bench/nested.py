@@ -10,6 +10,7 @@ chained set to the independent optimum; the exact solver's own grid entry point 
 from __future__ import annotations
 
 import itertools
+import logging
 import time
 
 import numpy as np
@@ -21,6 +22,8 @@ from pipelines.bench._solvers import fit_alpha_grid, single_fit
 from pipelines.bench.timing import DT, instance_seed
 from pipelines.ers.instances import lane_keeping
 from pipelines.ers.problem import n_keep
+
+log = logging.getLogger("ers")
 
 
 def chained_sweep(fit, X: np.ndarray, alphas, **kw) -> list:
@@ -53,11 +56,13 @@ def run(section: Section, s: BenchSettings, seed: int, progress=None) -> pl.Data
         chained = chained_sweep(fit, X, alphas, **kw)
         chained_impl = "chained_sweep over the paper's MILP"
     chained_total = time.perf_counter() - start
+    log.info("nested: chained sweep %.3g s", chained_total)
     if progress:
         progress(1, 3)
     start = time.perf_counter()
     independent = [fit(X, a, **kw) for a in alphas]
     independent_total = time.perf_counter() - start
+    log.info("nested: independent solves %.3g s", independent_total)
     if progress:
         progress(2, 3)
     start = time.perf_counter()
@@ -86,6 +91,8 @@ def run(section: Section, s: BenchSettings, seed: int, progress=None) -> pl.Data
 
 def _report(section, df, s, seed, totals, nested_ok, chained_impl) -> None:
     tc, ti = totals["chained"], totals["independent"]
+    proven = df.filter(pl.col("independent_status") == "optimal")
+    worst = f"{proven['size_gap'].max():.2%}" if proven.height else "n/a"
     section.text(
         f"Lane-keeping-like trajectories, N = {s.nested_n}, {s.timing_steps} steps, seed {seed}, "
         f"limit {s.time_limit:g} s per solve. Chained sweep: {chained_impl}; independent: "
@@ -93,25 +100,34 @@ def _report(section, df, s, seed, totals, nested_ok, chained_impl) -> None:
         f"independent {ti:.3g} s (ratio independent / chained {ti / max(tc, 1e-9):.2f}), the "
         f"exact grid entry point `fit_grid` {totals['grid']:.3g} s. "
         f"Chained sets nested: {'yes' if nested_ok else 'NO'}; largest size gap of the chained "
-        f"sweep to the optimum: {df['size_gap'].max():.2%}."
+        f"sweep to the optimum where the exact solve proved it: {worst}; "
+        f"{df.height - proven.height} exact solves not proven optimal (a negative gap there "
+        f"means the chained sweep found the smaller set)."
     )
     table = [[f"{r['alpha']:g}", f"{r['chained_seconds']:.3g}", f"{r['independent_seconds']:.3g}",
               f"{r['independent_seconds'] / max(r['chained_seconds'], 1e-9):.2f}",
-              f"{r['chained_size']:.4g}", f"{r['independent_size']:.4g}", f"{r['size_gap']:.2%}",
-              r["independent_status"]]
+              f"{r['chained_size']:.4g}", f"{r['independent_size']:.4g}", f"{r['size_gap']:+.2%}",
+              f"{r['gap_to_bound']:.2%}", r["independent_status"]]
              for r in df.iter_rows(named=True)]
-    section.table(["alpha", "chained s", "independent s", "time ratio", "chained size",
-                   "optimal size", "size gap", "status"], table,
-                  "Chained (nested) sweep vs independent exact solves per alpha.")
+    section.table(["alpha", "chained s", "exact s", "time ratio", "chained size",
+                   "exact size", "size gap", "chained gap to bound", "exact status"], table,
+                  "Chained (nested) sweep vs independent exact solves per alpha; size gap = "
+                  "(chained - exact) / exact; gap to bound uses the exact solve's certified "
+                  "lower bound.")
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    ax.plot(df["alpha"], 100 * df["size_gap"], marker="o")
+    ax.plot(df["alpha"], 100 * df["size_gap"], marker="o", label="vs exact solve")
+    ax.plot(df["alpha"], 100 * df["gap_to_bound"], marker="x", ls="--",
+            label="vs certified lower bound")
+    ax.axhline(0, color="grey", lw=0.8)
     ax.set_xlabel("alpha")
-    ax.set_ylabel("chained size above optimum (%)")
+    ax.set_ylabel("chained size above (%)")
+    ax.legend()
     ax.invert_xaxis()
     ax.grid(alpha=0.3)
-    section.figure(fig, "nested_gap", "Size gap of the paper's chained sweep to the optimum.")
+    section.figure(fig, "nested_gap", "Size of the paper's chained sweep above the exact "
+                   "solve and above its certified lower bound.")

@@ -1,9 +1,13 @@
-"""The paper's sanity check on a normal law: the alpha = 0.68 and 0.95 sets against +/-1 and 2 sigma.
+"""The paper's sanity check on a normal law: sets at alpha = 0.68 and 0.95 against 1 and 2 sigma.
 
 The true interval is known (mu = 0, sigma = 1), so each set bound's error is reported in units of
 its sigma interval: `(lower - (-k)) / k` and `(upper - k) / k`. The target is the 1-sigma set within
 10% at N = 1000; the 2-sigma set is expected to sit inside its interval (the paper notes the same),
-because the tails hold few samples to pin its ends.
+because the tails hold few samples to pin its ends. The set's width is well determined, its
+position less so: near the mode, sliding the interval barely changes its length, so one draw's
+shortest interval may sit off-centre. The report therefore gives the width error, the error of
+the mean bounds and the worst single bound apart, and checks each set against the scalar optimum
+so that sampling error is never mistaken for solver error.
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 
-from pipelines.bench._data import as_trajectories
+from pipelines.bench._data import as_trajectories, shortest_window
 from pipelines.bench._output import Section
 from pipelines.bench._settings import BenchSettings
 from pipelines.bench._solvers import fit_alpha_grid
@@ -34,6 +38,7 @@ def run(section: Section, s: BenchSettings, seed: int, progress=None) -> pl.Data
                 "lower": lower, "upper": upper, "sigma_lower": -k, "sigma_upper": k,
                 "error_lower": (lower + k) / k, "error_upper": (upper - k) / k,
                 "error_width": (upper - lower - 2 * k) / (2 * k),
+                "optimum_width": shortest_window(values, tube.n_kept), "width": upper - lower,
                 "empirical_coverage": float(((values >= lower) & (values <= upper)).mean()),
                 "status": tube.status, "gap": tube.gap, "seconds": tube.seconds,
                 "method": tube.method,
@@ -50,11 +55,22 @@ def run(section: Section, s: BenchSettings, seed: int, progress=None) -> pl.Data
 def _report(section: Section, df: pl.DataFrame, s: BenchSettings, seed: int) -> None:
     one = df.filter(pl.col("k_sigma") == 1.0)
     worst = float(one["error_max"].max())
-    verdict = "meets" if worst <= TOLERANCE else "misses"
+    mean_bounds = max(abs(float(one["error_lower"].mean())), abs(float(one["error_upper"].mean())))
+    width = float(one["error_width"].abs().max())
+    solver = float(((df["width"] - df["optimum_width"]).abs()
+                    / df["optimum_width"].clip(lower_bound=1e-12)).max())
+
+    def verdict(x: float) -> str:
+        return "within" if x <= TOLERANCE else "outside"
+
     section.text(
         f"Standard normal, N = {s.sigma_n}, {s.repeats} draws, seed {seed}, method "
-        f"`{df['method'][0]}`. Worst 1-sigma bound error over draws: {worst:.1%} "
-        f"(target <= {TOLERANCE:.0%} at N = 1000: {verdict} it at N = {s.sigma_n})."
+        f"`{df['method'][0]}`; largest relative difference of a set's width to the scalar "
+        f"optimum {solver:.1e}. 1-sigma set against +/-1 sigma (target {TOLERANCE:.0%} at "
+        f"N = 1000): mean bounds {mean_bounds:.1%} ({verdict(mean_bounds)}), width at most "
+        f"{width:.1%} off in every draw ({verdict(width)}), worst single bound of a single draw "
+        f"{worst:.1%} ({verdict(worst)}: the interval's position varies from draw to draw "
+        f"more than its width)."
     )
     table = []
     for alpha, k in LEVELS:

@@ -10,6 +10,7 @@ total stays under the limit, so slow cells run once. Extended cells (larger N, a
 
 from __future__ import annotations
 
+import logging
 import math
 import statistics
 
@@ -22,6 +23,8 @@ from pipelines.bench._solvers import exact_fit, fit_one
 from pipelines.errors import UsageError
 from pipelines.ers.instances import lane_keeping
 from pipelines.ers.problem import n_keep
+
+log = logging.getLogger("ers")
 
 METHODS = ("exact", "paper-milp", "leave-k-out")
 DT = 0.1
@@ -102,6 +105,8 @@ def _time_cell(method, X, alpha, k, cell, s: BenchSettings, rates) -> dict:
                nodes=tube.nodes)
     if not finished and tube.status == "optimal":
         row["note"] = "finished after the time limit"
+    log.info("timing N=%d k=%d %s: %.3g s (%s, %d runs)", n, k, method, row["seconds"],
+             row["status"], row["runs"])
     return row
 
 
