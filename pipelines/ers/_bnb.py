@@ -22,6 +22,7 @@ from pipelines.ers.heuristics import peel, swap_search
 WEAK_MIN_N = 40  # below this many trajectories the search finishes even on weak bounds
 WEAK_FRACTION = 0.25  # share of the time limit after which a search still at its floor stops
 WEAK_SECONDS = 5.0  # ... but never before this many seconds (or the time limit)
+WEAK_ROOT = 0.5  # a root bound below this share of the known bound stops the search at once
 
 
 def _grow(C: Coords, kept: np.ndarray, K: int, allowed: np.ndarray) -> np.ndarray:
@@ -43,8 +44,9 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
 
     outcome is `optimal`, `time_limit`, or `weak_bound` when, a quarter of the time limit in
     (at least WEAK_SECONDS),
-    the search's bound is still no better than `floor` (N > WEAK_MIN_N): the Lagrangian is weak
-    at small K and the rest of the time limit would be burnt for nothing.
+    the search's bound is still no better than `floor`, or at once when the root bound is
+    below WEAK_ROOT * floor (N > WEAK_MIN_N): the Lagrangian is weak at small K and the rest of
+    the time limit would be burnt for nothing.
 
     The bound returned is the smallest bound of any node left open or pruned only by the gap
     tolerance, so it is a proven lower bound on the optimum of the allowed region.
@@ -105,6 +107,10 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
                                       enough=ub - tol())
         if not np.isfinite(bound) and bound > 0:
             continue  # infeasible under the fixings
+        if nodes == 1 and give_up_weak and n > WEAK_MIN_N and bound <= WEAK_ROOT * floor:
+            # the root Lagrangian is not even half the bound known already (small K): the
+            # search has never caught up from there on the benchmark instances
+            return best, floor, nodes, "weak_bound"
         bound = max(bound, parent_bound)
         if prune(bound):
             continue

@@ -14,11 +14,18 @@ import numpy as np
 from pipelines.ers._coords import Coords
 
 
-def separable_bound(C: Coords, K: int) -> float:
+def separable_bound(C: Coords, K: int, allowed: np.ndarray | None = None) -> float:
+    """Sum over coordinates of the narrowest window of K sorted values (of `allowed` only)."""
     if C.d == 0 or K <= 1:
         return 0.0
-    S = C.S
-    widths = S[:, K - 1:] - S[:, : C.n - K + 1]
+    if allowed is None:
+        S = C.S
+    else:
+        if allowed.sum() < K:
+            return np.inf
+        S = np.sort(C.V[allowed], axis=0).T
+    n = S.shape[1]
+    widths = S[:, K - 1:] - S[:, : n - K + 1]
     return float(widths.min(axis=1) @ C.c)
 
 

@@ -98,7 +98,7 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
     else:
         kept_m, bound_m, nodes, outcome = branch_and_bound(
             C, K, kept, time_limit=left, mip_gap=mip_gap, forbidden=forbidden,
-            floor=bound if allowed is None else -np.inf)
+            floor=bound if allowed is None else separable_bound(C, K, allowed))
     if allowed is None:
         bound = max(bound, bound_m)
     status = {"optimal": "optimal", "time_limit": "time_limit"}.get(outcome, "heuristic")
