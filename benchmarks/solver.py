@@ -34,8 +34,9 @@ ROWS: list[dict] = []
 
 
 def _row(scenario, instance, n, alpha, method, tube=None, **extra):
-    r = {"scenario": scenario, "instance": instance, "N": n, "alpha": alpha,
-         "k": n - n_keep(alpha, n), "method": method}
+    k = None if np.isnan(alpha) else n - n_keep(alpha, n)  # NaN alpha: whole-grid summary
+    r = {"scenario": scenario, "instance": instance, "N": n, "alpha": alpha, "k": k,
+         "method": method}
     if tube is not None:
         r.update(objective=tube.objective, bound=tube.bound, gap=tube.gap, status=tube.status,
                  seconds=tube.seconds, nodes=tube.nodes)
@@ -207,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"unknown scenario(s) {unknown}; choose from {', '.join(SCENARIOS)}")
     for name in args.which:
         SCENARIOS[name](args)
-    write_doc(Path(args.doc), argv)
+        write_doc(Path(args.doc), argv)  # after each scenario: a late failure keeps the rest
     return 0
 
 
