@@ -5,6 +5,7 @@ and sets from pointwise min/max over nested subsets of the training windows: the
 does not depend on how the sets were fitted. Figures go to docs/benchmarks-evaluate.md.
 
     /work/venv/bin/python benchmarks/evaluate.py [--n-test 100000] [--n-train 2000] [--draws N]
+        [--baseline-windows N] [--repeat R]
 """
 
 from __future__ import annotations
@@ -64,6 +65,9 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--alphas", type=int, default=10)
     p.add_argument("--draws", type=int, default=config.defaults()["evaluate"]["baseline_draws"])
+    p.add_argument("--baseline-windows", type=int,
+                   default=config.defaults()["evaluate"]["baseline_windows"],
+                   help="test windows per mode in the baseline (0 = all)")
     p.add_argument("--repeat", type=int, default=1)
     args = p.parse_args()
     dt = 0.1
@@ -77,9 +81,11 @@ def main() -> None:
         best = float("inf")
         for _ in range(args.repeat):
             t = time.perf_counter()
-            metrics, window_metrics, _ = evaluate(windows, sets, baseline_draws=draws, seed=0)
+            metrics, window_metrics, _ = evaluate(windows, sets, baseline_draws=draws, seed=0,
+                                                  baseline_windows=args.baseline_windows)
             best = min(best, time.perf_counter() - t)
-        print(f"baseline_draws={draws:4d}: evaluate {best:.2f} s "
+        print(f"baseline_draws={draws:4d}, baseline_windows={args.baseline_windows}: "
+              f"evaluate {best:.2f} s "
               f"({metrics.height} metric rows, {window_metrics.height} window rows)")
 
 

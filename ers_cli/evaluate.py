@@ -69,6 +69,7 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
             where = "stdout"
         else:
             where = str(write_evaluation(output, metrics, window_metrics, summary))
+        summary.pop("baseline_curve", None)  # in baseline.parquet; not a headline number
         summary["output"] = where
         con.result(summary, f"scored {sum(summary['n_test'].values())} {s['split']} windows "
                             f"over {metrics.height} (mode, alpha, source) rows; wrote {where}")

@@ -33,8 +33,10 @@ SOURCES = contracts.MODE_SOURCES  # ("oracle", "predicted")
 _CHUNK = 4096  # windows per block: keeps the (chunk, T+1, 2) temporaries in cache
 # The baseline curve is also evaluated on a dense alpha grid, so that an ERS can be compared
 # with the baseline at equal precision (the trade-off reading of the paper's figure). The tiny
-# first value keeps one trajectory: a zero-width tube, precision 1.
-_DENSE_ALPHAS = np.concatenate([[1e-12], np.linspace(0.01, 1.0, 100)])
+# first value keeps one trajectory: a zero-width tube, precision 1. Below 1 % the grid is
+# geometric, so that even with thousands of training windows the few-trajectory tubes (where
+# precision climbs fastest) are on it rather than interpolated across.
+_DENSE_ALPHAS = np.concatenate([[1e-12], np.geomspace(1e-4, 0.01, 41), np.linspace(0.01, 1, 100)])
 
 
 @dataclass(frozen=True)
@@ -296,7 +298,7 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, sp
     metrics = contracts.validate(metrics, contracts.METRICS).sort(list(contracts.METRICS.sort_by))
     window_metrics = _window_frame(test["window_id"], parts, list(assigned), names)
     summary = _summary(metrics, split, draws, a_lat, tol, time.perf_counter() - started)
-    summary.update(baseline_windows=cap, seed=seed)
+    summary.update(baseline_windows=cap, seed=seed, baseline_curve=_curve(base))
     return metrics, window_metrics, summary
 
 
@@ -329,12 +331,15 @@ def write_evaluation(out_dir: str | Path, metrics: pl.DataFrame, window_metrics:
 
     The main table goes last, so a reader that finds metrics.parquet finds its details too.
     With `summary` (from `evaluate`), the settings go into the Parquet key-value metadata as
-    `ers.<name>`, so the numbers carry how they were made.
+    `ers.<name>`, so the numbers carry how they were made, and the baseline on its dense alpha
+    grid goes to `OUT/baseline.parquet` (the report draws the trade-off baseline from it).
     """
     out = Path(out_dir)
     meta = None
     if summary is not None:
         meta = {f"ers.{k}": str(summary[k]) for k in _SETTINGS if k in summary}
+        curve = pl.DataFrame(summary.get("baseline_curve") or [], schema=BASELINE_CURVE)
+        contracts.write_parquet_atomic(curve, out / "baseline.parquet", metadata=meta)
     contracts.write_table(window_metrics, out / "windows.parquet", contracts.WINDOW_METRICS,
                           metadata=meta)
     return contracts.write_table(metrics, out / "metrics.parquet", contracts.METRICS,
@@ -558,6 +563,20 @@ def _side_lookup(sorted_vals: np.ndarray, Vt: np.ndarray, tol: float) -> _Lookup
     index[tie] = C * (n + 1)
     cs, js = np.nonzero(side)
     return _Lookup(index, js, a[cs, js] + cs * (n + 1), b[cs, js] + cs * (n + 1))
+
+
+BASELINE_CURVE = {"mode": pl.String(), "mode_source": pl.String(), "alpha": pl.Float64(),
+                  "accuracy": pl.Float64(), "accuracy_std": pl.Float64(),
+                  "precision": pl.Float64(), "precision_std": pl.Float64()}
+
+
+def _curve(base: dict) -> list[dict[str, Any]]:
+    """The baseline on the dense alpha grid, as JSON-able rows (`METRICS/baseline.parquet`)."""
+    rows = []
+    for (source, mode), (grid, am, asd, pm, psd) in sorted(base.items()):
+        for vals in zip(grid, am, asd, pm, psd):
+            rows.append(dict(zip(BASELINE_CURVE, (mode, source, *(float(v) for v in vals)))))
+    return rows
 
 
 def _attach_baseline(metrics: pl.DataFrame, base: dict) -> pl.DataFrame:

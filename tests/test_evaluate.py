@@ -274,6 +274,25 @@ def test_baseline_matches_a_plain_implementation_including_ties():
     assert np.allclose(m["baseline_precision_std"], psd)
 
 
+def test_dense_baseline_curve_runs_from_one_trajectory_to_all(tmp_path):
+    X = driving(60, steps=8, seed=9)
+    w = windows_frame(X, ["lane_keep"] * 60, ["train"] * 30 + ["test"] * 30)
+    sets = sets_frame(nested_tubes(X[:30], "lane_keep", [1.0, 0.5]))
+    metrics, per_window, summary = evaluate(w, sets, baseline_draws=15, seed=2)
+    from pipelines.evaluate import write_evaluation
+
+    write_evaluation(tmp_path, metrics, per_window, summary)
+    curve = pl.read_parquet(tmp_path / "baseline.parquet").sort("alpha")
+    assert curve["precision"][0] == pytest.approx(1.0)  # one trajectory: a zero-width tube
+    assert curve["accuracy"][0] == 0.0
+    assert (np.diff(curve["accuracy"].to_numpy()) >= -1e-12).all()
+    assert (np.diff(curve["precision"].to_numpy()) <= 1e-12).all()
+    full = metrics.filter(pl.col("alpha") == 1.0).row(0, named=True)
+    assert curve["accuracy"][-1] == pytest.approx(full["accuracy"])
+    assert contracts.read_parquet_metadata(tmp_path / "metrics.parquet")[
+        "ers.baseline_draws"] == "15"
+
+
 def test_baseline_is_reproducible_for_a_seed_and_varies_with_it():
     X = driving(80, steps=10, seed=2)
     w = windows_frame(X, ["lane_keep"] * 80, ["train"] * 40 + ["test"] * 40)

@@ -64,8 +64,9 @@ def run_dir(tmp_path_factory):
     if train_intent is not None:
         model, im, isum = train_intent(w, classifier="logreg", cv_folds=2, seed=0)
         model.save(root / "intent", metrics=im, summary=isum)
-    metrics, per_window, _ = evaluate(w, sets, model=model, baseline_draws=20)
-    write_evaluation(root / "metrics", metrics, per_window)
+    metrics, per_window, summary = evaluate(w, sets, model=model, baseline_draws=20)
+    write_evaluation(root / "metrics", metrics, per_window, summary)
+    assert (root / "metrics" / "baseline.parquet").is_file()
     return root
 
 

@@ -114,7 +114,7 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]], tube_alp
     trade = _Section("Accuracy / precision trade-off")
     trade.text.append("The ERS curve should lie above the dashed uniform-rejection baseline: at "
                       "equal precision, more held-out windows inside.")
-    add(trade, "tradeoff", figures.tradeoff(metrics))
+    add(trade, "tradeoff", figures.tradeoff(metrics, run.baseline_curve))
     out.append(trade)
 
     area = _Section("Area reduction by rejection ratio")

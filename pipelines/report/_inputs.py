@@ -24,6 +24,7 @@ class RunInputs:
     membership: pl.DataFrame | None = None
     windows: pl.DataFrame | None = None
     window_metrics: pl.DataFrame | None = None
+    baseline_curve: pl.DataFrame | None = None  # the baseline on a dense alpha grid
     frames_summary: dict[str, Any] | None = None
     intent_metrics: pl.DataFrame | None = None
     intent_summary: dict[str, Any] | None = None
@@ -47,6 +48,13 @@ def load_run(run_dir: str | Path) -> RunInputs:
     out.window_metrics = _optional(out, "per-window metrics", metrics_dir / "windows.parquet",
                                    contracts.WINDOW_METRICS)
     out.windows = _optional(out, "windows", run / "windows", contracts.WINDOWS)
+    curve = metrics_dir / "baseline.parquet"
+    if curve.is_file():
+        try:
+            out.baseline_curve = pl.read_parquet(curve)
+        except (OSError, pl.exceptions.PolarsError) as exc:
+            log.warning("report: %s unreadable (%s); baseline drawn at the set alphas only",
+                        curve, type(exc).__name__)
     frames = run / "frames"
     if frames.is_dir() and any(frames.rglob("*.parquet")):
         files = contracts.resolve_parquet(frames, contracts.FRAMES)

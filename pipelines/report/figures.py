@@ -52,8 +52,13 @@ def mode_label(mode: str) -> str:
 # evaluation
 
 
-def tradeoff(metrics: pl.DataFrame) -> Figure | None:
-    """Accuracy against precision per mode: ERS (oracle, predicted) and the uniform baseline."""
+def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure | None:
+    """Accuracy against precision per mode: ERS (oracle, predicted) and the uniform baseline.
+
+    With `curve` (the baseline on a dense alpha grid) the dashed line spans every subset size,
+    which is what the ERS is compared with at equal precision; the set alphas keep their error
+    bars.
+    """
     modes = sorted(metrics["mode"].unique().to_list())
     if not modes:
         return None
@@ -78,15 +83,21 @@ def tradeoff(metrics: pl.DataFrame) -> Figure | None:
                 else None
             yerr = base["baseline_accuracy_std"] if "baseline_accuracy_std" in base.columns \
                 else None
+            dense = None if curve is None else curve.filter(
+                (pl.col("mode") == mode) & (pl.col("mode_source") == "oracle")).sort("alpha")
+            if dense is not None and dense.height:
+                ax.plot(dense["precision"], dense["accuracy"], "--", color=BASELINE, lw=1.2,
+                        label="uniform random rejection, every subset size")
             ax.errorbar(base["baseline_precision"], base["baseline_accuracy"], xerr=xerr,
-                        yerr=yerr, fmt="--s", color=BASELINE, ms=3, lw=1.2, capsize=2,
-                        label="uniform random rejection (mean ± std)")
+                        yerr=yerr, fmt="s" if dense is not None and dense.height else "--s",
+                        color=BASELINE, ms=3, lw=1.2, capsize=2,
+                        label="uniform random rejection at the set alphas (mean ± std)")
         ax.set_title(mode_label(mode))
         ax.set_xlabel("precision  1 − size(ERS) / size(R(v₀))")
         ax.set_ylabel("accuracy (share of test windows inside)")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower left")
+        ax.legend(fontsize=7, loc="upper right")
     fig.suptitle("Accuracy / precision trade-off (labels: alpha)", fontsize=10)
     return fig
 
@@ -279,24 +290,30 @@ def lead_time(intent_metrics: pl.DataFrame, lead_times: list[float] | None) -> F
         need = {"lead_time_p10", "lead_time_median", "lead_time_p90"}
         if intent_metrics is None or not need <= set(intent_metrics.columns):
             return None
-        rows = intent_metrics.drop_nulls(["lead_time_median"])
+        rows = intent_metrics
         if rows.height == 0:
             return None
         for i, row in enumerate(rows.iter_rows(named=True)):
-            lo, med, hi = row["lead_time_p10"], row["lead_time_median"], row["lead_time_p90"]
-            lo = med if lo is None else lo
-            hi = med if hi is None else hi
-            ax.plot([lo, hi], [i, i], color=ORACLE, lw=3, solid_capstyle="butt")
-            ax.plot([med], [i], "o", color="black")
-            det = row.get("detected")
-            tot = row.get("lane_changes")
-            ax.annotate(f"median {med:.2f} s" + (f", {det}/{tot} detected" if tot else ""),
-                        (med, i), textcoords="offset points", xytext=(0, 8), ha="center",
-                        fontsize=8)
+            # Undetected lane changes count as -inf, so a percentile can be undefined (null).
+            pts = {q: row[f"lead_time_{q}"] for q in ("p10", "median", "p90")
+                   if row.get(f"lead_time_{q}") is not None}
+            if pts:
+                ax.plot([min(pts.values()), max(pts.values())], [i, i], color=ORACLE, lw=3,
+                        solid_capstyle="butt")
+                for q, v in pts.items():
+                    ax.plot([v], [i], "o" if q == "median" else "|", color="black", ms=8)
+                    ax.annotate(q, (v, i), textcoords="offset points", xytext=(0, -14),
+                                ha="center", fontsize=7)
+            det, tot = row.get("detected"), row.get("lane_changes")
+            text = f"{det}/{tot} lane changes detected" if tot else "no lane changes scored"
+            if "median" not in pts:
+                text += "; median undefined (fewer than half detected in time)"
+            ax.annotate(text, (0.02, i), xycoords=("axes fraction", "data"),
+                        textcoords="offset points", xytext=(0, 10), fontsize=8)
         ax.set_yticks(range(rows.height), rows["predictor"].to_list()
                       if "predictor" in rows.columns else [""] * rows.height)
-        ax.set_ylim(-0.7, rows.height - 0.3)
-        ax.set_title("10th–90th percentile (bar) and median (dot)", fontsize=9)
+        ax.set_ylim(-0.7, rows.height - 0.2)
+        ax.set_title("10th, 50th and 90th percentiles (undetected = never)", fontsize=9)
     ax.axvline(0.0, color=REJECTED, lw=0.8)
     ax.set_xlabel("lead time before the lane crossing (s); negative = after")
     ax.grid(alpha=0.3)

@@ -57,7 +57,8 @@ def results(metrics: pl.DataFrame, mode: str) -> Table:
     header = ["alpha"]
     for s in sources:
         header += [f"accuracy ({s})", f"precision ({s})", f"cum. error m ({s})"]
-    header += ["baseline accuracy", "baseline precision", "n test"]
+    header += ["baseline accuracy", "baseline precision", "baseline accuracy at equal precision",
+               "n test"]
     rows = []
     for alpha in sorted(part["alpha"].unique().to_list(), reverse=True):
         at = part.filter(pl.col("alpha") == alpha)
@@ -72,10 +73,12 @@ def results(metrics: pl.DataFrame, mode: str) -> Table:
                     fmt(r0["cumulative_error"], 2)]
         o = at.filter(pl.col("mode_source") == "oracle").row(0, named=True)
         row += [_pm(o["baseline_accuracy"], o.get("baseline_accuracy_std")),
-                _pm(o["baseline_precision"], o.get("baseline_precision_std")), str(o["n_test"])]
+                _pm(o["baseline_precision"], o.get("baseline_precision_std")),
+                fmt(o.get("baseline_accuracy_at_precision"), 2), str(o["n_test"])]
         rows.append(row)
     return Table(header, rows, f"{mode_label(mode)}: held-out metrics per alpha (baseline: "
-                               "uniform random rejection, mean ± std over draws)")
+                               "uniform random rejection on the labelled mode, mean ± std over "
+                               "draws; cumulative error in metres)")
 
 
 def solver(sets: pl.DataFrame) -> Table:
