@@ -78,14 +78,16 @@ def main() -> None:
     print(f"data: {windows.height} windows ({args.n_test} test), {sets.height} sets, "
           f"{args.steps} steps, built in {time.perf_counter() - t:.1f} s")
     for draws in sorted({0, args.draws}):
-        best = float("inf")
+        best = best_cpu = float("inf")
         for _ in range(args.repeat):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             metrics, window_metrics, _ = evaluate(windows, sets, baseline_draws=draws, seed=0,
                                                   baseline_windows=args.baseline_windows)
             best = min(best, time.perf_counter() - t)
+            best_cpu = min(best_cpu, time.process_time() - c)
+        # CPU time shows the cost on a shared machine; wall time is what a user waits.
         print(f"baseline_draws={draws:4d}, baseline_windows={args.baseline_windows}: "
-              f"evaluate {best:.2f} s "
+              f"evaluate {best:.2f} s wall, {best_cpu:.2f} s CPU "
               f"({metrics.height} metric rows, {window_metrics.height} window rows)")
 
 
