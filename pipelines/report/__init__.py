@@ -49,6 +49,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
+        staging.chmod(0o755)  # mkdtemp makes it private; a report is meant to be shared
         rendered: dict[str, tuple[bytes, bytes]] = {}
         sections = _sections(run, rendered, tube_alphas, max_traj)
         for name, (png, svg) in rendered.items():
