@@ -36,7 +36,7 @@ MODEL_FILE = "model.json"
 CLASSIFIERS = ("svm", "logreg", "gbm")
 CLASSES = ("lane_keep", "lane_change")
 #: the only non-default types a model file may hold (skops refuses everything else)
-TRUSTED_TYPES = ["sklearn.ensemble._hist_gradient_boosting.predictor.TreePredictor"]
+TRUSTED_TYPES = ["sklearn.tree._tree.Tree"]
 #: a per-driver model needs at least this many train windows of each mode
 MIN_PER_DRIVER = 5
 
@@ -58,7 +58,7 @@ METRICS_SCHEMA = {
 
 def _families(seed: int) -> dict[str, tuple[Any, list[dict[str, list]]]]:
     """Each classifier family: an estimator and the (small, capped) grid its CV searches."""
-    from sklearn.ensemble import HistGradientBoostingClassifier
+    from sklearn.ensemble import GradientBoostingClassifier
     from sklearn.linear_model import LogisticRegression
     from sklearn.pipeline import Pipeline
     from sklearn.preprocessing import StandardScaler
@@ -68,14 +68,17 @@ def _families(seed: int) -> dict[str, tuple[Any, list[dict[str, list]]]]:
                     ("clf", SVC(kernel="rbf", class_weight="balanced", random_state=seed))])
     logreg = Pipeline([("scale", StandardScaler()),
                        ("clf", LogisticRegression(class_weight="balanced", max_iter=2000))])
-    gbm = HistGradientBoostingClassifier(class_weight="balanced", max_iter=40, max_bins=63,
-                                         early_stopping=False, random_state=seed)
+    # The classic (single-threaded) implementation: the histogram one is OpenMP-parallel and
+    # was up to 50 times slower on a shared 2-core machine; its class weights come from
+    # `fit_model` as sample weights.
+    gbm = GradientBoostingClassifier(n_estimators=40, max_depth=3, subsample=0.7,
+                                     random_state=seed)
     return {
         "svm": (svm, [{"clf__kernel": ["rbf"], "clf__C": [1.0, 10.0],
                        "clf__gamma": ["scale"]},
                       {"clf__kernel": ["linear"], "clf__C": [1.0]}]),
         "logreg": (logreg, [{"clf__C": [0.1, 1.0, 10.0]}]),
-        "gbm": (gbm, [{"learning_rate": [0.2], "max_leaf_nodes": [15]}]),
+        "gbm": (gbm, [{"learning_rate": [0.1, 0.3]}]),
     }
 
 
@@ -296,7 +299,6 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
 
 def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
            early_tolerance, detector_min_lead, max_tuning_steps, segment_settings):
-    from sklearn.base import clone
 
     started = time.perf_counter()
     conf = defaults()["train"]
@@ -343,8 +345,7 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         if best is None or score > best[0] + 1e-12:
             best = (score, name, params)
     cv_score, chosen, params = best
-    pooled = clone(families[chosen][0]).set_params(**params).fit(X_train[fit_rows],
-                                                                 y_train[fit_rows])
+    pooled = fit_model(families[chosen][0], params, X_train[fit_rows], y_train[fit_rows])
 
     drivers = {}
     if per_driver:
@@ -356,8 +357,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                 log.info("intent: driver %s has too few windows of one mode (%d/%d); uses the "
                          "pooled model", driver, counts[0], counts[1])
                 continue
-            drivers[driver] = clone(families[chosen][0]).set_params(**params).fit(
-                X_train[rows], y_train[rows])
+            drivers[driver] = fit_model(families[chosen][0], params, X_train[rows],
+                                        y_train[rows])
     model = IntentModel(classifier=chosen, params=params, features=features, pooled=pooled,
                         drivers=drivers, dt=float(windows["dt"][0]))
 
@@ -423,6 +424,23 @@ def _subsample(y: np.ndarray, cap: int, seed: int) -> np.ndarray:
     return np.sort(np.concatenate([change, keep]))
 
 
+def _weights(est, y: np.ndarray) -> dict[str, np.ndarray]:
+    """Balanced sample weights for estimators without a `class_weight` parameter."""
+    if "class_weight" in est.get_params() or any(
+            k.endswith("__class_weight") for k in est.get_params()):
+        return {}
+    from sklearn.utils.class_weight import compute_sample_weight
+
+    return {"sample_weight": compute_sample_weight("balanced", y)}
+
+
+def fit_model(est, params: dict[str, Any], X: np.ndarray, y: np.ndarray):
+    """A fresh copy of `est` with `params`, fitted with balanced classes."""
+    from sklearn.base import clone
+
+    return clone(est).set_params(**params).fit(X, y, **_weights(est, y))
+
+
 def _grid_search(est, grid, X, y, groups, folds, seed):
     """Grouped, stratified CV over `grid`; returns (best score, best params, all rows)."""
     from sklearn.model_selection import GridSearchCV, StratifiedGroupKFold, StratifiedKFold
@@ -438,7 +456,7 @@ def _grid_search(est, grid, X, y, groups, folds, seed):
                              random_state=seed)
     search = GridSearchCV(est, grid, scoring="balanced_accuracy", cv=cv, refit=False,
                           error_score=0.0)
-    search.fit(X, y, groups=groups)
+    search.fit(X, y, groups=groups, **_weights(est, y))
     res = search.cv_results_
     table = [{"params": p, "balanced_accuracy": float(s)}
              for p, s in zip(res["params"], res["mean_test_score"])]
@@ -589,7 +607,6 @@ class _Steps:
 def _out_of_fold_scores(est, params, features, X, y, groups, steps: _Steps, folds: int,
                         seed: int) -> np.ndarray:
     """Decision scores of the train split's steps from models that never saw their driver."""
-    from sklearn.base import clone
     from sklearn.model_selection import StratifiedGroupKFold
 
     step_groups = np.asarray(split_groups(steps.rows, "driver").to_list(), dtype=object)
@@ -598,7 +615,7 @@ def _out_of_fold_scores(est, params, features, X, y, groups, steps: _Steps, fold
     scores = np.zeros(steps.n)
     if len(names) < 2:
         log.warning("intent: one train driver; the detector is tuned in-sample")
-        return _score(clone(est).set_params(**params).fit(X, y), Xs)
+        return _score(fit_model(est, params, X, y), Xs)
     cv = StratifiedGroupKFold(n_splits=max(2, min(folds, len(names))), shuffle=True,
                               random_state=seed)
     for fit_idx, held_idx in cv.split(X, y, groups):
@@ -606,7 +623,7 @@ def _out_of_fold_scores(est, params, features, X, y, groups, steps: _Steps, fold
         rows = np.flatnonzero(np.isin(step_groups, list(held)))
         if not len(rows) or len(set(y[fit_idx].tolist())) < 2:
             continue
-        fitted = clone(est).set_params(**params).fit(X[fit_idx], y[fit_idx])
+        fitted = fit_model(est, params, X[fit_idx], y[fit_idx])
         scores[rows] = _score(fitted, Xs[rows])
     return scores
 

@@ -98,6 +98,14 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
     assert set(model.predict(w)) <= {"lane_keep", "lane_change"}
 
 
+def test_gradient_boosting_round_trip(tmp_path, data):
+    _, w = data
+    model, _, summary = train_intent(w, classifier="gbm", cv_folds=3, seed=0)
+    assert summary["classifier"] == "gbm"
+    model.save(tmp_path / "g")
+    np.testing.assert_array_equal(load_model(tmp_path / "g").decision(w), model.decision(w))
+
+
 def test_other_format_versions_are_refused(tmp_path, trained):
     trained[0].save(tmp_path / "m")
     meta = tmp_path / "m" / "model.json"
