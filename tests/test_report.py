@@ -103,7 +103,7 @@ def test_report_through_the_cli_has_every_figure_and_no_missing_file(ers, run_di
     page = _check_report(out)
     names = {p.stem for p in (out / "figures").glob("*.png")}
     assert {"tradeoff", "area_reduction", "tubes_lane_keep", "tubes_lane_change", "solver",
-            "dataset"} <= names
+            "dataset", "exits"} <= names
     assert set(summary["beats_baseline"]) == {"lane_keep", "lane_change"}
     for mode in ("lane keeping", "lane changing"):
         assert f"{mode} (oracle mode), over every alpha &lt; 1" in page

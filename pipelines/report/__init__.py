@@ -118,6 +118,13 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]], tube_alp
     add(trade, "tradeoff", figures.tradeoff(metrics, run.baseline_curve))
     out.append(trade)
 
+    leave = _Section("Where predictions fail")
+    leave.text.append("Cumulative share of held-out windows that have left their tube by each "
+                      "time; at alpha = 1 the curve ends at 1 − accuracy.")
+    add(leave, "exits", figures.exits(run.window_metrics, sets, tube_alphas))
+    _note_missing(leave, run, ("per-window metrics",))
+    out.append(leave)
+
     area = _Section("Area reduction by rejection ratio")
     area.text.append("The paper's typical-set reading: a steep start means a few outlying "
                      "trajectories inflate the set; where the curve turns linear, rejection only "

@@ -102,6 +102,39 @@ def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure
     return fig
 
 
+def exits(window_metrics: pl.DataFrame | None, sets: pl.DataFrame, alphas: list[float]
+          ) -> Figure | None:
+    """Share of held-out windows (oracle mode) that have left their tube by each time."""
+    if window_metrics is None or window_metrics.height == 0:
+        return None
+    wm = window_metrics.filter(pl.col("mode_source") == "oracle")
+    modes = sorted(wm["mode"].unique().to_list())
+    if not modes:
+        return None
+    dt = float(sets["dt"][0])
+    steps = len(sets["lower_x"][0])
+    t = np.arange(steps) * dt
+    fig = _figure(5.0 * len(modes), 3.8)
+    axes = fig.subplots(1, len(modes), squeeze=False)[0]
+    for ax, mode in zip(axes, modes):
+        part = wm.filter(pl.col("mode") == mode)
+        have = np.array(sorted(part["alpha"].unique().to_list(), reverse=True))
+        shown = sorted({float(have[np.argmin(np.abs(have - a))]) for a in alphas}, reverse=True)
+        for alpha in shown:
+            sub = part.filter(pl.col("alpha") == alpha)
+            first = sub["first_exit_step"].drop_nulls().to_numpy()
+            counts = np.bincount(first, minlength=steps)[:steps].cumsum()
+            ax.step(t, counts / max(1, sub.height), where="post", label=f"alpha = {alpha:g}")
+        ax.set_title(mode_label(mode))
+        ax.set_xlabel("time since window start (s)")
+        ax.set_ylabel("share of test windows outside by then")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="center right")
+    fig.suptitle("When held-out windows leave their tube (first exit, labelled mode)", fontsize=10)
+    return fig
+
+
 def area_reduction(sets: pl.DataFrame) -> Figure | None:
     """(size(alpha=1) − size(alpha)) / size(alpha=1) against the rejection ratio 1 − alpha."""
     fig = _figure(5.5, 4.2)
