@@ -6,7 +6,6 @@ import click
 
 from ers_cli.options import common_options, console, default, output_option, settings
 from pipelines import contracts
-from pipelines.errors import UsageError
 
 
 @click.command("evaluate")
@@ -52,10 +51,8 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
         sets = contracts.read_table(sets_path, contracts.SETS)
         model = None
         if model_dir is not None:
-            try:
-                from pipelines.intent import load_model
-            except ImportError:
-                raise UsageError("--model needs pipelines.intent, which this install lacks") from None
+            from pipelines.intent import load_model
+
             model = load_model(model_dir)
         metrics, window_metrics, summary = evaluate(
             win, sets, model=model, split=s["split"],

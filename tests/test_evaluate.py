@@ -225,7 +225,8 @@ def test_training_accuracy_never_falls_as_alpha_rises_with_nested_sets(seed, n):
 
 
 def test_exact_sets_from_the_solver_are_monotone_on_training_windows():
-    ers = pytest.importorskip("pipelines.ers")
+    from pipelines import ers
+
     X = driving(14, steps=5, seed=3)
     w = windows_frame(X, ["lane_keep"] * 14, ["train"] * 14)
     sets, membership = ers.fit_sets(w, alphas=[1.0, 0.8, 0.6], method="exact",
@@ -306,11 +307,12 @@ def test_baseline_is_reproducible_for_a_seed_and_varies_with_it():
 
 
 # ---------------------------------------------------------------------------------------------
-# the predicted path (needs the real intent module)
+# the predicted path, with the real intent classifier
 
 
 def test_predicted_rows_use_the_classifier_mode_and_group_by_the_true_mode():
-    intent = pytest.importorskip("pipelines.intent")
+    from pipelines import intent
+
     keep = driving(60, steps=10, seed=7)
     change = driving(60, steps=10, seed=8, lateral=3.5)
     X = np.concatenate([keep, change])
@@ -409,3 +411,24 @@ def test_cli_bad_sets_exit_2_with_one_line_and_no_output(ers, evaluation_inputs)
     assert len(lines) == 1 and "bad.parquet" in lines[0] and "row 0" in lines[0]
     assert "length" in lines[0]
     assert not (d / "out").exists()
+
+
+def test_cli_with_a_saved_intent_model_adds_predicted_rows(ers, evaluation_inputs):
+    from pipelines import intent
+
+    d = evaluation_inputs
+    w = contracts.read_table(d / "windows", contracts.WINDOWS)
+    w = w.with_columns(f_gap=(pl.col("mode") == "lane_change").cast(pl.Float64)
+                       + pl.Series(np.random.default_rng(1).normal(0, 0.2, w.height)),
+                       driver_id=pl.Series([f"d{i % 4}" for i in range(w.height)]))
+    contracts.write_table(w, d / "windows", contracts.WINDOWS)
+    model, metrics, summary = intent.train_intent(w, classifier="logreg", cv_folds=2, seed=0)
+    model.save(d / "model", metrics=metrics, summary=summary)
+    proc = ers("evaluate", d / "windows", "--sets", d / "sets", "--model", d / "model",
+               "-o", d / "metrics", "--json", "--baseline-draws", "5")
+    out = json.loads(proc.stdout)
+    assert out["sources"] == ["oracle", "predicted"]
+    assert "baseline_curve" not in out
+    m = contracts.read_table(d / "metrics", contracts.METRICS)
+    assert m.filter(pl.col("mode_source") == "predicted").height == 6
+    assert (d / "metrics" / "baseline.parquet").is_file()

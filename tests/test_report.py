@@ -17,6 +17,7 @@ from test_evaluate import driving, nested_tubes, sets_frame, windows_frame
 
 from pipelines import contracts
 from pipelines.evaluate import evaluate, write_evaluation
+from pipelines.intent import train_intent
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 ALPHAS = [1.0, 0.8, 0.6, 0.4, 0.2]
@@ -56,14 +57,8 @@ def run_dir(tmp_path_factory):
     mem = pl.DataFrame(_membership(keep[:40], "lane_keep", ids[:40], ALPHAS)
                        + _membership(change[:40], "lane_change", ids[60:100], ALPHAS))
     contracts.write_table(mem, root / "sets" / "membership.parquet", contracts.MEMBERSHIP)
-    model = None
-    try:
-        from pipelines.intent import train_intent
-    except ImportError:
-        train_intent = None
-    if train_intent is not None:
-        model, im, isum = train_intent(w, classifier="logreg", cv_folds=2, seed=0)
-        model.save(root / "intent", metrics=im, summary=isum)
+    model, im, isum = train_intent(w, classifier="logreg", cv_folds=2, seed=0)
+    model.save(root / "intent", metrics=im, summary=isum)
     metrics, per_window, summary = evaluate(w, sets, model=model, baseline_draws=20)
     write_evaluation(root / "metrics", metrics, per_window, summary)
     assert (root / "metrics" / "baseline.parquet").is_file()
@@ -109,9 +104,8 @@ def test_report_through_the_cli_has_every_figure_and_no_missing_file(ers, run_di
         assert f"{mode} (oracle mode), over every alpha &lt; 1" in page
     md = (out / "report.md").read_text()
     assert "| alpha | accuracy (oracle) | precision (oracle) | cum. error m (oracle)" in md
-    if (run_dir / "intent").is_dir():
-        assert "intent_confusion" in names
-        assert "predicted" in md
+    assert "intent_confusion" in names
+    assert "accuracy (predicted)" in md
 
     # A rerun replaces the folder whole: nothing stale survives, nothing is left beside it.
     (out / "figures" / "stale.png").write_bytes(PNG_MAGIC)
