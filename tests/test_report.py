@@ -20,7 +20,7 @@ from pipelines.evaluate import evaluate, write_evaluation
 from pipelines.intent import train_intent
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-ALPHAS = [1.0, 0.8, 0.6, 0.4, 0.2]
+ALPHAS = [1.0, 0.5, 0.2]
 
 
 def _membership(X, mode, ids, alphas):
