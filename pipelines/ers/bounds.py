@@ -49,15 +49,17 @@ def _best_box_2d(p: np.ndarray, q: np.ndarray, K: int, ub: float) -> float:
     o = np.argsort(p, kind="stable")
     p, q = p[o], q[o]
     n = len(p)
+    qs = np.sort(q)
+    q_floor = float((qs[K - 1:] - qs[: n - K + 1]).min())  # no K-set is narrower in q
     best = ub
     for a in range(n - K + 1):
-        if p[a + K - 1] - p[a] >= best:
+        if p[a + K - 1] - p[a] + q_floor >= best:
             continue
         arr = np.sort(q[a:a + K - 1])
         m = np.inf
         for b in range(a + K - 1, n):
             w = p[b] - p[a]
-            if w >= best:
+            if w + q_floor >= best:
                 break
             pos = int(np.searchsorted(arr, q[b]))
             arr = np.insert(arr, pos, q[b])
@@ -69,14 +71,15 @@ def _best_box_2d(p: np.ndarray, q: np.ndarray, K: int, ub: float) -> float:
     return best
 
 
-def aggregated_bound(C: Coords, K: int, ub: float = np.inf, blocks: tuple[int, ...] = (1, 2)
+def aggregated_bound(C: Coords, K: int, ub: float = np.inf, blocks: tuple[int, ...] = (1,)
                      ) -> float:
     """Sum the weighted x and the weighted y coordinates over blocks of steps, solve exactly.
 
     The range of a sum never exceeds the sum of the ranges, so for every kept set S the tube
     size is at least sum over blocks of range(P_block) + range(Q_block), where P and Q are the
     weighted sums of the block's x and y values; the smallest such sum over K-subsets is a
-    2-D problem per block, solved exactly. Unlike the separable bound it couples x and y,
+    2-D problem per block, solved exactly. One block (all steps) is the default: splitting the
+    steps into two or more blocks gained under 2% on the benchmark instances at twice the cost. Unlike the separable bound it couples x and y,
     which is what small alphas need (the Lagrangian is weak there).
     """
     if C.d == 0 or K <= 1 or C.comp is None:
@@ -90,6 +93,8 @@ def aggregated_bound(C: Coords, K: int, ub: float = np.inf, blocks: tuple[int, .
             inside = (C.step >= e0) & (C.step < e1)
             P = W[:, inside & (C.comp == 0)].sum(axis=1)
             Q = W[:, inside & (C.comp == 1)].sum(axis=1)
-            total += _best_box_2d(P, Q, K, np.inf if ub == np.inf else ub)
+            if np.ptp(Q) > np.ptp(P):  # sweep the wider coordinate: its width prunes more
+                P, Q = Q, P
+            total += _best_box_2d(P, Q, K, ub if g == 1 else np.inf)
         best = max(best, total)
     return min(best, ub)
