@@ -58,7 +58,9 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     best = incumbent.copy()
     ub = C.size(best)
     counter = itertools.count()
-    heap = [(floor, next(counter), np.zeros(n, bool), ~allowed0, None)]
+    # root multiplier guess: what each rejection saves on average (the dual's natural scale)
+    lam0 = max((C.size(allowed0) - ub) / max(int(allowed0.sum()) - K, 1), 1e-9)
+    heap = [(floor, next(counter), np.zeros(n, bool), ~allowed0, lam0)]
     nodes = 0
     finished = True
     pruned_floor = np.inf  # bounds of nodes pruned only because they were within tolerance
