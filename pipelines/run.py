@@ -59,34 +59,29 @@ def run_pipeline(conf: dict[str, Any], out_dir: str | Path, inputs: list[str] | 
         return time.perf_counter()
 
     t = stage(1, "ingest")
-    ing = conf["ingest"]
-    summary["stages"]["ingest"] = ingest(sources, out / "frames", mapping=ing["mapping"],
-                                         fmt=ing["format"], on_error=ing["on_error"], jobs=jobs)
+    ing = dict(conf["ingest"])
+    summary["stages"]["ingest"] = ingest(sources, out / "frames", fmt=ing.pop("format"),
+                                         jobs=jobs, **ing)
     _done("ingest", t, summary)
 
     t = stage(2, "segment")
     frames = contracts.read_table(out / "frames", contracts.FRAMES)
-    seg = conf["segment"]
-    windows = segment(frames, horizon=seg["horizon"], dt=seg["dt"], stride=seg["stride"],
-                      test_fraction=seg["test_fraction"], split_by=seg["split_by"],
-                      max_gap=seg["max_gap"], neighbour_radius=seg["neighbour_radius"], seed=seed)
+    windows = segment(frames, seed=seed, **conf["segment"])
     contracts.write_table(windows, out / "windows", contracts.WINDOWS)
     summary["stages"]["segment"] = {"windows": windows.height}
     _done("segment", t, summary)
 
     t = stage(3, "train")
-    tr = conf["train"]
     model, intent_metrics, intent_summary = train_intent(
-        windows, frames=frames, classifier=tr["classifier"], cv_folds=tr["cv_folds"], seed=seed)
+        windows, frames=frames, seed=seed, segment_settings=conf["segment"], **conf["train"])
     model.save(out / "intent", metrics=intent_metrics, summary=intent_summary)
     summary["stages"]["train"] = intent_summary
     _done("train", t, summary)
 
     t = stage(4, "fit")
-    fit = conf["fit"]
-    sets, membership = fit_sets(windows, alphas=fit["alphas"], method=fit["method"],
-                                weights=tuple(fit["weights"]), time_limit=fit["time_limit"],
-                                mip_gap=fit["mip_gap"], jobs=jobs, seed=seed)
+    fit = dict(conf["fit"])
+    sets, membership = fit_sets(windows, weights=tuple(fit.pop("weights")), jobs=jobs, seed=seed,
+                                **fit)
     contracts.write_table(sets, out / "sets", contracts.SETS)
     contracts.write_table(membership, out / "sets", contracts.MEMBERSHIP)
     summary["stages"]["fit"] = {"sets": sets.height,
@@ -96,11 +91,9 @@ def run_pipeline(conf: dict[str, Any], out_dir: str | Path, inputs: list[str] | 
 
     t = stage(5, "evaluate")
     ev = conf["evaluate"]
-    metrics, window_metrics, eval_summary = evaluate(
-        windows, sets, model=model, split=ev["split"],
-        lateral_acceleration=ev["lateral_acceleration"], baseline_draws=ev["baseline_draws"],
-        seed=seed)
-    write_evaluation(out / "metrics", metrics, window_metrics)
+    metrics, window_metrics, eval_summary = evaluate(windows, sets, model=model, seed=seed, **ev)
+    write_evaluation(out / "metrics", metrics, window_metrics, eval_summary)
+    eval_summary.pop("baseline_curve", None)
     summary["stages"]["evaluate"] = eval_summary
     _done("evaluate", t, summary)
 
