@@ -1,4 +1,4 @@
-"""`ers bench`: the paper's algorithm-evaluation experiments, into one folder of tables and figures."""
+"""`ers bench`: the paper's algorithm-evaluation experiments, into one folder of results."""
 
 from __future__ import annotations
 
