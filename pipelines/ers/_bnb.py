@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from pipelines.ers._coords import Coords
-from pipelines.ers._lagrange import CutEngine, dual
+from pipelines.ers._lagrange import CutEngine, DeadlineReached, dual
 from pipelines.ers._rank_milp import build
 from pipelines.ers.heuristics import peel, swap_search
 
@@ -105,8 +105,14 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
             finished = False
             break
         nodes += 1
-        bound, lam, s_lo, s_hi = dual(engine, forced, forb, lam_hint=lam_hint,
-                                      enough=ub - tol())
+        try:
+            bound, lam, s_lo, s_hi = dual(engine, forced, forb, lam_hint=lam_hint,
+                                          enough=ub - tol(), deadline=t0 + time_limit)
+        except DeadlineReached as stop:
+            heapq.heappush(heap, (max(parent_bound, stop.bound), next(counter), forced, forb,
+                                  lam_hint))
+            finished = False
+            break
         if not np.isfinite(bound) and bound > 0:
             continue  # infeasible under the fixings
         if nodes == 1 and give_up_weak and n > WEAK_MIN_N and bound <= WEAK_ROOT * floor:

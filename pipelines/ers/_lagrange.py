@@ -14,6 +14,8 @@ than a fresh cut.
 
 from __future__ import annotations
 
+import time
+
 import maxflow
 import numpy as np
 
@@ -95,23 +97,38 @@ class CutEngine:
         return value, kept
 
 
+class DeadlineReached(Exception):
+    """The dual search ran out of time; `bound` is the best L(lam) seen (still a valid bound)."""
+
+    def __init__(self, bound: float):
+        super().__init__(bound)
+        self.bound = bound
+
+
 def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
-         lam_hint: float | None = None, enough: float = np.inf, max_iter: int = 60):
+         lam_hint: float | None = None, enough: float = np.inf, max_iter: int = 60,
+         deadline: float | None = None):
     """Maximise L over lam under the fixings.
 
     Returns (bound, lam, S_below, S_above): the nested cut sets either side of the optimal
     multiplier (|S_below| <= K <= |S_above|); bound is +inf when the fixings are infeasible.
-    The search stops as soon as a bound reaches `enough` (the node can be pruned).
+    The search stops as soon as a bound reaches `enough` (the node can be pruned). Past
+    `deadline` (a `time.perf_counter()` value) no further cut starts: `DeadlineReached`
+    carries the best L(lam) found, which weak duality makes a valid lower bound.
     """
     K = engine.K
+    seen = [-np.inf]
     n_allowed = int((~forbidden).sum())
     if n_allowed < K:
         empty = np.zeros(engine.n, bool)
         return np.inf, 0.0, empty, empty
 
     def at(lam):
+        if deadline is not None and time.perf_counter() > deadline:
+            raise DeadlineReached(seen[0])
         v, s = engine.cut(lam, forced, forbidden)
         ns = int(s.sum())
+        seen[0] = max(seen[0], v + lam * K)
         return v, s, ns, v + lam * ns  # value, set, size, f(S) (model value of S)
 
     lo = hi = None

@@ -7,6 +7,8 @@ kept edge trajectory for a rejected one while that pays. Both work on `Coords`.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from pipelines.ers._coords import Coords
@@ -97,7 +99,7 @@ def _extremes(C: Coords, kept: np.ndarray):
 
 
 def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = None,
-                max_rounds: int = 200) -> np.ndarray:
+                max_rounds: int = 200, deadline: float | None = None) -> np.ndarray:
     """Best-improvement 1-for-1 exchanges between kept edge trajectories and rejected ones.
 
     `allowed` restricts which trajectories may enter (the nested sweep's search region).
@@ -107,6 +109,8 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
         return kept
     V, c = C.V, C.c
     for _ in range(max_rounds):
+        if deadline is not None and time.perf_counter() > deadline:
+            break
         hi, ti, hi2, lo, bi, lo2 = _extremes(C, kept)
         out = ~kept if allowed is None else (~kept & allowed)
         rej = np.flatnonzero(out)
@@ -138,21 +142,42 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
 
 
 def grow(C: Coords, K: int, seed: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
-    """From the `seed` mask, add the trajectory that widens the tube least until K are kept."""
+    """From the `seed` mask, add the trajectory that widens the tube least until K are kept.
+
+    The cost of adding each candidate is kept up to date column by column: adding one
+    trajectory moves only the few tube edges it crosses, so an addition costs O(n * moved)
+    rather than O(n * d).
+    """
     kept = seed.copy()
     pool = np.ones(C.n, bool) if allowed is None else allowed.copy()
     sub = C.V[kept]
     hi, lo = sub.max(axis=0), sub.min(axis=0)
     cand = np.flatnonzero(pool & ~kept)
-    Vc = C.V[cand]
-    for _ in range(K - int(kept.sum())):
-        add = (np.maximum(Vc - hi, 0.0) + np.maximum(lo - Vc, 0.0)) @ C.c
+    need = K - int(kept.sum())
+    if need <= 0 or len(cand) == 0:
+        return kept
+    Vc, c = C.V[cand], C.c
+
+    def excess(cols):
+        v = Vc[:, cols]
+        return np.maximum(v - hi[cols], 0.0) + np.maximum(lo[cols] - v, 0.0)
+
+    every = np.arange(C.d)
+    contrib = excess(every)
+    add = contrib @ c
+    taken = np.zeros(len(cand), dtype=bool)
+    for _ in range(min(need, len(cand))):
         j = int(np.argmin(add))
         kept[cand[j]] = True
-        hi = np.maximum(hi, Vc[j])
-        lo = np.minimum(lo, Vc[j])
-        cand = np.delete(cand, j)
-        Vc = np.delete(Vc, j, axis=0)
+        taken[j] = True
+        moved = np.flatnonzero((Vc[j] > hi) | (Vc[j] < lo))
+        if len(moved):
+            hi[moved] = np.maximum(hi[moved], Vc[j, moved])
+            lo[moved] = np.minimum(lo[moved], Vc[j, moved])
+            fresh = excess(moved)
+            add -= (contrib[:, moved] - fresh) @ c[moved]
+            contrib[:, moved] = fresh
+        add[taken] = np.inf
     return kept
 
 
@@ -165,14 +190,21 @@ def seeds(C: Coords, count: int, allowed: np.ndarray | None = None) -> np.ndarra
 
 
 def multi_start(C: Coords, K: int, *, starts: int = 8, allowed: np.ndarray | None = None,
-                incumbent: np.ndarray | None = None) -> np.ndarray:
-    """Best of growth from several central seeds, each polished by swap search."""
+                incumbent: np.ndarray | None = None, deadline: float | None = None
+                ) -> np.ndarray:
+    """Best of growth from several central seeds, each polished by swap search.
+
+    Stops starting new seeds once `deadline` (a `time.perf_counter()` value) has passed, so a
+    large instance spends its time limit searching rather than warming up.
+    """
     best = incumbent
     best_val = np.inf if best is None else C.size(best)
     for s in seeds(C, starts, allowed):
+        if deadline is not None and best is not None and time.perf_counter() > deadline:
+            break
         m = np.zeros(C.n, bool)
         m[s] = True
-        cand = swap_search(C, grow(C, K, m, allowed), allowed=allowed)
+        cand = swap_search(C, grow(C, K, m, allowed), allowed=allowed, deadline=deadline)
         v = C.size(cand)
         if v < best_val - 1e-12:
             best, best_val = cand, v

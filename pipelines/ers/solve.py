@@ -21,6 +21,7 @@ from pipelines.ers.heuristics import multi_start, peel, swap_search
 from pipelines.ers.problem import Tube, check_trajectories, n_keep, relative_gap, tube_of, tube_size
 
 METHODS = ("exact", "greedy", "nested", "paper-milp", "leave-k-out")
+WARM_UP_SHARE = 0.25  # of the time limit, at most, for multi-start incumbents before the search
 MULTI_START_BELOW = 0.6  # below this kept fraction peeling alone gives poor incumbents
 
 
@@ -83,12 +84,15 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
         if val < obj - 1e-12:
             kept, obj = cand, val
     if method != "greedy" and K <= MULTI_START_BELOW * n:
-        kept = multi_start(C, K, starts=8, allowed=allowed, incumbent=kept)
+        kept = multi_start(C, K, starts=8, allowed=allowed, incumbent=kept,
+                           deadline=t0 + WARM_UP_SHARE * time_limit)
         obj = C.size(kept)
     bound = separable_bound(C, K)
     if method != "greedy" and K < n / 2 and relative_gap(obj, bound) > mip_gap:
         bound = max(bound, aggregated_bound(C, K, ub=obj))
-    if method == "greedy" or relative_gap(obj, bound) <= mip_gap:
+    if relative_gap(obj, bound) <= mip_gap:
+        return kept, bound, "optimal", 0
+    if method == "greedy":
         return kept, bound, "heuristic", 0
     left = max(time_limit - (time.perf_counter() - t0), 1e-3)
     if engine == "highs":
