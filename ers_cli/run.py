@@ -20,8 +20,9 @@ from pipelines.run import run_pipeline
 def command(ctx, config_file, output, inputs, config_path, seed, jobs, quiet, as_json):
     """Run ingest -> segment -> train -> fit -> evaluate -> report from one config.
 
-    With no CONFIG_FILE, runs configs/default.toml on the bundled sample_data/ into ./ers-out/.
-    A config may also be given as --config; flags override its values.
+    With no CONFIG_FILE, runs the bundled demo (configs/sample.toml: the defaults of
+    configs/default.toml with a few overrides) on sample_data/ into ./ers-out/. A config may
+    also be given as --config; flags override its values.
 
     \b
     Example:
@@ -29,13 +30,10 @@ def command(ctx, config_file, output, inputs, config_path, seed, jobs, quiet, as
     """
     if config_file and config_path:
         raise click.UsageError("give the config either as an argument or with --config")
-    ctx.params["config_path"] = config_file or config_path
+    ctx.params["config_path"] = config_file or config_path or str(cfg.SAMPLE_CONFIG)
     s = settings(ctx, "run", output=output, seed=seed, jobs=jobs)
     conf = s["_config"]
     conf["seed"], conf["jobs"] = s["seed"], s["jobs"]
-    out = s["output"]
-    if ctx.params["config_path"] and ctx.get_parameter_source("output").name == "DEFAULT":
-        out = conf["run"]["output"]
     with console(quiet, as_json) as con:
-        summary = run_pipeline(conf, out, inputs=list(inputs) or None)
+        summary = run_pipeline(conf, s["output"], inputs=list(inputs) or None)
         con.result(summary, f"report: {summary['report']}")

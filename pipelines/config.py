@@ -16,6 +16,7 @@ from pipelines.errors import UsageError
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = PROJECT_ROOT / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
+SAMPLE_CONFIG = CONFIG_DIR / "sample.toml"  # what `ers run` runs when given no config
 SAMPLE_DATA = PROJECT_ROOT / "sample_data"
 SOURCES_DIR = CONFIG_DIR / "sources"
 

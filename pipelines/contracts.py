@@ -282,7 +282,7 @@ def _read_one(src, label: str, contract: Contract, columns: list[str] | None) ->
         df = pl.read_parquet(src, columns=columns)
     except pl.exceptions.ColumnNotFoundError as exc:
         raise InputError(f"missing column: {exc}", file=label) from None
-    except Exception as exc:  # polars raises several kinds for damaged files
+    except (pl.exceptions.PolarsError, OSError, ValueError) as exc:  # damaged or not Parquet
         raise InputError(f"not a readable Parquet file ({type(exc).__name__}: "
                          f"{str(exc).splitlines()[0] if str(exc) else ''})", file=label) from None
     if columns is not None:

@@ -18,7 +18,7 @@ def run_ers(*args: str, stdin: bytes | None = None, cwd: Path | None = None,
     env = dict(os.environ, PYTHONUNBUFFERED="1", ERS_DEBUG="")
     proc = subprocess.run(
         [sys.executable, "-m", "ers_cli", *map(str, args)],
-        input=stdin, capture_output=True, cwd=cwd or ROOT, env=env, timeout=timeout,
+        input=stdin, capture_output=True, check=False, cwd=cwd or ROOT, env=env, timeout=timeout,
     )
     if expect is not None and proc.returncode != expect:
         raise AssertionError(

@@ -7,7 +7,7 @@ from conftest import ROOT
 
 def _shell_blocks() -> list[str]:
     text = (ROOT / "README.md").read_text()
-    return [b.strip() for b in re.findall(r"```sh\n(.*?)```", text, flags=re.S)]
+    return [b.strip() for b in re.findall(r"```sh\n(.*?)```", text, flags=re.DOTALL)]
 
 
 def test_readme_starts_with_the_two_setup_commands():

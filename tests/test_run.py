@@ -1,0 +1,69 @@
+"""`ers run` end to end through the real CLI on the bundled sample, and the outputs it promises."""
+
+import json
+
+import duckdb
+import polars as pl
+import pytest
+
+from pipelines import contracts
+
+STAGES_WITH_ONE_TABLE = ("frames", "windows")
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    from conftest import run_ers
+
+    out = tmp_path_factory.mktemp("run") / "ers-out"
+    proc = run_ers("run", "-o", out, "--json", timeout=600)
+    summary = json.loads(proc.stdout)
+    return out, summary
+
+
+def test_run_writes_every_stage_and_a_report(run_dir):
+    out, summary = run_dir
+    assert summary["report"] == str(out / "report" / "index.html")
+    for sub in ("frames", "windows", "intent", "sets", "metrics", "report"):
+        assert (out / sub).is_dir(), sub
+    html = (out / "report" / "index.html").read_text()
+    assert "<img" in html and "data:image/png;base64," in html
+
+
+def test_every_output_keeps_its_contract(run_dir):
+    out, _ = run_dir
+    frames = contracts.read_table(out / "frames", contracts.FRAMES)
+    windows = contracts.read_table(out / "windows", contracts.WINDOWS)
+    sets = contracts.read_table(out / "sets", contracts.SETS)
+    membership = contracts.read_table(out / "sets" / "membership.parquet", contracts.MEMBERSHIP)
+    metrics = contracts.read_table(out / "metrics", contracts.METRICS)
+    assert frames["log_id"].n_unique() == 6  # 3 CSV + 3 MCAP sessions in sample_data/
+    assert set(windows["mode"]) == {"lane_keep", "lane_change"}
+    assert set(windows["split"]) == {"train", "test"}
+    assert sets.height == 20  # 2 modes x the 10 default alphas
+    assert (sets["n_kept"] >= (sets["alpha"] * sets["n_train"] - 1e-9).ceil()).all()
+    assert membership.height == int(sets["n_train"].sum())
+    assert set(metrics["mode_source"]) == {"oracle", "predicted"}
+
+
+@pytest.mark.parametrize("stage", STAGES_WITH_ONE_TABLE)
+def test_duckdb_reads_single_table_stages_as_a_glob(run_dir, stage):
+    out, _ = run_dir
+    glob = f"{out}/{stage}/**/*.parquet"
+    n = duckdb.execute(f"select count(*) from read_parquet('{glob}')").fetchone()
+    assert n[0] == pl.scan_parquet(glob).select(pl.len()).collect().item()
+
+
+@pytest.mark.parametrize("stage", ["sets", "metrics"])
+def test_duckdb_reads_multi_table_stages(run_dir, stage):
+    out, _ = run_dir
+    for path in (out / stage).glob("*.parquet"):
+        assert duckdb.execute(f"select count(*) from read_parquet('{path}')").fetchone()[0] > 0
+    q = f"select count(*) from read_parquet('{out}/{stage}/**/*.parquet', union_by_name = true)"
+    assert duckdb.execute(q).fetchone()[0] > 0
+
+
+def test_sets_beat_the_uniform_baseline_on_precision(run_dir):
+    out, _ = run_dir
+    m = pl.read_parquet(out / "metrics" / "metrics.parquet").filter(pl.col("alpha") < 1.0)
+    assert (m["precision"] > m["baseline_precision"]).all()
