@@ -9,6 +9,7 @@ import click
 from ers_cli.options import common_options, console, default, output_option, parse_floats, settings
 from pipelines import contracts
 from pipelines.errors import UsageError
+from pipelines.ers.sets import CALIBRATIONS
 
 _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
 
@@ -33,10 +34,18 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
                    + ",".join(f"{w:g}" for w in default("fit", "weights")) + "]")
 @click.option("--mode", type=click.Choice(contracts.MODES), default=None,
               help="Fit only this mode.")
+@click.option("--calibrate", type=click.Choice(CALIBRATIONS), default=default("fit", "calibrate"),
+              show_default=True, help="conformal: inflate sets to hold new trajectories w.p. alpha.")
+@click.option("--calibration-fraction", type=click.FloatRange(0, 1, min_open=True, max_open=True),
+              default=default("fit", "calibration_fraction"), show_default=True,
+              help="Share of training drivers that calibrate conformal sets.")
+@click.option("--beta", type=click.FloatRange(0, 1, min_open=True, max_open=True),
+              default=default("fit", "beta"), show_default=True,
+              help="violation_bound holds with confidence 1 - beta.")
 @common_options("fit")
 @click.pass_context
 def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, mode,
-            config_path, seed, jobs, quiet, as_json):
+            calibrate, calibration_fraction, beta, config_path, seed, jobs, quiet, as_json):
     """Fit the smallest tubes holding a fraction alpha of each mode's training windows.
 
     Every set carries a proven lower bound and its gap; a time limit gives the best set
@@ -45,10 +54,12 @@ def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, 
     \b
     Example:
       ers fit out/windows -o out/sets --alpha 1.0,0.9,0.5 --time-limit 30
+      ers fit out/windows -o out/calibrated --calibrate conformal
     """
     s = settings(ctx, "fit", alphas=parse_floats(alphas, "--alpha"), method=method,
                  time_limit=time_limit, mip_gap=mip_gap,
-                 weights=parse_floats(weights, "--weights"), seed=seed, jobs=jobs)
+                 weights=parse_floats(weights, "--weights"), calibrate=calibrate,
+                 calibration_fraction=calibration_fraction, beta=beta, seed=seed, jobs=jobs)
     if s["alphas"] is None:
         s["alphas"] = s["_config"]["fit"]["alphas"]
     if s["weights"] is None:
@@ -64,7 +75,8 @@ def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, 
             sets, membership = fit_sets(
                 df, alphas=s["alphas"], method=s["method"], weights=s["weights"],
                 time_limit=s["time_limit"], mip_gap=s["mip_gap"], mode=mode, jobs=s["jobs"],
-                progress=progress, seed=s["seed"], source=source)
+                progress=progress, seed=s["seed"], source=source, calibrate=s["calibrate"],
+                calibration_fraction=s["calibration_fraction"], beta=s["beta"])
         if output == "-":
             with con.stdout as fh:
                 contracts.write_table(sets, fh, contracts.SETS)

@@ -38,6 +38,7 @@ class Calibration:
     upper: np.ndarray  # (T+1, 2)
     quantile: float  # inflation in scale units (may be negative: the tube shrinks)
     n_cal: int
+    coverage: float  # the coverage promised: alpha, or n/(n+1) when capped for lack of data
 
 
 def score_scale(lower: np.ndarray, upper: np.ndarray, floor: float = SCALE_FLOOR) -> np.ndarray:
@@ -56,31 +57,42 @@ def conformity_scores(X: np.ndarray, lower: np.ndarray, upper: np.ndarray,
     return excess.reshape(len(X), -1).max(axis=1)
 
 
-def conformal_quantile(scores: np.ndarray, alpha: float) -> float:
-    """The ceil((n+1) alpha)-th smallest score; +inf when too few scores to promise alpha."""
-    n = len(scores)
+def conformal_rank(n: int, alpha: float) -> int:
+    """r = ceil((n+1) alpha): the r-th smallest of n scores covers a new one w.p. >= r/(n+1)."""
     if n == 0:
         raise UsageError("conformal calibration needs at least one calibration trajectory")
-    rank = math.ceil((n + 1) * alpha - 1e-9)
-    if rank > n:
+    return math.ceil((n + 1) * alpha - 1e-9)
+
+
+def conformal_quantile(scores: np.ndarray, alpha: float) -> float:
+    """The ceil((n+1) alpha)-th smallest score; +inf when too few scores to promise alpha."""
+    rank = conformal_rank(len(scores), alpha)
+    if rank > len(scores):
         return math.inf
     return float(np.sort(scores)[rank - 1])
 
 
 def calibrate(X_cal: np.ndarray, lower: np.ndarray, upper: np.ndarray, alpha: float,
-              floor: float = SCALE_FLOOR) -> Calibration:
+              floor: float = SCALE_FLOOR, cap: bool = False) -> Calibration:
     """Inflate (or shrink) the tube so that it holds a new trajectory with probability >= alpha.
 
-    A shrink is capped at the tube's centre line so that boxes never invert.
+    With fewer than ceil(1/(1-alpha)) - 1 calibration trajectories no finite inflation promises
+    alpha: the tube becomes the whole plane, or, with `cap`, grows to the largest score and
+    promises only n/(n+1) (recorded in `coverage`). A shrink is capped at the tube's centre
+    line so that boxes never invert.
     """
     scale = score_scale(lower, upper, floor)
     scores = conformity_scores(np.asarray(X_cal, dtype=np.float64), lower, upper, scale)
-    q = conformal_quantile(scores, alpha)
-    if math.isinf(q):
-        return Calibration(np.full_like(lower, -np.inf), np.full_like(upper, np.inf), q,
-                           len(scores))
+    n = len(scores)
+    rank = conformal_rank(n, alpha)
+    if rank > n and not cap:
+        return Calibration(np.full_like(lower, -np.inf), np.full_like(upper, np.inf), math.inf,
+                           n, alpha)
+    rank = min(rank, n)
+    q = float(np.sort(scores)[rank - 1])
     q_eff = max(q, -float((0.5 * (upper - lower) / scale).min()))
-    return Calibration(lower - q_eff * scale, upper + q_eff * scale, q, len(scores))
+    return Calibration(lower - q_eff * scale, upper + q_eff * scale, q, n,
+                       min(alpha, rank / (n + 1)))
 
 
 def support_count(X_kept: np.ndarray, lower: np.ndarray, upper: np.ndarray,

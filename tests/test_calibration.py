@@ -103,3 +103,20 @@ def test_violation_bound_holds_against_monte_carlo():
         slack.append(eps / true_violation)
     assert exceed / reps <= beta + 3 * math.sqrt(beta * (1 - beta) / reps)
     assert np.median(slack) < 5.0  # informative, not vacuous
+
+
+def test_violation_bound_with_discarding_holds_against_monte_carlo():
+    """ERS at alpha = 0.9 on uniform points: complexity = support + discarded."""
+    from pipelines.ers import fit_tube
+
+    rng = np.random.default_rng(4)
+    n, beta, reps = 100, 0.05, 120
+    exceed = 0
+    for _ in range(reps):
+        X = np.concatenate([np.zeros((n, 1, 2)), rng.random((n, 1, 2))], axis=1)
+        tube = fit_tube(X, 0.9, dt=1.0)
+        true_violation = 1.0 - np.prod(tube.upper[1] - tube.lower[1])
+        s = cal.support_count(X[tube.kept], tube.lower, tube.upper)
+        eps = cal.violation_bound(n, s + n - tube.n_kept, beta)
+        exceed += true_violation > eps
+    assert exceed / reps <= beta + 3 * math.sqrt(beta * (1 - beta) / reps)

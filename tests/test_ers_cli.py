@@ -100,3 +100,49 @@ def test_parallel_modes_give_the_same_sets(tmp_path):
     assert one.sort(key)["objective"].to_list() == two.sort(key)["objective"].to_list()
     assert mem_one.sort([*key, "window_id"])["kept"].to_list() == \
         mem_two.sort([*key, "window_id"])["kept"].to_list()
+
+
+def test_every_plain_set_carries_a_scenario_violation_bound(ers, tmp_path):
+    win = _windows(tmp_path / "windows")
+    out = tmp_path / "sets"
+    ers("fit", win, "-o", out, "--alpha", "1.0,0.6", "--beta", "0.01")
+    sets = pl.read_parquet(out / "sets.parquet")
+    assert (sets["calibration"] == "none").all()
+    bounds = sets.sort("mode", "alpha")["violation_bound"].to_numpy()
+    assert ((bounds > 0) & (bounds <= 1)).all()
+    # discarding trajectories adds to the complexity: the looser set has the larger bound
+    for mode in ("lane_keep", "lane_change"):
+        part = sets.filter(pl.col("mode") == mode).sort("alpha")
+        assert part["violation_bound"][0] >= part["violation_bound"][1]
+
+
+def test_conformal_sets_are_fitted_and_calibrated_on_disjoint_drivers(ers, tmp_path):
+    win = _windows(tmp_path / "windows", n_keep=60, n_change=40)
+    plain, calibrated = tmp_path / "plain", tmp_path / "cal"
+    ers("fit", win, "-o", plain, "--alpha", "0.8")
+    ers("fit", win, "-o", calibrated, "--alpha", "0.8", "--calibrate", "conformal",
+        "--calibration-fraction", "0.25")
+    sets = pl.read_parquet(calibrated / "sets.parquet")
+    assert (sets["calibration"] == "conformal").all() and sets["violation_bound"].is_null().all()
+    windows = pl.read_parquet(win).filter(pl.col("split") == "train")
+    mem = pl.read_parquet(calibrated / "membership.parquet")
+    fit_drivers = set(windows.filter(pl.col("window_id").is_in(mem["window_id"].implode()))
+                      ["driver_id"])
+    assert len(fit_drivers) == 3  # one of the four drivers calibrates
+    for row in sets.iter_rows(named=True):
+        n_mode = windows.filter(pl.col("mode") == row["mode"]).height
+        assert row["n_train"] + row["n_cal"] == n_mode
+        assert row["coverage_guarantee"] <= 0.8 + 1e-12
+    # the calibration drivers' windows: at least ceil((n+1) alpha) of the n lie inside
+    held = windows.filter(~pl.col("driver_id").is_in(list(fit_drivers)))
+    for row in sets.iter_rows(named=True):
+        part = held.filter(pl.col("mode") == row["mode"])
+        inside = 0
+        for x, y in zip(part["x"], part["y"]):
+            inside += bool(np.all((np.array(x) >= np.array(row["lower_x"]) - 1e-9)
+                                  & (np.array(x) <= np.array(row["upper_x"]) + 1e-9)
+                                  & (np.array(y) >= np.array(row["lower_y"]) - 1e-9)
+                                  & (np.array(y) <= np.array(row["upper_y"]) + 1e-9)))
+        n = part.height
+        assert n == row["n_cal"]
+        assert inside >= min(int(np.ceil((n + 1) * 0.8 - 1e-9)), n)

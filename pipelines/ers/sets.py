@@ -9,12 +9,15 @@ import numpy as np
 import polars as pl
 
 from pipelines import contracts
+from pipelines.calibration import calibrate as conformal
+from pipelines.calibration import support_count, violation_bound
 from pipelines.errors import InputError, UsageError
 from pipelines.ers.problem import ORIGIN_TOLERANCE, Tube
 from pipelines.ers.solve import fit_grid
 
 log = logging.getLogger("ers")
 DT_TOLERANCE = 1e-9
+CALIBRATIONS = ("none", "conformal")
 
 
 def mode_trajectories(windows: pl.DataFrame, mode: str, source: str = "<windows>"
@@ -69,9 +72,20 @@ def _fit_mode(args):
 
 def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1.0, 1.0),
              time_limit: float = 60.0, mip_gap: float = 1e-6, mode: str | None = None,
-             jobs: int = 1, progress=None, seed: int = 0, source: str = "<windows>"
+             jobs: int = 1, progress=None, seed: int = 0, source: str = "<windows>",
+             calibrate: str = "none", calibration_fraction: float = 0.3, beta: float = 1e-3
              ) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """(sets, membership) tables per the contracts, one set per (mode, alpha) of the train split."""
+    """(sets, membership) tables per the contracts, one set per (mode, alpha) of the train split.
+
+    Every set carries `violation_bound`, the scenario-theory bound on the chance that a new
+    trajectory leaves it (confidence 1 - beta; docs/calibration.md). With
+    `calibrate="conformal"` the sets are fitted on part of the training drivers and inflated
+    on the others so that a new trajectory stays inside with probability >= alpha
+    (`coverage_guarantee`); membership then lists the fitting windows only.
+    """
+    if calibrate not in CALIBRATIONS:
+        raise UsageError(f"unknown calibration {calibrate!r}; expected one of "
+                         f"{', '.join(CALIBRATIONS)}")
     alphas = [float(a) for a in alphas]
     if not alphas:
         raise UsageError("no alpha given")
@@ -89,6 +103,10 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     if not modes:
         what = f"mode {mode}" if mode else "any mode"
         raise InputError(f"no training windows of {what}", file=source, column="split")
+    calibration = None
+    if calibrate == "conformal":
+        train, held = _calibration_split(train, calibration_fraction, seed, source)
+        calibration = [mode_trajectories(held, m, source)[0] for m in modes]
     data = [mode_trajectories(train, m, source) for m in modes]
     kw = {"weights": tuple(weights), "method": method, "time_limit": time_limit, "mip_gap": mip_gap,
               "seed": seed}
@@ -111,16 +129,28 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
 
             results.append(fit_grid(X, alphas, dt=dt, progress=step, **kw))
     set_rows, mem_rows = [], []
-    for m, (X, dt, ids), tubes in zip(modes, data, results):
+    for j, (m, (X, dt, ids), tubes) in enumerate(zip(modes, data, results)):
         for a, tube in zip(alphas, tubes):
+            lower, upper = tube.lower, tube.upper
+            extra = {"calibration": calibrate, "calibration_quantile": None, "n_cal": 0,
+                     "coverage_guarantee": None, "violation_bound": None}
+            if calibration is None:
+                s_count = support_count(X[tube.kept], lower, upper)
+                extra["violation_bound"] = violation_bound(
+                    X.shape[0], s_count + X.shape[0] - tube.n_kept, beta)
+            else:
+                cal = conformal(calibration[j], lower, upper, a, cap=True)
+                lower, upper = cal.lower, cal.upper
+                extra.update(calibration_quantile=cal.quantile, n_cal=cal.n_cal,
+                             coverage_guarantee=cal.coverage)
             set_rows.append({
                 "mode": m, "alpha": a, "method": method, "n_train": X.shape[0],
                 "n_kept": tube.n_kept, "dt": dt,
-                "lower_x": tube.lower[:, 0].tolist(), "upper_x": tube.upper[:, 0].tolist(),
-                "lower_y": tube.lower[:, 1].tolist(), "upper_y": tube.upper[:, 1].tolist(),
+                "lower_x": lower[:, 0].tolist(), "upper_x": upper[:, 0].tolist(),
+                "lower_y": lower[:, 1].tolist(), "upper_y": upper[:, 1].tolist(),
                 "objective": tube.objective, "bound": tube.bound, "gap": tube.gap,
                 "status": tube.status, "seconds": tube.seconds, "nodes": tube.nodes,
-                "weights_x": float(weights[0]), "weights_y": float(weights[1]),
+                "weights_x": float(weights[0]), "weights_y": float(weights[1]), **extra,
             })
             mem_rows.append(pl.DataFrame({
                 "mode": [m] * len(ids), "alpha": [a] * len(ids), "window_id": ids,
@@ -129,7 +159,30 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
                      tube.n_kept, X.shape[0], tube.objective, tube.gap, tube.status,
                      tube.seconds)
     sets = pl.DataFrame(set_rows, schema_overrides={
-        "n_train": pl.Int64, "n_kept": pl.Int64, "nodes": pl.Int64,
+        "n_train": pl.Int64, "n_kept": pl.Int64, "nodes": pl.Int64, "n_cal": pl.Int64,
+        "calibration_quantile": pl.Float64, "coverage_guarantee": pl.Float64,
+        "violation_bound": pl.Float64,
         **{c: pl.List(pl.Float64) for c in ("lower_x", "upper_x", "lower_y", "upper_y")}})
     membership = pl.concat(mem_rows)
     return sets, membership
+
+
+def _calibration_split(train: pl.DataFrame, fraction: float, seed: int, source: str
+                       ) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """(fitting, calibration) windows, split by driver (log when the driver is unknown).
+
+    Whole drivers go to one side so that calibration scores are exchangeable with a new
+    driver's trajectories, not flattered by windows of the drives the tube was fitted on.
+    """
+    if not 0.0 < fraction < 1.0:
+        raise UsageError(f"calibration fraction must be in (0, 1), got {fraction}")
+    group = pl.coalesce(pl.col("driver_id"), pl.col("log_id"))
+    groups = sorted(train.select(group.unique()).to_series().to_list())
+    if len(groups) < 2:
+        raise InputError("conformal calibration needs training windows of at least two "
+                         "drivers (or logs)", file=source, column="driver_id")
+    order = np.random.default_rng(seed).permutation(len(groups))
+    n_cal = min(len(groups) - 1, max(1, round(fraction * len(groups))))
+    held = {groups[i] for i in order[:n_cal]}
+    is_held = group.is_in(list(held))
+    return train.filter(~is_held), train.filter(is_held)
