@@ -70,6 +70,17 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
         return kept, 0.0, "optimal", 0
     if K >= n:
         return np.ones(n, dtype=bool), C.size(np.ones(n, dtype=bool)), "optimal", 0
+    if C.d == 1:
+        # one live coordinate: the narrowest window of K sorted values is the optimum
+        idx = np.flatnonzero(pool)
+        vals = C.V[idx, 0]
+        o = np.argsort(vals, kind="stable")
+        a = int(np.argmin(vals[o][K - 1:] - vals[o][: len(idx) - K + 1]))
+        kept = np.zeros(n, dtype=bool)
+        kept[idx[o[a:a + K]]] = True
+        bound = separable_bound(C, K)
+        status = "optimal" if relative_gap(C.size(kept), bound) <= mip_gap else "heuristic"
+        return kept, bound, status, 0
     if K == n - 1 and allowed is None:
         # one rejection: the removal gains of the edge trajectories are exact, so the best
         # single removal is the optimum (the first peeling step computes exactly that)
