@@ -34,8 +34,10 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
                    + ",".join(f"{w:g}" for w in default("fit", "weights")) + "]")
 @click.option("--mode", type=click.Choice(contracts.MODES), default=None,
               help="Fit only this mode.")
-@click.option("--calibrate", type=click.Choice(CALIBRATIONS), default=default("fit", "calibrate"),
-              show_default=True, help="conformal: inflate sets to hold new trajectories w.p. alpha.")
+@click.option("--calibrate", type=click.Choice((*CALIBRATIONS, "both")),
+              default=default("fit", "calibrate"), show_default=True,
+              help="conformal: grow sets to hold new trajectories w.p. alpha; both: plain and "
+                   "conformal sets side by side.")
 @click.option("--calibration-fraction", type=click.FloatRange(0, 1, min_open=True, max_open=True),
               default=default("fit", "calibration_fraction"), show_default=True,
               help="Share of training drivers that calibrate conformal sets.")

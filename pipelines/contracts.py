@@ -122,6 +122,10 @@ MEMBERSHIP = Contract(
     sort_by=("mode", "alpha", "window_id"),
 )
 
+#: Sets and metrics may carry plain and conformally calibrated rows side by side
+#: (`ers fit --calibrate both`); this column tells them apart, `none` for plain sets.
+CALIBRATION_COLUMN = "calibration"
+
 METRICS = Contract(
     "metrics",
     {
@@ -314,7 +318,10 @@ def write_table(df: pl.DataFrame, dest: str | Path | BinaryIO, contract: Contrac
     """
     df = validate(df, contract, "<output>")
     if contract.sort_by:
-        df = df.sort(list(contract.sort_by))
+        keys = list(contract.sort_by)
+        if CALIBRATION_COLUMN in df.columns:
+            keys.insert(0, CALIBRATION_COLUMN)
+        df = df.sort(keys, maintain_order=True)
     if hasattr(dest, "write"):
         buf = io.BytesIO()
         df.write_parquet(buf, metadata=metadata)

@@ -158,7 +158,32 @@ def containment_many(Xx: np.ndarray, Xy: np.ndarray, lower: np.ndarray, upper: n
 # the public entry point
 
 
-def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None, split: str = "test",
+def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, **kw: Any
+             ) -> tuple[pl.DataFrame, pl.DataFrame, dict[str, Any]]:
+    """Score the sets on held-out windows; see `evaluate_sets` for the options.
+
+    Sets that carry plain and calibrated rows side by side (`ers fit --calibrate both`) are
+    scored group by group; every output row then names its group in a `calibration` column,
+    and the summary's headline numbers are those of the plain sets.
+    """
+    col = contracts.CALIBRATION_COLUMN
+    if col not in sets.columns:
+        return evaluate_sets(windows, sets, **kw)
+    groups = sorted(sets[col].unique().to_list(), key=lambda c: (c != "none", c))
+    outs = [evaluate_sets(windows, sets.filter(pl.col(col) == g), **kw) for g in groups]
+    metrics = pl.concat([m.with_columns(pl.lit(g).alias(col)) for g, (m, _, _) in
+                         zip(groups, outs)], how="diagonal_relaxed")
+    window_metrics = pl.concat([w.with_columns(pl.lit(g).alias(col)) for g, (_, w, _) in
+                                zip(groups, outs)], how="diagonal_relaxed")
+    summary = outs[0][2]
+    for g, (_, _, part) in zip(groups[1:], outs[1:]):
+        part.pop("baseline_curve", None)
+        summary[f"{col}_{g}"] = part
+    return metrics, window_metrics, summary
+
+
+def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = None,
+                  split: str = "test",
              lateral_acceleration: float | None = None, baseline_draws: int | None = None,
              seed: int = 0, tolerance: float | None = None, baseline_windows: int | None = None,
              windows_source: str = "<windows>", sets_source: str = "<sets>"
@@ -386,8 +411,9 @@ def _tubes(sets: pl.DataFrame, source: str) -> dict[tuple[str, float], _Tube]:
                              row=i, column="alpha")
         lengths.add(lower.shape[0])
         dts.add(round(float(row["dt"]), 9))
+        # a calibrated set drew on n_train fitting plus n_cal calibration windows
         tubes[key] = _Tube(key[0], key[1], lower, upper, w, float(row["dt"]),
-                           int(row["n_train"]))
+                           int(row["n_train"]) + int(row.get("n_cal") or 0))
     if len(lengths) > 1 or len(dts) > 1:
         raise InputError(f"sets mix horizons (lengths {sorted(lengths)}, dt {sorted(dts)}); "
                          "evaluate one horizon at a time", file=source, column="dt")

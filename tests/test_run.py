@@ -40,10 +40,20 @@ def test_every_output_keeps_its_contract(run_dir):
     assert frames["log_id"].n_unique() == 6  # 3 CSV + 3 MCAP sessions in sample_data/
     assert set(windows["mode"]) == {"lane_keep", "lane_change"}
     assert set(windows["split"]) == {"train", "test"}
-    assert sets.height == 20  # 2 modes x the 10 default alphas
+    # the demo fits plain and conformal sets: 2 calibrations x 2 modes x the 10 default alphas
+    assert sets.group_by("calibration").len().sort("calibration").rows() == [
+        ("conformal", 20), ("none", 20)]
     assert (sets["n_kept"] >= (sets["alpha"] * sets["n_train"] - 1e-9).ceil()).all()
     assert membership.height == int(sets["n_train"].sum())
     assert set(metrics["mode_source"]) == {"oracle", "predicted"}
+    assert set(metrics["calibration"]) == {"none", "conformal"}
+
+
+def test_report_compares_plain_and_calibrated_sets(run_dir):
+    out, _ = run_dir
+    report = (out / "report" / "report.md").read_text()
+    assert "## Promises on new trajectories" in report
+    assert (out / "report" / "figures" / "coverage.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.parametrize("stage", STAGES_WITH_ONE_TABLE)
@@ -65,5 +75,6 @@ def test_duckdb_reads_multi_table_stages(run_dir, stage):
 
 def test_sets_beat_the_uniform_baseline_on_precision(run_dir):
     out, _ = run_dir
-    m = pl.read_parquet(out / "metrics" / "metrics.parquet").filter(pl.col("alpha") < 1.0)
+    m = pl.read_parquet(out / "metrics" / "metrics.parquet").filter(
+        (pl.col("alpha") < 1.0) & (pl.col("calibration") == "none"))
     assert (m["precision"] > m["baseline_precision"]).all()

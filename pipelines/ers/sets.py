@@ -83,9 +83,18 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     on the others so that a new trajectory stays inside with probability >= alpha
     (`coverage_guarantee`); membership then lists the fitting windows only.
     """
-    if calibrate not in CALIBRATIONS:
+    if calibrate not in (*CALIBRATIONS, "both"):
         raise UsageError(f"unknown calibration {calibrate!r}; expected one of "
-                         f"{', '.join(CALIBRATIONS)}")
+                         f"{', '.join(CALIBRATIONS)}, both")
+    if calibrate == "both":
+        # plain and conformal sets side by side, told apart by the `calibration` column
+        kw = {"alphas": alphas, "method": method, "weights": weights, "time_limit": time_limit,
+              "mip_gap": mip_gap, "mode": mode, "jobs": jobs, "progress": progress,
+              "seed": seed, "source": source, "calibration_fraction": calibration_fraction,
+              "beta": beta}
+        parts = [fit_sets(windows, calibrate=c, **kw) for c in CALIBRATIONS]
+        return (pl.concat([p[0] for p in parts], how="diagonal_relaxed"),
+                pl.concat([p[1] for p in parts], how="diagonal_relaxed"))
     alphas = [float(a) for a in alphas]
     if not alphas:
         raise UsageError("no alpha given")
@@ -154,7 +163,7 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
             })
             mem_rows.append(pl.DataFrame({
                 "mode": [m] * len(ids), "alpha": [a] * len(ids), "window_id": ids,
-                "kept": tube.kept.tolist()}))
+                "kept": tube.kept.tolist(), "calibration": [calibrate] * len(ids)}))
             log.info("%s alpha=%.2f: kept %d/%d, size %.4g, gap %.2g, %s, %.2fs", m, a,
                      tube.n_kept, X.shape[0], tube.objective, tube.gap, tube.status,
                      tube.seconds)

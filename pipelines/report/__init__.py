@@ -125,6 +125,19 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]], tube_alp
     _note_missing(leave, run, ("per-window metrics",))
     out.append(leave)
 
+    if run.calibrated_metrics is not None:
+        cov = _Section("Promises on new trajectories")
+        cov.text.append("alpha is a share of the training trajectories; on new ones a plain set "
+                        "may hold fewer. Conformal sets are fitted on part of the training "
+                        "drivers and grown on the others until they promise alpha "
+                        "(docs/calibration.md). Points on or above the diagonal keep the "
+                        "promise; the gap in precision is its price.")
+        for mode in sorted(run.calibrated_metrics["mode"].unique().to_list()):
+            cov.tables.append(tables.coverage(metrics, run.calibrated_metrics, sets,
+                                              run.calibrated_sets, mode))
+        add(cov, "coverage", figures.coverage(metrics, run.calibrated_metrics))
+        out.append(cov)
+
     area = _Section("Area reduction by rejection ratio")
     area.text.append("The paper's typical-set reading: a steep start means a few outlying "
                      "trajectories inflate the set; where the curve turns linear, rejection only "

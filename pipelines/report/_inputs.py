@@ -28,6 +28,8 @@ class RunInputs:
     frames_summary: dict[str, Any] | None = None
     intent_metrics: pl.DataFrame | None = None
     intent_summary: dict[str, Any] | None = None
+    calibrated_sets: pl.DataFrame | None = None  # conformal sets beside the plain ones
+    calibrated_metrics: pl.DataFrame | None = None
     missing: dict[str, str] = field(default_factory=dict)  # piece -> why it is absent
 
 
@@ -85,7 +87,25 @@ def load_run(run_dir: str | Path) -> RunInputs:
                 log.warning("report: intent/metrics.json unreadable (%s)", exc)
     else:
         out.missing["intent"] = "no intent/metrics.parquet"
+    _split_calibrated(out)
     return out
+
+
+def _split_calibrated(out: RunInputs) -> None:
+    """With plain and calibrated sets side by side, the main sections show the plain ones."""
+    col = contracts.CALIBRATION_COLUMN
+    if col not in out.metrics.columns or col not in out.sets.columns:
+        return
+    plain = pl.col(col) == "none"
+    if not (out.metrics[col] == "none").any() or (out.metrics[col] == "none").all():
+        return
+    out.calibrated_metrics = out.metrics.filter(~plain)
+    out.calibrated_sets = out.sets.filter(~plain)
+    out.metrics, out.sets = out.metrics.filter(plain), out.sets.filter(plain)
+    for name in ("membership", "window_metrics"):
+        table = getattr(out, name)
+        if table is not None and col in table.columns:
+            setattr(out, name, table.filter(plain))
 
 
 def _optional(out: RunInputs, label: str, path: Path, contract) -> pl.DataFrame | None:

@@ -102,6 +102,32 @@ def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure
     return fig
 
 
+def coverage(plain: pl.DataFrame, calibrated: pl.DataFrame) -> Figure | None:
+    """Held-out accuracy against alpha, plain and calibrated sets, over the diagonal.
+
+    A set that keeps its promise on new trajectories lies on or above `accuracy = alpha`.
+    """
+    src = "oracle"
+    modes = sorted(set(plain["mode"].to_list()) & set(calibrated["mode"].to_list()))
+    if not modes:
+        return None
+    fig = _figure(5.0 * len(modes), 4.2)
+    axes = fig.subplots(1, len(modes), squeeze=False)[0]
+    for ax, mode in zip(axes, modes):
+        ax.plot([0, 1], [0, 1], color=BASELINE, ls="--", lw=1, label="accuracy = alpha")
+        for table, label, colour in ((plain, "plain ERS", ORACLE),
+                                     (calibrated, "conformal ERS", PREDICTED)):
+            part = table.filter((pl.col("mode") == mode) & (pl.col("mode_source") == src)
+                                ).sort("alpha")
+            ax.plot(part["alpha"], part["accuracy"], marker="o", color=colour, label=label)
+        ax.set(title=mode_label(mode), xlabel="alpha (promised share inside)",
+               ylabel="held-out accuracy (share inside)", xlim=(0, 1.02), ylim=(0, 1.02))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle("Coverage of held-out trajectories (labelled mode)")
+    return fig
+
+
 def exits(window_metrics: pl.DataFrame | None, sets: pl.DataFrame, alphas: list[float]
           ) -> Figure | None:
     """Share of held-out windows (oracle mode) that have left their tube by each time."""

@@ -115,3 +115,33 @@ def dataset(windows: pl.DataFrame | None, frames_summary: dict | None) -> Table:
         rows.append(["window horizon (s)",
                      fmt(float((windows["x"].list.len()[0] - 1) * windows["dt"][0]), 1)])
     return Table(["quantity", "value"], rows, "Dataset")
+
+
+def coverage(plain: pl.DataFrame, calibrated: pl.DataFrame, sets: pl.DataFrame,
+             calibrated_sets: pl.DataFrame, mode: str) -> Table:
+    """Plain against conformal sets per alpha: held-out accuracy, precision and the promises."""
+    key = ["mode", "alpha"]
+    pick = (pl.col("mode") == mode) & (pl.col("mode_source") == "oracle")
+    p = plain.filter(pick).select(*key, "n_test", pl.col("accuracy").alias("acc_p"),
+                                  pl.col("precision").alias("prec_p"))
+    c = calibrated.filter(pick).select(*key, pl.col("accuracy").alias("acc_c"),
+                                       pl.col("precision").alias("prec_c"))
+    extra = [x for x in ("violation_bound",) if x in sets.columns]
+    promise = [x for x in ("coverage_guarantee", "n_cal") if x in calibrated_sets.columns]
+    rows = (p.join(c, on=key, how="left")
+            .join(sets.filter(pl.col("mode") == mode).select(*key, *extra), on=key, how="left")
+            .join(calibrated_sets.filter(pl.col("mode") == mode).select(*key, *promise), on=key,
+                  how="left")
+            .sort("alpha", descending=True))
+    out = []
+    for r in rows.iter_rows(named=True):
+        out.append([fmt(r["alpha"], 2), fmt(r["acc_p"]), fmt(r["acc_c"]),
+                    fmt(r.get("coverage_guarantee")), fmt(r.get("violation_bound")),
+                    fmt(r["prec_p"]), fmt(r["prec_c"]), str(r.get("n_cal", "")),
+                    str(r["n_test"])])
+    return Table(["alpha", "accuracy (plain)", "accuracy (conformal)", "conformal promise",
+                  "plain: violation bound", "precision (plain)", "precision (conformal)",
+                  "n calibration", "n test"], out,
+                 f"{mode_label(mode)}: held-out coverage of plain and conformally calibrated "
+                 "sets (labelled mode). The conformal promise holds for exchangeable "
+                 "trajectories; the violation bound holds with confidence 1 - beta.")
