@@ -39,6 +39,7 @@ class CutEngine:
         self._edges = (a, b)
         self.cuts = 0
         self.rebuilds = 0
+        self.last_seconds = 0.0  # duration of the latest cut: what the next one may cost
         self._nodes = np.arange(m.n_col, dtype=np.int32)
         self._reset()
 
@@ -59,6 +60,7 @@ class CutEngine:
     def cut(self, lam: float, forced: np.ndarray, forbidden: np.ndarray
             ) -> tuple[float, np.ndarray]:
         """(min over closed sets of offset + cost - lam |S|, the minimal minimiser's kept mask)."""
+        started = time.perf_counter()
         n = self.n
         want = np.full(n, float(lam))
         want[forced | self.always] = self.big
@@ -94,6 +96,7 @@ class CutEngine:
             self._reset()
         kept = kept.copy()
         value = self.model.offset + float(self.cost[sel].sum()) - lam * float(kept.sum())
+        self.last_seconds = time.perf_counter() - started
         return value, kept
 
 
@@ -112,9 +115,10 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
 
     Returns (bound, lam, S_below, S_above): the nested cut sets either side of the optimal
     multiplier (|S_below| <= K <= |S_above|); bound is +inf when the fixings are infeasible.
-    The search stops as soon as a bound reaches `enough` (the node can be pruned). Past
-    `deadline` (a `time.perf_counter()` value) no further cut starts: `DeadlineReached`
-    carries the best L(lam) found, which weak duality makes a valid lower bound.
+    The search stops as soon as a bound reaches `enough` (the node can be pruned). No cut
+    starts that, at the pace of the last one, would end past `deadline` (a
+    `time.perf_counter()` value): `DeadlineReached` then carries the best L(lam) found, which
+    weak duality makes a valid lower bound.
     """
     K = engine.K
     seen = [-np.inf]
@@ -124,7 +128,8 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
         return np.inf, 0.0, empty, empty
 
     def at(lam):
-        if deadline is not None and time.perf_counter() > deadline:
+        # a cut is not interruptible: do not start one that the last cut says would overrun
+        if deadline is not None and time.perf_counter() + engine.last_seconds > deadline:
             raise DeadlineReached(seen[0])
         v, s = engine.cut(lam, forced, forbidden)
         ns = int(s.sum())
