@@ -41,6 +41,8 @@ def defaults() -> dict[str, Any]:
     global _DEFAULTS
     if _DEFAULTS is None:
         _DEFAULTS = load_toml(DEFAULT_CONFIG)
+        # the default inputs belong to the project, whichever config later leaves them unset
+        _DEFAULTS["run"]["inputs"] = [str(PROJECT_ROOT / p) for p in _DEFAULTS["run"]["inputs"]]
     return copy.deepcopy(_DEFAULTS)
 
 
