@@ -146,3 +146,10 @@ def test_conformal_sets_are_fitted_and_calibrated_on_disjoint_drivers(ers, tmp_p
         n = part.height
         assert n == row["n_cal"]
         assert inside >= min(int(np.ceil((n + 1) * 0.8 - 1e-9)), n)
+
+
+def test_quiet_fit_with_highs_says_nothing(ers, tmp_path):
+    win = _windows(tmp_path / "windows", n_keep=12, n_change=10, steps=6)
+    proc = ers("fit", win, "-o", "-", "--alpha", "0.9", "--method", "paper-milp", "-q")
+    assert proc.stderr == b""  # not even HiGHS's banner
+    assert pl.read_parquet(io.BytesIO(proc.stdout)).height == 2

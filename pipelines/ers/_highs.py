@@ -1,8 +1,8 @@
 """HiGHS instances that cannot write to stdout.
 
 The first `highspy.Highs()` in a process prints its banner to fd 1 before any option can be
-set (API-FACTS.md). Pipes carrying Parquet on stdout must stay clean, so the first instance is
-built with fd 1 pointed at fd 2.
+set (API-FACTS.md). Pipes carrying Parquet on stdout must stay clean and `--quiet` quiet, so
+the first instance is built with fd 1 pointed at /dev/null.
 """
 
 from __future__ import annotations
@@ -25,12 +25,14 @@ def new_highs(*, time_limit: float | None = None, mip_rel_gap: float | None = No
         if not _banner_done:
             sys.stdout.flush()
             saved = os.dup(1)
+            sink = os.open(os.devnull, os.O_WRONLY)
             try:
-                os.dup2(2, 1)
+                os.dup2(sink, 1)
                 h = highspy.Highs()
             finally:
                 os.dup2(saved, 1)
                 os.close(saved)
+                os.close(sink)
             _banner_done = True
         else:
             h = highspy.Highs()
