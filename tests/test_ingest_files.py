@@ -67,7 +67,8 @@ def _schema(name: str, props: dict) -> bytes:
 def write_sim_mcap(folder: Path, log_id: str = "subj01_sess1", *, seconds: float = 6.0,
                    rate: float = 10.0, traffic: int = 2, topics=("ego", "signal", "objects"),
                    compression: CompressionType = CompressionType.ZSTD,
-                   encoding: str = "json", chunk_size: int = 1024 * 1024) -> Path:
+                   encoding: str = "json", chunk_size: int = 1024 * 1024,
+                   indent: int | None = None) -> Path:
     """The simulator's MCAP layout: JSON ego state, turn signal and tracked objects."""
     rows = sim_rows(log_id, seconds, rate, traffic)
     path = folder / f"{log_id}.mcap"
@@ -92,15 +93,16 @@ def write_sim_mcap(folder: Path, log_id: str = "subj01_sess1", *, seconds: float
             if "ego" in ids:
                 msg = {"stamp": stamp, "x": ego["x"], "y": ego["y"], "heading": ego["heading"],
                        "speed": ego["speed"], "lane": ego["lane"]}
-                w.add_message(ids["ego"], ns, json.dumps(msg).encode(), ns)
+                w.add_message(ids["ego"], ns, json.dumps(msg, indent=indent).encode(), ns)
             if "signal" in ids:
                 msg = {"stamp": stamp, "state": ego["blinker"]}
-                w.add_message(ids["signal"], ns, json.dumps(msg).encode(), ns)
+                w.add_message(ids["signal"], ns, json.dumps(msg, indent=indent).encode(), ns)
             if "objects" in ids:
                 objs = [{"id": r["agent_id"], "x": r["x"], "y": r["y"], "heading": r["heading"],
                          "speed": r["speed"], "lane": r["lane"]} for r in group[1:]]
                 w.add_message(ids["objects"], ns,
-                              json.dumps({"stamp": stamp, "objects": objs}).encode(), ns)
+                              json.dumps({"stamp": stamp, "objects": objs},
+                                         indent=indent).encode(), ns)
         w.add_metadata("session", {"log_id": log_id, "driver_id": log_id.split("_")[0],
                                    "simulator": "ers", "seed": "0"})
         w.finish()

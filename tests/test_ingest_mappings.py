@@ -287,6 +287,20 @@ def test_mcap_rows_are_built_in_chunks_without_loss(tmp_path, monkeypatch):
     assert read_frames(tmp_path / "chunked").equals(read_frames(tmp_path / "whole"))
 
 
+def test_json_batches_and_single_messages_give_the_same_frames(tmp_path, monkeypatch):
+    """Compact JSON goes through polars in batches; pretty-printed JSON (raw newlines) cannot,
+    and falls back to one message at a time: the frames must not tell the two apart."""
+    from pipelines.ingest import _mcap
+
+    write_sim_mcap(tmp_path / "compact", traffic=3)
+    write_sim_mcap(tmp_path / "pretty", traffic=3, indent=2)
+    monkeypatch.setattr(_mcap, "JSON_BATCH", 7)  # several batches and a partial last one
+    ingest([str(tmp_path / "compact")], tmp_path / "a")
+    ingest([str(tmp_path / "pretty")], tmp_path / "b")
+    assert read_frames(tmp_path / "a").height == 60 * 4
+    assert read_frames(tmp_path / "a").equals(read_frames(tmp_path / "b"))
+
+
 def test_lz4_and_unchunked_mcap(tmp_path):
     from mcap.writer import CompressionType
 

@@ -18,10 +18,12 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from pipelines.errors import InputError
+from pipelines.ingest import _json_batch
 from pipelines.ingest._source import Raw, Source
 from pipelines.ingest.mapping import TIME_UNITS, Mapping, Topic
 
 CHUNK_ROWS = 65536
+JSON_BATCH = 8192  # messages of one JSON channel decoded together (see _json_batch)
 _STR_FIELDS = ("agent_id", "blinker")
 
 
@@ -220,30 +222,21 @@ def read_mcap(source: Source, mapping: Mapping) -> Raw:
                 entry = channels.get(rec.channel_id)
                 if entry is None:
                     continue
-                decode, handle, topic, role_rows = entry
-                try:
-                    msg = decode(rec.data)
-                except Exception as exc:  # noqa: BLE001
-                    raise InputError(f"topic {topic}: cannot decode message "
-                                     f"({type(exc).__name__}: {_first(exc)})", file=label,
-                                     offset=where) from None
-                try:
-                    handle(msg, rec, where)
-                except (KeyError, AttributeError, IndexError) as exc:
-                    raise InputError(f"topic {topic}: message lacks field {_first(exc)}; "
-                                     f"check the mapping's field paths", file=label,
-                                     offset=where) from None
-                except (TypeError, ValueError) as exc:
-                    raise InputError(f"topic {topic}: bad value ({_first(exc)})", file=label,
-                                     offset=where) from None
-                if len(role_rows.rows) >= CHUNK_ROWS:
-                    role_rows.flush(label)
+                if entry[4] is not None:  # JSON: decoded a batch at a time, in columns
+                    batch = entry[4]
+                    batch.append((rec.data, rec.log_time, rec.publish_time, where))
+                    if len(batch) >= JSON_BATCH:
+                        _drain(entry, label, mapping)
+                    continue
+                _one_message(entry, rec.data, rec, where, label)
             elif kind is Channel:
                 all_topics[rec.topic] = rec.message_encoding
                 spec = by_topic.get(rec.topic)
-                if spec is not None:
+                # a channel is repeated in the summary section: keep its pending batch
+                if spec is not None and rec.id not in channels:
                     channels[rec.id] = (_decoder(rec, schemas, factories, label, where),
-                                        handlers[spec.role], rec.topic, builders[spec.role])
+                                        handlers[spec.role], rec.topic, builders[spec.role],
+                                        [] if rec.message_encoding == "json" else None, spec)
             elif kind is Schema:
                 schemas[rec.id] = rec
             elif kind is Metadata:
@@ -259,6 +252,9 @@ def read_mcap(source: Source, mapping: Mapping) -> Raw:
         if close is not None and source.path is not None:
             close()
 
+    for entry in channels.values():
+        if entry[4]:
+            _drain(entry, label, mapping)
     for role, spec in mapping.topics.items():
         if spec.topic not in all_topics and spec.required:
             have = ", ".join(sorted(all_topics)) or "none"
@@ -289,6 +285,55 @@ def read_mcap(source: Source, mapping: Mapping) -> Raw:
     return Raw(frame=frame, label=label, log_id=source.resolve_ref(mapping.log_id, metadata),
                driver_id=source.resolve_ref(mapping.driver_id, metadata),
                fields=frozenset(fields), signal=signal, t_unit="ns")
+
+
+class _Stamp:
+    """The record times a handler may read (`@log_time`, `@publish_time`) for a batched message."""
+
+    __slots__ = ("log_time", "publish_time")
+
+    def __init__(self, log_time: int, publish_time: int):
+        self.log_time, self.publish_time = log_time, publish_time
+
+
+def _one_message(entry, data: bytes, rec, where: int, label: str) -> None:
+    """Decode one message and append its rows; the exact path, with exact errors."""
+    decode, handle, topic, role_rows = entry[:4]
+    try:
+        msg = decode(data)
+    except Exception as exc:  # noqa: BLE001
+        raise InputError(f"topic {topic}: cannot decode message "
+                         f"({type(exc).__name__}: {_first(exc)})", file=label,
+                         offset=where) from None
+    try:
+        handle(msg, rec, where)
+    except (KeyError, AttributeError, IndexError) as exc:
+        raise InputError(f"topic {topic}: message lacks field {_first(exc)}; "
+                         f"check the mapping's field paths", file=label,
+                         offset=where) from None
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"topic {topic}: bad value ({_first(exc)})", file=label,
+                         offset=where) from None
+    if len(role_rows.rows) >= CHUNK_ROWS:
+        role_rows.flush(label)
+
+
+def _drain(entry, label: str, mapping: Mapping) -> None:
+    """Turn a channel's pending JSON messages into rows: in columns, or one by one."""
+    batch, spec, role_rows = entry[4], entry[5], entry[3]
+    pending = list(batch)
+    batch.clear()
+    names = role_rows.names[1:-1]
+    try:
+        data, log_t, pub_t, where = map(list, zip(*pending))
+        df = _json_batch.frame(data, log_t, pub_t, where, spec, mapping, names)
+    except _json_batch.Fallback:
+        for data, log_t, pub_t, where in pending:
+            _one_message(entry, data, _Stamp(log_t, pub_t), where, label)
+        return
+    role_rows.flush(label)
+    role_rows.parts.append(df.select(role_rows.names))
+    role_rows.count += df.height
 
 
 def _decoder(channel: Channel, schemas, factories, label: str, where: int):
