@@ -64,14 +64,6 @@ def conformal_rank(n: int, alpha: float) -> int:
     return math.ceil((n + 1) * alpha - 1e-9)
 
 
-def conformal_quantile(scores: np.ndarray, alpha: float) -> float:
-    """The ceil((n+1) alpha)-th smallest score; +inf when too few scores to promise alpha."""
-    rank = conformal_rank(len(scores), alpha)
-    if rank > len(scores):
-        return math.inf
-    return float(np.sort(scores)[rank - 1])
-
-
 def calibrate(X_cal: np.ndarray, lower: np.ndarray, upper: np.ndarray, alpha: float,
               floor: float = SCALE_FLOOR, cap: bool = False) -> Calibration:
     """Inflate (or shrink) the tube so that it holds a new trajectory with probability >= alpha.

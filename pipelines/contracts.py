@@ -162,11 +162,6 @@ WINDOW_METRICS = Contract(
 )
 
 
-def empty(contract: Contract) -> pl.DataFrame:
-    """A zero-row frame with the contract's columns, for stages that find nothing to emit."""
-    return pl.DataFrame(schema=contract.columns)
-
-
 # ---------------------------------------------------------------------------------------------
 # validation
 

@@ -117,27 +117,24 @@ class IntentModel:
 
     def decision(self, df: pl.DataFrame, *, per_driver: bool = True) -> np.ndarray:
         """A score per row, larger meaning `lane_change`; its sign gives the prediction."""
+        return self._apply(_score, df, per_driver)
+
+    def predict(self, windows: pl.DataFrame, *, per_driver: bool = True) -> np.ndarray:
+        """The predicted mode (`lane_keep` / `lane_change`) of each row of `windows`."""
+        pred = self._apply(_predict, windows, per_driver)
+        return np.asarray(CLASSES, dtype=object)[pred.astype(int)].astype(str)
+
+    def _apply(self, fn, df: pl.DataFrame, per_driver: bool) -> np.ndarray:
+        """`fn(estimator, X)` by the pooled model, then by each known driver's own model."""
         X = self._matrix(df)
-        out = _score(self.pooled, X)
+        out = fn(self.pooled, X)
         if per_driver and self.drivers and "driver_id" in df.columns:
             drivers = np.asarray(df["driver_id"].to_list(), dtype=object)
             for driver, est in self.drivers.items():
                 rows = np.flatnonzero(drivers == driver)
                 if len(rows):
-                    out[rows] = _score(est, X[rows])
+                    out[rows] = fn(est, X[rows])
         return out
-
-    def predict(self, windows: pl.DataFrame, *, per_driver: bool = True) -> np.ndarray:
-        """The predicted mode (`lane_keep` / `lane_change`) of each row of `windows`."""
-        X = self._matrix(windows)
-        pred = _predict(self.pooled, X)
-        if per_driver and self.drivers and "driver_id" in windows.columns:
-            drivers = np.asarray(windows["driver_id"].to_list(), dtype=object)
-            for driver, est in self.drivers.items():
-                rows = np.flatnonzero(drivers == driver)
-                if len(rows):
-                    pred[rows] = _predict(est, X[rows])
-        return np.asarray(CLASSES, dtype=object)[pred.astype(int)].astype(str)
 
     def alarms(self, steps: pl.DataFrame, score: np.ndarray | None = None) -> np.ndarray:
         """The online detector over consecutive time steps (rows sorted by `seg`, `k`).

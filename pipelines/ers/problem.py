@@ -17,7 +17,6 @@ import numpy as np
 from pipelines.errors import InputError, UsageError
 
 ORIGIN_TOLERANCE = 1e-6  # metres; trajectories must start at the ego-frame origin
-STATUSES = ("optimal", "time_limit", "heuristic")
 
 
 @dataclass(frozen=True)
@@ -30,7 +29,7 @@ class Tube:
     objective: float  # size of the tube
     bound: float  # proven lower bound on the optimal size at this alpha
     gap: float  # (objective - bound) / objective, 0 when objective is 0
-    status: str  # optimal | time_limit | heuristic
+    status: str  # one of contracts.STATUSES: optimal | time_limit | heuristic
     seconds: float
     nodes: int
     method: str
