@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from pipelines import calibration as cal
 from pipelines import contracts
+from pipelines.report.tables import promise_kept
 
 
 def _walks(rng, n, steps=6):
@@ -203,19 +204,22 @@ def _window_table(path, drivers=6, per_driver=12, steps=8):
 def test_fit_cli_calibrates_by_driver(ers, tmp_path):
     win = _window_table(tmp_path / "windows")
     out = tmp_path / "sets"
-    ers("fit", win, "-o", out, "--alpha", "0.5,0.9", "--calibrate", "conformal",
-        "--calibration-fraction", "0.5", "--calibration-unit", "driver")
+    proc = ers("fit", win, "-o", out, "--alpha", "0.5,0.9", "--calibrate", "conformal",
+               "--calibration-fraction", "0.5", "--calibration-unit", "driver")
     sets = pl.read_parquet(out / "sets.parquet")
     windows = pl.read_parquet(win)
     mem = pl.read_parquet(out / "membership.parquet")
     held = windows.filter(~pl.col("window_id").is_in(mem["window_id"].implode()))
     k = held["driver_id"].n_unique()
     assert k == 3
+    # three calibration drivers are too few for a promise about other drivers: said on stderr
+    assert b"rests on 3 driver(s)" in proc.stderr
     for row in sets.iter_rows(named=True):
         # 0.9 is beyond what 3 drivers can promise (3/4): capped at the largest score
         assert row["coverage_guarantee"] == pytest.approx(min(row["alpha"], k / (k + 1)))
         part = held.filter(pl.col("mode") == row["mode"])
         assert row["n_cal"] == part.height
+        assert row["n_cal_drivers"] == k and row["calibration_unit"] == "driver"
         lo = np.stack([row["lower_x"], row["lower_y"]], axis=1)
         hi = np.stack([row["upper_x"], row["upper_y"]], axis=1)
         share = []
@@ -231,3 +235,17 @@ def test_unknown_calibration_unit_is_a_usage_error(ers, tmp_path):
     proc = ers("fit", win, "-o", tmp_path / "s", "--calibrate", "conformal",
                "--calibration-unit", "lane", expect=2)
     assert b"lane" in proc.stderr
+
+
+@pytest.mark.parametrize(("accuracy", "promise", "n_test", "verdict"), [
+    (0.91, 0.9, 400, "yes"),
+    (0.9, 0.9, 400, "yes"),
+    # 3 standard errors at 0.9 over 400 windows: 3 * 0.015 = 0.045
+    (0.86, 0.9, 400, "within noise"),
+    (0.85, 0.9, 400, "no"),
+    (0.455, 0.7, 451, "no"),
+    (None, 0.9, 400, "—"),
+    (0.5, None, 400, "—"),
+])
+def test_promise_kept_allows_three_standard_errors(accuracy, promise, n_test, verdict):
+    assert promise_kept(accuracy, promise, n_test) == verdict

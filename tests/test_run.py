@@ -7,6 +7,7 @@ import polars as pl
 import pytest
 
 from pipelines import contracts
+from pipelines.report.tables import promise_kept
 
 STAGES_WITH_ONE_TABLE = ("frames", "windows")
 
@@ -54,6 +55,20 @@ def test_report_compares_plain_and_calibrated_sets(run_dir):
     report = (out / "report" / "report.md").read_text()
     assert "## Promises on new trajectories" in report
     assert (out / "report" / "figures" / "coverage.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # each calibrated cell says whether held-out accuracy kept its promise
+    sets = pl.read_parquet(out / "sets" / "sets.parquet").filter(
+        pl.col("calibration") == "conformal")
+    metrics = pl.read_parquet(out / "metrics" / "metrics.parquet").filter(
+        (pl.col("calibration") == "conformal") & (pl.col("mode_source") == "oracle"))
+    cells = metrics.join(sets, on=["mode", "alpha"])
+    assert cells.height == 20 and (cells["n_cal_drivers"] >= 1).all()
+    rows = [line.split(" | ") for line in report.splitlines() if line.count(" | ") == 9]
+    verdicts = [r[4] for r in rows if "driver" in r[8]]
+    assert len(verdicts) == 20
+    broken = sum(promise_kept(a, p, n) == "no" for a, p, n in
+                 cells.select("accuracy", "coverage_guarantee", "n_test").iter_rows())
+    assert verdicts.count("no") == broken
+    assert (f"{broken} promise(s) are broken" in report) == (broken > 0)
 
 
 @pytest.mark.parametrize("stage", STAGES_WITH_ONE_TABLE)

@@ -75,8 +75,8 @@ def _fit_mode(X, dt, alphas, kw):
 class _Part:
     """One (calibration, mode) grid to solve: its fitting trajectories and calibration ones.
 
-    `held_groups` names the driver of each calibration trajectory when the driver, not the
-    window, is the exchangeable unit of the conformal promise.
+    `held_groups` names the driver (or log) of each calibration trajectory; `unit` says
+    whether the window or the driver is the exchangeable unit of the conformal promise.
     """
 
     calibration: str
@@ -86,6 +86,7 @@ class _Part:
     ids: list[str]
     held: np.ndarray | None
     held_groups: np.ndarray | None = None
+    unit: str | None = None
 
 
 def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1.0, 1.0),
@@ -138,14 +139,18 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
         fitting, held = train, None
         if c == "conformal":
             fitting, held = _calibration_split(train, calibration_fraction, seed, source)
+            k = held.select(_GROUP.n_unique()).item()
+            if k < FEW_CALIBRATION_DRIVERS:
+                log.warning("conformal calibration rests on %d driver(s): its promises are "
+                            "about windows like theirs, and may not hold for other drivers "
+                            "(docs/calibration.md)", k)
         for m in modes:
             X, dt, ids = mode_trajectories(fitting, m, source)
-            cal = groups = None
+            cal = groups = unit = None
             if held is not None:
                 cal = mode_trajectories(held, m, source)[0]
-                if calibration_unit == "driver":
-                    groups = _groups(held.filter(pl.col("mode") == m))
-            parts.append(_Part(c, m, X, dt, ids, cal, groups))
+                groups, unit = _groups(held.filter(pl.col("mode") == m)), calibration_unit
+            parts.append(_Part(c, m, X, dt, ids, cal, groups, unit))
     kw = {"weights": tuple(weights), "method": method, "time_limit": time_limit,
           "mip_gap": mip_gap, "seed": seed}
     grids = _solve(parts, alphas, kw, ex, progress)
@@ -162,7 +167,7 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
                      tube.status, tube.seconds)
     sets = pl.DataFrame(set_rows, schema_overrides={
         "n_train": pl.Int64, "n_kept": pl.Int64, "nodes": pl.Int64, "n_cal": pl.Int64,
-        "calibration_quantile": pl.Float64, "coverage_guarantee": pl.Float64,
+        "n_cal_drivers": pl.Int64, "calibration_unit": pl.String, "calibration_quantile": pl.Float64, "coverage_guarantee": pl.Float64,
         "violation_bound": pl.Float64,
         **{c: pl.List(pl.Float64) for c in ("lower_x", "upper_x", "lower_y", "upper_y")}})
     return sets, pl.concat(mem_rows)
@@ -197,16 +202,19 @@ def _set_row(part: _Part, alpha: float, tube: Tube, method: str, weights, beta: 
     """The `sets` row of one tube: plain with its scenario bound, or conformally inflated."""
     lower, upper = tube.lower, tube.upper
     extra = {"calibration": part.calibration, "calibration_quantile": None, "n_cal": 0,
-             "coverage_guarantee": None, "violation_bound": None}
+             "n_cal_drivers": 0, "calibration_unit": None, "coverage_guarantee": None,
+             "violation_bound": None}
     n = part.X.shape[0]
     if part.held is None:
         s_count = support_count(part.X[tube.kept], lower, upper)
         extra["violation_bound"] = violation_bound(n, s_count + n - tube.n_kept, beta)
     else:
-        cal = conformal(part.held, lower, upper, alpha, cap=True, groups=part.held_groups)
+        groups = part.held_groups if part.unit == "driver" else None
+        cal = conformal(part.held, lower, upper, alpha, cap=True, groups=groups)
         lower, upper = cal.lower, cal.upper
         extra.update(calibration_quantile=cal.quantile, n_cal=cal.n_cal,
-                     coverage_guarantee=cal.coverage)
+                     n_cal_drivers=len(np.unique(part.held_groups)),
+                     calibration_unit=part.unit, coverage_guarantee=cal.coverage)
     return {
         "mode": part.mode, "alpha": alpha, "method": method, "n_train": n,
         "n_kept": tube.n_kept, "dt": part.dt,
@@ -217,6 +225,10 @@ def _set_row(part: _Part, alpha: float, tube: Tube, method: str, weights, beta: 
         "weights_x": float(weights[0]), "weights_y": float(weights[1]), **extra,
     }
 
+
+#: Below this many calibration drivers, the driver-to-driver spread of coverage (0.04-0.09
+#: at alpha 0.5-0.9 on the simulator's drivers, docs/calibration.md) swamps the promise.
+FEW_CALIBRATION_DRIVERS = 5
 
 _GROUP = pl.coalesce(pl.col("driver_id"), pl.col("log_id"))
 
@@ -230,8 +242,10 @@ def _calibration_split(train: pl.DataFrame, fraction: float, seed: int, source: 
                        ) -> tuple[pl.DataFrame, pl.DataFrame]:
     """(fitting, calibration) windows, split by driver (log when the driver is unknown).
 
-    Whole drivers go to one side so that calibration scores are exchangeable with a new
-    driver's trajectories, not flattered by windows of the drives the tube was fitted on.
+    Whole drivers go to one side so that calibration scores come from drivers the tube never
+    saw, as a new driver's will, not flattered by windows of the drives it was fitted on. With
+    the window unit, that calibration windows stand for a new driver's is still an assumption
+    (docs/calibration.md); the report checks it on the test drivers.
     """
     if not 0.0 < fraction < 1.0:
         raise UsageError(f"calibration fraction must be in (0, 1), got {fraction}")

@@ -135,6 +135,15 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]], tube_alp
         for mode in sorted(run.calibrated_metrics["mode"].unique().to_list()):
             cov.tables.append(tables.coverage(metrics, run.calibrated_metrics, sets,
                                               run.calibrated_sets, mode))
+        kept = [r[t.header.index("promise kept")] for t in cov.tables for r in t.rows]
+        if "no" in kept:
+            cov.text.append(
+                f"{kept.count('no')} promise(s) are broken beyond sampling noise (`no`): the "
+                "test drivers differ from the few calibration drivers more than windows of "
+                "one population would. The window-unit promise is about windows like the "
+                "calibration drivers'; `[fit] calibration_unit = \"driver\"` makes it one about "
+                "new drivers, which needs many calibration drivers (K of them promise at most "
+                "K/(K+1)).")
         add(cov, "coverage", figures.coverage(metrics, run.calibrated_metrics))
         out.append(cov)
 

@@ -127,7 +127,8 @@ def coverage(plain: pl.DataFrame, calibrated: pl.DataFrame, sets: pl.DataFrame,
     c = calibrated.filter(pick).select(*key, pl.col("accuracy").alias("acc_c"),
                                        pl.col("precision").alias("prec_c"))
     extra = [x for x in ("violation_bound",) if x in sets.columns]
-    promise = [x for x in ("coverage_guarantee", "n_cal") if x in calibrated_sets.columns]
+    promise = [x for x in ("coverage_guarantee", "n_cal", "n_cal_drivers")
+               if x in calibrated_sets.columns]
     rows = (p.join(c, on=key, how="left")
             .join(sets.filter(pl.col("mode") == mode).select(*key, *extra), on=key, how="left")
             .join(calibrated_sets.filter(pl.col("mode") == mode).select(*key, *promise), on=key,
@@ -135,13 +136,32 @@ def coverage(plain: pl.DataFrame, calibrated: pl.DataFrame, sets: pl.DataFrame,
             .sort("alpha", descending=True))
     out = []
     for r in rows.iter_rows(named=True):
+        drivers = r.get("n_cal_drivers")
         out.append([fmt(r["alpha"], 2), fmt(r["acc_p"]), fmt(r["acc_c"]),
-                    fmt(r.get("coverage_guarantee")), fmt(r.get("violation_bound")),
-                    fmt(r["prec_p"]), fmt(r["prec_c"]), str(r.get("n_cal", "")),
+                    fmt(r.get("coverage_guarantee")),
+                    promise_kept(r["acc_c"], r.get("coverage_guarantee"), r["n_test"]),
+                    fmt(r.get("violation_bound")), fmt(r["prec_p"]), fmt(r["prec_c"]),
+                    str(r.get("n_cal", "")) + (f" ({drivers} driver{'s' * (drivers > 1)})"
+                                               if drivers else ""),
                     str(r["n_test"])])
     return Table(["alpha", "accuracy (plain)", "accuracy (conformal)", "conformal promise",
-                  "plain: violation bound", "precision (plain)", "precision (conformal)",
-                  "n calibration", "n test"], out,
+                  "promise kept", "plain: violation bound", "precision (plain)",
+                  "precision (conformal)", "n calibration", "n test"], out,
                  f"{mode_label(mode)}: held-out coverage of plain and conformally calibrated "
                  "sets (labelled mode). The conformal promise holds for exchangeable "
                  "trajectories; the violation bound holds with confidence 1 - beta.")
+
+
+def promise_kept(accuracy, promise, n_test: int) -> str:
+    """`yes`, `within noise` (less than 3 binomial standard errors short) or `no`.
+
+    The standard error treats test windows as independent. Windows of one driver are not, so
+    `within noise` is generous and `no` is a promise broken beyond doubt: the test drivers
+    differ from the calibration drivers more than the window unit assumes.
+    """
+    if accuracy is None or promise is None or not n_test:
+        return "—"
+    if accuracy >= promise:
+        return "yes"
+    se = math.sqrt(promise * (1.0 - promise) / n_test)
+    return "within noise" if accuracy >= promise - 3.0 * se else "no"
