@@ -132,6 +132,8 @@ def prepare(df: pl.DataFrame, signal: pl.DataFrame | None, raw: Raw, mapping: Ma
 def time_order(df: pl.DataFrame, tolerance: float) -> tuple[int, tuple | None]:
     """(rows behind their agent's latest time, the first row behind by more than `tolerance`
     as (order, agent, t, row index)); an agent's rows are taken in their given order."""
+    if df.get_column("t").is_sorted():  # time-major logs (simulators, most loggers)
+        return 0, None
     t = pl.col("t")
     lag = df.select((t.cum_max().over("agent_id") - t).alias("behind"))["behind"]
     behind = int((lag > 0).sum())
@@ -418,7 +420,14 @@ def _sort(df: pl.DataFrame, by_time: bool) -> tuple[pl.DataFrame, int]:
         order = order[~dup]
     elif np.all(order[1:] > order[:-1]):
         return df, 0
-    return df[order], duplicates
+    return _gather(df, order), duplicates
+
+
+def _gather(df: pl.DataFrame, order: np.ndarray) -> pl.DataFrame:
+    """`df[order]` from contiguous columns: the CSV reader hands over each column in dozens
+    of pieces (one per parsing thread's block), and a gather across pieces looks up the piece
+    of every row, which costs three times the copy into one piece first."""
+    return df.rechunk()[order]
 
 
 def _convert_units(df: pl.DataFrame, mapping: Mapping) -> pl.DataFrame:
