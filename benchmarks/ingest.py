@@ -232,20 +232,25 @@ def cpu_timed(fn):
     return time.perf_counter() - wall, time.process_time() - cpu, out
 
 
-def bench_csv(work: Path, megabytes: float) -> dict:
-    src = work / "csv" / "subj01_sess1.csv"
-    src.parent.mkdir(parents=True)
-    rows = make_csv(src, megabytes)
+def bench_csv(work: Path, megabytes: float, given: Path | None = None) -> dict:
+    if given is None:
+        src = work / "csv" / "subj01_sess1.csv"
+        src.parent.mkdir(parents=True)
+        rows = make_csv(src, megabytes)
+    else:  # a file kept from an earlier run (make_csv's layout): no minute spent writing it
+        src, rows = given, None
     size = src.stat().st_size
     def bare_run():
         return pl.read_csv(src).write_parquet(work / "bare.parquet")
 
+    load = os.getloadavg()[0]
     bare, bare_cpu, _ = cpu_timed(bare_run)
     ours, ours_cpu, _ = cpu_timed(lambda: ingest([str(src)], work / "frames_csv"))
     bare2, bare2_cpu, _ = cpu_timed(bare_run)
-    ours2, ours2_cpu, _ = cpu_timed(lambda: ingest([str(src)], work / "frames_csv"))
+    ours2, ours2_cpu, summary = cpu_timed(lambda: ingest([str(src)], work / "frames_csv"))
     bare, ours = min(bare, bare2), min(ours, ours2)
-    return {"csv_mb": size / 1e6, "rows": rows, "bare_s": bare, "ingest_s": ours,
+    return {"csv_mb": size / 1e6, "rows": rows or summary["rows"],
+            "load_average_at_start": load, "bare_s": bare, "ingest_s": ours,
             "bare_mb_s": size / 1e6 / bare, "ingest_mb_s": size / 1e6 / ours,
             "ratio": bare / ours, "bare_cpu_s": min(bare_cpu, bare2_cpu),
             "ingest_cpu_s": min(ours_cpu, ours2_cpu),
@@ -321,6 +326,8 @@ def bench_jobs(work: Path, logs: int, megabytes: float, steps: int, repeat: int 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--csv-mb", type=float, default=200.0)
+    ap.add_argument("--csv-file", type=Path, default=None,
+                    help="csv: time this CSV (make_csv's layout) instead of generating one")
     ap.add_argument("--mcap-steps", type=int, default=40000)
     ap.add_argument("--logs", type=int, default=8)
     ap.add_argument("--log-mb", type=float, default=40.0, help="jobs: size of each CSV log")
@@ -335,7 +342,7 @@ def main(argv=None) -> int:
                           f"Python {platform.python_version()}, polars {pl.__version__}"}
     try:
         if args.only in (None, "csv"):
-            results["csv"] = bench_csv(work, args.csv_mb)
+            results["csv"] = bench_csv(work, args.csv_mb, args.csv_file)
         if args.only in (None, "mcap"):
             results["mcap"] = bench_mcap(work, args.mcap_steps)
         if args.only in (None, "jobs"):

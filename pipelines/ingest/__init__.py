@@ -165,19 +165,28 @@ def _one_csv(source: Source, spec: Mapping, path: Path, tolerance: float, chunki
         frames.write_frames(df, path, stats)
         return stats
     from pipelines.ingest._chunked import normalise_chunked
+    from pipelines.ingest._csv import CsvBatches, Refused
     from pipelines.ingest._source import Raw
 
-    facts = frames.Facts()
-    reader = CsvChunks(source, spec, chunk_bytes, facts)
+    def chunked(kind):
+        facts = frames.Facts()
+        reader = kind(source, spec, chunk_bytes, facts)
 
-    def tail():
-        return Raw(frame=None, label=source.label, log_id=reader.log_id,
-                   driver_id=reader.driver_id, fields=frozenset(), row_base=2,
-                   t_unit=spec.time_unit)
+        def tail():
+            return Raw(frame=None, label=source.label, log_id=reader.log_id,
+                       driver_id=reader.driver_id, fields=frozenset(), row_base=2,
+                       t_unit=spec.time_unit)
 
-    return normalise_chunked(reader, spec, backwards_tolerance=tolerance, facts=facts,
-                             tail=tail, dest=path, work=path.parent,
-                             bucket_rows=chunking["bucket_rows"])
+        return normalise_chunked(reader, spec, backwards_tolerance=tolerance, facts=facts,
+                                 tail=tail, dest=path, work=path.parent,
+                                 bucket_rows=chunking["bucket_rows"])
+
+    if not source.path.endswith(".gz"):
+        try:
+            return chunked(CsvBatches)
+        except Refused as exc:
+            log.debug("%s: reading in byte chunks (%s)", source.label, exc)
+    return chunked(CsvChunks)
 
 
 def _one_mcap(source: Source, spec: Mapping, path: Path, tolerance: float, chunking: dict

@@ -17,9 +17,11 @@ MCAP the signal topic, joined to the ego) are held whole.
 from __future__ import annotations
 
 import bisect
+import contextlib
 import os
 import shutil
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -32,12 +34,19 @@ from pipelines.ingest._source import Raw
 from pipelines.ingest.mapping import Mapping
 
 SPILL_ROW_GROUP = 65536
+MAX_PIECES = 2048  # a bucket read agent by agent from at most this many slices of chunks
 WRITE_ROWS = 262144  # rows converted to Arrow and written at a time (one row group)
 _READER_KEYS = ["is_ego", "log_id", "driver_id"]
 
 
 class _Spill:
-    """Pass 1's spilled chunks: for each, its file and its agents with their row offsets."""
+    """Pass 1's spilled chunks: for each, its file and its agents with their row offsets.
+
+    A chunk's rows are spilled grouped by agent, without the agent id itself (the offsets say
+    whose rows are where, and a string column is the dearest to reorder, write and read back),
+    as uncompressed Parquet: the files live for one ingest, and compressing them costs more
+    time than the disk they save.
+    """
 
     def __init__(self, folder: Path):
         self.folder = folder
@@ -53,26 +62,54 @@ class _Spill:
             agent = raw.frame.get_column("agent_id")
             names = agent.unique().sort()
             key = agent.cast(pl.Enum(names)).to_physical().to_numpy()
-            df = raw.frame[np.argsort(key, kind="stable")]  # stable: source order per agent
+            df = raw.frame.drop("agent_id")
+            if not np.all(key[1:] >= key[:-1]):  # stable: source order within an agent
+                df = df.rechunk()[np.argsort(key, kind="stable")]
             agents = names.to_list()
             ends = np.cumsum(np.bincount(key, minlength=len(agents))).tolist()
             path = self.folder / f"f{k}.parquet"
-            df.write_parquet(path, compression="lz4", row_group_size=SPILL_ROW_GROUP,
+            df.write_parquet(path, compression="uncompressed", row_group_size=SPILL_ROW_GROUP,
                              statistics=False)
             self.chunks.append((path, agents, [0, *ends]))
         if raw.signal is not None and raw.signal.height:
             path = self.folder / f"s{k}.parquet"
-            raw.signal.write_parquet(path, compression="lz4", statistics=False)
+            raw.signal.write_parquet(path, compression="uncompressed", statistics=False)
             self.signals.append(path)
 
     def rows(self, lo: str, hi: str) -> pl.DataFrame:
-        """Every spilled row of the agents from `lo` to `hi`, chunk after chunk."""
-        parts = []
-        for path, agents, offsets in self.chunks:
-            a = offsets[bisect.bisect_left(agents, lo)]
-            b = offsets[bisect.bisect_right(agents, hi)]
+        """Every spilled row of the agents from `lo` to `hi`, grouped by agent in id order,
+        each agent's rows in source order (chunk after chunk).
+
+        Read agent by agent, the bucket is already in the order `frames.finish` sorts it
+        into, which then has nothing to reorder; a log of many agents spread over many chunks
+        would need too many small reads, and is read chunk by chunk (and sorted there).
+        """
+        spans = []  # (chunk, first agent index, last + 1) of each chunk holding the range
+        for c, (_, agents, _) in enumerate(self.chunks):
+            a, b = bisect.bisect_left(agents, lo), bisect.bisect_right(agents, hi)
             if b > a:
-                parts.append(pl.scan_parquet(path).slice(a, b - a))
+                spans.append((c, a, b))
+        pieces = sum(b - a for _, a, b in spans)
+        parts = []
+        if pieces <= MAX_PIECES:
+            by_agent: dict[str, list] = {}
+            for c, a, b in spans:
+                path, agents, offsets = self.chunks[c]
+                for i in range(a, b):
+                    by_agent.setdefault(agents[i], []).append(
+                        (path, offsets[i], offsets[i + 1] - offsets[i]))
+            for agent in sorted(by_agent):
+                for path, start, n in by_agent[agent]:
+                    parts.append(pl.scan_parquet(path).slice(start, n)
+                                 .with_columns(pl.lit(agent, pl.String).alias("agent_id")))
+        else:
+            for c, a, b in spans:
+                path, agents, offsets = self.chunks[c]
+                counts = np.diff(offsets[a:b + 1])
+                ids = pl.Series("agent_id", agents[a:b], pl.String).gather(
+                    np.repeat(np.arange(b - a), counts))
+                parts.append(pl.scan_parquet(path).slice(offsets[a], offsets[b] - offsets[a])
+                             .with_columns(pl.lit(ids)))
         df = pl.concat(parts, how="diagonal").collect()
         return df.select(pl.col(c) if c in df.columns else pl.lit(None, t).alias(c)
                          for c, t in self.schema.items())
@@ -128,14 +165,11 @@ def normalise_chunked(chunks, mapping: Mapping, *, backwards_tolerance: float, f
 
 def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, dest: Path,
            bucket_rows: int, later: InputError | None) -> dict:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     ego = mapping.ego.agent_id if spill.signals else None
     behind_total, first_bad, parts = 0, None, []
-    writer = None
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
     os.close(fd)
+    out = _Frames(tmp, frames.metadata(frames.stats_of(log, mapping, [])))
     try:
         for lo, hi in buckets(facts.agents, bucket_rows):
             sig = None
@@ -157,38 +191,80 @@ def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, d
                 continue
             box = [df]
             del df
-            out, duplicates = frames.finish(box.pop(), behind, log, mapping)
-            out = contracts.validate(out, contracts.FRAMES, "<output>")
-            parts.append(frames.part_stats(out, duplicates, behind))
-            table = None
-            for start in range(0, out.height, WRITE_ROWS):  # Arrow copies strings: a slice
-                table = out.slice(start, WRITE_ROWS).to_arrow()
-                if writer is None:
-                    schema = table.schema.with_metadata(frames.metadata(
-                        frames.stats_of(log, mapping, [])))
-                    strings = [f.name for f in schema
-                               if f.type in (pa.string(), pa.large_string())]
-                    writer = pq.ParquetWriter(tmp, schema, compression="zstd",
-                                              use_dictionary=strings)
-                writer.write_table(table)  # schema metadata aside, the same schema
-            del out, table
+            done, duplicates = frames.finish(box.pop(), behind, log, mapping)
+            done = contracts.validate(done, contracts.FRAMES, "<output>")
+            parts.append(frames.part_stats(done, duplicates, behind))
+            out.append(done)
+            del done
         if behind_total and first_bad is not None:
             raise frames.backwards_error(first_bad[0], log.label, tolerance, first_bad[1])
         if later is not None:
             raise later
-        if writer is None:
+        if not out.close():
             raise InputError("no data rows", file=log.label)
-        writer.close()
-        writer = None
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, dest)
     finally:
-        if writer is not None:
-            writer.close()
+        out.abandon()
         Path(tmp).unlink(missing_ok=True)
     return frames.stats_of(log, mapping, parts)
+
+
+class _Frames:
+    """The output file, appended bucket by bucket on a thread of its own.
+
+    Compressing and writing a bucket takes about as long as reading and transforming the
+    next one, and both release the GIL, so on two cores they overlap. One bucket at most is
+    in flight: `append` waits for the one before.
+    """
+
+    def __init__(self, path: str, metadata: dict[str, str]):
+        self.path, self.metadata = path, metadata
+        self.writer = None
+        self.pending = None
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ers-frames")
+
+    def append(self, df: pl.DataFrame) -> None:
+        self._wait()
+        self.pending = self.pool.submit(self._write, df)
+
+    def _write(self, df: pl.DataFrame) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        for start in range(0, df.height, WRITE_ROWS):  # Arrow copies strings: a slice
+            table = df.slice(start, WRITE_ROWS).to_arrow()
+            if self.writer is None:
+                schema = table.schema.with_metadata(self.metadata)
+                strings = [f.name for f in schema if f.type in (pa.string(), pa.large_string())]
+                self.writer = pq.ParquetWriter(self.path, schema, compression="zstd",
+                                               use_dictionary=strings)
+            self.writer.write_table(table)  # schema metadata aside, the same schema
+
+    def _wait(self) -> None:
+        if self.pending is not None:
+            pending, self.pending = self.pending, None
+            pending.result()
+
+    def close(self) -> bool:
+        """Finish the file; False if nothing was written."""
+        self._wait()
+        if self.writer is None:
+            return False
+        self.writer.close()
+        self.writer = None
+        return True
+
+    def abandon(self) -> None:
+        # after a failure: the error that stopped the run is the one to raise, not the write's
+        with contextlib.suppress(Exception):
+            self._wait()
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+        self.pool.shutdown()
 
 
 def _umask() -> int:

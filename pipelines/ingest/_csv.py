@@ -159,9 +159,13 @@ class CsvChunks:
         self.driver_id = per_log["driver_id"].value()
 
     def _chunk(self, head: bytes, piece: bytes, per_log: dict) -> Raw:
+        df = self.plan.parse(io.BytesIO(head + piece), self.source, row_base=2 + self.rows)
+        return self._raw(df, per_log)
+
+    def _raw(self, df: pl.DataFrame, per_log: dict) -> Raw:
+        """One parsed piece (rows from line `self.rows + 2` on) checked and made a `Raw`."""
         source, mapping = self.source, self.mapping
         start = self.rows
-        df = self.plan.parse(io.BytesIO(head + piece), source, row_base=2 + start)
         self.rows += df.height
         if mapping.ego.select == "column":
             col = df.get_column(mapping.ego.column)
@@ -175,6 +179,47 @@ class CsvChunks:
         return Raw(frame=frame, label=source.label, log_id=None, driver_id=None,
                    fields=frozenset(frame.columns) - {"_ord"}, row_base=2 + start,
                    t_unit=mapping.time_unit)
+
+
+class Refused(Exception):
+    """The streaming reader met something polars would not parse; the byte-chunk reader
+    (`CsvChunks`) reads the file again and reports it exactly."""
+
+
+class CsvBatches(CsvChunks):
+    """`CsvChunks` with polars' streaming CSV reader doing the cutting and parsing.
+
+    Cutting the file in Python costs several copies of every byte (read, join, slice, prefix
+    the header); the streaming reader parses the same typed columns from the file directly, on
+    its own threads, while the batch before is checked. It gives the same rows and values as
+    the byte chunks (the same parser and options); a file it refuses is handed to
+    `CsvChunks` (`Refused`), so errors are found and reported only there. Batches hold
+    about `chunk_bytes` of CSV, estimated from the line length at the top of the file.
+    """
+
+    def __iter__(self):
+        source, plan = self.source, self.plan
+        per_log = {what: _PerLog(ref, source, what, self.facts)
+                   for what, ref in (("log_id", self.mapping.log_id),
+                                     ("driver_id", self.mapping.driver_id))}
+        try:
+            lines = pl.scan_csv(source.path, schema_overrides=plan.types).select(plan.wanted)
+            for df in lines.collect_batches(chunk_size=self._batch_rows()):
+                if df.height:  # a batch comes in morsels; every step is cheaper on one piece
+                    yield self._raw(df.rechunk(), per_log)
+        except pl.exceptions.PolarsError as exc:
+            raise Refused(str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                          ) from None
+        if self.rows == 0:
+            raise InputError("no data rows below the header", file=source.label)
+        self.log_id = per_log["log_id"].value()
+        self.driver_id = per_log["driver_id"].value()
+
+    def _batch_rows(self) -> int:
+        with open(self.source.path, "rb") as fh:
+            top = fh.read(1 << 20)
+        line = len(top) / max(1, top.count(b"\n"))
+        return max(1, int(self.chunk_bytes / line))
 
 
 def _record_end(buf: bytes) -> int:

@@ -132,7 +132,7 @@ def prepare(df: pl.DataFrame, signal: pl.DataFrame | None, raw: Raw, mapping: Ma
 def time_order(df: pl.DataFrame, tolerance: float) -> tuple[int, tuple | None]:
     """(rows behind their agent's latest time, the first row behind by more than `tolerance`
     as (order, agent, t, row index)); an agent's rows are taken in their given order."""
-    if df.get_column("t").is_sorted():  # time-major logs (simulators, most loggers)
+    if _in_time_order(df):
         return 0, None
     t = pl.col("t")
     lag = df.select((t.cum_max().over("agent_id") - t).alias("behind"))["behind"]
@@ -149,6 +149,20 @@ def time_order(df: pl.DataFrame, tolerance: float) -> tuple[int, tuple | None]:
     else:
         i = order = int(rows[0])
     return behind, (order, df["agent_id"][i], df["t"][i], i)
+
+
+def _in_time_order(df: pl.DataFrame) -> bool:
+    """Whether no row is behind its agent's latest time, found without grouping when the
+    log is in time order (simulators, most loggers) or each agent's rows are one run (logs
+    grouped by agent, and the chunked path's buckets): then time must only not fall within a
+    run."""
+    if df.get_column("t").is_sorted():
+        return True
+    runs = df.select(pl.col("agent_id").rle_id()).to_series()
+    if runs[-1] + 1 != df.get_column("agent_id").n_unique():
+        return False  # an agent comes back after another: the grouped check decides
+    steps = df.select((pl.col("t").diff() >= 0) | (runs.diff() != 0)).to_series()
+    return bool(steps.fill_null(True).all())
 
 
 def backwards_error(bad: tuple, label: str, tolerance: float, where: dict) -> InputError:
@@ -407,6 +421,11 @@ def _sort(df: pl.DataFrame, by_time: bool) -> tuple[pl.DataFrame, int]:
     agent = df.get_column("agent_id")
     key = agent.cast(pl.Enum(agent.unique().sort())).to_physical().to_numpy()
     t = df.get_column("t").to_numpy()
+    if not by_time and np.all(key[1:] >= key[:-1]):  # grouped by agent already (buckets)
+        dup = np.zeros(len(key), dtype=bool)
+        dup[1:] = (key[1:] == key[:-1]) & (t[1:] == t[:-1])
+        duplicates = int(dup.sum())
+        return (df.filter(~dup) if duplicates else df), duplicates
     if by_time:
         order = np.lexsort((t, key))
     else:
