@@ -221,3 +221,71 @@ def test_ers_ingest_takes_the_chunk_settings_from_its_config(tmp_path, ers):
     a, b = (pl.read_parquet(sorted((tmp_path / d).glob("*.parquet")))
             for d in ("chunked", "whole"))
     assert a.height > 0 and a.equals(b)
+
+
+def _traffic_rows(agents: int, steps: int, grouped: bool) -> list[dict]:
+    """Many agents, written time-major (every agent at each step) or grouped by agent (as
+    NGSIM-style files are), with a few duplicates and small steps back: almost sorted."""
+    rows = []
+    for k in range(steps):
+        for j in range(agents):
+            rows.append({"log_id": "subj02_sess1", "driver_id": "subj02",
+                         "agent_id": "ego" if j == 0 else f"car{j:03d}",
+                         "is_ego": "true" if j == 0 else "false", "t": round(k / 10, 6),
+                         "x": 20.0 * k / 10 + 7 * j, "y": 3.5 * (j % 3), "heading": 0.0,
+                         "speed": 20.0, "blinker": "none" if j == 0 else "", "lane": j % 3})
+    if grouped:
+        rows.sort(key=lambda r: r["agent_id"])
+    for i in range(17, len(rows) - 3, 97):
+        rows[i], rows[i + 1] = rows[i + 1], rows[i]   # neighbours swapped: a step back, or
+        rows.insert(i + 2, dict(rows[i + 2]))          # two agents' order; then a duplicate
+    return rows
+
+
+@pytest.mark.parametrize("grouped", [False, True])
+@pytest.mark.parametrize("bucket_rows", [10**9, 300])
+def test_many_agents_time_major_or_grouped_equal_whole(tmp_path, grouped, bucket_rows):
+    """One bucket of 120 agents over ~25 chunks is more slices than are read agent by agent
+    (it is read chunk by chunk and sorted); small buckets are read agent by agent. A log
+    grouped by agent is spilled without reordering. Each gives the whole-log frames."""
+    rows = _traffic_rows(agents=120, steps=40, grouped=grouped)
+    src = write_csv(tmp_path / "logs" / "subj02_sess1.csv", rows, SIM_HEADER)
+    sizes = {**TINY, "chunk_mb": src.stat().st_size / 25e6, "bucket_rows": bucket_rows}
+    summaries, tables = [], []
+    for name, kw in (("whole", WHOLE), ("chunked", sizes)):
+        summaries.append(ingest([str(src)], tmp_path / name, **kw)["logs"])
+        tables.append(pl.read_parquet(tmp_path / name / "subj02_sess1.parquet"))
+    assert summaries[0] == summaries[1]
+    assert tables[0].equals(tables[1])
+    stats = summaries[0][0]
+    assert stats["agents"] == 120 and stats["dropped_duplicates"] > 10
+    assert (stats["sorted_out_of_order"] > 0) == grouped  # time-major swaps are across agents
+
+
+def test_byte_order_mark_and_gaps_in_a_streamed_csv(tmp_path):
+    """A BOM before the header and an unmapped column read the same in batches."""
+    rows = _messy_rows()
+    for i, r in enumerate(rows):
+        r["note"] = f"n{i}" if i % 5 else ""
+    src = write_csv(tmp_path / "logs" / "subj01_sess1.csv", rows, [*SIM_HEADER, "note"])
+    src.write_bytes(b"\xef\xbb\xbf" + src.read_bytes())
+    _same(tmp_path, src)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from("abc"), st.integers(0, 6)), min_size=1,
+                max_size=40), st.booleans())
+def test_time_order_shortcuts_agree_with_the_grouped_count(rows, grouped):
+    """`time_order`'s shortcuts (a log in time order, or agents in single runs) give what
+    counting each agent's rows behind its running maximum gives."""
+    from pipelines.ingest import frames
+
+    if grouped:
+        rows = sorted(rows, key=lambda r: r[0])
+    df = pl.DataFrame({"agent_id": [a for a, _ in rows], "t": [float(t) for _, t in rows]})
+    latest: dict[str, float] = {}
+    behind = 0
+    for agent, t in rows:
+        behind += t < latest.get(agent, -1.0)
+        latest[agent] = max(latest.get(agent, -1.0), t)
+    assert frames.time_order(df, tolerance=10.0)[0] == behind
