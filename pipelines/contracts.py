@@ -164,6 +164,14 @@ WINDOW_METRICS = Contract(
 )
 
 
+#: What each table is when a user hands one stage another stage's output.
+_MADE_BY = ((FRAMES, "frames table (written by `ers ingest`)"),
+            (WINDOWS, "windows table (written by `ers segment`)"),
+            (SETS, "sets table (written by `ers fit`)"),
+            (MEMBERSHIP, "membership table (written by `ers fit`)"),
+            (METRICS, "metrics table (written by `ers evaluate`)"),
+            (WINDOW_METRICS, "per-window metrics table (written by `ers evaluate`)"))
+
 # ---------------------------------------------------------------------------------------------
 # validation
 
@@ -177,9 +185,11 @@ def validate(df: pl.DataFrame, contract: Contract, source: str | Path = "<memory
     """
     missing = [c for c in contract.columns if c not in df.columns]
     if missing:
+        other = next((what for c, what in _MADE_BY
+                      if c is not contract and all(col in df.columns for col in c.columns)), None)
+        has = f"it is a {other}" if other else f"it has: {', '.join(df.columns) or 'none'}"
         raise InputError(
-            f"{contract.name} table lacks column(s) {', '.join(missing)}; "
-            f"it has: {', '.join(df.columns) or 'none'}",
+            f"{contract.name} table lacks column(s) {', '.join(missing)}; {has}",
             file=source,
             column=missing[0],
         )

@@ -33,6 +33,16 @@ def test_missing_column_names_file_and_lists_what_exists(tmp_path):
     assert str(path) in msg and "speed" in msg and "heading" in msg
 
 
+def test_another_stages_table_is_named_for_what_it_is(tmp_path):
+    path = tmp_path / "frames.parquet"
+    _frames().write_parquet(path)
+    with pytest.raises(InputError) as err:
+        contracts.read_table(path, contracts.WINDOWS)
+    msg = str(err.value)
+    assert "lacks column(s) window_id" in msg
+    assert "it is a frames table (written by `ers ingest`)" in msg and "it has" not in msg
+
+
 def test_wrong_type_and_unknown_value_name_the_column(tmp_path):
     bad_type = _frames().with_columns(pl.col("t").cast(pl.String))
     with pytest.raises(InputError, match="column 't'"):
