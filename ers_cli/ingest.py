@@ -50,7 +50,7 @@ def command(ctx, inputs, output, mapping, format, on_error, executor, scheduler,
                          scheduler=s["scheduler"], progress=progress,
                          backwards_tolerance=s["backwards_tolerance"], prefer=s["prefer"],
                          **{k: s[k] for k in ("stream_mb", "chunk_mb", "chunk_rows",
-                                              "bucket_rows")})
+                                              "bucket_rows", "hold_mb")})
         skipped = f", skipped {len(summary['skipped'])}" if summary["skipped"] else ""
         con.result(summary, f"wrote {summary['written']} log(s), {summary['rows']} rows to "
                             f"{summary['output']}{skipped}")

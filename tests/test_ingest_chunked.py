@@ -22,14 +22,14 @@ from pipelines import contracts
 from pipelines.errors import InputError
 from pipelines.ingest import ingest
 
-TINY = {"stream_mb": 0, "chunk_mb": 0.002, "chunk_rows": 40, "bucket_rows": 50}
+TINY = {"stream_mb": 0, "chunk_mb": 0.002, "chunk_rows": 40, "bucket_rows": 50, "hold_mb": 0}
 WHOLE = {"stream_mb": 1e6, "chunk_mb": 1e6, "chunk_rows": 10**9, "bucket_rows": 10**9}
 
 
-def _both(tmp_path, src, **kw):
+def _both(tmp_path, src, tiny=TINY, **kw):
     """(summary, frames) of the whole-log path and of the chunked path on `src`."""
     out = []
-    for name, sizes in (("whole", WHOLE), ("chunked", TINY)):
+    for name, sizes in (("whole", WHOLE), ("chunked", tiny)):
         dest = tmp_path / f"out-{name}"
         shutil.rmtree(dest, ignore_errors=True)
         summary = ingest([str(src)], dest, **sizes, **kw)
@@ -289,3 +289,15 @@ def test_time_order_shortcuts_agree_with_the_grouped_count(rows, grouped):
         behind += t < latest.get(agent, -1.0)
         latest[agent] = max(latest.get(agent, -1.0), t)
     assert frames.time_order(df, tolerance=10.0)[0] == behind
+
+
+@pytest.mark.parametrize("hold_mb", [0.01, 100.0])
+@pytest.mark.parametrize("kind", ["csv", "mcap"])
+def test_chunks_held_in_memory_give_the_same_frames(tmp_path, kind, hold_mb):
+    """Sorted chunks kept in memory (all of them, or the first few and the rest on disk)."""
+    if kind == "csv":
+        src = write_csv(tmp_path / "logs" / "subj01_sess1.csv", _messy_rows(), SIM_HEADER)
+    else:
+        src = _mcap_messy(tmp_path / "logs" / "subj01_sess1.mcap")
+    stats, _ = _same(tmp_path, src, tiny={**TINY, "hold_mb": hold_mb})
+    assert stats["dropped_duplicates"] > 0 and stats["sorted_out_of_order"] > 0

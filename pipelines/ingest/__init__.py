@@ -40,7 +40,8 @@ def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "aut
            progress: Callable[[int, int], None] | None = None,
            backwards_tolerance: float | None = None, prefer: str | None = None,
            stream_mb: float | None = None, chunk_mb: float | None = None,
-           chunk_rows: int | None = None, bucket_rows: int | None = None) -> dict:
+           chunk_rows: int | None = None, bucket_rows: int | None = None,
+           hold_mb: float | None = None) -> dict:
     """Ingest every log behind `inputs` into `out_dir/<log_id>.parquet`; return a summary.
 
     `inputs` are files, folders (recursive), globs or `-` (stdin). `mapping` is a preset name,
@@ -50,7 +51,8 @@ def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "aut
     pipelines/executor.py), each straight into the staging folder beside `out_dir`.
     A CSV larger than `stream_mb` (read in chunks of `chunk_mb`) or an MCAP log of more than
     `chunk_rows` rows is sorted externally in buckets of `bucket_rows` rows, in bounded
-    memory, with the same result (`_chunked`).
+    memory, with the same result (`_chunked`); up to `hold_mb` of its sorted chunks stay
+    in memory instead of on disk.
     """
     if on_error not in ("fail", "skip"):
         raise UsageError(f"on_error {on_error!r}: expected fail or skip")
@@ -63,11 +65,11 @@ def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "aut
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: exists and is not a folder")
     chunking = _chunking(stream_mb=stream_mb, chunk_mb=chunk_mb, chunk_rows=chunk_rows,
-                         bucket_rows=bucket_rows)
+                         bucket_rows=bucket_rows, hold_mb=hold_mb)
     if min(chunking.values()) < 0 or min(chunking["chunk_mb"], chunking["chunk_rows"],
                                           chunking["bucket_rows"]) <= 0:
-        raise UsageError(f"stream_mb, chunk_mb, chunk_rows and bucket_rows must be positive: "
-                         f"{chunking}")
+        raise UsageError(f"stream_mb, chunk_mb, chunk_rows and bucket_rows must be positive "
+                         f"(hold_mb not negative): {chunking}")
     ex = Executor.of(executor, jobs, scheduler)
     fixed = None if mapping == "auto" else load_mapping(mapping)
     if fixed is not None and fmt != "auto" and fixed.format != fmt:
@@ -152,7 +154,7 @@ def _one(index: int, source: Source, mapping: Mapping | None, staging: str,
 def _chunking(**given) -> dict:
     conf = config.defaults()["ingest"]
     return {k: conf[k] if given.get(k) is None else given[k]
-            for k in ("stream_mb", "chunk_mb", "chunk_rows", "bucket_rows")}
+            for k in ("stream_mb", "chunk_mb", "chunk_rows", "bucket_rows", "hold_mb")}
 
 
 def _one_csv(source: Source, spec: Mapping, path: Path, tolerance: float, chunking: dict
@@ -179,7 +181,8 @@ def _one_csv(source: Source, spec: Mapping, path: Path, tolerance: float, chunki
 
         return normalise_chunked(reader, spec, backwards_tolerance=tolerance, facts=facts,
                                  tail=tail, dest=path, work=path.parent,
-                                 bucket_rows=chunking["bucket_rows"])
+                                 bucket_rows=chunking["bucket_rows"],
+                                 hold_mb=chunking["hold_mb"])
 
     if not source.path.endswith(".gz"):
         try:
@@ -221,7 +224,7 @@ def _mcap_pass(source, spec, path, tolerance, chunking, fast: bool) -> dict:
               for p in itertools.chain([first, second], pieces))
     return normalise_chunked(chunks, spec, backwards_tolerance=tolerance, facts=frames.Facts(),
                              tail=lambda: reader.raw({}), dest=path, work=path.parent,
-                             bucket_rows=chunking["bucket_rows"])
+                             bucket_rows=chunking["bucket_rows"], hold_mb=chunking["hold_mb"])
 
 
 def _run_all(sources, mapping, staging, tolerance, on_error, ex, progress,

@@ -48,9 +48,11 @@ class _Spill:
     time than the disk they save.
     """
 
-    def __init__(self, folder: Path):
+    def __init__(self, folder: Path, hold_bytes: int = 0):
         self.folder = folder
-        self.chunks: list[tuple[Path, list[str], list[int]]] = []
+        self.hold_bytes = hold_bytes  # chunks are kept in memory while they fit in this
+        self.held = 0
+        self.chunks: list[tuple[Path | pl.DataFrame, list[str], list[int]]] = []
         self.signals: list[Path] = []
         self.schema: dict[str, pl.DataType] = {}  # every chunk's columns, as the whole has
 
@@ -67,10 +69,15 @@ class _Spill:
                 df = df.rechunk()[np.argsort(key, kind="stable")]
             agents = names.to_list()
             ends = np.cumsum(np.bincount(key, minlength=len(agents))).tolist()
-            path = self.folder / f"f{k}.parquet"
-            df.write_parquet(path, compression="uncompressed", row_group_size=SPILL_ROW_GROUP,
-                             statistics=False)
-            self.chunks.append((path, agents, [0, *ends]))
+            size = df.estimated_size()
+            if self.held + size <= self.hold_bytes:
+                self.held += size
+                self.chunks.append((df, agents, [0, *ends]))
+            else:
+                path = self.folder / f"f{k}.parquet"
+                df.write_parquet(path, compression="uncompressed",
+                                 row_group_size=SPILL_ROW_GROUP, statistics=False)
+                self.chunks.append((path, agents, [0, *ends]))
         if raw.signal is not None and raw.signal.height:
             path = self.folder / f"s{k}.parquet"
             raw.signal.write_parquet(path, compression="uncompressed", statistics=False)
@@ -100,7 +107,7 @@ class _Spill:
                         (path, offsets[i], offsets[i + 1] - offsets[i]))
             for agent in sorted(by_agent):
                 for path, start, n in by_agent[agent]:
-                    parts.append(pl.scan_parquet(path).slice(start, n)
+                    parts.append(_lazy(path).slice(start, n)
                                  .with_columns(pl.lit(agent, pl.String).alias("agent_id")))
         else:
             for c, a, b in spans:
@@ -108,7 +115,7 @@ class _Spill:
                 counts = np.diff(offsets[a:b + 1])
                 ids = pl.Series("agent_id", agents[a:b], pl.String).gather(
                     np.repeat(np.arange(b - a), counts))
-                parts.append(pl.scan_parquet(path).slice(offsets[a], offsets[b] - offsets[a])
+                parts.append(_lazy(path).slice(offsets[a], offsets[b] - offsets[a])
                              .with_columns(pl.lit(ids)))
         df = pl.concat(parts, how="diagonal").collect()
         return df.select(pl.col(c) if c in df.columns else pl.lit(None, t).alias(c)
@@ -119,6 +126,10 @@ class _Spill:
         if not whole:
             return pl.scan_parquet(self.signals[0]).head(0).collect()
         return pl.concat([pl.scan_parquet(p) for p in self.signals]).collect()
+
+
+def _lazy(chunk: Path | pl.DataFrame) -> pl.LazyFrame:
+    return chunk.lazy() if isinstance(chunk, pl.DataFrame) else pl.scan_parquet(chunk)
 
 
 def buckets(agents: dict[str, int], bucket_rows: int) -> list[tuple[str, str]]:
@@ -139,14 +150,16 @@ def buckets(agents: dict[str, int], bucket_rows: int) -> list[tuple[str, str]]:
 
 
 def normalise_chunked(chunks, mapping: Mapping, *, backwards_tolerance: float, facts,
-                      tail, dest: Path, work: Path, bucket_rows: int) -> dict:
+                      tail, dest: Path, work: Path, bucket_rows: int,
+                      hold_mb: float = 0) -> dict:
     """Write the frames of the log behind `chunks` (an iterable of `Raw` tables in source
     order, each with `_ord`) to `dest`; return its stats like `frames.normalise`.
 
     `facts` is filled by pass 1 (the CSV reader notes its own errors there too); `tail()`
     gives, after the chunks are read, a `Raw` (no frame) with the log's label, ids and units.
+    Sorted chunks are kept in memory while they fit in `hold_mb`, the rest go to disk.
     """
-    spill = _Spill(Path(tempfile.mkdtemp(prefix=".spill-", dir=work)))
+    spill = _Spill(Path(tempfile.mkdtemp(prefix=".spill-", dir=work)), int(hold_mb * 1e6))
     try:
         for raw in chunks:
             frames.scan(raw, mapping, facts)

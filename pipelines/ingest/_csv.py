@@ -75,12 +75,14 @@ class _Plan:
                 src.seek(0)
             raise _diagnose(src, source, self.types, exc, row_base) from None
 
-    def frame(self, df: pl.DataFrame, mapping: Mapping) -> pl.DataFrame:
+    def frame(self, df: pl.DataFrame, ego: pl.Series | None) -> pl.DataFrame:
+        """The mapped fields under their frame names; `ego` is the parsed is_ego column (when
+        the mapping takes the ego from a column)."""
         out = {name: df.get_column(col) for name, col in self.fields.items()}
         if "agent_id" not in out:
             out["agent_id"] = pl.Series("agent_id", ["0"] * df.height)
-        if mapping.ego.select == "column":
-            out["is_ego"] = _truthy(df.get_column(mapping.ego.column))
+        if ego is not None:
+            out["is_ego"] = ego
         return pl.DataFrame([s.alias(name) for name, s in out.items()])
 
 
@@ -91,12 +93,13 @@ def read_csv(source: Source, mapping: Mapping) -> Raw:
     df = plan.parse(src, source)
     if df.height == 0:
         raise InputError("no data rows below the header", file=source.label)
+    ego = None
     if mapping.ego.select == "column":
         col = df.get_column(mapping.ego.column)
-        bad = _bad_bool(col)
+        ego, bad = _flags(col)
         if bad is not None:
             raise _bool_error(col, bad, source, 2)
-    frame = plan.frame(df, mapping)
+    frame = plan.frame(df, ego)
     log_id = _per_log(df, mapping.log_id, source, "log_id")
     driver_id = _per_log(df, mapping.driver_id, source, "driver_id")
     return Raw(frame=frame, label=source.label, log_id=log_id, driver_id=driver_id,
@@ -167,14 +170,15 @@ class CsvChunks:
         source, mapping = self.source, self.mapping
         start = self.rows
         self.rows += df.height
+        ego = None
         if mapping.ego.select == "column":
             col = df.get_column(mapping.ego.column)
-            bad = _bad_bool(col)
+            ego, bad = _flags(col)
             if bad is not None:
                 self.facts.note("is_ego", start + bad, _bool_error(col, bad, source, 2 + start))
         for tracker in per_log.values():
             tracker.add(df, start)
-        frame = self.plan.frame(df, mapping).with_columns(
+        frame = self.plan.frame(df, ego).with_columns(
             pl.int_range(start, start + df.height, dtype=pl.Int64).alias("_ord"))
         return Raw(frame=frame, label=source.label, log_id=None, driver_id=None,
                    fields=frozenset(frame.columns) - {"_ord"}, row_base=2 + start,
@@ -277,19 +281,14 @@ _TRUE = ["true", "1", "yes", "t", "y"]
 _FALSE = ["false", "0", "no", "f", "n"]
 
 
-def _truthy(col: pl.Series) -> pl.Series:
+def _flags(col: pl.Series) -> tuple[pl.Series, int | None]:
+    """(the is_ego column as booleans, the first value that is not true/false, or None)."""
     exact = col == "true"
     if (exact | (col == "false")).all():  # the usual spelling: no need to normalise text
-        return exact
-    return col.str.strip_chars().str.to_lowercase().is_in(_TRUE)
-
-
-def _bad_bool(col: pl.Series) -> int | None:
-    if ((col == "true") | (col == "false")).all():
-        return None
+        return exact, None
     text = col.str.strip_chars().str.to_lowercase()
     bad = ~text.is_in(_TRUE + _FALSE) | text.is_null()
-    return int(bad.arg_true()[0]) if bad.any() else None
+    return text.is_in(_TRUE), (int(bad.arg_true()[0]) if bad.any() else None)
 
 
 def _bool_error(col: pl.Series, i: int, source: Source, row_base: int) -> InputError:

@@ -419,13 +419,13 @@ def _sort(df: pl.DataFrame, by_time: bool) -> tuple[pl.DataFrame, int]:
     faster than sorting the strings, and dropping duplicates from the permutation gathers the
     table once instead of twice."""
     agent = df.get_column("agent_id")
-    key = agent.cast(pl.Enum(agent.unique().sort())).to_physical().to_numpy()
-    t = df.get_column("t").to_numpy()
-    if not by_time and np.all(key[1:] >= key[:-1]):  # grouped by agent already (buckets)
-        dup = np.zeros(len(key), dtype=bool)
-        dup[1:] = (key[1:] == key[:-1]) & (t[1:] == t[:-1])
+    if not by_time and agent.is_sorted():  # in order already (the chunked path's buckets)
+        a, t = pl.col("agent_id"), pl.col("t")
+        dup = df.select(((a == a.shift(1)) & (t == t.shift(1))).fill_null(False)).to_series()
         duplicates = int(dup.sum())
         return (df.filter(~dup) if duplicates else df), duplicates
+    key = agent.cast(pl.Enum(agent.unique().sort())).to_physical().to_numpy()
+    t = df.get_column("t").to_numpy()
     if by_time:
         order = np.lexsort((t, key))
     else:
