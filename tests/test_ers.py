@@ -215,6 +215,73 @@ def test_box_bound_never_exceeds_the_optimum(inst, levels):
             assert closed and exact == pytest.approx(best, rel=1e-9, abs=1e-12)
 
 
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(larger_instances(), st.sampled_from([1.0, 1.5, 3.0]), st.sampled_from([0.0, 0.01, 1.0]))
+def test_cell_solves_keep_the_bound_valid_and_find_real_sets(inst, ratio, within):
+    """Cells solved on their trajectories (min cuts on block sums, then branch and bound):
+    the bound never passes the optimum, and the sets they report are real and K strong."""
+    import time
+
+    from pipelines.ers import _boxes
+    from pipelines.ers._coords import make_coords
+
+    X, weights = inst
+    C = make_coords(X, 0.1, weights)
+    saved = _boxes.CUT_RATIO, _boxes.SOLVE_WITHIN
+    _boxes.CUT_RATIO, _boxes.SOLVE_WITHIN = ratio, within
+    try:
+        for K, best in enumerate(_optimum_per_k(C), start=1):
+            slack = 1e-9 * max(1.0, best)
+            search = _boxes.BoxSearch(C, K)
+            bound, _ = search.run(best * 1.2 + 1.0, time.perf_counter() + 2.0)
+            assert bound <= best + slack
+            if search.kept is not None:
+                assert search.kept.sum() >= K
+                assert C.size(search.kept) == pytest.approx(search.kept_size)
+                assert search.kept_size >= best - slack
+    finally:
+        _boxes.CUT_RATIO, _boxes.SOLVE_WITHIN = saved
+
+
+@settings(max_examples=30, deadline=None)
+@given(larger_instances(), st.integers(1, 4), st.integers(0, 2**31 - 1))
+def test_block_sums_never_exceed_the_tube(inst, per_comp, seed):
+    """The projection the cells' min cuts run on: every set is no larger there."""
+    from pipelines.ers._boxes import _block_coords
+    from pipelines.ers._coords import make_coords
+
+    X, weights = inst
+    C = make_coords(X, 0.1, weights)
+    B = _block_coords(C, per_comp)
+    rng = np.random.default_rng(seed)
+    for _ in range(5):
+        kept = rng.random(C.n) < 0.5
+        kept[rng.integers(C.n)] = True
+        assert B.size(kept) <= C.size(kept) + 1e-9 * max(1.0, C.size(kept))
+
+
+@settings(max_examples=25, deadline=None)
+@given(larger_instances(), st.floats(0.0, 1.5))
+def test_branch_and_bound_cutoff_caps_a_valid_bound(inst, share):
+    """With a cutoff (a size known elsewhere) the bound is at most min(optimum, cutoff)."""
+    from pipelines.ers._bnb import branch_and_bound
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers.heuristics import peel
+
+    X, weights = inst
+    C = make_coords(X, 0.1, weights)
+    for K, best in enumerate(_optimum_per_k(C), start=1):
+        if K >= C.n or C.d == 0:
+            continue
+        cutoff = share * best
+        _, bound, _, outcome = branch_and_bound(
+            C, K, peel(C, K), time_limit=2.0, mip_gap=1e-9, give_up_weak=False, cutoff=cutoff)
+        slack = 1e-9 * max(1.0, best)
+        assert bound <= min(best, cutoff) + slack
+        if outcome == "optimal" and cutoff > best + slack:
+            assert bound == pytest.approx(best, rel=1e-6, abs=1e-9)
+
+
 def test_box_bound_closes_a_small_alpha_the_lagrangian_cannot():
     """HiGHS needed minutes to prove this one (docs/solver.md); the box proves it at once."""
     X = lane_keeping(120, 20, seed=1)

@@ -45,7 +45,8 @@ def _grow(C: Coords, kept: np.ndarray, K: int, allowed: np.ndarray,
 
 def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: float,
                      mip_gap: float, forbidden: np.ndarray | None = None, floor: float = -np.inf,
-                     give_up_weak: bool = True, max_nodes: int = 1_000_000):
+                     give_up_weak: bool = True, max_nodes: int = 1_000_000,
+                     cutoff: float = np.inf):
     """(kept, bound, nodes, outcome): best-first search; `floor` is a bound known already.
 
     outcome is `optimal`, `time_limit`, or `weak_bound` when, a quarter of the time limit in
@@ -55,7 +56,9 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     the time limit would be burnt for nothing.
 
     The bound returned is the smallest bound of any node left open or pruned only by the gap
-    tolerance, so it is a proven lower bound on the optimum of the allowed region.
+    tolerance, so it is a proven lower bound on the optimum of the allowed region. Nodes whose
+    bound reaches `cutoff` (a size known elsewhere, as when the box search asks about one
+    cell's trajectories) are pruned too, so the bound is then capped at `cutoff`.
     """
     t0 = time.perf_counter()
     deadline = t0 + time_limit
@@ -93,7 +96,7 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
 
     def prune(bound: float) -> bool:
         nonlocal pruned_floor
-        if bound >= ub:
+        if bound >= ub or bound >= cutoff:
             return True
         if bound >= ub - tol():
             pruned_floor = min(pruned_floor, bound)
@@ -117,7 +120,7 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
         nodes += 1
         try:
             bound, lam, s_lo, s_hi = dual(engine, forced, forb, lam_hint=lam_hint,
-                                          enough=ub - tol(), deadline=deadline)
+                                          enough=min(ub - tol(), cutoff), deadline=deadline)
         except DeadlineReached as stop:
             heapq.heappush(heap, (max(parent_bound, stop.bound), next(counter), forced, forb,
                                   lam_hint))
@@ -161,6 +164,6 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
         heapq.heappush(heap, (bound, next(counter), forced, f_out, lam))
         heapq.heappush(heap, (bound, next(counter), f_in, forb, lam))
     bounds = [b for b, *_ in heap] if not finished else []
-    bound = min([ub, pruned_floor, *bounds])
+    bound = min([ub, cutoff, pruned_floor, *bounds])
     bound = max(bound, floor) if bound > -np.inf else floor
     return best, bound, nodes, "optimal" if finished else "time_limit"

@@ -27,11 +27,15 @@ import time
 
 import numpy as np
 
-from pipelines.ers._coords import Coords
+from pipelines.ers._coords import Coords, subset
 
 COARSE = 2  # blocks of steps per component the search branches on
 FINE = 10  # finer blocks of steps per component for the separable part of a cell's bound
 PROBE_EVERY = 500  # pops between probes for kept sets, after the 1st, 2nd, 4th, ... pop
+CUT_RATIO = 2.0  # a cell with at most this many times K trajectories left is solved on them
+CUT_SECONDS = 0.5
+SOLVE_WITHIN = 0.01  # a cell whose cut bound is this close to the best set is solved on
+CUT_BLOCKS = 10  # blocks of steps per component for the cell solves  # at most, per cell, for that solve (it resumes in the cell's children)
 
 
 def _blocks(C: Coords, per_comp: int) -> np.ndarray:
@@ -48,6 +52,26 @@ def _blocks(C: Coords, per_comp: int) -> np.ndarray:
             out[mine[np.isin(step[mine], part)]] = next_id
             next_id += 1
     return out
+
+
+def _block_coords(C: Coords, per_comp: int) -> Coords:
+    """The weighted sums of `per_comp` step blocks per component, as a problem of its own.
+
+    A block sum's range is at most the sum of its coordinates' ranges, so any lower bound on
+    this problem bounds the original. Min cuts on 20 block sums instead of 100 coordinates
+    cost a fifth and lost 0.05 of 13-16 on `lane_keeping(1000, 50)` cells.
+    """
+    if C.d == 0:
+        return C
+    ids = _blocks(C, per_comp)
+    m = int(ids.max()) + 1
+    W = C.V * C.c
+    V = np.stack([W[:, ids == j].sum(axis=1) for j in range(m)], axis=1)
+    comp = C.comp if C.comp is not None else np.zeros(C.d, dtype=np.int64)
+    bc = np.array([comp[ids == j][0] for j in range(m)])
+    full = Coords(V, np.ones(m), np.empty((m, 0), np.int64), np.empty((m, 0)),
+                  np.empty((0, m), np.int64), bc, np.arange(m))
+    return subset(full, np.arange(C.n))
 
 
 def _sorted(P: np.ndarray):
@@ -185,6 +209,7 @@ class BoxSearch:
         self.best = np.inf  # smallest bound of a finest fixed box, or of any ub given
         self.levels: list[_Level] = []
         self.specs = levels
+        self.kept, self.kept_size = None, np.inf  # the best set the cell solves found
         pool = np.arange(C.n) if allowed is None else np.flatnonzero(allowed)
         self.trivial = None
         if C.d == 0 or K <= 1:
@@ -193,9 +218,14 @@ class BoxSearch:
             self.trivial = np.inf
         if self.trivial is not None:
             return
+        self.cut_coords = None  # block sums the cells' min cuts run on, built when first needed
+        self.lam = None  # the multiplier of the last cell cut: the next one starts there
         self.counter = itertools.count()
         bound, cell = self._level(0).root(pool, -np.inf, np.inf)
-        self.heap = [] if cell is None else [(bound, next(self.counter), 0, cell)]
+        # heap entries: (bound, tie, level, cell, stage); stage 0: the cell's trajectories
+        # were not solved on, 1: a min cut on their block sums did not close it, 2: nor did a
+        # branch and bound on their coordinates (the cell is split like a stage 0 one)
+        self.heap = [] if cell is None else [(bound, next(self.counter), 0, cell, 0)]
         self.cells = 1
 
     def _level(self, i: int) -> _Level:
@@ -214,21 +244,33 @@ class BoxSearch:
         popped, and every fixed box; `final` for a fixed tube, whose trajectories hold a set as
         small as its bound) and returns the size of the best kept set known, an upper bound:
         the cells of the best bounds are where good sets are, which central seeds can miss
-        (two lanes to change into, two clusters).
+        (two lanes to change into, two clusters). Sets found by the cells' own solves are in
+        `self.kept` (size `self.kept_size`).
         """
         if self.trivial is not None:
             return min(self.trivial, ub), True
         heap = self.heap
         # cells dropped by an earlier, smaller ub stay dropped: keep that ub as a cap
-        self.best = best = min(float(ub), self.best)
+        self.best = best = min(float(ub), self.best, self.kept_size)
         while heap:
             bound = heap[0][0]
             if bound >= best - tol * abs(best):
                 return min(bound, best), True
             if time.perf_counter() > deadline:
                 return bound, False
-            _, _, lv, cell = heapq.heappop(heap)
+            _, _, lv, cell, stage = heapq.heappop(heap)
             self.pops += 1
+            if stage == 1 and bound < (1.0 - SOLVE_WITHIN) * best:
+                stage = 2  # far below `best`: splitting the cell pays more than solving it
+            if stage == 1:
+                # the least open cell, its min cut just short of `best`: solve its trajectories
+                value, closed = self._solve_cell(cell[0], bound, best, deadline)
+                self.best = best = min(best, self.kept_size)
+                if closed:
+                    self.best = best = min(best, value)
+                elif value < best:
+                    heapq.heappush(heap, (value, next(self.counter), lv, cell, 2))
+                continue
             level = self.levels[lv]
             kids = level.split(cell)
             if probe is not None and (kids is None or self.pops & (self.pops - 1) == 0
@@ -242,16 +284,100 @@ class BoxSearch:
                     value, child = self._level(lv + 1).root(cell[0], bound, best)
                     self.cells += 1
                     if child is not None and value < best:
-                        heapq.heappush(heap, (value, next(self.counter), lv + 1, child))
+                        heapq.heappush(heap, (value, next(self.counter), lv + 1, child,
+                                              stage))
                 else:
                     self.best = best = min(best, bound)  # a fixed tube: its bound is final
                 continue
             for kid in kids:
                 value, child = level.evaluate(cell[0], *kid, cell[5], best)
                 self.cells += 1
+                if value >= best:
+                    continue
+                value = max(value, bound)
+                nf = len(child[0])
+                kid_stage = stage if nf == len(cell[0]) else 0  # same trajectories, same stage
+                if kid_stage == 0 and nf <= CUT_RATIO * self.K:
+                    value, closed = self._cut_cell(child[0], value, best, deadline)
+                    self.best = best = min(best, self.kept_size)
+                    if closed:
+                        # no set of the cell is smaller than value, a set's size (of its block
+                        # sums) or at least `best`: like a fixed tube
+                        self.best = best = min(best, value)
+                        continue
+                    kid_stage = 1
                 if value < best:
-                    heapq.heappush(heap, (max(value, bound), next(self.counter), lv, child))
+                    heapq.heappush(heap, (value, next(self.counter), lv, child, kid_stage))
         return best, True
+
+    def _cut_cell(self, idx: np.ndarray, floor: float, best: float, deadline: float
+                  ) -> tuple[float, bool]:
+        """(bound, closed) on min size over K-subsets of `idx` (a relaxation of the cell), by
+        the Lagrangian min cut on their block sums.
+
+        Deep cells hold few trajectories more than K, where the Lagrangian is strong: on
+        `lane_keeping(1000, 50)` at alpha 0.1, frontier cells of box bound 13.9 held 115-170
+        trajectories, and min cuts on them proved 16.3-17.6 (the best set is 15.7) in 5 ms
+        each. `closed` says the cut settled them (its bound reached `best`).
+        """
+        from pipelines.ers._lagrange import CutEngine, DeadlineReached, dual, engine_fits
+
+        K = self.K
+        if self.cut_coords is None:
+            self.cut_coords = _block_coords(self.C, CUT_BLOCKS)
+        if len(idx) == K:  # one set left: its size
+            return max(self._offer(idx), floor), True
+        sub = subset(self.cut_coords, idx)
+        if sub.d == 0 or not engine_fits(sub, K, deadline):
+            return floor, False
+        none = np.zeros(sub.n, bool)
+        try:
+            bound, lam, _, s_hi = dual(CutEngine(sub, K), none, none, enough=best,
+                                       lam_hint=self.lam, deadline=deadline)
+        except DeadlineReached as stop:
+            return max(float(stop.bound), floor), False
+        if np.isfinite(bound):
+            self.lam = lam
+        if int(s_hi.sum()) == K:
+            # optimal for the block sums, so the cell's bound is its size there: the cell
+            # stays open (its sets' real sizes may be larger), its set may be the best
+            self._offer(idx[s_hi])
+        return max(float(bound), floor), bool(bound >= best)
+
+    def _solve_cell(self, idx: np.ndarray, floor: float, best: float, deadline: float
+                    ) -> tuple[float, bool]:
+        """(bound, closed) on min size over K-subsets of `idx`, by the min-cut branch and bound
+        on their coordinates (at most CUT_SECONDS); its best set goes to `self.kept`.
+
+        Block sums lose a little: at alpha 0.3 on `lane_keeping(1000, 50)` the search stalled
+        at 31.76 on cells whose cuts stayed below the best set, 31.87; this search closed each
+        of them in 0.01-0.15 s, and found 31.857.
+        """
+        from pipelines.ers._bnb import branch_and_bound
+        from pipelines.ers.heuristics import peel
+
+        left = min(CUT_SECONDS, deadline - time.perf_counter())
+        if left <= 0:
+            return floor, False
+        K = self.K
+        sub = subset(self.C, idx)
+        if sub.d == 0:
+            self._offer(idx[:K])
+            return max(floor, 0.0), True
+        kept, bound, _, outcome = branch_and_bound(
+            sub, K, peel(sub, K, deadline=deadline), time_limit=left, mip_gap=1e-9,
+            give_up_weak=False, floor=floor, cutoff=best)
+        self._offer(idx[kept])
+        return max(bound, floor), outcome == "optimal"
+
+    def _offer(self, members: np.ndarray) -> float:
+        """The size of the set `members`, kept in `self.kept` if it is the best one seen."""
+        mask = np.zeros(self.C.n, bool)
+        mask[members] = True
+        size = self.C.size(mask)
+        if size < self.kept_size:
+            self.kept, self.kept_size = mask, size
+        return size
 
 
 def box_search(C: Coords, K: int, ub: float, *, deadline: float,

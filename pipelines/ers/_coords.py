@@ -50,3 +50,18 @@ def make_coords(X: np.ndarray, dt: float, weights: tuple[float, float]) -> Coord
     rank = np.empty((n, V.shape[1]), dtype=np.int64)
     rank[order.T, np.arange(V.shape[1])[None, :]] = np.arange(n)[:, None]
     return Coords(V, c, order, S, rank, comp[live], step[live])
+
+
+def subset(C: Coords, idx: np.ndarray) -> Coords:
+    """The problem restricted to trajectories `idx` (in that order), re-sorted; coordinates
+    constant over them are dropped (they add nothing to any tube of theirs)."""
+    V = C.V[idx]
+    live = V.max(axis=0) > V.min(axis=0) if len(idx) else np.zeros(C.d, bool)
+    V = np.ascontiguousarray(V[:, live])
+    order = np.argsort(V, axis=0, kind="stable").T.copy()
+    S = np.take_along_axis(V, order.T, axis=0).T.copy()
+    rank = np.empty(V.shape, dtype=np.int64)
+    rank[order.T, np.arange(V.shape[1])[None, :]] = np.arange(V.shape[0])[:, None]
+    comp = None if C.comp is None else C.comp[live]
+    step = None if C.step is None else C.step[live]
+    return Coords(V, C.c[live], order, S, rank, comp, step)
