@@ -25,7 +25,8 @@ METHODS = ("exact", "greedy", "nested", "paper-milp", "leave-k-out")
 WARM_UP_SHARE = 0.25  # of the time limit, at most, for multi-start incumbents before the search
 MULTI_START_BELOW = 0.6  # below this kept fraction peeling alone gives poor incumbents
 BNB_SHARE = 0.5  # of the time left after warm-up, for the branch and bound when K >= N/2
-PROBE_SHARE = 0.25  # of the box search's time, at most, for kept sets from its cells
+PROBE_SHARE = 0.25
+NESTED_BOUND_SHARE = 0.25  # of the time limit, for the unrestricted bound of a nested set  # of the box search's time, at most, for kept sets from its cells
 
 
 def _check_method(method: str) -> None:
@@ -168,6 +169,22 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
     return kept_m, bound, status, nodes
 
 
+def _unrestricted_bound(C: Coords, K: int, objective: float, mip_gap: float,
+                        deadline: float, seconds: float) -> float:
+    """A bound for the unrestricted problem at K, to tell how far a nested set may be from
+    the optimum: the best exact has (Lagrangian for K >= N/2, then the box search) within
+    `seconds` and the solve's deadline. With the separable and Lagrangian bounds alone the
+    gaps of nested sets at small alpha read 64-78% where the sets were within 1-4%."""
+    stop = min(deadline, time.perf_counter() + max(seconds, 0.0))
+    bound = separable_bound(C, K)
+    if K >= C.n / 2 and relative_gap(objective, bound) > mip_gap:
+        bound = max(bound, lagrangian_bound(C, K, deadline=stop))
+    if relative_gap(objective, bound) > mip_gap and time.perf_counter() < stop:
+        b, _ = BoxSearch(C, K).run(objective, stop)
+        bound = max(bound, b)
+    return bound
+
+
 def fit_tube(X, alpha: float, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "exact",
              time_limit: float = 60.0, mip_gap: float = 1e-6, warm_start=None,
              seed: int = 0) -> Tube:
@@ -229,8 +246,8 @@ def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "e
             time_limit=time_limit, mip_gap=mip_gap, seed=seed, allowed=allowed)
         if nested:
             # the restricted optimum proves nothing about the unrestricted problem
-            bound = max(separable_bound(C, K),
-                        lagrangian_bound(C, K, deadline=t0 + max(time_limit, 0.0)))
+            bound = _unrestricted_bound(C, K, C.size(kept), mip_gap,
+                                        t0 + max(time_limit, 0.0), NESTED_BOUND_SHARE * time_limit)
             status = "time_limit" if status == "time_limit" else "heuristic"
         elif method == "greedy":
             status = "heuristic"
