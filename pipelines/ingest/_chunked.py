@@ -207,7 +207,7 @@ def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, d
             done, duplicates = frames.finish(box.pop(), behind, log, mapping)
             done = contracts.validate(done, contracts.FRAMES, "<output>")
             parts.append(frames.part_stats(done, duplicates, behind))
-            out.append(done)
+            out.append(done, wait=done.height > bucket_rows)  # a large agent: not two held
             del done
         if behind_total and first_bad is not None:
             raise frames.backwards_error(first_bad[0], log.label, tolerance, first_bad[1])
@@ -230,7 +230,8 @@ class _Frames:
 
     Compressing and writing a bucket takes about as long as reading and transforming the
     next one, and both release the GIL, so on two cores they overlap. One bucket at most is
-    in flight: `append` waits for the one before.
+    in flight: `append` waits for the one before, and with `wait` for its own write (a bucket
+    of one agent larger than `bucket_rows` is not held twice).
     """
 
     def __init__(self, path: str, metadata: dict[str, str]):
@@ -239,9 +240,11 @@ class _Frames:
         self.pending = None
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ers-frames")
 
-    def append(self, df: pl.DataFrame) -> None:
+    def append(self, df: pl.DataFrame, wait: bool = False) -> None:
         self._wait()
         self.pending = self.pool.submit(self._write, df)
+        if wait:
+            self._wait()
 
     def _write(self, df: pl.DataFrame) -> None:
         import pyarrow as pa
