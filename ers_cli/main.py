@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import signal
 import sys
 
 import click
@@ -76,6 +77,13 @@ def cli():
     Example:
       ers run                      # the whole pipeline on the bundled sample
     """
+    signal.signal(signal.SIGTERM, _terminated)
+
+
+def _terminated(signum, _frame) -> None:
+    """SIGTERM (`kill`, `timeout`, a batch scheduler) unwinds like Ctrl-C: staged files are
+    removed and workers stopped, instead of the process vanishing and leaving them behind."""
+    raise SystemExit(128 + signum)
 
 
 def main() -> None:

@@ -122,10 +122,28 @@ def _call(index: int, fn: Callable[..., Any], a: tuple) -> Outcome:
 
 @contextlib.contextmanager
 def _process_pool(workers: int):
+    """A spawned pool that, when left by an exception (a failure under `fail`, Ctrl-C, or
+    SIGTERM from a batch scheduler), stops its workers at once.
+
+    A plain `with ProcessPoolExecutor` would wait for the running tasks, and a fit task can
+    run for minutes: the process would neither exit nor give the cores back.
+    """
     threads = _threads(workers)
-    with _env(POLARS_MAX_THREADS=threads, OMP_NUM_THREADS=threads), ProcessPoolExecutor(
-            max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    others = set(multiprocessing.active_children())  # e.g. a Dask LocalCluster's: not ours
+    with _env(POLARS_MAX_THREADS=threads, OMP_NUM_THREADS=threads):
+        pool = ProcessPoolExecutor(max_workers=workers,
+                                   mp_context=multiprocessing.get_context("spawn"))
+    try:
         yield pool
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        workers = [w for w in multiprocessing.active_children() if w not in others]
+        for worker in workers:
+            worker.terminate()
+        for worker in workers:
+            worker.join(5.0)
+        raise
+    pool.shutdown(wait=True)
 
 
 def _pool(fn, args, ex: Executor) -> Iterator[Outcome]:

@@ -6,11 +6,20 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import operator
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
+import numpy as np
 import polars as pl
 import pytest
 
+from pipelines import contracts
 from pipelines.config import PROJECT_ROOT as ROOT
 from pipelines.errors import ErsError, UsageError
 from pipelines.executor import Executor, tasks
@@ -137,3 +146,73 @@ def test_a_bad_log_on_dask_is_skipped_and_named_while_the_others_land(ers, tmp_p
     assert str(bad) in proc.stderr.decode()
     assert sorted(p.name for p in out.iterdir()) == ["subj01_sess1.parquet",
                                                       "subj03_sess1.parquet"]
+
+
+def test_stopping_early_stops_the_running_workers():
+    # a failure under `fail` stops the iteration: the other worker's long task must not hold
+    # the process (and the cores) until it ends
+    others = set(multiprocessing.active_children())  # the module's LocalCluster, if started
+    start = time.monotonic()
+    it = tasks(time.sleep, [(0.0,), (120.0,)], Executor("local", 2))
+    assert next(it).index == 0
+    it.close()
+    assert time.monotonic() - start < 60
+    assert set(multiprocessing.active_children()) <= others
+
+
+def _long_fit_windows(path, n=1500, steps=51):
+    rng = np.random.default_rng(0)
+    t = np.arange(steps) * 0.1
+    x = 15.0 * t[None] + np.cumsum(rng.normal(0, 0.3, (n, steps)), axis=1)
+    y = np.cumsum(rng.standard_t(2, (n, steps)) * 0.05, axis=1)
+    x[:, 0] = y[:, 0] = 0.0
+    return contracts.write_table(pl.DataFrame({
+        "window_id": [f"w{i:04d}" for i in range(n)], "log_id": [f"log{i % 6}" for i in range(n)],
+        "agent_id": ["ego"] * n, "driver_id": [f"d{i % 6}" for i in range(n)],
+        "t0": np.arange(n, dtype=float), "mode": ["lane_keep"] * n, "split": ["train"] * n,
+        "dt": [0.1] * n, "x": x.tolist(), "y": y.tolist(), "v0": [15.0] * n}),
+        path, contracts.WINDOWS)
+
+
+def test_sigterm_stops_the_workers_and_leaves_no_output(tmp_path):
+    # `kill`, `timeout` or a batch scheduler signal only the main process; its workers must not
+    # outlive it (they would keep solving, unseen, for up to the time limit)
+    windows = _long_fit_windows(tmp_path / "windows")
+    out = tmp_path / "sets"
+    cmd = [sys.executable, "-m", "ers_cli", "fit", str(windows), "-o", str(out), "--jobs", "2",
+           "--alpha", "0.2", "--time-limit", "300", "--calibrate", "both", "-q"]
+    with open(tmp_path / "stderr", "wb") as err:
+        proc = subprocess.Popen(cmd, stderr=err, cwd=ROOT)
+        deadline = time.monotonic() + 60
+        workers: list[str] = []
+        while len(workers) < 2 and time.monotonic() < deadline:  # the two grids started
+            time.sleep(0.5)
+            workers = [p for p in _children(proc.pid) if "spawn_main" in _cmdline(p)]
+        assert len(workers) == 2, "the fit never started its workers"
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 128 + signal.SIGTERM
+    time.sleep(1.0)
+    assert [p for p in workers if os.path.exists(f"/proc/{p}")] == []
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["stderr", "windows"]
+
+
+def _children(pid: int) -> list[str]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[1] == str(pid):  # state, ppid, ...
+            kids.append(stat.parent.name)
+    return kids
+
+
+def _cmdline(pid: str) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().decode(errors="replace")
+    except OSError:
+        return ""
