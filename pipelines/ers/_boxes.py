@@ -32,7 +32,7 @@ from pipelines.ers._coords import Coords, subset
 COARSE = 2  # blocks of steps per component the search branches on
 FINE = 10  # finer blocks of steps per component for the separable part of a cell's bound
 PROBE_EVERY = 500  # pops between probes for kept sets, after the 1st, 2nd, 4th, ... pop
-CUT_RATIO = 2.0  # a cell with at most this many times K trajectories left is solved on them
+CUT_RATIO = 1.5  # a cell with at most this many times K trajectories left is solved on them
 CUT_SECONDS = 0.5
 SOLVE_WITHIN = 0.01  # a cell whose cut bound is this close to the best set is solved on
 CUT_BLOCKS = 10  # blocks of steps per component for the cell solves  # at most, per cell, for that solve (it resumes in the cell's children)
@@ -220,6 +220,7 @@ class BoxSearch:
             return
         self.cut_coords = None  # block sums the cells' min cuts run on, built when first needed
         self.lam = None  # the multiplier of the last cell cut: the next one starts there
+        self.solve_below = np.inf  # cells this large are split, not solved
         self.counter = itertools.count()
         bound, cell = self._level(0).root(pool, -np.inf, np.inf)
         # heap entries: (bound, tie, level, cell, stage); stage 0: the cell's trajectories
@@ -260,12 +261,19 @@ class BoxSearch:
                 return bound, False
             _, _, lv, cell, stage = heapq.heappop(heap)
             self.pops += 1
-            if stage == 1 and bound < (1.0 - SOLVE_WITHIN) * best:
-                stage = 2  # far below `best`: splitting the cell pays more than solving it
+            if stage == 1 and (bound < (1.0 - SOLVE_WITHIN) * best
+                               or len(cell[0]) >= self.solve_below):
+                # far below `best`, or as large as a cell whose solve ran out of time:
+                # splitting the cell pays more than solving it
+                stage = 2
             if stage == 1:
                 # the least open cell, its min cut just short of `best`: solve its trajectories
                 value, closed = self._solve_cell(cell[0], bound, best, deadline)
                 self.best = best = min(best, self.kept_size)
+                if not closed:
+                    # on lane_keeping(1000, 50) at alpha 0.4, 20 solves of cells of 540-590
+                    # trajectories took 8 of 10 s; cells of 330-350 closed in 0.01-0.15 s
+                    self.solve_below = min(self.solve_below, len(cell[0]))
                 if closed:
                     self.best = best = min(best, value)
                 elif value < best:

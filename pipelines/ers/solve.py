@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from pipelines.errors import UsageError
-from pipelines.ers._bnb import branch_and_bound
+from pipelines.ers._bnb import branch_and_bound, neighbourhood_search
 from pipelines.ers._boxes import BoxSearch
 from pipelines.ers._coords import Coords, make_coords
 from pipelines.ers.bounds import lagrangian_bound, separable_bound
@@ -26,6 +26,8 @@ WARM_UP_SHARE = 0.25  # of the time limit, at most, for multi-start incumbents b
 MULTI_START_BELOW = 0.6  # below this kept fraction peeling alone gives poor incumbents
 BNB_SHARE = 0.5  # of the time left after warm-up, for the branch and bound when K >= N/2
 PROBE_SHARE = 0.25
+LNS_BELOW = 0.5  # kept fractions up to this get a neighbourhood search after the warm-up
+LNS_SHARE = 0.25  # of the time limit, at most, for it
 NESTED_BOUND_SHARE = 0.25  # of the time limit, for the unrestricted bound of a nested set  # of the box search's time, at most, for kept sets from its cells
 
 
@@ -104,6 +106,12 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
             kept, obj = cand, val
     if method != "greedy" and K <= MULTI_START_BELOW * n:
         kept = multi_start(C, K, starts=8, allowed=allowed, incumbent=kept, deadline=warm)
+        obj = C.size(kept)
+    if method != "greedy" and allowed is None and K <= LNS_BELOW * n:
+        # where the box search runs: its cells' bounds close against a good set only
+        stop = time.perf_counter() + LNS_SHARE * time_limit
+        kept = neighbourhood_search(C, K, kept, deadline=min(stop, deadline),
+                                    seconds=0.1 * time_limit)
         obj = C.size(kept)
     bound = separable_bound(C, K)
     if relative_gap(obj, bound) <= mip_gap:
