@@ -282,6 +282,24 @@ def test_branch_and_bound_cutoff_caps_a_valid_bound(inst, share):
             assert bound == pytest.approx(best, rel=1e-6, abs=1e-9)
 
 
+@settings(max_examples=25, deadline=None)
+@given(larger_instances())
+def test_neighbourhood_search_keeps_k_and_never_gets_worse(inst):
+    import time
+
+    from pipelines.ers._bnb import neighbourhood_search
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers.heuristics import peel
+
+    X, weights = inst
+    C = make_coords(X, 0.1, weights)
+    for K, best in enumerate(_optimum_per_k(C), start=1):
+        start = peel(C, K)
+        found = neighbourhood_search(C, K, start, deadline=time.perf_counter() + 2.0)
+        assert found.sum() == K
+        assert best - 1e-9 * max(1.0, best) <= C.size(found) <= C.size(start) + 1e-12
+
+
 def test_box_bound_closes_a_small_alpha_the_lagrangian_cannot():
     """HiGHS needed minutes to prove this one (docs/solver.md); the box proves it at once."""
     X = lane_keeping(120, 20, seed=1)

@@ -184,9 +184,9 @@ def neighbourhood_search(C: Coords, K: int, kept: np.ndarray, *, deadline: float
     """
     best, size = kept.copy(), C.size(kept)
     for r in range(rounds):
-        m = int(LNS_SIZES[r % len(LNS_SIZES)] * K)
+        m = max(int(LNS_SIZES[r % len(LNS_SIZES)] * K), K + 1)
         left = min(seconds, deadline - time.perf_counter())
-        if m >= C.n or left <= 0:
+        if m >= C.n or K < 2 or left <= 0:
             break
         sub = C.V[best]
         hi, lo = sub.max(axis=0), sub.min(axis=0)
