@@ -301,3 +301,33 @@ def test_chunks_held_in_memory_give_the_same_frames(tmp_path, kind, hold_mb):
         src = _mcap_messy(tmp_path / "logs" / "subj01_sess1.mcap")
     stats, _ = _same(tmp_path, src, tiny={**TINY, "hold_mb": hold_mb})
     assert stats["dropped_duplicates"] > 0 and stats["sorted_out_of_order"] > 0
+
+
+@pytest.mark.parametrize("gz", [False, True])
+def test_stdin_larger_than_stream_mb_is_read_in_chunks(tmp_path, ers, gz):
+    """A CSV on stdin above `stream_mb` streams through the byte chunks (gzip is read whole)
+    and gives the frames of the same file on disk."""
+    src = write_csv(tmp_path / "logs" / "subj01_sess1.csv", _messy_rows(), SIM_HEADER)
+    data = gzip.compress(src.read_bytes()) if gz else src.read_bytes()
+    conf = tmp_path / "small.toml"
+    conf.write_text("[ingest]\nstream_mb = 0.01\nchunk_mb = 0.002\nbucket_rows = 60\n")
+    proc = ers("ingest", "-", "-o", tmp_path / "piped", "--config", conf, "--json",
+               stdin=data)
+    piped = json.loads(proc.stdout)["logs"][0]
+    ers("ingest", src, "-o", tmp_path / "file")
+    assert piped["source"] == "<stdin>" and piped["dropped_duplicates"] > 0
+    a, b = (pl.read_parquet(tmp_path / d / "subj01_sess1.parquet") for d in ("piped", "file"))
+    assert a.equals(b)
+
+
+def test_stdin_errors_name_the_line_when_streamed(tmp_path, ers):
+    rows = _messy_rows()
+    rows[250]["x"] = "abc"
+    src = write_csv(tmp_path / "subj01_sess1.csv", rows, SIM_HEADER)
+    conf = tmp_path / "small.toml"
+    conf.write_text("[ingest]\nstream_mb = 0.01\nchunk_mb = 0.002\n")
+    piped = ers("ingest", "-", "-o", tmp_path / "piped", "--config", conf,
+                stdin=src.read_bytes(), expect=2).stderr.decode()
+    whole = ers("ingest", src, "-o", tmp_path / "file", expect=2).stderr.decode()
+    assert "non-numeric value 'abc'" in piped and "row 252" in whole
+    assert piped.replace("<stdin>", str(src)) == whole

@@ -15,6 +15,7 @@ import itertools
 import logging
 import os
 import shutil
+import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -23,7 +24,7 @@ from pipelines import config, contracts
 from pipelines.errors import InputError, UsageError
 from pipelines.executor import Executor, Outcome, tasks
 from pipelines.ingest import frames
-from pipelines.ingest._source import MCAP_MAGIC, Source, resolve_inputs
+from pipelines.ingest._source import MCAP_MAGIC, Prefixed, Source, resolve_inputs
 from pipelines.ingest.mapping import Mapping, load_mapping, preset_names
 
 __all__ = ["choose_mapping", "ingest", "load_mapping", "preset_names"]
@@ -162,7 +163,15 @@ def _one_csv(source: Source, spec: Mapping, path: Path, tolerance: float, chunki
     from pipelines.ingest._csv import CsvChunks, read_csv
 
     chunk_bytes = int(chunking["chunk_mb"] * 1e6)
-    if source.path is None or os.path.getsize(source.path) <= chunking["stream_mb"] * 1e6:
+    limit = int(chunking["stream_mb"] * 1e6)
+    stream = None
+    if source.path is None and source.data is None:  # stdin: whole if it ends by the limit
+        start = source.open().read(limit + 1)
+        if len(start) <= limit:
+            source = dataclasses.replace(source, data=start)
+        else:
+            stream = Prefixed(start, sys.stdin.buffer)
+    if source.data is not None or (stream is None and os.path.getsize(source.path) <= limit):
         df, stats = frames.normalise(read_csv(source, spec), spec, backwards_tolerance=tolerance)
         frames.write_frames(df, path, stats)
         return stats
@@ -172,7 +181,7 @@ def _one_csv(source: Source, spec: Mapping, path: Path, tolerance: float, chunki
 
     def chunked(kind):
         facts = frames.Facts()
-        reader = kind(source, spec, chunk_bytes, facts)
+        reader = kind(source, spec, chunk_bytes, facts, stream=stream)
 
         def tail():
             return Raw(frame=None, label=source.label, log_id=reader.log_id,
@@ -184,7 +193,7 @@ def _one_csv(source: Source, spec: Mapping, path: Path, tolerance: float, chunki
                                  bucket_rows=chunking["bucket_rows"],
                                  hold_mb=chunking["hold_mb"])
 
-    if not source.path.endswith(".gz"):
+    if stream is None and not source.path.endswith(".gz"):
         try:
             return chunked(CsvBatches)
         except Refused as exc:

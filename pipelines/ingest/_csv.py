@@ -27,6 +27,8 @@ def header(source: Source) -> list[str]:
         first = source.data.split(b"\n", 1)[0]
         if source.data[:2] == b"\x1f\x8b":
             first = gzip.decompress(source.data).split(b"\n", 1)[0]
+    elif source.path is None:  # stdin, streamed: its header line was read ahead
+        first = source.head.split(b"\n", 1)[0]
     else:
         opener = gzip.open if source.path.endswith(".gz") else open
         try:
@@ -118,8 +120,10 @@ class CsvChunks:
     `log_id` and `driver_id` hold the per-log values.
     """
 
-    def __init__(self, source: Source, mapping: Mapping, chunk_bytes: int, facts):
+    def __init__(self, source: Source, mapping: Mapping, chunk_bytes: int, facts,
+                 stream=None):
         self.source, self.mapping, self.facts = source, mapping, facts
+        self.stream = stream  # instead of opening the file (stdin)
         self.plan = _Plan(source, mapping)
         self.chunk_bytes = max(1, int(chunk_bytes))
         self.log_id = self.driver_id = None
@@ -130,9 +134,11 @@ class CsvChunks:
         per_log = {what: _PerLog(ref, source, what, self.facts)
                    for what, ref in (("log_id", mapping.log_id),
                                      ("driver_id", mapping.driver_id))}
-        opener = gzip.open if source.path.endswith(".gz") else open
         try:
-            fh = opener(source.path, "rb")
+            if self.stream is not None:
+                fh = self.stream
+            else:
+                fh = (gzip.open if source.path.endswith(".gz") else open)(source.path, "rb")
             head = fh.readline()
         except (OSError, EOFError) as exc:
             raise InputError(f"cannot read CSV ({exc})", file=source.label) from None

@@ -25,7 +25,8 @@ SUFFIXES = {".csv": "csv", ".csv.gz": "csv", ".mcap": "mcap"}
 
 @dataclass(frozen=True)
 class Source:
-    """One input log: a file, or stdin (`data` holds a CSV read whole; MCAP streams)."""
+    """One input log: a file, or stdin (`head` holds the bytes read to sniff it, for CSV its
+    header line; `data` a CSV read whole)."""
 
     path: str | None
     fmt: str
@@ -62,32 +63,52 @@ class Source:
     def open(self):
         """A binary stream of the log's bytes (stdin keeps the bytes already sniffed)."""
         if self.path is None:
-            return _Prefixed(self.head, sys.stdin.buffer)
+            return Prefixed(self.head, sys.stdin.buffer)
         return open(self.path, "rb")
 
 
-class _Prefixed:
+class Prefixed:
     """A read-only stream: `head` then the rest of `stream`, with full reads like a file."""
 
     def __init__(self, head: bytes, stream):
         self._head = head
+        self._pos = 0  # into `head`: slicing a large head on every read would copy it each time
         self._stream = stream
+
+    def _take(self, n: int) -> bytes:
+        out = self._head[self._pos:self._pos + n]
+        self._pos += len(out)
+        if self._pos >= len(self._head):
+            self._head, self._pos = b"", 0
+        return out
 
     def read(self, n: int = -1) -> bytes:
         if n is None or n < 0:
-            out, self._head = self._head + self._stream.read(), b""
-            return out
-        out = self._head[:n]
-        self._head = self._head[n:]
-        while len(out) < n:
-            more = self._stream.read(n - len(out))
+            return self._take(len(self._head)) + self._stream.read()
+        parts = [self._take(n)]
+        got = len(parts[0])
+        while got < n:  # a pipe may give less than asked before its end
+            more = self._stream.read(n - got)
             if not more:
                 break
-            out += more
-        return out
+            parts.append(more)
+            got += len(more)
+        return parts[0] if len(parts) == 1 else b"".join(parts)
+
+    def readline(self) -> bytes:
+        end = self._head.find(b"\n", self._pos)
+        if end >= 0:
+            return self._take(end + 1 - self._pos)
+        return self._take(len(self._head)) + self._stream.readline()
 
     def close(self) -> None:
         pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 @dataclass
@@ -206,6 +227,8 @@ def _stdin_source(fmt: str) -> Source:
     if not head:
         raise InputError("empty file: nothing on stdin", file="<stdin>")
     kind = fmt if fmt != "auto" else ("mcap" if head == MCAP_MAGIC else "csv")
-    if kind == "csv":
+    if kind == "csv" and head[:2] == b"\x1f\x8b":  # gzip: decompressed whole
         return Source(None, "csv", "<stdin>", data=head + stream.read())
-    return Source(None, "mcap", "<stdin>", head=head)
+    if kind == "csv" and b"\n" not in head:  # the header line, for the mapping to be chosen
+        head += stream.readline()
+    return Source(None, kind, "<stdin>", head=head)
