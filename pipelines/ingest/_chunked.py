@@ -53,6 +53,8 @@ class _Spill:
         self.hold_bytes = hold_bytes  # chunks are kept in memory while they fit in this
         self.held = 0
         self.chunks: list[tuple[Path | pl.DataFrame, list[str], list[int]]] = []
+        self.pending = None  # the write of the chunk before, on its own thread
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ers-spill")
         self.signals: list[Path] = []
         self.schema: dict[str, pl.DataType] = {}  # every chunk's columns, as the whole has
 
@@ -73,15 +75,29 @@ class _Spill:
             if self.held + size <= self.hold_bytes:
                 self.held += size
                 self.chunks.append((df, agents, [0, *ends]))
-            else:
+            else:  # written while the next chunk is read and checked
                 path = self.folder / f"f{k}.parquet"
-                df.write_parquet(path, compression="uncompressed",
-                                 row_group_size=SPILL_ROW_GROUP, statistics=False)
+                self.done()
+                self.pending = self.pool.submit(
+                    df.write_parquet, path, compression="uncompressed",
+                    row_group_size=SPILL_ROW_GROUP, statistics=False)
                 self.chunks.append((path, agents, [0, *ends]))
         if raw.signal is not None and raw.signal.height:
             path = self.folder / f"s{k}.parquet"
             raw.signal.write_parquet(path, compression="uncompressed", statistics=False)
             self.signals.append(path)
+
+    def done(self) -> None:
+        """Wait for the last chunk's write (its errors are raised here)."""
+        if self.pending is not None:
+            pending, self.pending = self.pending, None
+            pending.result()
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):  # after a failure: that failure is raised
+            self.done()
+        self.pool.shutdown()
+        shutil.rmtree(self.folder, ignore_errors=True)
 
     def rows(self, lo: str, hi: str) -> pl.DataFrame:
         """Every spilled row of the agents from `lo` to `hi`, grouped by agent in id order,
@@ -164,6 +180,7 @@ def normalise_chunked(chunks, mapping: Mapping, *, backwards_tolerance: float, f
         for raw in chunks:
             frames.scan(raw, mapping, facts)
             spill.add(raw)
+        spill.done()
         log = tail()
         facts.raise_first(_READER_KEYS)
         try:
@@ -173,7 +190,7 @@ def normalise_chunked(chunks, mapping: Mapping, *, backwards_tolerance: float, f
             later = exc
         return _pass2(spill, log, mapping, facts, backwards_tolerance, dest, bucket_rows, later)
     finally:
-        shutil.rmtree(spill.folder, ignore_errors=True)
+        spill.close()
 
 
 def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, dest: Path,
