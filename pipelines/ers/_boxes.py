@@ -32,10 +32,11 @@ from pipelines.ers._coords import Coords, subset
 COARSE = 2  # blocks of steps per component the search branches on
 FINE = 10  # finer blocks of steps per component for the separable part of a cell's bound
 PROBE_EVERY = 500  # pops between probes for kept sets, after the 1st, 2nd, 4th, ... pop
-CUT_RATIO = 1.5  # a cell with at most this many times K trajectories left is solved on them
-CUT_SECONDS = 0.5
-SOLVE_WITHIN = 0.01  # a cell whose cut bound is this close to the best set is solved on
-CUT_BLOCKS = 10  # blocks of steps per component for the cell solves  # at most, per cell, for that solve (it resumes in the cell's children)
+CUT_RATIO = 1.5  # cells with at most this many times K trajectories left are cut on them
+CUT_BLOCKS = 10  # blocks of steps per component for the cells' min cuts
+SOLVE_WITHIN = 0.01  # a cut cell this close below the best set is solved on its trajectories
+SOLVE_BLOCKS = 25  # blocks of steps per component for those solves (then coordinates)
+SOLVE_SECONDS = 0.5  # at most, per cell, for such a solve (the search goes on in its children)
 
 
 def _blocks(C: Coords, per_comp: int) -> np.ndarray:
@@ -219,13 +220,16 @@ class BoxSearch:
         if self.trivial is not None:
             return
         self.cut_coords = None  # block sums the cells' min cuts run on, built when first needed
+        self.solve_coords = None  # and those the cells' branch and bound runs on
         self.lam = None  # the multiplier of the last cell cut: the next one starts there
+        self.stage1 = 0  # pops of cut cells left open
         self.solve_below = np.inf  # cells this large are split, not solved
         self.counter = itertools.count()
         bound, cell = self._level(0).root(pool, -np.inf, np.inf)
         # heap entries: (bound, tie, level, cell, stage); stage 0: the cell's trajectories
-        # were not solved on, 1: a min cut on their block sums did not close it, 2: nor did a
-        # branch and bound on their coordinates (the cell is split like a stage 0 one)
+        # were not solved on, 1: a min cut on their block sums did not settle it, 2: nor did
+        # the branch and bound on them (the cell is split like a stage 0 one), 3: that solved
+        # their block sums below the best set, their coordinates are next
         self.heap = [] if cell is None else [(bound, next(self.counter), 0, cell, 0)]
         self.cells = 1
 
@@ -261,23 +265,43 @@ class BoxSearch:
                 return bound, False
             _, _, lv, cell, stage = heapq.heappop(heap)
             self.pops += 1
-            if stage == 1 and (bound < (1.0 - SOLVE_WITHIN) * best
-                               or len(cell[0]) >= self.solve_below):
-                # far below `best`, or as large as a cell whose solve ran out of time:
-                # splitting the cell pays more than solving it
-                stage = 2
-            if stage == 1:
-                # the least open cell, its min cut just short of `best`: solve its trajectories
-                value, closed = self._solve_cell(cell[0], bound, best, deadline)
+            if stage == 0 and len(cell[0]) <= CUT_RATIO * self.K:
+                # cut only cells that reach the top: those left below the bound never need it
+                value, closed = self._cut_cell(cell[0], bound, best, deadline)
                 self.best = best = min(best, self.kept_size)
-                if not closed:
-                    # on lane_keeping(1000, 50) at alpha 0.4, 20 solves of cells of 540-590
-                    # trajectories took 8 of 10 s; cells of 330-350 closed in 0.01-0.15 s
-                    self.solve_below = min(self.solve_below, len(cell[0]))
                 if closed:
                     self.best = best = min(best, value)
                 elif value < best:
-                    heapq.heappush(heap, (value, next(self.counter), lv, cell, 2))
+                    heapq.heappush(heap, (value, next(self.counter), lv, cell, 1))
+                continue
+            if stage == 1:
+                self.stage1 += 1
+                # solve the least open cut cell when it is close below `best`, and the 1st,
+                # 2nd, 4th, ... one whatever its bound, for its sets (good sets are in the
+                # cells at the top: at alpha 0.1 that found 15.744 where warm-up had 15.868);
+                # split it when it is as large as a cell whose solve ran out of time
+                far = bound < (1.0 - SOLVE_WITHIN) * best and self.stage1 & (self.stage1 - 1)
+                if far or len(cell[0]) >= self.solve_below:
+                    stage = 2
+            if stage in (1, 3):
+                value, closed = self._solve_cell(cell[0], bound, best, deadline,
+                                                 full=stage == 3)
+                self.best = best = min(best, self.kept_size)
+                # on lane_keeping(1000, 50) at alpha 0.4, 20 solves of cells of 540-590
+                # trajectories took 8 of 10 s; cells of 330-350 closed in 0.01-0.15 s: a
+                # solve that runs out of time sets the size of the cells solved next, one
+                # that closes lets that grow again
+                if not closed:
+                    self.solve_below = min(self.solve_below, len(cell[0]))
+                elif np.isfinite(self.solve_below):
+                    self.solve_below = max(self.solve_below, int(1.1 * len(cell[0])) + 1)
+                if closed and (value >= best or stage == 3):
+                    self.best = best = min(best, value)
+                elif value < best:
+                    # solved on block sums below `best`: its sets may be larger, and only its
+                    # coordinates tell (the search then converges to the optimum)
+                    nxt = 3 if closed else 2
+                    heapq.heappush(heap, (value, next(self.counter), lv, cell, nxt))
                 continue
             level = self.levels[lv]
             kids = level.split(cell)
@@ -304,16 +328,7 @@ class BoxSearch:
                     continue
                 value = max(value, bound)
                 nf = len(child[0])
-                kid_stage = stage if nf == len(cell[0]) else 0  # same trajectories, same stage
-                if kid_stage == 0 and nf <= CUT_RATIO * self.K:
-                    value, closed = self._cut_cell(child[0], value, best, deadline)
-                    self.best = best = min(best, self.kept_size)
-                    if closed:
-                        # no set of the cell is smaller than value, a set's size (of its block
-                        # sums) or at least `best`: like a fixed tube
-                        self.best = best = min(best, value)
-                        continue
-                    kid_stage = 1
+                kid_stage = min(stage, 2) if nf == len(cell[0]) else 0  # same trajectories
                 if value < best:
                     heapq.heappush(heap, (value, next(self.counter), lv, child, kid_stage))
         return best, True
@@ -352,25 +367,30 @@ class BoxSearch:
             self._offer(idx[s_hi])
         return max(float(bound), floor), bool(bound >= best)
 
-    def _solve_cell(self, idx: np.ndarray, floor: float, best: float, deadline: float
-                    ) -> tuple[float, bool]:
+    def _solve_cell(self, idx: np.ndarray, floor: float, best: float, deadline: float,
+                    full: bool = False) -> tuple[float, bool]:
         """(bound, closed) on min size over K-subsets of `idx`, by the min-cut branch and bound
-        on their coordinates (at most CUT_SECONDS); its best set goes to `self.kept`.
+        on their block sums (SOLVE_BLOCKS) or, `full`, their coordinates, within SOLVE_SECONDS;
+        its best set goes to `self.kept`.
 
-        Block sums lose a little: at alpha 0.3 on `lane_keeping(1000, 50)` the search stalled
-        at 31.76 on cells whose cuts stayed below the best set, 31.87; this search closed each
-        of them in 0.01-0.15 s, and found 31.857.
+        Cuts on 10 block sums lose a little: at alpha 0.3 on `lane_keeping(1000, 50)` the
+        search stalled at 31.76 on cells whose cuts stayed below the best set, 31.857; this
+        search closed each of them in 0.01-0.5 s (at 10 s: 31.84 on 25 block sums per
+        component, 31.74 on the coordinates, which cost twice as much).
         """
         from pipelines.ers._bnb import branch_and_bound
         from pipelines.ers.heuristics import peel
 
-        left = min(CUT_SECONDS, deadline - time.perf_counter())
+        left = min(SOLVE_SECONDS, deadline - time.perf_counter())
         if left <= 0:
             return floor, False
         K = self.K
-        sub = subset(self.C, idx)
+        if not full and self.solve_coords is None:
+            self.solve_coords = _block_coords(self.C, SOLVE_BLOCKS)
+        sub = subset(self.C if full else self.solve_coords, idx)
         if sub.d == 0:
-            self._offer(idx[:K])
+            if full:
+                self._offer(idx[:K])
             return max(floor, 0.0), True
         kept, bound, _, outcome = branch_and_bound(
             sub, K, peel(sub, K, deadline=deadline), time_limit=left, mip_gap=1e-9,
