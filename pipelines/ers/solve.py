@@ -24,7 +24,7 @@ from pipelines.ers.problem import Tube, check_trajectories, n_keep, relative_gap
 METHODS = ("exact", "greedy", "nested", "paper-milp", "leave-k-out")
 WARM_UP_SHARE = 0.25  # of the time limit, at most, for multi-start incumbents before the search
 MULTI_START_BELOW = 0.6  # below this kept fraction peeling alone gives poor incumbents
-BNB_SHARE = 0.5  # of the time left after warm-up, for the branch and bound when K >= N/2
+BNB_SHARE = 0.5  # of the time left after warm-up, for the branch and bound near K = N/2
 PROBE_SHARE = 0.25
 LNS_BELOW = 0.5  # kept fractions up to this get a neighbourhood search after the warm-up
 LNS_SHARE = 0.25  # of the time limit, at most, for it
@@ -130,9 +130,10 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
             bound = max(bound, bound_m)
     elif left > 0 and (allowed is not None or K >= n / 2):
         # below n/2 the Lagrangian is weak (docs/solver.md) and the box bound gets all the
-        # time; above, this search gets BNB_SHARE of it unless nested (no box search then):
-        # at alpha 0.5 on lane_keeping(1000, 50) it ended at 1.7% in 10 s, the box at 0.3%
-        share = 1.0 if allowed is not None else BNB_SHARE
+        # time; up to MULTI_START_BELOW this search gets BNB_SHARE of it unless nested (no box
+        # search then): at alpha 0.5 on lane_keeping(1000, 50) it ended at 1.7% in 10 s, the
+        # box at 0.3%; above, where it is strong, all of it
+        share = BNB_SHARE if allowed is None and K < MULTI_START_BELOW * n else 1.0
         kept_m, bound_m, nodes, outcome = branch_and_bound(
             C, K, kept, time_limit=share * left, mip_gap=mip_gap, forbidden=forbidden,
             floor=bound if allowed is None else separable_bound(C, K, allowed))
