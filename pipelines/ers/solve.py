@@ -24,7 +24,7 @@ from pipelines.ers.problem import Tube, check_trajectories, n_keep, relative_gap
 METHODS = ("exact", "greedy", "nested", "paper-milp", "leave-k-out")
 WARM_UP_SHARE = 0.25  # of the time limit, at most, for multi-start incumbents before the search
 MULTI_START_BELOW = 0.6  # below this kept fraction peeling alone gives poor incumbents
-BNB_SHARE = 0.5  # of the time left after warm-up, for the branch and bound near K = N/2
+BNB_FROM = 0.6  # kept fractions from which the branch and bound runs (below: the box search)
 PROBE_SHARE = 0.25
 LNS_BELOW = 0.5  # kept fractions up to this get a neighbourhood search after the warm-up
 LNS_SHARE = 0.25  # of the time limit, at most, for it
@@ -128,14 +128,13 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
         outcome = "optimal" if finished else "time_limit"
         if allowed is None:
             bound = max(bound, bound_m)
-    elif left > 0 and (allowed is not None or K >= n / 2):
-        # below n/2 the Lagrangian is weak (docs/solver.md) and the box bound gets all the
-        # time; up to MULTI_START_BELOW this search gets BNB_SHARE of it unless nested (no box
-        # search then): at alpha 0.5 on lane_keeping(1000, 50) it ended at 1.7% in 10 s, the
-        # box at 0.3%; above, where it is strong, all of it
-        share = BNB_SHARE if allowed is None and K < MULTI_START_BELOW * n else 1.0
+    elif left > 0 and (allowed is not None or K >= BNB_FROM * n):
+        # below BNB_FROM the Lagrangian is weak (docs/solver.md) and the box search, which
+        # solves its small cells with this search, gets all the time: at alpha 0.5 on
+        # lane_keeping(1000, 50) this search alone ended at 1.7% in 10 s, half and half at
+        # 0.67%, the box alone at 0.07%. `nested` has no box search (its sets are restricted)
         kept_m, bound_m, nodes, outcome = branch_and_bound(
-            C, K, kept, time_limit=share * left, mip_gap=mip_gap, forbidden=forbidden,
+            C, K, kept, time_limit=left, mip_gap=mip_gap, forbidden=forbidden,
             floor=bound if allowed is None else separable_bound(C, K, allowed))
         if allowed is None:
             bound = max(bound, bound_m)
@@ -143,7 +142,7 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
     obj = C.size(kept_m)
     if allowed is None and status != "optimal" and relative_gap(obj, bound) > mip_gap \
             and time.perf_counter() < deadline:
-        # K < n/2, or the search gave up or could not start a min cut in the time left:
+        # below BNB_FROM, or the search gave up or could not start a min cut in time:
         # bound the box with what remains (a box search can be interrupted)
         box = BoxSearch(C, K)
         found = [kept_m, obj]
