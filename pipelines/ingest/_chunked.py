@@ -2,16 +2,17 @@
 
 Pass 1 reads the log in chunks in source order. Each chunk is checked exactly as the whole
 log would be (`frames.scan` notes the first error of each kind with its position), and spilled
-to Parquet sorted by agent (stably, so an agent's rows keep their source order) together with
-each row's position in the whole log (`_ord`). The errors are then raised in the order the
-whole-log path raises them.
+grouped by agent (stably, so an agent's rows keep their source order) together with each
+row's position in the whole log (`_ord`): kept in memory up to `hold_mb`, beyond that written
+to Parquet. The errors are then raised in the order the whole-log path raises them.
 
 Pass 2 cuts the sorted agent ids into contiguous ranges of at most `bucket_rows` rows; a
-range's rows are one contiguous slice of every spilled chunk. Each bucket is read back,
-transformed by the same `frames` functions with the whole log's parameters (time origin,
-lane count) and appended to the output in agent order, so the file equals the whole-log one.
-Memory is bounded by a chunk, a bucket and the largest agent; a single agent's rows (and on
-MCAP the signal topic, joined to the ego) are held whole.
+range's rows are one contiguous slice of every spilled chunk, read agent by agent so that the
+bucket is already in output order. Each bucket is transformed by the same `frames` functions
+with the whole log's parameters (time origin, lane count) and appended to the output in agent
+order, so the file equals the whole-log one. Memory is bounded by a chunk, `hold_mb`, a bucket
+and the largest agent; a single agent's rows (and on MCAP the signal topic, joined to the
+ego) are held whole.
 """
 
 from __future__ import annotations
