@@ -197,8 +197,9 @@ def write_doc(path: Path, argv: list[str]) -> None:
         f"{platform.python_version()}, HiGHS {_highs_version()}; "
         f"{_dt.datetime.now().strftime('%Y-%m-%d %H:%M')}."),
         "",
-        ("`exact` is the default method (Lagrangian min-cut branch and bound, and below "
-        "alpha 0.5 the box bound on block projections, see docs/solver.md); `rank-milp "
+        ("`exact` is the default method (Lagrangian min-cut branch and bound; below alpha "
+        "0.6 the box search, whose small cells are settled by min cuts and that branch and "
+        "bound, see docs/solver.md); `rank-milp "
         "(HiGHS)` is the rank formulation handed to HiGHS with the same warm start; "
         "`paper-milp` the paper's big-M MILP. Seconds are per solve; gap = "
         "(objective - bound) / objective with a proven bound. `timelimit` rows: wall time of "

@@ -17,6 +17,11 @@ be kept; the cell's bound is, per block, the larger of
 summed over blocks. Cells are split at the middle value of their widest edge interval. The
 smallest bound of a cell left open (or of a fully determined one) is a valid lower bound on
 the original problem at any moment, so the search stops at a deadline with a certificate.
+
+Deep cells hold few trajectories beyond K, where the Lagrangian is strong. Such a cell, when it
+reaches the top, is relaxed to its trajectories alone and cut (the rank formulation's min cut
+on their block sums), and if it stays open and close below the best set, solved (the min-cut
+branch and bound, `_bnb.py`); the sets found are incumbents. See docs/solver.md.
 """
 
 from __future__ import annotations
@@ -59,8 +64,8 @@ def _block_coords(C: Coords, per_comp: int) -> Coords:
     """The weighted sums of `per_comp` step blocks per component, as a problem of its own.
 
     A block sum's range is at most the sum of its coordinates' ranges, so any lower bound on
-    this problem bounds the original. Min cuts on 20 block sums instead of 100 coordinates
-    cost a fifth and lost 0.05 of 13-16 on `lane_keeping(1000, 50)` cells.
+    this problem bounds the original. The Lagrangian on 20 block sums instead of 100
+    coordinates cost a ninth and lost at most 0.1 of 13-16 on `lane_keeping(1000, 50)` cells.
     """
     if C.d == 0:
         return C
@@ -340,8 +345,8 @@ class BoxSearch:
 
         Deep cells hold few trajectories more than K, where the Lagrangian is strong: on
         `lane_keeping(1000, 50)` at alpha 0.1, frontier cells of box bound 13.9 held 115-170
-        trajectories, and min cuts on them proved 16.3-17.6 (the best set is 15.7) in 5 ms
-        each. `closed` says the cut settled them (its bound reached `best`).
+        trajectories, and the Lagrangian on them gave 15.6-17.6 (the best set then known was
+        15.88). `closed` says the cut settled them (its bound reached `best`).
         """
         from pipelines.ers._lagrange import CutEngine, DeadlineReached, dual, engine_fits
 
