@@ -41,6 +41,7 @@ CUT_RATIO = 1.5  # cells with at most this many times K trajectories left are cu
 CUT_BLOCKS = 10  # blocks of steps per component for the cells' min cuts
 SOLVE_WITHIN = 0.01  # a cut cell this close below the best set is solved on its trajectories
 SOLVE_BLOCKS = 25  # blocks of steps per component for those solves (then coordinates)
+SHRINK_UP_TO = 10  # projections of at most this many blocks split where cells shrink most
 SOLVE_SECONDS = 0.5  # at most, per cell, for such a solve (the search goes on in its children)
 
 
@@ -174,11 +175,21 @@ class _Level:
             total = float(np.maximum(parts, sep).sum())
         return total, (idx, a0, a1, b0, b1, sep)
 
+    def _middle(self, j: int, lo: int, hi: int) -> int:
+        """The last rank of block j at or below the middle value of ranks lo..hi (lo < hi)."""
+        S = self.S
+        mid = int(np.searchsorted(S[j], 0.5 * (S[j, lo] + S[j, hi]), side="right")) - 1
+        return min(max(mid, lo), hi - 1)  # a wide interval spans two ranks
+
     def split(self, cell):
-        """The two halves of the widest edge interval, or None when the box is fixed.
+        """The two halves of an edge interval, or None when the box is fixed.
 
         Cut at the interval's middle value (the median rank did 0.3-1 point of gap worse on
-        `lane_keeping(1000, 50)` in 6 s, and the widest interval by ranks worse still).
+        `lane_keeping(1000, 50)` in 6 s, and the widest interval by ranks worse still). The
+        interval is the widest one on projections of more than SHRINK_UP_TO blocks; on the
+        others the one of largest width * (1 + trajectories its outer half drops) ** 0.5: the
+        cells' min cuts need cells of few trajectories (at alpha 0.1, 9 s: bound 15.48
+        against 15.38 for the widest; power 1: 15.46, power 2: 15.29).
         """
         _, a0, a1, b0, b1, _ = cell
         S, ar = self.S, self.ar
@@ -186,11 +197,26 @@ class _Level:
         wu = S[ar, b1] - S[ar, b0]
         if max(wl.max(), wu.max()) <= 0.0:
             return None
-        lower = wl.max() >= wu.max()
-        j = int(np.argmax(wl if lower else wu))
-        lo, hi = (a0[j], a1[j]) if lower else (b0[j], b1[j])
-        mid = int(np.searchsorted(S[j], 0.5 * (S[j, lo] + S[j, hi]), side="right")) - 1
-        mid = min(max(mid, lo), hi - 1)  # lo < hi here: a wide interval spans two ranks
+        if self.m <= SHRINK_UP_TO:
+            r = self.rank[cell[0]]
+            score, pick = -1.0, None
+            for lower, w, lo_end, hi_end in ((True, wl, a0, a1), (False, wu, b0, b1)):
+                for j in np.flatnonzero(w > 0):
+                    lo, hi = int(lo_end[j]), int(hi_end[j])
+                    mid = self._middle(j, lo, hi)
+                    col = r[:, j]
+                    # the kept minimum above mid drops the trajectories below it, and so on
+                    gone = (((col >= lo) & (col <= mid)) if lower
+                            else ((col > mid) & (col <= hi))).sum()
+                    value = w[j] * (1.0 + gone) ** 0.5
+                    if value > score:
+                        score, pick = value, (lower, int(j), lo, hi, mid)
+            lower, j, lo, hi, mid = pick
+        else:
+            lower = wl.max() >= wu.max()
+            j = int(np.argmax(wl if lower else wu))
+            lo, hi = (a0[j], a1[j]) if lower else (b0[j], b1[j])
+            mid = self._middle(j, lo, hi)
         kids = []
         for first, last in ((lo, mid), (mid + 1, hi)):
             if lower:
