@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.writer import CompressionType, Writer
-from test_ingest_files import SIM_HEADER, _schema, _stamp, sim_rows, write_csv
+from test_ingest_files import SIM_HEADER, _schema, _stamp, sim_rows, write_csv, write_sim_mcap
 
 from pipelines import contracts
 from pipelines.errors import InputError
@@ -331,3 +331,35 @@ def test_stdin_errors_name_the_line_when_streamed(tmp_path, ers):
     whole = ers("ingest", src, "-o", tmp_path / "file", expect=2).stderr.decode()
     assert "non-numeric value 'abc'" in piped and "row 252" in whole
     assert piped.replace("<stdin>", str(src)) == whole
+
+
+def _in_order_rows(blank_heading: bool = False) -> list[dict]:
+    """A session in time order with runs of repeated rows (2 and 3 long), so that pieces of an
+    agent start and end inside runs; optionally a few headings left blank (then derived)."""
+    rows = sim_rows(seconds=8.0, traffic=3)
+    for i in range(len(rows) - 8, 10, -23):
+        rows[i + 1:i + 1] = [dict(rows[i]) for _ in range(1 + i % 2)]
+    if blank_heading:
+        for r in rows[40::50]:
+            r["heading"] = ""
+    return rows
+
+
+@pytest.mark.parametrize("bucket_rows", [7, 9, 30])
+@pytest.mark.parametrize("blank_heading", [False, True])
+def test_agents_larger_than_a_bucket_equal_whole(tmp_path, bucket_rows, blank_heading):
+    """Agents of ~100 rows with buckets of 7-30 rows: an agent in time order is finished a
+    piece at a time (repeats across pieces dropped as within one); one whose heading must be
+    derived from its motion is finished whole. Either way the frames are the whole log's."""
+    src = write_csv(tmp_path / "logs" / "subj01_sess1.csv", _in_order_rows(blank_heading),
+                    SIM_HEADER)
+    stats, _ = _same(tmp_path, src, tiny={**TINY, "bucket_rows": bucket_rows})
+    assert stats["dropped_duplicates"] > 10 and stats["sorted_out_of_order"] == 0
+
+
+@pytest.mark.parametrize("bucket_rows", [11, 50])
+def test_mcap_agents_larger_than_a_bucket_equal_whole(tmp_path, bucket_rows):
+    """The ego (with its turn signal joined) and the traffic, each longer than a bucket."""
+    src = write_sim_mcap(tmp_path / "logs", seconds=8.0, traffic=3)
+    stats, frames = _same(tmp_path, src, tiny={**TINY, "bucket_rows": bucket_rows})
+    assert stats["rows"] == 320 and set(frames["blinker"].drop_nulls()) == {"left", "none"}

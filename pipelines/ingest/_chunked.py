@@ -138,6 +138,35 @@ class _Spill:
         return df.select(pl.col(c) if c in df.columns else pl.lit(None, t).alias(c)
                          for c, t in self.schema.items())
 
+    def pieces(self, agent: str, rows: int, columns: list[str] | None = None):
+        """One agent's rows in source order, as tables of at most `rows` rows (of `columns`;
+        default all, with the agent id)."""
+        slices = []  # (chunk, start, length) of the agent in each chunk holding it
+        for chunk, agents, offsets in self.chunks:
+            i = bisect.bisect_left(agents, agent)
+            if i < len(agents) and agents[i] == agent:
+                slices.append((chunk, offsets[i], offsets[i + 1] - offsets[i]))
+        want = [c for c in (columns or self.schema) if c != "agent_id"]
+        parts, held = [], 0
+        for chunk, start, n in slices:
+            while n:
+                take = min(n, rows - held)
+                parts.append(_lazy(chunk).slice(start, take))
+                start, n, held = start + take, n - take, held + take
+                if held == rows:
+                    yield self._piece(parts, agent, want, columns)
+                    parts, held = [], 0
+        if parts:
+            yield self._piece(parts, agent, want, columns)
+
+    def _piece(self, parts, agent, want, columns) -> pl.DataFrame:
+        df = pl.concat(parts, how="diagonal").collect()
+        df = df.select(pl.col(c) if c in df.columns else pl.lit(None, self.schema[c]).alias(c)
+                       for c in want)
+        if columns is None or "agent_id" in columns:
+            df = df.with_columns(pl.lit(agent, pl.String).alias("agent_id"))
+        return df
+
     def signal(self, whole: bool) -> pl.DataFrame:
         """The signal topic's rows in source order (or none of them, with their columns)."""
         if not whole:
@@ -203,6 +232,13 @@ def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, d
     out = _Frames(tmp, frames.metadata(frames.stats_of(log, mapping, [])))
     try:
         for lo, hi in buckets(facts.agents, bucket_rows):
+            if lo == hi and facts.agents[lo] > bucket_rows and _in_pieces(spill, lo, mapping,
+                                                                          bucket_rows):
+                if first_bad is None and later is None:  # in time order: nothing to report
+                    sig = None if ego is None else spill.signal(whole=lo == ego)
+                    parts.append(_agent_in_pieces(spill, lo, sig, log, mapping, facts,
+                                                  bucket_rows, out))
+                continue
             sig = None
             if ego is not None:  # the signal joins the ego's rows; others get no blinker
                 sig = spill.signal(whole=lo <= ego <= hi)
@@ -241,6 +277,61 @@ def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, d
         out.abandon()
         Path(tmp).unlink(missing_ok=True)
     return frames.stats_of(log, mapping, parts)
+
+
+def _in_pieces(spill: _Spill, agent: str, mapping: Mapping, rows: int) -> bool:
+    """Whether an agent larger than a bucket may be finished `rows` at a time, giving what it
+    gives whole: its rows are in time order (so nothing is sorted across pieces and no row is
+    behind), all from one topic, and `finish` derives nothing from neighbouring rows. Only the
+    columns that decide it are read."""
+    checks = frames.row_by_row(spill.schema, mapping)
+    if checks is None:
+        return False
+    need = [c for c in spill.schema if c in _PIECE_COLUMNS]
+    last = None
+    for df in spill.pieces(agent, rows, need):
+        t = df.get_column("t")
+        if not t.is_sorted() or (last is not None and t[0] < last):
+            return False
+        last = t[-1]
+        if "_ego_topic" in df.columns and df.get_column("_ego_topic").n_unique() > 1:
+            return False
+        if any(df.select(checks).row(0)):
+            return False
+    return True
+
+
+_PIECE_COLUMNS = {"t", "_ego_topic", "heading", "speed", "qx", "qy", "qz", "qw", "vx", "vy"}
+
+
+def _agent_in_pieces(spill: _Spill, agent: str, sig, log: Raw, mapping: Mapping, facts,
+                     rows: int, out: _Frames) -> dict:
+    """Finish and append one agent `rows` at a time (`_in_pieces` said it may be), so memory
+    holds a piece, not the agent; its stats as one part. A run of equal timestamps across
+    pieces loses all but its first row, as within one."""
+    stats = {"rows": 0, "agents": 1, "duration_s": 0.0, "dropped_duplicates": 0,
+             "sorted_out_of_order": 0}
+    last = None
+    for raw in spill.pieces(agent, rows):
+        df = frames.prepare(raw, sig, log, mapping, facts)
+        del raw
+        if last is not None:
+            repeat = int((df.get_column("t") == last).sum())  # t is sorted: a leading run
+            stats["dropped_duplicates"] += repeat
+            df = df.slice(repeat)
+            if not df.height:
+                continue
+        last = df.get_column("t")[-1]
+        done, duplicates = frames.finish(df, 0, log, mapping)
+        del df
+        done = contracts.validate(done, contracts.FRAMES, "<output>")
+        part = frames.part_stats(done, duplicates, 0)
+        stats["rows"] += part["rows"]
+        stats["dropped_duplicates"] += part["dropped_duplicates"]
+        stats["duration_s"] = max(stats["duration_s"], part["duration_s"])
+        out.append(done)
+        del done
+    return stats
 
 
 class _Frames:

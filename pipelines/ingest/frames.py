@@ -466,8 +466,9 @@ def _wrap(angle: pl.Expr) -> pl.Expr:
     return math.pi - (math.pi - angle) % (2 * math.pi)
 
 
-def _heading(df: pl.DataFrame, mapping: Mapping) -> pl.Expr:
-    cols = set(df.columns)
+def _given_heading(cols: set, mapping: Mapping) -> pl.Expr | None:
+    """The heading the source gives (quaternion, angle, or the velocity's direction), or None."""
+    h = None
     if {"qx", "qy", "qz", "qw"} <= cols:
         x, y, z, w = (pl.col(c) for c in ("qx", "qy", "qz", "qw"))
         h = pl.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) * mapping.y_sign
@@ -476,14 +477,34 @@ def _heading(df: pl.DataFrame, mapping: Mapping) -> pl.Expr:
         if mapping.heading_convention == "cw_from_north":
             h = math.pi / 2 - h
         h = h * mapping.y_sign
-    else:
-        h = None
-    if {"vx", "vy"} <= cols:
+    elif {"vx", "vy"} <= cols:
+        # velocity may be in the body frame (ROS Odometry): only used when no heading exists
         moving = pl.col("vx").pow(2) + pl.col("vy").pow(2) > 1e-6
-        from_velocity = pl.when(moving).then(pl.arctan2(pl.col("vy"), pl.col("vx")))
-        # velocity may be in the body frame (ROS Odometry): only use it when no heading exists
-        if h is None:
-            h = from_velocity
+        h = pl.when(moving).then(pl.arctan2(pl.col("vy"), pl.col("vx")))
+    return h
+
+
+def _given_speed(cols: set) -> pl.Expr | None:
+    s = pl.col("speed") if "speed" in cols else None
+    if {"vx", "vy"} <= cols:
+        v = (pl.col("vx").pow(2) + pl.col("vy").pow(2)).sqrt()
+        s = v if s is None else pl.coalesce(s, v)
+    return s
+
+
+def row_by_row(columns, mapping: Mapping) -> list[pl.Expr] | None:
+    """Counts that are all zero on a table when `finish` derives nothing from neighbouring
+    rows of an agent there (heading and speed given on every row, no derived blinkers), so
+    that an agent may be finished in pieces; None when it always does."""
+    cols = set(columns)
+    h, s = _given_heading(cols, mapping), _given_speed(cols)
+    if h is None or s is None or mapping.blinker.derive:
+        return None
+    return [h.null_count().alias("heading"), s.null_count().alias("speed")]
+
+
+def _heading(df: pl.DataFrame, mapping: Mapping) -> pl.Expr:
+    h = _given_heading(set(df.columns), mapping)
     if h is None or df.select(h.null_count()).item():
         motion = _motion_heading()
         h = motion if h is None else pl.coalesce(h, motion)
@@ -501,11 +522,7 @@ def _motion_heading() -> pl.Expr:
 
 
 def _speed(df: pl.DataFrame) -> pl.Expr:
-    cols = set(df.columns)
-    s = pl.col("speed") if "speed" in cols else None
-    if {"vx", "vy"} <= cols:
-        v = (pl.col("vx").pow(2) + pl.col("vy").pow(2)).sqrt()
-        s = v if s is None else pl.coalesce(s, v)
+    s = _given_speed(set(df.columns))
     if s is not None and not df.select(s.null_count()).item():
         return s.alias("speed")
     dist = ((pl.col("x").shift(-1) - pl.col("x")).pow(2)
