@@ -42,6 +42,7 @@ CUT_BLOCKS = 10  # blocks of steps per component for the cells' min cuts
 SOLVE_WITHIN = 0.01  # a cut cell this close below the best set is solved on its trajectories
 SOLVE_BLOCKS = 25  # blocks of steps per component for those solves (then coordinates)
 SHRINK_UP_TO = 10  # projections of at most this many blocks split where cells shrink most
+CELL_MARGIN = 0.15  # seconds before the deadline after which no cell is cut or solved
 SOLVE_SECONDS = 0.5  # at most, per cell, for such a solve (the search goes on in its children)
 
 
@@ -288,6 +289,9 @@ class BoxSearch:
         heap = self.heap
         # cells dropped by an earlier, smaller ub stay dropped: keep that ub as a cap
         self.best = best = min(float(ub), self.best, self.kept_size)
+        # min cuts cannot be interrupted, and a cut's time is only foreseen from the last ones:
+        # on the bundled sample's 3672 windows a cell's cut ran 0.28 s past the deadline
+        cells_until = deadline - CELL_MARGIN
         while heap:
             bound = heap[0][0]
             if bound >= best - tol * abs(best):
@@ -296,9 +300,10 @@ class BoxSearch:
                 return bound, False
             _, _, lv, cell, stage = heapq.heappop(heap)
             self.pops += 1
-            if stage == 0 and len(cell[0]) <= CUT_RATIO * self.K:
+            late = time.perf_counter() > cells_until
+            if stage == 0 and len(cell[0]) <= CUT_RATIO * self.K and not late:
                 # cut only cells that reach the top: those left below the bound never need it
-                value, closed = self._cut_cell(cell[0], bound, best, deadline)
+                value, closed = self._cut_cell(cell[0], bound, best, cells_until)
                 self.best = best = min(best, self.kept_size)
                 if closed:
                     self.best = best = min(best, value)
@@ -312,10 +317,12 @@ class BoxSearch:
                 # cells at the top: at alpha 0.1 that found 15.744 where warm-up had 15.868);
                 # split it when it is as large as a cell whose solve ran out of time
                 far = bound < (1.0 - SOLVE_WITHIN) * best and self.stage1 & (self.stage1 - 1)
-                if far or len(cell[0]) >= self.solve_below:
+                if far or late or len(cell[0]) >= self.solve_below:
                     stage = 2
+            if stage == 3 and late:
+                stage = 2
             if stage in (1, 3):
-                value, closed = self._solve_cell(cell[0], bound, best, deadline,
+                value, closed = self._solve_cell(cell[0], bound, best, cells_until,
                                                  full=stage == 3)
                 self.best = best = min(best, self.kept_size)
                 # on lane_keeping(1000, 50) at alpha 0.4, 20 solves of cells of 540-590
