@@ -141,9 +141,10 @@ def _mcap_messy(path, steps=60, objects=3, back_every=11, dup_every=13, delay=1)
     return path
 
 
-def test_mcap_chunked_equals_whole_with_duplicates_and_reordering(tmp_path):
+@pytest.mark.parametrize("bucket_rows", [50, 9])
+def test_mcap_chunked_equals_whole_with_duplicates_and_reordering(tmp_path, bucket_rows):
     src = _mcap_messy(tmp_path / "logs" / "subj01_sess1.mcap")
-    stats, frames = _same(tmp_path, src)
+    stats, frames = _same(tmp_path, src, tiny={**TINY, "bucket_rows": bucket_rows})
     assert stats["dropped_duplicates"] >= 4
     assert stats["sorted_out_of_order"] >= 4
     assert set(frames["blinker"].drop_nulls()) == {"left", "none"}
@@ -159,7 +160,8 @@ def test_mcap_chunked_equals_whole_with_duplicates_and_reordering(tmp_path):
     (lambda rows: rows[175].update(log_id="other"), "log_id changes"),
     (lambda rows: rows[120].update(y="inf"), "not a finite number"),
 ])
-def test_csv_errors_are_the_same_in_chunks(tmp_path, edit, expect):
+@pytest.mark.parametrize("bucket_rows", [50, 8])
+def test_csv_errors_are_the_same_in_chunks(tmp_path, edit, expect, bucket_rows):
     rows = sim_rows(seconds=8.0, traffic=3)
     edit(rows)
     if expect == "time goes backwards":  # a second one later, on an agent sorted earlier
@@ -169,14 +171,15 @@ def test_csv_errors_are_the_same_in_chunks(tmp_path, edit, expect):
     src = write_csv(tmp_path / "logs" / "subj01_sess1.csv", rows, SIM_HEADER)
     whole = _error(tmp_path, src, WHOLE)
     assert expect in whole
-    assert _error(tmp_path, src, TINY) == whole
+    assert _error(tmp_path, src, {**TINY, "bucket_rows": bucket_rows}) == whole
 
 
-def test_mcap_backwards_error_is_the_same_in_chunks(tmp_path):
+@pytest.mark.parametrize("bucket_rows", [50, 9])
+def test_mcap_backwards_error_is_the_same_in_chunks(tmp_path, bucket_rows):
     src = _mcap_messy(tmp_path / "logs" / "subj01_sess1.mcap", back_every=17, delay=30)
     whole = _error(tmp_path, src, WHOLE)
     assert "time goes backwards" in whole and "offset" in whole
-    assert _error(tmp_path, src, TINY) == whole
+    assert _error(tmp_path, src, {**TINY, "bucket_rows": bucket_rows}) == whole
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -346,15 +349,18 @@ def _in_order_rows(blank_heading: bool = False) -> list[dict]:
 
 
 @pytest.mark.parametrize("bucket_rows", [7, 9, 30])
-@pytest.mark.parametrize("blank_heading", [False, True])
-def test_agents_larger_than_a_bucket_equal_whole(tmp_path, bucket_rows, blank_heading):
-    """Agents of ~100 rows with buckets of 7-30 rows: an agent in time order is finished a
-    piece at a time (repeats across pieces dropped as within one); one whose heading must be
-    derived from its motion is finished whole. Either way the frames are the whole log's."""
-    src = write_csv(tmp_path / "logs" / "subj01_sess1.csv", _in_order_rows(blank_heading),
-                    SIM_HEADER)
+@pytest.mark.parametrize("rows", ["in order", "steps back", "blank heading"])
+def test_agents_larger_than_a_bucket_equal_whole(tmp_path, bucket_rows, rows):
+    """Agents of ~100 rows with buckets of 7-30 rows are finished a piece at a time: rows
+    that may still be overtaken (within the tolerance of the latest time) are carried into
+    the next piece, repeats across pieces are dropped as within one. An agent whose heading
+    must be derived from its motion is finished whole. Either way: the whole log's frames."""
+    made = {"in order": _in_order_rows, "steps back": _messy_rows,
+            "blank heading": lambda: _in_order_rows(blank_heading=True)}[rows]()
+    src = write_csv(tmp_path / "logs" / "subj01_sess1.csv", made, SIM_HEADER)
     stats, _ = _same(tmp_path, src, tiny={**TINY, "bucket_rows": bucket_rows})
-    assert stats["dropped_duplicates"] > 10 and stats["sorted_out_of_order"] == 0
+    assert stats["dropped_duplicates"] > 5
+    assert (stats["sorted_out_of_order"] > 0) == (rows == "steps back")
 
 
 @pytest.mark.parametrize("bucket_rows", [11, 50])

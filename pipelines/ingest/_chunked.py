@@ -234,10 +234,15 @@ def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, d
         for lo, hi in buckets(facts.agents, bucket_rows):
             if lo == hi and facts.agents[lo] > bucket_rows and _in_pieces(spill, lo, mapping,
                                                                           bucket_rows):
-                if first_bad is None and later is None:  # in time order: nothing to report
-                    sig = None if ego is None else spill.signal(whole=lo == ego)
-                    parts.append(_agent_in_pieces(spill, lo, sig, log, mapping, facts,
-                                                  bucket_rows, out))
+                sig = None if ego is None else spill.signal(whole=lo == ego)
+                write = first_bad is None and later is None
+                stats, bad = _agent_in_pieces(spill, lo, sig, log, mapping, facts, bucket_rows,
+                                              tolerance, out if write else None)
+                behind_total += stats["sorted_out_of_order"]
+                if bad is not None and (first_bad is None or bad[0][0] < first_bad[0][0]):
+                    first_bad = bad
+                if write and first_bad is None:
+                    parts.append(stats)
                 continue
             sig = None
             if ego is not None:  # the signal joins the ego's rows; others get no blinker
@@ -249,11 +254,8 @@ def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, d
             del sig
             behind, bad = frames.time_order(df, tolerance)
             behind_total += behind
-            if bad is not None:
-                where = ({"offset": int(df.get_column("_loc")[bad[3]])} if "_loc" in df.columns
-                         else {"row": bad[0] + (log.row_base or 2)})
-                if first_bad is None or bad[0] < first_bad[0][0]:
-                    first_bad = (bad, where)
+            if bad is not None and (first_bad is None or bad[0] < first_bad[0][0]):
+                first_bad = (bad, _where(df, bad, log))
             if first_bad is not None or later is not None:
                 continue
             box = [df]
@@ -279,21 +281,23 @@ def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, d
     return frames.stats_of(log, mapping, parts)
 
 
+def _where(df: pl.DataFrame, bad: tuple, log: Raw) -> dict:
+    """Where `time_order`'s first bad row of `df` is in the source (byte offset or line)."""
+    if "_loc" in df.columns:
+        return {"offset": int(df.get_column("_loc")[bad[3]])}
+    return {"row": bad[0] + (log.row_base or 2)}
+
+
 def _in_pieces(spill: _Spill, agent: str, mapping: Mapping, rows: int) -> bool:
     """Whether an agent larger than a bucket may be finished `rows` at a time, giving what it
-    gives whole: its rows are in time order (so nothing is sorted across pieces and no row is
-    behind), all from one topic, and `finish` derives nothing from neighbouring rows. Only the
-    columns that decide it are read."""
+    gives whole: its rows all come from one topic, and `finish` derives nothing from
+    neighbouring rows (heading and speed are given on every row, blinkers are not derived).
+    Only the columns that decide it are read."""
     checks = frames.row_by_row(spill.schema, mapping)
     if checks is None:
         return False
     need = [c for c in spill.schema if c in _PIECE_COLUMNS]
-    last = None
     for df in spill.pieces(agent, rows, need):
-        t = df.get_column("t")
-        if not t.is_sorted() or (last is not None and t[0] < last):
-            return False
-        last = t[-1]
         if "_ego_topic" in df.columns and df.get_column("_ego_topic").n_unique() > 1:
             return False
         if any(df.select(checks).row(0)):
@@ -301,26 +305,33 @@ def _in_pieces(spill: _Spill, agent: str, mapping: Mapping, rows: int) -> bool:
     return True
 
 
-_PIECE_COLUMNS = {"t", "_ego_topic", "heading", "speed", "qx", "qy", "qz", "qw", "vx", "vy"}
+_PIECE_COLUMNS = {"_ego_topic", "heading", "speed", "qx", "qy", "qz", "qw", "vx", "vy"}
 
 
 def _agent_in_pieces(spill: _Spill, agent: str, sig, log: Raw, mapping: Mapping, facts,
-                     rows: int, out: _Frames) -> dict:
-    """Finish and append one agent `rows` at a time (`_in_pieces` said it may be), so memory
-    holds a piece, not the agent; its stats as one part. A run of equal timestamps across
-    pieces loses all but its first row, as within one."""
+                     rows: int, tolerance: float, out: _Frames | None
+                     ) -> tuple[dict, tuple | None]:
+    """Check one agent `rows` at a time and (into `out`, unless None) finish and append it:
+    memory holds a piece, not the agent. Returns its stats as one part and its first row
+    behind by more than `tolerance` (with where it is), as `time_order` would find them.
+
+    The sort is a merge over pieces: unless a row is behind by more than `tolerance` (an
+    error, and then nothing is written), no later row is earlier than the latest time so far
+    minus `tolerance`, so the rows before that are final and are finished; the others are
+    carried into the next piece and sorted with it (stably: equal times keep source order).
+    """
     stats = {"rows": 0, "agents": 1, "duration_s": 0.0, "dropped_duplicates": 0,
              "sorted_out_of_order": 0}
-    last = None
-    for raw in spill.pieces(agent, rows):
-        df = frames.prepare(raw, sig, log, mapping, facts)
-        del raw
-        if last is not None:
-            repeat = int((df.get_column("t") == last).sum())  # t is sorted: a leading run
+    latest = last = carry = first_bad = None
+
+    def emit(df: pl.DataFrame) -> None:
+        nonlocal last
+        if last is not None:  # a run of equal times across pieces keeps only its first row
+            repeat = int((df.get_column("t") == last).sum())  # sorted: a leading run
             stats["dropped_duplicates"] += repeat
             df = df.slice(repeat)
-            if not df.height:
-                continue
+        if not df.height:
+            return
         last = df.get_column("t")[-1]
         done, duplicates = frames.finish(df, 0, log, mapping)
         del df
@@ -330,8 +341,29 @@ def _agent_in_pieces(spill: _Spill, agent: str, sig, log: Raw, mapping: Mapping,
         stats["dropped_duplicates"] += part["dropped_duplicates"]
         stats["duration_s"] = max(stats["duration_s"], part["duration_s"])
         out.append(done)
-        del done
-    return stats
+
+    for raw in spill.pieces(agent, rows):
+        df = frames.prepare(raw, sig, log, mapping, facts)
+        del raw
+        behind, bad = frames.time_order(df, tolerance, latest)
+        stats["sorted_out_of_order"] += behind
+        if bad is not None and first_bad is None:  # pieces come in source order
+            first_bad = (bad, _where(df, bad, log))
+        top = df.get_column("t").max()
+        latest = top if latest is None else max(latest, top)
+        if out is None or first_bad is not None:
+            continue  # checked only: the run fails, or writes nothing
+        if carry is not None:
+            df = pl.concat([carry, df], how="diagonal_relaxed")
+        if not df.get_column("t").is_sorted():
+            df = df.sort("t", maintain_order=True)
+        final = int(df.get_column("t").search_sorted(latest - tolerance, side="left"))
+        carry = df.slice(final)
+        emit(df.slice(0, final))
+        del df
+    if out is not None and first_bad is None and carry is not None:
+        emit(carry)
+    return stats, first_bad
 
 
 class _Frames:

@@ -129,13 +129,17 @@ def prepare(df: pl.DataFrame, signal: pl.DataFrame | None, raw: Raw, mapping: Ma
     return df.with_columns(((t - facts.t_min) * scale).alias("t"))
 
 
-def time_order(df: pl.DataFrame, tolerance: float) -> tuple[int, tuple | None]:
+def time_order(df: pl.DataFrame, tolerance: float, latest: float | None = None
+               ) -> tuple[int, tuple | None]:
     """(rows behind their agent's latest time, the first row behind by more than `tolerance`
-    as (order, agent, t, row index)); an agent's rows are taken in their given order."""
-    if _in_time_order(df):
+    as (order, agent, t, row index)); an agent's rows are taken in their given order. For a
+    piece of one agent, `latest` is its latest time in the pieces before."""
+    if _in_time_order(df) and (latest is None or df.get_column("t").min() >= latest):
         return 0, None
     t = pl.col("t")
-    lag = df.select((t.cum_max().over("agent_id") - t).alias("behind"))["behind"]
+    run = (t.cum_max().over("agent_id") if latest is None
+           else pl.max_horizontal(t.cum_max(), pl.lit(latest, pl.Float64)))
+    lag = df.select((run - t).alias("behind"))["behind"]
     behind = int((lag > 0).sum())
     if not behind:
         return 0, None
