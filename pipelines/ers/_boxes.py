@@ -82,6 +82,15 @@ def _block_coords(C: Coords, per_comp: int) -> Coords:
     return subset(full, np.arange(C.n))
 
 
+def _sooner(sub: Coords, K: int, deadline: float) -> float:
+    """The deadline less twice the foreseen first min cut on `sub`: later cuts are foreseen
+    from the earlier ones only, and on the bundled sample's 3672 windows (cells of ~3000
+    trajectories) one ran 0.2 s longer than that, past the solve's deadline."""
+    from pipelines.ers._lagrange import first_cut_seconds
+
+    return deadline - 2.0 * first_cut_seconds(sub.n + 6 * (sub.n - K) * sub.d)
+
+
 def _sorted(P: np.ndarray):
     order = np.argsort(P, axis=0, kind="stable").T.copy()  # (m, n)
     S = np.take_along_axis(P, order.T, axis=0).T.copy()
@@ -389,6 +398,7 @@ class BoxSearch:
         if len(idx) == K:  # one set left: its size
             return max(self._offer(idx), floor), True
         sub = subset(self.cut_coords, idx)
+        deadline = _sooner(sub, K, deadline)
         if sub.d == 0 or not engine_fits(sub, K, deadline):
             return floor, False
         none = np.zeros(sub.n, bool)
@@ -419,13 +429,14 @@ class BoxSearch:
         from pipelines.ers._bnb import branch_and_bound
         from pipelines.ers.heuristics import peel
 
-        left = min(SOLVE_SECONDS, deadline - time.perf_counter())
-        if left <= 0:
-            return floor, False
         K = self.K
         if not full and self.solve_coords is None:
             self.solve_coords = _block_coords(self.C, SOLVE_BLOCKS)
         sub = subset(self.C if full else self.solve_coords, idx)
+        deadline = _sooner(sub, K, deadline)
+        left = min(SOLVE_SECONDS, deadline - time.perf_counter())
+        if left <= 0:
+            return floor, False
         if sub.d == 0:
             if full:
                 self._offer(idx[:K])
