@@ -10,9 +10,10 @@ Pass 2 cuts the sorted agent ids into contiguous ranges of at most `bucket_rows`
 range's rows are one contiguous slice of every spilled chunk, read agent by agent so that the
 bucket is already in output order. Each bucket is transformed by the same `frames` functions
 with the whole log's parameters (time origin, lane count) and appended to the output in agent
-order, so the file equals the whole-log one. Memory is bounded by a chunk, `hold_mb`, a bucket
-and the largest agent; a single agent's rows (and on MCAP the signal topic, joined to the
-ego) are held whole.
+order, so the file equals the whole-log one. An agent larger than a bucket is finished a
+bucket at a time when nothing in `finish` looks at its neighbouring rows (`_in_pieces`), and
+held whole otherwise. Memory is bounded by a chunk, `hold_mb`, a bucket, such an agent, and
+on MCAP the signal topic (joined to the ego), which is held whole.
 """
 
 from __future__ import annotations
