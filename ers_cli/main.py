@@ -49,7 +49,11 @@ class ErsGroup(click.Group):
             _fail(str(exc), 1)
         except click.exceptions.ClickException:
             raise
-        except (click.exceptions.Exit, click.exceptions.Abort, KeyboardInterrupt):
+        except KeyboardInterrupt:
+            # 128 + SIGINT, as shells report Ctrl-C; click would say "Aborted!" and exit 1
+            click.echo("ers: interrupted", err=True)
+            sys.exit(130)
+        except (click.exceptions.Exit, click.exceptions.Abort):
             raise
         except BrokenPipeError:
             # The reader of our stdout went away (e.g. `| head`); not an error of ours.

@@ -174,15 +174,17 @@ def _long_fit_windows(path, n=1500, steps=51):
         path, contracts.WINDOWS)
 
 
-def test_sigterm_stops_the_workers_and_leaves_no_output(tmp_path):
-    # `kill`, `timeout` or a batch scheduler signal only the main process; its workers must not
-    # outlive it (they would keep solving, unseen, for up to the time limit)
+@pytest.mark.parametrize("how", ["sigterm", "ctrl-c"])
+def test_a_stopped_fit_stops_its_workers_and_leaves_no_output(tmp_path, how):
+    # `kill`, `timeout` or a batch scheduler signal only the main process (SIGTERM); a
+    # terminal's Ctrl-C signals the whole process group (SIGINT). Either way the workers must
+    # not outlive the run (they would keep solving, unseen, for up to the time limit).
     windows = _long_fit_windows(tmp_path / "windows")
     out = tmp_path / "sets"
     cmd = [sys.executable, "-m", "ers_cli", "fit", str(windows), "-o", str(out), "--jobs", "2",
            "--alpha", "0.2", "--time-limit", "300", "--calibrate", "both", "-q"]
     with open(tmp_path / "stderr", "wb") as err:
-        proc = subprocess.Popen(cmd, stderr=err, cwd=ROOT)
+        proc = subprocess.Popen(cmd, stderr=err, cwd=ROOT, start_new_session=True)
         deadline = time.monotonic() + 60
         workers: list[str] = []
         while len(workers) < 2 and time.monotonic() < deadline:  # the two grids started
@@ -190,8 +192,12 @@ def test_sigterm_stops_the_workers_and_leaves_no_output(tmp_path):
             workers = [p for p in _children(proc.pid) if "spawn_main" in _cmdline(p)]
         assert len(workers) == 2, "the fit never started its workers"
         time.sleep(2.0)
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=30) == 128 + signal.SIGTERM
+        if how == "sigterm":
+            proc.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=30) == 128 + (signal.SIGTERM if how == "sigterm"
+                                               else signal.SIGINT)
     time.sleep(1.0)
     assert [p for p in workers if os.path.exists(f"/proc/{p}")] == []
     assert not out.exists()
