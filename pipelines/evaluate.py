@@ -175,6 +175,10 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, **kw: Any
     outs = [evaluate_sets(windows, sets.filter(pl.col(col) == g), **kw) for g in groups]
     metrics = pl.concat([m.with_columns(pl.lit(g).alias(col)) for g, (m, _, _) in
                          zip(groups, outs)], how="diagonal_relaxed")
+    if "coverage_guarantee" in sets.columns:  # what each calibrated set promised, beside what it held
+        promise = sets.select("mode", "alpha", col, pl.col("coverage_guarantee").alias("promise"))
+        metrics = metrics.join(promise, on=["mode", "alpha", col], how="left",
+                               maintain_order="left")
     window_metrics = pl.concat([w.with_columns(pl.lit(g).alias(col)) for g, (_, w, _) in
                                 zip(groups, outs)], how="diagonal_relaxed")
     summary = outs[0][2]

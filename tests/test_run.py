@@ -62,6 +62,11 @@ def test_report_compares_plain_and_calibrated_sets(run_dir):
         (pl.col("calibration") == "conformal") & (pl.col("mode_source") == "oracle"))
     cells = metrics.join(sets, on=["mode", "alpha"])
     assert cells.height == 20 and (cells["n_cal_drivers"] >= 1).all()
+    # metrics carry each calibrated set's promise beside its held-out accuracy; plain ones none
+    assert (cells["promise"] == cells["coverage_guarantee"]).all()
+    plain = pl.read_parquet(out / "metrics" / "metrics.parquet").filter(
+        pl.col("calibration") == "none")
+    assert plain["promise"].null_count() == plain.height
     rows = [line.split(" | ") for line in report.splitlines() if line.count(" | ") == 9]
     verdicts = [r[4] for r in rows if "driver" in r[8]]
     assert len(verdicts) == 20
