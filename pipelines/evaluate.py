@@ -175,7 +175,7 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, **kw: Any
     outs = [evaluate_sets(windows, sets.filter(pl.col(col) == g), **kw) for g in groups]
     metrics = pl.concat([m.with_columns(pl.lit(g).alias(col)) for g, (m, _, _) in
                          zip(groups, outs)], how="diagonal_relaxed")
-    if "coverage_guarantee" in sets.columns:  # what each calibrated set promised, beside what it held
+    if "coverage_guarantee" in sets.columns:  # each calibrated set's promise beside its accuracy
         promise = sets.select("mode", "alpha", col, pl.col("coverage_guarantee").alias("promise"))
         metrics = metrics.join(promise, on=["mode", "alpha", col], how="left",
                                maintain_order="left")

@@ -167,7 +167,8 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
                      tube.status, tube.seconds)
     sets = pl.DataFrame(set_rows, schema_overrides={
         "n_train": pl.Int64, "n_kept": pl.Int64, "nodes": pl.Int64, "n_cal": pl.Int64,
-        "n_cal_drivers": pl.Int64, "calibration_unit": pl.String, "calibration_quantile": pl.Float64, "coverage_guarantee": pl.Float64,
+        "n_cal_drivers": pl.Int64, "calibration_unit": pl.String,
+        "calibration_quantile": pl.Float64, "coverage_guarantee": pl.Float64,
         "violation_bound": pl.Float64,
         **{c: pl.List(pl.Float64) for c in ("lower_x", "upper_x", "lower_y", "upper_y")}})
     return sets, pl.concat(mem_rows)
