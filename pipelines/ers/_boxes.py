@@ -456,10 +456,3 @@ class BoxSearch:
             self.kept, self.kept_size = mask, size
         return size
 
-
-def box_search(C: Coords, K: int, ub: float, *, deadline: float,
-               allowed: np.ndarray | None = None, levels=LEVELS) -> tuple[float, int, bool]:
-    """(bound, cells, closed): a lower bound on min size over K-subsets of `allowed`."""
-    search = BoxSearch(C, K, allowed=allowed, levels=levels)
-    bound, closed = search.run(ub, deadline)
-    return bound, search.cells, closed
