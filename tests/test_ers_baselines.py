@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from pipelines.errors import InputError, UsageError
@@ -59,8 +59,13 @@ def _check_tube(tube, X, alpha, dt, weights):
     assert tube.objective == pytest.approx(tube_size(lower, upper, dt, weights), abs=1e-12)
 
 
+FEASIBILITY_TOLERANCE = 1e-7  # HiGHS's default primal feasibility tolerance
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(instances())
+@example((np.array([[[0.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 1.0]],
+                    [[0.0, 0.0], [0.0, 1.1920929e-07]]]), 0.5, (1.0, 1.0)))
 def test_both_baselines_find_the_enumerated_optimum(case):
     X, alpha, weights = case
     dt = 0.1
@@ -69,9 +74,15 @@ def test_both_baselines_find_the_enumerated_optimum(case):
     brute = leave_k_out(X, alpha, dt=dt, weights=weights)
     for tube in (milp, brute):
         _check_tube(tube, X, alpha, dt, weights)
+        assert tube.bound <= best + 1e-9 * max(1.0, best)
+        if tube is milp and tube.status == "heuristic":
+            # HiGHS's feasibility tolerance (1e-7 per big-M row) hides differences that small
+            # (values 0 and 1.2e-7 kept together); the set is then not called optimal
+            slack = 2 * FEASIBILITY_TOLERANCE * dt * sum(weights) * (X.shape[1] - 1)
+            assert best <= tube.objective <= best + slack and tube.gap > 1e-6
+            continue
         assert tube.status == "optimal"
         assert tube.objective == pytest.approx(best, rel=1e-6, abs=1e-9)
-        assert tube.bound <= best + 1e-9 * max(1.0, best)
         assert 0.0 <= tube.gap <= 1e-6
     assert milp.method == "paper-milp" and brute.method == "leave-k-out"
 

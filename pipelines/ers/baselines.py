@@ -8,6 +8,7 @@ oracles the exact solver's tests and `ers bench` compare with.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import math
@@ -157,8 +158,15 @@ def paper_milp(X: np.ndarray, alpha: float, *, dt: float = 0.1,
     if kept.sum() < keep:  # integrality tolerance left a binary just under 1/2: top up by value
         kept = np.zeros(n, dtype=bool)
         kept[np.argsort(-b, kind="stable")[:keep]] = True
-    return _from_kept(X, kept, dt, weights, bound=max(bound, 0.0), status=tag, seconds=seconds,
+    tube = _from_kept(X, kept, dt, weights, bound=max(bound, 0.0), status=tag, seconds=seconds,
                       nodes=nodes, method="paper-milp")
+    if tag == "optimal" and tube.gap > mip_gap:
+        # HiGHS is optimal up to its feasibility tolerance (1e-7): a big-M row may hold a kept
+        # trajectory that far outside its bound, so the set recomputed here can exceed the bound
+        log.info("paper-milp: HiGHS reports optimal, but the kept set's gap is %.3g",
+                 tube.gap)
+        tube = dataclasses.replace(tube, status="heuristic")
+    return tube
 
 
 # ---------------------------------------------------------------------------------------------
