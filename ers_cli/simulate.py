@@ -22,18 +22,19 @@ from ers_cli.options import common_options, console, default, output_option, set
               help="ego: completed ego lane changes to simulate over all logs.")
 @click.option("--sessions", type=click.IntRange(min=1), default=default("simulate", "sessions"),
               show_default=True, help="ego: session logs per subject.")
-@click.option("--logs", type=click.IntRange(min=1), default=default("simulate", "traffic_logs"),
+@click.option("--logs", "traffic_logs", type=click.IntRange(min=1),
+              default=default("simulate", "traffic_logs"),
               show_default=True, help="traffic: logs to simulate.")
-@click.option("--duration", type=click.FloatRange(min=10.0, max=3600.0),
+@click.option("--duration", "traffic_duration_s", type=click.FloatRange(min=10.0, max=3600.0),
               default=default("simulate", "traffic_duration_s"), show_default=True,
               help="traffic: seconds per log.")
-@click.option("--vehicles", type=click.IntRange(min=1),
+@click.option("--vehicles", "traffic_vehicles", type=click.IntRange(min=1),
               default=default("simulate", "traffic_vehicles"), show_default=True,
               help="traffic: vehicles seen per log (approximately; sets the inflow).")
-@click.option("--lanes", type=click.IntRange(min=2, max=3),
+@click.option("--lanes", "traffic_lanes", type=click.IntRange(min=2, max=3),
               default=default("simulate", "traffic_lanes"), show_default=True,
               help="traffic: lanes of the one-way road.")
-@click.option("--road-length", type=click.FloatRange(min=200.0, max=20000.0),
+@click.option("--road-length", "traffic_length_m", type=click.FloatRange(min=200.0, max=20000.0),
               default=default("simulate", "traffic_length_m"), show_default=True,
               help="traffic: length of the road section (m).")
 @click.option("--formats", default=None,
@@ -45,9 +46,9 @@ from ers_cli.options import common_options, console, default, output_option, set
               default=default("simulate", "rate_hz"), show_default=True, help="Logging rate.")
 @common_options("simulate")
 @click.pass_context
-def command(ctx, output, scenario, subjects, lane_changes, sessions, logs, duration, vehicles,
-            lanes, road_length, formats, interleave, rate_hz, config_path, seed, jobs, quiet,
-            as_json):
+def command(ctx, output, scenario, subjects, lane_changes, sessions, traffic_logs,
+            traffic_duration_s, traffic_vehicles, traffic_lanes, traffic_length_m, formats,
+            interleave, rate_hz, config_path, seed, jobs, quiet, as_json):
     """Simulate driving logs with their ground truth (same seed, same bytes).
 
     ego (default): subjects driving the paper's two-lane lane-change scenarios, IDM
@@ -67,9 +68,10 @@ def command(ctx, output, scenario, subjects, lane_changes, sessions, logs, durat
       ers simulate -o traffic/ --scenario traffic --logs 2 --duration 240
     """
     s = settings(ctx, "simulate", scenario=scenario, subjects=subjects,
-                 lane_changes=lane_changes, sessions=sessions, traffic_logs=logs,
-                 traffic_duration_s=duration, traffic_vehicles=vehicles, traffic_lanes=lanes,
-                 traffic_length_m=road_length, interleave=interleave, rate_hz=rate_hz,
+                 lane_changes=lane_changes, sessions=sessions, traffic_logs=traffic_logs,
+                 traffic_duration_s=traffic_duration_s, traffic_vehicles=traffic_vehicles,
+                 traffic_lanes=traffic_lanes, traffic_length_m=traffic_length_m,
+                 interleave=interleave, rate_hz=rate_hz,
                  seed=seed, jobs=jobs)
     given = ctx.get_parameter_source("formats") in (ParameterSource.COMMANDLINE,
                                                    ParameterSource.ENVIRONMENT)

@@ -289,8 +289,9 @@ def simulate_traffic(log_id: str, spec: TrafficSpec, rng: np.random.Generator) -
             lost_run[start_want] = 0.0
             signalled[start_want] = rng.random(k) >= p["forget"][start_want]
             early = signalled[start_want] & ~p["late"][start_want]
-            pre[start_want] = np.where(early, p["pre_signal"][start_want] * rng.uniform(0.7, 1.3, k),
-                                       rng.uniform(0.2, 0.6, k))
+            pre[start_want] = np.where(
+                early, p["pre_signal"][start_want] * rng.uniform(0.7, 1.3, k),
+                rng.uniform(0.2, 0.6, k))
             patience[start_want] = np.maximum(p["patience"][start_want] * rng.uniform(0.5, 1.4, k),
                                               pre[start_want] + rng.uniform(1.0, 4.0, k))
             on_t[start_want] = np.where(early, t, np.inf)
