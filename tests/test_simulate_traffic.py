@@ -229,3 +229,49 @@ def test_cli_writes_the_traffic_bed(tmp_path, ers):
     bad = ers("simulate", "-o", tmp_path / "x", "--scenario", "traffic", "--formats", "mcap",
               expect=2)
     assert b"sim-csv" in bad.stderr
+
+
+def _benchmark():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "traffic.py"
+    spec = importlib.util.spec_from_file_location("bench_traffic", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_benchmark_scores_windows_against_the_crossings():
+    """The traffic benchmark's window figures on hand-made windows: a lane_change window that
+    holds a left crossing and reaches half a lane counts for recall; one that holds it but
+    stays within 1 m does not; an aborted one is left out of precision; a lane_keep window
+    that holds a crossing or drifts 1.5 m is counted."""
+    flat = [0.0] * 6
+    up = [0.0, 0.3, 1.0, 1.9, 2.6, 3.0]
+    half_up = [0.0, 0.2, 0.5, 0.8, 0.9, 1.0]
+    drift = [0.0, 0.3, 0.6, 0.9, 1.2, 1.5]
+    windows = pl.DataFrame({
+        "window_id": ["a", "b", "c", "d", "e", "f"], "log_id": ["L"] * 6,
+        "agent_id": ["v1", "v2", "v3", "v1", "v4", "v5"],
+        "t0": [10.0, 20.0, 30.0, 11.0, 40.0, 50.0],
+        "mode": ["lane_change", "lane_change", "lane_change", "lane_keep", "lane_keep",
+                 "lane_change"],
+        "dt": [1.0] * 6, "x": [flat] * 6,
+        "y": [up, half_up, flat, flat, drift, flat],
+        "aborted": [False, False, False, None, None, True],
+    })
+    truth = pl.DataFrame({
+        "log_id": ["L", "L", "L"], "agent_id": ["v1", "v2", "v9"], "t": [13.0, 22.0, 5.0],
+        "direction": ["left", "left", "right"], "blinker_onset": [11.0, 19.0, None],
+    })
+    fig = _benchmark().window_figures(windows, truth, 3.7)
+    assert fig["horizon_s"] == 5.0
+    assert fig["truth_signalled"] == 2 and fig["signalled_with_window"] == 2
+    assert fig["recall"] == 0.5                      # b holds v2's crossing but never crosses
+    assert fig["lane_change_windows_not_aborted"] == 3 and fig["aborted_windows"] == 1
+    assert fig["precision"] == round(2 / 3, 4)       # c holds no crossing; f is aborted
+    assert fig["lane_keep_with_crossing"] == 1       # d holds v1's crossing at 13 s
+    assert fig["lane_keep_over_1_2m"] == 1 and fig["lane_keep_max_lateral_m"] == 1.5
+    no_col = _benchmark().window_figures(windows.drop("aborted"), truth, 3.7)
+    assert no_col["aborted_column"] is False and no_col["precision"] == 0.5
