@@ -290,10 +290,11 @@ def simulate_traffic(log_id: str, spec: TrafficSpec, rng: np.random.Generator) -
             signalled[start_want] = rng.random(k) >= p["forget"][start_want]
             early = signalled[start_want] & ~p["late"][start_want]
             pre[start_want] = np.where(
-                early, p["pre_signal"][start_want] * rng.uniform(0.7, 1.3, k),
+                early, np.minimum(p["pre_signal"][start_want] * rng.uniform(0.7, 1.3, k), 11.5),
                 rng.uniform(0.2, 0.6, k))
-            patience[start_want] = np.maximum(p["patience"][start_want] * rng.uniform(0.5, 1.4, k),
-                                              pre[start_want] + rng.uniform(1.0, 4.0, k))
+            # blocked for longer than this, a driver gives up: leads stay within ~15 s
+            patience[start_want] = np.clip(p["patience"][start_want] * rng.uniform(0.5, 1.4, k),
+                                           pre[start_want] + rng.uniform(1.0, 4.0, k), 12.5)
             on_t[start_want] = np.where(early, t, np.inf)
             off_t[start_want] = np.inf
             bl_dir[start_want] = np.where(signalled[start_want], want_dir[start_want], 0)
