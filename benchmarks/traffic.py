@@ -94,6 +94,23 @@ def truth(bed: Path, source: str) -> tuple[pl.DataFrame, pl.DataFrame, dict]:
     return rename(lc), rename(ab), man
 
 
+def read_windows(path: Path) -> tuple[pl.DataFrame, dict]:
+    """All windows of a file or folder (one or more Parquet files), and the frame-related
+    metadata keys the segmenter recorded, if any (e.g. the window frame)."""
+    import pyarrow.parquet as pq
+
+    files = sorted(path.rglob("*.parquet")) if path.is_dir() else [path]
+    wins = pl.concat([pl.read_parquet(f) for f in files], how="diagonal_relaxed")
+    meta = {}
+    for f in files[:1]:
+        raw = pq.read_schema(f).metadata or {}
+        for k, v in raw.items():
+            key = k.decode(errors="replace")
+            if any(s in key.lower() for s in ("frame", "aborted", "lane")):
+                meta[key] = v.decode(errors="replace")[:200]
+    return wins, meta
+
+
 def window_figures(windows: pl.DataFrame, lc: pl.DataFrame, lane_width: float) -> dict:
     """Recall, precision and lane-keeping figures of the windows against the crossings."""
     horizon = float((windows["x"].list.len().max() - 1) * windows["dt"][0]) if windows.height \
@@ -205,7 +222,8 @@ def main(argv=None) -> int:
     seg = run_stage("segment", ["segment", frames, "-o", windows, "--json", "-q"], stages)
     if seg["exit"]:
         return _finish(args, stages, figures, started)
-    wins = pl.read_parquet(windows / "windows.parquet" if windows.is_dir() else windows)
+    wins, meta = read_windows(windows)
+    figures["windows_metadata"] = meta
     figures.update(window_figures(wins, lc, lane_width))
     figures["test_drivers"] = wins.filter(pl.col("split") == "test")["driver_id"].n_unique()
     figures["test_logs"] = wins.filter(pl.col("split") == "test")["log_id"].n_unique()

@@ -39,7 +39,7 @@ def scene():
 
 
 def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
-    kw = {**SMALL, "logs": 1, "duration_s": 15.0, "vehicles": 20}
+    kw = {**SMALL, "logs": 1, "duration_s": 10.0, "vehicles": 12, "length_m": 400.0}
     a, b, c = (tmp_path / n for n in "abc")
     simulate_traffic_logs(a, **kw)
     simulate_traffic_logs(b, **kw)
