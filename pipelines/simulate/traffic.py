@@ -218,18 +218,15 @@ def simulate_traffic(log_id: str, spec: TrafficSpec, rng: np.random.Generator) -
             v0 = np.where(xa < zone[1], np.minimum(v0, cap), v0)
         pars = {k: p[k][act] for k in ("T", "a_max", "b", "s0")}
 
-        def accel(lead_idx, who=None, v_self=va, x_self=xa, len_self=la, v0_self=v0):
-            """IDM acceleration of the vehicles `who` (all by default) behind `lead_idx`."""
-            w = slice(None) if who is None else who
-            li = lead_idx
+        def accel(li):
+            """IDM acceleration of every vehicle behind the leaders `li` (-1: free road)."""
             has = li >= 0
-            gap = np.where(has, xa[li] - x_self - 0.5 * (la[li] + len_self), np.inf)
-            vl = np.where(has, va[li], v_self)
-            return idm(v_self, v0_self, gap, vl, pars["T"][w], pars["a_max"][w], pars["b"][w],
-                       pars["s0"][w]), gap
+            gap = np.where(has, xa[li] - xa - 0.5 * (la[li] + la), np.inf)
+            return idm(va, v0, gap, np.where(has, va[li], va), pars["T"], pars["a_max"],
+                       pars["b"], pars["s0"]), gap
 
         own = np.arange(act.size)
-        a_cur, gap_cur = accel(lead[lna, own])
+        a_cur, _ = accel(lead[lna, own])
         other = np.where(lna == move_from[act], move_to[act], move_from[act])
         a_oth, _ = accel(lead[other, own])
         acc = np.where(moving, np.minimum(a_cur, a_oth), a_cur)

@@ -147,7 +147,7 @@ def ngsim_csv(tl: TrafficLog, df: pl.DataFrame) -> bytes:
     return _csv(out.select(NGSIM_COLUMNS))
 
 
-def _side(d: pl.DataFrame, offset: int, n_lanes: int) -> pl.DataFrame:
+def _side(d: pl.DataFrame, offset: int) -> pl.DataFrame:
     """Preceding, alongside and following vehicle in the lane `offset` away (+1 left)."""
     right = d.select("frame", "lane", "x_true", "number", "length").rename(
         {"number": "_other", "length": "_olen", "x_true": "_ox"})
@@ -183,7 +183,7 @@ def highd_files(tl: TrafficLog, df: pl.DataFrame, recording: int) -> dict[str, b
     d = df.with_columns(pl.col("step").alias("frame0"),
                         (pl.col("step") + 1).alias("frame"))
     d = _lane_neighbours(d, "frame")
-    left, right = _side(d, 1, n_lanes), _side(d, -1, n_lanes)
+    left, right = _side(d, 1), _side(d, -1)
     d = d.join(left.rename({"pre": "lp", "along": "la", "fol": "lf"}), on=["frame", "number"],
                how="left").join(right.rename({"pre": "rp", "along": "ra", "fol": "rf"}),
                                 on=["frame", "number"], how="left")
