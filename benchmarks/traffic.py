@@ -176,6 +176,8 @@ def main(argv=None) -> int:
     ap.add_argument("--logs", type=int, default=2)
     ap.add_argument("--duration", type=float, default=240.0)
     ap.add_argument("--vehicles", type=int, default=180)
+    ap.add_argument("--road-length", type=float, default=3000.0,
+                    help="m; 9000 gives about 300k rows per 240 s log")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--source", choices=["sim-csv", "ngsim", "highd"], default="sim-csv")
     ap.add_argument("--mapping", help="mapping for ingest (default: the preset of --source)")
@@ -193,8 +195,8 @@ def main(argv=None) -> int:
         fmts = "sim-csv" if args.source == "sim-csv" else f"sim-csv,{args.source}"
         run_stage("simulate", ["simulate", "-o", bed, "--scenario", "traffic", "--logs",
                                args.logs, "--duration", args.duration, "--vehicles",
-                               args.vehicles, "--formats", fmts, "--seed", args.seed, "--json",
-                               "-q"], stages)
+                               args.vehicles, "--road-length", args.road_length, "--formats",
+                               fmts, "--seed", args.seed, "--json", "-q"], stages)
         if stages[-1]["exit"]:
             return _finish(args, stages, {}, started)
     lc, ab, man = truth(bed, args.source)

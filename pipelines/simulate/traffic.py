@@ -39,7 +39,7 @@ class TrafficSpec:
     length_m: float = 3000.0
     duration_s: float = 240.0
     vehicles: int = 180          # vehicles seen in the log, approximately (sets the inflow)
-    truck_share: float = 0.10
+    truck_share: float = 0.12
     warmup_s: float = 30.0       # simulated before the log starts, so the log opens on traffic
     rate_hz: float = 10.0
     slowdown: bool = True        # a temporary slow zone (congestion wave)
@@ -124,8 +124,7 @@ def simulate_traffic(log_id: str, spec: TrafficSpec, rng: np.random.Generator) -
     dt = 1.0 / spec.rate_hz
     n_lanes, width, length = spec.lanes, spec.lane_width, spec.length_m
     v_mean = 29.0
-    # vehicles per second; 1.12: entries held back by a short gap and the slow zone
-    flow = 1.12 * spec.vehicles / (spec.duration_s + length / v_mean)
+    flow = spec.vehicles / (spec.duration_s + length / v_mean)   # vehicles per second
     warm = int(round(spec.warmup_s * spec.rate_hz))
     steps = warm + int(round(spec.duration_s * spec.rate_hz))
     t_first = -warm * dt
@@ -146,13 +145,15 @@ def simulate_traffic(log_id: str, spec: TrafficSpec, rng: np.random.Generator) -
     x = np.full(n, np.nan)
     v = np.zeros(n)
     lane = entry_lane.copy()
-    for k in range(n_lanes):            # initial vehicles along the road, lane by lane
+    for k in range(n_lanes):            # initial vehicles spread along the road, lane by lane
         ids = np.flatnonzero((np.arange(n) < n_init) & (lane == k))
-        pos = length - rng.uniform(0.0, 30.0)
+        spacing = length / max(ids.size, 1)
+        pos = length - rng.uniform(0.0, spacing)
         for i in ids:
             v[i] = min(p["v0"][i], 24.0 + 3.0 * k) * rng.uniform(0.9, 1.0)
             x[i] = pos
-            pos -= p["length"][i] + p["s0"][i] + v[i] * p["T"][i] * rng.uniform(1.3, 3.0)
+            safe = p["length"][i] + p["s0"][i] + 1.3 * v[i] * p["T"][i]
+            pos -= max(safe, spacing * rng.uniform(0.6, 1.4))
         drop = ids[x[ids] < 0]
         x[drop] = np.nan
         sched[drop] = t_first                    # those that did not fit enter at x = 0
