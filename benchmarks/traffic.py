@@ -177,7 +177,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=240.0)
     ap.add_argument("--vehicles", type=int, default=180)
     ap.add_argument("--road-length", type=float, default=3000.0,
-                    help="m; 9000 gives about 300k rows per 240 s log")
+                    help="m; 9000 gives 260-280k rows per 240 s log")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--source", choices=["sim-csv", "ngsim", "highd"], default="sim-csv")
     ap.add_argument("--mapping", help="mapping for ingest (default: the preset of --source)")
