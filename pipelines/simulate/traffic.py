@@ -302,7 +302,7 @@ def simulate_traffic(log_id: str, spec: TrafficSpec, rng: np.random.Generator) -
         if w_loc.size:
             wi = act[w_loc]
             j = np.where(want_dir[wi] > 0, 0, 1)
-            # a WANT vehicle is idle unless it is in cooldown, which it is not (set on entry)
+            # WANT vehicles are past their cooldown, so inc / safe / blocked cover them
             still = inc[j, w_loc] > -0.1
             blk = blocked[j, w_loc]
             sf = safe[j, w_loc]
