@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import click
 
 from ers_cli.options import (
@@ -35,11 +33,18 @@ from pipelines import contracts
               help="A log gap longer than this (s) ends a window; it is never bridged.")
 @click.option("--neighbour-radius", type=float, default=default("segment", "neighbour_radius"),
               show_default=True, help="Surrounding vehicles considered for features (m).")
+@click.option("--frame", type=click.Choice(["auto", "road", "heading"]),
+              default=default("segment", "frame"), show_default=True,
+              help="Window frame: +x along the lane (road) or the heading at the start.")
+@click.option("--aborted", type=click.Choice(["exclude", "lane_change"]),
+              default=default("segment", "aborted"), show_default=True,
+              help="Blinker episodes without a crossing: kept out of the sets, or lane_change.")
 @executor_options
 @common_options("segment")
 @click.pass_context
 def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, max_gap,
-            neighbour_radius, executor, scheduler, config_path, seed, jobs, quiet, as_json):
+            neighbour_radius, frame, aborted, executor, scheduler, config_path, seed, jobs,
+            quiet, as_json):
     """Cut blinker-labelled maneuver windows, in the ego frame, from frames.
 
     FRAMES is a frames folder, Parquet file, glob, or '-' (Parquet on stdin). The mode rule
@@ -52,10 +57,11 @@ def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, m
     """
     s = settings(ctx, "segment", horizon=horizon, dt=dt, stride=stride,
                  test_fraction=test_fraction, split_by=split_by, max_gap=max_gap,
-                 neighbour_radius=neighbour_radius, seed=seed, jobs=jobs,
+                 neighbour_radius=neighbour_radius, frame=frame, aborted=aborted, seed=seed,
+                 jobs=jobs,
                  executor=executor, scheduler=scheduler)
     with console(quiet, as_json) as con:
-        from pipelines.segment import segment
+        from pipelines.segment import segment, windows_metadata
 
         # files are read by the tasks themselves, log by log; a pipe only here
         source = contracts.read_table(frames, contracts.FRAMES) if frames == "-" else frames
@@ -65,12 +71,11 @@ def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, m
                           seed=s["seed"], settle_offset=s["settle_offset"],
                           settle_lateral_speed=s["settle_lateral_speed"],
                           blinker_lookback=s["blinker_lookback"], ttc_cap=s["ttc_cap"],
-                          headway_cap=s["headway_cap"], jobs=s["jobs"],
+                          headway_cap=s["headway_cap"], lane_width=s["lane_width"],
+                          frame=s["frame"], aborted=s["aborted"],
+                          lane_change_tail=s["lane_change_tail"], jobs=s["jobs"],
                           executor=s["executor"], scheduler=s["scheduler"])
-        options = {k: s[k] for k in ("horizon", "dt", "stride", "test_fraction", "split_by",
-                                     "max_gap", "neighbour_radius", "settle_offset", "settle_lateral_speed",
-                                     "blinker_lookback", "ttc_cap", "headway_cap")}
-        meta = {"ers.segment": json.dumps(options)}
+        meta = windows_metadata(windows, s)
         path = contracts.write_table(windows, con.sink(output), contracts.WINDOWS, metadata=meta)
         counts = {f"{m}/{sp}": n for m, sp, n in
                   windows.group_by("mode", "split").len().sort("mode", "split").iter_rows()}

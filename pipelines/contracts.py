@@ -95,6 +95,24 @@ WINDOWS = Contract(
     sort_by=("window_id",),
 )
 
+#: Windows beyond the contract (all optional, written by `ers segment`; docs/architecture.md):
+#: `aborted` (bool, a blinker episode that ended without a crossing), `excluded` (bool, cut
+#: and labelled but kept out of sets, classifier and evaluation: `[segment] aborted =
+#: "exclude"`), `direction` (`left` / `right` on lane_change windows, else null), `frame`
+#: (`road` / `heading`: the frame x, y are in), `heading0` (rad, the vehicle's heading at t0
+#: in that frame), `lane_source` (`column` / `derived` / `none`: where the log's lane indices
+#: came from). Parquet metadata `ers.segment` (settings), `ers.frame`, `ers.derived_lanes`.
+EXCLUDED_COLUMN = "excluded"
+
+
+def modelled(windows: pl.DataFrame) -> pl.DataFrame:
+    """The windows that sets, the classifier and evaluation use: all but those `excluded`
+    (tables without the column, written before it existed, are used whole)."""
+    if EXCLUDED_COLUMN not in windows.columns:
+        return windows
+    return windows.filter(~pl.col(EXCLUDED_COLUMN).fill_null(False))
+
+
 SETS = Contract(
     "sets",
     {

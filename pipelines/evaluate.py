@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from pipelines import config, contracts
+from pipelines import config, contracts, window_frame
 from pipelines.errors import InputError, UsageError
 from pipelines.executor import Executor, tasks
 
@@ -94,16 +94,64 @@ def reachable_box(v0: np.ndarray, t: np.ndarray, lateral_acceleration: float
     return x_min, np.array(x_max), y_max
 
 
+def reachable_support(beta: np.ndarray, v0: np.ndarray, t: np.ndarray,
+                      lateral_acceleration: float) -> np.ndarray:
+    """How far the constant-speed reachable set reaches in a direction `beta` (rad, relative to
+    the start heading): its support function, shape broadcast(v0[:, None], t[None, :]).
+
+    Pointwise, the heading that best serves direction beta is clip(beta, -k sigma, k sigma), a
+    feasible heading profile, so h(beta) = integral of cos(max(|beta| - k sigma, 0)) over the
+    arc: `(sin b - sin(b - k s)) / k` while `k s <= b`, else `sin b / k + s - b / k`.
+    At beta = 0, pi/2, pi it gives the `reachable_box` extremes.
+    """
+    v = np.asarray(v0, dtype=np.float64)[:, None]
+    t = np.asarray(t, dtype=np.float64)[None, :]
+    b = np.abs(np.arctan2(np.sin(beta), np.cos(beta)))
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 1) if np.ndim(b) else b
+    s = v * t
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        k = lateral_acceleration / (v * v)
+        ks = k * s
+        turn = np.where(ks <= b, (np.sin(b) - np.sin(b - ks)) / k, np.sin(b) / k + s - b / k)
+    h = np.where(np.isfinite(turn), turn, s * np.cos(b))  # k = 0: straight ahead only
+    return np.where(s > 0, h, 0.0)
+
+
+def reachable_extent(v0: np.ndarray, t: np.ndarray, lateral_acceleration: float,
+                     heading0: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(x_min, x_max, y_min, y_max) of R(v0) in a window frame where the vehicle starts with
+    heading `heading0` (rad, per window; 0 = the heading frame, where this is `reachable_box`).
+
+    A road-frame window (docs/segmentation.md) starts with the vehicle's heading relative to
+    the lane, so its reachable box is that of the rotated set, not of the unrotated one.
+    """
+    v = np.asarray(v0, dtype=np.float64)
+    phi = np.zeros(v.shape[0]) if heading0 is None else np.asarray(heading0, dtype=np.float64)
+    h = [reachable_support(beta - phi, v, t, lateral_acceleration)
+         for beta in (0.0, math.pi, math.pi / 2, -math.pi / 2)]
+    return -h[1], h[0], -h[3], h[2]
+
+
 def reachable_size(v0: np.ndarray, steps: int, dt: float, lateral_acceleration: float,
-                   weights: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
-    """size(R(v0)) per start speed, with the Riemann sum the solver uses for its tubes."""
+                   weights: tuple[float, float] = (1.0, 1.0),
+                   heading0: np.ndarray | None = None) -> np.ndarray:
+    """size(R(v0)) per start speed, with the Riemann sum the solver uses for its tubes, in each
+    window's frame (`heading0`: start heading in that frame, see `reachable_extent`)."""
     t = np.arange(steps) * dt
     v0 = np.asarray(v0, dtype=np.float64)
     out = np.empty(v0.shape[0])
     for start in range(0, v0.shape[0], _CHUNK):
-        x_min, x_max, y_max = reachable_box(v0[start:start + _CHUNK], t, lateral_acceleration)
-        out[start:start + _CHUNK] = dt * (weights[0] * (x_max - x_min).sum(axis=1)
-                                          + weights[1] * (2 * y_max).sum(axis=1))
+        stop = start + _CHUNK
+        if heading0 is None:
+            x_min, x_max, y_max = reachable_box(v0[start:stop], t, lateral_acceleration)
+            y_min = -y_max
+        else:
+            x_min, x_max, y_min, y_max = reachable_extent(v0[start:stop], t,
+                                                          lateral_acceleration,
+                                                          heading0[start:stop])
+        out[start:stop] = dt * (weights[0] * (x_max - x_min).sum(axis=1)
+                                + weights[1] * (y_max - y_min).sum(axis=1))
     return out
 
 
@@ -224,7 +272,7 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
     if cap < 0:
         raise UsageError(f"baseline_windows must be >= 0 (0 = all), got {cap}")
 
-    windows = contracts.validate(windows, contracts.WINDOWS, windows_source)
+    windows = contracts.modelled(contracts.validate(windows, contracts.WINDOWS, windows_source))
     sets = contracts.validate(sets, contracts.SETS, sets_source)
     if sets.height == 0:
         raise InputError("sets table holds no rows", file=sets_source)
@@ -256,7 +304,9 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
         assigned["predicted"] = _codes(pl.Series(pred), names)
 
     v0 = test["v0"].to_numpy()
-    r_size = {w: reachable_size(v0, steps, dt, a_lat, w) for w in {t.weights for t in tubes.values()}}
+    h0 = window_frame.start_headings(test)  # R(v0) in the windows' own frame
+    r_size = {w: reachable_size(v0, steps, dt, a_lat, w, heading0=h0)
+              for w in {t.weights for t in tubes.values()}}
 
     # Every (window, mode) pair some source needs, scored against all of the mode's alphas.
     results: dict[tuple[str, float], tuple[np.ndarray, ...]] = {}

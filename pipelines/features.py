@@ -3,8 +3,8 @@
 The frames carry no map, so the lane geometry is estimated from the traffic itself (see
 docs/segmentation.md, "Lane geometry"): per log a road axis (principal direction of the
 positions within each stretch an agent drives in one lane, oriented along the mean heading), and
-per lane index a centre line and a direction (the median lateral position and circular-mean
-heading of the agents driving in that lane, in 25 m bins along the axis, with a per-lane
+per lane index a centre line and a direction (the median lateral position and median
+direction of travel, from the positions, of the agents driving in that lane, in 25 m bins along the axis, with a per-lane
 fallback for bins seen by fewer than 5 passages). Every feature is float64 and never NaN: a missing neighbour is a presence flag of 0 with documented sentinel values, so the
 same columns mean the same thing at every time step and in every log.
 
@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import math
 
+import numpy as np
 import polars as pl
 
 log = logging.getLogger("ers")
@@ -31,6 +32,12 @@ MIN_BIN_PASSAGES = 5
 ACCEL_SPAN = 0.5
 #: floor of the speed a time headway divides by (m/s), so standing traffic stays finite
 MIN_SPEED = 0.1
+#: the direction of a lane is the median direction of travel in it, measured from the
+#: positions this many lattice steps either side, where they are MIN_MOTION (m) apart or more
+MOTION_SPAN = 5
+MIN_MOTION = 0.5
+#: a derived lane index changes only this far (m) past the lane boundary (position noise)
+DERIVED_LANE_HYSTERESIS = 0.3
 
 #: neighbour slots: (name, lane relative to ego: +1 left / -1 right, ahead?)
 SLOTS = (
@@ -68,63 +75,59 @@ def _direction(angle: pl.Expr) -> pl.Expr:
     return pl.arctan2(_mean(angle.sin()), _mean(angle.cos()))
 
 
-def road_frame(lattice: pl.DataFrame) -> pl.DataFrame:
+def road_frame(lattice: pl.DataFrame, *, lane_width: float = 0.0) -> pl.DataFrame:
     """Add the road frame and lane geometry to resampled frames.
 
     Adds `s` (m along the road axis), `d` (m to the left of it), `lane` filled where it was null
     (nearest estimated lane centre), `lane_offset` (m left of the lane centre), `heading_rel`
-    (rad, heading minus the lane direction) and `left_lane` / `right_lane` (1.0 when the lane
-    index next to it is driven by anyone in the log).
+    (rad, heading minus the lane direction), `lane_dir` (rad, world frame: the direction of
+    the lane at the row's position, from the direction of travel), `left_lane` / `right_lane` (1.0 when the lane
+    index next to it is driven by anyone in the log) and `lane_source`: `column` (the log
+    carries lane indices), `derived` (it carries none, and they were derived from `d` with
+    `lane_width`; see `derive_lanes`) or `none` (none, and `lane_width` is 0: one lane).
     """
     lat = lattice.with_columns(pl.int_range(pl.len(), dtype=pl.Int64).alias("_row"))
     no_lane = lat.group_by("log_id").agg(pl.col("lane").is_not_null().any().alias("_has"))
-    missing = no_lane.filter(~pl.col("_has"))["log_id"].to_list()
+    missing = sorted(no_lane.filter(~pl.col("_has"))["log_id"].to_list())
+    source = pl.lit("column")
     if missing:
-        log.warning("log(s) %s carry no lane index; treating each as a single lane, so lane "
-                    "changes there cannot be detected", ", ".join(sorted(missing)[:5]))
         lat = lat.with_columns(
             pl.when(pl.col("log_id").is_in(missing)).then(pl.lit(0, pl.Int32))
             .otherwise(pl.col("lane")).alias("lane"))
-
-    # The axis is the principal direction of positions *within* each stretch an agent drives
-    # in one lane, so lane offsets and lane changes do not tilt it.
-    stretch = ["log_id", "agent_id", "seg", "lane"]
-    dev = lat.select(
-        "log_id", "heading",
-        _dx=pl.col("x") - _mean(pl.col("x")).over(stretch),
-        _dy=pl.col("y") - _mean(pl.col("y")).over(stretch),
+        if lane_width > 0:
+            # twice: the first axis is tilted a little by the lane changes the second ignores
+            for _ in range(2):
+                lat = derive_lanes(_project(lat, _axes(lat)), missing, lane_width).drop(
+                    "s", "d", "_th", "_hrel", "_mx", "_my")
+            source = pl.when(pl.col("log_id").is_in(missing)).then(pl.lit("derived")) \
+                .otherwise(source)
+        else:
+            log.warning("log(s) %s carry no lane index; treating each as a single lane, so "
+                        "lane changes there cannot be detected (set [segment] lane_width to "
+                        "derive lanes from positions)", ", ".join(missing[:5]))
+            source = pl.when(pl.col("log_id").is_in(missing)).then(pl.lit("none")) \
+                .otherwise(source)
+    lat = _project(lat.with_columns(source.alias("lane_source")), _axes(lat))
+    # the direction of travel from the positions (not the heading column, which may be
+    # biased or noisy): over MOTION_SPAN steps either side, where the vehicle moved at all
+    dx = (pl.col("x").shift(-MOTION_SPAN) - pl.col("x").shift(MOTION_SPAN)).over("seg")
+    dy = (pl.col("y").shift(-MOTION_SPAN) - pl.col("y").shift(MOTION_SPAN)).over("seg")
+    lat = lat.with_columns(
+        _bin=(pl.col("s") / BIN_LENGTH).floor().cast(pl.Int64),
+        _mrel=pl.when(dx.pow(2) + dy.pow(2) > MIN_MOTION ** 2)
+        .then(_wrap(pl.arctan2(dy, dx) - pl.col("_th"))),
     )
-    axes = dev.group_by("log_id").agg(
-        _cxx=_mean(pl.col("_dx").pow(2)), _cyy=_mean(pl.col("_dy").pow(2)),
-        _cxy=_mean(pl.col("_dx") * pl.col("_dy")), _hd=_direction(pl.col("heading")),
-    ).join(lat.group_by("log_id").agg(_mx=_mean(pl.col("x")), _my=_mean(pl.col("y"))),
-           on="log_id").with_columns(
-        _pca=0.5 * pl.arctan2(2 * pl.col("_cxy"), pl.col("_cxx") - pl.col("_cyy")),
-        _spread=pl.col("_cxx") + pl.col("_cyy"),
-    ).with_columns(
-        _th=pl.when(pl.col("_spread") < 1e-9).then(pl.col("_hd"))
-        .when((pl.col("_pca") - pl.col("_hd")).cos() < 0).then(pl.col("_pca") + math.pi)
-        .otherwise(pl.col("_pca"))
-    ).select("log_id", "_mx", "_my", "_th")
-
-    lat = lat.join(axes, on="log_id", how="left").with_columns(
-        s=(pl.col("x") - pl.col("_mx")) * pl.col("_th").cos()
-        + (pl.col("y") - pl.col("_my")) * pl.col("_th").sin(),
-        d=-(pl.col("x") - pl.col("_mx")) * pl.col("_th").sin()
-        + (pl.col("y") - pl.col("_my")) * pl.col("_th").cos(),
-        _hrel=pl.col("heading") - pl.col("_th"),
-    ).with_columns(_bin=(pl.col("s") / BIN_LENGTH).floor().cast(pl.Int64))
 
     known = lat.filter(pl.col("lane").is_not_null())
     lanes = known.group_by("log_id", "lane").agg(
         _cd=pl.col("d").median(),
-        _cdir=_direction(pl.col("_hrel")),
+        _cdir=pl.coalesce(pl.col("_mrel").median(), _wrap(pl.col("_hrel")).median()),
     )
     if lat["lane"].null_count():
         lat = _fill_lanes(lat, lanes)
     bins = known.group_by("log_id", "lane", "_bin").agg(
         _bd=pl.col("d").median(),
-        _bdir=_direction(pl.col("_hrel")),
+        _bdir=pl.col("_mrel").median(),
         _bn=pl.len(),
         _bp=pl.struct("agent_id", "seg").n_unique(),
     ).filter((pl.col("_bn") >= MIN_BIN_SAMPLES) & (pl.col("_bp") >= MIN_BIN_PASSAGES)
@@ -141,13 +144,82 @@ def road_frame(lattice: pl.DataFrame) -> pl.DataFrame:
         .with_columns(
             lane_offset=pl.col("d") - pl.coalesce("_bd", "_cd", pl.col("d")),
             heading_rel=_wrap(pl.col("_hrel") - pl.coalesce("_bdir", "_cdir", pl.lit(0.0))),
+            lane_dir=_wrap(pl.col("_th") + pl.coalesce("_bdir", "_cdir", pl.lit(0.0))),
             left_lane=pl.col("left_lane").fill_null(0.0),
             right_lane=pl.col("right_lane").fill_null(0.0),
         )
         .sort("_row")
     )
-    return lat.drop("_row", "_mx", "_my", "_th", "_hrel", "_bin", "_cd", "_cdir", "_bd",
+    return lat.drop("_row", "_mx", "_my", "_th", "_hrel", "_mrel", "_bin", "_cd", "_cdir", "_bd",
                     "_bdir")
+
+
+def _axes(lat: pl.DataFrame) -> pl.DataFrame:
+    """Per log the road axis: its origin `_mx, _my` and direction `_th` (rad).
+
+    The axis is the principal direction of positions *within* each stretch an agent drives in
+    one lane, so lane offsets and lane changes do not tilt it; it is oriented along the mean
+    heading (a log that barely moves takes the mean heading itself).
+    """
+    stretch = ["log_id", "agent_id", "seg", "lane"]
+    dev = lat.select(
+        "log_id", "heading",
+        _dx=pl.col("x") - _mean(pl.col("x")).over(stretch),
+        _dy=pl.col("y") - _mean(pl.col("y")).over(stretch),
+    )
+    return dev.group_by("log_id").agg(
+        _cxx=_mean(pl.col("_dx").pow(2)), _cyy=_mean(pl.col("_dy").pow(2)),
+        _cxy=_mean(pl.col("_dx") * pl.col("_dy")), _hd=_direction(pl.col("heading")),
+    ).join(lat.group_by("log_id").agg(_mx=_mean(pl.col("x")), _my=_mean(pl.col("y"))),
+           on="log_id").with_columns(
+        _pca=0.5 * pl.arctan2(2 * pl.col("_cxy"), pl.col("_cxx") - pl.col("_cyy")),
+        _spread=pl.col("_cxx") + pl.col("_cyy"),
+    ).with_columns(
+        _th=pl.when(pl.col("_spread") < 1e-9).then(pl.col("_hd"))
+        .when((pl.col("_pca") - pl.col("_hd")).cos() < 0).then(pl.col("_pca") + math.pi)
+        .otherwise(pl.col("_pca"))
+    ).select("log_id", "_mx", "_my", "_th")
+
+
+def _project(lat: pl.DataFrame, axes: pl.DataFrame) -> pl.DataFrame:
+    """`s`, `d` and the heading relative to the axis (`_hrel`) of every row."""
+    return lat.join(axes, on="log_id", how="left", maintain_order="left").with_columns(
+        s=(pl.col("x") - pl.col("_mx")) * pl.col("_th").cos()
+        + (pl.col("y") - pl.col("_my")) * pl.col("_th").sin(),
+        d=-(pl.col("x") - pl.col("_mx")) * pl.col("_th").sin()
+        + (pl.col("y") - pl.col("_my")) * pl.col("_th").cos(),
+        _hrel=pl.col("heading") - pl.col("_th"),
+    )
+
+
+def derive_lanes(lat: pl.DataFrame, logs: list[str], lane_width: float) -> pl.DataFrame:
+    """Lane indices of `logs` from the lateral offset `d` (rows sorted by `seg`, `k`).
+
+    Lane centres are `lane_width` apart, at the phase where the traffic concentrates (the
+    circular mean of `d` modulo the lane width), so a vehicle that keeps its lane reads one
+    index whichever lane it is in. A vehicle takes a new index only once it is
+    `DERIVED_LANE_HYSTERESIS` metres past the boundary, so position noise near a boundary
+    does not make crossings. Index 0 is the rightmost lane seen in the log.
+    """
+    phase = 2 * math.pi / lane_width
+    sub = lat.filter(pl.col("log_id").is_in(logs))
+    centre = sub.group_by("log_id").agg(
+        _c=pl.arctan2(_mean((pl.col("d") * phase).sin()), _mean((pl.col("d") * phase).cos()))
+        / phase)
+    raw = ((pl.col("d") - pl.col("_c")) / lane_width).round()
+    core = (pl.col("d") - pl.col("_c") - raw * lane_width).abs() \
+        <= lane_width / 2 - DERIVED_LANE_HYSTERESIS
+    derived = (
+        sub.select("_row", "log_id", "seg", "d").join(centre, on="log_id", how="left",
+                                                      maintain_order="left")
+        .with_columns(_raw=raw, _core=core)
+        .with_columns(_ln=pl.when("_core").then("_raw").forward_fill().over("seg"))
+        .with_columns(_ln=pl.coalesce(pl.col("_ln").backward_fill().over("seg"), "_raw"))
+        .with_columns(_ln=(pl.col("_ln") - pl.col("_ln").min().over("log_id")).cast(pl.Int32))
+        .select("_row", "_ln")
+    )
+    return (lat.join(derived, on="_row", how="left", maintain_order="left")
+            .with_columns(lane=pl.coalesce("_ln", "lane")).drop("_ln"))
 
 
 def _fill_lanes(lat: pl.DataFrame, lanes: pl.DataFrame) -> pl.DataFrame:
@@ -161,6 +233,19 @@ def _fill_lanes(lat: pl.DataFrame, lanes: pl.DataFrame) -> pl.DataFrame:
     )
     return (lat.join(nearest, on="_row", how="left")
             .with_columns(lane=pl.coalesce("lane", "_near").cast(pl.Int32)).drop("_near"))
+
+
+def _lateral_speed(span: int, dt: float) -> pl.Expr:
+    """Speed across the lane (m/s, + left): the backward displacement over `span` steps (one
+    step early in a segment) projected on the lane's left normal. From positions, so a biased
+    or noisy heading column does not move it; `speed * sin(heading_rel)` at a segment start."""
+    out = pl.col("speed") * pl.col("heading_rel").sin()
+    for n in (1, span):
+        dx = pl.col("x") - pl.col("x").shift(n).over("seg")
+        dy = pl.col("y") - pl.col("y").shift(n).over("seg")
+        lat = (-dx * pl.col("lane_dir").sin() + dy * pl.col("lane_dir").cos()) / (n * dt)
+        out = pl.when(dx.is_not_null()).then(lat).otherwise(out)
+    return out
 
 
 def environment_features(ego: pl.DataFrame, scene: pl.DataFrame, *, dt: float,
@@ -185,38 +270,16 @@ def environment_features(ego: pl.DataFrame, scene: pl.DataFrame, *, dt: float,
         .otherwise(0.0),
         f_lane_offset=pl.col("lane_offset"),
         f_heading_rel=pl.col("heading_rel"),
-        f_lateral_speed=pl.col("speed") * pl.col("heading_rel").sin(),
+        f_lateral_speed=_lateral_speed(span, dt),
         f_left_lane=pl.col("left_lane"),
         f_right_lane=pl.col("right_lane"),
         _v=lon_speed,
     )
-    others = scene.select("log_id", "k", pl.col("agent_id").alias("_oid"),
-                          pl.col("s").alias("_os"), pl.col("x").alias("_ox"),
-                          pl.col("y").alias("_oy"), pl.col("lane").alias("_olane"),
-                          lon_speed.alias("_ov"))
-    pairs = (
-        ego.select("_eid", "log_id", "k", "agent_id", "s", "x", "y", "lane", "_v")
-        .join(others, on=["log_id", "k"])
-        .filter(pl.col("_oid") != pl.col("agent_id"))
-        .with_columns(_ds=pl.col("_os") - pl.col("s"),
-                      _rel=(pl.col("_olane") - pl.col("lane")).cast(pl.Int64))
-        .filter(((pl.col("_ox") - pl.col("x")).pow(2) + (pl.col("_oy") - pl.col("y")).pow(2))
-                <= neighbour_radius ** 2)
-        .filter(pl.col("_rel").abs() <= 1)
-    )
-    for slot, rel, ahead in SLOTS:
-        # a car level with the ego counts as lead in an adjacent lane, never in its own lane
-        if ahead:
-            side = pl.col("_ds") > 0 if rel == 0 else pl.col("_ds") >= 0
-        else:
-            side = pl.col("_ds") < 0
-        nearest = (
-            pairs.filter((pl.col("_rel") == rel) & side)
-            .sort("_eid", pl.col("_ds").abs(), "_oid")
-            .group_by("_eid", maintain_order=True).first()
-            .select("_eid", _gap=pl.col("_ds").abs(), _nv=pl.col("_ov"))
-        )
-        ego = ego.join(nearest, on="_eid", how="left")
+    near = _neighbours(ego, scene, lon_speed, neighbour_radius)
+    for slot, _, ahead in SLOTS:
+        gap, nv = near[slot]
+        ego = ego.with_columns(_gap=pl.Series(gap), _nv=pl.Series(nv)).with_columns(
+            _gap=pl.col("_gap").fill_nan(None), _nv=pl.col("_nv").fill_nan(None))
         follower = pl.col("_v") if ahead else pl.col("_nv")
         closing = pl.col("_v") - pl.col("_nv") if ahead else pl.col("_nv") - pl.col("_v")
         have = pl.col("_gap").is_not_null()
@@ -239,3 +302,61 @@ def environment_features(ego: pl.DataFrame, scene: pl.DataFrame, *, dt: float,
         [pl.col(n).cast(pl.Float64).fill_nan(0.0).fill_null(0.0) for n in names])
     return ego
 
+
+
+def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radius: float
+                ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per slot, the gap along the road axis to the nearest neighbour and its longitudinal
+    speed (NaN where there is none), for every `ego` row.
+
+    Sorted search instead of a join: the scene is sorted by (log, step, lane, s), and each ego
+    row looks up its place in its own lane and the lanes beside it with one `searchsorted`
+    each, so memory and time grow with the rows, not with the square of the vehicles per step.
+    The nearest agent along the axis in the slot's lane counts when it lies within `radius`
+    (Euclidean); ties in `s` go to the smallest agent id.
+    """
+    if ego.height == 0:
+        return {slot: (np.zeros(0), np.zeros(0)) for slot, _, _ in SLOTS}
+    cols = ["log_id", "k", "lane", "s", "x", "y", "agent_id"]
+    logs = sorted(scene["log_id"].unique().to_list())
+    code = {lg: i for i, lg in enumerate(logs)}
+    sc = scene.select(*cols, _v=lon_speed).sort("log_id", "k", "lane", "s", "agent_id")
+    lane_lo = int(sc["lane"].min()) - 1
+    lane_n = int(sc["lane"].max()) - lane_lo + 2
+    k_lo = int(sc["k"].min())
+    k_n = int(sc["k"].max()) - k_lo + 1
+
+    def group(df: pl.DataFrame, rel: int) -> np.ndarray:
+        lg = df["log_id"].replace_strict(code, return_dtype=pl.Int64).to_numpy()
+        return ((lg * k_n + (df["k"].to_numpy() - k_lo)) * lane_n
+                + (df["lane"].to_numpy().astype(np.int64) + rel - lane_lo))
+
+    g_sc = group(sc, 0)
+    uniq, rank = np.unique(g_sc, return_inverse=True)
+    s_sc = sc["s"].to_numpy()
+    s_lo = float(s_sc.min()) if len(s_sc) else 0.0
+    span = 2.0 * (float(s_sc.max()) - s_lo) + 1.0 if len(s_sc) else 1.0
+    key = rank * span + (s_sc - s_lo)
+    x_sc, y_sc, v_sc = sc["x"].to_numpy(), sc["y"].to_numpy(), sc["_v"].to_numpy()
+    s_e, x_e, y_e = ego["s"].to_numpy(), ego["x"].to_numpy(), ego["y"].to_numpy()
+    n = ego.height
+    out = {}
+    for slot, rel, ahead in SLOTS:
+        g = group(ego, rel)
+        pos = np.clip(np.searchsorted(uniq, g), 0, max(len(uniq) - 1, 0))
+        ok = (uniq[pos] == g) if len(uniq) else np.zeros(n, dtype=bool)
+        q = pos * span + (s_e - s_lo)
+        if ahead:
+            # a car level with the ego is a lead in an adjacent lane, never in its own
+            i = np.searchsorted(key, q, side="right" if rel == 0 else "left")
+        else:
+            i = np.searchsorted(key, q, side="left") - 1
+            ok &= i >= 0
+            i = np.maximum(i, 0)
+            i = np.searchsorted(key, key[i], side="left")  # first of equal s: smallest id
+        i = np.minimum(i, len(key) - 1)
+        ok &= (rank[i] == pos) if len(key) else False
+        ok &= (x_sc[i] - x_e) ** 2 + (y_sc[i] - y_e) ** 2 <= radius ** 2
+        gap = np.where(ok, np.abs(s_sc[i] - s_e), np.nan)
+        out[slot] = (gap, np.where(ok, v_sc[i], np.nan))
+    return out

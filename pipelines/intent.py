@@ -311,6 +311,7 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                          f"{', '.join(CLASSIFIERS)}, auto")
     if cv_folds < 2:
         raise UsageError(f"cv_folds must be at least 2, got {cv_folds}")
+    windows = contracts.modelled(windows)
     features = contracts.feature_columns(windows)
     if not features:
         raise InputError("windows carry no f_* feature columns; run `ers segment`",

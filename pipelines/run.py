@@ -57,7 +57,7 @@ def _stages(conf, out: Path, sources: list[str], spread: dict[str, Any], progres
     from pipelines.ingest import ingest
     from pipelines.intent import train_intent
     from pipelines.report import build_report
-    from pipelines.segment import segment
+    from pipelines.segment import segment, windows_metadata
 
     seed = conf["seed"]
     summary: dict[str, Any] = {"output": str(out), "stages": {}}
@@ -77,7 +77,8 @@ def _stages(conf, out: Path, sources: list[str], spread: dict[str, Any], progres
 
     t = stage(2, "segment")
     windows = segment(out / "frames", seed=seed, **spread, **conf["segment"])
-    contracts.write_table(windows, out / "windows", contracts.WINDOWS)
+    contracts.write_table(windows, out / "windows", contracts.WINDOWS,
+                          metadata=windows_metadata(windows, conf["segment"]))
     summary["stages"]["segment"] = {"windows": windows.height}
     _done("segment", t, summary)
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from pipelines import contracts
+from pipelines import contracts, window_frame
 from pipelines.config import defaults
 from pipelines.errors import UsageError
 from pipelines.executor import Executor, tasks
@@ -34,6 +34,13 @@ _BLINKER_CODE = {"none": 0, "left": 1, "right": 2}
 LANE_KEEP, LANE_CHANGE, EXCLUDED = 0, 1, 2
 STATE_NAMES = ("lane_keep", "lane_change", "excluded")
 _EPS = 1e-6
+#: `[segment] aborted`: what a blinker episode that ends without a crossing becomes
+ABORTED = ("exclude", "lane_change")
+EXCLUDED_COLUMN = contracts.EXCLUDED_COLUMN
+#: the columns `pick_windows` adds beyond the contract and the features (docs/architecture.md)
+WINDOW_EXTRAS = {"aborted": pl.Boolean(), EXCLUDED_COLUMN: pl.Boolean(),
+                 "direction": pl.String(), "frame": pl.String(), "heading0": pl.Float64(),
+                 "lane_source": pl.String()}
 
 
 @dataclass(frozen=True)
@@ -134,14 +141,16 @@ def _empty_lattice() -> pl.DataFrame:
 
 def timeline(frames: pl.DataFrame, *, dt: float, max_gap: float, neighbour_radius: float,
              settle_offset: float, settle_lateral_speed: float, blinker_lookback: float,
-             ttc_cap: float, headway_cap: float, egos: pl.DataFrame | None = None, **_ignored) -> Timeline:
+             ttc_cap: float, headway_cap: float, lane_width: float = 0.0,
+             egos: pl.DataFrame | None = None, **_ignored) -> Timeline:
     """Resample, estimate the road, compute features and label the state of every ego step.
 
     `egos`, when given, is a frame of `(log_id, agent_id)` pairs to restrict the ego agents to
-    (the scene still uses every agent). Extra keyword arguments (other `[segment]` settings) are
+    (the scene still uses every agent). `lane_width` > 0 derives lane indices from positions
+    in logs that carry none. Extra keyword arguments (other `[segment]` settings) are
     accepted and ignored so callers can pass the whole section.
     """
-    lattice = road_frame(resample(frames, dt=dt, max_gap=max_gap))
+    lattice = road_frame(resample(frames, dt=dt, max_gap=max_gap), lane_width=lane_width)
     ego = lattice.filter(pl.col("is_ego"))
     if egos is not None:
         ego = ego.join(egos.select("log_id", "agent_id").unique(), on=["log_id", "agent_id"],
@@ -161,7 +170,7 @@ def _label(ego: pl.DataFrame, *, dt: float, settle_offset: float, settle_lateral
     n = ego.height
     state = np.zeros(n, dtype=np.int8)
     if n == 0:
-        return state, _episodes_frame(ego, [], [], [], [])
+        return state, _episodes_frame(ego, [], [], [], [], [])
     seg = ego["seg"].to_numpy()
     lane = ego["lane"].fill_null(-10**6).to_numpy().astype(np.int64)
     blink = ego["blinker"].replace_strict(_BLINKER_CODE, default=-1,
@@ -196,25 +205,31 @@ def _label(ego: pl.DataFrame, *, dt: float, settle_offset: float, settle_lateral
 
     onset = np.full(len(cross), -1, dtype=np.int64)
     for code in (1, 2):
-        starts = run_start[blink[run_start] == code]
+        mine = blink[run_start] == code
+        starts, ends = run_start[mine], run_end_of[mine]
         if not len(starts):
             continue
         sel = np.flatnonzero(direction == code)
         pos = np.searchsorted(starts, cross[sel], side="right") - 1
         ok = pos >= 0
         cand = np.where(ok, starts[np.maximum(pos, 0)], -1)
-        ok &= (cand >= seg_start[cross[sel]]) & (cross[sel] - cand <= lookback)
+        last_on = np.where(ok, ends[np.maximum(pos, 0)], -1)
+        # signalled when the run is on at some step of the lookback before the crossing, so a
+        # blinker held for longer than the lookback (a driver waiting for a gap) still counts
+        ok &= (cand >= seg_start[cross[sel]]) & (last_on >= cross[sel] - lookback)
         onset[sel] = np.where(ok, cand, -1)
 
     onsets_used = set(onset[onset >= 0].tolist())
-    kinds, on_rows, cross_rows, end_rows = [], [], [], []
+    kinds, on_rows, cross_rows, end_rows, dirs = [], [], [], [], []
     # a blinker run that signals several crossings gives one episode, to the last completion
     by_onset: dict[int, int] = {}
-    for c, o, ms, me in zip(cross.tolist(), onset.tolist(), m_start.tolist(), m_end.tolist()):
+    for c, o, ms, me, dc in zip(cross.tolist(), onset.tolist(), m_start.tolist(),
+                                m_end.tolist(), direction.tolist()):
         if o < 0:
             state[ms:me + 1] = np.where(state[ms:me + 1] == LANE_KEEP, EXCLUDED,
                                         state[ms:me + 1])
             kinds.append("unsignalled")
+            dirs.append(dc)
             on_rows.append(ms)
             cross_rows.append(c)
             end_rows.append(me)
@@ -226,6 +241,7 @@ def _label(ego: pl.DataFrame, *, dt: float, settle_offset: float, settle_lateral
             continue
         by_onset[o] = len(kinds)
         kinds.append("signalled")
+        dirs.append(dc)
         on_rows.append(o)
         cross_rows.append(c)
         end_rows.append(me)
@@ -234,15 +250,20 @@ def _label(ego: pl.DataFrame, *, dt: float, settle_offset: float, settle_lateral
             continue
         state[s:e + 1] = np.where(state[s:e + 1] == LANE_KEEP, LANE_CHANGE, state[s:e + 1])
         kinds.append("aborted")
+        dirs.append(int(blink[s]))
         on_rows.append(s)
         cross_rows.append(-1)
         end_rows.append(e)
-    return state, _episodes_frame(ego, kinds, on_rows, cross_rows, end_rows)
+    return state, _episodes_frame(ego, kinds, on_rows, cross_rows, end_rows, dirs)
 
 
-def _episodes_frame(ego, kinds, on_rows, cross_rows, end_rows) -> pl.DataFrame:
+_DIRECTIONS = ("", "left", "right")
+
+
+def _episodes_frame(ego, kinds, on_rows, cross_rows, end_rows, dirs=()) -> pl.DataFrame:
     schema = {"log_id": pl.String(), "agent_id": pl.String(), "driver_id": pl.String(),
-              "seg": pl.Int64(), "kind": pl.String(), "k_onset": pl.Int64(),
+              "seg": pl.Int64(), "kind": pl.String(), "direction": pl.String(),
+              "k_onset": pl.Int64(),
               "k_cross": pl.Int64(), "k_end": pl.Int64(), "t_onset": pl.Float64(),
               "t_cross": pl.Float64(), "t_end": pl.Float64()}
     if not kinds:
@@ -257,6 +278,7 @@ def _episodes_frame(ego, kinds, on_rows, cross_rows, end_rows) -> pl.DataFrame:
     crs = np.maximum(cr, 0)
     return base.with_columns(
         kind=pl.Series(kinds, dtype=pl.String),
+        direction=pl.Series([_DIRECTIONS[d] for d in dirs], dtype=pl.String),
         k_onset=pl.Series(k[on]), k_cross=pl.Series(np.where(has_cross, k[crs], 0)),
         k_end=pl.Series(k[en]), t_onset=pl.Series(t[on]),
         t_cross=pl.Series(np.where(has_cross, t[crs], np.nan)), t_end=pl.Series(t[en]),
@@ -270,19 +292,29 @@ def _episodes_frame(ego, kinds, on_rows, cross_rows, end_rows) -> pl.DataFrame:
 # windows
 
 
+#: the `[segment]` settings that shape the windows of one log (beyond horizon and stride)
+RULE_KEYS = ("settle_offset", "settle_lateral_speed", "blinker_lookback", "ttc_cap",
+             "headway_cap", "lane_width")
+WINDOW_KEYS = ("frame", "aborted", "lane_change_tail")
+
+
 def segment(frames: pl.DataFrame | str | Path, *, horizon: float, dt: float, stride: float,
             test_fraction: float, split_by: str, max_gap: float, neighbour_radius: float,
             seed: int, settle_offset: float | None = None,
             settle_lateral_speed: float | None = None, blinker_lookback: float | None = None,
-            ttc_cap: float | None = None, headway_cap: float | None = None, jobs: int = 1,
+            ttc_cap: float | None = None, headway_cap: float | None = None,
+            lane_width: float | None = None, frame: str | None = None,
+            aborted: str | None = None, lane_change_tail: float | None = None, jobs: int = 1,
             executor: str = "local", scheduler: str | None = None) -> pl.DataFrame:
     """Cut maneuver windows (contract `WINDOWS`) from frames, with features and a split.
 
     `frames` is a frames table, or a frames file, folder or glob that each task reads its own
     part of. Logs are independent (neighbours are looked up within a log), so each log is one
     task for the executor (`jobs` local workers or Dask); only the split is decided over all
-    of them. Unset rule constants (`settle_offset`, `settle_lateral_speed`,
-    `blinker_lookback`, `ttc_cap`, `headway_cap`) come from `configs/default.toml`.
+    of them. Unset settings (`settle_offset`, `settle_lateral_speed`, `blinker_lookback`,
+    `ttc_cap`, `headway_cap`, `lane_width`, `frame`, `aborted`, `lane_change_tail`) come
+    from `configs/default.toml`. Rows come sorted by `window_id`, so the table does not depend
+    on how the logs were split into tasks or files.
     """
     _check(horizon=horizon, dt=dt, stride=stride, test_fraction=test_fraction,
            split_by=split_by, max_gap=max_gap, neighbour_radius=neighbour_radius)
@@ -290,31 +322,55 @@ def segment(frames: pl.DataFrame | str | Path, *, horizon: float, dt: float, str
     opts = segment_options(settle_offset=settle_offset,
                            settle_lateral_speed=settle_lateral_speed,
                            blinker_lookback=blinker_lookback, ttc_cap=ttc_cap,
-                           headway_cap=headway_cap)
+                           headway_cap=headway_cap, lane_width=lane_width, frame=frame,
+                           aborted=aborted, lane_change_tail=lane_change_tail)
+    if opts["frame"] not in ("auto", *window_frame.FRAMES):
+        raise UsageError(f"frame must be auto, road or heading, got {opts['frame']!r}")
+    if opts["aborted"] not in ABORTED:
+        raise UsageError(f"aborted must be one of {', '.join(ABORTED)}, got {opts['aborted']!r}")
+    if not opts["lane_width"] >= 0:
+        raise UsageError(f"lane_width must be >= 0, got {opts['lane_width']}")
     rule = {"dt": dt, "max_gap": max_gap, "neighbour_radius": neighbour_radius,
-            **{k: opts[k] for k in ("settle_offset", "settle_lateral_speed", "blinker_lookback",
-                                    "ttc_cap", "headway_cap")}}
+            **{k: opts[k] for k in RULE_KEYS}}
+    cut = {"horizon": horizon, "stride": stride, **{k: opts[k] for k in WINDOW_KEYS}}
     if isinstance(frames, pl.DataFrame):
         parts: list = frames.partition_by("log_id", maintain_order=True) or [frames]
     else:
         parts = [str(p.absolute()) for p in contracts.resolve_parquet(frames, contracts.FRAMES)]
     found: list[pl.DataFrame | None] = [None] * len(parts)
-    for outcome in tasks(_log_windows, [(p, rule, horizon, stride) for p in parts], ex):
+    for outcome in tasks(_log_windows, [(p, rule, cut) for p in parts], ex):
         part = parts[outcome.index]
         what = part if isinstance(part, str) else f"log {part['log_id'].first()!r}"
         found[outcome.index] = outcome.unwrap(f"segment {what}")
-    windows = pl.concat(found, how="vertical_relaxed")  # type: ignore[arg-type]
+    windows = pl.concat(found, how="vertical_relaxed").sort("window_id")  # type: ignore[arg-type]
     return assign_split(windows, test_fraction=test_fraction, split_by=split_by, seed=seed)
 
 
-def _log_windows(part: pl.DataFrame | str, rule: dict, horizon: float, stride: float
-                 ) -> pl.DataFrame:
+def _log_windows(part: pl.DataFrame | str, rule: dict, cut: dict) -> pl.DataFrame:
     """The windows (no split yet) of one frames table or file, log by log."""
     frames = part if isinstance(part, pl.DataFrame) else \
         contracts.read_table(part, contracts.FRAMES)
     logs = frames.partition_by("log_id", maintain_order=True) if frames.height else [frames]
-    return pl.concat([pick_windows(timeline(f, **rule), horizon=horizon, dt=rule["dt"],
-                                   stride=stride) for f in logs], how="vertical_relaxed")
+    return pl.concat([pick_windows(timeline(f, **rule), dt=rule["dt"], **cut) for f in logs],
+                     how="vertical_relaxed")
+
+
+def windows_metadata(windows: pl.DataFrame, settings: dict) -> dict[str, str]:
+    """The Parquet key-value metadata of a windows file: the `[segment]` settings it was cut
+    with (`ers.segment`, JSON), its frame (`ers.frame`: road, heading or mixed) and the logs
+    whose lanes were derived from positions (`ers.derived_lanes`, a JSON list)."""
+    import json
+
+    keys = ("horizon", "dt", "stride", "test_fraction", "split_by", "max_gap",
+            "neighbour_radius", *RULE_KEYS, *WINDOW_KEYS)
+    opts = segment_options(**{k: settings.get(k) for k in keys})
+    frames = sorted(set(windows[window_frame.FRAME_COLUMN].unique().to_list())) \
+        if window_frame.FRAME_COLUMN in windows.columns and windows.height else []
+    derived = sorted(windows.filter(pl.col("lane_source") == "derived")["log_id"].unique()
+                     .to_list()) if "lane_source" in windows.columns else []
+    return {"ers.segment": json.dumps({k: opts[k] for k in keys}),
+            "ers.frame": frames[0] if len(frames) == 1 else ("mixed" if frames else ""),
+            "ers.derived_lanes": json.dumps(derived)}
 
 
 def _check(*, horizon, dt, stride, test_fraction, split_by, max_gap, neighbour_radius) -> None:
@@ -334,14 +390,29 @@ def _check(*, horizon, dt, stride, test_fraction, split_by, max_gap, neighbour_r
 
 
 def windows_from_timeline(tl: Timeline, *, horizon: float, dt: float, stride: float,
-                          test_fraction: float, split_by: str, seed: int) -> pl.DataFrame:
-    """Pick window starts on a timeline, transform to the ego frame and assign the split."""
-    return assign_split(pick_windows(tl, horizon=horizon, dt=dt, stride=stride),
+                          test_fraction: float, split_by: str, seed: int, **cut) -> pl.DataFrame:
+    """Pick window starts on a timeline, transform to the window frame and assign the split."""
+    return assign_split(pick_windows(tl, horizon=horizon, dt=dt, stride=stride, **cut),
                         test_fraction=test_fraction, split_by=split_by, seed=seed)
 
 
-def pick_windows(tl: Timeline, *, horizon: float, dt: float, stride: float) -> pl.DataFrame:
-    """Window starts on a timeline, transformed to the ego frame; `split` is left null."""
+def pick_windows(tl: Timeline, *, horizon: float, dt: float, stride: float,
+                 frame: str = "auto", aborted: str = "exclude",
+                 lane_change_tail: float | None = None) -> pl.DataFrame:
+    """Window starts on a timeline, transformed to the window frame; `split` is left null.
+
+    `frame`: `road`, `heading`, or `auto` (road where the log has lanes, given or derived).
+    `aborted`: whether windows of blinker episodes without a crossing are `excluded`
+    (`exclude`) or enter the lane_change sets like the others (`lane_change`).
+    `lane_change_tail`: a signalled window starts at the blinker onset, or later so that the
+    crossing lies at least this long before its end (docs/segmentation.md, section 3).
+    """
+    if frame not in ("auto", *window_frame.FRAMES):
+        raise UsageError(f"frame must be auto, road or heading, got {frame!r}")
+    if aborted not in ABORTED:
+        raise UsageError(f"aborted must be one of {', '.join(ABORTED)}, got {aborted!r}")
+    if lane_change_tail is None:
+        lane_change_tail = defaults()["segment"]["lane_change_tail"]
     rows = tl.rows
     n_steps = round(horizon / dt)
     n = rows.height
@@ -362,35 +433,36 @@ def pick_windows(tl: Timeline, *, horizon: float, dt: float, stride: float) -> p
     stride_steps = max(1, round(stride / dt))
     keep_start = np.flatnonzero(fits & clean & (k % stride_steps == 0))
 
-    ep = tl.episodes.filter(pl.col("kind") != "unsignalled")
-    key = rows.select("log_id", "agent_id", "k").with_row_index("_r")
-    on_rows = ep.select("log_id", "agent_id", pl.col("k_onset").alias("k")).join(
-        key, on=["log_id", "agent_id", "k"], how="inner")["_r"].to_numpy().astype(np.int64)
-    change_start = on_rows[fits[on_rows]]
-    dropped = len(on_rows) - len(change_start)
-    if dropped:
-        log.info("%d lane-change onset(s) lack a full %.3g s horizon before a gap or the log "
-                 "end; no window for them", dropped, horizon)
+    change_start, change_dir, change_aborted = _change_starts(
+        tl, rows, fits, n_steps, max(0, round(lane_change_tail / dt)), horizon)
 
     starts = np.concatenate([keep_start, change_start])
     modes = np.array(["lane_keep"] * len(keep_start) + ["lane_change"] * len(change_start))
+    dirs = np.concatenate([np.full(len(keep_start), None, dtype=object),
+                           change_dir.astype(object)])
+    abort = np.concatenate([np.zeros(len(keep_start), dtype=bool), change_aborted])
     order = np.argsort(starts, kind="stable")
-    starts, modes = starts[order], modes[order]
+    starts, modes, dirs, abort = starts[order], modes[order], dirs[order], abort[order]
     if len(starts) == 0:
         return _empty_windows(names)
 
+    picked = rows[starts]
+    source = picked["lane_source"].to_numpy().astype(str)
+    if frame == "auto":
+        use_road = source != "none"
+    else:
+        use_road = np.full(len(starts), frame == "road")
+    heading = rows["heading"].to_numpy()
+    lane_dir = rows["lane_dir"].to_numpy()
+    theta = np.where(use_road, lane_dir[starts], heading[starts])
     grid = starts[:, None] + np.arange(n_steps + 1)[None, :]
     x = rows["x"].to_numpy()
     y = rows["y"].to_numpy()
-    h0 = rows["heading"].to_numpy()[starts][:, None]
-    dx = x[grid] - x[starts][:, None]
-    dy = y[grid] - y[starts][:, None]
-    ex = np.cos(h0) * dx + np.sin(h0) * dy
-    ey = -np.sin(h0) * dx + np.cos(h0) * dy
+    ex, ey = window_frame.to_window(x[grid], y[grid], x[starts][:, None], y[starts][:, None],
+                                    theta[:, None])
     ex[:, 0] = 0.0
     ey[:, 0] = 0.0
 
-    picked = rows[starts]
     t0 = picked["t"].to_numpy()
     decimals = max(2, int(np.ceil(-np.log10(dt) - 1e-9)))
     ids = [f"{lg}/{ag}/{tt:.{decimals}f}" for lg, ag, tt in
@@ -406,13 +478,65 @@ def pick_windows(tl: Timeline, *, horizon: float, dt: float, stride: float) -> p
         pl.Series("y", ey).cast(pl.List(pl.Float64)),
         pl.col("speed").alias("v0"),
         *names,
+        pl.Series("aborted", abort, dtype=pl.Boolean),
+        pl.Series(EXCLUDED_COLUMN, abort & (aborted == "exclude"), dtype=pl.Boolean),
+        pl.Series("direction", dirs.tolist(), dtype=pl.String),
+        pl.Series(window_frame.FRAME_COLUMN, np.where(use_road, "road", "heading"),
+                  dtype=pl.String),
+        pl.Series(window_frame.HEADING_COLUMN,
+                  window_frame.angle_in_window(heading[starts], theta)),
+        pl.col("lane_source"),
     )
     return out
+
+
+def _change_starts(tl: Timeline, rows: pl.DataFrame, fits: np.ndarray, n_steps: int,
+                   tail: int, horizon: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows where lane_change windows start, their direction and whether they are aborted.
+
+    A signalled change starts at its onset `o`, unless its crossing `c` would then fall in the
+    last `tail` steps of the window or beyond it: then at `c - (n_steps - tail)`. If that start
+    runs into a gap or the log end, the latest start that fits is taken, as long as it is not
+    before `o` and the window still holds `c`. An aborted episode starts at its onset.
+    """
+    ep = tl.episodes.filter(pl.col("kind") != "unsignalled")
+    key = rows.select("log_id", "agent_id", "k").with_row_index("_r")
+
+    def row_of(col: str) -> np.ndarray:
+        got = ep.select("log_id", "agent_id", pl.col(col).fill_null(-1).alias("k")).join(
+            key, on=["log_id", "agent_id", "k"], how="left", maintain_order="left")
+        return got["_r"].fill_null(-1).to_numpy().astype(np.int64)
+
+    on_rows, cross_rows = row_of("k_onset"), row_of("k_cross")
+    is_aborted = (ep["kind"] == "aborted").to_numpy()
+    n = len(fits)
+    seg = rows["seg"].to_numpy()
+    start = on_rows.copy()
+    late = (~is_aborted) & (cross_rows >= 0) & (cross_rows - on_rows > n_steps - tail)
+    start[late] = cross_rows[late] - (n_steps - tail)
+    ok = (on_rows >= 0) & (start >= 0)
+    start_c = np.clip(start, 0, max(n - 1, 0))
+    # the latest start that fits in the segment: n_steps before its last row
+    last = np.flatnonzero(np.concatenate([seg[1:] != seg[:-1], [True]]))
+    seg_last = last[np.searchsorted(last, start_c)]
+    latest = seg_last - n_steps
+    need = ok & ~fits[start_c]
+    shifted = np.where(need, np.minimum(start_c, latest), start_c)
+    holds = np.where(is_aborted, True, (cross_rows >= shifted) & (cross_rows <= shifted + n_steps))
+    good = ok & (shifted >= on_rows) & (shifted >= 0) & holds
+    good &= fits[np.clip(shifted, 0, max(n - 1, 0))]
+    dropped = int((~good).sum())
+    if dropped:
+        log.info("%d lane-change onset(s) lack a full %.3g s horizon before a gap or the log "
+                 "end; no window for them", dropped, horizon)
+    return (shifted[good], ep["direction"].to_numpy()[good].astype(str),
+            is_aborted[good])
 
 
 def _empty_windows(names: list[str]) -> pl.DataFrame:
     schema = dict(contracts.WINDOWS.columns)
     schema.update({name: pl.Float64() for name in names})
+    schema.update(WINDOW_EXTRAS)
     return pl.DataFrame(schema=schema)
 
 

@@ -53,7 +53,8 @@ def test_mode_rule_on_hand_built_changes():
     # the crossing is where y passes 3.7 m; the change settles within 0.5 m of 5.55 m
     assert sig["t_onset"] == pytest.approx(10.0)
     assert 12.5 < sig["t_cross"] < 14.5
-    assert sig["t_end"] <= 15.5 + 1e-9
+    # (the lateral speed is a 0.5 s backward difference of positions: it lags by <= 0.25 s)
+    assert sig["t_end"] <= 15.5 + 0.25 + 1e-9
 
     w = cut(df)
     change = w.filter(pl.col("mode") == "lane_change")
@@ -239,3 +240,114 @@ def test_cli_segment_bad_input_exits_2_without_output(ers, tmp_path):
     proc = ers("segment", bad, "-o", out, expect=2)
     assert b"heading" in proc.stderr
     assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# the window frame, long blinker leads, aborted episodes, derived lanes
+
+
+def _tilt_heading(df: pl.DataFrame, rad: float) -> pl.DataFrame:
+    """A heading column biased by `rad` on the ego (a mis-calibrated compass)."""
+    return df.with_columns(heading=pl.when(pl.col("is_ego")).then(pl.col("heading") + rad)
+                           .otherwise(pl.col("heading")))
+
+
+def _max_abs_y(w: pl.DataFrame) -> float:
+    return float(w["y"].list.eval(pl.element().abs().max()).explode().max())
+
+
+def test_road_frame_ignores_a_tilted_heading_and_heading_frame_does_not():
+    df = _tilt_heading(frames(Scene(duration=40, changes=[Change(15, 1)])), math.radians(2))
+    road = cut(df)
+    assert set(road["frame"]) == {"road"}
+    keep = road.filter(pl.col("mode") == "lane_keep")
+    assert _max_abs_y(keep) < 0.05
+    change = road.filter(pl.col("mode") == "lane_change")
+    assert change["y"][0][-1] > 3.0 and change["direction"].to_list() == ["left"]
+    # the start heading in the road frame is the tilt; R(v0) is rotated by it in evaluate
+    assert keep["heading0"].to_numpy() == pytest.approx(math.radians(2), abs=1e-3)
+    heading = cut(df, frame="heading")
+    assert set(heading["frame"]) == {"heading"}
+    assert (heading["heading0"] == 0).all()
+    # 2 degrees over 90 m of a 5 s window at 18 m/s: about 3 m sideways
+    assert _max_abs_y(heading.filter(pl.col("mode") == "lane_keep")) > 2.5
+
+
+@pytest.mark.parametrize("delay", [6.0, 12.0])
+def test_a_long_blinker_lead_still_gives_a_window_holding_the_crossing(delay):
+    # blinker on at 10 s, crossing about delay + 2 s later: beyond the 5 s horizon
+    df = frames(Scene(duration=50, changes=[Change(10, 1, delay=delay)]))
+    tl = timeline(df, **OPTS)
+    sig = tl.episodes.filter(pl.col("kind") == "signalled").row(0, named=True)
+    assert sig["t_onset"] == pytest.approx(10.0)
+    w = cut(df)
+    change = w.filter(pl.col("mode") == "lane_change")
+    assert change.height == 1 and not change["aborted"][0]
+    t0 = change["t0"][0]
+    tail = OPTS["lane_change_tail"]
+    assert t0 <= sig["t_cross"] <= t0 + ARGS["horizon"] - tail + 1e-9
+    assert t0 == pytest.approx(sig["t_cross"] - (ARGS["horizon"] - tail))
+    # the displacement in the window's own frame crosses the lane boundary (1.85 m away)
+    assert max(change["y"][0]) > 1.85
+
+
+def test_aborted_blinker_episodes_are_labelled_and_excluded_by_default():
+    df = frames(Scene(duration=40, changes=[Change(8, 1), Change(25, 0, aborted=True)]))
+    w = cut(df)
+    change = w.filter(pl.col("mode") == "lane_change").sort("t0")
+    assert change["aborted"].to_list() == [False, True]
+    assert change["excluded"].to_list() == [False, True]
+    assert change["direction"].to_list() == ["left", "right"]
+    assert w.filter(pl.col("mode") == "lane_keep")["direction"].null_count() == \
+        w.filter(pl.col("mode") == "lane_keep").height
+    assert contracts.modelled(w).height == w.height - 1
+    paper = cut(df, aborted="lane_change")
+    assert paper["aborted"].sum() == 1 and not paper["excluded"].any()
+    assert contracts.modelled(paper).height == paper.height
+    # tables written before the columns existed are used whole
+    assert contracts.modelled(w.drop("excluded")).height == w.height
+    with pytest.raises(UsageError):
+        cut(df, aborted="maybe")
+    with pytest.raises(UsageError):
+        cut(df, frame="compass")
+
+
+def test_fit_and_evaluate_skip_excluded_windows():
+    from pipelines.ers import fit_sets
+    from pipelines.evaluate import evaluate
+
+    scenes = [Scene(log_id=f"log-{d}", driver_id=f"d{d}", duration=40,
+                    changes=[Change(8, 1), Change(25, 0, aborted=True)]) for d in range(4)]
+    w = cut(many(scenes), test_fraction=0.5)
+    sets, _ = fit_sets(w, alphas=[1.0], method="exact")
+    used = contracts.modelled(w).filter(pl.col("split") == "train")
+    for mode in ("lane_keep", "lane_change"):
+        n = sets.filter(pl.col("mode") == mode)["n_train"][0]
+        assert n == used.filter(pl.col("mode") == mode).height
+    assert w.filter((pl.col("split") == "train") & pl.col("aborted")).height > 0
+    metrics, per_window, _ = evaluate(w, sets)
+    test_ids = set(contracts.modelled(w).filter(pl.col("split") == "test")["window_id"])
+    assert set(per_window["window_id"]) == test_ids
+
+
+def test_lanes_are_derived_from_positions_when_the_log_has_none():
+    df = frames(Scene(duration=50, changes=[Change(10, 1), Change(30, 0)])).with_columns(
+        lane=pl.lit(None, pl.Int32))
+    rotated = _transform(df, 0.5, 300.0, -40.0)
+    tl = timeline(rotated, **OPTS)
+    kinds = tl.episodes["kind"].to_list()
+    assert kinds == ["signalled", "signalled"]
+    assert set(tl.rows["lane_source"]) == {"derived"}
+    w = cut(rotated)
+    change = w.filter(pl.col("mode") == "lane_change").sort("t0")
+    assert change["direction"].to_list() == ["left", "right"]
+    assert change["y"][0][-1] > 3.0 and change["y"][1][-1] < -3.0
+    assert set(w["frame"]) == {"road"}
+    from pipelines.segment import windows_metadata
+
+    meta = windows_metadata(w, OPTS)
+    assert meta["ers.derived_lanes"] == '["log-a"]' and meta["ers.frame"] == "road"
+    # lane_width = 0: one lane, so the blinkers read as aborted, and the heading frame
+    single = cut(rotated, lane_width=0.0)
+    assert (contracts.modelled(single)["mode"] == "lane_keep").all()
+    assert single["aborted"].sum() == 2 and set(single["frame"]) == {"heading"}

@@ -127,7 +127,7 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     if mode is not None and mode not in contracts.MODES:
         raise UsageError(f"unknown mode {mode!r}; expected one of {', '.join(contracts.MODES)}")
     ex = Executor.of(executor, jobs, scheduler)
-    train = windows.filter(pl.col("split") == "train")
+    train = contracts.modelled(windows).filter(pl.col("split") == "train")
     if mode is not None:
         train = train.filter(pl.col("mode") == mode)
     modes = [m for m in contracts.MODES if (train.get_column("mode") == m).any()]

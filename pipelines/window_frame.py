@@ -1,0 +1,60 @@
+"""The window frame: where a trajectory's points live once it is cut into a window.
+
+A window's positions are expressed in a frame fixed at its start: origin at the position at
+`t0`, +x along an angle `theta` (world frame, rad), +y to its left. Which angle is the window's
+`frame` (docs/segmentation.md, section 4):
+
+* `heading`: the vehicle's heading at `t0` (the paper's convention).
+* `road`: the estimated lane direction at the vehicle's position at `t0`, so that `y` is the
+  change of lateral offset and a lane change of one lane width reads `y` = one lane width,
+  whatever the heading noise at the start.
+
+Segment, evaluate, the report and predict all go through this module, so a point, a heading and
+the reachable tube R(v0) are rotated the same way everywhere.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+
+FRAMES = ("road", "heading")
+#: windows column: which frame a window's x, y are in
+FRAME_COLUMN = "frame"
+#: windows column: the vehicle's heading at t0 in the window frame (rad; 0 in the heading frame)
+HEADING_COLUMN = "heading0"
+
+
+def to_window(x: np.ndarray, y: np.ndarray, x0: np.ndarray, y0: np.ndarray,
+              theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points (x, y) into the frame with origin (x0, y0) and +x along `theta`.
+
+    Broadcasts: (n, T+1) points against (n, 1) origins and angles, or any compatible shapes.
+    """
+    c, s = np.cos(theta), np.sin(theta)
+    dx = np.asarray(x, dtype=np.float64) - x0
+    dy = np.asarray(y, dtype=np.float64) - y0
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+def to_world(u: np.ndarray, v: np.ndarray, x0: np.ndarray, y0: np.ndarray,
+             theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse of `to_window`: window-frame points back into the world frame."""
+    c, s = np.cos(theta), np.sin(theta)
+    u = np.asarray(u, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    return x0 + c * u - s * v, y0 + s * u + c * v
+
+
+def angle_in_window(angle: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """A world-frame angle (a heading) in the window frame, wrapped into (-pi, pi]."""
+    d = np.asarray(angle, dtype=np.float64) - theta
+    return np.arctan2(np.sin(d), np.cos(d))
+
+
+def start_headings(windows: pl.DataFrame) -> np.ndarray:
+    """Each window's heading at t0 in its own frame (0 for windows written before the column
+    existed, which are all in the heading frame)."""
+    if HEADING_COLUMN not in windows.columns:
+        return np.zeros(windows.height)
+    return windows[HEADING_COLUMN].fill_null(0.0).to_numpy().astype(np.float64)
