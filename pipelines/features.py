@@ -354,8 +354,9 @@ def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radi
             ok &= i >= 0
             i = np.maximum(i, 0)
             i = np.searchsorted(key, key[i], side="left")  # first of equal s: smallest id
+        ok &= i < len(key)
         i = np.minimum(i, len(key) - 1)
-        ok &= (rank[i] == pos) if len(key) else False
+        ok &= rank[i] == pos
         ok &= (x_sc[i] - x_e) ** 2 + (y_sc[i] - y_e) ** 2 <= radius ** 2
         gap = np.where(ok, np.abs(s_sc[i] - s_e), np.nan)
         out[slot] = (gap, np.where(ok, v_sc[i], np.nan))

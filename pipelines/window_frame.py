@@ -58,3 +58,14 @@ def start_headings(windows: pl.DataFrame) -> np.ndarray:
     if HEADING_COLUMN not in windows.columns:
         return np.zeros(windows.height)
     return windows[HEADING_COLUMN].fill_null(0.0).to_numpy().astype(np.float64)
+
+
+def x_label(windows: pl.DataFrame | None) -> str:
+    """An axis label for the windows' x, saying which frame they are in."""
+    frames = set() if windows is None or FRAME_COLUMN not in windows.columns else \
+        set(windows[FRAME_COLUMN].drop_nulls().unique().to_list())
+    if frames == {"road"}:
+        return "x (m, along the lane at the start)"
+    if frames == {"road", "heading"}:
+        return "x (m, along the lane or the heading at the start)"
+    return "x (m, along the start heading)"

@@ -110,3 +110,37 @@ def test_lane_centres_are_where_the_traffic_drives():
     rows = timeline(frames(s), **OPTS).rows
     assert rows["f_lane_offset"].abs().max() < 1e-6
     assert CENTRES[0] == pytest.approx(1.85)
+
+
+@settings(max_examples=15, deadline=None)
+@given(cars=st.lists(st.tuples(st.floats(-80, 80), st.integers(0, 1), st.floats(5, 35)),
+                     min_size=0, max_size=7), start_lane=st.integers(0, 1))
+def test_neighbour_slots_match_a_brute_force_search(cars, start_lane):
+    """Every slot's gap and speed against the nearest agent found by checking every pair."""
+    from pipelines.features import SLOTS, environment_features, road_frame
+    from pipelines.segment import resample
+
+    s = Scene(duration=3, speed=20.0, start_lane=start_lane,
+              cars=[Car(f"c{i}", x0, lane, v) for i, (x0, lane, v) in enumerate(cars)])
+    lat = road_frame(resample(frames(s), dt=OPTS["dt"], max_gap=OPTS["max_gap"]))
+    ego = lat.filter(pl.col("is_ego")).sort("seg", "k")
+    got = environment_features(ego, lat, dt=OPTS["dt"], neighbour_radius=RADIUS,
+                               ttc_cap=CAP, headway_cap=OPTS["headway_cap"])
+    others = lat.filter(~pl.col("is_ego"))
+    for row in got.iter_rows(named=True):
+        at_k = others.filter(pl.col("k") == row["k"])
+        for slot, rel, ahead in SLOTS:
+            best = None
+            for o in at_k.iter_rows(named=True):
+                ds = o["s"] - row["s"]
+                side = (ds > 0 if rel == 0 else ds >= 0) if ahead else ds < 0
+                if o["lane"] - row["lane"] != rel or not side:
+                    continue
+                cand = (abs(ds), o["agent_id"], o)
+                if best is None or cand[:2] < best[:2]:
+                    best = cand
+            near = best is not None and (best[2]["x"] - row["x"]) ** 2 + \
+                (best[2]["y"] - row["y"]) ** 2 <= RADIUS ** 2
+            assert row[f"f_{slot}_present"] == (1.0 if near else 0.0), (slot, row["k"])
+            if near:
+                assert row[f"f_{slot}_gap"] == pytest.approx(best[0], abs=1e-6)

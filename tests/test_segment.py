@@ -351,3 +351,87 @@ def test_lanes_are_derived_from_positions_when_the_log_has_none():
     single = cut(rotated, lane_width=0.0)
     assert (contracts.modelled(single)["mode"] == "lane_keep").all()
     assert single["aborted"].sum() == 2 and set(single["frame"]) == {"heading"}
+
+
+def _ego_only_mcap(path, scene: Scene, angle: float) -> None:
+    """An MCAP of ego poses and turn signals with no lane index, on a road at `angle`."""
+    import json
+
+    from _scenes import ego_track
+    from mcap.writer import Writer
+
+    track = ego_track(scene)
+    c, s = math.cos(angle), math.sin(angle)
+    x = c * track["x"] - s * track["y"] + 500.0
+    y = s * track["x"] + c * track["y"] - 200.0
+    heading = track["heading"] + angle
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="ers-tests")
+        schema = json.dumps({"type": "object"}).encode()
+        ids = {}
+        for role, topic in (("ego", "/ego/state"), ("signal", "/ego/turn_signal")):
+            sid = w.register_schema(f"ers.{role}", "jsonschema", schema)
+            ids[role] = w.register_channel(topic, "json", sid)
+        for i, t in enumerate(track["t"]):
+            ns = 1_700_000_000 * 1_000_000_000 + round(float(t) * 1e9)
+            stamp = {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+            ego = {"stamp": stamp, "x": float(x[i]), "y": float(y[i]),
+                   "heading": float(heading[i]), "speed": scene.speed}
+            w.add_message(ids["ego"], ns, json.dumps(ego).encode(), ns)
+            sig = {"stamp": stamp, "state": str(track["blinker"][i])}
+            w.add_message(ids["signal"], ns, json.dumps(sig).encode(), ns)
+        w.finish()
+
+
+EGO_ONLY_MAPPING = """
+name = "ego-only"
+format = "mcap"
+[topics.ego]
+topic = "/ego/state"
+t = "stamp"
+x = "x"
+y = "y"
+heading = "heading"
+speed = "speed"
+[topics.signal]
+topic = "/ego/turn_signal"
+t = "stamp"
+blinker = "state"
+[time]
+unit = "ros"
+[ego]
+select = "topic"
+agent_id = "ego"
+[log]
+log_id = "file"
+driver_id = "none"
+[blinker]
+encoding = "string"
+"""
+
+
+def test_cli_finds_lane_changes_in_an_ego_only_mcap_without_lanes(ers, tmp_path):
+    import json
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    scene = Scene(duration=60, changes=[Change(10, 1), Change(35, 0)])
+    _ego_only_mcap(logs / "drive.mcap", scene, angle=-1.1)
+    mapping = tmp_path / "ego-only.toml"
+    mapping.write_text(EGO_ONLY_MAPPING)
+    ers("ingest", logs, "-o", tmp_path / "frames", "--mapping", mapping, "-q")
+    got = pl.read_parquet(sorted((tmp_path / "frames").glob("*.parquet")))
+    assert got["lane"].null_count() == got.height      # the log carries no lane index
+    ers("segment", tmp_path / "frames", "-o", tmp_path / "windows", "-q")
+    w = contracts.read_table(tmp_path / "windows", contracts.WINDOWS)
+    change = w.filter(pl.col("mode") == "lane_change").sort("t0")
+    assert change["direction"].to_list() == ["left", "right"]
+    assert change["t0"].to_list() == pytest.approx([10.0, 35.0])
+    assert change["y"][0][-1] > 3.0 and change["y"][1][-1] < -3.0
+    keep = w.filter(pl.col("mode") == "lane_keep")
+    assert keep.height > 20 and _max_abs_y(keep) < 0.3
+    meta = contracts.read_parquet_metadata(tmp_path / "windows" / "windows.parquet")
+    assert json.loads(meta["ers.derived_lanes"]) == [w["log_id"][0]]
+    assert meta["ers.frame"] == "road"
+    assert json.loads(meta["ers.segment"])["lane_width"] == OPTS["lane_width"]

@@ -61,11 +61,13 @@ def load_run(run_dir: str | Path) -> RunInputs:
     if frames.is_dir() and any(frames.rglob("*.parquet")):
         files = contracts.resolve_parquet(frames, contracts.FRAMES)
         lf = pl.scan_parquet(files)
+        # drivers as the split groups them (a row without a driver stands for its log), and
+        # hours summed over the modelled vehicles, not over logs
         agg = lf.select(pl.len().alias("rows"), pl.col("log_id").n_unique().alias("logs"),
-                        pl.col("driver_id").drop_nulls().n_unique().alias("drivers"),
-                        (pl.col("t").max() - pl.col("t").min()).alias("span")).collect()
-        per_log = lf.group_by("log_id").agg((pl.col("t").max() - pl.col("t").min())
-                                            .alias("d")).collect()
+                        pl.coalesce("driver_id", pl.lit("log:") + pl.col("log_id"))
+                        .n_unique().alias("drivers")).collect()
+        per_log = lf.filter(pl.col("is_ego")).group_by("log_id", "agent_id").agg(
+            (pl.col("t").max() - pl.col("t").min()).alias("d")).collect()
         out.frames_summary = {"rows": int(agg["rows"][0]), "logs": int(agg["logs"][0]),
                               "drivers": int(agg["drivers"][0]),
                               "hours": float(per_log["d"].sum()) / 3600.0,

@@ -16,6 +16,8 @@ from matplotlib.collections import LineCollection, PatchCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch, Rectangle
 
+from pipelines import contracts, window_frame
+
 ORACLE = "#1f77b4"
 PREDICTED = "#ff7f0e"
 BASELINE = "#555555"
@@ -209,8 +211,8 @@ def tubes(sets: pl.DataFrame, mode: str, alphas: list[float], windows: pl.DataFr
             shown.append(best)
     train = None
     if windows is not None:
-        train = windows.filter((pl.col("split") == "train") & (pl.col("mode") == mode)) \
-            .sort("window_id")
+        train = contracts.modelled(windows).filter(
+            (pl.col("split") == "train") & (pl.col("mode") == mode)).sort("window_id")
         if train.height > max_trajectories:
             rng = np.random.default_rng(seed)
             pick = np.sort(rng.choice(train.height, max_trajectories, replace=False))
@@ -255,7 +257,7 @@ def tubes(sets: pl.DataFrame, mode: str, alphas: list[float], windows: pl.DataFr
         kept_txt = f"kept {row['n_kept']}/{row['n_train']}"
         shown_txt = "" if n_rej is None else f", {n_rej} drawn in red"
         ax_xy.set_title(f"alpha = {alpha:g} ({kept_txt}{shown_txt})", fontsize=8)
-        ax_xy.set_xlabel("x (m, along the start heading)")
+        ax_xy.set_xlabel(window_frame.x_label(windows))
         ax_ty.set_xlabel("time since window start (s)")
         if col == 0:
             ax_xy.set_ylabel("y (m, to the left)")

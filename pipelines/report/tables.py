@@ -105,10 +105,11 @@ def dataset(windows: pl.DataFrame | None, frames_summary: dict | None) -> Table:
         rows += [["logs", str(frames_summary["logs"])],
                  ["drivers (frames)", str(frames_summary["drivers"])],
                  ["frames (rows)", str(frames_summary["rows"])],
-                 ["hours of driving", fmt(frames_summary["hours"], 2)]]
+                 ["vehicle-hours of driving (modelled agents)", fmt(frames_summary["hours"], 2)]]
     if windows is not None:
         rows += [["logs with windows", str(windows["log_id"].n_unique())],
-                 ["drivers with windows", str(windows["driver_id"].drop_nulls().n_unique())]]
+                 ["drivers with windows", str(windows.select(pl.coalesce(
+                     "driver_id", pl.lit("log:") + pl.col("log_id")).n_unique()).item())]]
         counts = windows.group_by(["mode", "split"]).len().sort(["mode", "split"])
         for m, s, n in counts.iter_rows():
             rows.append([f"windows: {mode_label(m)}, {s}", str(n)])
