@@ -98,3 +98,59 @@ def test_sets_beat_the_uniform_baseline_on_precision(run_dir):
     m = pl.read_parquet(out / "metrics" / "metrics.parquet").filter(
         (pl.col("alpha") < 1.0) & (pl.col("calibration") == "none"))
     assert (m["precision"] > m["baseline_precision"]).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# `ers run` and the stage-by-stage chain give one answer
+
+STAGED_CONFIG = """
+[run]
+inputs = ["logs"]
+[train]
+classifier = "logreg"
+cv_folds = 2
+[fit]
+alphas = [1.0, 0.8]
+time_limit = 20.0
+[evaluate]
+baseline_draws = 20
+"""
+
+
+def _table(path) -> pl.DataFrame:
+    return pl.read_parquet(path)
+
+
+def test_run_and_the_staged_commands_write_the_same_tables(tmp_path):
+    from conftest import run_ers
+
+    run_ers("simulate", "-o", tmp_path / "logs", "--subjects", "4", "--lane-changes", "40",
+            "--formats", "csv", "-q")
+    conf = tmp_path / "run.toml"
+    conf.write_text(STAGED_CONFIG)
+    run = tmp_path / "run"
+    run_ers("run", conf, "-o", run, "-q", timeout=600)
+    st = tmp_path / "staged"
+    c = ("--config", conf, "-q")
+    run_ers("ingest", tmp_path / "logs", "-o", st / "frames", *c)
+    run_ers("segment", st / "frames", "-o", st / "windows", *c)
+    run_ers("train", st / "windows", "--frames", st / "frames", "-o", st / "intent", *c)
+    run_ers("fit", st / "windows", "-o", st / "sets", *c)
+    run_ers("evaluate", st / "windows", "--sets", st / "sets", "--model", st / "intent",
+            "-o", st / "metrics", *c)
+
+    frames = sorted(p.name for p in (run / "frames").glob("*.parquet"))
+    assert frames and frames == sorted(p.name for p in (st / "frames").glob("*.parquet"))
+    for name in frames:
+        assert _table(run / "frames" / name).equals(_table(st / "frames" / name)), name
+    assert _table(run / "windows/windows.parquet").equals(_table(st / "windows/windows.parquet"))
+    assert (contracts.read_parquet_metadata(run / "windows/windows.parquet")
+            == contracts.read_parquet_metadata(st / "windows/windows.parquet"))
+    a, b = (json.loads((d / "intent/model.json").read_text()) for d in (run, st))
+    assert a == b
+    assert _table(run / "intent/metrics.parquet").equals(_table(st / "intent/metrics.parquet"))
+    for name in ("sets/sets.parquet", "sets/membership.parquet"):
+        assert _table(run / name).drop("seconds", strict=False).equals(
+            _table(st / name).drop("seconds", strict=False)), name
+    for name in ("metrics/metrics.parquet", "metrics/windows.parquet"):
+        assert _table(run / name).equals(_table(st / name)), name
