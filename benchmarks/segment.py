@@ -4,12 +4,16 @@
    frames are a fleet of logs on a straight two-lane road at 10 Hz, one ego and three traffic
    cars per log, ego lane changes every ~40 s (blinker 1.5 s before a 4 s move) and a 4 s gap
    between scenarios.
-2. Intent (with `--frames DIR`, e.g. `ers simulate` + `ers ingest` output): `segment`, then
+2. Full traffic (with `--traffic DIR`, a frames folder of `ers simulate --scenario traffic` +
+   `ers ingest`): every vehicle an ego with its neighbours; the logs are repeated under new
+   log ids until `--traffic-frames` frames (target: 1 million frames < 10 s), segmented log by
+   log as `ers segment` does, with the peak RSS of this process.
+3. Intent (with `--frames DIR`, e.g. `ers simulate` + `ers ingest` output): `segment`, then
    `train_intent` with the frames, on held-out drivers (targets: test accuracy >= 0.9, median
    lead time >= 1.0 s, < 1 false alarm per 10 minutes of lane keeping).
 
     /work/venv/bin/python benchmarks/segment.py [--frames-count 1000000] [--repeat 3]
-        [--frames DIR] [--classifier auto]
+        [--frames DIR] [--classifier auto] [--traffic DIR --traffic-frames 1000000]
 
 Figures go to docs/benchmarks-intent.md with the command that produced them.
 """
@@ -91,6 +95,36 @@ def throughput(n_frames: int, repeat: int) -> dict:
             "frames_per_s": round(df.height / min(times))}
 
 
+def traffic(frames_dir: str, n_frames: int, repeat: int) -> dict:
+    """Segment full-traffic frames (each log repeated under new ids up to `n_frames`)."""
+    import resource
+    import tempfile
+    from pathlib import Path
+
+    base = contracts.read_table(frames_dir, contracts.FRAMES)
+    copies = max(1, math.ceil(n_frames / base.height))
+    opts = segment_options()
+    args = {k: opts[k] for k in ARGS}
+    with tempfile.TemporaryDirectory() as tmp:
+        for c in range(copies):
+            part = base.with_columns(log_id=pl.col("log_id") + f"-copy{c}")
+            for lg, df in part.partition_by("log_id", as_dict=True).items():
+                df.write_parquet(Path(tmp) / f"{lg[0]}.parquet")
+        times = []
+        for _ in range(repeat):
+            start = time.perf_counter()
+            windows = segment(tmp, **args, seed=0)
+            times.append(time.perf_counter() - start)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"frames": base.height * copies, "logs": base["log_id"].n_unique() * copies,
+            "agents_per_log": round(base.group_by("log_id").agg(pl.col("agent_id").n_unique())
+                                    ["agent_id"].mean(), 1),
+            "windows": windows.height, "seconds": [round(t, 3) for t in times],
+            "best_s": round(min(times), 3), "frames_per_s": round(base.height * copies
+                                                                    / min(times)),
+            "peak_rss_mb": round(peak, 1)}
+
+
 def intent(frames_dir: str, classifier: str) -> dict:
     from pipelines.intent import train_intent
 
@@ -119,10 +153,14 @@ def main() -> None:
     ap.add_argument("--frames", default=None, help="frames folder for the intent figures")
     ap.add_argument("--classifier", default="auto")
     ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument("--traffic", default=None, help="frames folder of full traffic")
+    ap.add_argument("--traffic-frames", type=int, default=1_000_000)
     a = ap.parse_args()
     out = {}
     if not a.skip_throughput:
         out["throughput"] = throughput(a.frames_count, a.repeat)
+    if a.traffic:
+        out["traffic"] = traffic(a.traffic, a.traffic_frames, a.repeat)
     if a.frames:
         out["intent"] = intent(a.frames, a.classifier)
     print(json.dumps(out, indent=2, default=str))

@@ -435,3 +435,18 @@ def test_cli_finds_lane_changes_in_an_ego_only_mcap_without_lanes(ers, tmp_path)
     assert json.loads(meta["ers.derived_lanes"]) == [w["log_id"][0]]
     assert meta["ers.frame"] == "road"
     assert json.loads(meta["ers.segment"])["lane_width"] == OPTS["lane_width"]
+
+
+def test_one_file_of_traffic_splits_by_vehicle_driver():
+    """Every vehicle its own driver in one log: the split holds out vehicles, not the log."""
+    cars = [Car(f"v{i}", 25.0 * i, i % 2, 18.0) for i in range(10)]
+    df = frames(Scene(duration=30, cars=cars)).with_columns(
+        is_ego=pl.lit(True),
+        driver_id=pl.when(pl.col("agent_id") == "ego").then(pl.lit("log-a:ego"))
+        .otherwise(pl.lit("log-a:") + pl.col("agent_id")))
+    w = cut(df)
+    assert w["log_id"].n_unique() == 1
+    per = w.group_by("driver_id").agg(pl.col("split").n_unique().alias("n"),
+                                       pl.col("split").first().alias("split"))
+    assert (per["n"] == 1).all() and per.height == 11
+    assert (per["split"] == "test").sum() == round(ARGS["test_fraction"] * 11)
