@@ -27,7 +27,7 @@ import polars as pl
 from pipelines import __version__, contracts
 from pipelines.config import defaults
 from pipelines.errors import InputError, UsageError
-from pipelines.segment import segment_options, split_groups, timeline
+from pipelines.segment import segment_options, split_groups, timeline_by_log
 
 log = logging.getLogger("ers")
 
@@ -326,11 +326,26 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     X_train = probe._matrix(train)
     groups = np.asarray(split_groups(train, "driver").to_list(), dtype=object)
 
+    # The per-step timeline first, before the classifiers fill the heap: its tables are the
+    # largest this stage builds, and only the two step tables are kept.
+    timings: dict[str, float] = {}
+    steps = None
+    tick = time.perf_counter()
+    if frames is not None and test.height:
+        opts = dict(segment_settings or segment_options())
+        opts["dt"] = float(windows["dt"][0])
+        tl = timeline_by_log(frames, **opts, egos=windows.select("log_id", "agent_id"))
+        split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
+        steps = (_Steps(tl, split_of, "train", early_tolerance, max_steps=max_tuning_steps,
+                        seed=seed),
+                 _Steps(tl, split_of, "test", early_tolerance))
+        del tl
+    timings["timeline"] = round(time.perf_counter() - tick, 3)
+
     fit_rows = _subsample(y_train, max_train_samples, seed)
     families = _families(seed)
     names = list(CLASSIFIERS) if classifier == "auto" else [classifier]
     cv_results, best = [], None
-    timings = {}
     for name in names:
         tick = time.perf_counter()
         est, grid = families[name]
@@ -362,14 +377,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
 
     steps_test = None
     tick = time.perf_counter()
-    if frames is not None and test.height:
-        opts = dict(segment_settings or segment_options())
-        opts["dt"] = float(windows["dt"][0])
-        tl = timeline(frames, **opts, egos=windows.select("log_id", "agent_id"))
-        split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
-        steps_train = _Steps(tl, split_of, "train", early_tolerance,
-                             max_steps=max_tuning_steps, seed=seed)
-        steps_test = _Steps(tl, split_of, "test", early_tolerance)
+    if steps is not None:
+        steps_train, steps_test = steps
         oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
                                   y_train[fit_rows], groups[fit_rows], steps_train, cv_folds,
                                   seed)
@@ -513,7 +522,10 @@ class _Steps:
     def __init__(self, tl, split_of: pl.DataFrame, split: str, early_tolerance: float,
                  max_steps: int | None = None, seed: int = 0):
         egos = split_of.filter(pl.col("split") == split).select("log_id", "agent_id")
-        self.rows = tl.rows.join(egos, on=["log_id", "agent_id"], how="semi").sort("seg", "k")
+        keep = ["log_id", "agent_id", "driver_id", "seg", "k", "t", "state",
+                *contracts.feature_columns(tl.rows)]
+        self.rows = tl.rows.select(keep).join(egos, on=["log_id", "agent_id"], how="semi") \
+            .sort("seg", "k")
         if max_steps is not None and self.rows.height > max_steps:
             # whole segments, drawn by seed, so runs and lane changes stay intact
             sizes = self.rows.group_by("seg").len().sort("seg")

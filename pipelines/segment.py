@@ -164,6 +164,23 @@ def timeline(frames: pl.DataFrame, *, dt: float, max_gap: float, neighbour_radiu
     return Timeline(rows, episodes, dt)
 
 
+def timeline_by_log(frames: pl.DataFrame, **kw) -> Timeline:
+    """`timeline` log by log, joined into one (segment numbers stay distinct and increasing):
+    the same rows and maneuvers, with only one log's intermediate tables in memory at once."""
+    parts = frames.partition_by("log_id", maintain_order=True) if frames.height else [frames]
+    rows, episodes, offset = [], [], 0
+    tl = None
+    for part in sorted(parts, key=lambda p: p["log_id"][0] if p.height else ""):
+        tl = timeline(part, **kw)
+        rows.append(tl.rows.with_columns(pl.col("seg") + offset))
+        episodes.append(tl.episodes.with_columns(pl.col("seg") + offset))
+        if tl.rows.height:
+            offset += int(tl.rows["seg"].max()) + 1
+    assert tl is not None
+    return Timeline(pl.concat(rows, how="vertical_relaxed"),
+                    pl.concat(episodes, how="vertical_relaxed"), tl.dt)
+
+
 def _label(ego: pl.DataFrame, *, dt: float, settle_offset: float, settle_lateral_speed: float,
            blinker_lookback: float) -> tuple[np.ndarray, pl.DataFrame]:
     """The state of each ego step and the table of maneuvers (rule: docs/segmentation.md)."""

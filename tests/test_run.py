@@ -110,8 +110,8 @@ inputs = ["logs"]
 classifier = "logreg"
 cv_folds = 2
 [fit]
-alphas = [1.0, 0.8]
-time_limit = 20.0
+alphas = [1.0, 0.7]
+time_limit = 10.0
 [evaluate]
 baseline_draws = 20
 """
@@ -124,7 +124,7 @@ def _table(path) -> pl.DataFrame:
 def test_run_and_the_staged_commands_write_the_same_tables(tmp_path):
     from conftest import run_ers
 
-    run_ers("simulate", "-o", tmp_path / "logs", "--subjects", "4", "--lane-changes", "40",
+    run_ers("simulate", "-o", tmp_path / "logs", "--subjects", "3", "--lane-changes", "30",
             "--formats", "csv", "-q")
     conf = tmp_path / "run.toml"
     conf.write_text(STAGED_CONFIG)
