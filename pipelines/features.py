@@ -3,9 +3,11 @@
 The frames carry no map, so the lane geometry is estimated from the traffic itself (see
 docs/segmentation.md, "Lane geometry"): per log a road axis (principal direction of the
 positions within each stretch an agent drives in one lane, oriented along the mean heading), and
-per lane index a centre line and a direction (the median lateral position and median
-direction of travel, from the positions, of the agents driving in that lane, in 25 m bins along the axis, with a per-lane
-fallback for bins seen by fewer than 5 passages). Every feature is float64 and never NaN: a missing neighbour is a presence flag of 0 with documented sentinel values, so the
+per lane index a centre line and a direction (the median lateral position and the median
+direction of travel, from the positions, of the agents driving in that lane, in 25 m bins along
+the axis, with a per-lane fallback for bins seen by fewer than 5 passages). Logs without lane
+indices get lanes derived from the lateral position. Every feature is float64 and never NaN: a
+missing neighbour is a presence flag of 0 with documented sentinel values, so the
 same columns mean the same thing at every time step and in every log.
 
 The blinker is deliberately not a feature: the paper's theta(e_k, E) infers the mode from the
@@ -81,10 +83,11 @@ def road_frame(lattice: pl.DataFrame, *, lane_width: float = 0.0) -> pl.DataFram
     Adds `s` (m along the road axis), `d` (m to the left of it), `lane` filled where it was null
     (nearest estimated lane centre), `lane_offset` (m left of the lane centre), `heading_rel`
     (rad, heading minus the lane direction), `lane_dir` (rad, world frame: the direction of
-    the lane at the row's position, from the direction of travel), `left_lane` / `right_lane` (1.0 when the lane
-    index next to it is driven by anyone in the log) and `lane_source`: `column` (the log
-    carries lane indices), `derived` (it carries none, and they were derived from `d` with
-    `lane_width`; see `derive_lanes`) or `none` (none, and `lane_width` is 0: one lane).
+    the lane at the row's position, from the direction of travel), `left_lane` /
+    `right_lane` (1.0 when the lane index next to it is driven by anyone in the log) and
+    `lane_source`: `column` (the log carries lane indices), `derived` (it carries none, and
+    they were derived from `d` with `lane_width`; see `derive_lanes`) or `none` (none, and
+    `lane_width` is 0: one lane).
     """
     lat = lattice.with_columns(pl.int_range(pl.len(), dtype=pl.Int64).alias("_row"))
     no_lane = lat.group_by("log_id").agg(pl.col("lane").is_not_null().any().alias("_has"))

@@ -1,15 +1,17 @@
-"""Maneuver windows from frames: resampling, blinker-labelled modes, ego-frame transform, splits.
+"""Maneuver windows from frames: resampling, blinker-labelled modes, the window frame, splits.
 
 The pipeline works on a *lattice*: every agent resampled to the absolute times `k * dt` by linear
 interpolation inside gap-free stretches of its log (a gap longer than `max_gap` starts a new
 segment and is never bridged). Every agent of a log shares the lattice, so neighbours are found
-by joining on `(log_id, k)`, and window ids derived from `k` are stable across reruns.
+per `(log_id, k)`, and window ids derived from `k` are stable across reruns.
 
 Modes follow the rule in docs/segmentation.md: a blinker-signalled lane change is `lane_change`
 from the blinker onset until the vehicle settles in the target lane, and gives exactly one
-`lane_change` window, starting at the onset. `lane_keep` windows start every `stride` seconds
-where the whole horizon is clean lane keeping. Lane changes without a blinker give no window and
-keep every `lane_keep` window away from them.
+`lane_change` window, which holds the crossing (at the onset, or later when the blinker lead is
+long). A blinker episode without a crossing gives an `aborted` window, `excluded` by default.
+`lane_keep` windows start every `stride` seconds where the whole horizon is clean lane keeping.
+Lane changes without a blinker give no window and keep every `lane_keep` window away from them.
+Windows are in the road or the heading frame (`pipelines.window_frame`).
 """
 
 from __future__ import annotations

@@ -111,7 +111,7 @@ classifier = "logreg"
 cv_folds = 2
 [fit]
 alphas = [1.0, 0.7]
-time_limit = 10.0
+method = "greedy"
 [evaluate]
 baseline_draws = 20
 """
@@ -122,6 +122,9 @@ def _table(path) -> pl.DataFrame:
 
 
 def test_run_and_the_staged_commands_write_the_same_tables(tmp_path):
+    """Same inputs and config, same tables (bar `seconds`). The sets are fitted greedily: an
+    exact solve that reaches its time limit returns whatever bound the clock allowed, which
+    no ordering of rows can make repeatable on a loaded machine."""
     from conftest import run_ers
 
     run_ers("simulate", "-o", tmp_path / "logs", "--subjects", "3", "--lane-changes", "30",
