@@ -27,11 +27,18 @@ from ers_cli.options import (
               default=default("ingest", "on_error"), show_default=True,
               help="fail: a bad log stops the run and nothing is written; skip: write the "
                    "others and list the bad ones.")
+@click.option("--accept-motion", "accept_motion", is_flag=True, default=False,
+              help="Keep a mapped heading or speed that disagrees with the motion of the "
+                   "positions (default: an error naming the mapping keys to check).")
+@click.option("--max-decompressed-mb", "max_decompressed_mb", type=click.FloatRange(min=0,
+              min_open=True), default=default("ingest", "max_decompressed_mb"),
+              show_default=True, help="Refuse a compressed input (.csv.gz) that inflates "
+                                      "beyond this many MB.")
 @executor_options
 @common_options("ingest")
 @click.pass_context
-def command(ctx, inputs, output, mapping, format, on_error, executor, scheduler, config_path, seed,
-            jobs, quiet, as_json):
+def command(ctx, inputs, output, mapping, format, on_error, accept_motion, max_decompressed_mb,
+            executor, scheduler, config_path, seed, jobs, quiet, as_json):
     """Read driving logs (files, folders, globs or - for stdin) into frames Parquet.
 
     \b
@@ -41,7 +48,8 @@ def command(ctx, inputs, output, mapping, format, on_error, executor, scheduler,
       ers ingest fleet/ -o out/frames --executor dask --scheduler tcp://head:8786
     """
     s = settings(ctx, "ingest", mapping=mapping, format=format, on_error=on_error, seed=seed,
-                 jobs=jobs, executor=executor, scheduler=scheduler)
+                 jobs=jobs, executor=executor, scheduler=scheduler, accept_motion=accept_motion,
+                 max_decompressed_mb=max_decompressed_mb)
     from pipelines.ingest import ingest
 
     with console(quiet, as_json) as con, con.progress("ingest") as progress:
@@ -50,7 +58,8 @@ def command(ctx, inputs, output, mapping, format, on_error, executor, scheduler,
                          scheduler=s["scheduler"], progress=progress,
                          backwards_tolerance=s["backwards_tolerance"], prefer=s["prefer"],
                          **{k: s[k] for k in ("stream_mb", "chunk_mb", "chunk_rows",
-                                              "bucket_rows", "hold_mb")})
+                                              "bucket_rows", "hold_mb", "accept_motion",
+                                              "max_decompressed_mb")})
         skipped = f", skipped {len(summary['skipped'])}" if summary["skipped"] else ""
         con.result(summary, f"wrote {summary['written']} log(s), {summary['rows']} rows to "
                             f"{summary['output']}{skipped}")

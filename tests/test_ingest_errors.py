@@ -44,7 +44,7 @@ def test_missing_column_lists_what_exists(tmp_path, ers):
     header = [c for c in SIM_HEADER if c != "speed"]
     path = write_csv(tmp_path / "logs" / "a.csv", rows, header)
     line = _fails(ers, tmp_path, path, "--mapping", "sim-csv")
-    assert str(path) in line and "missing column 'speed'" in line and "heading, blinker" in line
+    assert str(path) in line and "missing column 'speed'" in line and "'heading', 'blinker'" in line
 
 
 def test_misnamed_column_is_not_auto_detected_and_presets_are_listed(tmp_path, ers):
@@ -53,7 +53,7 @@ def test_misnamed_column_is_not_auto_detected_and_presets_are_listed(tmp_path, e
     line = _fails(ers, tmp_path, path)
     assert str(path) in line and "sim-csv" in line and "ngsim" in line and "X" in line
     line = _fails(ers, tmp_path, path, "--mapping", "sim-csv")
-    assert "missing column 'x'" in line and ", X," in line
+    assert "missing column 'x'" in line and ", 'X'," in line
 
 
 def test_non_numeric_value_names_the_line(tmp_path, ers):

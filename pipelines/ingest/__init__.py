@@ -11,6 +11,8 @@ A failing run with `on_error="fail"` leaves the folder exactly as it was.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import io
 import itertools
 import logging
 import os
@@ -20,10 +22,14 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
+import polars as pl
+
 from pipelines import config, contracts
 from pipelines.errors import InputError, UsageError
 from pipelines.executor import Executor, Outcome, tasks
 from pipelines.ingest import frames
+from pipelines.ingest._inflate import Inflated, is_gzip
+from pipelines.ingest._show import one_line, show, show_list
 from pipelines.ingest._source import MCAP_MAGIC, Prefixed, Source, resolve_inputs
 from pipelines.ingest.mapping import Mapping, load_mapping, preset_names
 
@@ -32,7 +38,7 @@ __all__ = ["choose_mapping", "ingest", "load_mapping", "preset_names"]
 log = logging.getLogger("ers")
 
 AUTO_PRESETS = {"csv": "sim-csv", "mcap": "sim-mcap"}
-_SIM_TOPIC = "/ego/state"
+GZ_WHOLE_BYTES = 64_000_000  # a gzip CSV inflating to more is read in chunks, whatever stream_mb
 
 
 def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "auto",
@@ -42,7 +48,8 @@ def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "aut
            backwards_tolerance: float | None = None, prefer: str | None = None,
            stream_mb: float | None = None, chunk_mb: float | None = None,
            chunk_rows: int | None = None, bucket_rows: int | None = None,
-           hold_mb: float | None = None) -> dict:
+           hold_mb: float | None = None, accept_motion: bool | None = None,
+           max_decompressed_mb: float | None = None) -> dict:
     """Ingest every log behind `inputs` into `out_dir/<log_id>.parquet`; return a summary.
 
     `inputs` are files, folders (recursive), globs or `-` (stdin). `mapping` is a preset name,
@@ -53,7 +60,9 @@ def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "aut
     A CSV larger than `stream_mb` (read in chunks of `chunk_mb`) or an MCAP log of more than
     `chunk_rows` rows is sorted externally in buckets of `bucket_rows` rows, in bounded
     memory, with the same result (`_chunked`); up to `hold_mb` of its sorted chunks stay
-    in memory instead of on disk.
+    in memory instead of on disk. Unless `accept_motion`, a mapped heading or speed that
+    disagrees with the motion of the positions is an error (`_motion`); a compressed input
+    that inflates beyond `max_decompressed_mb` is refused.
     """
     if on_error not in ("fail", "skip"):
         raise UsageError(f"on_error {on_error!r}: expected fail or skip")
@@ -66,11 +75,16 @@ def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "aut
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: exists and is not a folder")
     chunking = _chunking(stream_mb=stream_mb, chunk_mb=chunk_mb, chunk_rows=chunk_rows,
-                         bucket_rows=bucket_rows, hold_mb=hold_mb)
-    if min(chunking.values()) < 0 or min(chunking["chunk_mb"], chunking["chunk_rows"],
-                                          chunking["bucket_rows"]) <= 0:
-        raise UsageError(f"stream_mb, chunk_mb, chunk_rows and bucket_rows must be positive "
-                         f"(hold_mb not negative): {chunking}")
+                         bucket_rows=bucket_rows, hold_mb=hold_mb,
+                         max_decompressed_mb=max_decompressed_mb)
+    chunking["accept_motion"] = bool(conf["accept_motion"] if accept_motion is None
+                                     else accept_motion)
+    sizes = {k: v for k, v in chunking.items() if k != "accept_motion"}
+    if min(sizes.values()) < 0 or min(sizes["chunk_mb"], sizes["chunk_rows"],
+                                      sizes["bucket_rows"], sizes["max_decompressed_mb"]) <= 0:
+        raise UsageError(f"stream_mb, chunk_mb, chunk_rows, bucket_rows and "
+                         f"max_decompressed_mb must be positive (hold_mb not negative): "
+                         f"{sizes}")
     ex = Executor.of(executor, jobs, scheduler)
     fixed = None if mapping == "auto" else load_mapping(mapping)
     if fixed is not None and fmt != "auto" and fixed.format != fmt:
@@ -91,26 +105,64 @@ def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "aut
 
 
 def choose_mapping(source: Source) -> Mapping:
-    """The simulator preset that fits `source`, or an `InputError` listing the presets."""
+    """The preset that fits `source` (`--mapping auto`), or an `InputError` listing them.
+
+    A CSV fits a preset whose required columns are all in its header; an MCAP one whose
+    required topics are all in its summary. Of several, the most specific wins (the most
+    columns, or topics, matched): a simulator CSV also fits `generic-csv`, but `sim-csv`
+    needs more of its columns. An MCAP without a summary (or stdin) is taken for the
+    simulator's, and the reader then names a missing topic.
+    """
     if source.fmt == "csv":
         from pipelines.ingest._csv import header
 
-        have = header(source)
-        if set(contracts.FRAMES.columns) <= set(have):
-            return load_mapping(AUTO_PRESETS["csv"])
-        raise InputError(f"no preset recognised for this CSV (header: {', '.join(have)}); "
-                         f"choose one with --mapping: {', '.join(preset_names())}, or a "
-                         f"mapping file (docs/mappings.md)", file=source.label)
-    if source.path is None or _has_topic(source.path, _SIM_TOPIC):
+        have = set(header(source))
+        fits = [(len(need), name) for name, need in _preset_needs("csv") if need <= have]
+        if fits:
+            return load_mapping(max(fits, key=lambda f: (f[0], f[1]))[1])
+        raise InputError(f"no preset recognised for this CSV (header: "
+                         f"{show_list(header(source))}); choose one with --mapping: "
+                         f"{', '.join(preset_names())}, or a mapping file (docs/mappings.md)",
+                         file=source.label)
+    topics = None if source.path is None else _topics(source.path)
+    if topics is None:
         return load_mapping(AUTO_PRESETS["mcap"])
-    raise InputError(f"no preset recognised for this MCAP (no {_SIM_TOPIC} topic); choose one "
-                     f"with --mapping: {', '.join(preset_names())}, or a mapping file "
-                     f"(docs/mappings.md)", file=source.label)
+    fits = [(len(need & topics) + len(want & topics), name)
+            for name, (need, want) in _preset_needs("mcap") if need <= topics]
+    if fits:
+        return load_mapping(max(fits, key=lambda f: (f[0], f[1]))[1])
+    raise InputError(f"no preset recognised for this MCAP (topics: "
+                     f"{show_list(sorted(topics)) or 'none'}); choose one with --mapping: "
+                     f"{', '.join(preset_names())}, or a mapping file (docs/mappings.md)",
+                     file=source.label)
 
 
-def _has_topic(path: str, topic: str) -> bool:
-    """Whether the MCAP's summary lists `topic`; files without a summary are given the benefit
-    of the doubt (the reader then reports a missing topic precisely)."""
+@functools.lru_cache(maxsize=4)
+def _preset_needs(fmt: str) -> tuple:
+    """(name, what it needs) of every preset of `fmt`: for CSV the set of columns it must
+    find, for MCAP (required topics, optional topics)."""
+    out = []
+    for name in preset_names():
+        try:
+            m = load_mapping(name)
+        except UsageError:
+            continue
+        if m.format != fmt:
+            continue
+        if fmt == "csv":
+            need = {c for f, c in m.fields.items() if f not in m.optional}
+            need |= {c for c in m.csv_columns() if c not in m.fields.values()}
+            out.append((name, frozenset(need)))
+        else:
+            topics = m.topics.values()
+            out.append((name, (frozenset(t.topic for t in topics if t.required),
+                               frozenset(t.topic for t in topics if not t.required))))
+    return tuple(out)
+
+
+def _topics(path: str) -> set[str] | None:
+    """The topics an MCAP file's summary lists; None for a file without a summary (the
+    reader then reports a missing topic precisely)."""
     from mcap.reader import make_reader
 
     try:
@@ -122,10 +174,10 @@ def _has_topic(path: str, topic: str) -> bool:
     except InputError:
         raise
     except Exception:  # noqa: BLE001
-        return True
+        return None
     if summary is None:
-        return True
-    return any(c.topic == topic for c in summary.channels.values())
+        return None
+    return {c.topic for c in summary.channels.values()}
 
 
 def _one(index: int, source: Source, mapping: Mapping | None, staging: str,
@@ -148,14 +200,20 @@ def _one(index: int, source: Source, mapping: Mapping | None, staging: str,
             stats = _one_mcap(source, spec, path, tolerance, chunking)
         return {"index": index, "stats": stats, "staged": str(path)}
     except (InputError, UsageError) as exc:
-        return {"index": index, "source": source.label, "error": str(exc),
+        return {"index": index, "source": source.label, "error": one_line(str(exc)),
                 "usage": isinstance(exc, UsageError)}
+    except pl.exceptions.PanicException as exc:  # a BaseException: caught by name
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else "no message"
+        return {"index": index, "source": source.label, "usage": False,
+                "error": one_line(f"{source.label}: the reader failed on this file "
+                                  f"(native panic: {first})")}
 
 
 def _chunking(**given) -> dict:
     conf = config.defaults()["ingest"]
     return {k: conf[k] if given.get(k) is None else given[k]
-            for k in ("stream_mb", "chunk_mb", "chunk_rows", "bucket_rows", "hold_mb")}
+            for k in ("stream_mb", "chunk_mb", "chunk_rows", "bucket_rows", "hold_mb",
+                      "max_decompressed_mb", "accept_motion")}
 
 
 def _one_csv(source: Source, spec: Mapping, path: Path, tolerance: float, chunking: dict
@@ -165,14 +223,18 @@ def _one_csv(source: Source, spec: Mapping, path: Path, tolerance: float, chunki
     chunk_bytes = int(chunking["chunk_mb"] * 1e6)
     limit = int(chunking["stream_mb"] * 1e6)
     stream = None
-    if source.path is None and source.data is None:  # stdin: whole if it ends by the limit
+    if is_gzip(source.path if source.data is None else None, source.data):
+        source, stream = _inflate(source, chunking["max_decompressed_mb"],
+                                  min(limit, GZ_WHOLE_BYTES))
+    elif source.path is None and source.data is None:  # stdin: whole if it ends by the limit
         start = source.open().read(limit + 1)
         if len(start) <= limit:
             source = dataclasses.replace(source, data=start)
         else:
             stream = Prefixed(start, sys.stdin.buffer)
     if source.data is not None or (stream is None and os.path.getsize(source.path) <= limit):
-        df, stats = frames.normalise(read_csv(source, spec), spec, backwards_tolerance=tolerance)
+        df, stats = frames.normalise(read_csv(source, spec), spec, backwards_tolerance=tolerance,
+                                     accept_motion=chunking["accept_motion"])
         frames.write_frames(df, path, stats)
         return stats
     from pipelines.ingest._chunked import normalise_chunked
@@ -191,14 +253,32 @@ def _one_csv(source: Source, spec: Mapping, path: Path, tolerance: float, chunki
         return normalise_chunked(reader, spec, backwards_tolerance=tolerance, facts=facts,
                                  tail=tail, dest=path, work=path.parent,
                                  bucket_rows=chunking["bucket_rows"],
-                                 hold_mb=chunking["hold_mb"])
+                                 hold_mb=chunking["hold_mb"],
+                                 accept_motion=chunking["accept_motion"])
 
-    if stream is None and not source.path.endswith(".gz"):
+    if stream is None:
         try:
             return chunked(CsvBatches)
         except Refused as exc:
             log.debug("%s: reading in byte chunks (%s)", source.label, exc)
     return chunked(CsvChunks)
+
+
+def _inflate(source: Source, budget_mb: float, whole: int) -> tuple[Source, Prefixed | None]:
+    """A gzip CSV as a source holding its text when that inflates to at most `whole` bytes,
+    else (the source, a stream of the text) for the chunked reader; never inflated whole.
+    The header line is checked first, so a bomb without line ends stops at once."""
+    from pipelines.ingest._csv import MAX_HEADER, header
+
+    header(source)
+    raw = io.BytesIO(source.data) if source.data is not None else open(source.path, "rb")
+    text = Inflated(raw, source.label, budget_mb)
+    start = text.read(whole + 1)
+    if len(start) <= whole:
+        text.close()
+        return dataclasses.replace(source, data=start), None
+    head = start[: MAX_HEADER + 1]  # stdin's header line, for the reader's plan
+    return dataclasses.replace(source, data=None, head=head), Prefixed(start, text)
 
 
 def _one_mcap(source: Source, spec: Mapping, path: Path, tolerance: float, chunking: dict
@@ -224,7 +304,8 @@ def _mcap_pass(source, spec, path, tolerance, chunking, fast: bool) -> dict:
     second = next(pieces, None) if first is not None else None
     if second is None:  # one chunk: the whole-log path
         df, stats = frames.normalise(reader.raw(first or {}), spec,
-                                     backwards_tolerance=tolerance)
+                                     backwards_tolerance=tolerance,
+                                     accept_motion=chunking["accept_motion"])
         frames.write_frames(df, path, stats)
         return stats
     from pipelines.ingest._chunked import normalise_chunked
@@ -233,7 +314,8 @@ def _mcap_pass(source, spec, path, tolerance, chunking, fast: bool) -> dict:
               for p in itertools.chain([first, second], pieces))
     return normalise_chunked(chunks, spec, backwards_tolerance=tolerance, facts=frames.Facts(),
                              tail=lambda: reader.raw({}), dest=path, work=path.parent,
-                             bucket_rows=chunking["bucket_rows"], hold_mb=chunking["hold_mb"])
+                             bucket_rows=chunking["bucket_rows"], hold_mb=chunking["hold_mb"],
+                             accept_motion=chunking["accept_motion"])
 
 
 def _run_all(sources, mapping, staging, tolerance, on_error, ex, progress,

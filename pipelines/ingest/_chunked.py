@@ -198,7 +198,7 @@ def buckets(agents: dict[str, int], bucket_rows: int) -> list[tuple[str, str]]:
 
 def normalise_chunked(chunks, mapping: Mapping, *, backwards_tolerance: float, facts,
                       tail, dest: Path, work: Path, bucket_rows: int,
-                      hold_mb: float = 0) -> dict:
+                      hold_mb: float = 0, accept_motion: bool = False) -> dict:
     """Write the frames of the log behind `chunks` (an iterable of `Raw` tables in source
     order, each with `_ord`) to `dest`; return its stats like `frames.normalise`.
 
@@ -219,18 +219,20 @@ def normalise_chunked(chunks, mapping: Mapping, *, backwards_tolerance: float, f
             later = None
         except InputError as exc:  # raised after the time check, as the whole-log path does
             later = exc
-        return _pass2(spill, log, mapping, facts, backwards_tolerance, dest, bucket_rows, later)
+        check = frames.motion_check(spill.schema, mapping, accept_motion)
+        return _pass2(spill, log, mapping, facts, backwards_tolerance, dest, bucket_rows, later,
+                      check)
     finally:
         spill.close()
 
 
 def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, dest: Path,
-           bucket_rows: int, later: InputError | None) -> dict:
+           bucket_rows: int, later: InputError | None, check=None) -> dict:
     ego = mapping.ego.agent_id if spill.signals else None
     behind_total, first_bad, parts = 0, None, []
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
     os.close(fd)
-    out = _Frames(tmp, frames.metadata(frames.stats_of(log, mapping, [])))
+    out = _Frames(tmp, frames.metadata(frames.stats_of(log, mapping, [], facts)))
     try:
         for lo, hi in buckets(facts.agents, bucket_rows):
             if lo == hi and facts.agents[lo] > bucket_rows and _in_pieces(spill, lo, mapping,
@@ -238,7 +240,7 @@ def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, d
                 sig = None if ego is None else spill.signal(whole=lo == ego)
                 write = first_bad is None and later is None
                 stats, bad = _agent_in_pieces(spill, lo, sig, log, mapping, facts, bucket_rows,
-                                              tolerance, out if write else None)
+                                              tolerance, out if write else None, check)
                 behind_total += stats["sorted_out_of_order"]
                 if bad is not None and (first_bad is None or bad[0][0] < first_bad[0][0]):
                     first_bad = bad
@@ -264,12 +266,17 @@ def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, d
             done, duplicates = frames.finish(box.pop(), behind, log, mapping)
             done = contracts.validate(done, contracts.FRAMES, "<output>")
             parts.append(frames.part_stats(done, duplicates, behind))
+            if check is not None:
+                check.add(done)
             out.append(done, wait=done.height > bucket_rows)  # a large agent: not two held
             del done
         if behind_total and first_bad is not None:
             raise frames.backwards_error(first_bad[0], log.label, tolerance, first_bad[1])
         if later is not None:
             raise later
+        motion = check.verdict(log.label, mapping) if check is not None else None
+        if motion is not None:
+            raise motion
         if not out.close():
             raise InputError("no data rows", file=log.label)
         with open(tmp, "rb+") as fh:
@@ -279,7 +286,7 @@ def _pass2(spill: _Spill, log: Raw, mapping: Mapping, facts, tolerance: float, d
     finally:
         out.abandon()
         Path(tmp).unlink(missing_ok=True)
-    return frames.stats_of(log, mapping, parts)
+    return frames.stats_of(log, mapping, parts, facts)
 
 
 def _where(df: pl.DataFrame, bad: tuple, log: Raw) -> dict:
@@ -310,7 +317,7 @@ _PIECE_COLUMNS = {"_ego_topic", "heading", "speed", "qx", "qy", "qz", "qw", "vx"
 
 
 def _agent_in_pieces(spill: _Spill, agent: str, sig, log: Raw, mapping: Mapping, facts,
-                     rows: int, tolerance: float, out: _Frames | None
+                     rows: int, tolerance: float, out: _Frames | None, check=None
                      ) -> tuple[dict, tuple | None]:
     """Check one agent `rows` at a time and (into `out`, unless None) finish and append it:
     memory holds a piece, not the agent. Returns its stats as one part and its first row
@@ -341,6 +348,8 @@ def _agent_in_pieces(spill: _Spill, agent: str, sig, log: Raw, mapping: Mapping,
         stats["rows"] += part["rows"]
         stats["dropped_duplicates"] += part["dropped_duplicates"]
         stats["duration_s"] = max(stats["duration_s"], part["duration_s"])
+        if check is not None:
+            check.add(done)
         out.append(done)
 
     for raw in spill.pieces(agent, rows):

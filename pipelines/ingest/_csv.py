@@ -9,37 +9,85 @@ line numbers in the file (the header is line 1).
 from __future__ import annotations
 
 import csv
-import gzip
 import io
+import re
 
 import polars as pl
 
+from pipelines import config
 from pipelines.errors import InputError
+from pipelines.ingest._inflate import Inflated, is_gzip
+from pipelines.ingest._show import show, show_list
 from pipelines.ingest._source import Raw, Source
 from pipelines.ingest.mapping import Mapping
 
 _NUMERIC = ("t", "x", "y", "heading", "speed", "vx", "vy", "qx", "qy", "qz", "qw", "lane")
 
 
+MAX_HEADER = 1 << 20  # bytes of a header line
+MAX_RECORD = 64 << 20  # bytes of one record in the chunked reader
+_BINARY = re.compile(r"[\x00-\x08\x0e-\x1f]")
+
+
+def budget_mb() -> float:
+    return float(config.defaults()["ingest"]["max_decompressed_mb"])
+
+
+def open_csv(source: Source, budget: float | None = None):
+    """A binary stream of the CSV text of a file source, inflated under the budget if gzip."""
+    fh = open(source.path, "rb")
+    if is_gzip(source.path):
+        return Inflated(fh, source.label, budget_mb() if budget is None else budget)
+    return fh
+
+
 def header(source: Source) -> list[str]:
-    """The column names on the first line; an empty file is an `InputError`."""
-    if source.data is not None:
-        first = source.data.split(b"\n", 1)[0]
-        if source.data[:2] == b"\x1f\x8b":
-            first = gzip.decompress(source.data).split(b"\n", 1)[0]
-    elif source.path is None:  # stdin, streamed: its header line was read ahead
-        first = source.head.split(b"\n", 1)[0]
-    else:
-        opener = gzip.open if source.path.endswith(".gz") else open
-        try:
-            with opener(source.path, "rb") as fh:
-                first = fh.readline()
-        except (OSError, EOFError) as exc:
-            raise InputError(f"cannot read CSV ({exc})", file=source.label) from None
+    """The column names on the first line; an empty file, a header of binary bytes or one
+    longer than `MAX_HEADER` is an `InputError`."""
+    try:
+        if source.data is not None:
+            if is_gzip(None, source.data):
+                with Inflated(io.BytesIO(source.data), source.label, budget_mb()) as fh:
+                    first = fh.readline(MAX_HEADER + 1)
+            else:
+                end = source.data.find(b"\n", 0, MAX_HEADER + 1)
+                first = source.data[: end if end >= 0 else MAX_HEADER + 1]
+        elif source.path is None:  # stdin, streamed: its header line was read ahead
+            first = source.head.split(b"\n", 1)[0][: MAX_HEADER + 1]
+        else:
+            with open_csv(source) as fh:
+                first = fh.readline(MAX_HEADER + 1)
+    except OSError as exc:
+        raise InputError(f"cannot read CSV ({exc.strerror or exc})", file=source.label) from None
+    if len(first) > MAX_HEADER:
+        raise InputError(f"the header line is longer than {MAX_HEADER >> 20} MiB: not a CSV "
+                         f"of driving data", file=source.label, row=1)
     text = first.decode("utf-8-sig", errors="replace").strip("\r\n")
     if not text.strip():
         raise InputError("empty file: no header line", file=source.label)
-    return [c.strip() for c in next(csv.reader([text]))]
+    if _BINARY.search(text):
+        raise InputError(f"the header line holds binary bytes ({show(text, 40)}): not a text "
+                         f"CSV (another format, or a damaged file?)", file=source.label, row=1)
+    try:
+        names = next(csv.reader([text]))
+    except csv.Error as exc:
+        raise InputError(f"unreadable header line ({exc})", file=source.label, row=1) from None
+    return [c.strip() for c in names]
+
+
+def check_last_line(tail: bytes, columns: int, line: int, label: str) -> None:
+    """A file that ends inside a line (no final line break) and whose last line has fewer
+    fields than the header was cut short; polars would keep the row with nulls."""
+    if not tail or tail.endswith(b"\n"):
+        return
+    last = tail.rsplit(b"\n", 1)[-1].decode("utf-8", errors="replace").rstrip("\r")
+    try:
+        fields = next(csv.reader([last]), [])
+    except csv.Error:
+        return
+    if 0 < len(fields) < columns:
+        raise InputError(f"the last line is cut short: {len(fields)} of {columns} fields "
+                         f"and no line end (a truncated file?)", file=label, row=line)
 
 
 class _Plan:
@@ -47,20 +95,29 @@ class _Plan:
 
     def __init__(self, source: Source, mapping: Mapping):
         columns = header(source)
+        self.columns = len(columns)
         present = set(columns)
         fields = {}
         for name, col in mapping.fields.items():
             if col in present:
                 fields[name] = col
             elif name not in mapping.optional:
-                raise InputError(f"missing column '{col}' (mapped to {name}); the file has: "
-                                 f"{', '.join(columns)}", file=source.label, column=col)
+                raise InputError(f"missing column {show(col)} (mapped to {name}); the file "
+                                 f"has: {show_list(columns)}", file=source.label, column=col)
         extra = [c for c in mapping.csv_columns() if c not in mapping.fields.values()]
         for col in extra:
             if col not in present:
-                raise InputError(f"missing column '{col}'; the file has: {', '.join(columns)}",
-                                 file=source.label, column=col)
+                raise InputError(f"missing column {show(col)}; the file has: "
+                                 f"{show_list(columns)}", file=source.label, column=col)
+        for col in [*fields.values(), *extra]:
+            at = [i + 1 for i, c in enumerate(columns) if c == col]
+            if len(at) > 1:
+                raise InputError(f"column {show(col)} appears {len(at)} times in the header "
+                                 f"(fields {', '.join(map(str, at))}); which one is meant is "
+                                 f"unclear: rename or remove the others", file=source.label,
+                                 row=1, column=col)
         self.fields = fields
+        self.driver = mapping.driver_id.arg if mapping.driver_id.kind == "column" else None
         self.wanted = list(dict.fromkeys([*fields.values(), *extra]))
         self.types = {col: pl.String() for col in self.wanted}
         for name, col in fields.items():
@@ -79,12 +136,14 @@ class _Plan:
 
     def frame(self, df: pl.DataFrame, ego: pl.Series | None) -> pl.DataFrame:
         """The mapped fields under their frame names; `ego` is the parsed is_ego column (when
-        the mapping takes the ego from a column)."""
+        the mapping takes the ego from a column); a `column:` driver id is read row by row."""
         out = {name: df.get_column(col) for name, col in self.fields.items()}
         if "agent_id" not in out:
             out["agent_id"] = pl.Series("agent_id", ["0"] * df.height)
         if ego is not None:
             out["is_ego"] = ego
+        if self.driver is not None:
+            out["driver_id"] = df.get_column(self.driver)
         return pl.DataFrame([s.alias(name) for name, s in out.items()])
 
 
@@ -95,6 +154,7 @@ def read_csv(source: Source, mapping: Mapping) -> Raw:
     df = plan.parse(src, source)
     if df.height == 0:
         raise InputError("no data rows below the header", file=source.label)
+    check_last_line(_tail(source), plan.columns, df.height + 1, source.label)
     ego = None
     if mapping.ego.select == "column":
         col = df.get_column(mapping.ego.column)
@@ -103,10 +163,20 @@ def read_csv(source: Source, mapping: Mapping) -> Raw:
             raise _bool_error(col, bad, source, 2)
     frame = plan.frame(df, ego)
     log_id = _per_log(df, mapping.log_id, source, "log_id")
-    driver_id = _per_log(df, mapping.driver_id, source, "driver_id")
+    driver_id = None if plan.driver is not None else source.resolve_ref(mapping.driver_id)
     return Raw(frame=frame, label=source.label, log_id=log_id, driver_id=driver_id,
                fields=frozenset(frame.columns), row_base=2,
                t_unit=mapping.time_unit)
+
+
+def _tail(source: Source, size: int = 1 << 16) -> bytes:
+    """The last bytes of a (plain) CSV source."""
+    if source.data is not None:
+        return source.data[-size:]
+    with open(source.path, "rb") as fh:
+        fh.seek(0, 2)
+        fh.seek(max(0, fh.tell() - size))
+        return fh.read()
 
 
 class CsvChunks:
@@ -131,39 +201,43 @@ class CsvChunks:
 
     def __iter__(self):
         source, mapping = self.source, self.mapping
-        per_log = {what: _PerLog(ref, source, what, self.facts)
-                   for what, ref in (("log_id", mapping.log_id),
-                                     ("driver_id", mapping.driver_id))}
+        per_log = _trackers(source, mapping, self.facts)
         try:
-            if self.stream is not None:
-                fh = self.stream
-            else:
-                fh = (gzip.open if source.path.endswith(".gz") else open)(source.path, "rb")
-            head = fh.readline()
-        except (OSError, EOFError) as exc:
-            raise InputError(f"cannot read CSV ({exc})", file=source.label) from None
+            fh = self.stream if self.stream is not None else open_csv(source)
+            head = fh.readline(MAX_HEADER + 1)
+        except OSError as exc:
+            raise InputError(f"cannot read CSV ({exc.strerror or exc})",
+                             file=source.label) from None
+        tail = b""
         with fh:
             carry = b""
             while True:
                 try:
                     more = fh.read(self.chunk_bytes)
-                except (OSError, EOFError) as exc:
-                    raise InputError(f"cannot read CSV ({exc})", file=source.label) from None
+                except OSError as exc:
+                    raise InputError(f"cannot read CSV ({exc.strerror or exc})",
+                                     file=source.label) from None
                 buf = carry + more
                 if not more:
                     cut = len(buf)
                 else:
                     cut = _record_end(buf)
                     if cut == 0:  # one record longer than a chunk: read on
+                        if len(buf) > MAX_RECORD:
+                            raise InputError(f"a line longer than {MAX_RECORD >> 20} MiB: not "
+                                             f"a CSV of driving data", file=source.label,
+                                             row=self.rows + 2)
                         carry = buf
                         continue
                 piece, carry = buf[:cut], buf[cut:]
                 if piece and not piece.isspace():
+                    tail = piece[-(1 << 16):]
                     yield self._chunk(head, piece, per_log)
                 if not more:
                     break
         if self.rows == 0:
             raise InputError("no data rows below the header", file=source.label)
+        check_last_line(tail, self.plan.columns, self.rows + 1, source.label)
         self.log_id = per_log["log_id"].value()
         self.driver_id = per_log["driver_id"].value()
 
@@ -209,9 +283,7 @@ class CsvBatches(CsvChunks):
 
     def __iter__(self):
         source, plan = self.source, self.plan
-        per_log = {what: _PerLog(ref, source, what, self.facts)
-                   for what, ref in (("log_id", self.mapping.log_id),
-                                     ("driver_id", self.mapping.driver_id))}
+        per_log = _trackers(source, self.mapping, self.facts)
         try:
             lines = pl.scan_csv(source.path, schema_overrides=plan.types).select(plan.wanted)
             for df in lines.collect_batches(chunk_size=self._batch_rows()):
@@ -222,6 +294,7 @@ class CsvBatches(CsvChunks):
                           ) from None
         if self.rows == 0:
             raise InputError("no data rows below the header", file=source.label)
+        check_last_line(_tail(source), plan.columns, self.rows + 1, source.label)
         self.log_id = per_log["log_id"].value()
         self.driver_id = per_log["driver_id"].value()
 
@@ -249,6 +322,14 @@ def _record_end(buf: bytes) -> int:
     return pos + 1
 
 
+def _trackers(source: Source, mapping: Mapping, facts) -> dict:
+    """The per-log values to track chunk by chunk; a `column:` driver id is read per row."""
+    refs = {"log_id": mapping.log_id, "driver_id": mapping.driver_id}
+    if mapping.driver_id.kind == "column":
+        refs["driver_id"] = None
+    return {what: _PerLog(ref, source, what, facts) for what, ref in refs.items()}
+
+
 class _PerLog:
     """A per-log value (log id, driver id) read from a column chunk by chunk, refusing a
     column that changes, as `_per_log` does for a whole file."""
@@ -258,7 +339,7 @@ class _PerLog:
         self.first = None
 
     def add(self, df: pl.DataFrame, start: int) -> None:
-        if self.ref.kind != "column":
+        if self.ref is None or self.ref.kind != "column":
             return
         col = df.get_column(self.ref.arg)
         if self.first is None:
@@ -270,11 +351,13 @@ class _PerLog:
         if differs.len():
             row = int(differs[0])
             self.facts.note(self.what, start + row, InputError(
-                f"one file must hold one log, but {self.what} changes from {self.first!r} to "
-                f"{col[row]!r}", file=self.source.label, row=start + row + 2,
+                f"one file must hold one log, but {self.what} changes from {show(self.first)} to "
+                f"{show(col[row])}", file=self.source.label, row=start + row + 2,
                 column=self.ref.arg))
 
     def value(self) -> str | None:
+        if self.ref is None:
+            return None
         if self.ref.kind != "column":
             return self.source.resolve_ref(self.ref)
         if self.first is None and self.what != "driver_id":
@@ -298,7 +381,7 @@ def _flags(col: pl.Series) -> tuple[pl.Series, int | None]:
 
 
 def _bool_error(col: pl.Series, i: int, source: Source, row_base: int) -> InputError:
-    return InputError(f"is_ego value {col[i]!r} is not true/false", file=source.label,
+    return InputError(f"is_ego value {show(col[i])} is not true/false", file=source.label,
                       row=i + row_base, column=col.name)
 
 
@@ -312,7 +395,7 @@ def _per_log(df: pl.DataFrame, ref, source: Source, what: str) -> str | None:
         if values.len() > 1:
             row = int((df.get_column(ref.arg) != values[0]).arg_true()[0])
             raise InputError(f"one file must hold one log, but {what} changes from "
-                             f"{values[0]!r} to {values[1]!r}", file=source.label,
+                             f"{show(values[0])} to {show(values[1])}", file=source.label,
                              row=row + 2, column=ref.arg)
         return values[0]
     return source.resolve_ref(ref)
@@ -325,15 +408,19 @@ def _diagnose(src, source: Source, types: dict, exc: Exception, row_base: int = 
     try:
         text = pl.read_csv(src, columns=numeric, infer_schema=False)
     except Exception:  # the file is malformed beyond one value (ragged lines, bad quoting)  # noqa: BLE001
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        return InputError(f"unreadable CSV: {first}", file=source.label)
+        return InputError(f"unreadable CSV: {_first(exc)}", file=source.label)
     for col in numeric:
         s = text.get_column(col).str.strip_chars()
         parsed = s.cast(pl.Float64, strict=False)
         bad = parsed.is_null() & s.is_not_null() & (s != "")
         if bad.any():
             row = int(bad.arg_true()[0])
-            return InputError(f"non-numeric value {s[row]!r}", file=source.label,
+            return InputError(f"non-numeric value {show(s[row])}", file=source.label,
                               row=row + row_base, column=col)
-    first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    return InputError(f"unreadable CSV: {first}", file=source.label)
+    return InputError(f"unreadable CSV: {_first(exc)}", file=source.label)
+
+
+def _first(exc: Exception) -> str:
+    """The first line of a reader's error, shortened (it may quote the file)."""
+    first = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return first if len(first) <= 160 else first[:160] + "..."

@@ -19,6 +19,7 @@ from mcap.stream_reader import StreamReader
 
 from pipelines.errors import InputError
 from pipelines.ingest import _json_batch, _json_typed, _mcap_records
+from pipelines.ingest._show import show
 from pipelines.ingest._source import Raw, Source
 from pipelines.ingest.mapping import TIME_UNITS, Mapping, Topic
 
@@ -146,7 +147,7 @@ class _Columns:
             except (TypeError, ValueError, pl.exceptions.PolarsError):
                 bad = next(i for i, v in enumerate(values) if v is not None and
                            not isinstance(v, (int, float)))
-                raise InputError(f"non-numeric value {values[bad]!r}", file=label,
+                raise InputError(f"non-numeric value {show(values[bad])}", file=label,
                                  offset=cols[-1][bad], column=name) from None
         self.parts.append(pl.DataFrame(series))
         self.count += len(self.rows)
@@ -443,14 +444,14 @@ def _decoder(channel: Channel, schemas, factories, label: str, where: int):
             decode = factory.decoder_for(channel.message_encoding, schema)
         except Exception as exc:  # noqa: BLE001
             raise InputError(f"topic {channel.topic}: unusable schema "
-                             f"{getattr(schema, 'name', '?')!r} ({_first(exc)})", file=label,
+                             f"{show(getattr(schema, 'name', '?'))} ({_first(exc)})", file=label,
                              offset=where) from None
         if decode is not None:
             return decode
     enc = getattr(schema, "encoding", "none")
     raise InputError(f"topic {channel.topic}: unknown message encoding "
-                     f"{channel.message_encoding!r} (schema encoding {enc!r}); ers reads json, "
-                     f"cdr (ROS 2 ros2msg) and protobuf", file=label, offset=where)
+                     f"{show(channel.message_encoding)} (schema encoding {show(enc)}); ers "
+                     f"reads json, cdr (ROS 2 ros2msg) and protobuf", file=label, offset=where)
 
 
 def _first(exc: BaseException) -> str:

@@ -95,11 +95,16 @@ class Prefixed:
             got += len(more)
         return parts[0] if len(parts) == 1 else b"".join(parts)
 
-    def readline(self) -> bytes:
+    def readline(self, limit: int = -1) -> bytes:
+        """One line, or its first `limit` bytes (a line without end cannot fill memory)."""
         end = self._head.find(b"\n", self._pos)
-        if end >= 0:
+        if end >= 0 and (limit < 0 or end + 1 - self._pos <= limit):
             return self._take(end + 1 - self._pos)
-        return self._take(len(self._head)) + self._stream.readline()
+        if 0 <= limit <= len(self._head) - self._pos:
+            return self._take(limit)
+        got = self._take(len(self._head))
+        return got + (self._stream.readline() if limit < 0
+                      else self._stream.readline(limit - len(got)))
 
     def close(self) -> None:
         pass

@@ -16,18 +16,25 @@ import polars as pl
 
 from pipelines import __version__, contracts
 from pipelines.errors import InputError
+from pipelines.ingest._motion import MotionCheck
+from pipelines.ingest._show import show
 from pipelines.ingest._source import Raw
 from pipelines.ingest.mapping import (
     ANGLE_UNITS,
     LENGTH_UNITS,
     SPEED_UNITS,
     TIME_UNITS,
+    MAX_LANES,
     Mapping,
 )
 
 _FLOATS = ("t", "x", "y", "heading", "speed", "vx", "vy", "qx", "qy", "qz", "qw", "lane")
 _REQUIRED = ("agent_id", "t", "x", "y")
 _SAFE_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-=+]*$")
+_IDS = ("agent_id", "driver_id")
+_CONTROL = r"[\x00-\x1f\x7f]"
+MAX_POSITION_M = 1e7  # |x|, |y| at or beyond this (10,000 km) is no position on Earth's roads
+MAX_SPEED = 150.0  # m/s (540 km/h): no road vehicle
 MARKER_KEY = "ers_stage"
 MARKER = "ingest"
 
@@ -53,7 +60,8 @@ class Facts:
     def raise_first(self, keys: list[str]) -> None:
         """Raise the error the whole-log path raises first: kinds in `keys` order, then the
         check of values in the table's column order, then blinkers, then lanes."""
-        checks = [f"{kind}:{c}" for c in self.columns for kind in ("null", "nonfinite")]
+        checks = [f"{kind}:{c}" for c in self.columns
+                  for kind in ("null", "nonfinite", "absurd", "control")]
         for key in [*keys, *checks, "blinker", "lane_int", "lane_low"]:
             if key in self.first:
                 raise self.first[key][1]
@@ -71,7 +79,7 @@ def scan(raw: Raw, mapping: Mapping, facts: Facts) -> None:
     for c in df.columns:
         if c not in facts.columns:
             facts.columns.append(c)
-    _check_values(raw, df, facts, order)
+    _check_values(raw, df, mapping, facts, order)
     if raw.signal is None and "blinker" in df.columns:
         _check_blinker(raw, df, mapping, facts, order)
     if "lane" in df.columns:
@@ -94,9 +102,12 @@ def _orders(df: pl.DataFrame):
     return lambda i: int(ords[int(i)])
 
 
-def normalise(raw: Raw, mapping: Mapping, *, backwards_tolerance: float
-              ) -> tuple[pl.DataFrame, dict]:
-    """The frames table of one log and its counts (rows, agents, dropped, sorted ...)."""
+def normalise(raw: Raw, mapping: Mapping, *, backwards_tolerance: float,
+              accept_motion: bool = False) -> tuple[pl.DataFrame, dict]:
+    """The frames table of one log and its counts (rows, agents, dropped, sorted ...).
+
+    Unless `accept_motion` (or the mapping's), the mapped heading and speed must agree with
+    the motion of the positions (`_motion`)."""
     facts = Facts()
     scan(raw, mapping, facts)
     facts.raise_first([])
@@ -105,10 +116,27 @@ def normalise(raw: Raw, mapping: Mapping, *, backwards_tolerance: float
     if behind and bad is not None:
         raise backwards_error(bad, raw.label, backwards_tolerance, raw.where(bad[3]))
     check_log(raw, mapping, facts, df.columns)
+    check = motion_check(df.columns, mapping, accept_motion)
     box = [df]  # finish takes the only reference, so the unsorted table can go once sorted
     del df
     df, duplicates = finish(box.pop(), behind, raw, mapping)
-    return df, stats_of(raw, mapping, [part_stats(df, duplicates, behind)])
+    if check is not None:
+        check.add(df)
+        exc = check.verdict(raw.label, mapping)
+        if exc is not None:
+            raise exc
+    stats = stats_of(raw, mapping, [part_stats(df, duplicates, behind)], facts)
+    return df, stats
+
+
+def motion_check(columns, mapping: Mapping, accept: bool) -> MotionCheck | None:
+    """The check of the mapped heading and speed against the motion, or None when it is
+    accepted as is (`accept` or the mapping's `accept_motion`)."""
+    if accept or mapping.accept_motion:
+        return None
+    cols = set(columns)
+    return MotionCheck(_given_heading(cols, mapping) is not None,
+                       _given_speed(cols) is not None)
 
 
 def prepare(df: pl.DataFrame, signal: pl.DataFrame | None, raw: Raw, mapping: Mapping,
@@ -172,7 +200,7 @@ def _in_time_order(df: pl.DataFrame) -> bool:
 def backwards_error(bad: tuple, label: str, tolerance: float, where: dict) -> InputError:
     """The error for `time_order`'s first row behind by too much, located by `where`."""
     _, agent, t, _ = bad
-    return InputError(f"time goes backwards for agent {agent!r} by more than the "
+    return InputError(f"time goes backwards for agent {show(agent)} by more than the "
                       f"{tolerance:g} s tolerance (t = {t:.6g} s after a later timestamp)",
                       file=label, **where, column="t")
 
@@ -190,7 +218,7 @@ def check_log(raw: Raw, mapping: Mapping, facts: Facts, columns) -> None:
                              f"{', '.join(agents)}", file=raw.label)
     log_id = raw.log_id
     if not log_id or not _SAFE_ID.match(log_id):
-        raise InputError(f"log id {log_id!r} is not usable as a file name (letters, digits, "
+        raise InputError(f"log id {show(log_id)} is not usable as a file name (letters, digits, "
                          f"_ . - = +)", file=raw.label)
 
 
@@ -207,7 +235,7 @@ def finish(df: pl.DataFrame, behind: int, raw: Raw, mapping: Mapping
     df = df.with_columns(_is_ego(mapping))
     df = df.with_columns(
         pl.lit(raw.log_id, pl.String).alias("log_id"),
-        pl.lit(raw.driver_id, pl.String).alias("driver_id"),
+        _driver(df, raw, mapping),
         *(pl.lit(None, pl.String).alias("blinker") for _ in [0] if "blinker" not in df.columns),
         *(pl.lit(None, pl.Int32).alias("lane") for _ in [0] if "lane" not in df.columns),
     ).select(list(contracts.FRAMES.columns))
@@ -220,9 +248,11 @@ def part_stats(df: pl.DataFrame, duplicates: int, behind: int) -> dict:
             "dropped_duplicates": duplicates, "sorted_out_of_order": behind}
 
 
-def stats_of(raw: Raw, mapping: Mapping, parts: list[dict]) -> dict:
-    """One log's counts from those of its parts (disjoint sets of agents)."""
-    return {
+def stats_of(raw: Raw, mapping: Mapping, parts: list[dict], facts: Facts | None = None
+             ) -> dict:
+    """One log's counts from those of its parts (disjoint sets of agents), and its time
+    origin when `facts` (the whole log's) are given."""
+    return {**time_origin(raw, mapping, facts), 
         "log_id": raw.log_id,
         "source": raw.label,
         "mapping": mapping.name,
@@ -235,14 +265,32 @@ def stats_of(raw: Raw, mapping: Mapping, parts: list[dict]) -> dict:
     }
 
 
+def time_origin(raw: Raw, mapping: Mapping, facts: Facts | None) -> dict[str, str]:
+    """The source timestamp of t = 0: `t_origin` as the source wrote it (in `t_origin_unit`:
+    s, ms, us, ns or frame; MCAP times are ns), and `t_origin_s` the same in seconds, so a
+    window's `t0` maps back to `t_origin_s + t0` (docs/mappings.md)."""
+    if facts is None or facts.t_min is None:
+        return {}
+    low = facts.t_min
+    unit = "ns" if raw.t_unit == "ros" else raw.t_unit
+    if unit == "frame":
+        seconds = low / mapping.rate_hz
+    else:
+        seconds = low * TIME_UNITS[unit]
+    text = str(int(low)) if float(low).is_integer() and abs(low) < 2**63 else repr(float(low))
+    return {"t_origin": text, "t_origin_unit": unit, "t_origin_s": repr(float(seconds))}
+
+
 def metadata(stats: dict) -> dict[str, str]:
-    """Parquet key-value metadata: provenance, the derived-blinker flag, and our marker."""
+    """Parquet key-value metadata: provenance, the derived-blinker flag, the time origin
+    (`time_origin`), and our marker."""
     return {
         MARKER_KEY: MARKER,
         "source": stats["source"],
         "mapping": stats["mapping"],
         "blinker_derived": "true" if stats["blinker_derived"] else "false",
         "ers_version": __version__,
+        **{k: stats[k] for k in ("t_origin", "t_origin_unit", "t_origin_s") if k in stats},
     }
 
 
@@ -261,14 +309,31 @@ def write_frames(df: pl.DataFrame, path, stats: dict) -> None:
 # checks in source order
 
 
-def _check_values(raw: Raw, df: pl.DataFrame, facts: Facts, order) -> None:
+def _limits(mapping: Mapping) -> dict[str, tuple[float, str]]:
+    """Per source column, the magnitude (in source units) at which a value is absurd, and
+    the limit as said in the message: positions of 1e7 m or more, speeds of 150 m/s or more."""
+    length, speed = LENGTH_UNITS[mapping.length_unit], SPEED_UNITS[mapping.speed_unit]
+    out = {c: (MAX_POSITION_M / length, f"|{c}| >= {MAX_POSITION_M:g} m") for c in ("x", "y")}
+    out.update({c: (MAX_SPEED / speed, f"|{c}| >= {MAX_SPEED:g} m/s")
+                for c in ("speed", "vx", "vy")})
+    return out
+
+
+def _check_values(raw: Raw, df: pl.DataFrame, mapping: Mapping, facts: Facts, order) -> None:
     checks = []
+    limits = _limits(mapping)
     for name in df.columns:
         if name in _REQUIRED:
             checks.append(pl.col(name).is_null().alias(f"null:{name}"))
         if name in _FLOATS and df.schema[name].is_float():
             checks.append((pl.col(name).is_nan() | pl.col(name).is_infinite())
                           .fill_null(False).alias(f"nonfinite:{name}"))
+            if name in limits:
+                checks.append((pl.col(name).abs() >= limits[name][0]).fill_null(False)
+                              .alias(f"absurd:{name}"))
+        if name in _IDS and df.schema[name] == pl.String:
+            checks.append(pl.col(name).str.contains(_CONTROL).fill_null(False)
+                          .alias(f"control:{name}"))
     if not checks:
         return
     found = df.select(c.arg_true().first() for c in checks)
@@ -277,11 +342,18 @@ def _check_values(raw: Raw, df: pl.DataFrame, facts: Facts, order) -> None:
         if i is None:
             continue
         kind, name = key.split(":")
+        value = df[name][int(i)]
         if kind == "null":
             exc = InputError("missing value", file=raw.label, **raw.where(i), column=name)
-        else:
-            exc = InputError(f"value {df[name][int(i)]} is not a finite number",
+        elif kind == "nonfinite":
+            exc = InputError(f"value {value} is not a finite number",
                              file=raw.label, **raw.where(i), column=name)
+        elif kind == "absurd":
+            exc = InputError(f"value {value:g} is not plausible ({limits[name][1]}, after the "
+                             f"mapping's units)", file=raw.label, **raw.where(i), column=name)
+        else:
+            exc = InputError(f"{name} {show(value)} holds a control character (NUL, line "
+                             f"break, ...)", file=raw.label, **raw.where(i), column=name)
         facts.note(key, order(i), exc)
 
 
@@ -316,7 +388,7 @@ def _check_blinker(raw: Raw, table: pl.DataFrame, mapping: Mapping, facts: Facts
                 ", ".join(repr(v) for v in sorted({v for vs in spec.values.values()
                                                    for v in vs})))
     facts.note("blinker", order(bad), InputError(
-        f"unknown blinker value {col[bad]!r} for encoding '{spec.encoding}'; expected "
+        f"unknown blinker value {show(col[bad])} for encoding '{spec.encoding}'; expected "
         f"{expected}", file=raw.label, **raw.where(bad, table), column="blinker"))
 
 
@@ -380,11 +452,14 @@ def _join_signal(raw: Raw, mapping: Mapping, df: pl.DataFrame, sig: pl.DataFrame
 
 def _check_lanes(raw: Raw, df: pl.DataFrame, mapping: Mapping, facts: Facts, order) -> None:
     lane = pl.col("lane")
-    bad = df.select((lane != lane.round()).fill_null(False).arg_true().first())[0, 0]
+    wrong = (lane != lane.round()) | ((lane - mapping.lane.first).abs() > MAX_LANES)
+    bad = df.select(wrong.fill_null(False).arg_true().first())[0, 0]
     if bad is not None:
+        value = df["lane"][int(bad)]
+        what = ("is not an integer" if value != round(value) else
+                f"is not a lane number (more than {MAX_LANES} lanes from the first)")
         facts.note("lane_int", order(bad), InputError(
-            f"lane {df['lane'][int(bad)]} is not an integer", file=raw.label,
-            **raw.where(bad), column="lane"))
+            f"lane {value:g} {what}", file=raw.label, **raw.where(bad), column="lane"))
     spec = mapping.lane
     # numbered from the left with a counted width: too high a lane is outside; counted from
     # the data (count = 0) every lane fits, and from the right too low a lane is outside
@@ -553,6 +628,17 @@ def _derive_blinker(lead_time: float) -> pl.Expr:
     ahead = next_t - pl.col("t")
     return (pl.when((ahead > 0) & (ahead <= lead_time)).then(next_side)
             .otherwise(pl.lit("none")).alias("blinker"))
+
+
+def _driver(df: pl.DataFrame, raw: Raw, mapping: Mapping) -> pl.Expr:
+    """`driver_id` per row: read from a column (each value a driver), one per agent (`agent`:
+    `<log_id>:<agent_id>`, unique across logs, as NGSIM and highD reuse vehicle ids in every
+    recording), or one value for the whole log."""
+    if "driver_id" in df.columns:
+        return pl.col("driver_id").cast(pl.String)
+    if mapping.driver_id.kind == "agent":
+        return pl.concat_str(pl.lit(f"{raw.log_id}:"), pl.col("agent_id")).alias("driver_id")
+    return pl.lit(raw.driver_id, pl.String).alias("driver_id")
 
 
 def _is_ego(mapping: Mapping) -> pl.Expr:

@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import copy
 import math
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipelines.config import SOURCES_DIR, load_toml
+from pipelines.config import SOURCES_DIR
 from pipelines.errors import UsageError
+from pipelines.ingest._show import one_line, show
 
 FORMATS = ("csv", "mcap")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "ros": 1e-9, "frame": None}
@@ -27,6 +29,8 @@ BLINKER_ENCODINGS = ("string", "integer", "bitmask", "autoware")
 LANE_NUMBERING = ("right_to_left", "left_to_right")
 EGO_SELECT = ("column", "id", "topic", "all")
 ROLES = ("ego", "objects", "signal")
+MAX_EXTENDS = 32  # mappings chained by `extends`
+MAX_LANES = 1000  # no road has more lanes; a lane number beyond this is an error, not a lane
 
 #: fields a CSV column or an MCAP message path can feed
 STATE_FIELDS = ("x", "y", "heading", "speed", "vx", "vy", "qx", "qy", "qz", "qw", "lane")
@@ -106,6 +110,7 @@ class Mapping:
     ego: Ego = field(default_factory=Ego)
     log_id: Ref = Ref("file")
     driver_id: Ref = Ref("none")
+    accept_motion: bool = False
     origin: str = "<memory>"
 
     def has(self, name: str) -> bool:
@@ -135,31 +140,67 @@ def preset_names() -> list[str]:
 
 def load_mapping(name_or_path: str | Path) -> Mapping:
     """A preset by name (`sim-csv`) or a mapping TOML file, validated."""
-    raw, origin = _load_raw(name_or_path, seen=())
+    raw, origin = _load_raw(str(name_or_path), None, ())
     return parse_mapping(raw, origin)
 
 
-def _load_raw(name_or_path: str | Path, seen: tuple[str, ...]) -> tuple[dict, str]:
-    text = str(name_or_path)
+def _locate(text: str, holder: Path | None) -> Path:
+    """The file behind a mapping reference: a path (inside a mapping, `holder`, relative to
+    that mapping's folder; on the command line, to the current one), else a preset name."""
     path = Path(text)
-    if not path.is_file():
-        preset = SOURCES_DIR / f"{text}.toml"
-        if path.suffix == ".toml" or not preset.is_file():
-            raise UsageError(f"mapping {text!r} is neither a file nor a preset; presets: "
-                             f"{', '.join(preset_names())}")
-        path = preset
-    if str(path.resolve()) in seen:
-        raise UsageError(f"{path}: 'extends' loops back to itself")
-    raw = load_toml(path)
+    if holder is not None and not path.is_absolute():
+        path = holder.parent / path
+    if path.is_file():
+        return path
+    preset = SOURCES_DIR / f"{text}.toml"
+    if path.suffix != ".toml" and "/" not in text and preset.is_file():
+        return preset
+    what = (f"{holder}: extends = {show(text)} is neither a file (looked for {path}) nor a "
+            f"preset" if holder is not None else
+            f"mapping {show(text)} is neither a file nor a preset")
+    raise UsageError(f"{what}; presets: {', '.join(preset_names())}")
+
+
+def _load_raw(text: str, holder: Path | None, seen: tuple[str, ...]) -> tuple[dict, str]:
+    path = _locate(text, holder)
+    key = str(path.resolve())
+    if key in seen:
+        raise UsageError(f"{holder}: 'extends' loops back to {path}")
+    if len(seen) >= MAX_EXTENDS:
+        raise UsageError(f"{holder}: more than {MAX_EXTENDS} mappings chained by 'extends' "
+                         f"(starting at {seen[0]})")
+    raw = read_toml(path)
     base_name = raw.pop("extends", None)
     if base_name is not None:
-        if not isinstance(base_name, str):
-            raise UsageError(f"{path}: 'extends' must be a preset name or file")
-        base, _ = _load_raw(base_name, seen + (str(path.resolve()),))
+        if not isinstance(base_name, str) or not base_name:
+            raise UsageError(f"{path}: 'extends' must be a preset name or a mapping file, "
+                             f"got {show(base_name)}")
+        base, _ = _load_raw(base_name, path, seen + (key,))
         base.pop("name", None)
         raw = _merge(base, raw)
         raw.setdefault("name", path.stem)
     return raw, str(path)
+
+
+def read_toml(path: Path) -> dict:
+    """A mapping file parsed; unreadable, non-UTF-8 or invalid TOML is a one-line
+    `UsageError` naming the file and where in it."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise UsageError(f"{path}: byte offset {exc.start}: not UTF-8 text "
+                         f"({show(data[exc.start:exc.start + 4])}); a mapping is a UTF-8 TOML "
+                         f"file") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(one_line(f"{path}: invalid TOML: {exc}")) from None
+    except RecursionError:
+        raise UsageError(f"{path}: invalid TOML: nested too deeply") from None
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -191,9 +232,9 @@ class _Table:
             value = float(value)
         if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
             names = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
-            raise UsageError(f"{self.origin}: {self.key(key)} must be {names}, got {value!r}")
+            raise UsageError(f"{self.origin}: {self.key(key)} must be {names}, got {show(value)}")
         if choices is not None and value not in choices:
-            raise UsageError(f"{self.origin}: {self.key(key)} = {value!r}; expected one of "
+            raise UsageError(f"{self.origin}: {self.key(key)} = {show(value)}; expected one of "
                              f"{', '.join(map(str, choices))}")
         return value
 
@@ -210,7 +251,7 @@ class _Table:
         if extra:
             known = ", ".join(sorted(self.used))
             where = f" in [{self.where}]" if self.where else ""
-            raise UsageError(f"{self.origin}: unknown mapping key '{extra[0]}'{where}; "
+            raise UsageError(f"{self.origin}: unknown mapping key {show(extra[0])}{where}; "
                              f"known: {known}")
 
 
@@ -222,6 +263,7 @@ def parse_mapping(raw: dict[str, Any], origin: str = "<memory>") -> Mapping:
     if fmt is None:
         raise UsageError(f"{origin}: 'format' is required (csv or mcap)")
     description = top.get("description", "")
+    accept_motion = top.get("accept_motion", False, kind=bool)
 
     fields: dict[str, str] = {}
     topics: dict[str, Topic] = {}
@@ -241,7 +283,7 @@ def parse_mapping(raw: dict[str, Any], origin: str = "<memory>") -> Mapping:
     optional = top.get("optional", [], kind=list)
     for item in optional:
         if item not in CSV_FIELDS:
-            raise UsageError(f"{origin}: 'optional' lists {item!r}, not a field; fields: "
+            raise UsageError(f"{origin}: 'optional' lists {show(item)}, not a field; fields: "
                              f"{', '.join(CSV_FIELDS)}")
 
     time = top.sub("time")
@@ -249,6 +291,9 @@ def parse_mapping(raw: dict[str, Any], origin: str = "<memory>") -> Mapping:
     rate = time.get("rate_hz", None, kind=float)
     if time_unit == "frame" and not rate:
         raise UsageError(f"{origin}: [time] unit = 'frame' needs rate_hz")
+    if rate is not None and not (math.isfinite(rate) and rate > 0):
+        raise UsageError(f"{origin}: [time] rate_hz = {rate!r}; it must be a positive number "
+                         f"of frames per second")
     time.done()
 
     units = top.sub("units")
@@ -268,6 +313,12 @@ def parse_mapping(raw: dict[str, Any], origin: str = "<memory>") -> Mapping:
     lane = Lane(lt.get("numbering", "right_to_left", choices=LANE_NUMBERING),
                 lt.get("first", 0, kind=int), lt.get("count", 0, kind=int))
     lt.done()
+    if not 0 <= lane.count <= MAX_LANES:
+        raise UsageError(f"{origin}: [lane] count = {lane.count}; expected 0 (count from the "
+                         f"log) to {MAX_LANES} lanes")
+    if abs(lane.first) > MAX_LANES:
+        raise UsageError(f"{origin}: [lane] first = {lane.first}; expected a lane number "
+                         f"within +-{MAX_LANES}")
 
     et = top.sub("ego")
     select = et.get("select", "topic" if fmt == "mcap" else "column", choices=EGO_SELECT)
@@ -293,7 +344,8 @@ def parse_mapping(raw: dict[str, Any], origin: str = "<memory>") -> Mapping:
                    optional=frozenset(optional), topics=topics, time_unit=time_unit,
                    rate_hz=rate, length_unit=length, speed_unit=speed, angle_unit=angle,
                    heading_convention=convention, y_sign=float(y_sign), blinker=blinker,
-                   lane=lane, ego=ego, log_id=log_id, driver_id=driver_id, origin=origin)
+                   lane=lane, ego=ego, log_id=log_id, driver_id=driver_id,
+                   accept_motion=accept_motion, origin=origin)
 
 
 def _provides(fmt, fields, topics, name) -> bool:
@@ -365,8 +417,13 @@ def _blinker(table: _Table) -> Blinker:
                   table.get("derive", False, kind=bool),
                   table.get("lead_time", 3.0, kind=float))
     table.done()
-    if out.lead_time < 0:
-        raise UsageError(f"{table.origin}: [blinker] lead_time must be >= 0")
+    if not (math.isfinite(out.lead_time) and out.lead_time >= 0):
+        raise UsageError(f"{table.origin}: [blinker] lead_time must be a number >= 0 "
+                         f"(seconds), got {out.lead_time!r}")
+    for key in ("left_bit", "right_bit"):
+        if not 0 <= getattr(out, key) <= 62:
+            raise UsageError(f"{table.origin}: [blinker] {key} = {getattr(out, key)}; "
+                             f"expected a bit number from 0 to 62")
     return out
 
 
@@ -374,10 +431,13 @@ def _ref(table: _Table, key: str, default: str, fmt: str) -> Ref:
     text = table.get(key, default)
     kind, _, arg = text.partition(":")
     kinds = {"file", "column", "metadata", "value", "none"}
+    if key == "driver_id":
+        kinds.add("agent")
     if kind not in kinds or (kind in ("column", "metadata", "value") and not arg) or \
-            (kind in ("file", "none") and arg):
-        raise UsageError(f"{table.origin}: {table.key(key)} = {text!r}; expected file, none, "
-                         f"column:NAME, metadata:RECORD.KEY or value:TEXT")
+            (kind in ("file", "none", "agent") and arg):
+        extra = ", agent" if key == "driver_id" else ""
+        raise UsageError(f"{table.origin}: {table.key(key)} = {show(text)}; expected file, "
+                         f"none{extra}, column:NAME, metadata:RECORD.KEY or value:TEXT")
     if kind == "column" and fmt != "csv":
         raise UsageError(f"{table.origin}: {table.key(key)}: column: is for CSV mappings")
     if kind == "metadata" and (fmt != "mcap" or "." not in arg):

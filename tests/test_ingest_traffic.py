@@ -1,0 +1,200 @@
+"""Logs of whole traffic (NGSIM, highD, many drivers in one file) through the real CLI."""
+
+from __future__ import annotations
+
+import json
+
+import polars as pl
+import pytest
+from test_ingest_files import read_frames, sim_rows, write_csv, write_sim_mcap
+
+NGSIM_HEADER = ["Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y",
+                "Global_X", "Global_Y", "v_length", "v_Width", "v_Class", "v_Vel", "v_Acc",
+                "Lane_ID", "Preceding", "Following", "Space_Headway", "Time_Headway"]
+HIGHD_HEADER = ["frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity",
+                "xAcceleration", "yAcceleration", "frontSightDistance", "backSightDistance",
+                "dhw", "thw", "ttc", "precedingXVelocity", "precedingId", "followingId",
+                "leftPrecedingId", "leftAlongsideId", "leftFollowingId", "rightPrecedingId",
+                "rightAlongsideId", "rightFollowingId", "laneId"]
+
+
+def ngsim_rows(vehicles: int = 4, steps: int = 30, ft_per_step: float = 5.0) -> list[dict]:
+    """NGSIM-layout rows (10 Hz, feet, ms): vehicle v in lane 1 + v % 3 at 40 + 5v ft/s."""
+    rows = []
+    for k in range(steps):
+        for v in range(1, vehicles + 1):
+            step = ft_per_step + 0.5 * v
+            rows.append({"Vehicle_ID": v, "Frame_ID": k + 1, "Total_Frames": steps,
+                         "Global_Time": 1118846980200 + 100 * k, "Local_X": 6.0 + 12 * (v % 3),
+                         "Local_Y": 20.0 * v + step * k, "Global_X": 0, "Global_Y": 0,
+                         "v_length": 15, "v_Width": 6, "v_Class": 2, "v_Vel": step * 10,
+                         "v_Acc": 0, "Lane_ID": 1 + v % 3, "Preceding": 0, "Following": 0,
+                         "Space_Headway": 0, "Time_Headway": 0})
+    return rows
+
+
+def highd_rows(vehicles: int = 3, frames: int = 50) -> list[dict]:
+    """highD-layout rows (25 Hz, metres, image axes): vehicle v at 20 + 4v m/s."""
+    rows = []
+    for f in range(1, frames + 1):
+        for v in range(1, vehicles + 1):
+            vx = 20.0 + 4 * v
+            row = dict.fromkeys(HIGHD_HEADER, 0)
+            row.update({"frame": f, "id": v, "x": 10.0 * v + vx * f / 25, "y": 20.0 + 3.7 * v,
+                        "xVelocity": vx, "yVelocity": 0.0, "laneId": 2 + v % 2})
+            rows.append(row)
+    return rows
+
+
+def _ingest(ers, src, out, *args, expect=0):
+    proc = ers("ingest", src, "-o", out, "--json", *args, expect=expect)
+    return json.loads(proc.stdout) if expect == 0 else proc
+
+
+# ---------------------------------------------------------------------------------------------
+# drivers per row
+
+
+def test_ngsim_and_highd_presets_give_every_vehicle_its_own_driver(tmp_path, ers):
+    write_csv(tmp_path / "ngsim" / "us101.csv", ngsim_rows(), NGSIM_HEADER)
+    write_csv(tmp_path / "highd" / "01_tracks.csv", highd_rows(), HIGHD_HEADER)
+    _ingest(ers, tmp_path / "ngsim", tmp_path / "f1", "--mapping", "ngsim")
+    _ingest(ers, tmp_path / "highd", tmp_path / "f2", "--mapping", "highd")
+    for out, log in ((tmp_path / "f1", "us101"), (tmp_path / "f2", "01_tracks")):
+        df = read_frames(out)
+        pairs = df.select("agent_id", "driver_id").unique().sort("agent_id")
+        assert pairs["driver_id"].to_list() == [f"{log}:{a}" for a in pairs["agent_id"]]
+        assert pairs.height == df["agent_id"].n_unique() >= 3
+
+
+def _varying_driver_csv(folder, log_id="fleet"):
+    """A sim-layout file whose driver_id changes between agents (one log, three drivers)."""
+    rows = sim_rows(log_id, seconds=4.0, traffic=2)
+    for r in rows:
+        r["driver_id"] = {"ego": "anna", "car0": "ben", "car1": "calm"}[r["agent_id"]]
+    return write_csv(folder / f"{log_id}.csv", rows)
+
+
+@pytest.mark.parametrize("chunked", [False, True])
+def test_a_driver_column_may_vary_within_one_file(tmp_path, ers, chunked):
+    src = _varying_driver_csv(tmp_path / "logs")
+    args = ["--mapping", "sim-csv"]
+    if chunked:
+        conf = tmp_path / "c.toml"
+        conf.write_text("[ingest]\nstream_mb = 0\nchunk_mb = 0.002\nbucket_rows = 30\n")
+        args += ["--config", conf]
+    summary = _ingest(ers, src, tmp_path / "out", *args)
+    assert summary["written"] == 1
+    df = read_frames(tmp_path / "out")
+    drivers = dict(df.select("agent_id", "driver_id").unique().iter_rows())
+    assert drivers == {"ego": "anna", "car0": "ben", "car1": "calm"}
+    assert df["log_id"].unique().to_list() == ["fleet"]
+
+
+def test_a_log_id_column_still_holds_one_log(tmp_path, ers):
+    rows = sim_rows("a", seconds=2.0)
+    rows[-1]["log_id"] = "b"
+    src = write_csv(tmp_path / "logs" / "a.csv", rows)
+    proc = _ingest(ers, src, tmp_path / "out", expect=2)
+    assert "log_id changes from 'a' to 'b'" in proc.stderr.decode()
+
+
+def test_agent_drivers_in_an_mcap_log(tmp_path, ers):
+    write_sim_mcap(tmp_path / "logs", "s1")
+    (tmp_path / "m.toml").write_text('extends = "sim-mcap"\n[log]\ndriver_id = "agent"\n')
+    _ingest(ers, tmp_path / "logs", tmp_path / "out", "--mapping", tmp_path / "m.toml")
+    df = read_frames(tmp_path / "out")
+    drivers = dict(df.select("agent_id", "driver_id").unique().iter_rows())
+    assert drivers == {"ego": "s1:ego", "car0": "s1:car0", "car1": "s1:car1"}
+
+
+def test_agent_is_a_driver_id_only(tmp_path, ers):
+    (tmp_path / "m.toml").write_text('extends = "sim-csv"\n[log]\nlog_id = "agent"\n')
+    src = _varying_driver_csv(tmp_path / "logs")
+    proc = _ingest(ers, src, tmp_path / "out", "--mapping", tmp_path / "m.toml", expect=2)
+    assert "log_id" in proc.stderr.decode() and not (tmp_path / "out").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# the mapped heading and speed against the motion of the positions
+
+
+def _compass_log(folder, agents=3, steps=40):
+    """Cars driving east (+x) at 10 + 2a m/s, heading written as a compass angle in degrees
+    (90 = east) and speed in km/h."""
+    rows = []
+    for k in range(steps):
+        for a in range(agents):
+            v = 10.0 + 2 * a
+            rows.append({"time": round(0.1 * k, 3), "car": f"c{a}", "px": 5.0 * a + v * 0.1 * k,
+                         "py": 3.7 * a, "compass": 90.0, "kmh": v * 3.6})
+    return write_csv(folder / "compass.csv", rows)
+
+
+def _compass_mapping(path, convention=None, speed="km/h", extra=""):
+    units = f'heading = "{convention}"\n' if convention else ""
+    path.write_text(f"""{extra}format = "csv"
+[fields]
+t = "time"
+agent_id = "car"
+x = "px"
+y = "py"
+heading = "compass"
+speed = "kmh"
+[units]
+angle = "deg"
+speed = "{speed}"
+{units}[ego]
+select = "all"
+""")
+    return path
+
+
+@pytest.mark.parametrize("chunked", [False, True])
+def test_a_compass_heading_read_with_the_default_convention_is_refused(tmp_path, ers, chunked):
+    src = _compass_log(tmp_path / "logs")
+    args = ["--mapping", _compass_mapping(tmp_path / "m.toml")]
+    if chunked:
+        (tmp_path / "c.toml").write_text("[ingest]\nstream_mb = 0\nchunk_mb = 0.001\n"
+                                         "bucket_rows = 20\n")
+        args += ["--config", tmp_path / "c.toml"]
+    proc = _ingest(ers, src, tmp_path / "out", *args, expect=2)
+    err = proc.stderr.decode().strip()
+    assert len(err.splitlines()) == 1 and not (tmp_path / "out").exists()
+    assert str(src) in err and "median 90 deg" in err and "agent 'c" in err
+    assert "cw_from_north" in err and "--accept-motion" in err and "column 'heading'" in err
+
+
+def test_the_right_convention_passes_and_accepting_keeps_the_wrong_one(tmp_path, ers):
+    src = _compass_log(tmp_path / "logs")
+    _ingest(ers, src, tmp_path / "ok", "--mapping",
+            _compass_mapping(tmp_path / "ok.toml", "cw_from_north"))
+    assert read_frames(tmp_path / "ok")["heading"].abs().max() == pytest.approx(0.0, abs=1e-9)
+    _ingest(ers, src, tmp_path / "kept", "--mapping", _compass_mapping(tmp_path / "m.toml"),
+            "--accept-motion")
+    assert read_frames(tmp_path / "kept")["heading"].to_list()[0] == pytest.approx(1.5708, 1e-4)
+    _ingest(ers, src, tmp_path / "kept2", "--mapping",
+            _compass_mapping(tmp_path / "m2.toml", extra="accept_motion = true\n"))
+    (tmp_path / "c.toml").write_text("[ingest]\naccept_motion = true\n")
+    _ingest(ers, src, tmp_path / "kept3", "--mapping", tmp_path / "m.toml",
+            "--config", tmp_path / "c.toml")
+
+
+def test_a_speed_unit_read_wrongly_is_refused_with_a_hint(tmp_path, ers):
+    src = _compass_log(tmp_path / "logs")
+    proc = _ingest(ers, src, tmp_path / "out", "--mapping",
+                   _compass_mapping(tmp_path / "m.toml", "cw_from_north", speed="m/s"),
+                   expect=2)
+    err = proc.stderr.decode().strip()
+    assert "median 3.6 x the speed implied" in err and "km/h read as m/s" in err
+    assert "[units] speed (now 'm/s')" in err and not (tmp_path / "out").exists()
+
+
+def test_ngsim_positions_in_metres_read_as_feet_are_refused(tmp_path, ers):
+    rows = ngsim_rows()
+    for r in rows:  # a file converted to metres, still read with the preset's feet
+        r["Local_Y"] *= 0.3048
+    write_csv(tmp_path / "logs" / "us101.csv", rows, NGSIM_HEADER)
+    proc = _ingest(ers, tmp_path / "logs", tmp_path / "out", "--mapping", "ngsim", expect=2)
+    err = proc.stderr.decode()
+    assert "3.28 x" in err and "speed in ft/s read as m/s, or positions in metres" in err
