@@ -198,3 +198,126 @@ def test_ngsim_positions_in_metres_read_as_feet_are_refused(tmp_path, ers):
     proc = _ingest(ers, tmp_path / "logs", tmp_path / "out", "--mapping", "ngsim", expect=2)
     err = proc.stderr.decode()
     assert "3.28 x" in err and "speed in ft/s read as m/s, or positions in metres" in err
+
+
+# ---------------------------------------------------------------------------------------------
+# --mapping auto and paths inside mappings
+
+
+def _foxglove_json(path):
+    from mcap.writer import Writer
+
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("foxglove.PoseInFrame", "jsonschema", b"{}")
+        cid = w.register_channel("/ego/pose", "json", sid)
+        for k in range(20):
+            msg = {"timestamp": {"sec": 1_700_000_000, "nsec": k * 50_000_000},
+                   "frame_id": "map", "pose": {"position": {"x": 1.0 * k, "y": 0.0, "z": 0.0},
+                                               "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}
+            w.add_message(cid, k, json.dumps(msg).encode(), k)
+        w.finish()
+    return path
+
+
+def _preset_file(kind, folder):
+    from test_ingest_files import SIM_HEADER, write_sim_csv
+    from test_ingest_mappings import write_ros2
+
+    folder.mkdir(parents=True, exist_ok=True)
+    if kind == "ngsim":
+        return write_csv(folder / "us101.csv", ngsim_rows(), NGSIM_HEADER)
+    if kind == "highd":
+        return write_csv(folder / "01_tracks.csv", highd_rows(), HIGHD_HEADER)
+    if kind == "generic-csv":
+        rows = [{k: r[k] for k in ("t", "agent_id", "x", "y")} for r in sim_rows()]
+        return write_csv(folder / "plain.csv", rows)
+    if kind == "sim-csv":
+        assert SIM_HEADER
+        return write_sim_csv(folder)
+    if kind == "sim-mcap":
+        return write_sim_mcap(folder)
+    if kind == "ros2-autoware":
+        return write_ros2(folder / "drive.mcap")
+    return _foxglove_json(folder / "fox.mcap")
+
+
+@pytest.mark.parametrize("preset", ["ngsim", "highd", "generic-csv", "sim-csv", "sim-mcap",
+                                    "ros2-autoware", "foxglove"])
+def test_mapping_auto_recognises_every_preset(tmp_path, ers, preset):
+    src = _preset_file(preset, tmp_path / "logs")
+    summary = _ingest(ers, src, tmp_path / "out")  # --mapping auto is the default
+    assert [log["mapping"] for log in summary["logs"]] == [preset]
+    assert summary["rows"] > 0
+
+
+def test_a_file_no_preset_fits_lists_the_presets_escaped(tmp_path, ers):
+    src = tmp_path / "odd.csv"
+    src.write_bytes(b"when,\xffwhere\n1,2\n")
+    err = _ingest(ers, src, tmp_path / "out", expect=2).stderr.decode()
+    assert "no preset recognised" in err and "'when', '\\xffwhere'" in err
+    assert "ngsim" in err and len(err.strip().splitlines()) == 1
+    src.write_bytes(b"when,\x01where\n1,2\n")
+    err = _ingest(ers, src, tmp_path / "out", expect=2).stderr.decode()
+    assert "row 1: the header line holds binary bytes ('when,\\x01where')" in err
+
+
+def test_relative_extends_resolves_against_the_mapping_folder(tmp_path, ers):
+    (tmp_path / "maps" / "base").mkdir(parents=True)
+    (tmp_path / "maps" / "base" / "cars.toml").write_text(
+        'extends = "sim-csv"\n[log]\ndriver_id = "value:someone"\n')
+    (tmp_path / "maps" / "mine.toml").write_text('extends = "base/cars.toml"\n')
+    src = _preset_file("sim-csv", tmp_path / "logs")
+    elsewhere = tmp_path / "cwd"
+    elsewhere.mkdir()
+    from conftest import ROOT
+
+    proc = ers("-h", cwd=ROOT)  # the CLI runs from any folder
+    assert proc.returncode == 0
+    _ingest(ers, src, tmp_path / "out", "--mapping", tmp_path / "maps" / "mine.toml")
+    assert read_frames(tmp_path / "out")["driver_id"].unique().to_list() == ["someone"]
+    (tmp_path / "maps" / "broken.toml").write_text('extends = "base/none.toml"\n')
+    err = _ingest(ers, src, tmp_path / "out2", "--mapping", tmp_path / "maps" / "broken.toml",
+                  expect=2).stderr.decode()
+    assert f"{tmp_path / 'maps' / 'broken.toml'}: extends = 'base/none.toml'" in err
+    assert str(tmp_path / "maps" / "base" / "none.toml") in err
+
+
+# ---------------------------------------------------------------------------------------------
+# the time origin
+
+
+@pytest.mark.parametrize("chunked", [False, True])
+def test_frames_keep_the_source_time_origin(tmp_path, ers, chunked):
+    import pyarrow.parquet as pq
+
+    src = _preset_file("ngsim", tmp_path / "logs")
+    args = ["--mapping", "ngsim"]
+    if chunked:
+        (tmp_path / "c.toml").write_text("[ingest]\nstream_mb = 0\nchunk_mb = 0.002\n")
+        args += ["--config", tmp_path / "c.toml"]
+    _ingest(ers, src, tmp_path / "out", *args)
+    path = tmp_path / "out" / "us101.parquet"
+    meta = {k.decode(): v.decode() for k, v in pq.read_metadata(path).metadata.items()}
+    first = min(r["Global_Time"] for r in ngsim_rows())
+    assert meta["t_origin"] == str(first) and meta["t_origin_unit"] == "ms"
+    assert float(meta["t_origin_s"]) == first / 1000
+    # the documented join back to the source: source time = t_origin_s + t (or t0)
+    df = pl.read_parquet(path).with_columns(
+        (pl.col("t") * 1000 + int(meta["t_origin"])).round().cast(pl.Int64).alias("Global_Time"))
+    src_df = pl.read_csv(src).select(pl.col("Vehicle_ID").cast(pl.String).alias("agent_id"),
+                                     "Global_Time", "v_Vel")
+    joined = df.join(src_df, on=["agent_id", "Global_Time"], how="left")
+    assert joined["v_Vel"].null_count() == 0
+    assert joined["speed"].to_list() == pytest.approx((joined["v_Vel"] * 0.3048).to_list())
+
+
+def test_mcap_time_origin_is_in_nanoseconds(tmp_path, ers):
+    import pyarrow.parquet as pq
+
+    write_sim_mcap(tmp_path / "logs", "s1")
+    _ingest(ers, tmp_path / "logs", tmp_path / "out")
+    meta = pq.read_metadata(tmp_path / "out" / "s1.parquet").metadata
+    assert meta[b"t_origin"] == str(1_700_000_000 * 10**9).encode()
+    assert meta[b"t_origin_unit"] == b"ns" and float(meta[b"t_origin_s"]) == 1.7e9

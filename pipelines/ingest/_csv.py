@@ -62,7 +62,7 @@ def header(source: Source) -> list[str]:
     if len(first) > MAX_HEADER:
         raise InputError(f"the header line is longer than {MAX_HEADER >> 20} MiB: not a CSV "
                          f"of driving data", file=source.label, row=1)
-    text = first.decode("utf-8-sig", errors="replace").strip("\r\n")
+    text = first.decode("utf-8-sig", errors="backslashreplace").strip("\r\n")
     if not text.strip():
         raise InputError("empty file: no header line", file=source.label)
     if _BINARY.search(text):
