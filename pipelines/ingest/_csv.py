@@ -18,7 +18,7 @@ from pipelines import config
 from pipelines.errors import InputError
 from pipelines.ingest._inflate import Inflated, is_gzip
 from pipelines.ingest._show import show, show_list
-from pipelines.ingest._source import Raw, Source
+from pipelines.ingest._source import MCAP_MAGIC, Raw, Source
 from pipelines.ingest.mapping import Mapping
 
 _NUMERIC = ("t", "x", "y", "heading", "speed", "vx", "vy", "qx", "qy", "qz", "qw", "lane")
@@ -62,9 +62,12 @@ def header(source: Source) -> list[str]:
     if len(first) > MAX_HEADER:
         raise InputError(f"the header line is longer than {MAX_HEADER >> 20} MiB: not a CSV "
                          f"of driving data", file=source.label, row=1)
+    if first.startswith(MCAP_MAGIC[:5]):
+        raise InputError("this is an MCAP file, not a CSV: give it an MCAP mapping (or "
+                         "--mapping auto)", file=source.label, offset=0)
     text = first.decode("utf-8-sig", errors="backslashreplace").strip("\r\n")
     if not text.strip():
-        raise InputError("empty file: no header line", file=source.label)
+        raise InputError("empty file: no header line", file=source.label, row=1)
     if _BINARY.search(text):
         raise InputError(f"the header line holds binary bytes ({show(text, 40)}): not a text "
                          f"CSV (another format, or a damaged file?)", file=source.label, row=1)
@@ -103,12 +106,13 @@ class _Plan:
                 fields[name] = col
             elif name not in mapping.optional:
                 raise InputError(f"missing column {show(col)} (mapped to {name}); the file "
-                                 f"has: {show_list(columns)}", file=source.label, column=col)
+                                 f"has: {show_list(columns)}", file=source.label, row=1,
+                                 column=col)
         extra = [c for c in mapping.csv_columns() if c not in mapping.fields.values()]
         for col in extra:
             if col not in present:
                 raise InputError(f"missing column {show(col)}; the file has: "
-                                 f"{show_list(columns)}", file=source.label, column=col)
+                                 f"{show_list(columns)}", file=source.label, row=1, column=col)
         for col in [*fields.values(), *extra]:
             at = [i + 1 for i, c in enumerate(columns) if c == col]
             if len(at) > 1:
