@@ -73,6 +73,10 @@ FRAMES = Contract(
     allowed={"blinker": BLINKERS},
     sort_by=("log_id", "agent_id", "t"),
 )
+# frames files also carry key-value metadata (pipelines/ingest/frames.py `metadata`): ers_stage,
+# source, mapping, blinker_derived, ers_version and, added for issue 14, the time origin
+# t_origin / t_origin_unit / t_origin_s (the source timestamp of t = 0). driver_id may vary
+# within one log (a driver per vehicle).
 
 WINDOWS = Contract(
     "windows",

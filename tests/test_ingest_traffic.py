@@ -290,8 +290,6 @@ def test_relative_extends_resolves_against_the_mapping_folder(tmp_path, ers):
 
 @pytest.mark.parametrize("chunked", [False, True])
 def test_frames_keep_the_source_time_origin(tmp_path, ers, chunked):
-    import pyarrow.parquet as pq
-
     src = _preset_file("ngsim", tmp_path / "logs")
     args = ["--mapping", "ngsim"]
     if chunked:
@@ -299,7 +297,7 @@ def test_frames_keep_the_source_time_origin(tmp_path, ers, chunked):
         args += ["--config", tmp_path / "c.toml"]
     _ingest(ers, src, tmp_path / "out", *args)
     path = tmp_path / "out" / "us101.parquet"
-    meta = {k.decode(): v.decode() for k, v in pq.read_metadata(path).metadata.items()}
+    meta = pl.read_parquet_metadata(path)  # as docs/mappings.md shows
     first = min(r["Global_Time"] for r in ngsim_rows())
     assert meta["t_origin"] == str(first) and meta["t_origin_unit"] == "ms"
     assert float(meta["t_origin_s"]) == first / 1000

@@ -252,7 +252,7 @@ def stats_of(raw: Raw, mapping: Mapping, parts: list[dict], facts: Facts | None 
              ) -> dict:
     """One log's counts from those of its parts (disjoint sets of agents), and its time
     origin when `facts` (the whole log's) are given."""
-    return {**time_origin(raw, mapping, facts), 
+    return {
         "log_id": raw.log_id,
         "source": raw.label,
         "mapping": mapping.name,
@@ -262,6 +262,7 @@ def stats_of(raw: Raw, mapping: Mapping, parts: list[dict], facts: Facts | None 
         "dropped_duplicates": sum(p["dropped_duplicates"] for p in parts),
         "sorted_out_of_order": sum(p["sorted_out_of_order"] for p in parts),
         "blinker_derived": bool(mapping.blinker.derive),
+        **time_origin(raw, mapping, facts),
     }
 
 
