@@ -229,3 +229,12 @@ def test_decompressed_size_budget(tmp_path, ers):
     assert "more than 0.02 MB" in line and "--max-decompressed-mb" in line
     assert "max_decompressed_mb" in line
     ers("ingest", path, "-o", tmp_path / "ok", "--max-decompressed-mb", "5")
+
+
+def test_latin1_bytes_name_their_line_and_offset(tmp_path, ers):
+    src = tmp_path / "latin.csv"
+    data = b"t,agent_id,x,y\n0,a,1,2\n0.1,caf\xe9,2,2\n"
+    src.write_bytes(data)
+    line = refused(ers, tmp_path, src, "--mapping", "generic-csv", where="row 3")
+    at = data.index(b"\xe9")
+    assert f"'\\xe9,2,' at byte offset {at}" in line

@@ -260,7 +260,7 @@ def test_a_file_no_preset_fits_lists_the_presets_escaped(tmp_path, ers):
     assert "ngsim" in err and len(err.strip().splitlines()) == 1
     src.write_bytes(b"when,\x01where\n1,2\n")
     err = _ingest(ers, src, tmp_path / "out", expect=2).stderr.decode()
-    assert "row 1: the header line holds binary bytes ('when,\\x01where')" in err
+    assert "row 1: the header line holds binary bytes ('when,\\x01where\\n')" in err
 
 
 def test_relative_extends_resolves_against_the_mapping_folder(tmp_path, ers):

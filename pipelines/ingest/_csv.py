@@ -8,6 +8,7 @@ line numbers in the file (the header is line 1).
 
 from __future__ import annotations
 
+import codecs
 import csv
 import io
 import re
@@ -69,7 +70,8 @@ def header(source: Source) -> list[str]:
     if not text.strip():
         raise InputError("empty file: no header line", file=source.label, row=1)
     if _BINARY.search(text):
-        raise InputError(f"the header line holds binary bytes ({show(text, 40)}): not a text "
+        raise InputError(f"the header line holds binary bytes ({show(first, 40, ascii=True)}): "
+                         f"not a text "
                          f"CSV (another format, or a damaged file?)", file=source.label, row=1)
     try:
         names = next(csv.reader([text]))
@@ -408,6 +410,13 @@ def _per_log(df: pl.DataFrame, ref, source: Source, what: str) -> str | None:
 def _diagnose(src, source: Source, types: dict, exc: Exception, row_base: int = 2
               ) -> InputError:
     """Find the first line whose value polars could not parse, re-reading columns as text."""
+    if "utf-8" in str(exc).lower():
+        found = _bad_utf8(src)
+        if found is not None:
+            line, offset, bad = found
+            return InputError(f"not UTF-8 text ({show(bad, ascii=True)} at byte offset "
+                              f"{offset}); save the file as UTF-8", file=source.label,
+                              row=line + row_base - 2)
     numeric = [c for c, t in types.items() if t == pl.Float64()]
     try:
         text = pl.read_csv(src, columns=numeric, infer_schema=False)
@@ -422,6 +431,28 @@ def _diagnose(src, source: Source, types: dict, exc: Exception, row_base: int = 
             return InputError(f"non-numeric value {show(s[row])}", file=source.label,
                               row=row + row_base, column=col)
     return InputError(f"unreadable CSV: {_first(exc)}", file=source.label)
+
+
+def _bad_utf8(src) -> tuple[int, int, bytes] | None:
+    """(line, byte offset, the bytes) of the first invalid UTF-8 in a CSV path or buffer."""
+    fh = open(src, "rb") if isinstance(src, str) else src
+    decoder = codecs.getincrementaldecoder("utf-8")()
+    offset = lines = 0
+    try:
+        fh.seek(0)
+        while block := fh.read(1 << 20):
+            try:
+                decoder.decode(block)
+            except UnicodeDecodeError as exc:
+                at = exc.start - len(decoder.getstate()[0])  # bytes held from the block before
+                lines += block.count(b"\n", 0, max(at, 0))
+                return lines + 1, offset + at, block[max(at, 0):max(at, 0) + 4]
+            lines += block.count(b"\n")
+            offset += len(block)
+    finally:
+        if isinstance(src, str):
+            fh.close()
+    return None
 
 
 def _first(exc: Exception) -> str:

@@ -18,11 +18,17 @@ def _escape(text: str) -> str:
     return _UNPRINTABLE.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), text)
 
 
-def show(value, limit: int = MAX_VALUE) -> str:
+def show(value, limit: int = MAX_VALUE, ascii: bool = False) -> str:
     """`value` quoted as Python would (`'abc'`, `12.5`, `None`), non-printable characters
-    escaped (`\\x00`, `\\n`), and cut to about `limit` characters with the full length said."""
-    if isinstance(value, bytes):
-        value = value.decode("utf-8", errors="backslashreplace")
+    escaped (`\\x00`, `\\n`), and cut to about `limit` characters with the full length said.
+    Bytes are shown as text where they are UTF-8, or (`ascii`) every non-ASCII byte escaped."""
+    if isinstance(value, bytes):  # cut before escaping: the length said is in bytes
+        keep = value[: limit // 2]
+        text = keep.decode("ascii" if ascii else "utf-8", errors="backslashreplace")
+        more = f"... ({len(value)} bytes)" if len(value) > len(keep) else ""
+        return "'" + _escape(text).replace("'", "\\'") + "'" + more
+    if ascii and isinstance(value, str):
+        value = value.encode("ascii", errors="backslashreplace").decode("ascii")
     if not isinstance(value, str):
         text = repr(value)
         return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
