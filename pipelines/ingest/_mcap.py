@@ -19,7 +19,7 @@ from mcap.stream_reader import StreamReader
 
 from pipelines.errors import InputError
 from pipelines.ingest import _json_batch, _json_typed, _mcap_records
-from pipelines.ingest._show import show
+from pipelines.ingest._show import show, show_list
 from pipelines.ingest._source import Raw, Source
 from pipelines.ingest.mapping import TIME_UNITS, Mapping, Topic
 
@@ -289,7 +289,7 @@ class McapPieces:
                 _drain(entry, label, mapping)
         for role, spec in mapping.topics.items():
             if spec.topic not in all_topics and spec.required:
-                have = ", ".join(sorted(all_topics)) or "none"
+                have = show_list(sorted(all_topics)) or "none"
                 raise InputError(f"topic '{spec.topic}' ({role}) is not in the file; its "
                                  f"topics: {have}", file=label)
         for b in builders.values():
@@ -455,5 +455,7 @@ def _decoder(channel: Channel, schemas, factories, label: str, where: int):
 
 
 def _first(exc: BaseException) -> str:
+    """The first line of a library's error, shortened (it may quote the data)."""
     text = str(exc)
-    return text.splitlines()[0] if text else ""
+    first = text.splitlines()[0] if text.strip() else ""
+    return first if len(first) <= 160 else first[:160] + "..."

@@ -54,7 +54,9 @@ class Source:
             record, _, key = ref.arg.partition(".")
             value = (metadata or {}).get(record, {}).get(key)
             if value is None:
-                have = ", ".join(f"{r}.{k}" for r, kv in (metadata or {}).items() for k in kv)
+                from pipelines.ingest._show import show_list
+
+                have = show_list(f"{r}.{k}" for r, kv in (metadata or {}).items() for k in kv)
                 raise InputError(f"no metadata '{ref.arg}' in the MCAP; it has: "
                                  f"{have or 'none'}", file=self.label)
             return value

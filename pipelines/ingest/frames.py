@@ -31,8 +31,7 @@ from pipelines.ingest.mapping import (
 _FLOATS = ("t", "x", "y", "heading", "speed", "vx", "vy", "qx", "qy", "qz", "qw", "lane")
 _REQUIRED = ("agent_id", "t", "x", "y")
 _SAFE_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-=+]*$")
-_IDS = ("agent_id", "driver_id")
-_CONTROL = r"[\x00-\x1f\x7f]"
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 MAX_POSITION_M = 1e7  # |x|, |y| at or beyond this (10,000 km) is no position on Earth's roads
 MAX_SPEED = 150.0  # m/s (540 km/h): no road vehicle
 MARKER_KEY = "ers_stage"
@@ -90,8 +89,13 @@ def scan(raw: Raw, mapping: Mapping, facts: Facts) -> None:
     low = df.get_column("t").min() if df.height else None
     if low is not None and (facts.t_min is None or low < facts.t_min):
         facts.t_min = low
-    for agent, n in df.get_column("agent_id").value_counts().iter_rows():
+    counts = df.get_column("agent_id").value_counts()
+    for agent, n in counts.iter_rows():
         facts.agents[agent] = facts.agents.get(agent, 0) + n
+    if df.schema["agent_id"] == pl.String:
+        _check_ids(raw, df, facts, order, "agent_id", counts.get_column("agent_id"))
+    if "driver_id" in df.columns:
+        _check_ids(raw, df, facts, order, "driver_id", df.get_column("driver_id").unique())
 
 
 def _orders(df: pl.DataFrame):
@@ -332,9 +336,6 @@ def _check_values(raw: Raw, df: pl.DataFrame, mapping: Mapping, facts: Facts, or
             if name in limits:
                 checks.append((pl.col(name).abs() >= limits[name][0]).fill_null(False)
                               .alias(f"absurd:{name}"))
-        if name in _IDS and df.schema[name] == pl.String:
-            checks.append(pl.col(name).str.contains(_CONTROL).fill_null(False)
-                          .alias(f"control:{name}"))
     if not checks:
         return
     found = df.select(c.arg_true().first() for c in checks)
@@ -349,13 +350,23 @@ def _check_values(raw: Raw, df: pl.DataFrame, mapping: Mapping, facts: Facts, or
         elif kind == "nonfinite":
             exc = InputError(f"value {value} is not a finite number",
                              file=raw.label, **raw.where(i), column=name)
-        elif kind == "absurd":
+        else:
             exc = InputError(f"value {value:g} is not plausible ({limits[name][1]}, after the "
                              f"mapping's units)", file=raw.label, **raw.where(i), column=name)
-        else:
-            exc = InputError(f"{name} {show(value)} holds a control character (NUL, line "
-                             f"break, ...)", file=raw.label, **raw.where(i), column=name)
         facts.note(key, order(i), exc)
+
+
+def _check_ids(raw: Raw, df: pl.DataFrame, facts: Facts, order, name: str, values) -> None:
+    """Ids with control characters (NUL, line breaks): judged on the distinct `values` (an
+    id repeats on every row of its agent), located in the rows only when one is found."""
+    bad = [v for v in values if v is not None and _CONTROL.search(v)]
+    if not bad:
+        return
+    col = df.get_column(name)
+    i = int(col.is_in(bad).arg_true()[0])
+    facts.note(f"control:{name}", order(i), InputError(
+        f"{name} {show(col[i])} holds a control character (NUL, line break, ...)",
+        file=raw.label, **raw.where(i), column=name))
 
 
 def _blinker_states(col: pl.Series, spec) -> tuple[dict, list]:
