@@ -129,6 +129,10 @@ class _Plan:
         for name, col in fields.items():
             if name in _NUMERIC:
                 self.types[col] = pl.Float64()
+        if self.driver is not None and self.driver not in fields.values():
+            # a driver id repeats on every row of its agent: as categories it is read,
+            # sorted and spilled as integers, not strings (frames.finish makes it a string)
+            self.types[self.driver] = pl.Categorical()
 
     def parse(self, src, source: Source, row_base: int = 2) -> pl.DataFrame:
         try:
