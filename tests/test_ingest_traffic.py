@@ -319,3 +319,21 @@ def test_mcap_time_origin_is_in_nanoseconds(tmp_path, ers):
     meta = pq.read_metadata(tmp_path / "out" / "s1.parquet").metadata
     assert meta[b"t_origin"] == str(1_700_000_000 * 10**9).encode()
     assert meta[b"t_origin_unit"] == b"ns" and float(meta[b"t_origin_s"]) == 1.7e9
+
+
+def test_noisy_positions_of_a_slow_vehicle_pass_the_motion_check(tmp_path, ers):
+    """A GPS-like ego at 4 m/s with 1 m of position noise at 10 Hz: the heading and speed
+    are right, and the check (positions about 1 s apart) must not call them wrong."""
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    rows = [{"t": round(0.1 * k, 3), "agent_id": "ego", "x": 4.0 * 0.1 * k + rng.normal(0, 1),
+             "y": rng.normal(0, 1), "heading": 0.0, "speed": 4.0} for k in range(600)]
+    src = write_csv(tmp_path / "gps.csv", rows)
+    _ingest(ers, src, tmp_path / "out", "--mapping", "generic-csv")
+    for r in rows:
+        r["heading"] = 1.2  # 69 degrees off the travel
+    write_csv(src, rows)
+    err = _ingest(ers, src, tmp_path / "out2", "--mapping", "generic-csv",
+                  expect=2).stderr.decode()
+    assert "differs from the direction of travel by a median 69 deg" in err

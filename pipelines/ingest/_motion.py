@@ -3,10 +3,12 @@
 A wrong convention or unit passes every per-row check: a compass heading in degrees read as
 radians counter-clockwise from +x, speeds in km/h read as m/s, positions in feet read as
 metres. Each shows as a disagreement between the mapped value and the one implied by the
-agent's consecutive positions. On moving rows (implied speed of at least `MOVING` m/s over
-a step of at most `MAX_STEP_S`), the median angle between the mapped heading and the
-direction of travel must stay within `HEADING_DEG`, and the median ratio of mapped to
-implied speed within `SPEED_RATIO`; else ingest stops with the figure and the mapping keys
+agent's consecutive positions. Positions are compared about `MAX_STEP_S` apart (a
+span of rows from the log's time step), so position noise stays small beside the distance
+travelled. On moving rows (implied speed of at least `MOVING` m/s over the span), the median
+angle between the mapped heading (at the middle of the span) and the direction of travel must
+stay within `HEADING_DEG`, and the median ratio of mapped to implied speed within
+`SPEED_RATIO`; else ingest stops with the figure and the mapping keys
 to check (or accepts it when told). Only values the source gives are checked (a heading or
 speed derived from motion agrees by construction), on the first `SAMPLE_ROWS` rows in
 (agent, t) order, so whole and chunked ingest check the same rows at a bounded cost.
@@ -44,20 +46,25 @@ class MotionCheck:
         self.heading, self.speed = given_heading, given_speed
         self.parts: list[pl.DataFrame] = []
         self.rows = 0
+        self.span: int | None = None  # rows between the two positions compared
 
     def add(self, df: pl.DataFrame) -> None:
         if not (self.heading or self.speed) or self.rows >= SAMPLE_ROWS or not df.height:
             return
         df = df.slice(0, SAMPLE_ROWS - self.rows)
         self.rows += df.height
+        if self.span is None:
+            self.span = _span(df)
+        k, h = self.span, self.span // 2
         a, t, x, y = (pl.col(c) for c in ("agent_id", "t", "x", "y"))
-        dt = t.shift(-1) - t
-        dx, dy = x.shift(-1) - x, y.shift(-1) - y
+        dt = t.shift(-k) - t
+        dx, dy = x.shift(-k) - x, y.shift(-k) - y
         implied = (dx.pow(2) + dy.pow(2)).sqrt() / dt
-        moving = ((a == a.shift(-1)) & (dt > 0) & (dt <= MAX_STEP_S) & (implied >= MOVING))
-        turn = pl.arctan2(dy, dx) - pl.col("heading")
+        moving = ((a == a.shift(-k)) & (dt > 0) & (dt <= MAX_STEP_S * 2)
+                  & (implied >= MOVING))
+        turn = pl.arctan2(dy, dx) - pl.col("heading").shift(-h)
         off = (math.pi - (math.pi - turn) % (2 * math.pi)).abs().degrees()
-        ratio = (pl.col("speed") + pl.col("speed").shift(-1)) / 2 / implied
+        ratio = (pl.col("speed") + pl.col("speed").shift(-k)) / 2 / implied
         self.parts.append(df.select(a, off.alias("off"), ratio.alias("ratio"),
                                     moving.alias("moving"))
                           .filter(pl.col("moving")).drop("moving"))
@@ -104,6 +111,19 @@ class MotionCheck:
             f"{hint} ({where}); check [units] speed (now {mapping.speed_unit!r}), length "
             f"(now {mapping.length_unit!r}) and [time] unit (now {mapping.time_unit!r}); or "
             f"{ACCEPT}", file=label, column="speed")
+
+
+def _span(df: pl.DataFrame) -> int:
+    """Rows to step over so that two compared positions lie about `MAX_STEP_S` apart
+    (from the median time step of the first rows), so that position noise (GPS, a tracker)
+    is small beside the distance travelled; between 1 and 50 rows."""
+    head = df.slice(0, 1000)
+    steps = head.select(pl.when(pl.col("agent_id") == pl.col("agent_id").shift(1))
+                        .then(pl.col("t").diff())).to_series().drop_nulls()
+    steps = steps.filter(steps > 0)
+    if not steps.len():
+        return 1
+    return int(min(50, max(1, round(MAX_STEP_S / steps.median()))))
 
 
 def _fmt(col: str, figure: float) -> str:
