@@ -19,7 +19,7 @@ from ers_cli.options import (
 @output_option(help="Frames folder; one <log_id>.parquet per log (the folder is ingest's own).")
 @click.option("--mapping", default=default("ingest", "mapping"), show_default=True,
               help="Preset name (configs/sources/*.toml) or a mapping TOML file; auto picks "
-                   "the simulator preset by format.")
+                   "the preset that fits each file's CSV header or MCAP topics.")
 @click.option("--format", "format", type=click.Choice(["auto", "csv", "mcap"]),
               default=default("ingest", "format"), show_default=True,
               help="Input format; auto = by file suffix (or magic bytes for stdin).")

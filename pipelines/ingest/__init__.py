@@ -53,7 +53,7 @@ def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "aut
     """Ingest every log behind `inputs` into `out_dir/<log_id>.parquet`; return a summary.
 
     `inputs` are files, folders (recursive), globs or `-` (stdin). `mapping` is a preset name,
-    a mapping file, or `auto` (our simulator's presets, recognised by header or topic).
+    a mapping file, or `auto` (the preset whose columns or topics fit each file).
     `on_error="skip"` writes the logs that can be read and lists the others under `skipped`.
     Logs are read by `jobs` local workers or on Dask (`executor`, `scheduler`;
     pipelines/executor.py), each straight into the staging folder beside `out_dir`.
