@@ -376,7 +376,7 @@ def test_output_is_sorted_unique_and_headings_wrapped(tmp_path_factory, rows):
     write_csv(tmp / "logs" / "h.csv", data)
     try:
         summary = ingest([str(tmp / "logs")], tmp / "out", mapping="generic-csv",
-                         backwards_tolerance=10.0)
+                         backwards_tolerance=10.0, accept_motion=True)  # random headings
     except InputError:
         return
     df = read_frames(tmp / "out")

@@ -156,7 +156,7 @@ def test_a_compass_heading_read_with_the_default_convention_is_refused(tmp_path,
     args = ["--mapping", _compass_mapping(tmp_path / "m.toml")]
     if chunked:
         (tmp_path / "c.toml").write_text("[ingest]\nstream_mb = 0\nchunk_mb = 0.001\n"
-                                         "bucket_rows = 20\n")
+                                         "bucket_rows = 1\n")  # agents in 1-row pieces
         args += ["--config", tmp_path / "c.toml"]
     proc = _ingest(ers, src, tmp_path / "out", *args, expect=2)
     err = proc.stderr.decode().strip()

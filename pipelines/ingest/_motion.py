@@ -34,6 +34,7 @@ _HINTS = ((0.3048, "positions in feet read as metres, or speed in m/s read as ft
           (1 / 0.3048, "speed in ft/s read as m/s, or positions in metres read as feet"),
           (3.6, "speed in km/h read as m/s"), (1 / 3.6, "speed in m/s read as km/h"),
           (1 / 0.44704, "speed in mph read as m/s"), (0.44704, "speed in m/s read as mph"))
+_COLUMNS = ["agent_id", "t", "x", "y", "heading", "speed"]
 ACCEPT = ("accept it as is with accept_motion = true (in the mapping, or [ingest] in the "
           "config) or --accept-motion")
 
@@ -46,16 +47,24 @@ class MotionCheck:
         self.heading, self.speed = given_heading, given_speed
         self.parts: list[pl.DataFrame] = []
         self.rows = 0
-        self.span: int | None = None  # rows between the two positions compared
 
     def add(self, df: pl.DataFrame) -> None:
+        """Keep the rows of `df` (finished frames, after those added before) up to the
+        sample size; they are judged together in `verdict`, so the sample is the same
+        whether a log comes whole or in buckets and pieces."""
         if not (self.heading or self.speed) or self.rows >= SAMPLE_ROWS or not df.height:
             return
-        df = df.slice(0, SAMPLE_ROWS - self.rows)
-        self.rows += df.height
-        if self.span is None:
-            self.span = _span(df)
-        k, h = self.span, self.span // 2
+        part = df.slice(0, SAMPLE_ROWS - self.rows).select(_COLUMNS)
+        self.rows += part.height
+        self.parts.append(part)
+
+    def verdict(self, label: str, mapping: Mapping) -> InputError | None:
+        """The error for a disagreeing heading (checked first) or speed, or None."""
+        if not self.parts:
+            return None
+        df = pl.concat(self.parts)
+        k = _span(df)
+        h = k // 2
         a, t, x, y = (pl.col(c) for c in ("agent_id", "t", "x", "y"))
         dt = t.shift(-k) - t
         dx, dy = x.shift(-k) - x, y.shift(-k) - y
@@ -65,15 +74,8 @@ class MotionCheck:
         turn = pl.arctan2(dy, dx) - pl.col("heading").shift(-h)
         off = (math.pi - (math.pi - turn) % (2 * math.pi)).abs().degrees()
         ratio = (pl.col("speed") + pl.col("speed").shift(-k)) / 2 / implied
-        self.parts.append(df.select(a, off.alias("off"), ratio.alias("ratio"),
-                                    moving.alias("moving"))
-                          .filter(pl.col("moving")).drop("moving"))
-
-    def verdict(self, label: str, mapping: Mapping) -> InputError | None:
-        """The error for a disagreeing heading (checked first) or speed, or None."""
-        if not self.parts:
-            return None
-        rows = pl.concat(self.parts)
+        rows = (df.select(a, off.alias("off"), ratio.alias("ratio"), moving.alias("moving"))
+                .filter(pl.col("moving")).drop("moving"))
         if rows.height < MIN_ROWS:
             return None
         if self.heading:
