@@ -29,7 +29,7 @@ from pipelines.errors import InputError, UsageError
 from pipelines.executor import Executor, Outcome, tasks
 from pipelines.ingest import frames
 from pipelines.ingest._inflate import Inflated, is_gzip
-from pipelines.ingest._show import one_line, show, show_list
+from pipelines.ingest._show import one_line, show_list
 from pipelines.ingest._source import MCAP_MAGIC, Prefixed, Source, resolve_inputs
 from pipelines.ingest.mapping import Mapping, load_mapping, preset_names
 
