@@ -269,12 +269,8 @@ def test_relative_extends_resolves_against_the_mapping_folder(tmp_path, ers):
         'extends = "sim-csv"\n[log]\ndriver_id = "value:someone"\n')
     (tmp_path / "maps" / "mine.toml").write_text('extends = "base/cars.toml"\n')
     src = _preset_file("sim-csv", tmp_path / "logs")
-    elsewhere = tmp_path / "cwd"
-    elsewhere.mkdir()
-    from conftest import ROOT
-
-    proc = ers("-h", cwd=ROOT)  # the CLI runs from any folder
-    assert proc.returncode == 0
+    # the CLI runs in the project folder, where base/cars.toml is not: only the mapping's
+    # own folder has it
     _ingest(ers, src, tmp_path / "out", "--mapping", tmp_path / "maps" / "mine.toml")
     assert read_frames(tmp_path / "out")["driver_id"].unique().to_list() == ["someone"]
     (tmp_path / "maps" / "broken.toml").write_text('extends = "base/none.toml"\n')
