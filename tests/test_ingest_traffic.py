@@ -333,3 +333,16 @@ def test_noisy_positions_of_a_slow_vehicle_pass_the_motion_check(tmp_path, ers):
     err = _ingest(ers, src, tmp_path / "out2", "--mapping", "generic-csv",
                   expect=2).stderr.decode()
     assert "differs from the direction of travel by a median 69 deg" in err
+
+
+@pytest.mark.parametrize("bucket_rows", [1, 7, 10**6])
+def test_per_row_drivers_are_the_same_whole_and_chunked(tmp_path, bucket_rows):
+    from test_ingest_chunked import WHOLE, _same
+
+    src = _varying_driver_csv(tmp_path / "logs")
+    tiny = {"stream_mb": 0, "chunk_mb": 0.001, "chunk_rows": 40, "bucket_rows": bucket_rows,
+            "hold_mb": 0}
+    stats, df = _same(tmp_path, src, tiny=tiny, mapping="sim-csv")
+    assert WHOLE["stream_mb"] > 0 and stats["t_origin"] == "0"
+    assert df["driver_id"].dtype == pl.String
+    assert df.group_by("agent_id").agg(pl.col("driver_id").n_unique())["driver_id"].max() == 1
