@@ -7,17 +7,38 @@ flags override both. Unknown sections or keys are refused, so a typo never passe
 from __future__ import annotations
 
 import copy
+import importlib.resources
 import tomllib
 from pathlib import Path
 from typing import Any
 
 from pipelines.errors import UsageError
 
+#: The source checkout (or, once installed, site-packages): only for git provenance and tests.
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
-CONFIG_DIR = PROJECT_ROOT / "configs"
+
+
+def bundled(folder: str) -> Path:
+    """The shipped folder `configs` or `sample_data`, wherever ers runs from.
+
+    The repository keeps both at its top level; a wheel or a non-editable install carries them
+    as package data under `pipelines/_bundled/` (pyproject.toml maps the folders there). The
+    installed copy wins; a checkout or an editable install has none and uses its top level.
+    Every path to a shipped file goes through here.
+    """
+    if folder not in ("configs", "sample_data"):
+        raise ValueError(f"no bundled folder {folder!r}")
+    installed = importlib.resources.files("pipelines") / "_bundled" / folder
+    if installed.is_dir():
+        # pip unpacks wheels, so package data is a real folder (zip imports are not supported)
+        return Path(str(installed))
+    return PROJECT_ROOT / folder
+
+
+CONFIG_DIR = bundled("configs")
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 SAMPLE_CONFIG = CONFIG_DIR / "sample.toml"  # what `ers run` runs when given no config
-SAMPLE_DATA = PROJECT_ROOT / "sample_data"
+SAMPLE_DATA = bundled("sample_data")
 SOURCES_DIR = CONFIG_DIR / "sources"
 
 
@@ -41,8 +62,9 @@ def defaults() -> dict[str, Any]:
     global _DEFAULTS
     if _DEFAULTS is None:
         _DEFAULTS = load_toml(DEFAULT_CONFIG)
-        # the default inputs belong to the project, whichever config later leaves them unset
-        _DEFAULTS["run"]["inputs"] = [str(PROJECT_ROOT / p) for p in _DEFAULTS["run"]["inputs"]]
+        # the default inputs are the shipped ones, whichever config later leaves them unset
+        _DEFAULTS["run"]["inputs"] = [str(CONFIG_DIR.parent / p)
+                                      for p in _DEFAULTS["run"]["inputs"]]
     return copy.deepcopy(_DEFAULTS)
 
 

@@ -27,7 +27,7 @@ def resolve_inputs(conf: dict[str, Any], inputs: list[str] | None) -> list[str]:
     """Inputs given on the command line, else the config's, relative to the config file."""
     if inputs:
         return list(inputs)
-    base = Path(conf["_path"]).parent if "_path" in conf else cfg.PROJECT_ROOT
+    base = Path(conf["_path"]).parent if "_path" in conf else cfg.CONFIG_DIR.parent
     out = []
     for item in conf["run"]["inputs"]:
         p = Path(item)
