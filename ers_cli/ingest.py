@@ -27,11 +27,15 @@ from ers_cli.options import (
               default=default("ingest", "on_error"), show_default=True,
               help="fail: a bad log stops the run and nothing is written; skip: write the "
                    "others and list the bad ones.")
+@click.option("--prefer", type=click.Choice(["csv", "mcap"]),
+              default=default("ingest", "prefer"), show_default=True,
+              help="A log found as both CSV and MCAP under one input folder is read from this "
+                   "copy only.")
 @executor_options
 @common_options("ingest")
 @click.pass_context
-def command(ctx, inputs, output, mapping, format, on_error, executor, scheduler, config_path, seed,
-            jobs, quiet, as_json):
+def command(ctx, inputs, output, mapping, format, on_error, prefer, executor, scheduler,
+            config_path, seed, jobs, quiet, as_json):
     """Read driving logs (files, folders, globs or - for stdin) into frames Parquet.
 
     \b
@@ -40,8 +44,8 @@ def command(ctx, inputs, output, mapping, format, on_error, executor, scheduler,
       ers ingest 'us101/*.csv' --mapping ngsim -o out/frames --jobs 2 --json
       ers ingest fleet/ -o out/frames --executor dask --scheduler tcp://head:8786
     """
-    s = settings(ctx, "ingest", mapping=mapping, format=format, on_error=on_error, seed=seed,
-                 jobs=jobs, executor=executor, scheduler=scheduler)
+    s = settings(ctx, "ingest", mapping=mapping, format=format, on_error=on_error, prefer=prefer,
+                 seed=seed, jobs=jobs, executor=executor, scheduler=scheduler)
     from pipelines.ingest import ingest
 
     with console(quiet, as_json) as con, con.progress("ingest") as progress:

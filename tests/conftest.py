@@ -15,7 +15,9 @@ ROOT = Path(__file__).resolve().parent.parent
 def run_ers(*args: str, stdin: bytes | None = None, cwd: Path | None = None,
             expect: int | None = 0, timeout: float = 300) -> subprocess.CompletedProcess:
     """Run `python -m ers_cli ARGS`; assert the exit code when `expect` is not None."""
-    env = dict(os.environ, PYTHONUNBUFFERED="1", ERS_DEBUG="")
+    # the checkout's code, also from another cwd (a test's empty folder) when ers is not installed
+    path = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
+    env = dict(os.environ, PYTHONUNBUFFERED="1", ERS_DEBUG="", PYTHONPATH=path)
     proc = subprocess.run(
         [sys.executable, "-m", "ers_cli", *map(str, args)],
         input=stdin, capture_output=True, check=False, cwd=cwd or ROOT, env=env, timeout=timeout,

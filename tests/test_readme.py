@@ -1,6 +1,7 @@
 """The README's two set-up commands are the project's promise; CI must run the second one."""
 
 import re
+import shlex
 
 from conftest import ROOT
 
@@ -20,3 +21,35 @@ def test_ci_runs_exactly_the_readme_test_command():
     test_command = _shell_blocks()[1]
     ci_lines = [line.strip() for line in (ROOT / ".ci/run").read_text().splitlines()]
     assert test_command in ci_lines
+
+
+#: the README recipe's commands made small: fewer drivers and lane changes, two alphas
+SHORTER = {"simulate": ["--subjects", "5", "--lane-changes", "60"],
+           "train": ["--classifier", "logreg"],
+           "fit": ["--alpha", "0.9,0.5", "--time-limit", "2"]}
+
+
+def _recipe() -> list[list[str]]:
+    """The `ers ...` lines of the README's stage-by-stage block that make one pipeline run."""
+    text = (ROOT / "README.md").read_text()
+    block = text.split("## The pipeline, stage by stage", 1)[1]
+    block = re.search(r"```sh\n(.*?)```", block, flags=re.DOTALL).group(1)
+    lines = [shlex.split(line, comments=True) for line in block.splitlines()]
+    return [words[1:] for words in lines if words and words[1] not in ("run", "bench")]
+
+
+def test_the_stage_by_stage_recipe_runs_as_written(tmp_path, ers):
+    recipe = _recipe()
+    assert [c[0] for c in recipe] == ["simulate", "ingest", "segment", "train", "fit",
+                                      "evaluate", "report"]
+    logs = {}
+    for command in recipe:
+        proc = ers(*command, *SHORTER.get(command[0], []), cwd=tmp_path, timeout=300)
+        logs[command[0]] = proc.stderr.decode()
+    # simulate writes every log as CSV and MCAP; ingest reads each once, says so in one line
+    assert sorted(p.suffix for p in (tmp_path / "logs").rglob("subj01_sess1.*")) == [".csv",
+                                                                                       ".mcap"]
+    said = [line for line in logs["ingest"].splitlines() if "both CSV and MCAP" in line]
+    assert len(said) == 1 and said[0].startswith("5 log(s)") and "CSV copies" in said[0]
+    assert len(list((tmp_path / "out/frames").glob("*.parquet"))) == 5
+    assert (tmp_path / "out/report/index.html").is_file()

@@ -24,7 +24,7 @@ from pipelines import config, contracts
 from pipelines.errors import InputError, UsageError
 from pipelines.executor import Executor, Outcome, tasks
 from pipelines.ingest import frames
-from pipelines.ingest._source import MCAP_MAGIC, Prefixed, Source, resolve_inputs
+from pipelines.ingest._source import MCAP_MAGIC, Prefixed, Source, describe_ignored, resolve_inputs
 from pipelines.ingest.mapping import Mapping, load_mapping, preset_names
 
 __all__ = ["choose_mapping", "ingest", "load_mapping", "preset_names"]
@@ -77,8 +77,8 @@ def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "aut
         raise UsageError(f"mapping {fixed.name!r} is for {fixed.format}, but --format is {fmt}")
     sources, ignored = resolve_inputs(list(inputs), fmt if fixed is None else fixed.format,
                                       prefer)
-    for item in ignored:
-        log.info("ignoring %s (%s)", item["source"], item["reason"])
+    if ignored:
+        log.info(describe_ignored(ignored, prefer))
 
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.ingest-", dir=out.parent))

@@ -2,9 +2,11 @@
 the `Raw` table every reader hands to `frames.normalise`.
 
 A folder is searched recursively for `*.csv`, `*.csv.gz` and `*.mcap` (hidden files and
-folders are skipped). When one folder holds the same log in two formats (the simulator writes
-`subj01_sess1.csv` and `subj01_sess1.mcap`), only the preferred format is read, so a session
-is never ingested twice; the other file is listed as ignored.
+folders are skipped). When one input folder holds the same log in two formats, anywhere below
+it (the simulator writes `logs/csv/subj01_sess1.csv` and `logs/mcap/subj01_sess1.mcap`), only
+the preferred format (`[ingest] prefer`, `--prefer`) is read, so a session is never ingested
+twice; the other file is listed as ignored. Two files of one format with the same name stay two
+logs (and then clash on their log id).
 """
 
 from __future__ import annotations
@@ -166,12 +168,18 @@ def _scan_folder(folder: Path, fmt: str) -> list[Path]:
 
 def resolve_inputs(inputs: list[str], fmt: str = "auto", prefer: str = "csv"
                    ) -> tuple[list[Source], list[dict]]:
-    """Sources behind the user's INPUT arguments, and the files left out as duplicates."""
+    """Sources behind the user's INPUT arguments, and the files left out as duplicates.
+
+    A log is "the same" in two formats when a CSV and an MCAP of one name (stem) come from the
+    same input: the same folder argument (at any depth), the same glob, or one parent folder.
+    """
     if fmt not in ("auto", "csv", "mcap"):
         raise UsageError(f"format {fmt!r}: expected auto, csv or mcap")
+    if prefer not in ("csv", "mcap"):
+        raise UsageError(f"prefer {prefer!r}: expected csv or mcap")
     if not inputs:
         raise UsageError("no input given")
-    paths: list[Path] = []
+    found: list[tuple[Path, str]] = []  # (file, the input it came from)
     sources: list[Source] = []
     for item in inputs:
         item = str(item)
@@ -185,9 +193,9 @@ def resolve_inputs(inputs: list[str], fmt: str = "auto", prefer: str = "csv"
             got = _scan_folder(p, fmt)
             if not got:
                 raise InputError("folder holds no .csv, .csv.gz or .mcap files", file=p)
-            paths.extend(got)
+            found.extend((f, str(p.resolve())) for f in got)
         elif p.is_file():
-            paths.append(p)
+            found.append((p, str(p.resolve().parent)))
         else:
             matches = sorted(Path(m) for m in _glob.glob(item, recursive=True))
             files = [m for m in matches if m.is_file()]
@@ -196,29 +204,33 @@ def resolve_inputs(inputs: list[str], fmt: str = "auto", prefer: str = "csv"
                     files.extend(_scan_folder(m, fmt))
             if not files:
                 raise InputError("no such file or folder, and no glob match", file=item)
-            paths.extend(files)
+            found.extend((f, "glob:" + item) for f in files)
     seen: set[Path] = set()
-    unique = []
-    for p in paths:
-        key = p.resolve()
-        if key not in seen:
-            seen.add(key)
-            unique.append(p)
-    chosen: dict[tuple[Path, str], Source] = {}
-    ignored = []
-    for p in unique:
-        kind = _format_of(p, fmt)
-        src = Source(str(p), kind, str(p))
-        key = (p.resolve().parent, src.stem)
-        other = chosen.get(key)
-        if other is None:
-            chosen[key] = src
+    groups: dict[tuple[str, str], list[Source]] = {}
+    for p, origin in found:
+        if p.resolve() in seen:
             continue
-        keep, drop = (src, other) if src.fmt == prefer and other.fmt != prefer else (other, src)
-        chosen[key] = keep
-        ignored.append({"source": drop.label, "reason": f"same log as {keep.label}"})
-    sources.extend(chosen.values())
+        seen.add(p.resolve())
+        src = Source(str(p), _format_of(p, fmt), str(p))
+        groups.setdefault((origin, src.stem), []).append(src)
+    ignored = []
+    for group in groups.values():
+        if len({s.fmt for s in group}) > 1:
+            keep = [s for s in group if s.fmt == prefer]
+            ignored.extend({"source": s.label, "reason": f"same log as {keep[0].label}"}
+                           for s in group if s.fmt != prefer)
+            group = keep
+        sources.extend(group)
     return sources, ignored
+
+
+def describe_ignored(ignored: list[dict], prefer: str) -> str | None:
+    """One log line for the logs found in both formats (each is listed in the summary)."""
+    if not ignored:
+        return None
+    other = "mcap" if prefer == "csv" else "csv"
+    return (f"{len(ignored)} log(s) are here as both CSV and MCAP: reading the "
+            f"{prefer.upper()} copies ([ingest] prefer; --prefer {other} reads the others)")
 
 
 def _stdin_source(fmt: str) -> Source:
