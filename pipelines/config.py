@@ -69,24 +69,144 @@ def defaults() -> dict[str, Any]:
 
 
 def load_config(path: str | Path | None) -> dict[str, Any]:
-    """Defaults overlaid with the user config at `path` (checked key by key)."""
+    """Defaults overlaid with the user config at `path`, checked key by key.
+
+    Unknown sections and keys are refused; each value must have its default's type (an integer
+    stands for a float, never the reverse) and lie in the key's range (`_RANGES`, `_CHOICES`;
+    every other number is >= 0). A violation is a `UsageError` naming the file, section and key.
+    """
     merged = defaults()
     if path is None:
         return merged
     user = load_toml(path)
-    for key, value in user.items():
-        if key not in merged:
-            raise UsageError(f"{path}: unknown config key '{key}'; "
-                             f"known: {', '.join(sorted(merged))}")
-        if isinstance(merged[key], dict):
-            if not isinstance(value, dict):
-                raise UsageError(f"{path}: '{key}' must be a table ([{key}])")
-            for sub, subval in value.items():
-                if sub not in merged[key]:
-                    raise UsageError(f"{path}: unknown key '{sub}' in [{key}]; known: "
-                                     f"{', '.join(sorted(merged[key]))}")
-                merged[key][sub] = subval
-        else:
-            merged[key] = value
+    _overlay(merged, user, str(path), ())
     merged["_path"] = str(path)
     return merged
+
+
+def _overlay(base: dict[str, Any], user: dict[str, Any], path: str,
+             where: tuple[str, ...]) -> None:
+    section = f" in [{'.'.join(where)}]" if where else ""
+    for key, value in user.items():
+        if key not in base:
+            raise UsageError(f"{path}: unknown key '{key}'{section}; known: "
+                             f"{', '.join(k for k in sorted(base) if not k.startswith('_'))}")
+        if isinstance(base[key], dict):
+            if not isinstance(value, dict):
+                raise UsageError(f"{path}: '{key}' must be a table ([{'.'.join(where + (key,))}])")
+            _overlay(base[key], value, path, where + (key,))
+        else:
+            base[key] = _checked(value, base[key], key, f"{path}: {_name(where, key)}")
+
+
+def _name(where: tuple[str, ...], key: str) -> str:
+    return f"[{'.'.join(where)}] {key}" if where else key
+
+
+# Ranges beyond "a number >= 0", by key name in whichever section it appears:
+# (low, low_open, high, high_open); None = unbounded.
+_FRACTION = (0.0, True, 1.0, False)      # (0, 1]: alphas, kept fractions
+_OPEN_FRACTION = (0.0, True, 1.0, True)  # (0, 1)
+_POSITIVE = (0.0, True, None, False)
+_AT_LEAST_1 = (1, False, None, False)
+_RANGES: dict[str, tuple] = {
+    **dict.fromkeys(["alphas", "tube_alphas", "distribution_alphas", "extended_alphas",
+                     "nested_alphas"], _FRACTION),
+    **dict.fromkeys(["test_fraction", "calibration_fraction", "beta"], _OPEN_FRACTION),
+    **dict.fromkeys(["time_limit", "horizon", "dt", "stride", "max_gap", "neighbour_radius",
+                     "settle_offset", "settle_lateral_speed", "ttc_cap", "headway_cap",
+                     "lateral_acceleration", "chunk_mb", "weights"], _POSITIVE),
+    **dict.fromkeys(["jobs", "subjects", "lane_changes", "sessions", "chunk_rows",
+                     "bucket_rows", "max_train_samples", "max_tuning_steps", "max_trajectories",
+                     "repeats", "distribution_n", "sigma_sizes", "sigma_draws", "timing_n",
+                     "timing_k", "timing_steps", "extended_n", "nested_n", "max_combinations"],
+                    _AT_LEAST_1),
+    "cv_folds": (2, False, None, False),
+    "rate_hz": (1.0, False, 100.0, False),
+}
+#: string settings with a fixed set of values (a list setting: each element)
+_CHOICES: dict[str, tuple[str, ...]] = {
+    "executor": ("local", "dask"),
+    "formats": ("csv", "mcap"),
+    "format": ("auto", "csv", "mcap"),
+    "on_error": ("fail", "skip"),
+    "prefer": ("csv", "mcap"),
+    "split_by": ("driver", "log"),
+    "classifier": ("svm", "logreg", "gbm", "auto"),
+    "method": ("exact", "nested", "greedy", "paper-milp", "leave-k-out"),
+    "calibrate": ("none", "conformal", "both"),
+    "calibration_unit": ("window", "driver"),
+    "split": ("train", "test"),
+}
+#: list settings that may also be given as one number (`sigma_draws = 500`: every size)
+_SCALAR_OR_LIST = {"sigma_draws"}
+_FIXED_LENGTH = {"weights": 2}
+
+
+def _checked(value: Any, default: Any, key: str, where: str) -> Any:
+    """`value` converted to the default's type, or a `UsageError` saying what was expected."""
+    if isinstance(default, list):
+        if key in _SCALAR_OR_LIST and not isinstance(value, list):
+            return _checked_scalar(value, default[0], key, where)
+        items = _describe(default[0], key, plural=True) if default else "values"
+        if not isinstance(value, list) or not value:
+            raise UsageError(f"{where}: expected a list of {items}, got {_show(value)}")
+        if key in _FIXED_LENGTH and len(value) != _FIXED_LENGTH[key]:
+            raise UsageError(f"{where}: expected {_FIXED_LENGTH[key]} {items}, got "
+                             f"{_show(value)}")
+        return [_checked_scalar(v, default[0], key, f"{where}[{i}]") if default else v
+                for i, v in enumerate(value)]
+    return _checked_scalar(value, default, key, where)
+
+
+def _checked_scalar(value: Any, default: Any, key: str, where: str) -> Any:
+    expected = f"{where}: expected {_describe(default, key)}, got {_show(value)}"
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise UsageError(expected)
+        return value
+    if isinstance(default, int | float):
+        if isinstance(value, bool) or not isinstance(value, int | float) or \
+                (isinstance(default, int) and not isinstance(value, int)):
+            raise UsageError(expected)
+        low, low_open, high, high_open = _RANGES.get(key, (0, False, None, False))
+        if value != value or (low is not None and (value < low or (low_open and value == low))) \
+                or (high is not None and (value > high or (high_open and value == high))):
+            raise UsageError(expected)
+        return float(value) if isinstance(default, float) else value
+    if isinstance(default, str):
+        if not isinstance(value, str) or (key in _CHOICES and value not in _CHOICES[key]):
+            raise UsageError(expected)
+        return value
+    return value
+
+
+def _describe(default: Any, key: str, plural: bool = False) -> str:
+    """What a setting accepts, in words: 'a number in (0, 1]', 'one of: svm, logreg'."""
+    if isinstance(default, bool):
+        return "true or false" if not plural else "booleans"
+    if isinstance(default, int | float):
+        kind = ("integers" if plural else "an integer") if isinstance(default, int) else \
+            ("numbers" if plural else "a number")
+        low, low_open, high, high_open = _RANGES.get(key, (0, False, None, False))
+        if high is None:
+            return f"{kind} {'>' if low_open else '>='} {low:g}"
+        return f"{kind} in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+    if isinstance(default, str) and key in _CHOICES:
+        return f"{'values' if plural else 'one'} of: {', '.join(_CHOICES[key])}"
+    if isinstance(default, str):
+        return "strings" if plural else "a string"
+    return type(default).__name__
+
+
+def _show(value: Any) -> str:
+    """A TOML value as the user wrote it, roughly: strings quoted, lists in brackets."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, str):
+        return repr(value)
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, list):
+        return "[" + ", ".join(_show(v) for v in value) + "]"
+    return str(value)

@@ -37,3 +37,58 @@ def test_inputs_are_relative_to_the_config_file_or_the_project(tmp_path):
     demo = resolve_inputs(config.load_config(config.SAMPLE_CONFIG), None)
     assert Path(demo[0]).resolve() == config.SAMPLE_DATA.resolve()
     assert resolve_inputs(config.load_config(path), ["x.csv"]) == ["x.csv"]
+
+
+@pytest.mark.parametrize("text, message", [
+    ('[fit]\ntime_limit = "five"\n', "[fit] time_limit: expected a number > 0, got 'five'"),
+    ("[fit]\nalphas = 0.9\n", "[fit] alphas: expected a list of numbers in (0, 1], got 0.9"),
+    ("[fit]\nalphas = [0.9, 1.5]\n", "[fit] alphas[1]: expected a number in (0, 1], got 1.5"),
+    ("[fit]\nalphas = []\n", "[fit] alphas: expected a list of numbers in (0, 1], got []"),
+    ("[simulate]\nsubjects = -3\n", "[simulate] subjects: expected an integer >= 1, got -3"),
+    ("[evaluate]\nbaseline_draws = -1\n",
+     "[evaluate] baseline_draws: expected an integer >= 0, got -1"),
+    ("jobs = 0\n", "jobs: expected an integer >= 1, got 0"),
+    ("seed = 1.5\n", "seed: expected an integer >= 0, got 1.5"),
+    ("[simulate]\ninterleave = 1\n", "[simulate] interleave: expected true or false, got 1"),
+    ('[train]\nclassifier = "svn"\n',
+     "[train] classifier: expected one of: svm, logreg, gbm, auto, got 'svn'"),
+    ('[simulate]\nformats = ["csv", "bag"]\n',
+     "[simulate] formats[1]: expected one of: csv, mcap, got 'bag'"),
+    ("[fit]\nweights = [1]\n", "[fit] weights: expected 2 numbers > 0, got [1]"),
+    ("[fit]\nmip_gap = nan\n", "[fit] mip_gap: expected a number >= 0, got nan"),
+    ("[segment]\nhorizon = { a = 1 }\n", "[segment] horizon: expected a number > 0, got a table"),
+    ('[run]\ninputs = "logs"\n', "[run] inputs: expected a list of strings, got 'logs'"),
+    ("[bench.quick]\nrepeats = -1\n", "[bench.quick] repeats: expected an integer >= 1, got -1"),
+    ("[bench.quick]\nrepats = 1\n", "unknown key 'repats' in [bench.quick]"),
+    ("fit = 1\n", "'fit' must be a table ([fit])"),
+])
+def test_a_wrongly_typed_value_names_file_section_and_key(tmp_path, text, message):
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    with pytest.raises(UsageError) as err:
+        config.load_config(path)
+    assert str(err.value).startswith(f"{path}: {message}")
+
+
+def test_integers_stand_for_floats_and_a_number_for_a_list_of_draws(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text("[fit]\ntime_limit = 5\nalphas = [1, 0.5]\n[bench]\nsigma_draws = 40\n")
+    conf = config.load_config(path)
+    assert conf["fit"]["time_limit"] == 5.0 and isinstance(conf["fit"]["time_limit"], float)
+    assert conf["fit"]["alphas"] == [1.0, 0.5] and conf["bench"]["sigma_draws"] == 40
+
+
+def test_the_defaults_and_the_sample_pass_their_own_checks(tmp_path):
+    path = tmp_path / "all.toml"
+    path.write_text(config.DEFAULT_CONFIG.read_text())
+    assert config.load_config(path)["fit"] == config.defaults()["fit"]
+    assert config.load_config(config.SAMPLE_CONFIG)["fit"]["time_limit"] == 5.0
+
+
+def test_a_bad_config_value_through_the_cli_is_one_line_and_exit_2(tmp_path, ers):
+    path = tmp_path / "c.toml"
+    path.write_text('[fit]\ntime_limit = "five"\n')
+    proc = ers("run", path, "-o", tmp_path / "out", expect=2)
+    assert proc.stderr.decode().splitlines() == [
+        f"ers: error: {path}: [fit] time_limit: expected a number > 0, got 'five'"]
+    assert not (tmp_path / "out").exists()
