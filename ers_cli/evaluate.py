@@ -35,12 +35,15 @@ from pipelines import contracts
               default=default("evaluate", "baseline_windows"), show_default=True,
               help="At most this many test windows per mode (seeded sample) enter the baseline; "
                    "0 = all.")
+@click.option("--accept-mismatch", is_flag=True,
+              help="Evaluate sets fitted on other training windows than WINDOWS (refused "
+                   "otherwise).")
 @executor_options
 @common_options("evaluate", json_help="Print the headline numbers as JSON on stdout.")
 @click.pass_context
 def command(ctx, windows, sets_path, model_dir, output, split, lateral_acceleration,
-            baseline_draws, tolerance, baseline_windows, executor, scheduler, config_path, seed,
-            jobs, quiet, as_json):
+            baseline_draws, tolerance, baseline_windows, accept_mismatch, executor, scheduler,
+            config_path, seed, jobs, quiet, as_json):
     """Score each mode's sets on held-out windows against the uniform baseline.
 
     Rows per mode, alpha and mode source: `oracle` uses the labelled mode's set, `predicted`
@@ -57,8 +60,14 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
     with console(quiet, as_json) as con:
         from pipelines.evaluate import evaluate, write_evaluation
 
+        from pipelines.fingerprint import check_fitted_on
+
         win = contracts.read_table(windows, contracts.WINDOWS)
-        sets = contracts.read_table(sets_path, contracts.SETS)
+        sets, sets_meta = contracts.read_table_and_metadata(sets_path, contracts.SETS)
+        sets_source = str(contracts.resolve_parquet(sets_path, contracts.SETS)[0]) \
+            if sets_path != "-" else "<stdin>"
+        check_fitted_on(win, sets_meta, windows_source=windows, sets_source=sets_source,
+                        accept=accept_mismatch)
         model = None
         if model_dir is not None:
             from pipelines.intent import load_model
@@ -69,8 +78,7 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
             lateral_acceleration=s["lateral_acceleration"], baseline_draws=s["baseline_draws"],
             seed=s["seed"], tolerance=s["tolerance"],
             baseline_windows=s["baseline_windows"], windows_source=windows,
-            sets_source=str(contracts.resolve_parquet(sets_path, contracts.SETS)[0])
-            if sets_path != "-" else "<stdin>", jobs=s["jobs"], executor=s["executor"],
+            sets_source=sets_source, jobs=s["jobs"], executor=s["executor"],
             scheduler=s["scheduler"])
         if output == "-":
             contracts.write_table(metrics, con.stdout, contracts.METRICS)

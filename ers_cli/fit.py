@@ -18,6 +18,7 @@ from ers_cli.options import (
 from pipelines import contracts
 from pipelines.errors import UsageError
 from pipelines.ers.sets import CALIBRATION_UNITS, CALIBRATIONS
+from pipelines.fingerprint import sets_metadata
 
 _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
 
@@ -96,9 +97,10 @@ def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, 
                 seed=s["seed"], source=source, calibrate=s["calibrate"],
                 calibration_fraction=s["calibration_fraction"], beta=s["beta"],
                 calibration_unit=s["calibration_unit"])
+        meta = sets_metadata(df, sets)  # which training windows: evaluate checks it
         if output == "-":
             with con.stdout as fh:
-                contracts.write_table(sets, fh, contracts.SETS)
+                contracts.write_table(sets, fh, contracts.SETS, metadata=meta)
             path = "<stdout>"
         else:
             out = Path(output)
@@ -106,7 +108,7 @@ def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, 
                 raise UsageError("-o takes a folder (it holds sets.parquet and membership.parquet)")
             with contracts.folder_update(out) as stage:
                 contracts.write_table(membership, stage, contracts.MEMBERSHIP)
-                contracts.write_table(sets, stage, contracts.SETS)
+                contracts.write_table(sets, stage, contracts.SETS, metadata=meta)
             path = contracts.output_file(out, contracts.SETS)
         worst = float(sets.get_column("gap").max())
         con.result({"sets": sets.height, "modes": sorted(set(sets.get_column("mode"))),

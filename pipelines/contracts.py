@@ -95,6 +95,8 @@ WINDOWS = Contract(
     sort_by=("window_id",),
 )
 
+#: sets.parquet also carries the key-value metadata `ers_train_fingerprint` (which training
+#: windows it was fitted on; pipelines/fingerprint.py), checked by `ers evaluate`.
 SETS = Contract(
     "sets",
     {
@@ -304,7 +306,20 @@ def _read_one(src, label: str, contract: Contract, columns: list[str] | None) ->
     return validate(df, contract, label)
 
 
-def read_parquet_metadata(path: str | Path) -> dict[str, str]:
+def read_table_and_metadata(source: str | Path, contract: Contract
+                            ) -> tuple[pl.DataFrame, dict[str, str]]:
+    """`read_table`, with the key-value metadata of its (first) file; stdin too."""
+    if str(source) != STDIO:
+        return read_table(source, contract), read_parquet_metadata(
+            resolve_parquet(source, contract)[0])
+    data = sys.stdin.buffer.read()
+    if not data:
+        raise InputError("no Parquet data on stdin", file="<stdin>")
+    df = _read_one(io.BytesIO(data), "<stdin>", contract, None)
+    return df, read_parquet_metadata(io.BytesIO(data))
+
+
+def read_parquet_metadata(path: str | Path | BinaryIO) -> dict[str, str]:
     """The key-value metadata a stage wrote into a Parquet file (provenance, derived flags)."""
     import pyarrow.parquet as pq
 

@@ -54,6 +54,7 @@ def _stages(conf, out: Path, sources: list[str], spread: dict[str, Any], progres
             ) -> dict[str, Any]:
     from pipelines.ers import fit_sets
     from pipelines.evaluate import evaluate, write_evaluation
+    from pipelines.fingerprint import sets_metadata
     from pipelines.ingest import ingest
     from pipelines.intent import train_intent
     from pipelines.report import build_report
@@ -94,7 +95,8 @@ def _stages(conf, out: Path, sources: list[str], spread: dict[str, Any], progres
     sets, membership = fit_sets(windows, weights=tuple(fit.pop("weights")), seed=seed, **spread,
                                 **fit)
     with contracts.folder_update(out / "sets") as staged:
-        contracts.write_table(sets, staged, contracts.SETS)
+        contracts.write_table(sets, staged, contracts.SETS,
+                              metadata=sets_metadata(windows, sets))
         contracts.write_table(membership, staged, contracts.MEMBERSHIP)
     summary["stages"]["fit"] = {"sets": sets.height,
                                 "optimal": int((sets["status"] == "optimal").sum()),

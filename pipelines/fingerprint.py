@@ -1,0 +1,78 @@
+"""Which training windows a table of sets was fitted on, so evaluate can refuse other ones.
+
+`ers fit` stores, per mode, the number of training windows and a SHA-256 over their sorted
+window ids and x/y positions in the sets' Parquet key-value metadata (`ers_train_fingerprint`,
+a JSON object). `ers evaluate` recomputes it from the windows it is given: sets fitted on other
+windows (another segmentation, another split, another dataset) would be scored against a
+baseline and a training set they never saw, so a mismatch is bad input unless accepted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from typing import Any
+
+import polars as pl
+
+from pipelines.errors import InputError
+
+log = logging.getLogger("ers")
+
+METADATA_KEY = "ers_train_fingerprint"
+
+
+def train_fingerprint(windows: pl.DataFrame, modes: list[str]) -> dict[str, dict[str, Any]]:
+    """{mode: {"n": training windows, "sha256": digest of their ids and positions}}."""
+    train = windows.filter(pl.col("split") == "train")
+    out = {}
+    for mode in sorted(modes):
+        part = train.filter(pl.col("mode") == mode).select("window_id", "x", "y")
+        part = part.sort("window_id")
+        digest = hashlib.sha256("\n".join(part["window_id"].to_list()).encode())
+        for name in ("x", "y"):
+            col = part[name]
+            digest.update(col.list.len().to_numpy().astype("<i8").tobytes())
+            digest.update(col.explode().to_numpy().astype("<f8").tobytes())
+        out[mode] = {"n": part.height, "sha256": digest.hexdigest()}
+    return out
+
+
+def sets_metadata(windows: pl.DataFrame, sets: pl.DataFrame) -> dict[str, str]:
+    """The Parquet metadata that ties `sets` to the training windows they were fitted on."""
+    modes = sorted(set(sets["mode"].to_list()))
+    return {METADATA_KEY: json.dumps(train_fingerprint(windows, modes), sort_keys=True)}
+
+
+def check_fitted_on(windows: pl.DataFrame, metadata: dict[str, str], *, windows_source: str,
+                    sets_source: str, accept: bool = False) -> None:
+    """Refuse (`InputError`) sets whose recorded training windows differ from `windows`'.
+
+    Sets without a fingerprint (written by another tool, or before ers recorded one) pass
+    unchecked with an info line; `accept=True` turns a mismatch into a warning.
+    """
+    raw = metadata.get(METADATA_KEY)
+    if raw is None:
+        log.debug("%s records no training windows; not checked against %s", sets_source,
+                 windows_source)
+        return
+    try:
+        recorded = json.loads(raw)
+        modes = sorted(recorded)
+    except (ValueError, TypeError):
+        raise InputError(f"unreadable {METADATA_KEY} metadata", file=sets_source) from None
+    have = train_fingerprint(windows, modes)
+    for mode in modes:
+        want, got = recorded[mode], have[mode]
+        if want == got:
+            continue
+        same_n = "the same number, other windows" if want.get("n") == got["n"] else \
+            f"{windows_source} holds {got['n']}"
+        text = (f"fitted on other training windows than {windows_source} (mode {mode}: "
+                f"{want.get('n')} training windows, {same_n})")
+        if accept:
+            log.warning("%s: %s; evaluating anyway (--accept-mismatch)", sets_source, text)
+            return
+        raise InputError(f"{text}; refit, or give --accept-mismatch to evaluate them anyway",
+                         file=sets_source)
