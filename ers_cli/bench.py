@@ -74,8 +74,9 @@ def command(ctx, which, output, repeats, time_limit, sizes, draws, quick, config
 def _ints(text: str | None, name: str) -> list[int] | None:
     if text is None:
         return None
-    try:
-        return [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise click.BadParameter(f"expected comma-separated whole numbers, got {text!r}",
-                                 param_hint=name) from None
+    values = []
+    for part in (p.strip() for p in text.split(",")):
+        if part and (not part.isdigit() or int(part) < 1):
+            raise click.BadParameter(f"{part!r} is not an integer >= 1", param_hint=name)
+        values += [int(part)] if part else []
+    return values

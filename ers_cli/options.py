@@ -12,8 +12,11 @@ import contextlib
 import json
 import logging
 import os
+import re
 import sys
+import warnings
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import click
@@ -38,11 +41,10 @@ def common_options(section: str | None, *, json_help: str = "Print a JSON summar
 
     def wrap(fn: Callable) -> Callable:
         fn = click.option("--json", "as_json", is_flag=True, help=json_help)(fn)
-        fn = click.option("-q", "--quiet", is_flag=True, help="No progress or log on stderr.")(fn)
+        fn = click.option("-q", "--quiet", is_flag=True,
+                          help="Only errors on stderr: no progress, log or warnings.")(fn)
         fn = click.option("--jobs", type=click.IntRange(min=1), default=default(None, "jobs"),
-                          show_default=True,
-                          help="Workers: local processes, or LocalCluster workers with "
-                               "--executor dask.")(fn)
+                          show_default=True, help=_JOBS_ONE_PROCESS)(fn)
         fn = click.option("--seed", type=int, default=default(None, "seed"), show_default=True,
                           help="Seed for every random choice.")(fn)
         fn = click.option("--config", "config_path", type=click.Path(dir_okay=False),
@@ -53,8 +55,16 @@ def common_options(section: str | None, *, json_help: str = "Print a JSON summar
     return wrap
 
 
+_JOBS_ONE_PROCESS = ("Accepted so that every command takes it; this one runs in one process.")
+_JOBS_SPREAD = "Workers: local processes, or LocalCluster workers with --executor dask."
+
+
 def executor_options(fn: Callable) -> Callable:
-    """`--executor --scheduler` for the stages that spread their work (docs/scaling.md)."""
+    """`--executor --scheduler` for the stages that spread their work (docs/scaling.md); their
+    `--jobs` (from `common_options`, applied before) then says what it spreads over."""
+    for param in getattr(fn, "__click_params__", []):
+        if param.name == "jobs":
+            param.help = _JOBS_SPREAD
     fn = click.option("--scheduler", default=default(None, "scheduler") or None,
                       metavar="ADDRESS",
                       help="Dask scheduler (tcp://host:8786); without it --executor dask "
@@ -83,15 +93,29 @@ def settings(ctx: click.Context, section: str | None, **params: Any) -> dict[str
     return merged
 
 
+#: comma-separated flags -> the config key whose range they share
+_LIST_FLAGS = {"--alpha": "alphas", "--weights": "weights"}
+
+
 def parse_floats(text: str | None, name: str) -> list[float] | None:
-    """`"1.0,0.9"` -> `[1.0, 0.9]`, with a usage error naming the option on bad input."""
+    """`"1.0,0.9"` -> `[1.0, 0.9]`; a part that is no number in the setting's range is a usage
+    error naming the option: `--alpha: 'abc' is not a number in (0, 1]` (1.5 alike)."""
     if text is None:
         return None
-    try:
-        return [float(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise click.BadParameter(f"expected comma-separated numbers, got {text!r}",
-                                 param_hint=name) from None
+    bounds = cfg.range_of(_LIST_FLAGS.get(name, ""))
+    values = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        try:
+            value = float(part)
+        except ValueError:
+            value = float("nan")
+        if not cfg.in_range(value, bounds):
+            raise click.BadParameter(f"{part!r} is not {cfg.number_words(False, bounds)}",
+                                     param_hint=name)
+        values.append(value)
+    return values
 
 
 # ---------------------------------------------------------------------------------------------
@@ -169,20 +193,45 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
+#: Third-party warnings that carry nothing for a user: (message start, category). The groups
+#: one repeats our own "one driver in the train split; CV is not grouped".
+SILENCED_WARNINGS = [
+    ("The groups parameter is ignored by", UserWarning),
+]
+
+
+def _warning_to_log(message, category, filename, lineno, file=None, line=None) -> None:
+    """Any other warning becomes one log line of ours (none with --quiet), not two raw ones."""
+    parts = Path(filename).parts
+    source = parts[parts.index("site-packages") + 1] if "site-packages" in parts else \
+        Path(filename).stem
+    logging.getLogger("ers").warning("%s (%s from %s)", str(message).strip(), category.__name__,
+                                     source)
+
+
 @contextlib.contextmanager
 def console(quiet: bool, as_json: bool) -> Iterator[Console]:
-    """Point fd 1 at stderr for the duration; hand the real stdout to `Console.write_stdout`."""
+    """Point fd 1 at stderr for the duration; hand the real stdout to `Console.write_stdout`.
+
+    Our log goes to stderr as plain lines: progress at info, problems at warning, and with
+    `quiet` only errors. Python warnings raised meanwhile (by us or a dependency) become log
+    lines too, or nothing when `SILENCED_WARNINGS` lists them.
+    """
     sys.stdout.flush()
     saved = os.dup(1)
     os.dup2(2, 1)
-    level = logging.WARNING if quiet else logging.INFO
+    level = logging.ERROR if quiet else logging.INFO
     log = logging.getLogger("ers")
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("%(message)s"))
     log.addHandler(handler)
     log.setLevel(level)
     try:
-        yield Console(quiet, as_json, saved)
+        with warnings.catch_warnings():
+            for start, category in SILENCED_WARNINGS:
+                warnings.filterwarnings("ignore", message=re.escape(start), category=category)
+            warnings.showwarning = _warning_to_log
+            yield Console(quiet, as_json, saved)
     finally:
         log.removeHandler(handler)
         sys.stdout.flush()

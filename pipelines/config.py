@@ -150,35 +150,59 @@ def _checked(value: Any, default: Any, key: str, where: str) -> Any:
             return _checked_scalar(value, default[0], key, where)
         items = _describe(default[0], key, plural=True) if default else "values"
         if not isinstance(value, list) or not value:
-            raise UsageError(f"{where}: expected a list of {items}, got {_show(value)}")
+            raise UsageError(f"{where}: {_show(value)} is not a list of {items}")
         if key in _FIXED_LENGTH and len(value) != _FIXED_LENGTH[key]:
-            raise UsageError(f"{where}: expected {_FIXED_LENGTH[key]} {items}, got "
-                             f"{_show(value)}")
+            raise UsageError(f"{where}: {_show(value)} is not {_FIXED_LENGTH[key]} {items}")
         return [_checked_scalar(v, default[0], key, f"{where}[{i}]") if default else v
                 for i, v in enumerate(value)]
     return _checked_scalar(value, default, key, where)
 
 
 def _checked_scalar(value: Any, default: Any, key: str, where: str) -> Any:
-    expected = f"{where}: expected {_describe(default, key)}, got {_show(value)}"
+    wrong = UsageError(f"{where}: {_show(value)} is not {_describe(default, key)}")
     if isinstance(default, bool):
         if not isinstance(value, bool):
-            raise UsageError(expected)
+            raise wrong
         return value
     if isinstance(default, int | float):
         if isinstance(value, bool) or not isinstance(value, int | float) or \
-                (isinstance(default, int) and not isinstance(value, int)):
-            raise UsageError(expected)
-        low, low_open, high, high_open = _RANGES.get(key, (0, False, None, False))
-        if value != value or (low is not None and (value < low or (low_open and value == low))) \
-                or (high is not None and (value > high or (high_open and value == high))):
-            raise UsageError(expected)
+                (isinstance(default, int) and not isinstance(value, int)) or \
+                not in_range(value, range_of(key)):
+            raise wrong
         return float(value) if isinstance(default, float) else value
     if isinstance(default, str):
         if not isinstance(value, str) or (key in _CHOICES and value not in _CHOICES[key]):
-            raise UsageError(expected)
+            raise wrong
         return value
     return value
+
+
+def range_of(key: str) -> tuple:
+    """(low, low_open, high, high_open) of a numeric setting; None = unbounded."""
+    return _RANGES.get(key, (0, False, None, False))
+
+
+def in_range(value: float, bounds: tuple) -> bool:
+    low, low_open, high, high_open = bounds
+    if value != value:  # NaN
+        return False
+    if low is not None and (value < low or (low_open and value == low)):
+        return False
+    return high is None or not (value > high or (high_open and value == high))
+
+
+def number_words(integer: bool, bounds: tuple, plural: bool = False) -> str:
+    """'a number in (0, 1]', 'an integer >= 1', 'numbers > 0' (the CLI says the same)."""
+    kind = ("integers" if plural else "an integer") if integer else \
+        ("numbers" if plural else "a number")
+    low, low_open, high, high_open = bounds
+    if low is None and high is None:
+        return kind
+    if high is None:
+        return f"{kind} {'>' if low_open else '>='} {low:g}"
+    if low is None:
+        return f"{kind} {'<' if high_open else '<='} {high:g}"
+    return f"{kind} in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
 
 
 def _describe(default: Any, key: str, plural: bool = False) -> str:
@@ -186,14 +210,9 @@ def _describe(default: Any, key: str, plural: bool = False) -> str:
     if isinstance(default, bool):
         return "true or false" if not plural else "booleans"
     if isinstance(default, int | float):
-        kind = ("integers" if plural else "an integer") if isinstance(default, int) else \
-            ("numbers" if plural else "a number")
-        low, low_open, high, high_open = _RANGES.get(key, (0, False, None, False))
-        if high is None:
-            return f"{kind} {'>' if low_open else '>='} {low:g}"
-        return f"{kind} in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        return number_words(isinstance(default, int), range_of(key), plural)
     if isinstance(default, str) and key in _CHOICES:
-        return f"{'values' if plural else 'one'} of: {', '.join(_CHOICES[key])}"
+        return f"{'values' if plural else 'one'} of {', '.join(_CHOICES[key])}"
     if isinstance(default, str):
         return "strings" if plural else "a string"
     return type(default).__name__

@@ -40,25 +40,25 @@ def test_inputs_are_relative_to_the_config_file_or_the_project(tmp_path):
 
 
 @pytest.mark.parametrize("text, message", [
-    ('[fit]\ntime_limit = "five"\n', "[fit] time_limit: expected a number > 0, got 'five'"),
-    ("[fit]\nalphas = 0.9\n", "[fit] alphas: expected a list of numbers in (0, 1], got 0.9"),
-    ("[fit]\nalphas = [0.9, 1.5]\n", "[fit] alphas[1]: expected a number in (0, 1], got 1.5"),
-    ("[fit]\nalphas = []\n", "[fit] alphas: expected a list of numbers in (0, 1], got []"),
-    ("[simulate]\nsubjects = -3\n", "[simulate] subjects: expected an integer >= 1, got -3"),
+    ('[fit]\ntime_limit = "five"\n', "[fit] time_limit: 'five' is not a number > 0"),
+    ("[fit]\nalphas = 0.9\n", "[fit] alphas: 0.9 is not a list of numbers in (0, 1]"),
+    ("[fit]\nalphas = [0.9, 1.5]\n", "[fit] alphas[1]: 1.5 is not a number in (0, 1]"),
+    ("[fit]\nalphas = []\n", "[fit] alphas: [] is not a list of numbers in (0, 1]"),
+    ("[simulate]\nsubjects = -3\n", "[simulate] subjects: -3 is not an integer >= 1"),
     ("[evaluate]\nbaseline_draws = -1\n",
-     "[evaluate] baseline_draws: expected an integer >= 0, got -1"),
-    ("jobs = 0\n", "jobs: expected an integer >= 1, got 0"),
-    ("seed = 1.5\n", "seed: expected an integer >= 0, got 1.5"),
-    ("[simulate]\ninterleave = 1\n", "[simulate] interleave: expected true or false, got 1"),
+     "[evaluate] baseline_draws: -1 is not an integer >= 0"),
+    ("jobs = 0\n", "jobs: 0 is not an integer >= 1"),
+    ("seed = 1.5\n", "seed: 1.5 is not an integer >= 0"),
+    ("[simulate]\ninterleave = 1\n", "[simulate] interleave: 1 is not true or false"),
     ('[train]\nclassifier = "svn"\n',
-     "[train] classifier: expected one of: svm, logreg, gbm, auto, got 'svn'"),
+     "[train] classifier: 'svn' is not one of svm, logreg, gbm, auto"),
     ('[simulate]\nformats = ["csv", "bag"]\n',
-     "[simulate] formats[1]: expected one of: csv, mcap, got 'bag'"),
-    ("[fit]\nweights = [1]\n", "[fit] weights: expected 2 numbers > 0, got [1]"),
-    ("[fit]\nmip_gap = nan\n", "[fit] mip_gap: expected a number >= 0, got nan"),
-    ("[segment]\nhorizon = { a = 1 }\n", "[segment] horizon: expected a number > 0, got a table"),
-    ('[run]\ninputs = "logs"\n', "[run] inputs: expected a list of strings, got 'logs'"),
-    ("[bench.quick]\nrepeats = -1\n", "[bench.quick] repeats: expected an integer >= 1, got -1"),
+     "[simulate] formats[1]: 'bag' is not one of csv, mcap"),
+    ("[fit]\nweights = [1]\n", "[fit] weights: [1] is not 2 numbers > 0"),
+    ("[fit]\nmip_gap = nan\n", "[fit] mip_gap: nan is not a number >= 0"),
+    ("[segment]\nhorizon = { a = 1 }\n", "[segment] horizon: a table is not a number > 0"),
+    ('[run]\ninputs = "logs"\n', "[run] inputs: 'logs' is not a list of strings"),
+    ("[bench.quick]\nrepeats = -1\n", "[bench.quick] repeats: -1 is not an integer >= 1"),
     ("[bench.quick]\nrepats = 1\n", "unknown key 'repats' in [bench.quick]"),
     ("fit = 1\n", "'fit' must be a table ([fit])"),
 ])
@@ -90,5 +90,5 @@ def test_a_bad_config_value_through_the_cli_is_one_line_and_exit_2(tmp_path, ers
     path.write_text('[fit]\ntime_limit = "five"\n')
     proc = ers("run", path, "-o", tmp_path / "out", expect=2)
     assert proc.stderr.decode().splitlines() == [
-        f"ers: error: {path}: [fit] time_limit: expected a number > 0, got 'five'"]
+        f"ers: error: {path}: [fit] time_limit: 'five' is not a number > 0"]
     assert not (tmp_path / "out").exists()
