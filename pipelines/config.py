@@ -138,6 +138,8 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "calibration_unit": ("window", "driver"),
     "split": ("train", "test"),
 }
+#: sizes in MB are real numbers even where the default is a whole one (`stream_mb = 0.01`)
+_REAL_SUFFIX = "_mb"
 #: list settings that may also be given as one number (`sigma_draws = 500`: every size)
 _SCALAR_OR_LIST = {"sigma_draws"}
 _FIXED_LENGTH = {"weights": 2}
@@ -159,6 +161,8 @@ def _checked(value: Any, default: Any, key: str, where: str) -> Any:
 
 
 def _checked_scalar(value: Any, default: Any, key: str, where: str) -> Any:
+    if key.endswith(_REAL_SUFFIX) and isinstance(default, int) and not isinstance(default, bool):
+        default = float(default)
     wrong = UsageError(f"{where}: {_show(value)} is not {_describe(default, key)}")
     if isinstance(default, bool):
         if not isinstance(value, bool):

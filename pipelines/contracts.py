@@ -1,7 +1,7 @@
 """The Parquet contracts between stages: schemas, validation on read, atomic writes.
 
 This module is the one place where the column names and types of `frames`, `windows`, `sets`,
-`membership`, `metrics` and `window_metrics` are written down (see DESIGN.md). Stages may add
+`membership`, `metrics` and `window_metrics` are written down (docs/architecture.md). Stages may add
 columns; they never rename or reinterpret these. Every stage reads through `read_table`, which
 validates against the schema and names the file and column on failure, and writes through
 `write_table`, which never leaves a half-written file behind.

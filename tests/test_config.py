@@ -72,8 +72,10 @@ def test_a_wrongly_typed_value_names_file_section_and_key(tmp_path, text, messag
 
 def test_integers_stand_for_floats_and_a_number_for_a_list_of_draws(tmp_path):
     path = tmp_path / "c.toml"
-    path.write_text("[fit]\ntime_limit = 5\nalphas = [1, 0.5]\n[bench]\nsigma_draws = 40\n")
+    path.write_text("[fit]\ntime_limit = 5\nalphas = [1, 0.5]\n[bench]\nsigma_draws = 40\n"
+                    "[ingest]\nstream_mb = 0.01\n")
     conf = config.load_config(path)
+    assert conf["ingest"]["stream_mb"] == 0.01  # sizes in MB are real numbers
     assert conf["fit"]["time_limit"] == 5.0 and isinstance(conf["fit"]["time_limit"], float)
     assert conf["fit"]["alphas"] == [1.0, 0.5] and conf["bench"]["sigma_draws"] == 40
 

@@ -86,6 +86,6 @@ def tube_of(X: np.ndarray, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def tube_size(lower: np.ndarray, upper: np.ndarray, dt: float,
               weights: tuple[float, float] = (1.0, 1.0)) -> float:
-    """The paper's lambda: Riemann sum over steps of the weighted box widths (DESIGN.md)."""
+    """The paper's lambda: Riemann sum over steps of the weighted box widths (docs/solver.md)."""
     w = np.asarray(weights, dtype=np.float64)
     return float(dt * ((upper - lower) * w).sum())
