@@ -27,6 +27,10 @@ from ers_cli.options import (
               default=default("ingest", "on_error"), show_default=True,
               help="fail: a bad log stops the run and nothing is written; skip: write the "
                    "others and list the bad ones.")
+@click.option("--prefer", type=click.Choice(["csv", "mcap"]),
+              default=default("ingest", "prefer"), show_default=True,
+              help="A log found as both CSV and MCAP under one input folder is read from this "
+                   "copy only.")
 @click.option("--accept-motion", "accept_motion", is_flag=True, default=False,
               help="Keep a mapped heading or speed that disagrees with the motion of the "
                    "positions (default: an error naming the mapping keys to check).")
@@ -37,8 +41,8 @@ from ers_cli.options import (
 @executor_options
 @common_options("ingest")
 @click.pass_context
-def command(ctx, inputs, output, mapping, format, on_error, accept_motion, max_decompressed_mb,
-            executor, scheduler, config_path, seed, jobs, quiet, as_json):
+def command(ctx, inputs, output, mapping, format, on_error, prefer, accept_motion,
+            max_decompressed_mb, executor, scheduler, config_path, seed, jobs, quiet, as_json):
     """Read driving logs (files, folders, globs or - for stdin) into frames Parquet.
 
     \b
@@ -47,9 +51,9 @@ def command(ctx, inputs, output, mapping, format, on_error, accept_motion, max_d
       ers ingest 'us101/*.csv' --mapping ngsim -o out/frames --jobs 2 --json
       ers ingest fleet/ -o out/frames --executor dask --scheduler tcp://head:8786
     """
-    s = settings(ctx, "ingest", mapping=mapping, format=format, on_error=on_error, seed=seed,
-                 jobs=jobs, executor=executor, scheduler=scheduler, accept_motion=accept_motion,
-                 max_decompressed_mb=max_decompressed_mb)
+    s = settings(ctx, "ingest", mapping=mapping, format=format, on_error=on_error, prefer=prefer,
+                 seed=seed, jobs=jobs, executor=executor, scheduler=scheduler,
+                 accept_motion=accept_motion, max_decompressed_mb=max_decompressed_mb)
     from pipelines.ingest import ingest
 
     with console(quiet, as_json) as con, con.progress("ingest") as progress:

@@ -1,7 +1,7 @@
 """The Parquet contracts between stages: schemas, validation on read, atomic writes.
 
 This module is the one place where the column names and types of `frames`, `windows`, `sets`,
-`membership`, `metrics` and `window_metrics` are written down (see DESIGN.md). Stages may add
+`membership`, `metrics` and `window_metrics` are written down (docs/architecture.md). Stages may add
 columns; they never rename or reinterpret these. Every stage reads through `read_table`, which
 validates against the schema and names the file and column on failure, and writes through
 `write_table`, which never leaves a half-written file behind.
@@ -117,6 +117,8 @@ def modelled(windows: pl.DataFrame) -> pl.DataFrame:
     return windows.filter(~pl.col(EXCLUDED_COLUMN).fill_null(False))
 
 
+#: sets.parquet also carries the key-value metadata `ers_train_fingerprint` (which training
+#: windows it was fitted on; pipelines/fingerprint.py), checked by `ers evaluate`.
 SETS = Contract(
     "sets",
     {
@@ -326,7 +328,20 @@ def _read_one(src, label: str, contract: Contract, columns: list[str] | None) ->
     return validate(df, contract, label)
 
 
-def read_parquet_metadata(path: str | Path) -> dict[str, str]:
+def read_table_and_metadata(source: str | Path, contract: Contract
+                            ) -> tuple[pl.DataFrame, dict[str, str]]:
+    """`read_table`, with the key-value metadata of its (first) file; stdin too."""
+    if str(source) != STDIO:
+        return read_table(source, contract), read_parquet_metadata(
+            resolve_parquet(source, contract)[0])
+    data = sys.stdin.buffer.read()
+    if not data:
+        raise InputError("no Parquet data on stdin", file="<stdin>")
+    df = _read_one(io.BytesIO(data), "<stdin>", contract, None)
+    return df, read_parquet_metadata(io.BytesIO(data))
+
+
+def read_parquet_metadata(path: str | Path | BinaryIO) -> dict[str, str]:
     """The key-value metadata a stage wrote into a Parquet file (provenance, derived flags)."""
     import pyarrow.parquet as pq
 

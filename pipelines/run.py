@@ -27,7 +27,7 @@ def resolve_inputs(conf: dict[str, Any], inputs: list[str] | None) -> list[str]:
     """Inputs given on the command line, else the config's, relative to the config file."""
     if inputs:
         return list(inputs)
-    base = Path(conf["_path"]).parent if "_path" in conf else cfg.PROJECT_ROOT
+    base = Path(conf["_path"]).parent if "_path" in conf else cfg.CONFIG_DIR.parent
     out = []
     for item in conf["run"]["inputs"]:
         p = Path(item)
@@ -54,6 +54,7 @@ def _stages(conf, out: Path, sources: list[str], spread: dict[str, Any], progres
             ) -> dict[str, Any]:
     from pipelines.ers import fit_sets
     from pipelines.evaluate import evaluate, write_evaluation
+    from pipelines.fingerprint import sets_metadata
     from pipelines.ingest import ingest
     from pipelines.intent import train_intent
     from pipelines.report import build_report
@@ -95,7 +96,8 @@ def _stages(conf, out: Path, sources: list[str], spread: dict[str, Any], progres
     sets, membership = fit_sets(windows, weights=tuple(fit.pop("weights")), seed=seed, **spread,
                                 **fit)
     with contracts.folder_update(out / "sets") as staged:
-        contracts.write_table(sets, staged, contracts.SETS)
+        contracts.write_table(sets, staged, contracts.SETS,
+                              metadata=sets_metadata(windows, sets))
         contracts.write_table(membership, staged, contracts.MEMBERSHIP)
     summary["stages"]["fit"] = {"sets": sets.height,
                                 "optimal": int((sets["status"] == "optimal").sum()),
