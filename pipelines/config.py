@@ -115,14 +115,17 @@ _RANGES: dict[str, tuple] = {
     **dict.fromkeys(["test_fraction", "calibration_fraction", "beta"], _OPEN_FRACTION),
     **dict.fromkeys(["time_limit", "horizon", "dt", "stride", "max_gap", "neighbour_radius",
                      "settle_offset", "settle_lateral_speed", "ttc_cap", "headway_cap",
-                     "lateral_acceleration", "chunk_mb", "weights"], _POSITIVE),
+                     "lateral_acceleration", "chunk_mb", "weights", "traffic_duration_s",
+                     "traffic_length_m", "max_decompressed_mb"], _POSITIVE),
     **dict.fromkeys(["jobs", "subjects", "lane_changes", "sessions", "chunk_rows",
                      "bucket_rows", "max_train_samples", "max_tuning_steps", "max_trajectories",
                      "repeats", "distribution_n", "sigma_sizes", "sigma_draws", "timing_n",
-                     "timing_k", "timing_steps", "extended_n", "nested_n", "max_combinations"],
+                     "timing_k", "timing_steps", "extended_n", "nested_n", "max_combinations",
+                     "traffic_logs", "traffic_vehicles"],
                     _AT_LEAST_1),
     "cv_folds": (2, False, None, False),
     "rate_hz": (1.0, False, 100.0, False),
+    "traffic_lanes": (2, False, 3, False),
 }
 #: string settings with a fixed set of values (a list setting: each element)
 _CHOICES: dict[str, tuple[str, ...]] = {
@@ -137,6 +140,10 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "calibrate": ("none", "conformal", "both"),
     "calibration_unit": ("window", "driver"),
     "split": ("train", "test"),
+    "scenario": ("ego", "traffic"),
+    "traffic_formats": ("sim-csv", "ngsim", "highd"),
+    "aborted": ("exclude", "lane_change"),
+    "frame": ("auto", "road", "heading"),
 }
 #: sizes in MB are real numbers even where the default is a whole one (`stream_mb = 0.01`)
 _REAL_SUFFIX = "_mb"
