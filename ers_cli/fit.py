@@ -33,7 +33,13 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
               show_default=True, help="Solver.")
 @click.option("--time-limit", type=click.FloatRange(min=0, min_open=True),
               default=default("fit", "time_limit"), show_default=True,
-              help="Seconds per solve; then the best set found and its certified gap.")
+              help="Wall-clock seconds per solve, preparation included; then the best set "
+                   "found, its certified gap and status time_limit.")
+@click.option("--work-limit", type=click.FloatRange(min=0),
+              default=default("fit", "work_limit"), show_default=True,
+              help="Work units per solve (about a millisecond each on an idle core; 0: none): "
+                   "the same sets on any machine and load, status work_limit when it stops a "
+                   "solve. The time limit stays a cap.")
 @click.option("--mip-gap", type=click.FloatRange(min=0),
               default=default("fit", "mip_gap"), show_default=True,
               help="Relative gap at which a solve counts as optimal.")
@@ -58,13 +64,15 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
 @executor_options
 @common_options("fit")
 @click.pass_context
-def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, mode,
+def command(ctx, windows, output, alphas, method, time_limit, work_limit, mip_gap, weights, mode,
             calibrate, calibration_fraction, calibration_unit, beta, executor, scheduler,
             config_path, seed, jobs, quiet, as_json):
     """Fit the smallest tubes holding a fraction alpha of each mode's training windows.
 
-    Every set carries a proven lower bound and its gap; a time limit gives the best set
-    found, status time_limit, never a silent approximation.
+    Every set carries a proven lower bound and its gap; a budget gives the best set
+    found, status work_limit or time_limit, never a silent approximation. With the
+    defaults a grid of 10 alphas on ~20k windows of a mode takes a few minutes; a long solve
+    says its best set and bound every few seconds on stderr (not with -q).
 
     \b
     Example:
@@ -72,7 +80,7 @@ def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, 
       ers fit out/windows -o out/calibrated --calibrate conformal
     """
     s = settings(ctx, "fit", alphas=parse_floats(alphas, "--alpha"), method=method,
-                 time_limit=time_limit, mip_gap=mip_gap,
+                 time_limit=time_limit, work_limit=work_limit, mip_gap=mip_gap,
                  weights=parse_floats(weights, "--weights"), calibrate=calibrate,
                  calibration_fraction=calibration_fraction, calibration_unit=calibration_unit,
                  beta=beta, seed=seed, jobs=jobs,
@@ -91,7 +99,8 @@ def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, 
 
             sets, membership = fit_sets(
                 df, alphas=s["alphas"], method=s["method"], weights=s["weights"],
-                time_limit=s["time_limit"], mip_gap=s["mip_gap"], mode=mode, jobs=s["jobs"],
+                time_limit=s["time_limit"], work_limit=s["work_limit"] or None,
+                mip_gap=s["mip_gap"], mode=mode, jobs=s["jobs"],
                 executor=s["executor"], scheduler=s["scheduler"], progress=progress,
                 seed=s["seed"], source=source, calibrate=s["calibrate"],
                 calibration_fraction=s["calibration_fraction"], beta=s["beta"],

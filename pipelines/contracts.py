@@ -29,7 +29,7 @@ STDIO = "-"
 MODES = ("lane_keep", "lane_change")
 SPLITS = ("train", "test")
 BLINKERS = ("none", "left", "right")
-STATUSES = ("optimal", "time_limit", "heuristic")
+STATUSES = ("optimal", "time_limit", "work_limit", "heuristic")
 MODE_SOURCES = ("oracle", "predicted")
 FEATURE_PREFIX = "f_"
 

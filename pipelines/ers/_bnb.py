@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import heapq
 import itertools
-import time
 
 import numpy as np
 
+from pipelines.ers import _budget
 from pipelines.ers._coords import Coords, subset
-from pipelines.ers._lagrange import CutEngine, DeadlineReached, dual, engine_fits
+from pipelines.ers._lagrange import (MAX_ELEMENTS, CutEngine, DeadlineReached, dual, engine_fits,
+                                     graph_elements)
 from pipelines.ers._rank_milp import build
 from pipelines.ers.heuristics import peel, swap_search
 
@@ -35,8 +36,9 @@ def _grow(C: Coords, kept: np.ndarray, K: int, allowed: np.ndarray,
         sub = C.V[kept]
         hi, lo = sub.max(axis=0), sub.min(axis=0)
         cand = np.flatnonzero(allowed & ~kept)
+        _budget.charge_elements(6 * len(cand) * C.d)
         add = (np.maximum(C.V[cand] - hi, 0) + np.maximum(lo - C.V[cand], 0)) @ C.c
-        if deadline is not None and time.perf_counter() > deadline:
+        if deadline is not None and _budget.now() > deadline:
             kept[cand[np.argsort(add, kind="stable")[: K - int(kept.sum())]]] = True
             break
         kept[cand[int(np.argmin(add))]] = True
@@ -60,8 +62,9 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     bound reaches `cutoff` (a size known elsewhere, as when the box search asks about one
     cell's trajectories) are pruned too, so the bound is then capped at `cutoff`.
     """
-    t0 = time.perf_counter()
+    t0 = _budget.now()
     deadline = t0 + time_limit
+    report = _budget.current().report
     n = C.n
     allowed0 = np.ones(n, bool) if forbidden is None else ~forbidden
     if not engine_fits(C, K, deadline):
@@ -107,9 +110,9 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
         parent_bound, _, forced, forb, lam_hint = heapq.heappop(heap)
         if prune(parent_bound):
             continue
-        elapsed = time.perf_counter() - t0
-        if give_up_weak and n > WEAK_MIN_N and parent_bound <= floor \
-                and elapsed > min(max(WEAK_FRACTION * time_limit, WEAK_SECONDS), time_limit):
+        elapsed = _budget.now() - t0
+        if give_up_weak and n > WEAK_MIN_N and parent_bound <= floor and elapsed > min(
+                max(WEAK_FRACTION * time_limit, _budget.span(WEAK_SECONDS)), time_limit):
             # a share of the time spent and the search bound still no better than the one
             # known before it (small K, where the Lagrangian is weak): stop, keep the floor
             return best, floor, nodes, "weak_bound"
@@ -118,6 +121,8 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
             finished = False
             break
         nodes += 1
+        if give_up_weak:  # the top search, not a cell's or a neighbourhood's
+            report(bound=max(parent_bound, floor), incumbent=ub)
         try:
             bound, lam, s_lo, s_hi = dual(engine, forced, forb, lam_hint=lam_hint,
                                           enough=min(ub - tol(), cutoff), deadline=deadline)
@@ -185,9 +190,10 @@ def neighbourhood_search(C: Coords, K: int, kept: np.ndarray, *, deadline: float
     best, size = kept.copy(), C.size(kept)
     for r in range(rounds):
         m = max(int(LNS_SIZES[r % len(LNS_SIZES)] * K), K + 1)
-        left = min(seconds, deadline - time.perf_counter())
-        if m >= C.n or K < 2 or left <= 0:
-            break
+        left = min(seconds, deadline - _budget.now())
+        if m >= C.n or K < 2 or left <= 0 or graph_elements(m, K, C.d) > MAX_ELEMENTS:
+            break  # (no cut engine would be built on a larger neighbourhood)
+        _budget.charge_elements(6 * C.n * C.d)
         sub = C.V[best]
         hi, lo = sub.max(axis=0), sub.min(axis=0)
         widen = (np.maximum(C.V - hi, 0) + np.maximum(lo - C.V, 0)) @ C.c

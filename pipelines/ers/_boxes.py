@@ -28,11 +28,11 @@ from __future__ import annotations
 
 import heapq
 import itertools
-import time
 
 import numpy as np
 
-from pipelines.ers._coords import Coords, subset
+from pipelines.ers import _budget
+from pipelines.ers._coords import SORT_COST, Coords, subset
 
 COARSE = 2  # blocks of steps per component the search branches on
 FINE = 10  # finer blocks of steps per component for the separable part of a cell's bound
@@ -86,9 +86,12 @@ def _sooner(sub: Coords, K: int, deadline: float) -> float:
     """The deadline less twice the foreseen first min cut on `sub`: later cuts are foreseen
     from the earlier ones only, and on the bundled sample's 3672 windows (cells of ~3000
     trajectories) one ran 0.2 s longer than that, past the solve's deadline."""
-    from pipelines.ers._lagrange import first_cut_seconds
+    from pipelines.ers._lagrange import first_cut_seconds, graph_elements
 
-    return deadline - 2.0 * first_cut_seconds(sub.n + 6 * (sub.n - K) * sub.d)
+    elements = graph_elements(sub.n, K, sub.d)
+    if _budget.current().by_work:
+        return deadline - 2.0 * _budget.cut_units(elements)
+    return deadline - 2.0 * first_cut_seconds(elements)
 
 
 def _sorted(P: np.ndarray):
@@ -109,11 +112,20 @@ def _sorted(P: np.ndarray):
 LEVELS = ((COARSE, FINE), (3, 25), (5, 50), (10, 100), (10**6, 10**6))
 
 
+def level_elements(C: Coords, fine: int) -> int:
+    """Array elements a projection with `fine` blocks per component costs to build."""
+    return (2 + 2 * SORT_COST) * C.n * min(2 * fine, C.d) + C.n * C.d
+
+
+LEVEL_SECONDS_PER_ELEMENT = 1e-8  # wall time per such element, pessimistic (a guess to skip by)
+
+
 class _Level:
     """One projection: its blocks sorted once, and the bound of a cell on it."""
 
     def __init__(self, C: Coords, K: int, coarse: int, fine: int):
         self.K, self.n = K, C.n
+        _budget.charge_elements(level_elements(C, fine))
         W = C.V * C.c
         fine_id = _blocks(C, fine)
         n_fine = int(fine_id.max()) + 1
@@ -145,12 +157,14 @@ class _Level:
         K, n_fine = self.K, self.n_fine
         inside = np.zeros(self.n, dtype=bool)
         inside[idx] = True
+        _budget.charge_elements(4 * self.n * n_fine)
         vals = self.f_S[inside[self.f_order]].reshape(n_fine, len(idx))
         w = (vals[:, K - 1:] - vals[:, : len(idx) - K + 1]).min(axis=1)
         return np.bincount(self.group, weights=w, minlength=self.m)
 
     def evaluate(self, idx, a0, a1, b0, b1, sep, best):
         K, S = self.K, self.S
+        _budget.charge_elements(12 * len(idx) * self.m)
         r = self.rank[idx]
         ok = ((r >= a0) & (r <= b1)).all(axis=1)
         if not ok.all():
@@ -208,6 +222,7 @@ class _Level:
         if max(wl.max(), wu.max()) <= 0.0:
             return None
         if self.m <= SHRINK_UP_TO:
+            _budget.charge_elements(4 * len(cell[0]) * self.m)
             r = self.rank[cell[0]]
             score, pick = -1.0, None
             for lower, w, lo_end, hi_end in ((True, wl, a0, a1), (False, wu, b0, b1)):
@@ -274,6 +289,17 @@ class BoxSearch:
         self.heap = [] if cell is None else [(bound, next(self.counter), 0, cell, 0)]
         self.cells = 1
 
+    def _graph_fits(self, n: int, blocks: int) -> bool:
+        """Whether a min-cut graph on `n` trajectories' block sums is one the engine builds."""
+        from pipelines.ers._lagrange import MAX_ELEMENTS, graph_elements
+
+        return graph_elements(n, self.K, min(2 * blocks, self.C.d)) <= MAX_ELEMENTS
+
+    def _level_fits(self, i: int, deadline: float) -> bool:
+        elements = level_elements(self.C, self.specs[i][1])
+        return _budget.current().fits(deadline, LEVEL_SECONDS_PER_ELEMENT * elements,
+                                      elements / _budget.ELEMENTS_PER_UNIT)
+
     def _level(self, i: int) -> _Level:
         while len(self.levels) <= i:  # built when first needed: most searches stay coarse
             coarse, fine = self.specs[len(self.levels)]
@@ -300,17 +326,21 @@ class BoxSearch:
         self.best = best = min(float(ub), self.best, self.kept_size)
         # min cuts cannot be interrupted, and a cut's time is only foreseen from the last ones:
         # on the bundled sample's 3672 windows a cell's cut ran 0.28 s past the deadline
-        cells_until = deadline - CELL_MARGIN
+        cells_until = deadline - _budget.span(CELL_MARGIN)
+        budget = _budget.current()
         while heap:
             bound = heap[0][0]
             if bound >= best - tol * abs(best):
                 return min(bound, best), True
-            if time.perf_counter() > deadline:
+            now = budget.now()
+            if now > deadline:
                 return bound, False
+            budget.report(bound=bound, incumbent=best)
             _, _, lv, cell, stage = heapq.heappop(heap)
             self.pops += 1
-            late = time.perf_counter() > cells_until
-            if stage == 0 and len(cell[0]) <= CUT_RATIO * self.K and not late:
+            late = now > cells_until
+            if stage == 0 and len(cell[0]) <= CUT_RATIO * self.K and not late \
+                    and self._graph_fits(len(cell[0]), CUT_BLOCKS):
                 # cut only cells that reach the top: those left below the bound never need it
                 value, closed = self._cut_cell(cell[0], bound, best, cells_until)
                 self.best = best = min(best, self.kept_size)
@@ -326,9 +356,10 @@ class BoxSearch:
                 # cells at the top: at alpha 0.1 that found 15.744 where warm-up had 15.868);
                 # split it when it is as large as a cell whose solve ran out of time
                 far = bound < (1.0 - SOLVE_WITHIN) * best and self.stage1 & (self.stage1 - 1)
-                if far or late or len(cell[0]) >= self.solve_below:
+                if far or late or len(cell[0]) >= self.solve_below \
+                        or not self._graph_fits(len(cell[0]), SOLVE_BLOCKS):
                     stage = 2
-            if stage == 3 and late:
+            if stage == 3 and (late or not self._graph_fits(len(cell[0]), self.C.d)):
                 stage = 2
             if stage in (1, 3):
                 value, closed = self._solve_cell(cell[0], bound, best, cells_until,
@@ -360,6 +391,10 @@ class BoxSearch:
             if kids is None:
                 if lv + 1 < len(self.specs):
                     # the box is fixed at this level: refine its trajectories on the next
+                    # (the first such cell builds that projection: not when it would overrun)
+                    if len(self.levels) <= lv + 1 and not self._level_fits(lv + 1, deadline):
+                        heapq.heappush(heap, (bound, next(self.counter), lv, cell, stage))
+                        return bound, False
                     value, child = self._level(lv + 1).root(cell[0], bound, best)
                     self.cells += 1
                     if child is not None and value < best:
@@ -434,7 +469,7 @@ class BoxSearch:
             self.solve_coords = _block_coords(self.C, SOLVE_BLOCKS)
         sub = subset(self.C if full else self.solve_coords, idx)
         deadline = _sooner(sub, K, deadline)
-        left = min(SOLVE_SECONDS, deadline - time.perf_counter())
+        left = min(_budget.span(SOLVE_SECONDS), deadline - _budget.now())
         if left <= 0:
             return floor, False
         if sub.d == 0:

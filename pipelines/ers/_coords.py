@@ -10,6 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipelines.ers import _budget
+
+
+SORT_COST = 20  # array elements touched per element sorted (a column sort and its ranks)
+
 
 @dataclass
 class Coords:
@@ -56,6 +61,7 @@ def subset(C: Coords, idx: np.ndarray) -> Coords:
     """The problem restricted to trajectories `idx` (in that order), re-sorted; coordinates
     constant over them are dropped (they add nothing to any tube of theirs)."""
     V = C.V[idx]
+    _budget.charge_elements(SORT_COST * V.size)
     live = V.max(axis=0) > V.min(axis=0) if len(idx) else np.zeros(C.d, bool)
     V = np.ascontiguousarray(V[:, live])
     order = np.argsort(V, axis=0, kind="stable").T.copy()

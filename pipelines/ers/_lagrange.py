@@ -19,6 +19,7 @@ import time
 import maxflow
 import numpy as np
 
+from pipelines.ers import _budget
 from pipelines.ers._coords import Coords
 from pipelines.ers._rank_milp import RankModel, build
 
@@ -28,6 +29,11 @@ from pipelines.ers._rank_milp import RankModel, build
 # (N=3672, where the graph no longer fits in cache). Only used to decide whether a cut starts.
 FIRST_CUT_RATE = ((2e5, 5e-7), (8e5, 1.5e-6), (np.inf, 6e-6))
 BUILD_RATE = 3e-7  # seconds per graph element to build the rank model and its graph
+# No graph larger than this is built: cut times grow faster than the graph (a cell of 15,000
+# of lane_keeping(20000, 50) at alpha 0.5, 615k elements, cut in 10.6 s where 0.5 s was
+# foreseen), and a min cut can be neither interrupted nor foreseen well; 600k elements keep
+# every graph of N <= 1000 and of the bundled sample's windows at alpha >= 0.9
+MAX_ELEMENTS = 600_000
 
 
 def first_cut_seconds(elements: int) -> float:
@@ -36,13 +42,22 @@ def first_cut_seconds(elements: int) -> float:
     return elements * rate
 
 
+def graph_elements(n: int, K: int, d: int) -> int:
+    """Nodes and arcs of the rank model's graph: columns n + 2kd, implication and chain arcs
+    about 4kd (k = n - K rejections)."""
+    return n + 6 * (n - K) * d
+
+
 def engine_fits(C: Coords, K: int, deadline: float | None) -> bool:
-    """Whether building a cut engine and its first cut can end before `deadline`."""
+    """Whether building a cut engine and its first cut can end before `deadline` (in
+    `_budget.now()` units), on a graph of at most MAX_ELEMENTS."""
+    elements = graph_elements(C.n, K, C.d)
+    if elements > MAX_ELEMENTS:
+        return False
     if deadline is None:
         return True
-    k = C.n - K
-    elements = C.n + 6 * k * C.d  # columns n + 2kd, implication and chain arcs about 4kd
-    return time.perf_counter() + BUILD_RATE * elements + first_cut_seconds(elements) <= deadline
+    return _budget.current().fits(deadline, BUILD_RATE * elements + first_cut_seconds(elements),
+                                  _budget.cut_units(2 * elements))
 
 
 class CutEngine:
@@ -64,7 +79,10 @@ class CutEngine:
         # what the next cut may cost: the slowest so far or twice the last, whichever is more
         # (cut times vary several-fold with the multiplier and grow as it rises: 0.06, 0.4,
         # 0.8, 1.3 s on 3672 trajectories); before any cut, a pessimistic guess from the size
-        self.last_seconds = first_cut_seconds(m.n_col + len(a))
+        self.elements = m.n_col + len(a)
+        _budget.current().charge(_budget.cut_units(self.elements))  # the build
+        self.last_seconds = first_cut_seconds(self.elements)
+        self.last_units = _budget.cut_units(self.elements)
         self._slowest = 0.0
         self._nodes = np.arange(m.n_col, dtype=np.int32)
         self._reset()
@@ -105,6 +123,7 @@ class CutEngine:
                     self.g.mark_grid_nodes(ch)
                 self.net = want
             flow = self.g.maxflow(reuse_trees=reuse)
+            _budget.current().charge(_budget.cut_units(self.elements))
             self.fresh = False
             self.cuts += 1
             sel = ~self.g.get_grid_segments(self._nodes)
@@ -161,7 +180,7 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
     multiplier (|S_below| <= K <= |S_above|); bound is +inf when the fixings are infeasible.
     The search stops as soon as a bound reaches `enough` (the node can be pruned). No cut
     starts that, at the pace of the last one, would end past `deadline` (a
-    `time.perf_counter()` value): `DeadlineReached` then carries the best L(lam) found, which
+    `_budget.now()` value): `DeadlineReached` then carries the best L(lam) found, which
     weak duality makes a valid lower bound.
     """
     K = engine.K
@@ -173,7 +192,8 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
 
     def at(lam):
         # a cut is not interruptible: do not start one that the slowest cut says would overrun
-        if deadline is not None and time.perf_counter() + engine.last_seconds > deadline:
+        if deadline is not None and not _budget.current().fits(
+                deadline, engine.last_seconds, engine.last_units):
             raise DeadlineReached(seen[0])
         v, s = engine.cut(lam, forced, forbidden)
         ns = int(s.sum())

@@ -7,16 +7,16 @@ kept edge trajectory for a rejected one while that pays. Both work on `Coords`.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
+from pipelines.ers import _budget
 from pipelines.ers._coords import Coords
 
 
 def _drop_farthest(C: Coords, kept: np.ndarray, K: int) -> np.ndarray:
     """Keep the K kept trajectories nearest (weighted L1) to their coordinatewise median."""
     idx = np.flatnonzero(kept)
+    _budget.charge_elements(4 * len(idx) * C.d)
     dist = np.abs(C.V[idx] - np.median(C.V[idx], axis=0)) @ C.c
     out = np.zeros_like(kept)
     out[idx[np.argsort(dist, kind="stable")[:K]]] = True
@@ -29,7 +29,7 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
     """Greedy peeling from `kept` (default: everything) down to K kept trajectories.
 
     `record`, when given, maps sizes of interest to the mask seen at that size, so one peel
-    serves a whole alpha grid. Past `deadline` (a `time.perf_counter()` value) the rest is
+    serves a whole alpha grid. Past `deadline` (a `_budget.now()` value) the rest is
     dropped in one go, farthest from the median first: a time limit must hold even where one
     peel costs seconds (thousands of trajectories).
     """
@@ -68,8 +68,10 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
     hi2 = down(hi - 1)
     lo2 = up(lo + 1)
     while count > K:
-        if deadline is not None and count % 32 == 0 and time.perf_counter() > deadline:
-            return _drop_farthest(C, kept, K)  # sizes in `record` not reached stay unset
+        if count % 32 == 0:
+            _budget.charge_elements(32 * (4 * n + 8 * d))  # the next 32 steps' bincounts
+            if deadline is not None and _budget.now() > deadline:
+                return _drop_farthest(C, kept, K)  # sizes in `record` not reached stay unset
         ti, bi = order[ar, hi], order[ar, lo]
         gain = np.bincount(ti, weights=c * (S[ar, hi] - S[ar, hi2]), minlength=n)
         gain += np.bincount(bi, weights=c * (S[ar, lo2] - S[ar, lo]), minlength=n)
@@ -123,8 +125,9 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
         return kept
     V, c = C.V, C.c
     for _ in range(max_rounds):
-        if deadline is not None and time.perf_counter() > deadline:
+        if deadline is not None and _budget.now() > deadline:
             break
+        _budget.charge_elements(3 * C.n * C.d)
         hi, ti, hi2, lo, bi, lo2 = _extremes(C, kept)
         out = ~kept if allowed is None else (~kept & allowed)
         rej = np.flatnonzero(out)
@@ -138,8 +141,12 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
             break
         Vr = V[rej]
         best = (1e-9 * float((c * (hi - lo)).sum()), -1, -1)
-        for i in edge[np.argsort(-gain[edge])]:
+        for tried, i in enumerate(edge[np.argsort(-gain[edge])]):
             if gain[i] <= best[0]:
+                break
+            # one candidate costs |rejected| x D: on 100k trajectories a round holds seconds
+            _budget.charge_elements(3 * Vr.size)
+            if deadline is not None and tried % 4 == 3 and _budget.now() > deadline:
                 break
             h = np.where(ti == i, hi2, hi)
             lw = np.where(bi == i, lo2, lo)
@@ -155,12 +162,13 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
     return kept
 
 
-def grow(C: Coords, K: int, seed: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
+def grow(C: Coords, K: int, seed: np.ndarray, allowed: np.ndarray | None = None, *,
+         deadline: float | None = None) -> np.ndarray:
     """From the `seed` mask, add the trajectory that widens the tube least until K are kept.
 
     The cost of adding each candidate is kept up to date column by column: adding one
     trajectory moves only the few tube edges it crosses, so an addition costs O(n * moved)
-    rather than O(n * d).
+    rather than O(n * d). Past `deadline` the cheapest of the rest are added in one go.
     """
     kept = seed.copy()
     pool = np.ones(C.n, bool) if allowed is None else allowed.copy()
@@ -178,14 +186,21 @@ def grow(C: Coords, K: int, seed: np.ndarray, allowed: np.ndarray | None = None)
 
     every = np.arange(C.d)
     contrib = excess(every)
+    _budget.charge_elements(4 * contrib.size)
     add = contrib @ c
     taken = np.zeros(len(cand), dtype=bool)
-    for _ in range(min(need, len(cand))):
+    for step in range(min(need, len(cand))):
+        if deadline is not None and step % 16 == 15 and _budget.now() > deadline:
+            rest = np.flatnonzero(~taken)
+            kept[cand[rest[np.argsort(add[rest], kind="stable")[: need - step]]]] = True
+            break
+        _budget.charge_elements(2 * len(cand))
         j = int(np.argmin(add))
         kept[cand[j]] = True
         taken[j] = True
         moved = np.flatnonzero((Vc[j] > hi) | (Vc[j] < lo))
         if len(moved):
+            _budget.charge_elements(6 * len(cand) * len(moved))
             hi[moved] = np.maximum(hi[moved], Vc[j, moved])
             lo[moved] = np.minimum(lo[moved], Vc[j, moved])
             fresh = excess(moved)
@@ -208,17 +223,18 @@ def multi_start(C: Coords, K: int, *, starts: int = 8, allowed: np.ndarray | Non
                 ) -> np.ndarray:
     """Best of growth from several central seeds, each polished by swap search.
 
-    Stops starting new seeds once `deadline` (a `time.perf_counter()` value) has passed, so a
+    Stops starting new seeds once `deadline` (a `_budget.now()` value) has passed, so a
     large instance spends its time limit searching rather than warming up.
     """
     best = incumbent
     best_val = np.inf if best is None else C.size(best)
     for s in seeds(C, starts, allowed):
-        if deadline is not None and best is not None and time.perf_counter() > deadline:
+        if deadline is not None and best is not None and _budget.now() > deadline:
             break
         m = np.zeros(C.n, bool)
         m[s] = True
-        cand = swap_search(C, grow(C, K, m, allowed), allowed=allowed, deadline=deadline)
+        cand = swap_search(C, grow(C, K, m, allowed, deadline=deadline), allowed=allowed,
+                           deadline=deadline)
         v = C.size(cand)
         if v < best_val - 1e-12:
             best, best_val = cand, v

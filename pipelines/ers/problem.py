@@ -29,7 +29,7 @@ class Tube:
     objective: float  # size of the tube
     bound: float  # proven lower bound on the optimal size at this alpha
     gap: float  # (objective - bound) / objective, 0 when objective is 0
-    status: str  # one of contracts.STATUSES: optimal | time_limit | heuristic
+    status: str  # one of contracts.STATUSES: optimal | time_limit | work_limit | heuristic
     seconds: float
     nodes: int
     method: str

@@ -91,6 +91,7 @@ class _Part:
 
 def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1.0, 1.0),
              time_limit: float = 60.0, mip_gap: float = 1e-6, mode: str | None = None,
+             work_limit: float | None = None,
              jobs: int = 1, executor: str = "local", scheduler: str | None = None,
              progress=None, seed: int = 0, source: str = "<windows>", calibrate: str = "none",
              calibration_fraction: float = 0.3, beta: float = 1e-3,
@@ -105,6 +106,9 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     the plain and the conformal sets, told apart by the `calibration` column.
     `calibration_unit="driver"` makes the promise one about a random window of a new driver
     (docs/calibration.md).
+
+    `work_limit` (work units per solve; 0 or None: none) makes the sets repeatable on any
+    machine and load, `time_limit` staying the wall-clock cap (docs/solver.md).
 
     Each (calibration, mode) alpha grid is one task for the executor (`jobs` local workers or
     Dask): the grid is solved from the largest alpha down, each solve starting from the
@@ -152,7 +156,7 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
                 groups, unit = _groups(held.filter(pl.col("mode") == m)), calibration_unit
             parts.append(_Part(c, m, X, dt, ids, cal, groups, unit))
     kw = {"weights": tuple(weights), "method": method, "time_limit": time_limit,
-          "mip_gap": mip_gap, "seed": seed}
+          "mip_gap": mip_gap, "seed": seed, "work_limit": work_limit or None}
     grids = _solve(parts, alphas, kw, ex, progress)
     set_rows, mem_rows = [], []
     for part, tubes in zip(parts, grids):

@@ -13,9 +13,10 @@ import time
 import numpy as np
 
 from pipelines.errors import UsageError
+from pipelines.ers import _budget
 from pipelines.ers._bnb import branch_and_bound, neighbourhood_search
 from pipelines.ers._boxes import BoxSearch
-from pipelines.ers._coords import Coords, make_coords
+from pipelines.ers._coords import SORT_COST, Coords, make_coords
 from pipelines.ers.bounds import lagrangian_bound, separable_bound
 from pipelines.ers.exact import solve_rank_milp
 from pipelines.ers.heuristics import multi_start, peel, swap_search
@@ -28,7 +29,7 @@ BNB_FROM = 0.6  # kept fractions from which the branch and bound runs (below: th
 PROBE_SHARE = 0.25
 LNS_BELOW = 0.5  # kept fractions up to this get a neighbourhood search after the warm-up
 LNS_SHARE = 0.25  # of the time limit, at most, for it
-NESTED_BOUND_SHARE = 0.25  # of the time limit, for the unrestricted bound of a nested set  # of the box search's time, at most, for kept sets from its cells
+NESTED_BOUND_SHARE = 0.25  # of the time limit, for the unrestricted bound of a nested set
 
 
 def _check_method(method: str) -> None:
@@ -45,12 +46,15 @@ def _baseline(method: str):
     return fn
 
 
+LIMIT_STATUSES = ("time_limit", "work_limit")  # the search stopped at its budget
+
+
 def _tube(X, dt, weights, kept, bound, status, seconds, nodes, method, mip_gap) -> Tube:
     lower, upper = tube_of(X, kept)
     objective = tube_size(lower, upper, dt, weights)
     bound = float(min(max(bound, 0.0), objective))
     gap = relative_gap(objective, bound)
-    if status != "time_limit" and gap <= mip_gap:
+    if status not in LIMIT_STATUSES and gap <= mip_gap:
         status = "optimal"
     return Tube(lower, upper, kept.copy(), objective, bound, gap, status, seconds, nodes, method)
 
@@ -64,9 +68,31 @@ def _check_weights(weights) -> tuple[float, float]:
 
 def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: float,
                mip_gap: float, seed: int, allowed: np.ndarray | None = None,
-               engine: str = "bnb") -> tuple[np.ndarray, float, str, int]:
-    """(kept, bound, status, nodes) on prepared coordinates; `starts` are masks to peel from."""
-    t0 = time.perf_counter()
+               engine: str = "bnb", budget: _budget.Budget | None = None
+               ) -> tuple[np.ndarray, float, str, int]:
+    """(kept, bound, status, nodes) on prepared coordinates; `starts` are masks to peel from.
+
+    `budget` (default: `time_limit` seconds from now) is what the solve may spend; every share
+    below is one of its limit, in its units (seconds, or work units).
+    """
+    if budget is None:
+        budget = _budget.Budget(time_limit)
+    with _budget.active(budget):
+        kept, bound, status, nodes = _solve_budgeted(C, K, starts, method=method,
+                                                     mip_gap=mip_gap, seed=seed,
+                                                     allowed=allowed, engine=engine)
+    if status == "time_limit":
+        status = "work_limit" if budget.stopped_by == "work_limit" else "time_limit"
+    return kept, bound, status, nodes
+
+
+def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: float, seed: int,
+                    allowed: np.ndarray | None, engine: str
+                    ) -> tuple[np.ndarray, float, str, int]:
+    budget = _budget.current()
+    time_limit = budget.limit
+    t0 = budget.start()
+    now = budget.now
     n = C.n
     forbidden = None if allowed is None else ~allowed
     pool = np.ones(n, bool) if allowed is None else allowed
@@ -95,34 +121,42 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
     deadline = t0 + time_limit
     warm = t0 + WARM_UP_SHARE * time_limit
     kept, obj = None, np.inf
+    ceiling = starts[0] if starts and starts[0] is not None and starts[0].sum() >= K else None
+    within = None  # the set peeled from `ceiling`, the previous alpha's set: never larger
     for start in [pool, *starts]:
         if start is None or start.sum() < K or (start & ~pool).any():
             continue
-        if kept is not None and time.perf_counter() > warm:
+        if kept is not None and now() > warm and start is not ceiling:
             break
         cand = swap_search(C, peel(C, K, start, deadline=warm), allowed=allowed, deadline=warm)
         val = C.size(cand)
+        if start is ceiling:
+            within = cand
         if val < obj - 1e-12:
             kept, obj = cand, val
+        budget.report(incumbent=obj)
     if method != "greedy" and K <= MULTI_START_BELOW * n:
         kept = multi_start(C, K, starts=8, allowed=allowed, incumbent=kept, deadline=warm)
         obj = C.size(kept)
     if method != "greedy" and allowed is None and K <= LNS_BELOW * n:
         # where the box search runs: its cells' bounds close against a good set only
-        stop = time.perf_counter() + LNS_SHARE * time_limit
+        budget.report(incumbent=C.size(kept))
+        stop = now() + LNS_SHARE * time_limit
         kept = neighbourhood_search(C, K, kept, deadline=min(stop, deadline),
                                     seconds=0.1 * time_limit)
         obj = C.size(kept)
     bound = separable_bound(C, K)
+    budget.report(bound=bound, incumbent=obj)
     if relative_gap(obj, bound) <= mip_gap:
         return kept, bound, "optimal", 0
     if method == "greedy":
         return kept, bound, "heuristic", 0
     box = None
     nodes = 0
-    left = deadline - time.perf_counter()
+    left = deadline - now()
     kept_m, outcome = kept, "time_limit"
     if left > 0 and engine == "highs":
+        left = min(left, budget.wall_end - time.perf_counter())  # HiGHS counts seconds
         kept_m, bound_m, nodes, finished = solve_rank_milp(
             C, K, kept, time_limit=left, mip_gap=mip_gap, seed=seed, forbidden=forbidden)
         outcome = "optimal" if finished else "time_limit"
@@ -141,29 +175,30 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
     status = {"optimal": "optimal", "time_limit": "time_limit"}.get(outcome, "heuristic")
     obj = C.size(kept_m)
     if allowed is None and status != "optimal" and relative_gap(obj, bound) > mip_gap \
-            and time.perf_counter() < deadline:
+            and now() < deadline:
         # below BNB_FROM, or the search gave up or could not start a min cut in time:
         # bound the box with what remains (a box search can be interrupted)
         box = BoxSearch(C, K)
         found = [kept_m, obj]
 
-        spent = [0.0, time.perf_counter()]  # seconds in probes, start of the box search
+        spent = [0.0, now()]  # clock units in probes, start of the box search
 
         def probe(idx, final):
             # probes may take PROBE_SHARE of the box search's time: on thousands of
             # trajectories one peel and swap costs seconds, and the bound needs the cells;
             # a fixed tube is always peeled (its set closes the gap)
-            now = time.perf_counter()
-            if not final and spent[0] > PROBE_SHARE * (now - spent[1]) + 0.05:
+            at = now()
+            little = _budget.span(0.05)
+            if not final and spent[0] > PROBE_SHARE * (at - spent[1]) + little:
                 return found[1]
-            stop = min(deadline, now + max(PROBE_SHARE * (deadline - now), 0.05))
+            stop = min(deadline, at + max(PROBE_SHARE * (deadline - at), little))
             inside = np.zeros(n, dtype=bool)
             inside[idx] = True
             cand = swap_search(C, peel(C, K, inside, deadline=stop), deadline=stop)
             val = C.size(cand)
             if val < found[1] - 1e-12:
                 found[:] = [cand, val]
-            spent[0] += time.perf_counter() - now
+            spent[0] += now() - at
             return found[1]
 
         b, closed = box.run(obj, deadline, probe=probe)
@@ -174,6 +209,8 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
         status = "heuristic" if closed else "time_limit"
     if box is not None:
         nodes += box.cells
+    if within is not None and C.size(kept_m) > C.size(within):
+        kept_m = within  # (every step above only improves its incumbent: a safeguard)
     return kept_m, bound, status, nodes
 
 
@@ -183,11 +220,11 @@ def _unrestricted_bound(C: Coords, K: int, objective: float, mip_gap: float,
     the optimum: the best exact has (Lagrangian for K >= N/2, then the box search) within
     `seconds` and the solve's deadline. With the separable and Lagrangian bounds alone the
     gaps of nested sets at small alpha read 64-78% where the sets were within 1-4%."""
-    stop = min(deadline, time.perf_counter() + max(seconds, 0.0))
+    stop = min(deadline, _budget.now() + max(seconds, 0.0))
     bound = separable_bound(C, K)
     if K >= C.n / 2 and relative_gap(objective, bound) > mip_gap:
         bound = max(bound, lagrangian_bound(C, K, deadline=stop))
-    if relative_gap(objective, bound) > mip_gap and time.perf_counter() < stop:
+    if relative_gap(objective, bound) > mip_gap and _budget.now() < stop:
         b, _ = BoxSearch(C, K).run(objective, stop)
         bound = max(bound, b)
     return bound
@@ -195,7 +232,7 @@ def _unrestricted_bound(C: Coords, K: int, objective: float, mip_gap: float,
 
 def fit_tube(X, alpha: float, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "exact",
              time_limit: float = 60.0, mip_gap: float = 1e-6, warm_start=None,
-             seed: int = 0) -> Tube:
+             seed: int = 0, work_limit: float | None = None) -> Tube:
     """The smallest tube holding at least ceil(alpha N) of the trajectories X (N, T+1, 2)."""
     _check_method(method)
     weights = _check_weights(weights)
@@ -206,19 +243,37 @@ def fit_tube(X, alpha: float, *, dt: float = 0.1, weights=(1.0, 1.0), method: st
             return fn(X, alpha, dt=dt, weights=weights, time_limit=time_limit, mip_gap=mip_gap)
         return fn(X, alpha, dt=dt, weights=weights)
     return fit_grid(X, [alpha], dt=dt, weights=weights, method=method, time_limit=time_limit,
-                    mip_gap=mip_gap, warm_start=warm_start, seed=seed)[0]
+                    mip_gap=mip_gap, warm_start=warm_start, seed=seed, work_limit=work_limit)[0]
+
+
+def _check_limits(time_limit: float, work_limit: float | None) -> None:
+    if not time_limit > 0:
+        raise UsageError(f"time limit must be positive, got {time_limit}")
+    if work_limit is not None and not work_limit > 0:
+        raise UsageError(f"work limit must be positive, got {work_limit}")
 
 
 def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "exact",
              time_limit: float = 60.0, mip_gap: float = 1e-6, warm_start=None, seed: int = 0,
-             progress=None) -> list[Tube]:
+             progress=None, work_limit: float | None = None, on_bound=None) -> list[Tube]:
     """One tube per alpha (returned in the order given), solved from the largest alpha down.
 
-    `nested` searches each alpha inside the previous one's kept set (the paper's sweep), so the
-    sets are nested; its bound is still one for the unrestricted problem.
+    Each solve may spend `time_limit` seconds and, if given, `work_limit` work units
+    (`_budget.py`: the same units, hence the same sets, on any machine and load; the time
+    limit is then a cap). The first solve's time includes preparing the coordinates.
+
+    Monotone by construction: each alpha's search starts from the larger alpha's set peeled
+    down, and only improves on it, so a smaller alpha never gets a larger set; a bound at a
+    smaller alpha bounds every larger one (the optimum grows with alpha), so bounds are
+    carried upward. `nested` searches each alpha inside the previous one's kept set (the
+    paper's sweep), so the sets are nested; its bound is still one for the unrestricted
+    problem. `progress(done, total)` is called after each solve; `on_bound(info)` every few
+    seconds inside a long one (the same lines go to the `ers.solver` logger).
     """
     _check_method(method)
     weights = _check_weights(weights)
+    _check_limits(time_limit, work_limit)
+    started = time.perf_counter()
     X = check_trajectories(X)
     alphas = [float(a) for a in alphas]
     if not alphas:
@@ -236,32 +291,49 @@ def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "e
             if progress:
                 progress(done + 1, len(order))
         return out  # type: ignore[return-value]
-    C = make_coords(X, dt, weights)
+    first = _budget.Budget(time_limit, work_limit, f"alpha {alphas[order[0]]:g} (N={n})",
+                           on_bound, started=started)
+    with _budget.active(first):
+        C = make_coords(X, dt, weights)  # counted in the first solve's budget
+        _budget.charge_elements(SORT_COST * C.n * C.d)
     start_mask = None
     if warm_start is not None:
         start_mask = np.asarray(warm_start, dtype=bool)
         if start_mask.shape != (n,):
             raise UsageError(f"warm_start must be a boolean mask of length {n}")
     prev: np.ndarray | None = None
+    bounds: dict[int, float] = {}
     for done, i in enumerate(order):
-        t0 = time.perf_counter()
+        budget = first if done == 0 else _budget.Budget(
+            time_limit, work_limit, f"alpha {alphas[i]:g} (N={n})", on_bound)
         K = Ks[i]
         nested = method == "nested" and prev is not None
         allowed = prev if nested else None
         starts = [prev] + ([start_mask] if start_mask is not None else [])
         kept, bound, status, nodes = _solve_one(
             C, K, starts, method="greedy" if method == "greedy" else "exact",
-            time_limit=time_limit, mip_gap=mip_gap, seed=seed, allowed=allowed)
+            time_limit=time_limit, mip_gap=mip_gap, seed=seed, allowed=allowed, budget=budget)
         if nested:
             # the restricted optimum proves nothing about the unrestricted problem
-            bound = _unrestricted_bound(C, K, C.size(kept), mip_gap,
-                                        t0 + max(time_limit, 0.0), NESTED_BOUND_SHARE * time_limit)
-            status = "time_limit" if status == "time_limit" else "heuristic"
+            with _budget.active(budget):
+                bound = _unrestricted_bound(C, K, C.size(kept), mip_gap,
+                                            budget.start() + budget.limit,
+                                            NESTED_BOUND_SHARE * budget.limit)
+            status = status if status in LIMIT_STATUSES else "heuristic"
         elif method == "greedy":
             status = "heuristic"
-        seconds = time.perf_counter() - t0
+        seconds = time.perf_counter() - budget.t0
         out[i] = _tube(X, dt, weights, kept, bound, status, seconds, nodes, method, mip_gap)
+        bounds[i] = bound
         prev = kept
         if progress:
             progress(done + 1, len(order))
+    # a bound at a smaller alpha holds at every larger one: carry the largest upward
+    carried = -np.inf
+    for i in reversed(order):
+        carried = max(carried, bounds[i])
+        if carried > out[i].bound:
+            t = out[i]
+            out[i] = _tube(X, dt, weights, t.kept, carried, t.status, t.seconds, t.nodes,
+                           method, mip_gap)
     return out  # type: ignore[return-value]

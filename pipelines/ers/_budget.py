@@ -1,0 +1,174 @@
+"""What a solve may spend: wall-clock seconds, or work units that repeat on any machine.
+
+Every step of the solver asks `now()` where it used to ask the wall clock, and compares it
+with deadlines it computed as `now() + share`. In time mode `now()` is `time.perf_counter()`.
+Under a work limit it is the work charged so far (`charge`), in units that depend only on the
+data and the steps taken, so the same limit takes the same steps and gives the same sets
+under any load; the wall-clock limit stays a cap. Once the cap is reached, a step would end
+past it, or a stop is requested (`request_stop`), `now()` is +inf: every deadline has passed,
+every loop ends at its next check, and `stopped_by` says why.
+
+A work unit is about a millisecond of this machine's time when idle (10^6 array elements
+touched by NumPy, or 3,000 graph elements of a min cut): a figure to size a budget by, not a
+promise about time.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+log = logging.getLogger("ers.solver")
+
+ELEMENTS_PER_UNIT = 1e6  # array elements touched per work unit
+CUT_ELEMENT_COST = 300.0  # a min cut's graph element costs this many array elements
+PROGRESS_SECONDS = 5.0  # a long solve says how far it is at most this often (logging)
+
+_STOP = threading.Event()
+_local = threading.local()
+
+
+def request_stop() -> None:
+    """Ask every running solve of this process to stop at its next check (a signal handler or
+    another thread may call it); the sets found so far are returned with their bounds."""
+    _STOP.set()
+
+
+def clear_stop() -> None:
+    _STOP.clear()
+
+
+class Budget:
+    """One solve's budget: `time_limit` seconds of wall clock, and `work_limit` units if given."""
+
+    def __init__(self, time_limit: float, work_limit: float | None = None, label: str = "",
+                 progress=None, started: float | None = None):
+        self.t0 = time.perf_counter() if started is None else started
+        self.wall_end = self.t0 + float(time_limit)
+        self.work_limit = None if work_limit is None else float(work_limit)
+        self.work = 0.0
+        self.stopped_by: str | None = None  # time_limit | work_limit | interrupted
+        self.label = label
+        self.progress = progress  # callable(dict) or None: the library's callback
+        self._said = time.perf_counter()
+        self.bound = -np.inf
+        self.incumbent = np.inf
+
+    @property
+    def by_work(self) -> bool:
+        return self.work_limit is not None
+
+    @property
+    def limit(self) -> float:
+        """The budget in clock units: seconds, or work units."""
+        return self.work_limit if self.by_work else self.wall_end - self.t0
+
+    def start(self) -> float:
+        """`now()` at the start (deadlines are this plus shares of `limit`)."""
+        return 0.0 if self.by_work else self.t0
+
+    def now(self) -> float:
+        if _STOP.is_set():
+            self.stopped_by = "interrupted"
+            return np.inf
+        wall = time.perf_counter()
+        if self.by_work:
+            if wall > self.wall_end or self.stopped_by == "time_limit":
+                self.stopped_by = "time_limit"
+                return np.inf
+            if self.work >= self.work_limit:
+                self.stopped_by = self.stopped_by or "work_limit"
+            return self.work
+        return wall
+
+    def charge(self, units: float) -> None:
+        self.work += units
+
+    def fits(self, deadline: float, seconds: float, work: float) -> bool:
+        """Whether a step of about `seconds` (wall, guessed) and `work` units ends before
+        `deadline`, and, under a work limit, before the wall-clock cap. A step the cap refuses
+        ends the solve: the work budget would otherwise go on and decide on the load."""
+        if self.by_work:
+            if time.perf_counter() + seconds > self.wall_end:
+                self.stopped_by = "time_limit"
+                return False
+            return self.now() + work <= deadline
+        return self.now() + seconds <= deadline
+
+    def report(self, bound: float | None = None, incumbent: float | None = None) -> None:
+        """Record the best bound and set size known; say them every PROGRESS_SECONDS."""
+        if bound is not None and bound > self.bound:
+            self.bound = float(bound)
+        if incumbent is not None and incumbent < self.incumbent:
+            self.incumbent = float(incumbent)
+        wall = time.perf_counter()
+        if wall - self._said < PROGRESS_SECONDS:
+            return
+        self._said = wall
+        info = {"label": self.label, "seconds": wall - self.t0, "work": self.work,
+                "bound": self.bound, "incumbent": self.incumbent}
+        if self.progress is not None:
+            self.progress(info)
+        gap = (self.incumbent - self.bound) / self.incumbent \
+            if np.isfinite(self.incumbent) and self.incumbent > 0 and np.isfinite(self.bound) \
+            else np.nan
+        log.info("%s: %.0fs, work %.0f, best set %.4g, bound %.4g (gap %.2g%%)", self.label,
+                 info["seconds"], self.work, self.incumbent, self.bound, 100 * gap)
+
+
+class _Unlimited(Budget):
+    """No solve running (a heuristic called on its own): the wall clock, no cap."""
+
+    def __init__(self):
+        super().__init__(np.inf)
+
+    def report(self, bound=None, incumbent=None) -> None:
+        return None
+
+
+_NONE = _Unlimited()
+
+
+def current() -> Budget:
+    return getattr(_local, "budget", None) or _NONE
+
+
+class active:
+    """`with active(budget):` makes it the budget every step of this thread charges."""
+
+    def __init__(self, budget: Budget):
+        self.budget = budget
+
+    def __enter__(self) -> Budget:
+        self.saved = getattr(_local, "budget", None)
+        _local.budget = self.budget
+        return self.budget
+
+    def __exit__(self, *exc) -> None:
+        _local.budget = self.saved
+
+
+def now() -> float:
+    return current().now()
+
+
+UNITS_PER_SECOND = 1000.0  # what a share given in seconds becomes under a work limit
+
+
+def span(seconds: float) -> float:
+    """A duration the solver states in seconds (a per-cell cap, a margin), in clock units."""
+    return seconds * UNITS_PER_SECOND if current().by_work else seconds
+
+
+def charge_elements(count: float) -> None:
+    """Charge NumPy work: `count` array elements touched."""
+    b = current()
+    b.work += count / ELEMENTS_PER_UNIT
+
+
+def cut_units(elements: float) -> float:
+    """The work units a min cut on a graph of `elements` nodes and arcs is charged."""
+    return elements * CUT_ELEMENT_COST / ELEMENTS_PER_UNIT
