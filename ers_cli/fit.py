@@ -100,7 +100,8 @@ def command(ctx, windows, output, alphas, method, time_limit, work_limit, mip_ga
             sets, membership = fit_sets(
                 df, alphas=s["alphas"], method=s["method"], weights=s["weights"],
                 time_limit=s["time_limit"], work_limit=s["work_limit"] or None,
-                mip_gap=s["mip_gap"], mode=mode, jobs=s["jobs"],
+                mip_gap=s["mip_gap"], progress_seconds=s["progress_seconds"], mode=mode,
+                jobs=s["jobs"],
                 executor=s["executor"], scheduler=s["scheduler"], progress=progress,
                 seed=s["seed"], source=source, calibrate=s["calibrate"],
                 calibration_fraction=s["calibration_fraction"], beta=s["beta"],

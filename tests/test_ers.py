@@ -54,7 +54,7 @@ def _check_tube(X, tube, K, dt, weights):
     np.testing.assert_allclose(tube.upper, hi)
     assert abs(tube.objective - tube_size(lo, hi, dt, weights)) <= TOL
     assert tube.bound <= tube.objective + TOL
-    assert tube.status in ("optimal", "time_limit", "heuristic")
+    assert tube.status in ("optimal", "time_limit", "work_limit", "heuristic")
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -321,3 +321,82 @@ def test_time_limit_holds_on_thousands_of_trajectories(alpha):
     _check_tube(X, t, n_keep(alpha, 2500), 0.1, (1.0, 1.0))
     assert elapsed <= limit + 0.5
     assert t.status in ("optimal", "time_limit", "heuristic")
+
+
+@st.composite
+def grid_instances(draw):
+    n = draw(st.integers(5, 11))
+    steps = draw(st.integers(2, 6))
+    seed = draw(st.integers(0, 2**31 - 1))
+    kind = draw(st.sampled_from(["lane", "heavy", "random"]))
+    if kind == "lane":
+        X = lane_keeping(n, steps, seed=seed, outliers=0.2)
+    elif kind == "heavy":
+        X = heavy_tailed(n, steps, seed=seed)
+    else:
+        rng = np.random.default_rng(seed)
+        X = np.zeros((n, steps + 1, 2))
+        X[:, 1:, :] = rng.normal(size=(n, steps, 2))
+    work = draw(st.sampled_from([1e-6, 1e-3, 0.05, None]))
+    return X, work
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(grid_instances(), st.sampled_from(["exact", "nested", "greedy"]))
+def test_grid_sizes_are_monotone_and_bounds_valid_under_any_budget(inst, method):
+    """A smaller alpha never gets a larger set, whatever stops the search, and every bound
+    (carried up from smaller alphas) stays below the brute-force optimum."""
+    X, work = inst
+    n = X.shape[0]
+    alphas = [1.0, 0.9, 0.7, 0.5, 0.35, 0.2]
+    tubes = fit_grid(X, alphas, method=method, work_limit=work, time_limit=5.0)
+    for a, t in zip(alphas, tubes):
+        K = n_keep(a, n)
+        _check_tube(X, t, K, 0.1, (1.0, 1.0))
+        best = brute_force(X, K, 0.1, (1.0, 1.0))
+        assert t.bound <= best + TOL * max(1.0, best)
+        assert t.objective >= best - TOL * max(1.0, best)
+    for bigger, smaller in zip(tubes, tubes[1:]):
+        assert smaller.objective <= bigger.objective + 1e-12 * max(1.0, bigger.objective)
+        assert smaller.bound <= bigger.bound + 1e-12 * max(1.0, bigger.bound)
+        if method == "nested":
+            assert not (smaller.kept & ~bigger.kept).any()
+
+
+def test_a_work_limit_repeats_the_same_sets():
+    """The work budget counts steps, not seconds: the same limit takes the same steps under
+    any load, so two runs agree to the last bit, and say that the work limit stopped them."""
+    X = lane_keeping(400, 30, seed=5)
+    alphas = [0.9, 0.5, 0.2]
+    runs = [fit_grid(X, alphas, work_limit=150.0, time_limit=60.0) for _ in range(2)]
+    statuses = {t.status for t in runs[0]}
+    assert "work_limit" in statuses
+    for a, b in zip(*runs):
+        assert np.array_equal(a.kept, b.kept)
+        assert (a.objective, a.bound, a.status, a.nodes) == (b.objective, b.bound, b.status,
+                                                             b.nodes)
+
+
+def test_the_time_limit_caps_a_work_limit():
+    X = lane_keeping(2500, 50, seed=4)
+    t = fit_tube(X, 0.3, work_limit=1e9, time_limit=1.0)
+    assert t.status == "time_limit"
+    assert t.seconds <= 1.5
+
+
+def test_a_stop_request_ends_a_solve_at_its_next_check():
+    import threading
+
+    from pipelines.ers._budget import clear_stop, request_stop
+
+    X = lane_keeping(2500, 50, seed=4)
+    timer = threading.Timer(0.5, request_stop)
+    timer.start()
+    try:
+        t = fit_tube(X, 0.3, time_limit=30.0)
+    finally:
+        timer.cancel()
+        clear_stop()
+    assert t.seconds <= 2.5
+    assert t.status == "time_limit"
+    _check_tube(X, t, n_keep(0.3, 2500), 0.1, (1.0, 1.0))

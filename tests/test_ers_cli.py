@@ -153,3 +153,57 @@ def test_quiet_fit_with_highs_says_nothing(ers, tmp_path):
     proc = ers("fit", win, "-o", "-", "--alpha", "0.9", "--method", "paper-milp", "-q")
     assert proc.stderr == b""  # not even HiGHS's banner
     assert pl.read_parquet(io.BytesIO(proc.stdout)).height == 2
+
+
+def test_fit_with_a_work_limit_repeats_to_the_byte(ers, tmp_path):
+    """Two runs with the same --work-limit write the same tables, `seconds` apart, and the
+    sets the budget stopped say so (status work_limit)."""
+    win = _windows(tmp_path / "windows", n_keep=250, n_change=20, steps=20)
+    tables = []
+    for run in ("a", "b"):
+        out = tmp_path / run
+        ers("fit", win, "-o", out, "--alpha", "0.6,0.3", "--work-limit", "15",
+            "--time-limit", "60")
+        tables.append((pl.read_parquet(out / "sets.parquet").drop("seconds"),
+                       pl.read_parquet(out / "membership.parquet")))
+    (sets_a, mem_a), (sets_b, mem_b) = tables
+    assert "work_limit" in set(sets_a["status"])
+    assert sets_a.equals(sets_b) and mem_a.equals(mem_b)
+
+
+def test_fit_reports_progress_inside_a_long_solve_unless_quiet(ers, tmp_path):
+    win = _windows(tmp_path / "windows", n_keep=600, n_change=12, steps=20)
+    conf = tmp_path / "ers.toml"
+    conf.write_text("[fit]\nprogress_seconds = 0.2\nwork_limit = 0\n")
+    args = ("fit", win, "-o", tmp_path / "s", "--alpha", "0.2", "--mode", "lane_keep",
+            "--config", conf)
+    err = ers(*args, "--time-limit", "1.2").stderr.decode()
+    lines = [ln for ln in err.splitlines() if "best set" in ln and "bound" in ln]
+    assert len(lines) >= 2, err  # stderr is a pipe here, not a terminal
+    assert ers(*args, "--time-limit", "0.5", "-q").stderr == b""
+
+
+def test_sigterm_stops_a_long_fit_within_two_seconds(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.conftest import ROOT
+
+    win = _windows(tmp_path / "windows", n_keep=3000, n_change=12, steps=50)
+    cmd = [sys.executable, "-m", "ers_cli", "fit", str(win), "-o", str(tmp_path / "s"),
+           "--alpha", "0.9,0.5,0.2", "--time-limit", "120", "--work-limit", "0"]
+    with open(tmp_path / "err", "wb") as err:
+        proc = subprocess.Popen(cmd, stderr=err, cwd=ROOT,
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        time.sleep(6.0)  # imports, reading, and well into the first solves
+        assert proc.poll() is None
+        sent = time.perf_counter()
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=60)
+        took = time.perf_counter() - sent
+    assert code == 128 + signal.SIGTERM
+    assert took <= 2.0, took
+    assert not (tmp_path / "s").exists()

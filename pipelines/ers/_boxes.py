@@ -32,7 +32,7 @@ import itertools
 import numpy as np
 
 from pipelines.ers import _budget
-from pipelines.ers._coords import SORT_COST, Coords, subset
+from pipelines.ers._coords import SORT_COST, SORT_SECONDS, Coords, subset
 
 COARSE = 2  # blocks of steps per component the search branches on
 FINE = 10  # finer blocks of steps per component for the separable part of a cell's bound
@@ -44,6 +44,7 @@ SOLVE_BLOCKS = 25  # blocks of steps per component for those solves (then coordi
 SHRINK_UP_TO = 10  # projections of at most this many blocks split where cells shrink most
 CELL_MARGIN = 0.15  # seconds before the deadline after which no cell is cut or solved
 SOLVE_SECONDS = 0.5  # at most, per cell, for such a solve (the search goes on in its children)
+CELL_OVERHEAD = 30_000  # array elements a cell's evaluation is charged besides its own (Python)
 
 
 def _blocks(C: Coords, per_comp: int) -> np.ndarray:
@@ -164,7 +165,7 @@ class _Level:
 
     def evaluate(self, idx, a0, a1, b0, b1, sep, best):
         K, S = self.K, self.S
-        _budget.charge_elements(12 * len(idx) * self.m)
+        _budget.charge_elements(CELL_OVERHEAD + 12 * len(idx) * self.m)
         r = self.rank[idx]
         ok = ((r >= a0) & (r <= b1)).all(axis=1)
         if not ok.all():
@@ -294,6 +295,12 @@ class BoxSearch:
         from pipelines.ers._lagrange import MAX_ELEMENTS, graph_elements
 
         return graph_elements(n, self.K, min(2 * blocks, self.C.d)) <= MAX_ELEMENTS
+
+    @staticmethod
+    def _subset_fits(n: int, d: int, deadline: float) -> bool:
+        """Whether re-sorting `n` trajectories' `d` coordinates (uninterruptible) ends in time."""
+        return _budget.current().fits(deadline, SORT_SECONDS * n * d,
+                                      SORT_COST * n * d / _budget.ELEMENTS_PER_UNIT)
 
     def _level_fits(self, i: int, deadline: float) -> bool:
         elements = level_elements(self.C, self.specs[i][1])
@@ -429,9 +436,13 @@ class BoxSearch:
 
         K = self.K
         if self.cut_coords is None:
+            if not self._subset_fits(self.C.n, 2 * CUT_BLOCKS, deadline):
+                return floor, False
             self.cut_coords = _block_coords(self.C, CUT_BLOCKS)
         if len(idx) == K:  # one set left: its size
             return max(self._offer(idx), floor), True
+        if not self._subset_fits(len(idx), self.cut_coords.d, deadline):
+            return floor, False
         sub = subset(self.cut_coords, idx)
         deadline = _sooner(sub, K, deadline)
         if sub.d == 0 or not engine_fits(sub, K, deadline):
@@ -466,8 +477,13 @@ class BoxSearch:
 
         K = self.K
         if not full and self.solve_coords is None:
+            if not self._subset_fits(self.C.n, 2 * SOLVE_BLOCKS, deadline):
+                return floor, False
             self.solve_coords = _block_coords(self.C, SOLVE_BLOCKS)
-        sub = subset(self.C if full else self.solve_coords, idx)
+        base = self.C if full else self.solve_coords
+        if not self._subset_fits(len(idx), base.d, deadline):
+            return floor, False
+        sub = subset(base, idx)
         deadline = _sooner(sub, K, deadline)
         left = min(_budget.span(SOLVE_SECONDS), deadline - _budget.now())
         if left <= 0:

@@ -25,7 +25,7 @@ log = logging.getLogger("ers.solver")
 
 ELEMENTS_PER_UNIT = 1e6  # array elements touched per work unit
 CUT_ELEMENT_COST = 300.0  # a min cut's graph element costs this many array elements
-PROGRESS_SECONDS = 5.0  # a long solve says how far it is at most this often (logging)
+PROGRESS_SECONDS = 5.0  # a long solve says how far it is this often (configs: progress_seconds)
 
 _STOP = threading.Event()
 _local = threading.local()
@@ -45,7 +45,8 @@ class Budget:
     """One solve's budget: `time_limit` seconds of wall clock, and `work_limit` units if given."""
 
     def __init__(self, time_limit: float, work_limit: float | None = None, label: str = "",
-                 progress=None, started: float | None = None):
+                 progress=None, started: float | None = None,
+                 every: float = PROGRESS_SECONDS):
         self.t0 = time.perf_counter() if started is None else started
         self.wall_end = self.t0 + float(time_limit)
         self.work_limit = None if work_limit is None else float(work_limit)
@@ -53,6 +54,7 @@ class Budget:
         self.stopped_by: str | None = None  # time_limit | work_limit | interrupted
         self.label = label
         self.progress = progress  # callable(dict) or None: the library's callback
+        self.every = every
         self._said = time.perf_counter()
         self.bound = -np.inf
         self.incumbent = np.inf
@@ -105,18 +107,20 @@ class Budget:
         if incumbent is not None and incumbent < self.incumbent:
             self.incumbent = float(incumbent)
         wall = time.perf_counter()
-        if wall - self._said < PROGRESS_SECONDS:
+        if wall - self._said < self.every:
             return
         self._said = wall
         info = {"label": self.label, "seconds": wall - self.t0, "work": self.work,
                 "bound": self.bound, "incumbent": self.incumbent}
         if self.progress is not None:
             self.progress(info)
-        gap = (self.incumbent - self.bound) / self.incumbent \
-            if np.isfinite(self.incumbent) and self.incumbent > 0 and np.isfinite(self.bound) \
-            else np.nan
-        log.info("%s: %.0fs, work %.0f, best set %.4g, bound %.4g (gap %.2g%%)", self.label,
-                 info["seconds"], self.work, self.incumbent, self.bound, 100 * gap)
+        if np.isfinite(self.bound) and np.isfinite(self.incumbent) and self.incumbent > 0:
+            where = (f"bound {self.bound:.4g} (gap "
+                     f"{100 * max(self.incumbent - self.bound, 0.0) / self.incumbent:.2g}%)")
+        else:
+            where = "no bound yet"
+        log.info("%s: %.1f s, work %.0f, best set %.4g, %s", self.label, info["seconds"],
+                 self.work, self.incumbent, where)
 
 
 class _Unlimited(Budget):

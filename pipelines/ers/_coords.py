@@ -14,6 +14,10 @@ from pipelines.ers import _budget
 
 
 SORT_COST = 20  # array elements touched per element sorted (a column sort and its ranks)
+# wall seconds per element of `subset` (sorts, ranks), pessimistic: 93,000 x 20 block sums
+# took 1.5 s on the loaded machine (load 6.7 on 2 cores)
+SORT_SECONDS = 1e-6
+STABLE_UP_TO = 20_000
 
 
 @dataclass
@@ -50,11 +54,22 @@ def make_coords(X: np.ndarray, dt: float, weights: tuple[float, float]) -> Coord
     live = (c > 0) & (V.max(axis=0) > V.min(axis=0))
     V = np.ascontiguousarray(V[:, live])
     c = c[live]
-    order = np.argsort(V, axis=0, kind="stable").T.copy()
-    S = np.take_along_axis(V, order.T, axis=0).T.copy()
-    rank = np.empty((n, V.shape[1]), dtype=np.int64)
-    rank[order.T, np.arange(V.shape[1])[None, :]] = np.arange(n)[:, None]
+    order, S, rank = _sort_columns(V)
     return Coords(V, c, order, S, rank, comp[live], step[live])
+
+
+def _sort_columns(V: np.ndarray):
+    """(order, S, rank) of each column of V, computed on rows of the transpose: a column sort
+    of a C-ordered (N, D) array strides through memory (N=100k: 10.6 s loaded in place)."""
+    n, d = V.shape
+    VT = np.ascontiguousarray(V.T)
+    # ties are ranked in input order up to STABLE_UP_TO rows; above, by introsort (3x faster
+    # at 100k, and as repeatable: the same input gives the same order)
+    order = np.argsort(VT, axis=1, kind="stable" if n <= STABLE_UP_TO else "quicksort")
+    S = np.take_along_axis(VT, order, axis=1)
+    rankT = np.empty((d, n), dtype=np.int64)
+    np.put_along_axis(rankT, order, np.arange(n, dtype=np.int64)[None, :], axis=1)
+    return order, S, np.ascontiguousarray(rankT.T)
 
 
 def subset(C: Coords, idx: np.ndarray) -> Coords:
@@ -64,10 +79,7 @@ def subset(C: Coords, idx: np.ndarray) -> Coords:
     _budget.charge_elements(SORT_COST * V.size)
     live = V.max(axis=0) > V.min(axis=0) if len(idx) else np.zeros(C.d, bool)
     V = np.ascontiguousarray(V[:, live])
-    order = np.argsort(V, axis=0, kind="stable").T.copy()
-    S = np.take_along_axis(V, order.T, axis=0).T.copy()
-    rank = np.empty(V.shape, dtype=np.int64)
-    rank[order.T, np.arange(V.shape[1])[None, :]] = np.arange(V.shape[0])[:, None]
+    order, S, rank = _sort_columns(V)
     comp = None if C.comp is None else C.comp[live]
     step = None if C.step is None else C.step[live]
     return Coords(V, C.c[live], order, S, rank, comp, step)

@@ -34,6 +34,7 @@ BUILD_RATE = 3e-7  # seconds per graph element to build the rank model and its g
 # foreseen), and a min cut can be neither interrupted nor foreseen well; 600k elements keep
 # every graph of N <= 1000 and of the bundled sample's windows at alpha >= 0.9
 MAX_ELEMENTS = 600_000
+CUT_OVERHEAD = 0.02  # work units a cut is charged besides its graph (updates, checks)
 
 
 def first_cut_seconds(elements: int) -> float:
@@ -123,7 +124,7 @@ class CutEngine:
                     self.g.mark_grid_nodes(ch)
                 self.net = want
             flow = self.g.maxflow(reuse_trees=reuse)
-            _budget.current().charge(_budget.cut_units(self.elements))
+            _budget.current().charge(_budget.cut_units(self.elements) + CUT_OVERHEAD)
             self.fresh = False
             self.cuts += 1
             sel = ~self.g.get_grid_segments(self._nodes)

@@ -17,7 +17,13 @@ def _drop_farthest(C: Coords, kept: np.ndarray, K: int) -> np.ndarray:
     """Keep the K kept trajectories nearest (weighted L1) to their coordinatewise median."""
     idx = np.flatnonzero(kept)
     _budget.charge_elements(4 * len(idx) * C.d)
-    dist = np.abs(C.V[idx] - np.median(C.V[idx], axis=0)) @ C.c
+    # the median of at most ~2000 of them: this runs when time is up, and a full median of
+    # 90,000 x 100 values took 0.7 s (loaded)
+    sample = idx[:: max(1, len(idx) // 2000)]
+    # and on every k-th coordinate when there are millions of values (then 9M took 1.1 s)
+    cols = np.arange(0, C.d, max(1, len(idx) * C.d // 2_000_000))
+    dist = np.abs(C.V[np.ix_(idx, cols)] - np.median(C.V[np.ix_(sample, cols)], axis=0)) \
+        @ C.c[cols]
     out = np.zeros_like(kept)
     out[idx[np.argsort(dist, kind="stable")[:K]]] = True
     return out
@@ -213,8 +219,10 @@ def grow(C: Coords, K: int, seed: np.ndarray, allowed: np.ndarray | None = None,
 def seeds(C: Coords, count: int, allowed: np.ndarray | None = None) -> np.ndarray:
     """Central trajectories: smallest weighted L1 distance to the coordinatewise median."""
     pool = np.flatnonzero(np.ones(C.n, bool) if allowed is None else allowed)
+    _budget.charge_elements(4 * len(pool) * C.d)
     V = C.V[pool]
-    dist = np.abs(V - np.median(V, axis=0)) @ C.c
+    # the median of at most ~5000 of them (of 100k: 2.3 s loaded)
+    dist = np.abs(V - np.median(V[:: max(1, len(pool) // 5000)], axis=0)) @ C.c
     return pool[np.argsort(dist)[:count]]
 
 

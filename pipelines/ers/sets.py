@@ -91,7 +91,7 @@ class _Part:
 
 def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1.0, 1.0),
              time_limit: float = 60.0, mip_gap: float = 1e-6, mode: str | None = None,
-             work_limit: float | None = None,
+             work_limit: float | None = None, progress_seconds: float = 5.0,
              jobs: int = 1, executor: str = "local", scheduler: str | None = None,
              progress=None, seed: int = 0, source: str = "<windows>", calibrate: str = "none",
              calibration_fraction: float = 0.3, beta: float = 1e-3,
@@ -156,7 +156,8 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
                 groups, unit = _groups(held.filter(pl.col("mode") == m)), calibration_unit
             parts.append(_Part(c, m, X, dt, ids, cal, groups, unit))
     kw = {"weights": tuple(weights), "method": method, "time_limit": time_limit,
-          "mip_gap": mip_gap, "seed": seed, "work_limit": work_limit or None}
+          "mip_gap": mip_gap, "seed": seed, "work_limit": work_limit or None,
+          "progress_seconds": progress_seconds}
     grids = _solve(parts, alphas, kw, ex, progress)
     set_rows, mem_rows = [], []
     for part, tubes in zip(parts, grids):

@@ -255,7 +255,8 @@ def _check_limits(time_limit: float, work_limit: float | None) -> None:
 
 def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "exact",
              time_limit: float = 60.0, mip_gap: float = 1e-6, warm_start=None, seed: int = 0,
-             progress=None, work_limit: float | None = None, on_bound=None) -> list[Tube]:
+             progress=None, work_limit: float | None = None, on_bound=None,
+             progress_seconds: float = _budget.PROGRESS_SECONDS) -> list[Tube]:
     """One tube per alpha (returned in the order given), solved from the largest alpha down.
 
     Each solve may spend `time_limit` seconds and, if given, `work_limit` work units
@@ -268,7 +269,8 @@ def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "e
     carried upward. `nested` searches each alpha inside the previous one's kept set (the
     paper's sweep), so the sets are nested; its bound is still one for the unrestricted
     problem. `progress(done, total)` is called after each solve; `on_bound(info)` every few
-    seconds inside a long one (the same lines go to the `ers.solver` logger).
+    seconds inside a long one (`progress_seconds`; the same lines go to the `ers.solver`
+    logger at INFO).
     """
     _check_method(method)
     weights = _check_weights(weights)
@@ -292,7 +294,7 @@ def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "e
                 progress(done + 1, len(order))
         return out  # type: ignore[return-value]
     first = _budget.Budget(time_limit, work_limit, f"alpha {alphas[order[0]]:g} (N={n})",
-                           on_bound, started=started)
+                           on_bound, started=started, every=progress_seconds)
     with _budget.active(first):
         C = make_coords(X, dt, weights)  # counted in the first solve's budget
         _budget.charge_elements(SORT_COST * C.n * C.d)
@@ -305,7 +307,8 @@ def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "e
     bounds: dict[int, float] = {}
     for done, i in enumerate(order):
         budget = first if done == 0 else _budget.Budget(
-            time_limit, work_limit, f"alpha {alphas[i]:g} (N={n})", on_bound)
+            time_limit, work_limit, f"alpha {alphas[i]:g} (N={n})", on_bound,
+            every=progress_seconds)
         K = Ks[i]
         nested = method == "nested" and prev is not None
         allowed = prev if nested else None
