@@ -29,11 +29,12 @@ from pipelines.ers._rank_milp import RankModel, build
 # (N=3672, where the graph no longer fits in cache). Only used to decide whether a cut starts.
 FIRST_CUT_RATE = ((2e5, 5e-7), (8e5, 1.5e-6), (np.inf, 6e-6))
 BUILD_RATE = 3e-7  # seconds per graph element to build the rank model and its graph
-# No graph larger than this is built: cut times grow faster than the graph (a cell of 15,000
-# of lane_keeping(20000, 50) at alpha 0.5, 615k elements, cut in 10.6 s where 0.5 s was
-# foreseen), and a min cut can be neither interrupted nor foreseen well; 600k elements keep
-# every graph of N <= 1000 and of the bundled sample's windows at alpha >= 0.9
-MAX_ELEMENTS = 600_000
+# No graph larger than this is built: cut times grow faster than the graph and vary wildly
+# (cells of ~15,000 of lane_keeping(20000, 50) at alpha 0.5, ~600k elements: 1.5 s, 10.6 s
+# where 0.5 s was foreseen, and one solve ran 143 s past a 10 s limit), and a min cut can be
+# neither interrupted nor foreseen well. 250k elements keep every graph the solver built on
+# N <= 1000 and on the bundled sample's windows at alpha 0.9 (224k), with cuts of <= 1.3 s
+MAX_ELEMENTS = 250_000
 CUT_OVERHEAD = 0.02  # work units a cut is charged besides its graph (updates, checks)
 
 

@@ -13,6 +13,11 @@ from pipelines.ers import _budget
 from pipelines.ers._coords import Coords
 
 
+WALK = 16  # ranks a pointer looks ahead at once
+BATCH_FROM = 2000  # a peel this far from K drops several trajectories a step ...
+BATCH_PARTS = 200  # ... this share of what is left to drop
+
+
 def _drop_farthest(C: Coords, kept: np.ndarray, K: int) -> np.ndarray:
     """Keep the K kept trajectories nearest (weighted L1) to their coordinatewise median."""
     idx = np.flatnonzero(kept)
@@ -54,40 +59,67 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
         return kept
     ar = np.arange(d)
     order, S, c = C.order, C.S, C.c
+    # kept flags in each coordinate's sorted order: the pointers below jump over rejected
+    # ranks WALK at a time (one at a time, pointer walks were 80% of a peel at N=20k)
+    alive = kept[order]
+    col = ar[:, None]
+    walk = np.arange(WALK)[None, :]
 
     def down(p):
+        """The highest rank <= p of a kept trajectory, per coordinate (0 at the bottom)."""
         while True:
-            m = ~kept[order[ar, np.maximum(p, 0)]] & (p > 0)
-            if not m.any():
+            idx = p[:, None] - walk
+            ok = alive[col, np.maximum(idx, 0)] | (idx <= 0)
+            first = ok.argmax(axis=1)
+            found = ok[ar, first]
+            p = np.where(found, p - first, p - WALK)
+            if found.all():
                 return p
-            p = p - m
 
     def up(p):
+        """The lowest rank >= p of a kept trajectory, per coordinate (n - 1 at the top)."""
         while True:
-            m = ~kept[order[ar, np.minimum(p, n - 1)]] & (p < n - 1)
-            if not m.any():
+            idx = p[:, None] + walk
+            ok = alive[col, np.minimum(idx, n - 1)] | (idx >= n - 1)
+            first = ok.argmax(axis=1)
+            found = ok[ar, first]
+            p = np.where(found, p + first, p + WALK)
+            if found.all():
                 return p
-            p = p + m
 
     hi = down(np.full(d, n - 1))
     lo = up(np.zeros(d, dtype=np.int64))
     hi2 = down(hi - 1)
     lo2 = up(lo + 1)
+    steps = 0
     while count > K:
-        if count % 32 == 0:
-            _budget.charge_elements(32 * (4 * n + 8 * d))  # the next 32 steps' bincounts
+        steps += 1
+        if steps % 32 == 0:
+            _budget.charge_elements(32 * 40 * d)  # the last 32 steps' gains
             if deadline is not None and _budget.now() > deadline:
                 return _drop_farthest(C, kept, K)  # sizes in `record` not reached stay unset
-        ti, bi = order[ar, hi], order[ar, lo]
-        gain = np.bincount(ti, weights=c * (S[ar, hi] - S[ar, hi2]), minlength=n)
-        gain += np.bincount(bi, weights=c * (S[ar, lo2] - S[ar, lo]), minlength=n)
-        edges = np.bincount(ti, minlength=n) + np.bincount(bi, minlength=n)
-        gain[~kept] = -1.0
+        # only the owners of a tube edge can shrink it: gains over them alone (at most 2D),
+        # not over all N (a bincount of length N per step made a peel O(N^2))
+        owners, inv = np.unique(np.concatenate([order[ar, hi], order[ar, lo]]),
+                                return_inverse=True)
+        w = np.concatenate([c * (S[ar, hi] - S[ar, hi2]), c * (S[ar, lo2] - S[ar, lo])])
+        gain = np.bincount(inv, weights=w, minlength=len(owners))
+        edges = np.bincount(inv, minlength=len(owners))
         best = gain.max()
-        cand = np.flatnonzero(gain >= best - 1e-12 * max(best, 1.0))
-        i = int(cand[np.argmax(edges[cand])])
-        kept[i] = False
-        count -= 1
+        batch = (count - K) // BATCH_PARTS if record is None and count - K > BATCH_FROM else 1
+        if batch > 1:
+            # far from K (N=100k, alpha 0.1: 90,000 steps) drop the owners of the largest
+            # gains together, a share of what is left to drop at a time
+            drop = owners[np.argsort(-gain, kind="stable")[:min(batch, len(owners) // 4 + 1)]]
+            kept[drop] = False
+            alive[ar[None, :], C.rank[drop]] = False
+            count -= len(drop)
+        else:
+            cand = np.flatnonzero(gain >= best - 1e-12 * max(best, 1.0))
+            i = int(owners[cand[np.argmax(edges[cand])]])
+            kept[i] = False
+            alive[ar, C.rank[i]] = False
+            count -= 1
         if record is not None and count in record:
             record[count] = kept.copy()
         if count <= 1:
