@@ -1,13 +1,15 @@
 """Run the ERS methods side by side on generated instances; write docs/benchmarks-solver.md.
 
-    python benchmarks/solver.py [speedup n500 n200 grid lanechange timelimit ...]
+    python benchmarks/solver.py [speedup n500 n200 grid lanechange timelimit scale ...]
         [--time-limit S] [--grid-time-limit S] [--paper-time-limit S] [--limit-time-limit S]
         [--quick] [--doc PATH]
 
 Instances: lane-keeping-like (smooth curves of 50 steps, correlated noise, a few outliers),
 heavy-tailed (Student-t spreads) and, for `lanechange`, the simulator's lane-change windows
 (`ers simulate` -> `ingest` -> `segment`, generated into a temporary folder); `timelimit` runs
-the bundled sample's lane-keeping training windows at a short limit. One process, one solve at
+the bundled sample's lane-keeping training windows at a short limit; `scale` the grid at
+20k-100k trajectories (overruns, gaps, peak RSS, a work limit run twice, the previous code
+beside it with `--previous PATH`). One process, one solve at
 a time: the machine is shared.
 """
 
@@ -172,13 +174,78 @@ def timelimit(args):
              limit=args.limit_time_limit, overrun=wall - args.limit_time_limit)
 
 
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+PREVIOUS = """
+import sys, time, json
+sys.path.insert(0, {root!r})
+from pipelines.ers import fit_tube
+from pipelines.ers.instances import lane_keeping
+X = lane_keeping({n}, 50, seed=21)
+t0 = time.perf_counter()
+t = fit_tube(X, {alpha}, time_limit={limit})
+print(json.dumps(dict(objective=t.objective, bound=t.bound, gap=t.gap, status=t.status,
+                      seconds=time.perf_counter() - t0, nodes=t.nodes)))
+"""
+
+
+def scale(args):
+    """The grid at 20k-100k trajectories: time limits held (worst overrun), gaps, peak RSS;
+    two runs under one work limit compared; the previous code beside it where feasible."""
+    import json
+    import subprocess
+
+    limits = dict(zip(args.scale_sizes, args.scale_time_limits))
+    for n in args.scale_sizes:
+        kinds = (("lane-keeping", lane_keeping), ("heavy-tailed", heavy_tailed))
+        for name, make in kinds[: 2 if n <= args.heavy_up_to else 1]:
+            X = make(n, 50, seed=21)
+            limit = limits[n]
+            t0 = time.perf_counter()
+            tubes = fit_grid(X, GRID, time_limit=limit)
+            total = time.perf_counter() - t0
+            for a, t in zip(GRID, tubes):
+                _row("scale", name, n, a, "exact", t, limit=limit, overrun=t.seconds - limit)
+            _row("scale", name, n, float("nan"), "exact (whole grid)", None, seconds=total,
+                 gap=max(t.gap for t in tubes), limit=limit,
+                 overrun=max(t.seconds for t in tubes) - limit, rss_mb=_peak_rss_mb(),
+                 status=f"{sum(t.status == 'optimal' for t in tubes)}/{len(tubes)} optimal")
+            del X, tubes
+    n = args.scale_sizes[0]
+    X = lane_keeping(n, 50, seed=21)
+    runs = [fit_grid(X, [0.9, 0.5], time_limit=10 * args.scale_work_limit,
+                     work_limit=args.scale_work_limit) for _ in range(2)]
+    for a, t, u in zip([0.9, 0.5], *runs):
+        same = bool(np.array_equal(t.kept, u.kept) and t.bound == u.bound
+                    and t.status == u.status)
+        _row("scale", "lane-keeping", n, a, f"exact, work limit {args.scale_work_limit:g}", t,
+             agrees=same, other_seconds=u.seconds)
+    if args.previous:
+        for a in (0.9, 0.5):
+            code = PREVIOUS.format(root=args.previous, n=n, alpha=a, limit=limits[n])
+            out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                 timeout=3600)
+            if out.returncode != 0:
+                print(f"scale: previous code failed: {out.stderr[-500:]}", file=sys.stderr)
+                continue
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            _row("scale", "lane-keeping", n, a, "previous code", None, **r, limit=limits[n],
+                 overrun=r["seconds"] - limits[n])
+
+
 def _fmt(v, key):
     if v is None or (isinstance(v, float) and np.isnan(v)):
         return ""
     if key == "gap":
         return f"{v:.1e}"
-    if key in ("seconds", "overrun"):
+    if key in ("seconds", "overrun", "other_seconds"):
         return f"{v:+.2f}" if key == "overrun" else f"{v:.2f}"
+    if key == "rss_mb":
+        return f"{v:.0f}"
     if key == "speedup":
         return f"{v:.0f}x"
     if isinstance(v, float):
@@ -189,6 +256,8 @@ def _fmt(v, key):
 def write_doc(path: Path, argv: list[str]) -> None:
     cols = ["scenario", "instance", "N", "alpha", "k", "method", "objective", "bound", "gap",
             "status", "seconds", "nodes", "speedup", "agrees", "limit", "overrun"]
+    if any("rss_mb" in r or "other_seconds" in r for r in ROWS):
+        cols += ["other_seconds", "rss_mb"]
     lines = [
         "# ERS solver benchmarks",
         "",
@@ -230,6 +299,7 @@ SCENARIOS = {
     "grid": grid,
     "lanechange": lanechange,
     "timelimit": timelimit,
+    "scale": scale,
 }
 
 
@@ -243,6 +313,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="paper-milp and rank-milp, per solve")
     p.add_argument("--limit-time-limit", type=float, default=5.0,
                    help="per solve in the timelimit scenario")
+    p.add_argument("--scale-sizes", type=lambda t: [int(v) for v in t.split(",")],
+                   default=[20000, 50000, 100000], help="N of the scale scenario")
+    p.add_argument("--scale-time-limits", type=lambda t: [float(v) for v in t.split(",")],
+                   default=[12.0, 30.0, 60.0], help="per solve, one per size")
+    p.add_argument("--scale-work-limit", type=float, default=3000.0,
+                   help="work units per solve of the repeated runs")
+    p.add_argument("--heavy-up-to", type=int, default=20000,
+                   help="heavy-tailed instances too up to this N")
+    p.add_argument("--previous", default=None,
+                   help="a checkout of the previous code, run beside at the first size")
     p.add_argument("--quick", action="store_true", help="fewer k values and methods")
     p.add_argument("--doc", default=str(ROOT / "docs" / "benchmarks-solver.md"))
     args = p.parse_args(argv)

@@ -32,7 +32,7 @@ import itertools
 import numpy as np
 
 from pipelines.ers import _budget
-from pipelines.ers._coords import SORT_COST, SORT_SECONDS, Coords, subset
+from pipelines.ers._coords import SORT_COST, SORT_SECONDS, Coords, _sort_columns, subset
 
 COARSE = 2  # blocks of steps per component the search branches on
 FINE = 10  # finer blocks of steps per component for the separable part of a cell's bound
@@ -96,11 +96,7 @@ def _sooner(sub: Coords, K: int, deadline: float) -> float:
 
 
 def _sorted(P: np.ndarray):
-    order = np.argsort(P, axis=0, kind="stable").T.copy()  # (m, n)
-    S = np.take_along_axis(P, order.T, axis=0).T.copy()
-    rank = np.empty(P.shape, dtype=np.int64)
-    rank[order.T, np.arange(P.shape[1])[None, :]] = np.arange(P.shape[0])[:, None]
-    return order, S, rank
+    return _sort_columns(P)
 
 
 # (coarse, fine) blocks per component. A cell whose box is fixed at one level is handed to the
