@@ -29,6 +29,7 @@ STDIO = "-"
 MODES = ("lane_keep", "lane_change")
 SPLITS = ("train", "test")
 BLINKERS = ("none", "left", "right")
+# work_limit: added with the solver's work budget (docs/solver.md)
 STATUSES = ("optimal", "time_limit", "work_limit", "heuristic")
 MODE_SOURCES = ("oracle", "predicted")
 FEATURE_PREFIX = "f_"
