@@ -38,10 +38,25 @@ MAX_ELEMENTS = 250_000
 CUT_OVERHEAD = 0.02  # work units a cut is charged besides its graph (updates, checks)
 
 
+_RECENT: list[float] = []  # seconds per element of the last cuts of this process
+RECENT_CUTS = 8
+
+
 def first_cut_seconds(elements: int) -> float:
-    """A pessimistic guess of the first min cut's duration on a graph of that size."""
+    """A pessimistic guess of the first min cut's duration on a graph of that size: the
+    measured rate of FIRST_CUT_RATE, or the slowest rate of the last RECENT_CUTS cuts when
+    that is slower (on a loaded machine, load 15 on 2 cores, cells' first cuts of 250k elements
+    took seconds where 0.4 s was foreseen, and solves ran 2-5 s past their limit)."""
     rate = next(r for limit, r in FIRST_CUT_RATE if elements < limit)
+    if _RECENT:
+        rate = max(rate, max(_RECENT))
     return elements * rate
+
+
+def _observed(seconds: float, elements: int) -> None:
+    if elements >= 10_000:  # small graphs' rates are overheads
+        _RECENT.append(seconds / elements)
+        del _RECENT[:-RECENT_CUTS]
 
 
 def graph_elements(n: int, K: int, d: int) -> int:
@@ -144,6 +159,7 @@ class CutEngine:
         kept = kept.copy()
         value = self.model.offset + float(self.cost[sel].sum()) - lam * float(kept.sum())
         took = time.perf_counter() - started
+        _observed(took, self.elements)
         self._slowest = max(self._slowest, took)
         self.last_seconds = max(self._slowest, 2.0 * took)
         return value, kept
