@@ -8,9 +8,9 @@ under any load; the wall-clock limit stays a cap. Once the cap is reached, a ste
 past it, or a stop is requested (`request_stop`), `now()` is +inf: every deadline has passed,
 every loop ends at its next check, and `stopped_by` says why.
 
-A work unit is about a millisecond of this machine's time when idle (10^6 array elements
-touched by NumPy, or 3,000 graph elements of a min cut): a figure to size a budget by, not a
-promise about time.
+A work unit is 10^6 array elements touched by NumPy, or ~3,300 graph elements of a min cut:
+about 1-3 ms of CPU here (0.25 ms where min cuts dominate), a figure to size a budget by, not
+a promise about time.
 """
 
 from __future__ import annotations
