@@ -14,6 +14,7 @@ from pipelines.ers._coords import Coords
 
 
 WALK = 16  # ranks a pointer looks ahead at once
+UNIQUE_FROM = 4000  # from this many trajectories a peel step sums gains over edge owners only
 BATCH_FROM = 2000  # a peel this far from K drops several trajectories a step ...
 BATCH_PARTS = 200  # ... this share of what is left to drop
 
@@ -100,11 +101,17 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
                 return _drop_farthest(C, kept, K)  # sizes in `record` not reached stay unset
         # only the owners of a tube edge can shrink it: gains over them alone (at most 2D),
         # not over all N (a bincount of length N per step made a peel O(N^2))
-        owners, inv = np.unique(np.concatenate([order[ar, hi], order[ar, lo]]),
-                                return_inverse=True)
+        who = np.concatenate([order[ar, hi], order[ar, lo]])
         w = np.concatenate([c * (S[ar, hi] - S[ar, hi2]), c * (S[ar, lo2] - S[ar, lo])])
-        gain = np.bincount(inv, weights=w, minlength=len(owners))
-        edges = np.bincount(inv, minlength=len(owners))
+        if n <= UNIQUE_FROM:  # a bincount over all N is cheaper than np.unique here
+            gain = np.bincount(who, weights=w, minlength=n)
+            edges = np.bincount(who, minlength=n)
+            owners = np.flatnonzero(edges)
+            gain, edges = gain[owners], edges[owners]
+        else:
+            owners, inv = np.unique(who, return_inverse=True)
+            gain = np.bincount(inv, weights=w, minlength=len(owners))
+            edges = np.bincount(inv, minlength=len(owners))
         best = gain.max()
         batch = (count - K) // BATCH_PARTS if record is None and count - K > BATCH_FROM else 1
         if batch > 1:
