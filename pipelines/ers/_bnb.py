@@ -17,7 +17,6 @@ from pipelines.ers import _budget
 from pipelines.ers._coords import Coords, subset
 from pipelines.ers._lagrange import (MAX_ELEMENTS, CutEngine, DeadlineReached, dual, engine_fits,
                                      graph_elements)
-from pipelines.ers._rank_milp import build
 from pipelines.ers.heuristics import peel, swap_search
 
 WEAK_MIN_N = 40  # below this many trajectories the search finishes even on weak bounds
@@ -70,7 +69,7 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     if not engine_fits(C, K, deadline):
         # a min cut cannot be interrupted: do not build a graph whose first cut would overrun
         return incumbent.copy(), floor, 0, "time_limit"
-    engine = CutEngine(C, K, build(C, K, window_rows=False))
+    engine = CutEngine(C, K)  # (builds the rank model, timed)
     best = incumbent.copy()
     ub = C.size(best)
     counter = itertools.count()

@@ -39,6 +39,7 @@ CUT_OVERHEAD = 0.02  # work units a cut is charged besides its graph (updates, c
 
 
 _RECENT: list[float] = []  # seconds per element of the last cuts of this process
+_BUILDS: list[float] = []  # ... and of the last builds of a model and its graph
 RECENT_CUTS = 8
 
 
@@ -73,7 +74,8 @@ def engine_fits(C: Coords, K: int, deadline: float | None) -> bool:
         return False
     if deadline is None:
         return True
-    return _budget.current().fits(deadline, BUILD_RATE * elements + first_cut_seconds(elements),
+    build = elements * max([BUILD_RATE, *_BUILDS])
+    return _budget.current().fits(deadline, build + first_cut_seconds(elements),
                                   _budget.cut_units(2 * elements))
 
 
@@ -81,6 +83,7 @@ class CutEngine:
     """Min cuts of one rank model under changing multiplier and fixings."""
 
     def __init__(self, C: Coords, K: int, model: RankModel | None = None):
+        started = time.perf_counter()
         m = model if model is not None else build(C, K, window_rows=False)
         self.C, self.K, self.model = C, K, m
         self.n = n = C.n
@@ -103,6 +106,11 @@ class CutEngine:
         self._slowest = 0.0
         self._nodes = np.arange(m.n_col, dtype=np.int32)
         self._reset()
+        if model is None and self.elements >= 10_000:
+            # the build is foreseen from the slowest recent one too (at load 23 the bundled
+            # sample's alpha 0.9 solve ran 1.3 s past 5 s on a table rate)
+            _BUILDS.append((time.perf_counter() - started) / self.elements)
+            del _BUILDS[:-RECENT_CUTS]
 
     def _reset(self) -> None:
         m, n = self.model, self.n
