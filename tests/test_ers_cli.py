@@ -193,12 +193,21 @@ def test_sigterm_stops_a_long_fit_within_two_seconds(tmp_path):
     from tests.conftest import ROOT
 
     win = _windows(tmp_path / "windows", n_keep=3000, n_change=12, steps=50)
+    conf = tmp_path / "ers.toml"
+    conf.write_text("[fit]\nprogress_seconds = 0.5\n")
     cmd = [sys.executable, "-m", "ers_cli", "fit", str(win), "-o", str(tmp_path / "s"),
-           "--alpha", "0.9,0.5,0.2", "--time-limit", "120", "--work-limit", "0"]
+           "--alpha", "0.9,0.5,0.2", "--time-limit", "120", "--work-limit", "0",
+           "--config", str(conf)]
     with open(tmp_path / "err", "wb") as err:
         proc = subprocess.Popen(cmd, stderr=err, cwd=ROOT,
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        time.sleep(6.0)  # imports, reading, and well into the first solves
+        # signal only once a solve is under way (its first progress line), however long the
+        # imports take on a loaded machine, and a few seconds into it
+        waited = time.perf_counter()
+        while b"best set" not in (tmp_path / "err").read_bytes():
+            assert proc.poll() is None and time.perf_counter() - waited < 120
+            time.sleep(0.2)
+        time.sleep(2.0)
         assert proc.poll() is None
         sent = time.perf_counter()
         proc.send_signal(signal.SIGTERM)
