@@ -32,8 +32,9 @@ _local = threading.local()
 
 
 def request_stop() -> None:
-    """Ask every running solve of this process to stop at its next check (a signal handler or
-    another thread may call it); the sets found so far are returned with their bounds."""
+    """Ask every solve of this process to stop at its next check (a signal handler or another
+    thread may call it); the sets found so far are returned with their bounds, status
+    `time_limit`. Solves started later stop at once too, until `clear_stop()`."""
     _STOP.set()
 
 

@@ -27,6 +27,7 @@ WARM_UP_SHARE = 0.25  # of the time limit, at most, for multi-start incumbents b
 MULTI_START_BELOW = 0.6  # below this kept fraction peeling alone gives poor incumbents
 BNB_FROM = 0.6  # kept fractions from which the branch and bound runs (below: the box search)
 PROBE_SHARE = 0.25
+PREV_FIRST_FROM = 4000  # from this many trajectories a grid's warm-up peels the last set first
 LNS_BELOW = 0.5  # kept fractions up to this get a neighbourhood search after the warm-up
 LNS_SHARE = 0.25  # of the time limit, at most, for it
 NESTED_BOUND_SHARE = 0.25  # of the time limit, for the unrestricted bound of a nested set
@@ -123,7 +124,9 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
     kept, obj = None, np.inf
     ceiling = starts[0] if starts and starts[0] is not None and starts[0].sum() >= K else None
     within = None  # the set peeled from `ceiling`, the previous alpha's set: never larger
-    for start in [pool, *starts]:
+    # on many trajectories peeling everything costs seconds: the previous alpha's set first
+    order = [*starts, pool] if ceiling is not None and n >= PREV_FIRST_FROM else [pool, *starts]
+    for start in order:
         if start is None or start.sum() < K or (start & ~pool).any():
             continue
         if kept is not None and now() > warm and start is not ceiling:
