@@ -19,6 +19,7 @@ import time
 import maxflow
 import numpy as np
 
+from pipelines.ers import _budget
 from pipelines.ers._coords import Coords
 from pipelines.ers._rank_milp import RankModel, build
 
@@ -28,27 +29,61 @@ from pipelines.ers._rank_milp import RankModel, build
 # (N=3672, where the graph no longer fits in cache). Only used to decide whether a cut starts.
 FIRST_CUT_RATE = ((2e5, 5e-7), (8e5, 1.5e-6), (np.inf, 6e-6))
 BUILD_RATE = 3e-7  # seconds per graph element to build the rank model and its graph
+# No graph larger than this is built: cut times grow faster than the graph and vary wildly
+# (cells of ~15,000 of lane_keeping(20000, 50) at alpha 0.5, ~600k elements: 1.5 s, 10.6 s
+# where 0.5 s was foreseen, and one solve ran 143 s past a 10 s limit), and a min cut can be
+# neither interrupted nor foreseen well. 250k elements keep every graph the solver built on
+# N <= 1000 and on the bundled sample's windows at alpha 0.9 (224k), with cuts of <= 1.3 s
+MAX_ELEMENTS = 250_000
+CUT_OVERHEAD = 0.02  # work units a cut is charged besides its graph (updates, checks)
+
+
+_RECENT: list[float] = []  # seconds per element of the last cuts of this process
+_BUILDS: list[float] = []  # ... and of the last builds of a model and its graph
+RECENT_CUTS = 8
 
 
 def first_cut_seconds(elements: int) -> float:
-    """A pessimistic guess of the first min cut's duration on a graph of that size."""
+    """A pessimistic guess of the first min cut's duration on a graph of that size: the
+    measured rate of FIRST_CUT_RATE, or the slowest rate of the last RECENT_CUTS cuts when
+    that is slower (on a loaded machine, load 15 on 2 cores, cells' first cuts of 250k elements
+    took seconds where 0.4 s was foreseen, and solves ran 2-5 s past their limit)."""
     rate = next(r for limit, r in FIRST_CUT_RATE if elements < limit)
+    if _RECENT:
+        rate = max(rate, max(_RECENT))
     return elements * rate
 
 
+def _observed(seconds: float, elements: int) -> None:
+    if elements >= 10_000:  # small graphs' rates are overheads
+        _RECENT.append(seconds / elements)
+        del _RECENT[:-RECENT_CUTS]
+
+
+def graph_elements(n: int, K: int, d: int) -> int:
+    """Nodes and arcs of the rank model's graph: columns n + 2kd, implication and chain arcs
+    about 4kd (k = n - K rejections)."""
+    return n + 6 * (n - K) * d
+
+
 def engine_fits(C: Coords, K: int, deadline: float | None) -> bool:
-    """Whether building a cut engine and its first cut can end before `deadline`."""
+    """Whether building a cut engine and its first cut can end before `deadline` (in
+    `_budget.now()` units), on a graph of at most MAX_ELEMENTS."""
+    elements = graph_elements(C.n, K, C.d)
+    if elements > MAX_ELEMENTS:
+        return False
     if deadline is None:
         return True
-    k = C.n - K
-    elements = C.n + 6 * k * C.d  # columns n + 2kd, implication and chain arcs about 4kd
-    return time.perf_counter() + BUILD_RATE * elements + first_cut_seconds(elements) <= deadline
+    build = elements * max([BUILD_RATE, *_BUILDS])
+    return _budget.current().fits(deadline, build + first_cut_seconds(elements),
+                                  _budget.cut_units(2 * elements))
 
 
 class CutEngine:
     """Min cuts of one rank model under changing multiplier and fixings."""
 
     def __init__(self, C: Coords, K: int, model: RankModel | None = None):
+        started = time.perf_counter()
         m = model if model is not None else build(C, K, window_rows=False)
         self.C, self.K, self.model = C, K, m
         self.n = n = C.n
@@ -64,10 +99,18 @@ class CutEngine:
         # what the next cut may cost: the slowest so far or twice the last, whichever is more
         # (cut times vary several-fold with the multiplier and grow as it rises: 0.06, 0.4,
         # 0.8, 1.3 s on 3672 trajectories); before any cut, a pessimistic guess from the size
-        self.last_seconds = first_cut_seconds(m.n_col + len(a))
+        self.elements = m.n_col + len(a)
+        _budget.current().charge(_budget.cut_units(self.elements))  # the build
+        self.last_seconds = first_cut_seconds(self.elements)
+        self.last_units = _budget.cut_units(self.elements)
         self._slowest = 0.0
         self._nodes = np.arange(m.n_col, dtype=np.int32)
         self._reset()
+        if model is None and self.elements >= 10_000:
+            # the build is foreseen from the slowest recent one too (at load 23 the bundled
+            # sample's alpha 0.9 solve ran 1.3 s past 5 s on a table rate)
+            _BUILDS.append((time.perf_counter() - started) / self.elements)
+            del _BUILDS[:-RECENT_CUTS]
 
     def _reset(self) -> None:
         m, n = self.model, self.n
@@ -105,6 +148,7 @@ class CutEngine:
                     self.g.mark_grid_nodes(ch)
                 self.net = want
             flow = self.g.maxflow(reuse_trees=reuse)
+            _budget.current().charge(_budget.cut_units(self.elements) + CUT_OVERHEAD)
             self.fresh = False
             self.cuts += 1
             sel = ~self.g.get_grid_segments(self._nodes)
@@ -123,6 +167,7 @@ class CutEngine:
         kept = kept.copy()
         value = self.model.offset + float(self.cost[sel].sum()) - lam * float(kept.sum())
         took = time.perf_counter() - started
+        _observed(took, self.elements)
         self._slowest = max(self._slowest, took)
         self.last_seconds = max(self._slowest, 2.0 * took)
         return value, kept
@@ -161,7 +206,7 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
     multiplier (|S_below| <= K <= |S_above|); bound is +inf when the fixings are infeasible.
     The search stops as soon as a bound reaches `enough` (the node can be pruned). No cut
     starts that, at the pace of the last one, would end past `deadline` (a
-    `time.perf_counter()` value): `DeadlineReached` then carries the best L(lam) found, which
+    `_budget.now()` value): `DeadlineReached` then carries the best L(lam) found, which
     weak duality makes a valid lower bound.
     """
     K = engine.K
@@ -173,7 +218,8 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
 
     def at(lam):
         # a cut is not interruptible: do not start one that the slowest cut says would overrun
-        if deadline is not None and time.perf_counter() + engine.last_seconds > deadline:
+        if deadline is not None and not _budget.current().fits(
+                deadline, engine.last_seconds, engine.last_units):
             raise DeadlineReached(seen[0])
         v, s = engine.cut(lam, forced, forbidden)
         ns = int(s.sum())

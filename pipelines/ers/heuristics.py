@@ -7,17 +7,29 @@ kept edge trajectory for a rejected one while that pays. Both work on `Coords`.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
+from pipelines.ers import _budget
 from pipelines.ers._coords import Coords
+
+
+WALK = 16  # ranks a pointer looks ahead at once
+UNIQUE_FROM = 4000  # from this many trajectories a peel step sums gains over edge owners only
+BATCH_FROM = 2000  # a peel this far from K drops several trajectories a step ...
+BATCH_PARTS = 200  # ... this share of what is left to drop
 
 
 def _drop_farthest(C: Coords, kept: np.ndarray, K: int) -> np.ndarray:
     """Keep the K kept trajectories nearest (weighted L1) to their coordinatewise median."""
     idx = np.flatnonzero(kept)
-    dist = np.abs(C.V[idx] - np.median(C.V[idx], axis=0)) @ C.c
+    _budget.charge_elements(4 * len(idx) * C.d)
+    # the median of at most ~2000 of them: this runs when time is up, and a full median of
+    # 90,000 x 100 values took 0.7 s (loaded)
+    sample = idx[:: max(1, len(idx) // 2000)]
+    # and on every k-th coordinate when there are millions of values (then 9M took 1.1 s)
+    cols = np.arange(0, C.d, max(1, len(idx) * C.d // 2_000_000))
+    dist = np.abs(C.V[np.ix_(idx, cols)] - np.median(C.V[np.ix_(sample, cols)], axis=0)) \
+        @ C.c[cols]
     out = np.zeros_like(kept)
     out[idx[np.argsort(dist, kind="stable")[:K]]] = True
     return out
@@ -29,7 +41,7 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
     """Greedy peeling from `kept` (default: everything) down to K kept trajectories.
 
     `record`, when given, maps sizes of interest to the mask seen at that size, so one peel
-    serves a whole alpha grid. Past `deadline` (a `time.perf_counter()` value) the rest is
+    serves a whole alpha grid. Past `deadline` (a `_budget.now()` value) the rest is
     dropped in one go, farthest from the median first: a time limit must hold even where one
     peel costs seconds (thousands of trajectories).
     """
@@ -48,38 +60,73 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
         return kept
     ar = np.arange(d)
     order, S, c = C.order, C.S, C.c
+    # kept flags in each coordinate's sorted order: the pointers below jump over rejected
+    # ranks WALK at a time (one at a time, pointer walks were 80% of a peel at N=20k)
+    alive = kept[order]
+    col = ar[:, None]
+    walk = np.arange(WALK)[None, :]
 
     def down(p):
+        """The highest rank <= p of a kept trajectory, per coordinate (0 at the bottom)."""
         while True:
-            m = ~kept[order[ar, np.maximum(p, 0)]] & (p > 0)
-            if not m.any():
+            idx = p[:, None] - walk
+            ok = alive[col, np.maximum(idx, 0)] | (idx <= 0)
+            first = ok.argmax(axis=1)
+            found = ok[ar, first]
+            p = np.where(found, p - first, p - WALK)
+            if found.all():
                 return p
-            p = p - m
 
     def up(p):
+        """The lowest rank >= p of a kept trajectory, per coordinate (n - 1 at the top)."""
         while True:
-            m = ~kept[order[ar, np.minimum(p, n - 1)]] & (p < n - 1)
-            if not m.any():
+            idx = p[:, None] + walk
+            ok = alive[col, np.minimum(idx, n - 1)] | (idx >= n - 1)
+            first = ok.argmax(axis=1)
+            found = ok[ar, first]
+            p = np.where(found, p + first, p + WALK)
+            if found.all():
                 return p
-            p = p + m
 
     hi = down(np.full(d, n - 1))
     lo = up(np.zeros(d, dtype=np.int64))
     hi2 = down(hi - 1)
     lo2 = up(lo + 1)
+    steps = 0
     while count > K:
-        if deadline is not None and count % 32 == 0 and time.perf_counter() > deadline:
-            return _drop_farthest(C, kept, K)  # sizes in `record` not reached stay unset
-        ti, bi = order[ar, hi], order[ar, lo]
-        gain = np.bincount(ti, weights=c * (S[ar, hi] - S[ar, hi2]), minlength=n)
-        gain += np.bincount(bi, weights=c * (S[ar, lo2] - S[ar, lo]), minlength=n)
-        edges = np.bincount(ti, minlength=n) + np.bincount(bi, minlength=n)
-        gain[~kept] = -1.0
+        steps += 1
+        if steps % 32 == 0:
+            _budget.charge_elements(32 * 40 * d)  # the last 32 steps' gains
+            if deadline is not None and _budget.now() > deadline:
+                return _drop_farthest(C, kept, K)  # sizes in `record` not reached stay unset
+        # only the owners of a tube edge can shrink it: gains over them alone (at most 2D),
+        # not over all N (a bincount of length N per step made a peel O(N^2))
+        who = np.concatenate([order[ar, hi], order[ar, lo]])
+        w = np.concatenate([c * (S[ar, hi] - S[ar, hi2]), c * (S[ar, lo2] - S[ar, lo])])
+        if n <= UNIQUE_FROM:  # a bincount over all N is cheaper than np.unique here
+            gain = np.bincount(who, weights=w, minlength=n)
+            edges = np.bincount(who, minlength=n)
+            owners = np.flatnonzero(edges)
+            gain, edges = gain[owners], edges[owners]
+        else:
+            owners, inv = np.unique(who, return_inverse=True)
+            gain = np.bincount(inv, weights=w, minlength=len(owners))
+            edges = np.bincount(inv, minlength=len(owners))
         best = gain.max()
-        cand = np.flatnonzero(gain >= best - 1e-12 * max(best, 1.0))
-        i = int(cand[np.argmax(edges[cand])])
-        kept[i] = False
-        count -= 1
+        batch = (count - K) // BATCH_PARTS if record is None and count - K > BATCH_FROM else 1
+        if batch > 1:
+            # far from K (N=100k, alpha 0.1: 90,000 steps) drop the owners of the largest
+            # gains together, a share of what is left to drop at a time
+            drop = owners[np.argsort(-gain, kind="stable")[:min(batch, len(owners) // 4 + 1)]]
+            kept[drop] = False
+            alive[ar[None, :], C.rank[drop]] = False
+            count -= len(drop)
+        else:
+            cand = np.flatnonzero(gain >= best - 1e-12 * max(best, 1.0))
+            i = int(owners[cand[np.argmax(edges[cand])]])
+            kept[i] = False
+            alive[ar, C.rank[i]] = False
+            count -= 1
         if record is not None and count in record:
             record[count] = kept.copy()
         if count <= 1:
@@ -123,8 +170,9 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
         return kept
     V, c = C.V, C.c
     for _ in range(max_rounds):
-        if deadline is not None and time.perf_counter() > deadline:
+        if deadline is not None and _budget.now() > deadline:
             break
+        _budget.charge_elements(3 * C.n * C.d)
         hi, ti, hi2, lo, bi, lo2 = _extremes(C, kept)
         out = ~kept if allowed is None else (~kept & allowed)
         rej = np.flatnonzero(out)
@@ -138,8 +186,12 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
             break
         Vr = V[rej]
         best = (1e-9 * float((c * (hi - lo)).sum()), -1, -1)
-        for i in edge[np.argsort(-gain[edge])]:
+        for tried, i in enumerate(edge[np.argsort(-gain[edge])]):
             if gain[i] <= best[0]:
+                break
+            # one candidate costs |rejected| x D: on 100k trajectories a round holds seconds
+            _budget.charge_elements(3 * Vr.size)
+            if deadline is not None and tried % 4 == 3 and _budget.now() > deadline:
                 break
             h = np.where(ti == i, hi2, hi)
             lw = np.where(bi == i, lo2, lo)
@@ -155,12 +207,13 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
     return kept
 
 
-def grow(C: Coords, K: int, seed: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
+def grow(C: Coords, K: int, seed: np.ndarray, allowed: np.ndarray | None = None, *,
+         deadline: float | None = None) -> np.ndarray:
     """From the `seed` mask, add the trajectory that widens the tube least until K are kept.
 
     The cost of adding each candidate is kept up to date column by column: adding one
     trajectory moves only the few tube edges it crosses, so an addition costs O(n * moved)
-    rather than O(n * d).
+    rather than O(n * d). Past `deadline` the cheapest of the rest are added in one go.
     """
     kept = seed.copy()
     pool = np.ones(C.n, bool) if allowed is None else allowed.copy()
@@ -178,14 +231,21 @@ def grow(C: Coords, K: int, seed: np.ndarray, allowed: np.ndarray | None = None)
 
     every = np.arange(C.d)
     contrib = excess(every)
+    _budget.charge_elements(4 * contrib.size)
     add = contrib @ c
     taken = np.zeros(len(cand), dtype=bool)
-    for _ in range(min(need, len(cand))):
+    for step in range(min(need, len(cand))):
+        if deadline is not None and step % 16 == 15 and _budget.now() > deadline:
+            rest = np.flatnonzero(~taken)
+            kept[cand[rest[np.argsort(add[rest], kind="stable")[: need - step]]]] = True
+            break
+        _budget.charge_elements(2 * len(cand))
         j = int(np.argmin(add))
         kept[cand[j]] = True
         taken[j] = True
         moved = np.flatnonzero((Vc[j] > hi) | (Vc[j] < lo))
         if len(moved):
+            _budget.charge_elements(6 * len(cand) * len(moved))
             hi[moved] = np.maximum(hi[moved], Vc[j, moved])
             lo[moved] = np.minimum(lo[moved], Vc[j, moved])
             fresh = excess(moved)
@@ -198,8 +258,10 @@ def grow(C: Coords, K: int, seed: np.ndarray, allowed: np.ndarray | None = None)
 def seeds(C: Coords, count: int, allowed: np.ndarray | None = None) -> np.ndarray:
     """Central trajectories: smallest weighted L1 distance to the coordinatewise median."""
     pool = np.flatnonzero(np.ones(C.n, bool) if allowed is None else allowed)
+    _budget.charge_elements(4 * len(pool) * C.d)
     V = C.V[pool]
-    dist = np.abs(V - np.median(V, axis=0)) @ C.c
+    # the median of at most ~5000 of them (of 100k: 2.3 s loaded)
+    dist = np.abs(V - np.median(V[:: max(1, len(pool) // 5000)], axis=0)) @ C.c
     return pool[np.argsort(dist)[:count]]
 
 
@@ -208,17 +270,18 @@ def multi_start(C: Coords, K: int, *, starts: int = 8, allowed: np.ndarray | Non
                 ) -> np.ndarray:
     """Best of growth from several central seeds, each polished by swap search.
 
-    Stops starting new seeds once `deadline` (a `time.perf_counter()` value) has passed, so a
+    Stops starting new seeds once `deadline` (a `_budget.now()` value) has passed, so a
     large instance spends its time limit searching rather than warming up.
     """
     best = incumbent
     best_val = np.inf if best is None else C.size(best)
     for s in seeds(C, starts, allowed):
-        if deadline is not None and best is not None and time.perf_counter() > deadline:
+        if deadline is not None and best is not None and _budget.now() > deadline:
             break
         m = np.zeros(C.n, bool)
         m[s] = True
-        cand = swap_search(C, grow(C, K, m, allowed), allowed=allowed, deadline=deadline)
+        cand = swap_search(C, grow(C, K, m, allowed, deadline=deadline), allowed=allowed,
+                           deadline=deadline)
         v = C.size(cand)
         if v < best_val - 1e-12:
             best, best_val = cand, v
