@@ -7,7 +7,14 @@ import contextlib
 import click
 from click.core import ParameterSource
 
-from ers_cli.options import common_options, console, default, output_option, settings
+from ers_cli.options import (
+    common_options,
+    console,
+    default,
+    force_option,
+    output_option,
+    settings,
+)
 from pipelines.bench import SUITES, resolve_settings, run_bench
 from pipelines.errors import UsageError
 
@@ -27,10 +34,11 @@ from pipelines.errors import UsageError
               help="sigma: draws per size, one number or one per size. [default: "
                    + ",".join(str(n) for n in default("bench", "sigma_draws")) + "]")
 @click.option("--quick", is_flag=True, help="Tiny sizes ([bench.quick]), for smoke tests.")
+@force_option
 @common_options("bench")
 @click.pass_context
-def command(ctx, which, output, repeats, time_limit, sizes, draws, quick, config_path, seed,
-            jobs, quiet, as_json):
+def command(ctx, which, output, repeats, time_limit, sizes, draws, quick, force, config_path,
+            seed, jobs, quiet, as_json):
     """Reproduce the paper's distribution, sigma, timing and nested-sweep experiments.
 
     Writes one Parquet table per benchmark, PNG figures, report.md and index.html into the
@@ -63,7 +71,8 @@ def command(ctx, which, output, repeats, time_limit, sizes, draws, quick, config
             current["update"](done, total)
 
         try:
-            summary = run_bench(which, output, bench_settings, seed=s["seed"], progress=progress)
+            summary = run_bench(which, output, bench_settings, seed=s["seed"], progress=progress,
+                                force=force)
         finally:
             if "stack" in current:
                 current["stack"].close()

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+from pathlib import Path
+
 import click
 
 from ers_cli.options import (
@@ -9,10 +12,11 @@ from ers_cli.options import (
     console,
     default,
     executor_options,
+    force_option,
     output_option,
     settings,
 )
-from pipelines import contracts
+from pipelines import contracts, outputs
 
 
 @click.command("evaluate")
@@ -36,11 +40,12 @@ from pipelines import contracts
               help="At most this many test windows per mode (seeded sample) enter the baseline; "
                    "0 = all.")
 @executor_options
+@force_option
 @common_options("evaluate", json_help="Print the headline numbers as JSON on stdout.")
 @click.pass_context
 def command(ctx, windows, sets_path, model_dir, output, split, lateral_acceleration,
-            baseline_draws, tolerance, baseline_windows, executor, scheduler, config_path, seed,
-            jobs, quiet, as_json):
+            baseline_draws, tolerance, baseline_windows, executor, scheduler, force, config_path,
+            seed, jobs, quiet, as_json):
     """Score each mode's sets on held-out windows against the uniform baseline.
 
     Rows per mode, alpha and mode source: `oracle` uses the labelled mode's set, `predicted`
@@ -54,9 +59,11 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
                  baseline_draws=baseline_draws, tolerance=tolerance,
                  baseline_windows=baseline_windows, seed=seed, jobs=jobs, executor=executor,
                  scheduler=scheduler)
-    with console(quiet, as_json) as con:
+    with console(quiet, as_json) as con, contextlib.ExitStack() as held:
         from pipelines.evaluate import evaluate, write_evaluation
 
+        target = None if output == "-" else held.enter_context(
+            outputs.claim(output, "evaluate", force=force))
         win = contracts.read_table(windows, contracts.WINDOWS)
         sets = contracts.read_table(sets_path, contracts.SETS)
         model = None
@@ -76,7 +83,8 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
             contracts.write_table(metrics, con.stdout, contracts.METRICS)
             where = "stdout"
         else:
-            where = str(write_evaluation(output, metrics, window_metrics, summary))
+            write_evaluation(target, metrics, window_metrics, summary)
+            where = str(Path(output) / "metrics.parquet")
         summary.pop("baseline_curve", None)  # in baseline.parquet; not a headline number
         summary["output"] = where
         con.result(summary, f"scored {sum(summary['n_test'].values())} {s['split']} windows "

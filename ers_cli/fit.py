@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import click
@@ -11,11 +12,12 @@ from ers_cli.options import (
     console,
     default,
     executor_options,
+    force_option,
     output_option,
     parse_floats,
     settings,
 )
-from pipelines import contracts
+from pipelines import contracts, outputs
 from pipelines.errors import UsageError
 from pipelines.ers.sets import CALIBRATION_UNITS, CALIBRATIONS
 
@@ -56,11 +58,12 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
               default=default("fit", "beta"), show_default=True,
               help="violation_bound holds with confidence 1 - beta.")
 @executor_options
+@force_option
 @common_options("fit")
 @click.pass_context
 def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, mode,
             calibrate, calibration_fraction, calibration_unit, beta, executor, scheduler,
-            config_path, seed, jobs, quiet, as_json):
+            force, config_path, seed, jobs, quiet, as_json):
     """Fit the smallest tubes holding a fraction alpha of each mode's training windows.
 
     Every set carries a proven lower bound and its gap; a time limit gives the best set
@@ -83,7 +86,11 @@ def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, 
         s["weights"] = s["_config"]["fit"]["weights"]
     if len(s["weights"]) != 2:
         raise UsageError(f"--weights takes two numbers w_x,w_y, got {s['weights']}")
-    with console(quiet, as_json) as con:
+    if output != "-" and Path(output).suffix == ".parquet":
+        raise UsageError("-o takes a folder (it holds sets.parquet and membership.parquet)")
+    with console(quiet, as_json) as con, contextlib.ExitStack() as held:
+        target = None if output == "-" else held.enter_context(
+            outputs.claim(output, "fit", force=force))
         df = contracts.read_table(windows, contracts.WINDOWS)
         source = "<stdin>" if windows == "-" else str(windows)
         with con.progress("fitting") as progress:
@@ -101,13 +108,10 @@ def command(ctx, windows, output, alphas, method, time_limit, mip_gap, weights, 
                 contracts.write_table(sets, fh, contracts.SETS)
             path = "<stdout>"
         else:
-            out = Path(output)
-            if out.suffix == ".parquet":
-                raise UsageError("-o takes a folder (it holds sets.parquet and membership.parquet)")
-            with contracts.folder_update(out) as stage:
+            with target.update() as stage:
                 contracts.write_table(membership, stage, contracts.MEMBERSHIP)
                 contracts.write_table(sets, stage, contracts.SETS)
-            path = contracts.output_file(out, contracts.SETS)
+            path = contracts.output_file(output, contracts.SETS)
         worst = float(sets.get_column("gap").max())
         con.result({"sets": sets.height, "modes": sorted(set(sets.get_column("mode"))),
                     "optimal": int((sets.get_column("status") == "optimal").sum()),

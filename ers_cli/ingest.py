@@ -9,6 +9,7 @@ from ers_cli.options import (
     console,
     default,
     executor_options,
+    force_option,
     output_option,
     settings,
 )
@@ -16,7 +17,7 @@ from ers_cli.options import (
 
 @click.command("ingest")
 @click.argument("inputs", nargs=-1, required=True)
-@output_option(help="Frames folder; one <log_id>.parquet per log (the folder is ingest's own).")
+@output_option(help="Frames folder; one <log_id>.parquet per log.")
 @click.option("--mapping", default=default("ingest", "mapping"), show_default=True,
               help="Preset name (configs/sources/*.toml) or a mapping TOML file; auto picks "
                    "the simulator preset by format.")
@@ -28,10 +29,11 @@ from ers_cli.options import (
               help="fail: a bad log stops the run and nothing is written; skip: write the "
                    "others and list the bad ones.")
 @executor_options
+@force_option
 @common_options("ingest")
 @click.pass_context
-def command(ctx, inputs, output, mapping, format, on_error, executor, scheduler, config_path, seed,
-            jobs, quiet, as_json):
+def command(ctx, inputs, output, mapping, format, on_error, executor, scheduler, force,
+            config_path, seed, jobs, quiet, as_json):
     """Read driving logs (files, folders, globs or - for stdin) into frames Parquet.
 
     \b
@@ -49,6 +51,7 @@ def command(ctx, inputs, output, mapping, format, on_error, executor, scheduler,
                          on_error=s["on_error"], jobs=s["jobs"], executor=s["executor"],
                          scheduler=s["scheduler"], progress=progress,
                          backwards_tolerance=s["backwards_tolerance"], prefer=s["prefer"],
+                         force=force,
                          **{k: s[k] for k in ("stream_mb", "chunk_mb", "chunk_rows",
                                               "bucket_rows", "hold_mb")})
         skipped = f", skipped {len(summary['skipped'])}" if summary["skipped"] else ""

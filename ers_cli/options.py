@@ -33,6 +33,14 @@ def output_option(required: bool = True, help: str = "Output folder (or '-' for 
     return click.option("-o", "--output", required=required, type=str, help=help)
 
 
+def force_option(fn: Callable) -> Callable:
+    """`--force`: write into a folder that holds files ers did not write (they are kept)."""
+    return click.option("--force", is_flag=True,
+                        help="Write into an output folder that holds files ers did not write "
+                             "or another stage's output (those files are kept), and use "
+                             "inputs from different runs.")(fn)
+
+
 def common_options(section: str | None, *, json_help: str = "Print a JSON summary on stdout."):
     """`--config --seed --jobs --quiet --json`, bound to the config `section` of the command."""
 

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import click
 
-from ers_cli.options import common_options, console, default, executor_options, settings
+from ers_cli.options import (
+    common_options,
+    console,
+    default,
+    executor_options,
+    force_option,
+    settings,
+)
 from pipelines import config as cfg
 from pipelines.run import run_pipeline
 
@@ -16,10 +23,11 @@ from pipelines.run import run_pipeline
 @click.option("-i", "--input", "inputs", multiple=True,
               help="Logs to ingest instead of the config's [run] inputs (repeatable).")
 @executor_options
+@force_option
 @common_options("run")
 @click.pass_context
-def command(ctx, config_file, output, inputs, executor, scheduler, config_path, seed, jobs, quiet,
-            as_json):
+def command(ctx, config_file, output, inputs, executor, scheduler, force, config_path, seed, jobs,
+            quiet, as_json):
     """Run ingest -> segment -> train -> fit -> evaluate -> report from one config.
 
     With no CONFIG_FILE, runs the bundled demo (configs/sample.toml: the defaults of
@@ -40,5 +48,5 @@ def command(ctx, config_file, output, inputs, executor, scheduler, config_path, 
     for key in ("seed", "jobs", "executor", "scheduler"):
         conf[key] = s[key]
     with console(quiet, as_json) as con:
-        summary = run_pipeline(conf, s["output"], inputs=list(inputs) or None)
+        summary = run_pipeline(conf, s["output"], inputs=list(inputs) or None, force=force)
         con.result(summary, f"report: {summary['report']}")

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+from pathlib import Path
 
 import click
 
@@ -11,10 +13,11 @@ from ers_cli.options import (
     console,
     default,
     executor_options,
+    force_option,
     output_option,
     settings,
 )
-from pipelines import contracts
+from pipelines import contracts, outputs
 
 
 @click.command("segment")
@@ -36,10 +39,12 @@ from pipelines import contracts
 @click.option("--neighbour-radius", type=float, default=default("segment", "neighbour_radius"),
               show_default=True, help="Surrounding vehicles considered for features (m).")
 @executor_options
+@force_option
 @common_options("segment")
 @click.pass_context
 def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, max_gap,
-            neighbour_radius, executor, scheduler, config_path, seed, jobs, quiet, as_json):
+            neighbour_radius, executor, scheduler, force, config_path, seed, jobs, quiet,
+            as_json):
     """Cut blinker-labelled maneuver windows, in the ego frame, from frames.
 
     FRAMES is a frames folder, Parquet file, glob, or '-' (Parquet on stdin). The mode rule
@@ -54,9 +59,12 @@ def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, m
                  test_fraction=test_fraction, split_by=split_by, max_gap=max_gap,
                  neighbour_radius=neighbour_radius, seed=seed, jobs=jobs,
                  executor=executor, scheduler=scheduler)
-    with console(quiet, as_json) as con:
+    folder = output != "-" and Path(output).suffix != ".parquet"
+    with console(quiet, as_json) as con, contextlib.ExitStack() as held:
         from pipelines.segment import segment
 
+        target = held.enter_context(outputs.claim(output, "segment", force=force)) \
+            if folder else None
         # files are read by the tasks themselves, log by log; a pipe only here
         source = contracts.read_table(frames, contracts.FRAMES) if frames == "-" else frames
         windows = segment(source, horizon=s["horizon"], dt=s["dt"], stride=s["stride"],
@@ -71,7 +79,13 @@ def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, m
                                      "max_gap", "neighbour_radius", "settle_offset", "settle_lateral_speed",
                                      "blinker_lookback", "ttc_cap", "headway_cap")}
         meta = {"ers.segment": json.dumps(options)}
-        path = contracts.write_table(windows, con.sink(output), contracts.WINDOWS, metadata=meta)
+        if folder:
+            with target.update() as stage:
+                contracts.write_table(windows, stage, contracts.WINDOWS, metadata=meta)
+            path = contracts.output_file(output, contracts.WINDOWS)
+        else:
+            path = contracts.write_table(windows, con.sink(output), contracts.WINDOWS,
+                                         metadata=meta)
         counts = {f"{m}/{sp}": n for m, sp, n in
                   windows.group_by("mode", "split").len().sort("mode", "split").iter_rows()}
         summary = {"windows": windows.height, "counts": counts, "frames": _rows(source),

@@ -7,8 +7,15 @@ from pathlib import Path
 
 import click
 
-from ers_cli.options import common_options, console, default, output_option, settings
-from pipelines import contracts
+from ers_cli.options import (
+    common_options,
+    console,
+    default,
+    force_option,
+    output_option,
+    settings,
+)
+from pipelines import contracts, outputs
 from pipelines.errors import UsageError
 
 
@@ -24,10 +31,11 @@ from pipelines.errors import UsageError
               show_default=True, help="Grouped CV folds on the train split.")
 @click.option("--per-driver", is_flag=True,
               help="Also fit one model per train driver (pooled model as fallback).")
+@force_option
 @common_options("train")
 @click.pass_context
-def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver, config_path,
-            seed, jobs, quiet, as_json):
+def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver, force,
+            config_path, seed, jobs, quiet, as_json):
     """Train the mode classifier on the train split and score it on the test split.
 
     The metrics (accuracy, balanced accuracy, F1, ROC AUC, confusion matrix and, with
@@ -41,7 +49,7 @@ def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver,
     s = settings(ctx, "train", classifier=classifier, cv_folds=cv_folds, seed=seed, jobs=jobs)
     if output == "-":
         raise UsageError("a model is a folder of files; give -o a folder, not '-'")
-    with console(quiet, as_json) as con:
+    with console(quiet, as_json) as con, outputs.claim(output, "train", force=force) as target:
         from pipelines.intent import train_intent
         from pipelines.segment import segment_options
 
@@ -55,7 +63,8 @@ def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver,
             early_tolerance=s["early_tolerance"], detector_min_lead=s["detector_min_lead"],
             max_tuning_steps=s["max_tuning_steps"],
             segment_settings=segment_options(**seg))
-        path = model.save(output, metrics=metrics, summary=summary)
+        model.save(target, metrics=metrics, summary=summary)
+        path = Path(output) / "model.json"
         row = metrics.row(0, named=True)
         text = (f"{summary['classifier']}: test accuracy {_fmt(row['accuracy'])}, balanced "
                 f"{_fmt(row['balanced_accuracy'])}")

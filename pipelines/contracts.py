@@ -3,17 +3,17 @@
 This module is the one place where the column names and types of `frames`, `windows`, `sets`,
 `membership`, `metrics` and `window_metrics` are written down (see DESIGN.md). Stages may add
 columns; they never rename or reinterpret these. Every stage reads through `read_table`, which
-validates against the schema and names the file and column on failure, and writes through
-`write_table`, which never leaves a half-written file behind.
+checks the folder's manifest (`pipelines.outputs`), validates against the schema and names the
+file and column on failure, and writes through `write_table`, which never leaves a
+half-written file behind. Which files of a folder are ours, and how a stage folder is replaced
+as one, is `pipelines.outputs`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import glob as _glob
 import io
 import os
-import shutil
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -22,6 +22,7 @@ from typing import BinaryIO
 
 import polars as pl
 
+from pipelines import outputs
 from pipelines.errors import InputError
 
 STDIO = "-"
@@ -260,8 +261,10 @@ def resolve_parquet(source: str | Path, contract: Contract | None = None) -> lis
     """
     path = Path(source)
     if path.is_file():
+        outputs.verify_path(path)
         return [path]
     if path.is_dir():
+        outputs.verify_path(path)
         if contract is not None and (path / contract.file_name).is_file():
             return [path / contract.file_name]
         files = sorted(p for p in path.rglob("*.parquet") if not p.name.startswith("."))
@@ -369,7 +372,7 @@ def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
         with os.fdopen(fd, "wb") as fh:
             df.write_parquet(fh, metadata=metadata)
             fh.flush()
-            os.fsync(fh.fileno())
+            outputs.fsync_file(fh)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -386,68 +389,8 @@ def write_bytes_atomic(data: bytes, path: str | Path) -> None:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
-            os.fsync(fh.fileno())
+            outputs.fsync_file(fh)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-
-
-@contextlib.contextmanager
-def folder_update(dest: str | Path):
-    """A staging folder whose files land in `dest` together when the block succeeds.
-
-    When `dest` holds only files that this update rewrites (a stage's own folder, such as
-    `sets/` with sets.parquet and membership.parquet), the staged folder is swapped in whole,
-    so a reader sees the previous tables or the new ones, never a mix. When other files live
-    there, each staged file is renamed into place on its own. A failing block changes nothing.
-    """
-    dest = Path(dest)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{dest.name}.new-", dir=dest.parent))
-    try:
-        yield stage
-        names = {p.name for p in stage.iterdir()}
-        others = [p for p in dest.iterdir() if p.name not in names
-                  and not p.name.startswith(".")] if dest.is_dir() else []
-        if others or dest.is_symlink():
-            dest.mkdir(exist_ok=True)
-            for p in sorted(stage.iterdir()):
-                os.replace(p, dest / p.name)
-        else:
-            replace_dir(stage, dest)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
-
-
-def replace_dir(new: str | Path, dest: str | Path) -> None:
-    """Make the folder `new` become `dest`, so that a reader sees the old folder or the new one.
-
-    On Linux the two folders are exchanged in one `renameat2(RENAME_EXCHANGE)` call; elsewhere
-    (or on file systems that refuse it) the old folder is renamed aside first, which leaves a
-    moment with no `dest` but never one with a mix. Both must be on the same file system.
-    """
-    new, dest = Path(new), Path(dest)
-    os.chmod(new, 0o777 & ~(0o666 ^ _FILE_MODE))
-    if not dest.exists():
-        os.rename(new, dest)
-        return
-    if not _exchange(new, dest):
-        aside = Path(tempfile.mkdtemp(prefix=f".{dest.name}.old-", dir=dest.parent))
-        os.rename(dest, aside / dest.name)
-        os.rename(new, dest)
-        new = aside
-    shutil.rmtree(new, ignore_errors=True)
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    if sys.platform != "linux":
-        return False
-    import ctypes
-
-    libc = ctypes.CDLL(None, use_errno=True)
-    fn = getattr(libc, "renameat2", None)
-    if fn is None:
-        return False
-    at_fdcwd, rename_exchange = -100, 2
-    return fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from pipelines import config, contracts
+from pipelines import config, contracts, outputs
 from pipelines.errors import InputError, UsageError
 from pipelines.executor import Executor, tasks
 
@@ -373,18 +373,19 @@ def _window_frame(ids: pl.Series, parts: dict[str, list[np.ndarray]], sources: l
     return df  # already in contract order: sources, then sorted modes, alphas, window ids
 
 
-def write_evaluation(out_dir: str | Path, metrics: pl.DataFrame, window_metrics: pl.DataFrame,
-                     summary: dict[str, Any] | None = None) -> Path:
-    """Write `OUT/metrics.parquet` and `OUT/windows.parquet` together (`contracts.folder_update`);
-    returns the former.
+def write_evaluation(out_dir: str | Path | outputs.Output, metrics: pl.DataFrame,
+                     window_metrics: pl.DataFrame, summary: dict[str, Any] | None = None, *,
+                     force: bool = False) -> Path:
+    """Write `OUT/metrics.parquet` and `OUT/windows.parquet` together (`outputs`: one swap, our
+    files only); returns the former. `out_dir` may be a folder the caller already claimed.
 
     With `summary` (from `evaluate`), the settings go into the Parquet key-value metadata as
     `ers.<name>`, so the numbers carry how they were made, and the baseline on its dense alpha
     grid goes to `OUT/baseline.parquet` (the report draws the trade-off baseline from it).
     """
-    out = Path(out_dir)
     meta = None
-    with contracts.folder_update(out) as stage:
+    out = out_dir.dest if isinstance(out_dir, outputs.Output) else Path(out_dir)
+    with outputs.target(out_dir, "evaluate", force=force) as target, target.update() as stage:
         if summary is not None:
             meta = {f"ers.{k}": str(summary[k]) for k in _SETTINGS if k in summary}
             curve = pl.DataFrame(summary.get("baseline_curve") or [], schema=BASELINE_CURVE)

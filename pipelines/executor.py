@@ -132,7 +132,8 @@ def _process_pool(workers: int):
     others = set(multiprocessing.active_children())  # e.g. a Dask LocalCluster's: not ours
     with _env(POLARS_MAX_THREADS=threads, OMP_NUM_THREADS=threads):
         pool = ProcessPoolExecutor(max_workers=workers,
-                                   mp_context=multiprocessing.get_context("spawn"))
+                                   mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=die_with_parent, initargs=(os.getpid(),))
     try:
         yield pool
     except BaseException:
@@ -213,6 +214,33 @@ def _dask(fn, args, ex: Executor) -> Iterator[Outcome]:
                     yield fut.result()
         finally:
             client.cancel([f for f in futures if not f.done()])
+
+
+def die_with_parent(parent: int) -> None:
+    """Worker initializer: end this worker when the process that started it dies, even by
+    kill -9 (which runs no cleanup of ours): the kernel's parent-death signal on Linux, a
+    watchdog thread polling the parent elsewhere. Orphans would hold memory and cores."""
+    import signal
+    import sys
+    import threading
+    import time
+
+    if sys.platform == "linux":
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(pr_set_pdeathsig, signal.SIGKILL, 0, 0, 0) == 0:
+            if os.getppid() != parent:  # the parent died before the signal was armed
+                os._exit(1)
+            return
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="ers-parent-watchdog", daemon=True).start()
 
 
 def _threads(workers: int) -> str:

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from pipelines import __version__, contracts
+from pipelines import __version__, contracts, outputs
 from pipelines.config import defaults
 from pipelines.errors import InputError, UsageError
 from pipelines.segment import segment_options, split_groups, timeline
@@ -150,17 +150,23 @@ class IntentModel:
 
     # -- persistence ------------------------------------------------------------------------
 
-    def save(self, out_dir: str | Path, *, metrics: pl.DataFrame | None = None,
-             summary: dict[str, Any] | None = None) -> Path:
+    def save(self, out_dir: str | Path | outputs.Output, *, metrics: pl.DataFrame | None = None,
+             summary: dict[str, Any] | None = None, force: bool = False) -> Path:
         """Write the model (skops files + `model.json`) and, when given, the metrics beside it.
 
-        Every file is written atomically and `model.json`, which names the others, last, so a
-        reader never sees a model that points at missing files.
+        The files are staged together and swapped in as one (`pipelines.outputs`), so a reader
+        never sees the model.json of one training beside the skops files of another.
         """
+        dest = out_dir.dest if isinstance(out_dir, outputs.Output) else Path(out_dir)
+        with outputs.target(out_dir, "train", force=force) as target, \
+                target.update() as stage:
+            self._write(stage, metrics, summary)
+        return dest / MODEL_FILE
+
+    def _write(self, out: Path, metrics: pl.DataFrame | None, summary: dict[str, Any] | None
+               ) -> None:
         import skops.io as sio
 
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
         files = {"pooled": "pooled.skops"}
         contracts.write_bytes_atomic(sio.dumps(self.pooled), out / files["pooled"])
         driver_files = {}
@@ -191,7 +197,6 @@ class IntentModel:
         }
         contracts.write_bytes_atomic((json.dumps(doc, indent=2, default=_jsonable) + "\n")
                                      .encode(), out / MODEL_FILE)
-        return out / MODEL_FILE
 
 
 def load_model(model_dir: str | Path) -> IntentModel:
@@ -221,8 +226,13 @@ def load_model(model_dir: str | Path) -> IntentModel:
                          f"version {FORMAT_VERSION} (retrain with `ers train`)", file=meta_path,
                          column="format_version")
     base = meta_path.parent
+    manifest = outputs.verify(base)
 
-    def one(name: str) -> Any:
+    def one(name: Any) -> Any:
+        if not isinstance(name, str) or not name or Path(name).name != name \
+                or name.startswith(".") or (manifest is not None and name not in manifest["files"]):
+            raise InputError(f"model.json names {str(name)[:80]!r}, not a file of this model "
+                             f"folder", file=meta_path)
         file = base / name
         try:
             return sio.load(file, trusted=TRUSTED_TYPES)

@@ -136,7 +136,8 @@ def test_a_bad_log_on_dask_is_skipped_and_named_while_the_others_land(ers, tmp_p
     proc = ers("ingest", LOGS[0], bad, LOGS[2], "-o", out, "--on-error", "skip", "--json",
                "--executor", "dask", "--scheduler", cluster.scheduler_address)
     summary = json.loads(proc.stdout)
-    assert sorted(p.name for p in out.iterdir()) == ["subj01_sess1.parquet",
+    assert sorted(p.name for p in out.iterdir()
+                  if not p.name.startswith(".")) == ["subj01_sess1.parquet",
                                                       "subj03_sess1.parquet"]
     [skipped] = summary["skipped"]
     assert skipped["source"] == str(bad) and "byte offset" in skipped["error"]
@@ -144,7 +145,8 @@ def test_a_bad_log_on_dask_is_skipped_and_named_while_the_others_land(ers, tmp_p
     proc = ers("ingest", LOGS[0], bad, "-o", out, "--executor", "dask", "--scheduler",
                cluster.scheduler_address, expect=2)
     assert str(bad) in proc.stderr.decode()
-    assert sorted(p.name for p in out.iterdir()) == ["subj01_sess1.parquet",
+    assert sorted(p.name for p in out.iterdir()
+                  if not p.name.startswith(".")) == ["subj01_sess1.parquet",
                                                       "subj03_sess1.parquet"]
 
 

@@ -155,7 +155,8 @@ def test_skip_writes_the_others_and_lists_the_skipped(tmp_path, ers):
     proc = ers("ingest", tmp_path / "logs", "-o", tmp_path / "out", "--on-error", "skip",
                "--json", "--jobs", "2")
     summary = json.loads(proc.stdout)
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == \
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()
+                  if not p.name.startswith(".")) == \
         ["subj01_sess1.parquet", "subj02_sess1.parquet"]
     assert [s["source"] for s in summary["skipped"]] == [str(bad)]
     assert "row 4" in summary["skipped"][0]["error"]
@@ -177,4 +178,5 @@ def test_rerun_replaces_and_leaves_no_stale_files(tmp_path, ers):
     os.remove(old)
     proc = ers("ingest", tmp_path / "logs", "-o", out, "--json")
     assert json.loads(proc.stdout)["removed"] == ["subj02_sess1.parquet"]
-    assert sorted(p.name for p in out.iterdir()) == ["notes.parquet", "subj01_sess1.parquet"]
+    assert sorted(p.name for p in out.iterdir()
+                  if not p.name.startswith(".")) == ["notes.parquet", "subj01_sess1.parquet"]

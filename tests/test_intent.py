@@ -84,7 +84,8 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
     model = trained[0]
     model.save(tmp_path / "m", metrics=trained[1], summary=trained[2])
     names = sorted(p.name for p in (tmp_path / "m").iterdir())
-    assert names == ["metrics.json", "metrics.parquet", "model.json", "pooled.skops"]
+    assert names == [".ers-manifest.json", "metrics.json", "metrics.parquet", "model.json",
+                     "pooled.skops"]
     with zipfile.ZipFile(tmp_path / "m" / "pooled.skops") as z:
         assert "schema.json" in z.namelist()
         assert not any(n.endswith((".pkl", ".pickle")) for n in z.namelist())
@@ -122,6 +123,9 @@ def test_untrusted_types_are_refused(tmp_path, trained):
 
     trained[0].save(tmp_path / "m")
     (tmp_path / "m" / "pooled.skops").write_bytes(sio.dumps(FunctionTransformer(func=print)))
+    with pytest.raises(InputError, match="does not match the folder's manifest"):
+        load_model(tmp_path / "m")
+    (tmp_path / "m" / ".ers-manifest.json").unlink()  # a folder assembled by hand
     with pytest.raises(InputError, match="refusing"):
         load_model(tmp_path / "m")
     with pytest.raises(InputError, match="model.json"):

@@ -107,10 +107,11 @@ def test_report_through_the_cli_has_every_figure_and_no_missing_file(ers, run_di
     assert "intent_confusion" in names
     assert "accuracy (predicted)" in md
 
-    # A rerun replaces the folder whole: nothing stale survives, nothing is left beside it.
-    (out / "figures" / "stale.png").write_bytes(PNG_MAGIC)
+    # A rerun replaces the report's own files: a file of someone else's stays, nothing is
+    # left beside the folder (pipelines/outputs.py).
+    (out / "figures" / "mine.png").write_bytes(PNG_MAGIC)
     ers("report", run_dir, "-o", out, "-q")
-    assert not (out / "figures" / "stale.png").exists()
+    assert (out / "figures" / "mine.png").read_bytes() == PNG_MAGIC
     assert (out / "report.md").read_text() == md
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
 
@@ -134,7 +135,7 @@ def test_report_refuses_to_replace_a_folder_that_is_not_a_report(ers, run_dir, t
     precious.mkdir()
     (precious / "notes.txt").write_text("keep me")
     proc = ers("report", run_dir, "-o", precious, expect=2)
-    assert "not an ers report" in proc.stderr.decode()
+    assert "files ers did not write (first: notes.txt)" in proc.stderr.decode()
     assert (precious / "notes.txt").read_text() == "keep me"
 
 

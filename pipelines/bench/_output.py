@@ -1,10 +1,11 @@
 """Staging of a benchmark's files and the small report (Markdown + self-contained HTML).
 
-A sub-benchmark writes into a hidden staging folder inside BENCH; only when it finishes are its
-files moved into place, one atomic rename each, so a crash or Ctrl-C leaves the previous results
-intact and no half-written table behind. Each sub-benchmark leaves a `sections/<name>.json` of
-report blocks; `report.md` and `index.html` are rebuilt from every section present, so running
-`ers bench sigma` after `ers bench timing` into the same folder reports both.
+A sub-benchmark writes into a staging folder beside BENCH; only when it finishes is the folder
+swapped in with the earlier results carried over (`pipelines.outputs`), so a crash or Ctrl-C
+leaves the previous results intact and no half-written table behind. Each sub-benchmark
+leaves a `sections/<name>.json` of report blocks; `report.md` and `index.html` are rebuilt
+from every section present, so running `ers bench sigma` after `ers bench timing` into the
+same folder reports both.
 """
 
 from __future__ import annotations
@@ -12,9 +13,6 @@ from __future__ import annotations
 import base64
 import html
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -59,34 +57,6 @@ class Section:
         write_bytes_atomic(data.encode(), self.stage / "sections" / f"{self.name}.json")
 
 
-class Staging:
-    """A hidden folder in `out_dir`; `commit()` moves its files into `out_dir`."""
-
-    def __init__(self, out_dir: Path):
-        self.out_dir = out_dir
-        self._created = not out_dir.exists()
-        out_dir.mkdir(parents=True, exist_ok=True)
-        self.path = Path(tempfile.mkdtemp(prefix=".staging-", dir=out_dir))
-
-    def commit(self) -> list[Path]:
-        moved = []
-        for src in sorted(p for p in self.path.rglob("*") if p.is_file()):
-            dest = self.out_dir / src.relative_to(self.path)
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(src, dest)
-            moved.append(dest)
-        shutil.rmtree(self.path, ignore_errors=True)
-        return moved
-
-    def abort(self) -> None:
-        shutil.rmtree(self.path, ignore_errors=True)
-        if self._created:
-            try:
-                self.out_dir.rmdir()
-            except OSError:
-                pass
-
-
 def _sections(out_dir: Path) -> list[dict[str, Any]]:
     found = {}
     for path in (out_dir / "sections").glob("*.json"):
@@ -96,8 +66,9 @@ def _sections(out_dir: Path) -> list[dict[str, Any]]:
         [v for k, v in sorted(found.items()) if k not in ORDER]
 
 
-def write_report(out_dir: Path, header: str) -> tuple[Path, Path]:
-    """Rebuild `report.md` and `index.html` (images embedded) from the sections in `out_dir`."""
+def write_report(out_dir: Path, header: str, into: Path | None = None) -> tuple[Path, Path]:
+    """Rebuild `report.md` and `index.html` (images embedded) from the sections in `out_dir`,
+    written into `into` (a staging folder; `out_dir` itself by default)."""
     sections = _sections(out_dir)
     md = ["# ers bench", "", header, ""]
     body = [f"<h1>ers bench</h1><p>{html.escape(header)}</p>"]
@@ -132,7 +103,8 @@ def write_report(out_dir: Path, header: str) -> tuple[Path, Path]:
             "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;"
             "padding:.2em .5em;text-align:right}caption{text-align:left;font-style:italic}"
             "img{max-width:100%}</style></head><body>" + "\n".join(body) + "</body></html>\n")
-    md_path, html_path = out_dir / "report.md", out_dir / "index.html"
+    into = out_dir if into is None else into
+    md_path, html_path = into / "report.md", into / "index.html"
     write_bytes_atomic("\n".join(md).encode(), md_path)
     write_bytes_atomic(page.encode(), html_path)
     return md_path, html_path

@@ -1,11 +1,12 @@
 """`ingest`: driving logs (CSV, MCAP) in, one frames Parquet file per log out.
 
-The output folder is owned by ingest. Every log is first written to a staging folder beside
-it; only when the run succeeds (every log, or with `on_error="skip"` every log that could be
-read) does a complete new folder replace the old one in one atomic exchange, so a reader (or
-another job) sees the old logs or the new ones, never a mix. Parquet files left from earlier
-runs (recognised by our metadata marker) are not carried over; anything else in the folder is.
-A failing run with `on_error="fail"` leaves the folder exactly as it was.
+Every log is first written to a staging folder beside the output folder; only when the run
+succeeds (every log, or with `on_error="skip"` every log that could be read) does a complete
+new folder replace the old one in one atomic exchange (`pipelines.outputs`), so a reader (or
+another job) sees the old logs or the new ones, never a mix. Files of the previous ingest
+(listed in its manifest) are not carried over; anything else in the folder is, and a folder
+of other files is refused unless `force`. A failing run with `on_error="fail"` leaves the
+folder exactly as it was.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-from pipelines import config, contracts
+from pipelines import config, contracts, outputs
 from pipelines.errors import InputError, UsageError
 from pipelines.executor import Executor, Outcome, tasks
 from pipelines.ingest import frames
@@ -42,7 +43,7 @@ def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "aut
            backwards_tolerance: float | None = None, prefer: str | None = None,
            stream_mb: float | None = None, chunk_mb: float | None = None,
            chunk_rows: int | None = None, bucket_rows: int | None = None,
-           hold_mb: float | None = None) -> dict:
+           hold_mb: float | None = None, force: bool = False) -> dict:
     """Ingest every log behind `inputs` into `out_dir/<log_id>.parquet`; return a summary.
 
     `inputs` are files, folders (recursive), globs or `-` (stdin). `mapping` is a preset name,
@@ -80,14 +81,15 @@ def ingest(inputs: list[str], out_dir, *, mapping: str = "auto", fmt: str = "aut
     for item in ignored:
         log.info("ignoring %s (%s)", item["source"], item["reason"])
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.ingest-", dir=out.parent))
-    try:
-        results = _run_all(sources, fixed, staging, tolerance, on_error, ex, progress,
-                           chunking)
-        return _publish(results, out, on_error, ignored)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+    with outputs.claim(out, "ingest", force=force) as target:
+        staging = Path(tempfile.mkdtemp(prefix=f".{target.dest.name}.ingest-",
+                                        dir=target.dest.parent))
+        try:
+            results = _run_all(sources, fixed, staging, tolerance, on_error, ex, progress,
+                               chunking)
+            return _publish(results, out, target, on_error, ignored)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
 
 
 def choose_mapping(source: Source) -> Mapping:
@@ -283,30 +285,8 @@ def _absolute(source: Source) -> Source:
     return dataclasses.replace(source, path=os.path.abspath(source.path))
 
 
-def _carry_over(out: Path, fresh: Path) -> list[str]:
-    """Hard-link into `fresh` what `out` holds besides our frames files; name our stale ones."""
-    removed = []
-    if not out.is_dir():
-        return removed
-    for p in sorted(out.iterdir()):
-        if (fresh / p.name).exists():
-            continue
-        if p.suffix == ".parquet" and p.is_file():
-            try:
-                marker = contracts.read_parquet_metadata(p).get(frames.MARKER_KEY)
-            except Exception:  # noqa: BLE001 - not a Parquet file of ours
-                marker = None
-            if marker == frames.MARKER:
-                removed.append(p.name)
-                continue
-        if p.is_dir():
-            shutil.copytree(p, fresh / p.name, copy_function=os.link, symlinks=True)
-        else:
-            os.link(p, fresh / p.name, follow_symlinks=False)
-    return removed
-
-
-def _publish(results: list[dict], out: Path, on_error: str, ignored: list[dict]) -> dict:
+def _publish(results: list[dict], out: Path, target: outputs.Output, on_error: str,
+             ignored: list[dict]) -> dict:
     """Swap in a folder of the staged logs (plus any files in `out` that are not ours), or raise
     the first error. A reader of `out` sees the previous run's logs or this run's, never a mix."""
     failures = [r for r in results if "error" in r]
@@ -332,12 +312,11 @@ def _publish(results: list[dict], out: Path, on_error: str, ignored: list[dict])
     if not logs:
         raise InputError(f"no log could be ingested ({len(skipped)} skipped): "
                          f"{skipped[0]['error'] if skipped else 'no input'}")
-    fresh = Path(logs[0]["staged"]).parent / "frames"
-    fresh.mkdir()
-    for r in logs:
-        os.replace(r["staged"], fresh / f"{r['stats']['log_id']}.parquet")
-    removed = _carry_over(out, fresh)
-    contracts.replace_dir(fresh, out)
+    previous = set(target.previous["files"]) if target.previous else set()
+    with target.update() as fresh:
+        for r in logs:
+            os.replace(r["staged"], fresh / f"{r['stats']['log_id']}.parquet")
+        removed = sorted(previous - {p.name for p in fresh.iterdir()})
     stats = [r["stats"] for r in logs]
     if removed:
         log.info("removed %d stale file(s) from %s", len(removed), out)

@@ -4,8 +4,8 @@
 `index.html` (self-contained: figures embedded as data URIs), `report.md` (linking the PNGs) and
 `figures/*.png|svg`, and returns the path of `index.html`. Sets and metrics are required; every
 other section is skipped, with a note, when its input is missing. The report folder is built
-beside the target and swapped in at the end, so a rerun replaces it whole and a failure leaves
-the previous report as it was.
+beside the target and swapped in at the end (`pipelines.outputs`), so a rerun replaces the
+report's own files as one, keeps any other file, and a failure leaves the previous report.
 """
 
 from __future__ import annotations
@@ -13,13 +13,10 @@ from __future__ import annotations
 import base64
 import html
 import logging
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipelines import __version__, config, contracts
+from pipelines import __version__, config, contracts, outputs
 from pipelines.errors import UsageError
 from pipelines.evaluate import beats_baseline
 from pipelines.report import figures, tables
@@ -38,32 +35,30 @@ class _Section:
     figures: list[str] = field(default_factory=list)  # figure names (without extension)
 
 
-def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
-    """Write the report of `run_dir` into `out_dir` (replaced whole); return `index.html`."""
+def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = False) -> Path:
+    """Write the report of `run_dir` into `out_dir` (our files replaced as one, `outputs`);
+    return `index.html`. `force` writes beside foreign files and reports a mixed run."""
     conf = config.defaults().get("report", {})
     tube_alphas = [float(a) for a in conf.get("tube_alphas", [1.0, 0.8, 0.5, 0.2])]
     max_traj = int(conf.get("max_trajectories", 300))
-    run = load_run(run_dir)
     out = Path(out_dir)
-    _check_replaceable(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
-        staging.chmod(0o755)  # mkdtemp makes it private; a report is meant to be shared
-        rendered: dict[str, tuple[bytes, bytes]] = {}
-        sections = _sections(run, rendered, tube_alphas, max_traj)
-        for name, (png, svg) in rendered.items():
-            contracts.write_bytes_atomic(png, staging / "figures" / f"{name}.png")
-            contracts.write_bytes_atomic(svg, staging / "figures" / f"{name}.svg")
-        title = f"ers report: {run.run_dir.resolve().name}"
-        contracts.write_bytes_atomic(_html(title, sections, rendered).encode(),
-                                     staging / "index.html")
-        contracts.write_bytes_atomic(_markdown(title, sections).encode(), staging / "report.md")
-        _swap(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+    with outputs.claim(out, "report", force=force) as target:
+        run = load_run(run_dir, force=force)
+        with target.update() as staging:
+            _write(run, staging, tube_alphas, max_traj)
     return out / "index.html"
+
+
+def _write(run: RunInputs, staging: Path, tube_alphas, max_traj) -> None:
+    rendered: dict[str, tuple[bytes, bytes]] = {}
+    sections = _sections(run, rendered, tube_alphas, max_traj)
+    for name, (png, svg) in rendered.items():
+        contracts.write_bytes_atomic(png, staging / "figures" / f"{name}.png")
+        contracts.write_bytes_atomic(svg, staging / "figures" / f"{name}.svg")
+    title = f"ers report: {run.run_dir.resolve().name}"
+    contracts.write_bytes_atomic(_html(title, sections, rendered).encode(),
+                                 staging / "index.html")
+    contracts.write_bytes_atomic(_markdown(title, sections).encode(), staging / "report.md")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -267,29 +262,3 @@ def _markdown(title: str, sections: list[_Section]) -> str:
         for name in sec.figures:
             lines += [f"![{name}](figures/{name}.png)", ""]
     return "\n".join(lines)
-
-
-# ---------------------------------------------------------------------------------------------
-# replacing the folder
-
-
-def _check_replaceable(out: Path) -> None:
-    """Refuse to replace a folder that is not a previous report (a typo must not delete data)."""
-    if not out.exists():
-        return
-    if not out.is_dir():
-        raise UsageError(f"{out}: exists and is not a folder")
-    entries = {p.name for p in out.iterdir()}
-    if entries and not ({"index.html", "report.md"} & entries):
-        raise UsageError(f"{out}: folder exists and is not an ers report; refusing to replace it")
-
-
-def _swap(staging: Path, out: Path) -> None:
-    """Put `staging` in place of `out`; the old report (if any) is removed only afterwards."""
-    old = None
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
-        os.replace(out, old / "report")
-    os.replace(staging, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)

@@ -10,7 +10,7 @@ from typing import Any
 
 import polars as pl
 
-from pipelines import contracts
+from pipelines import contracts, outputs
 from pipelines.errors import InputError
 
 log = logging.getLogger("ers")
@@ -33,11 +33,22 @@ class RunInputs:
     missing: dict[str, str] = field(default_factory=dict)  # piece -> why it is absent
 
 
-def load_run(run_dir: str | Path) -> RunInputs:
-    """Read `run_dir`; sets and metrics are required, the rest is skipped (and noted) if absent."""
+#: The stage folders of a run that the report reads (checked to come from one run).
+PARTS = ("frames", "windows", "intent", "sets", "metrics")
+
+
+def load_run(run_dir: str | Path, *, force: bool = False) -> RunInputs:
+    """Read `run_dir`; sets and metrics are required, the rest is skipped (and noted) if absent.
+
+    Every stage folder with a manifest must match it, and all must come from one `ers run`
+    (`outputs.check_run`; `force` accepts a mix)."""
     run = Path(run_dir)
     if not run.is_dir():
         raise InputError("no such run folder", file=run)
+    outputs.check_run(run, PARTS, force=force)
+    for part in PARTS:
+        if (run / part).is_dir():
+            outputs.verify(run / part)
     sets_dir, metrics_dir = run / "sets", run / "metrics"
     for need in (sets_dir / "sets.parquet", metrics_dir / "metrics.parquet"):
         if not need.is_file():

@@ -1,0 +1,561 @@
+"""Which files of an output folder are ours, and how a stage replaces them as one.
+
+Every stage folder ers writes (frames/, windows/, intent/, sets/, metrics/, report/, a bench
+folder, a run folder) holds a manifest, `.ers-manifest.json`: the stage that wrote it, every file
+it wrote with its size and SHA-256, the run it belongs to and a fingerprint of its settings. The
+rules (docs/architecture.md, "Outputs"):
+
+- A stage removes or replaces only files its previous manifest lists. Dot-files and any other
+  entry are foreign and are kept as they are.
+- A non-empty folder that is not a previous output of the same stage is refused (`UsageError`,
+  exit 2) unless `force` is given; then the stage writes beside the foreign entries (replacing
+  only entries of the same names as its own files).
+- A symlinked output folder is followed: its target is updated, the link stays.
+- The new files are staged in a hidden folder beside the target, with hard links to the foreign
+  entries, and the two folders are exchanged in one `renameat2(RENAME_EXCHANGE)`; a reader sees
+  the old folder or the new one, never a mix. Where links or the exchange are impossible, the
+  files are renamed in one by one with the manifest removed first and written last: the manifest
+  is then the commit point, and `verify` refuses the folder in between.
+- One writer per folder: an fcntl lock beside the target; a second writer gets a `UsageError`.
+- Our own temporary names beside and inside the target, left by a killed run, are removed by the
+  next run of that stage.
+
+`ERS_FAULT=rename:N` (or `fsync:N`) makes the process exit at once, like kill -9, at the Nth
+rename (fsync) done here; the fault tests use it to prove that every kill point leaves the
+previous output whole.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipelines.errors import InputError, UsageError
+
+MANIFEST = ".ers-manifest.json"
+FORMAT = "ers-output"
+FORMAT_VERSION = 1
+
+#: The run id stamped on every manifest written inside `ers run` (None outside it).
+_RUN: contextvars.ContextVar[str | None] = contextvars.ContextVar("ers_run", default=None)
+
+
+# ---------------------------------------------------------------------------------------------
+# fault injection (tests only)
+
+
+class _Faults:
+    def __init__(self) -> None:
+        spec = os.environ.get("ERS_FAULT", "")
+        self.kind, _, n = spec.partition(":")
+        self.at = int(n) if n.isdigit() else 0
+        self.seen = 0
+
+    def point(self, kind: str) -> None:
+        if self.at and kind == self.kind:
+            self.seen += 1
+            if self.seen == self.at:
+                os._exit(137)
+
+
+_FAULTS = _Faults()
+
+
+def _rename(src: Path, dst: Path) -> None:
+    _FAULTS.point("rename")
+    os.replace(src, dst)
+
+
+def _fsync_dir(path: Path) -> None:
+    _FAULTS.point("fsync")
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_file(fh) -> None:
+    """fsync an open file (a fault point for the tests)."""
+    _FAULTS.point("fsync")
+    os.fsync(fh.fileno())
+
+
+# ---------------------------------------------------------------------------------------------
+# manifests
+
+
+def file_digest(path: Path) -> dict[str, Any]:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(1 << 20):
+            h.update(chunk)
+    return {"size": path.stat().st_size, "sha256": h.hexdigest()}
+
+
+def read_manifest(folder: str | Path) -> dict[str, Any] | None:
+    """The manifest of `folder`, None when it has none; a damaged one is an `InputError`."""
+    path = Path(folder) / MANIFEST
+    try:
+        doc = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"unreadable output manifest ({type(exc).__name__})", file=path) from None
+    if (not isinstance(doc, dict) or doc.get("format") != FORMAT
+            or not isinstance(doc.get("files"), dict) or not isinstance(doc.get("stage"), str)):
+        raise InputError("not an ers output manifest", file=path)
+    return doc
+
+
+def _listed(folder: Path, manifest: dict[str, Any]) -> list[str]:
+    """The manifest's file names, refusing any that would leave the folder."""
+    names = []
+    for name in manifest["files"]:
+        parts = Path(name).parts
+        if not isinstance(name, str) or not parts or Path(name).is_absolute() or ".." in parts:
+            raise InputError(f"manifest lists a path outside the folder: {name!r}",
+                             file=folder / MANIFEST)
+        names.append(name)
+    return names
+
+
+def verify(folder: str | Path, names: list[str] | None = None) -> dict[str, Any] | None:
+    """Check that the files of `folder` (or only `names`) are those its manifest lists.
+
+    Returns the manifest (None for a folder without one: made by hand or by an older ers, and
+    read as it is). A file missing, of another size or another hash is an `InputError`: the
+    folder is damaged, half written by a run that was killed, or mixed from two runs.
+    """
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    if manifest is None:
+        if _incomplete(folder):
+            raise InputError("output folder is incomplete (a stage was interrupted while "
+                             "writing it); rerun the stage", file=folder)
+        return None
+    listed = _listed(folder, manifest)
+    for name in listed if names is None else [n for n in names if n in manifest["files"]]:
+        want = manifest["files"][name]
+        path = folder / name
+        try:
+            st = path.stat()
+            key = (str(path.absolute()), st.st_ino, st.st_size, st.st_mtime_ns,
+                   want.get("sha256"))
+        except OSError:
+            key = None
+        if key in _VERIFIED:
+            continue
+        if not path.is_file():
+            raise InputError(f"{name} listed in the folder's manifest is missing (damaged or "
+                             f"interrupted output; rerun `ers {manifest['stage']}`)", file=folder)
+        got = file_digest(path)
+        if got["size"] != want.get("size") or got["sha256"] != want.get("sha256"):
+            raise InputError(f"{name} does not match the folder's manifest (changed, damaged "
+                             f"or from another run; rerun `ers {manifest['stage']}`)",
+                             file=folder)
+        _VERIFIED.add(key)
+    return manifest
+
+
+_VERIFIED: set[tuple] = set()  # files already hashed by this process, by identity and mtime
+
+
+def verify_path(path: str | Path) -> None:
+    """`verify` for a reader given a folder, or one file inside a folder with a manifest."""
+    path = Path(path)
+    if path.is_dir():
+        verify(path)
+    elif (path.parent / MANIFEST).is_file() or (path.parent / _PENDING).is_file():
+        verify(path.parent, [path.name])
+
+
+_PENDING = ".ers-manifest.pending"
+
+
+def _incomplete(folder: Path) -> bool:
+    return (folder / _PENDING).exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# writing a stage folder
+
+
+@dataclass
+class Output:
+    """A claimed output folder: locked, checked, cleaned; `update()` writes it as one."""
+
+    dest: Path  # the real folder (symlinks resolved)
+    stage: str
+    force: bool = False
+    fingerprint: dict[str, Any] = field(default_factory=dict)
+    keep_ours: bool = False  # keep our previous files that this update does not rewrite
+    previous: dict[str, Any] | None = None
+    started: float = field(default_factory=time.time)
+    _lock: int | None = None
+
+    @contextlib.contextmanager
+    def update(self) -> Iterator[Path]:
+        """A staging folder; when the block succeeds its files become the folder's content."""
+        stage = Path(tempfile.mkdtemp(prefix=f".{self.dest.name}.new-", dir=self.dest.parent))
+        try:
+            yield stage
+            self._commit(stage)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+
+    # -- commit -------------------------------------------------------------------------------
+
+    def _ours(self) -> set[str]:
+        return set(_listed(self.dest, self.previous)) if self.previous else set()
+
+    def _commit(self, stage: Path) -> None:
+        new = sorted(str(p.relative_to(stage)) for p in stage.rglob("*")
+                     if not p.is_dir() or p.is_symlink())
+        ours = self._ours()
+        files = {n: file_digest(stage / n) for n in new}
+        carried: list[str] = []
+        if self.keep_ours and self.dest.is_dir():
+            carried = sorted(n for n in ours if n not in files and (self.dest / n).is_file())
+            files.update({n: self.previous["files"][n] for n in carried})
+        doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "stage": self.stage,
+               "run": _RUN.get(), "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+               "fingerprint": self.fingerprint, "complete": True,
+               "files": dict(sorted(files.items()))}
+        _write_json(stage / MANIFEST, doc)
+        _chmod_tree(stage)
+        self.previous = doc  # a second update() in the same claim builds on this one
+        if not self.dest.is_dir():
+            _fsync_dir(stage)
+            _rename(stage, self.dest)
+            _fsync_dir(self.dest.parent)
+            return
+        try:
+            self._carry(self.dest, stage, "", ours - set(carried))
+        except OSError:
+            return self._commit_in_place(stage, ours, new)
+        _fsync_dir(stage)
+        if not _exchange(stage, self.dest):
+            return self._commit_in_place(stage, ours, new)
+        _fsync_dir(self.dest.parent)
+
+    def _carry(self, src: Path, stage: Path, prefix: str, drop: set[str]) -> None:
+        """Hard-link into `stage` every entry of `src` that is not one of our files to drop."""
+        for p in sorted(src.iterdir()):
+            rel = prefix + p.name
+            if not prefix and (p.name in (MANIFEST, _PENDING) or _is_litter(p.name)):
+                continue
+            target = stage / p.name
+            if p.is_dir() and not p.is_symlink():
+                if target.is_dir() or any(d.startswith(rel + "/") for d in drop):
+                    target.mkdir(exist_ok=True)
+                    self._carry(p, target, rel + "/", drop)
+                elif not os.path.lexists(target):
+                    shutil.copytree(p, target, symlinks=True, copy_function=os.link)
+                continue
+            if rel in drop:
+                continue
+            if os.path.lexists(target):
+                if self.force:
+                    continue  # --force: our file replaces the foreign one of the same name
+                raise UsageError(f"{self.dest}: {rel} is not a file of `ers {self.stage}` but "
+                                 f"has the name of one; move it away or pass --force")
+            if p.is_symlink():
+                os.symlink(os.readlink(p), target)
+            else:
+                os.link(p, target, follow_symlinks=False)
+
+    def _commit_in_place(self, stage: Path, ours: set[str], new: list[str]) -> None:
+        """Fallback (no hard links or no exchange): rename our files in one by one, between a
+        pending marker and the manifest, which commits the update."""
+        dest = self.dest
+        _write_json(dest / _PENDING, {"stage": self.stage, "files": sorted(ours | set(new))})
+        (dest / MANIFEST).unlink(missing_ok=True)
+        _fsync_dir(dest)
+        keep = set(new) | set(json.loads((stage / MANIFEST).read_text())["files"])
+        for name in sorted(ours - keep):
+            p = dest / name
+            if p.is_file() or p.is_symlink():
+                p.unlink()
+        for name in new:
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            _rename(stage / name, dest / name)
+        _rename(stage / MANIFEST, dest / MANIFEST)
+        (dest / _PENDING).unlink(missing_ok=True)
+        _fsync_dir(dest)
+
+    def release(self) -> None:
+        if self._lock is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(_lock_path(self.dest))
+            os.close(self._lock)
+            self._lock = None
+
+
+@contextlib.contextmanager
+def target(dest: str | Path | Output, stage: str, *, force: bool = False, **kw: Any
+           ) -> Iterator[Output]:
+    """`dest` itself when the caller already claimed it, else a claim held for the block."""
+    if isinstance(dest, Output):
+        yield dest
+        return
+    with claim(dest, stage, force=force, **kw) as out:
+        yield out
+
+
+@contextlib.contextmanager
+def claim(dest: str | Path, stage: str, *, force: bool = False,
+          fingerprint: dict[str, Any] | None = None, keep_ours: bool = False
+          ) -> Iterator[Output]:
+    """Lock `dest` for `stage`, refuse it if it holds files that are not ours, clean our litter.
+
+    Hold the claim for the whole stage (so a refusal comes before the work, and a second writer
+    is turned away at once); write with `Output.update()`.
+    """
+    out = _prepare(Path(dest), stage, force, fingerprint or {}, keep_ours)
+    try:
+        yield out
+    finally:
+        out.release()
+
+
+def _prepare(dest: Path, stage: str, force: bool, fingerprint: dict[str, Any],
+             keep_ours: bool) -> Output:
+    if dest.is_symlink():
+        dest = Path(os.path.realpath(dest))
+    if dest.exists() and not dest.is_dir():
+        raise UsageError(f"{dest}: exists and is not a folder")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    out = Output(dest.absolute(), stage, force, fingerprint, keep_ours)
+    out._lock = _lock(out.dest)
+    try:
+        _clean_litter(out.dest, out.started)
+        out.previous = _previous(out.dest, stage, force)
+    except BaseException:
+        out.release()
+        raise
+    return out
+
+
+def _previous(dest: Path, stage: str, force: bool) -> dict[str, Any] | None:
+    """The previous manifest of `stage` in `dest`; refuses a folder that is not ours."""
+    if not dest.is_dir():
+        return None
+    try:
+        manifest = read_manifest(dest)
+    except InputError:
+        if not force:
+            raise UsageError(f"{dest}: its {MANIFEST} is damaged; choose another folder or "
+                             f"pass --force") from None
+        manifest = None
+    if manifest is None and (dest / _PENDING).is_file():
+        # an in-place update was interrupted: the pending marker names the files of ours
+        try:
+            pending = json.loads((dest / _PENDING).read_text())
+            if pending.get("stage") == stage:
+                manifest = {"stage": stage, "files": {n: {} for n in pending["files"]}}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            pass
+    if manifest is not None and manifest["stage"] == stage:
+        return manifest
+    if force:
+        return None
+    if manifest is not None:
+        raise UsageError(f"{dest}: refusing to write `ers {stage}` output there: it is the "
+                         f"output of `ers {manifest['stage']}`; choose another folder or pass "
+                         f"--force")
+    entries = sorted(p.name for p in dest.iterdir()
+                     if p.name != _PENDING and not _is_litter(p.name))
+    if entries:
+        raise UsageError(f"{dest}: refusing to write `ers {stage}` output into a non-empty "
+                         f"folder of files ers did not write (first: {entries[0]}); choose "
+                         f"another folder or pass --force")
+    return None
+
+
+def _lock_path(dest: Path) -> Path:
+    return dest.parent / f".{dest.name}.lock"
+
+
+def _lock(dest: Path) -> int:
+    """An fcntl lock on `.NAME.lock` beside `dest`, removed again on release.
+
+    A holder unlinks the file before it lets go, so a lock won on a file that is no longer at
+    the path is stale and is taken again on the new file."""
+    path = _lock_path(dest)
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise UsageError(f"{dest}: another ers process is writing this folder (lock "
+                                 f"{path}); wait for it to finish or choose another folder"
+                                 ) from None
+            raise
+        held = os.fstat(fd)
+        try:
+            now = os.stat(path)
+        except FileNotFoundError:
+            now = None
+        if now is not None and (now.st_ino, now.st_dev) == (held.st_ino, held.st_dev):
+            return fd
+        os.close(fd)
+
+
+#: Temporary names of ours: staging folders beside the target (`.NAME.new-*`, ingest's
+#: `.NAME.ingest-*`, the older report's `.NAME.*.tmp|.old`), and atomic-write temporaries
+#: (`.FILE.XXXXXXXX.tmp`) and bench staging folders inside it.
+def _is_litter(name: str) -> bool:
+    return bool(_INSIDE.fullmatch(name))
+
+
+_INSIDE = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp|\.staging-[a-z0-9_]{8}|\.ers-manifest\.json\."
+                     r"[a-z0-9_]{8}\.tmp")
+
+
+def _beside(dest_name: str) -> re.Pattern:
+    n = re.escape(dest_name)
+    return re.compile(rf"\.{n}\.(new|ingest|old)-[a-z0-9_]{{8}}|\.{n}\.[a-z0-9_]{{8}}\.(tmp|old)")
+
+
+def _clean_litter(dest: Path, before: float) -> None:
+    """Remove our own temporaries older than this run (we hold the lock: no one else's)."""
+    beside = _beside(dest.name)
+    places = [(dest.parent, beside)]
+    if dest.is_dir():
+        places.append((dest, _INSIDE))
+    for folder, pattern in places:
+        for p in folder.iterdir():
+            if not pattern.fullmatch(p.name):
+                continue
+            try:
+                if p.lstat().st_mtime >= before:
+                    continue
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()
+            except OSError:
+                pass
+
+
+def _link_into(src: Path, dst: Path) -> None:
+    """A hard-linked copy of a foreign entry (folders recreated, their files linked)."""
+    if src.is_symlink():
+        os.symlink(os.readlink(src), dst)
+    elif src.is_dir():
+        shutil.copytree(src, dst, symlinks=True, copy_function=os.link)
+    else:
+        os.link(src, dst, follow_symlinks=False)
+
+
+def _write_json(path: Path, doc: dict[str, Any]) -> None:
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump(doc, fh, indent=1)
+        fh.write("\n")
+        fh.flush()
+        fsync_file(fh)
+
+
+def _mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _chmod_tree(stage: Path) -> None:
+    """mkdtemp makes the stage private; outputs get the modes a plain mkdir would give."""
+    os.chmod(stage, 0o777 & ~_mode())
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two folders in one `renameat2(RENAME_EXCHANGE)` (False where impossible)."""
+    if sys.platform != "linux":
+        return False
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    fn = getattr(libc, "renameat2", None)
+    if fn is None:
+        return False
+    _FAULTS.point("rename")
+    at_fdcwd, rename_exchange = -100, 2
+    return fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# runs
+
+
+@contextlib.contextmanager
+def run_scope(run_id: str) -> Iterator[None]:
+    """Stamp `run_id` on every manifest written inside the block (`ers run`)."""
+    token = _RUN.set(run_id)
+    try:
+        yield
+    finally:
+        _RUN.reset(token)
+
+
+def write_manifest(folder: Path, doc: dict[str, Any]) -> None:
+    """Write a manifest in place (the run folder's, which is updated as stages finish)."""
+    full = {"format": FORMAT, "format_version": FORMAT_VERSION, "files": {}, **doc}
+    fd, tmp = tempfile.mkstemp(prefix=f"{MANIFEST}.", suffix=".tmp", dir=folder)
+    os.close(fd)
+    try:
+        _write_json(Path(tmp), full)
+        os.chmod(tmp, 0o666 & ~_mode())
+        _rename(Path(tmp), folder / MANIFEST)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def check_run(run_dir: str | Path, parts: tuple[str, ...], *, force: bool = False
+              ) -> dict[str, Any] | None:
+    """Refuse a run folder whose stage folders come from different `ers run`s.
+
+    Each stage folder written by `ers run` carries the run's id; the run folder's own manifest
+    names the last run and whether it finished. A stage folder of another run (an interrupted
+    rerun left the old sets beside new frames) is an `InputError` unless `force`. Folders
+    written by a single-stage command carry no run id and are taken as the user put them.
+    Returns the run manifest (None when the folder has none).
+    """
+    run_dir = Path(run_dir)
+    top = read_manifest(run_dir) if run_dir.is_dir() else None
+    if top is not None and top.get("stage") != "run":
+        top = None
+    ids = {}
+    for part in parts:
+        folder = run_dir / part
+        m = read_manifest(folder) if folder.is_dir() else None
+        if m is not None and m.get("run"):
+            ids[part] = m["run"]
+    want = top.get("run") if top else (next(iter(ids.values())) if ids else None)
+    bad = [p for p, r in ids.items() if r != want]
+    if bad and not force:
+        same = [p for p, r in ids.items() if r == want]
+        state = ""
+        if top is not None and not top.get("complete"):
+            done = ", ".join(top.get("stages", {})) or "none"
+            state = f" (the last `ers run` did not finish; stages done: {done})"
+        raise InputError(f"{bad[0]}/ comes from another `ers run` than "
+                         f"{', '.join(p + '/' for p in same) or 'the run folder'}{state}; rerun "
+                         f"`ers run`, or pass --force to use the mix", file=run_dir)
+    return top

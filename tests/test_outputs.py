@@ -1,0 +1,238 @@
+"""`pipelines.outputs`: a stage replaces only its own files, as one, and refuses folders not its.
+
+Unit tests on plain files; the stage-by-stage probe through the real CLI is in
+tests/test_outputs_cli.py.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from pipelines import outputs
+from pipelines.errors import InputError, UsageError
+
+
+def _write(out: outputs.Output, files: dict[str, str]) -> None:
+    with out.update() as stage:
+        for name, text in files.items():
+            (stage / name).parent.mkdir(parents=True, exist_ok=True)
+            (stage / name).write_text(text)
+
+
+def _tree(folder) -> dict[str, str]:
+    return {str(p.relative_to(folder)): p.read_text() for p in sorted(folder.rglob("*"))
+            if p.is_file() and p.name != outputs.MANIFEST}
+
+
+def test_first_write_creates_the_folder_with_a_manifest_and_no_litter(tmp_path):
+    with outputs.claim(tmp_path / "sets", "fit") as out:
+        _write(out, {"sets.parquet": "a", "membership.parquet": "b"})
+    doc = json.loads((tmp_path / "sets" / outputs.MANIFEST).read_text())
+    assert doc["stage"] == "fit" and doc["complete"] is True
+    assert sorted(doc["files"]) == ["membership.parquet", "sets.parquet"]
+    assert doc["files"]["sets.parquet"]["size"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sets"]
+    assert (tmp_path / "sets").stat().st_mode & 0o755 == 0o755  # not mkdtemp's 0700
+
+
+def test_rewrite_swaps_our_files_as_one_and_keeps_foreign_entries(tmp_path):
+    dest = tmp_path / "sets"
+    with outputs.claim(dest, "fit") as out:
+        _write(out, {"sets.parquet": "old", "membership.parquet": "old", "stale.parquet": "x"})
+    (dest / ".env").write_text("secret")
+    (dest / ".git").mkdir()
+    (dest / ".git" / "HEAD").write_text("ref")
+    (dest / "notes.txt").write_text("mine")
+    os.symlink("notes.txt", dest / "link")
+    inode = (dest / "notes.txt").stat().st_ino
+    before = dest.stat().st_ino
+    with outputs.claim(dest, "fit") as out:
+        _write(out, {"sets.parquet": "new", "membership.parquet": "new"})
+    assert dest.stat().st_ino != before  # one exchange of the whole folder
+    assert _tree(dest) == {".env": "secret", ".git/HEAD": "ref", "link": "mine",
+                           "membership.parquet": "new", "notes.txt": "mine",
+                           "sets.parquet": "new"}
+    assert (dest / "notes.txt").stat().st_ino == inode  # the same file, hard-linked
+    assert os.readlink(dest / "link") == "notes.txt"
+    assert not (dest / "stale.parquet").exists()  # ours, not rewritten: removed
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sets"]
+
+
+def test_a_failing_block_changes_nothing(tmp_path):
+    dest = tmp_path / "sets"
+    with outputs.claim(dest, "fit") as out:
+        _write(out, {"sets.parquet": "old"})
+    with pytest.raises(RuntimeError), outputs.claim(dest, "fit") as out, out.update() as stage:
+        (stage / "sets.parquet").write_text("half")
+        raise RuntimeError("solver died")
+    assert _tree(dest) == {"sets.parquet": "old"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sets"]
+
+
+@pytest.mark.parametrize("entry", [".env", "notes.txt", ".git"])
+def test_a_folder_of_other_files_is_refused_and_left_alone(tmp_path, entry):
+    dest = tmp_path / "sets"
+    dest.mkdir()
+    (dest / entry).write_text("secret")
+    with pytest.raises(UsageError, match=rf"{dest}.*first: {entry}.*--force"):
+        outputs.claim(dest, "fit").__enter__()
+    assert _tree(dest) == {entry: "secret"}
+
+
+def test_another_stages_folder_is_refused(tmp_path):
+    with outputs.claim(tmp_path / "metrics", "evaluate") as out:
+        _write(out, {"metrics.parquet": "m"})
+    with pytest.raises(UsageError, match=r"output of `ers evaluate`.*--force"):
+        outputs.claim(tmp_path / "metrics", "fit").__enter__()
+
+
+def test_force_writes_beside_foreign_files_and_replaces_only_same_names(tmp_path):
+    dest = tmp_path / "site"
+    dest.mkdir()
+    (dest / "index.html").write_text("theirs")
+    (dest / "about.html").write_text("theirs")
+    with outputs.claim(dest, "report", force=True) as out:
+        _write(out, {"index.html": "ours", "figures/a.png": "png"})
+    assert _tree(dest) == {"about.html": "theirs", "figures/a.png": "png", "index.html": "ours"}
+    # now a report folder of ours: a rerun without --force replaces only our files
+    with outputs.claim(dest, "report") as out:
+        _write(out, {"index.html": "ours2"})
+    assert _tree(dest) == {"about.html": "theirs", "index.html": "ours2"}
+
+
+def test_a_foreign_file_under_one_of_our_names_is_refused_without_force(tmp_path):
+    dest = tmp_path / "sets"
+    with outputs.claim(dest, "fit") as out:
+        _write(out, {"sets.parquet": "old"})
+    (dest / "membership.parquet").write_text("hand-made")
+    with pytest.raises(UsageError, match="membership.parquet"), \
+            outputs.claim(dest, "fit") as out:
+        _write(out, {"sets.parquet": "new", "membership.parquet": "new"})
+    assert _tree(dest) == {"membership.parquet": "hand-made", "sets.parquet": "old"}
+
+
+def test_a_symlinked_output_folder_is_followed(tmp_path):
+    real = tmp_path / "real"
+    with outputs.claim(real, "fit") as out:
+        _write(out, {"sets.parquet": "old"})
+    (tmp_path / "sets").symlink_to(real)
+    with outputs.claim(tmp_path / "sets", "fit") as out:
+        _write(out, {"sets.parquet": "new"})
+    assert (tmp_path / "sets").is_symlink()
+    assert _tree(real) == {"sets.parquet": "new"}
+
+
+def test_keep_ours_accumulates(tmp_path):
+    dest = tmp_path / "bench"
+    with outputs.claim(dest, "bench", keep_ours=True) as out:
+        _write(out, {"a.parquet": "a"})
+        _write(out, {"b.parquet": "b"})
+    with outputs.claim(dest, "bench", keep_ours=True) as out:
+        _write(out, {"a.parquet": "a2"})
+    assert _tree(dest) == {"a.parquet": "a2", "b.parquet": "b"}
+    assert outputs.verify(dest)["stage"] == "bench"
+
+
+def test_verify_refuses_a_changed_missing_or_mixed_file(tmp_path):
+    dest = tmp_path / "intent"
+    with outputs.claim(dest, "train") as out:
+        _write(out, {"model.json": "{}", "pooled.skops": "old"})
+    assert outputs.verify(dest)["stage"] == "train"
+    (dest / "pooled.skops").write_text("new")  # another training's file
+    with pytest.raises(InputError, match=r"pooled.skops does not match.*ers train"):
+        outputs.verify(dest)
+    (dest / "pooled.skops").unlink()
+    with pytest.raises(InputError, match="pooled.skops listed .* missing"):
+        outputs.verify(dest)
+    assert outputs.verify(tmp_path) is None  # no manifest: hand-made, read as it is
+
+
+def test_a_manifest_naming_a_path_outside_the_folder_is_refused(tmp_path):
+    dest = tmp_path / "intent"
+    with outputs.claim(dest, "train") as out:
+        _write(out, {"model.json": "{}"})
+    doc = json.loads((dest / outputs.MANIFEST).read_text())
+    doc["files"]["../../etc/passwd"] = {"size": 1, "sha256": "0"}
+    (dest / outputs.MANIFEST).write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="outside the folder"):
+        outputs.verify(dest)
+
+
+def test_stale_temporaries_of_ours_are_removed_and_nothing_else(tmp_path):
+    dest = tmp_path / "frames"
+    with outputs.claim(dest, "ingest") as out:
+        _write(out, {"a.parquet": "a"})
+    litter = [tmp_path / ".frames.new-abcd1234", tmp_path / ".frames.ingest-x1y2z3w4",
+              tmp_path / ".frames.q1w2e3r4.tmp", dest / ".a.parquet.k9j8h7g6.tmp",
+              dest / ".staging-zz11yy22"]
+    kept = [tmp_path / ".frames.new-user", tmp_path / ".other.new-abcd1234",
+            dest / ".a.parquet.tmp", tmp_path / "frames.new-abcd1234"]
+    for p in litter + kept:
+        if p.name.startswith(".frames.new-") or p.name.startswith(".staging"):
+            p.mkdir()
+            (p / "x").write_text("x")
+        else:
+            p.write_text("x")
+    old = time.time() - 60
+    for p in litter + kept:
+        os.utime(p, (old, old))
+    fresh = tmp_path / ".frames.new-fresh123"  # a temp of this very run (younger): kept
+    fresh.mkdir()
+    os.utime(fresh, (time.time() + 60, time.time() + 60))
+    with outputs.claim(dest, "ingest") as out:
+        _write(out, {"a.parquet": "a2"})
+    assert not any(p.exists() for p in litter)
+    assert all(p.exists() for p in kept) and fresh.exists()
+    assert (dest / ".a.parquet.tmp").read_text() == "x"
+
+
+def test_a_second_writer_gets_a_lock_error(tmp_path):
+    dest = tmp_path / "sets"
+    with outputs.claim(dest, "fit"):
+        with pytest.raises(UsageError, match="another ers process is writing"):
+            outputs.claim(dest, "fit").__enter__()
+        code = ("import sys; from pipelines import outputs\n"
+                "try:\n    outputs.claim(sys.argv[1], 'fit').__enter__()\n"
+                "except Exception as e:\n    print(type(e).__name__, e); sys.exit(2)\n")
+        proc = subprocess.run([sys.executable, "-c", code, str(dest)], capture_output=True,
+                              text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
+        assert proc.returncode == 2 and "UsageError" in proc.stdout, proc.stderr
+    with outputs.claim(dest, "fit") as out:  # released
+        _write(out, {"sets.parquet": "a"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sets"]
+
+
+def test_in_place_fallback_commits_with_the_manifest(tmp_path, monkeypatch):
+    """Where the exchange is impossible, files move one by one and the manifest commits."""
+    dest = tmp_path / "intent"
+    with outputs.claim(dest, "train") as out:
+        _write(out, {"model.json": "old", "pooled.skops": "old", "driver-000.skops": "old"})
+    (dest / ".env").write_text("secret")
+    monkeypatch.setattr(outputs, "_exchange", lambda a, b: False)
+    with outputs.claim(dest, "train") as out:
+        _write(out, {"model.json": "new", "pooled.skops": "new"})
+    assert _tree(dest) == {".env": "secret", "model.json": "new", "pooled.skops": "new"}
+    assert outputs.verify(dest)["stage"] == "train"
+    assert not (dest / ".ers-manifest.pending").exists()
+
+
+def test_check_run_refuses_stage_folders_of_two_runs(tmp_path):
+    run = tmp_path / "out"
+    for run_id, parts in (("old", ("frames", "sets")), ("new", ("frames",))):
+        run.mkdir(exist_ok=True)
+        outputs.write_manifest(run, {"stage": "run", "run": run_id, "complete": run_id == "old",
+                                     "stages": {"ingest": "t"}})
+        with outputs.run_scope(run_id):
+            for part in parts:
+                with outputs.claim(run / part, part) as out:
+                    _write(out, {"t.parquet": run_id})
+    with pytest.raises(InputError, match=r"sets/ comes from another `ers run`.*did not finish"):
+        outputs.check_run(run, ("frames", "sets"))
+    assert outputs.check_run(run, ("frames", "sets"), force=True)["run"] == "new"
+    assert outputs.check_run(run, ("frames",))["run"] == "new"
