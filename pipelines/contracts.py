@@ -45,11 +45,20 @@ class Contract:
     allowed: dict[str, tuple[str, ...]] = field(default_factory=dict)
     prefixed: dict[str, pl.DataType] = field(default_factory=dict)
     sort_by: tuple[str, ...] = ()
+    #: column -> largest plausible |value| (values, or list elements, must also be finite)
+    bounds: dict[str, float] = field(default_factory=dict)
+    unique: tuple[str, ...] = ()
 
     @property
     def file_name(self) -> str:
         return f"{self.name}.parquet"
 
+
+#: Plausible magnitudes: a position beyond 1e7 m (any map projection's range) or a speed above
+#: 150 m/s (540 km/h) is damage or a unit error, never driving.
+MAX_COORDINATE_M = 1e7
+MAX_SPEED_MS = 150.0
+_TIME_S = 1e12  # finite and below ~30,000 years of seconds (epoch times are ~1.8e9)
 
 _F64 = pl.Float64()
 _STR = pl.String()
@@ -73,6 +82,8 @@ FRAMES = Contract(
     nullable=frozenset({"driver_id", "blinker", "lane"}),
     allowed={"blinker": BLINKERS},
     sort_by=("log_id", "agent_id", "t"),
+    bounds={"t": _TIME_S, "x": MAX_COORDINATE_M, "y": MAX_COORDINATE_M, "heading": 1e3,
+            "speed": MAX_SPEED_MS},
 )
 
 WINDOWS = Contract(
@@ -94,6 +105,9 @@ WINDOWS = Contract(
     allowed={"mode": MODES, "split": SPLITS},
     prefixed={FEATURE_PREFIX: _F64},
     sort_by=("window_id",),
+    bounds={"t0": _TIME_S, "dt": 1e3, "x": MAX_COORDINATE_M, "y": MAX_COORDINATE_M,
+            "v0": MAX_SPEED_MS},
+    unique=("window_id",),
 )
 
 SETS = Contract(
@@ -219,7 +233,43 @@ def validate(df: pl.DataFrame, contract: Contract, source: str | Path = "<memory
                 f"unknown value {col[row]!r}; expected one of {', '.join(values)}",
                 file=source, row=row, column=name,
             )
+    _check_values(out, contract, source)
     return out
+
+
+def _check_values(df: pl.DataFrame, contract: Contract, source) -> None:
+    """Finite values in plausible ranges, unique ids: damage (flipped bits, a unit error)
+    stops here with the row named instead of reaching the solver as 4.8e296."""
+    names = [n for n in contract.bounds if n in df.columns]
+    if names and df.height:
+        checks = []
+        for name in names:
+            limit = contract.bounds[name]
+            if isinstance(df.schema[name], pl.List):
+                ok = pl.col(name).list.eval(pl.element().is_finite()
+                                            & (pl.element().abs() < limit)).list.all()
+            else:
+                ok = pl.col(name).is_finite() & (pl.col(name).abs() < limit)
+            checks.append((~ok.fill_null(True)).alias(name))
+        bad = df.select(checks)
+        for name in names:
+            col = bad.get_column(name)
+            if col.any():
+                row = int(col.arg_true()[0])
+                value = df.get_column(name)[row]
+                if isinstance(value, pl.Series):
+                    value = next((v for v in value.to_list() if v is not None and not (
+                        abs(v) < contract.bounds[name])), value.to_list()[:3])
+                raise InputError(f"implausible value {value!r} (expected finite, with "
+                                 f"|value| < {contract.bounds[name]:g})", file=source, row=row,
+                                 column=name)
+    for name in contract.unique:
+        if name in df.columns:
+            dup = df.get_column(name).is_duplicated()
+            if dup.any():
+                row = int(dup.arg_true()[1]) if dup.sum() > 1 else int(dup.arg_true()[0])
+                raise InputError(f"duplicate {name} {str(df.get_column(name)[row])[:80]!r}",
+                                 file=source, row=row, column=name)
 
 
 def _cast_column(df, name, dtype, contract, source) -> pl.Expr:
@@ -292,13 +342,21 @@ def read_table(source: str | Path, contract: Contract, *, columns: list[str] | N
 
 
 def _read_one(src, label: str, contract: Contract, columns: list[str] | None) -> pl.DataFrame:
+    """Read one Parquet file, verifying its page checksums (where the writer stored them)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     try:
-        df = pl.read_parquet(src, columns=columns)
-    except pl.exceptions.ColumnNotFoundError as exc:
-        raise InputError(f"missing column: {exc}", file=label) from None
-    except (pl.exceptions.PolarsError, OSError, ValueError) as exc:  # damaged or not Parquet
-        raise InputError(f"not a readable Parquet file ({type(exc).__name__}: "
-                         f"{str(exc).splitlines()[0] if str(exc) else ''})", file=label) from None
+        pf = pq.ParquetFile(src, page_checksum_verification=True)
+        missing = [c for c in columns or () if c not in pf.schema_arrow.names]
+        if missing:
+            raise InputError(f"missing column: {missing[0]}", file=label, column=missing[0])
+        df = pl.from_arrow(pf.read(columns=columns))
+    except (pa.ArrowException, pl.exceptions.PolarsError, OSError, ValueError) as exc:
+        # damaged (a page checksum, the footer) or not Parquet at all
+        text = str(exc).splitlines()[0][:200] if str(exc) else ""
+        raise InputError(f"not a readable Parquet file ({type(exc).__name__}: {text})",
+                         file=label) from None
     if columns is not None:
         sub = Contract(contract.name, {c: t for c, t in contract.columns.items() if c in columns},
                        contract.nullable, {c: v for c, v in contract.allowed.items()
@@ -334,7 +392,7 @@ def write_table(df: pl.DataFrame, dest: str | Path | BinaryIO, contract: Contrac
         df = df.sort(keys, maintain_order=True)
     if hasattr(dest, "write"):
         buf = io.BytesIO()
-        df.write_parquet(buf, metadata=metadata)
+        write_parquet(df, buf, metadata)
         dest.write(buf.getvalue())
         dest.flush()
         return None
@@ -349,6 +407,18 @@ def output_file(dest: str | Path, contract: Contract) -> Path:
     """Where `write_table` puts `contract` for `dest` (a `.parquet` file or a folder)."""
     dest = Path(dest)
     return dest if dest.suffix == ".parquet" else dest / contract.file_name
+
+
+def write_parquet(df: pl.DataFrame, sink, metadata: dict[str, str] | None = None) -> None:
+    """Parquet with a CRC32 checksum on every page (`_read_one` verifies them), zstd, and
+    `metadata` in the file's key-value metadata. Written by pyarrow: polars cannot store page
+    checksums (the cost is in docs/benchmarks-safety.md)."""
+    import pyarrow.parquet as pq
+
+    table = df.to_arrow()
+    if metadata:
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
+    pq.write_table(table, sink, compression="zstd", write_page_checksum=True)
 
 
 def _file_mode() -> int:
@@ -370,7 +440,7 @@ def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
     try:
         os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as fh:
-            df.write_parquet(fh, metadata=metadata)
+            write_parquet(df, fh, metadata)
             fh.flush()
             outputs.fsync_file(fh)
         os.replace(tmp, path)

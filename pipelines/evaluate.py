@@ -168,6 +168,9 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, **kw: Any
     scored group by group; every output row then names its group in a `calibration` column,
     and the summary's headline numbers are those of the plain sets.
     """
+    if sets.height == 0:
+        raise InputError("sets table has no rows: nothing to score (was `ers fit` given "
+                         "training windows?)", file=kw.get("sets_source", "<sets>"))
     col = contracts.CALIBRATION_COLUMN
     if col not in sets.columns:
         return evaluate_sets(windows, sets, **kw)

@@ -243,17 +243,44 @@ def load_model(model_dir: str | Path) -> IntentModel:
             raise InputError(f"refusing to load model file ({type(exc).__name__}: {exc})",
                              file=file) from None
 
+    def field(key: str, kind: type | tuple, default: Any = None) -> Any:
+        value = doc.get(key, default)
+        if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+            raise InputError(f"model.json field {key!r} is {type(value).__name__}, expected "
+                             f"{getattr(kind, '__name__', kind)}", file=meta_path, column=key)
+        return value
+
+    for key in ("classifier", "features", "pooled"):
+        if key not in doc:
+            raise InputError(f"model.json lacks key {key!r}", file=meta_path)
+    features = field("features", list)
+    if not features or not all(isinstance(f, str) for f in features):
+        raise InputError("model.json field 'features' must be a non-empty list of column "
+                         "names", file=meta_path, column="features")
+    detector, drivers = field("detector", dict, {}), field("drivers", dict, {})
     try:
-        detector = doc.get("detector", {})
-        return IntentModel(classifier=doc["classifier"], params=doc.get("params", {}),
-                           features=doc["features"], pooled=one(doc["pooled"]),
-                           drivers={d: one(n) for d, n in doc.get("drivers", {}).items()},
-                           dt=float(doc.get("dt", 0.1)),
-                           alarm_threshold=float(detector.get("threshold", 0.0)),
-                           alarm_hold=int(detector.get("hold_steps", 1)),
-                           alarm_release=int(detector.get("release_steps", 0)))
-    except KeyError as exc:
-        raise InputError(f"model.json lacks key {exc}", file=meta_path) from None
+        dt = float(field("dt", (int, float), 0.1))
+        threshold = float(detector.get("threshold", 0.0))
+        hold, release = int(detector.get("hold_steps", 1)), int(detector.get("release_steps", 0))
+    except (TypeError, ValueError):
+        raise InputError("model.json field 'detector' holds a value that is not a number",
+                         file=meta_path, column="detector") from None
+    if not (math.isfinite(dt) and dt > 0 and math.isfinite(threshold) and hold >= 1
+            and release >= 0):
+        raise InputError("model.json holds an impossible dt or detector setting",
+                         file=meta_path)
+    model = IntentModel(classifier=field("classifier", str), params=field("params", dict, {}),
+                        features=features, pooled=one(doc["pooled"]),
+                        drivers={str(d): one(n) for d, n in drivers.items()}, dt=dt,
+                        alarm_threshold=threshold, alarm_hold=hold, alarm_release=release)
+    for name, est in [(doc["pooled"], model.pooled), *zip(drivers.values(),
+                                                          model.drivers.values())]:
+        scores = hasattr(est, "decision_function") or hasattr(est, "predict_proba")
+        n_in = getattr(est, "n_features_in_", len(features))
+        if not (hasattr(est, "predict") and scores) or n_in != len(features):
+            raise InputError(f"{type(est).__name__} is not a classifier of the model's "
+                             f"{len(features)} features", file=base / name)
+    return model
 
 
 def _score(est: Any, X: np.ndarray) -> np.ndarray:

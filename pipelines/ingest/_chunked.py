@@ -398,7 +398,8 @@ class _Frames:
                 schema = table.schema.with_metadata(self.metadata)
                 strings = [f.name for f in schema if f.type in (pa.string(), pa.large_string())]
                 self.writer = pq.ParquetWriter(self.path, schema, compression="zstd",
-                                               use_dictionary=strings)
+                                               use_dictionary=strings,
+                                               write_page_checksum=True)
             self.writer.write_table(table)  # schema metadata aside, the same schema
 
     def _wait(self) -> None:

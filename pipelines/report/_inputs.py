@@ -56,6 +56,10 @@ def load_run(run_dir: str | Path, *, force: bool = False) -> RunInputs:
                              "`ers evaluate` into it first)", file=run)
     out = RunInputs(run, contracts.read_table(sets_dir / "sets.parquet", contracts.SETS),
                     contracts.read_table(metrics_dir / "metrics.parquet", contracts.METRICS))
+    for name, table in (("sets/sets.parquet", out.sets), ("metrics/metrics.parquet",
+                                                           out.metrics)):
+        if table.height == 0:
+            raise InputError("table has no rows: nothing to report", file=run / name)
     out.membership = _optional(out, "membership", sets_dir / "membership.parquet",
                                contracts.MEMBERSHIP)
     out.window_metrics = _optional(out, "per-window metrics", metrics_dir / "windows.parquet",
