@@ -240,34 +240,33 @@ def validate(df: pl.DataFrame, contract: Contract, source: str | Path = "<memory
 def _check_values(df: pl.DataFrame, contract: Contract, source) -> None:
     """Finite values in plausible ranges, unique ids: damage (flipped bits, a unit error)
     stops here with the row named instead of reaching the solver as 4.8e296."""
-    names = [n for n in contract.bounds if n in df.columns]
-    if names and df.height:
-        checks = []
-        for name in names:
-            limit = contract.bounds[name]
-            if isinstance(df.schema[name], pl.List):
-                ok = pl.col(name).list.eval(pl.element().is_finite()
-                                            & (pl.element().abs() < limit)).list.all()
-            else:
-                ok = pl.col(name).is_finite() & (pl.col(name).abs() < limit)
-            checks.append((~ok.fill_null(True)).alias(name))
-        bad = df.select(checks)
-        for name in names:
-            col = bad.get_column(name)
-            if col.any():
-                row = int(col.arg_true()[0])
-                value = df.get_column(name)[row]
-                if isinstance(value, pl.Series):
-                    value = next((v for v in value.to_list() if v is not None and not (
-                        abs(v) < contract.bounds[name])), value.to_list()[:3])
-                raise InputError(f"implausible value {value!r} (expected finite, with "
-                                 f"|value| < {contract.bounds[name]:g})", file=source, row=row,
-                                 column=name)
+    import numpy as np
+    import pyarrow.compute as pc
+
+    for name, limit in contract.bounds.items():
+        if name not in df.columns or not df.height:
+            continue
+        col = df.get_column(name)
+        if isinstance(col.dtype, pl.List):
+            arr = col.to_arrow()
+            values = pc.list_flatten(arr).to_numpy(zero_copy_only=False)
+            rows = pc.list_parent_indices(arr).to_numpy(zero_copy_only=False)
+        else:
+            values, rows = col.to_numpy(), None
+        with np.errstate(invalid="ignore"):
+            bad = ~(np.abs(values) < limit)  # NaN and inf fail too
+        if name in contract.nullable:
+            bad &= ~np.isnan(values)
+        if bad.any():
+            at = int(np.argmax(bad))
+            row = at if rows is None else int(rows[at])
+            raise InputError(f"implausible value {float(values[at])!r} (expected finite, with "
+                             f"|value| < {limit:g})", file=source, row=row, column=name)
     for name in contract.unique:
         if name in df.columns:
-            dup = df.get_column(name).is_duplicated()
-            if dup.any():
-                row = int(dup.arg_true()[1]) if dup.sum() > 1 else int(dup.arg_true()[0])
+            again = ~df.get_column(name).is_first_distinct()
+            if again.any():
+                row = int(again.arg_true()[0])  # the first row repeating an earlier id
                 raise InputError(f"duplicate {name} {str(df.get_column(name)[row])[:80]!r}",
                                  file=source, row=row, column=name)
 

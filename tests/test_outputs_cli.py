@@ -327,24 +327,34 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_workers_die_with_their_parent_under_kill_9(tmp_path):
-    from test_ers_cli import _windows
-
-    # two modes of 200 windows at alpha 0.5: each worker's exact solve takes far longer than
-    # the few seconds the test waits
-    win = _windows(tmp_path / "windows", n_keep=200, n_change=200, steps=20)
-    cmd = [sys.executable, "-m", "ers_cli", "fit", str(win), "-o", str(tmp_path / "sets"),
-           "--jobs", "2", "--alpha", "0.5", "--time-limit", "120", "-q"]
+def _kill_parent_and_check_workers(cmd: list[str]) -> None:
     parent = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.DEVNULL)
     workers: list[int] = []
-    deadline = time.time() + 60
+    deadline = time.time() + 120
     while time.time() < deadline and len(workers) < 2 and parent.poll() is None:
         workers = _descendants(parent.pid)
-        time.sleep(0.2)
+        time.sleep(0.1)
     assert parent.poll() is None and len(workers) >= 2, "the pool never started"
-    time.sleep(1.0)
+    time.sleep(0.5)
     workers = _descendants(parent.pid)
     parent.send_signal(signal.SIGKILL)
     parent.wait()
     time.sleep(5.0)
     assert [w for w in workers if _alive(w)] == []
+
+
+def test_fit_workers_die_with_their_parent_under_kill_9(tmp_path):
+    from test_ers_cli import _windows
+
+    # two modes of 200 windows at alpha 0.5: each worker's exact solve takes far longer than
+    # the few seconds the test waits
+    win = _windows(tmp_path / "windows", n_keep=200, n_change=200, steps=20)
+    _kill_parent_and_check_workers(
+        [sys.executable, "-m", "ers_cli", "fit", str(win), "-o", str(tmp_path / "sets"),
+         "--jobs", "2", "--alpha", "0.5", "--time-limit", "120", "-q"])
+
+
+def test_run_workers_die_with_their_parent_under_kill_9(run_config, tmp_path):
+    _kill_parent_and_check_workers(
+        [sys.executable, "-m", "ers_cli", "run", str(run_config), "-o", str(tmp_path / "out"),
+         "--jobs", "2", "-q"])
