@@ -46,19 +46,39 @@ def frames_table(n: int, seed: int = 0) -> pl.DataFrame:
         "lane": rng.integers(1, 4, n).astype(np.int32)})
 
 
+def _write_folder(df: pl.DataFrame, folder: Path, contract) -> None:
+    """A stage folder as the stages write it (with its manifest where this ers has them)."""
+    try:
+        from pipelines import outputs
+    except ImportError:  # an ers from before pipelines/outputs.py
+        contracts.write_table(df, folder, contract)
+        return
+    with outputs.claim(folder, "bench") as out, out.update() as stage:
+        contracts.write_table(df, stage, contract)
+
+
 def time_round_trip(df: pl.DataFrame, contract, repeats: int) -> dict[str, float]:
+    """Best of `repeats` write and read times: a bare .parquet file, and a stage folder."""
+    res = {}
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / f"{contract.name}.parquet"
-        writes, reads = [], []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            contracts.write_table(df, path, contract)
-            writes.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            contracts.read_table(path, contract)
-            reads.append(time.perf_counter() - t)
-        return {"write_s": round(min(writes), 3), "read_s": round(min(reads), 3),
-                "bytes": path.stat().st_size}
+        for kind in ("file", "folder"):
+            path = Path(tmp) / (f"{contract.name}.parquet" if kind == "file" else kind)
+            writes, reads = [], []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                if kind == "file":
+                    contracts.write_table(df, path, contract)
+                else:
+                    _write_folder(df, path, contract)
+                writes.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                contracts.read_table(path, contract)
+                reads.append(time.perf_counter() - t)
+                if kind == "folder":  # a new process would hash the files again
+                    sys.modules.get("pipelines.outputs") and \
+                        sys.modules["pipelines.outputs"]._VERIFIED.clear()
+            res[kind] = {"write_s": round(min(writes), 3), "read_s": round(min(reads), 3)}
+    return res
 
 
 def main() -> None:

@@ -341,11 +341,20 @@ def read_table(source: str | Path, contract: Contract, *, columns: list[str] | N
 
 
 def _read_one(src, label: str, contract: Contract, columns: list[str] | None) -> pl.DataFrame:
-    """Read one Parquet file, verifying its page checksums (where the writer stored them)."""
+    """Read one Parquet file, verifying its page checksums (where the writer stored them).
+
+    A file whose bytes were just checked against its folder's manifest (SHA-256) is read by
+    polars directly, which is faster than the checksumming pyarrow reader."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     try:
+        if isinstance(src, Path) and outputs.verified(src):
+            try:
+                return _validated(pl.read_parquet(src, columns=columns), label, contract,
+                                  columns)
+            except pl.exceptions.ColumnNotFoundError as exc:
+                raise InputError(f"missing column: {exc}", file=label) from None
         pf = pq.ParquetFile(src, page_checksum_verification=True)
         missing = [c for c in columns or () if c not in pf.schema_arrow.names]
         if missing:
@@ -356,10 +365,17 @@ def _read_one(src, label: str, contract: Contract, columns: list[str] | None) ->
         text = str(exc).splitlines()[0][:200] if str(exc) else ""
         raise InputError(f"not a readable Parquet file ({type(exc).__name__}: {text})",
                          file=label) from None
+    return _validated(df, label, contract, columns)
+
+
+def _validated(df: pl.DataFrame, label: str, contract: Contract, columns: list[str] | None
+               ) -> pl.DataFrame:
     if columns is not None:
         sub = Contract(contract.name, {c: t for c, t in contract.columns.items() if c in columns},
                        contract.nullable, {c: v for c, v in contract.allowed.items()
-                                           if c in columns})
+                                           if c in columns},
+                       bounds={c: v for c, v in contract.bounds.items() if c in columns},
+                       unique=tuple(c for c in contract.unique if c in columns))
         return validate(df, sub, label)
     return validate(df, contract, label)
 

@@ -175,6 +175,17 @@ def verify(folder: str | Path, names: list[str] | None = None) -> dict[str, Any]
 _VERIFIED: set[tuple] = set()  # files already hashed by this process, by identity and mtime
 
 
+def verified(path: str | Path) -> bool:
+    """Whether `path`, as it is now, matched its manifest's SHA-256 in this process."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError:
+        return False
+    return any(k is not None and k[:4] == (str(path.absolute()), st.st_ino, st.st_size,
+                                          st.st_mtime_ns) for k in _VERIFIED)
+
+
 def verify_path(path: str | Path) -> None:
     """`verify` for a reader given a folder, or one file inside a folder with a manifest."""
     path = Path(path)
