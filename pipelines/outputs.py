@@ -466,16 +466,6 @@ def _clean_litter(dest: Path, before: float) -> None:
                 pass
 
 
-def _link_into(src: Path, dst: Path) -> None:
-    """A hard-linked copy of a foreign entry (folders recreated, their files linked)."""
-    if src.is_symlink():
-        os.symlink(os.readlink(src), dst)
-    elif src.is_dir():
-        shutil.copytree(src, dst, symlinks=True, copy_function=os.link)
-    else:
-        os.link(src, dst, follow_symlinks=False)
-
-
 def _write_json(path: Path, doc: dict[str, Any]) -> None:
     with open(path, "w", encoding="utf-8") as fh:
         json.dump(doc, fh, indent=1)
