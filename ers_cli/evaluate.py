@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+from pathlib import Path
+
 import click
 
 from ers_cli.options import (
@@ -9,10 +12,11 @@ from ers_cli.options import (
     console,
     default,
     executor_options,
+    force_option,
     output_option,
     settings,
 )
-from pipelines import contracts
+from pipelines import contracts, outputs
 
 
 @click.command("evaluate")
@@ -39,11 +43,12 @@ from pipelines import contracts
               help="Evaluate sets fitted on other training windows than WINDOWS (refused "
                    "otherwise).")
 @executor_options
+@force_option
 @common_options("evaluate", json_help="Print the headline numbers as JSON on stdout.")
 @click.pass_context
 def command(ctx, windows, sets_path, model_dir, output, split, lateral_acceleration,
             baseline_draws, tolerance, baseline_windows, accept_mismatch, executor, scheduler,
-            config_path, seed, jobs, quiet, as_json):
+            force, config_path, seed, jobs, quiet, as_json):
     """Score each mode's sets on held-out windows against the uniform baseline.
 
     Rows per mode, alpha and mode source: `oracle` uses the labelled mode's set, `predicted`
@@ -57,11 +62,13 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
                  baseline_draws=baseline_draws, tolerance=tolerance,
                  baseline_windows=baseline_windows, seed=seed, jobs=jobs, executor=executor,
                  scheduler=scheduler)
-    with console(quiet, as_json) as con:
+    with console(quiet, as_json) as con, contextlib.ExitStack() as held:
         from pipelines.evaluate import evaluate, write_evaluation
 
         from pipelines.fingerprint import check_fitted_on
 
+        target = None if output == "-" else held.enter_context(
+            outputs.claim(output, "evaluate", force=force))
         win = contracts.read_table(windows, contracts.WINDOWS)
         sets, sets_meta = contracts.read_table_and_metadata(sets_path, contracts.SETS)
         sets_source = str(contracts.resolve_parquet(sets_path, contracts.SETS)[0]) \
@@ -84,7 +91,8 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
             contracts.write_table(metrics, con.stdout, contracts.METRICS)
             where = "stdout"
         else:
-            where = str(write_evaluation(output, metrics, window_metrics, summary))
+            write_evaluation(target, metrics, window_metrics, summary)
+            where = str(Path(output) / "metrics.parquet")
         summary.pop("baseline_curve", None)  # in baseline.parquet; not a headline number
         summary["output"] = where
         con.result(summary, f"scored {sum(summary['n_test'].values())} {s['split']} windows "

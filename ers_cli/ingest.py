@@ -9,6 +9,7 @@ from ers_cli.options import (
     console,
     default,
     executor_options,
+    force_option,
     output_option,
     settings,
 )
@@ -16,7 +17,7 @@ from ers_cli.options import (
 
 @click.command("ingest")
 @click.argument("inputs", nargs=-1, required=True)
-@output_option(help="Frames folder; one <log_id>.parquet per log (the folder is ingest's own).")
+@output_option(help="Frames folder; one <log_id>.parquet per log.")
 @click.option("--mapping", default=default("ingest", "mapping"), show_default=True,
               help="Preset name (configs/sources/*.toml) or a mapping TOML file; auto picks "
                    "the preset that fits each file's CSV header or MCAP topics.")
@@ -39,10 +40,12 @@ from ers_cli.options import (
               show_default=True, help="Refuse a compressed input (.csv.gz) that inflates "
                                       "beyond this many MB.")
 @executor_options
+@force_option
 @common_options("ingest")
 @click.pass_context
 def command(ctx, inputs, output, mapping, format, on_error, prefer, accept_motion,
-            max_decompressed_mb, executor, scheduler, config_path, seed, jobs, quiet, as_json):
+            max_decompressed_mb, executor, scheduler, force, config_path, seed, jobs, quiet,
+            as_json):
     """Read driving logs (files, folders, globs or - for stdin) into frames Parquet.
 
     \b
@@ -61,6 +64,7 @@ def command(ctx, inputs, output, mapping, format, on_error, prefer, accept_motio
                          on_error=s["on_error"], jobs=s["jobs"], executor=s["executor"],
                          scheduler=s["scheduler"], progress=progress,
                          backwards_tolerance=s["backwards_tolerance"], prefer=s["prefer"],
+                         force=force,
                          **{k: s[k] for k in ("stream_mb", "chunk_mb", "chunk_rows",
                                               "bucket_rows", "hold_mb", "accept_motion",
                                               "max_decompressed_mb")})

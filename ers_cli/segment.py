@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+from pathlib import Path
+
 import click
 
 from ers_cli.options import (
@@ -9,10 +12,11 @@ from ers_cli.options import (
     console,
     default,
     executor_options,
+    force_option,
     output_option,
     settings,
 )
-from pipelines import contracts
+from pipelines import contracts, outputs
 
 
 @click.command("segment")
@@ -40,11 +44,12 @@ from pipelines import contracts
               default=default("segment", "aborted"), show_default=True,
               help="Blinker episodes without a crossing: kept out of the sets, or lane_change.")
 @executor_options
+@force_option
 @common_options("segment")
 @click.pass_context
 def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, max_gap,
-            neighbour_radius, frame, aborted, executor, scheduler, config_path, seed, jobs,
-            quiet, as_json):
+            neighbour_radius, frame, aborted, executor, scheduler, force, config_path, seed,
+            jobs, quiet, as_json):
     """Cut blinker-labelled maneuver windows, in the ego frame, from frames.
 
     FRAMES is a frames folder, Parquet file, glob, or '-' (Parquet on stdin). The mode rule
@@ -60,9 +65,12 @@ def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, m
                  neighbour_radius=neighbour_radius, frame=frame, aborted=aborted, seed=seed,
                  jobs=jobs,
                  executor=executor, scheduler=scheduler)
-    with console(quiet, as_json) as con:
+    folder = output != "-" and Path(output).suffix != ".parquet"
+    with console(quiet, as_json) as con, contextlib.ExitStack() as held:
         from pipelines.segment import segment, windows_metadata
 
+        target = held.enter_context(outputs.claim(output, "segment", force=force)) \
+            if folder else None
         # files are read by the tasks themselves, log by log; a pipe only here
         source = contracts.read_table(frames, contracts.FRAMES) if frames == "-" else frames
         windows = segment(source, horizon=s["horizon"], dt=s["dt"], stride=s["stride"],
@@ -76,7 +84,13 @@ def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, m
                           lane_change_tail=s["lane_change_tail"], jobs=s["jobs"],
                           executor=s["executor"], scheduler=s["scheduler"])
         meta = windows_metadata(windows, s)
-        path = contracts.write_table(windows, con.sink(output), contracts.WINDOWS, metadata=meta)
+        if folder:
+            with target.update() as stage:
+                contracts.write_table(windows, stage, contracts.WINDOWS, metadata=meta)
+            path = contracts.output_file(output, contracts.WINDOWS)
+        else:
+            path = contracts.write_table(windows, con.sink(output), contracts.WINDOWS,
+                                         metadata=meta)
         counts = {f"{m}/{sp}": n for m, sp, n in
                   windows.group_by("mode", "split").len().sort("mode", "split").iter_rows()}
         summary = {"windows": windows.height, "counts": counts, "frames": _rows(source),

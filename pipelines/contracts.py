@@ -3,17 +3,17 @@
 This module is the one place where the column names and types of `frames`, `windows`, `sets`,
 `membership`, `metrics` and `window_metrics` are written down (docs/architecture.md). Stages may add
 columns; they never rename or reinterpret these. Every stage reads through `read_table`, which
-validates against the schema and names the file and column on failure, and writes through
-`write_table`, which never leaves a half-written file behind.
+checks the folder's manifest (`pipelines.outputs`), validates against the schema and names the
+file and column on failure, and writes through `write_table`, which never leaves a
+half-written file behind. Which files of a folder are ours, and how a stage folder is replaced
+as one, is `pipelines.outputs`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import glob as _glob
 import io
 import os
-import shutil
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -22,6 +22,7 @@ from typing import BinaryIO
 
 import polars as pl
 
+from pipelines import outputs
 from pipelines.errors import InputError
 
 STDIO = "-"
@@ -45,11 +46,20 @@ class Contract:
     allowed: dict[str, tuple[str, ...]] = field(default_factory=dict)
     prefixed: dict[str, pl.DataType] = field(default_factory=dict)
     sort_by: tuple[str, ...] = ()
+    #: column -> largest plausible |value| (values, or list elements, must also be finite)
+    bounds: dict[str, float] = field(default_factory=dict)
+    unique: tuple[str, ...] = ()
 
     @property
     def file_name(self) -> str:
         return f"{self.name}.parquet"
 
+
+#: Plausible magnitudes: a position beyond 1e7 m (any map projection's range) or a speed above
+#: 150 m/s (540 km/h) is damage or a unit error, never driving.
+MAX_COORDINATE_M = 1e7
+MAX_SPEED_MS = 150.0
+_TIME_S = 1e12  # finite and below ~30,000 years of seconds (epoch times are ~1.8e9)
 
 _F64 = pl.Float64()
 _STR = pl.String()
@@ -73,6 +83,8 @@ FRAMES = Contract(
     nullable=frozenset({"driver_id", "blinker", "lane"}),
     allowed={"blinker": BLINKERS},
     sort_by=("log_id", "agent_id", "t"),
+    bounds={"t": _TIME_S, "x": MAX_COORDINATE_M, "y": MAX_COORDINATE_M, "heading": 1e3,
+            "speed": MAX_SPEED_MS},
 )
 # frames files also carry key-value metadata (pipelines/ingest/frames.py `metadata`): ers_stage,
 # source, mapping, blinker_derived, ers_version and, added for issue 14, the time origin
@@ -98,6 +110,9 @@ WINDOWS = Contract(
     allowed={"mode": MODES, "split": SPLITS},
     prefixed={FEATURE_PREFIX: _F64},
     sort_by=("window_id",),
+    bounds={"t0": _TIME_S, "dt": 1e3, "x": MAX_COORDINATE_M, "y": MAX_COORDINATE_M,
+            "v0": MAX_SPEED_MS},
+    unique=("window_id",),
 )
 
 #: Windows beyond the contract (all optional, written by `ers segment`; docs/architecture.md):
@@ -243,7 +258,42 @@ def validate(df: pl.DataFrame, contract: Contract, source: str | Path = "<memory
                 f"unknown value {col[row]!r}; expected one of {', '.join(values)}",
                 file=source, row=row, column=name,
             )
+    _check_values(out, contract, source)
     return out
+
+
+def _check_values(df: pl.DataFrame, contract: Contract, source) -> None:
+    """Finite values in plausible ranges, unique ids: damage (flipped bits, a unit error)
+    stops here with the row named instead of reaching the solver as 4.8e296."""
+    import numpy as np
+    import pyarrow.compute as pc
+
+    for name, limit in contract.bounds.items():
+        if name not in df.columns or not df.height:
+            continue
+        col = df.get_column(name)
+        if isinstance(col.dtype, pl.List):
+            arr = col.to_arrow()
+            values = pc.list_flatten(arr).to_numpy(zero_copy_only=False)
+            rows = pc.list_parent_indices(arr).to_numpy(zero_copy_only=False)
+        else:
+            values, rows = col.to_numpy(), None
+        with np.errstate(invalid="ignore"):
+            bad = ~(np.abs(values) < limit)  # NaN and inf fail too
+        if name in contract.nullable:
+            bad &= ~np.isnan(values)
+        if bad.any():
+            at = int(np.argmax(bad))
+            row = at if rows is None else int(rows[at])
+            raise InputError(f"implausible value {float(values[at])!r} (expected finite, with "
+                             f"|value| < {limit:g})", file=source, row=row, column=name)
+    for name in contract.unique:
+        if name in df.columns:
+            again = ~df.get_column(name).is_first_distinct()
+            if again.any():
+                row = int(again.arg_true()[0])  # the first row repeating an earlier id
+                raise InputError(f"duplicate {name} {str(df.get_column(name)[row])[:80]!r}",
+                                 file=source, row=row, column=name)
 
 
 def _cast_column(df, name, dtype, contract, source) -> pl.Expr:
@@ -285,8 +335,10 @@ def resolve_parquet(source: str | Path, contract: Contract | None = None) -> lis
     """
     path = Path(source)
     if path.is_file():
+        outputs.verify_path(path)
         return [path]
     if path.is_dir():
+        outputs.verify_path(path)
         if contract is not None and (path / contract.file_name).is_file():
             return [path / contract.file_name]
         files = sorted(p for p in path.rglob("*.parquet") if not p.name.startswith("."))
@@ -314,17 +366,41 @@ def read_table(source: str | Path, contract: Contract, *, columns: list[str] | N
 
 
 def _read_one(src, label: str, contract: Contract, columns: list[str] | None) -> pl.DataFrame:
+    """Read one Parquet file, verifying its page checksums (where the writer stored them).
+
+    A file whose bytes were just checked against its folder's manifest (SHA-256) is read by
+    polars directly, which is faster than the checksumming pyarrow reader."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     try:
-        df = pl.read_parquet(src, columns=columns)
-    except pl.exceptions.ColumnNotFoundError as exc:
-        raise InputError(f"missing column: {exc}", file=label) from None
-    except (pl.exceptions.PolarsError, OSError, ValueError) as exc:  # damaged or not Parquet
-        raise InputError(f"not a readable Parquet file ({type(exc).__name__}: "
-                         f"{str(exc).splitlines()[0] if str(exc) else ''})", file=label) from None
+        if isinstance(src, Path) and outputs.verified(src):
+            try:
+                return _validated(pl.read_parquet(src, columns=columns), label, contract,
+                                  columns)
+            except pl.exceptions.ColumnNotFoundError as exc:
+                raise InputError(f"missing column: {exc}", file=label) from None
+        pf = pq.ParquetFile(src, page_checksum_verification=True)
+        missing = [c for c in columns or () if c not in pf.schema_arrow.names]
+        if missing:
+            raise InputError(f"missing column: {missing[0]}", file=label, column=missing[0])
+        df = pl.from_arrow(pf.read(columns=columns))
+    except (pa.ArrowException, pl.exceptions.PolarsError, OSError, ValueError) as exc:
+        # damaged (a page checksum, the footer) or not Parquet at all
+        text = str(exc).splitlines()[0][:200] if str(exc) else ""
+        raise InputError(f"not a readable Parquet file ({type(exc).__name__}: {text})",
+                         file=label) from None
+    return _validated(df, label, contract, columns)
+
+
+def _validated(df: pl.DataFrame, label: str, contract: Contract, columns: list[str] | None
+               ) -> pl.DataFrame:
     if columns is not None:
         sub = Contract(contract.name, {c: t for c, t in contract.columns.items() if c in columns},
                        contract.nullable, {c: v for c, v in contract.allowed.items()
-                                           if c in columns})
+                                           if c in columns},
+                       bounds={c: v for c, v in contract.bounds.items() if c in columns},
+                       unique=tuple(c for c in contract.unique if c in columns))
         return validate(df, sub, label)
     return validate(df, contract, label)
 
@@ -369,7 +445,7 @@ def write_table(df: pl.DataFrame, dest: str | Path | BinaryIO, contract: Contrac
         df = df.sort(keys, maintain_order=True)
     if hasattr(dest, "write"):
         buf = io.BytesIO()
-        df.write_parquet(buf, metadata=metadata)
+        write_parquet(df, buf, metadata)
         dest.write(buf.getvalue())
         dest.flush()
         return None
@@ -384,6 +460,18 @@ def output_file(dest: str | Path, contract: Contract) -> Path:
     """Where `write_table` puts `contract` for `dest` (a `.parquet` file or a folder)."""
     dest = Path(dest)
     return dest if dest.suffix == ".parquet" else dest / contract.file_name
+
+
+def write_parquet(df: pl.DataFrame, sink, metadata: dict[str, str] | None = None) -> None:
+    """Parquet with a CRC32 checksum on every page (`_read_one` verifies them), zstd, and
+    `metadata` in the file's key-value metadata. Written by pyarrow: polars cannot store page
+    checksums (the cost is in docs/benchmarks-safety.md)."""
+    import pyarrow.parquet as pq
+
+    table = df.to_arrow()
+    if metadata:
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
+    pq.write_table(table, sink, compression="zstd", write_page_checksum=True)
 
 
 def _file_mode() -> int:
@@ -405,9 +493,9 @@ def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
     try:
         os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as fh:
-            df.write_parquet(fh, metadata=metadata)
+            write_parquet(df, fh, metadata)
             fh.flush()
-            os.fsync(fh.fileno())
+            outputs.fsync_file(fh)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -424,68 +512,8 @@ def write_bytes_atomic(data: bytes, path: str | Path) -> None:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
-            os.fsync(fh.fileno())
+            outputs.fsync_file(fh)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-
-
-@contextlib.contextmanager
-def folder_update(dest: str | Path):
-    """A staging folder whose files land in `dest` together when the block succeeds.
-
-    When `dest` holds only files that this update rewrites (a stage's own folder, such as
-    `sets/` with sets.parquet and membership.parquet), the staged folder is swapped in whole,
-    so a reader sees the previous tables or the new ones, never a mix. When other files live
-    there, each staged file is renamed into place on its own. A failing block changes nothing.
-    """
-    dest = Path(dest)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{dest.name}.new-", dir=dest.parent))
-    try:
-        yield stage
-        names = {p.name for p in stage.iterdir()}
-        others = [p for p in dest.iterdir() if p.name not in names
-                  and not p.name.startswith(".")] if dest.is_dir() else []
-        if others or dest.is_symlink():
-            dest.mkdir(exist_ok=True)
-            for p in sorted(stage.iterdir()):
-                os.replace(p, dest / p.name)
-        else:
-            replace_dir(stage, dest)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
-
-
-def replace_dir(new: str | Path, dest: str | Path) -> None:
-    """Make the folder `new` become `dest`, so that a reader sees the old folder or the new one.
-
-    On Linux the two folders are exchanged in one `renameat2(RENAME_EXCHANGE)` call; elsewhere
-    (or on file systems that refuse it) the old folder is renamed aside first, which leaves a
-    moment with no `dest` but never one with a mix. Both must be on the same file system.
-    """
-    new, dest = Path(new), Path(dest)
-    os.chmod(new, 0o777 & ~(0o666 ^ _FILE_MODE))
-    if not dest.exists():
-        os.rename(new, dest)
-        return
-    if not _exchange(new, dest):
-        aside = Path(tempfile.mkdtemp(prefix=f".{dest.name}.old-", dir=dest.parent))
-        os.rename(dest, aside / dest.name)
-        os.rename(new, dest)
-        new = aside
-    shutil.rmtree(new, ignore_errors=True)
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    if sys.platform != "linux":
-        return False
-    import ctypes
-
-    libc = ctypes.CDLL(None, use_errno=True)
-    fn = getattr(libc, "renameat2", None)
-    if fn is None:
-        return False
-    at_fdcwd, rename_exchange = -100, 2
-    return fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from pipelines import __version__, contracts
+from pipelines import __version__, contracts, outputs
 from pipelines.config import defaults
 from pipelines.errors import InputError, UsageError
 from pipelines.segment import segment_options, split_groups, timeline_by_log
@@ -150,17 +150,23 @@ class IntentModel:
 
     # -- persistence ------------------------------------------------------------------------
 
-    def save(self, out_dir: str | Path, *, metrics: pl.DataFrame | None = None,
-             summary: dict[str, Any] | None = None) -> Path:
+    def save(self, out_dir: str | Path | outputs.Output, *, metrics: pl.DataFrame | None = None,
+             summary: dict[str, Any] | None = None, force: bool = False) -> Path:
         """Write the model (skops files + `model.json`) and, when given, the metrics beside it.
 
-        Every file is written atomically and `model.json`, which names the others, last, so a
-        reader never sees a model that points at missing files.
+        The files are staged together and swapped in as one (`pipelines.outputs`), so a reader
+        never sees the model.json of one training beside the skops files of another.
         """
+        dest = out_dir.dest if isinstance(out_dir, outputs.Output) else Path(out_dir)
+        with outputs.target(out_dir, "train", force=force) as target, \
+                target.update() as stage:
+            self._write(stage, metrics, summary)
+        return dest / MODEL_FILE
+
+    def _write(self, out: Path, metrics: pl.DataFrame | None, summary: dict[str, Any] | None
+               ) -> None:
         import skops.io as sio
 
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
         files = {"pooled": "pooled.skops"}
         contracts.write_bytes_atomic(sio.dumps(self.pooled), out / files["pooled"])
         driver_files = {}
@@ -191,7 +197,6 @@ class IntentModel:
         }
         contracts.write_bytes_atomic((json.dumps(doc, indent=2, default=_jsonable) + "\n")
                                      .encode(), out / MODEL_FILE)
-        return out / MODEL_FILE
 
 
 def load_model(model_dir: str | Path) -> IntentModel:
@@ -221,8 +226,13 @@ def load_model(model_dir: str | Path) -> IntentModel:
                          f"version {FORMAT_VERSION} (retrain with `ers train`)", file=meta_path,
                          column="format_version")
     base = meta_path.parent
+    manifest = outputs.verify(base)
 
-    def one(name: str) -> Any:
+    def one(name: Any) -> Any:
+        if not isinstance(name, str) or not name or Path(name).name != name \
+                or name.startswith(".") or (manifest is not None and name not in manifest["files"]):
+            raise InputError(f"model.json names {str(name)[:80]!r}, not a file of this model "
+                             f"folder", file=meta_path)
         file = base / name
         try:
             return sio.load(file, trusted=TRUSTED_TYPES)
@@ -233,17 +243,44 @@ def load_model(model_dir: str | Path) -> IntentModel:
             raise InputError(f"refusing to load model file ({type(exc).__name__}: {exc})",
                              file=file) from None
 
+    def field(key: str, kind: type | tuple, default: Any = None) -> Any:
+        value = doc.get(key, default)
+        if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+            raise InputError(f"model.json field {key!r} is {type(value).__name__}, expected "
+                             f"{getattr(kind, '__name__', kind)}", file=meta_path, column=key)
+        return value
+
+    for key in ("classifier", "features", "pooled"):
+        if key not in doc:
+            raise InputError(f"model.json lacks key {key!r}", file=meta_path)
+    features = field("features", list)
+    if not features or not all(isinstance(f, str) for f in features):
+        raise InputError("model.json field 'features' must be a non-empty list of column "
+                         "names", file=meta_path, column="features")
+    detector, drivers = field("detector", dict, {}), field("drivers", dict, {})
     try:
-        detector = doc.get("detector", {})
-        return IntentModel(classifier=doc["classifier"], params=doc.get("params", {}),
-                           features=doc["features"], pooled=one(doc["pooled"]),
-                           drivers={d: one(n) for d, n in doc.get("drivers", {}).items()},
-                           dt=float(doc.get("dt", 0.1)),
-                           alarm_threshold=float(detector.get("threshold", 0.0)),
-                           alarm_hold=int(detector.get("hold_steps", 1)),
-                           alarm_release=int(detector.get("release_steps", 0)))
-    except KeyError as exc:
-        raise InputError(f"model.json lacks key {exc}", file=meta_path) from None
+        dt = float(field("dt", (int, float), 0.1))
+        threshold = float(detector.get("threshold", 0.0))
+        hold, release = int(detector.get("hold_steps", 1)), int(detector.get("release_steps", 0))
+    except (TypeError, ValueError):
+        raise InputError("model.json field 'detector' holds a value that is not a number",
+                         file=meta_path, column="detector") from None
+    if not (math.isfinite(dt) and dt > 0 and math.isfinite(threshold) and hold >= 1
+            and release >= 0):
+        raise InputError("model.json holds an impossible dt or detector setting",
+                         file=meta_path)
+    model = IntentModel(classifier=field("classifier", str), params=field("params", dict, {}),
+                        features=features, pooled=one(doc["pooled"]),
+                        drivers={str(d): one(n) for d, n in drivers.items()}, dt=dt,
+                        alarm_threshold=threshold, alarm_hold=hold, alarm_release=release)
+    for name, est in [(doc["pooled"], model.pooled), *zip(drivers.values(),
+                                                          model.drivers.values())]:
+        scores = hasattr(est, "decision_function") or hasattr(est, "predict_proba")
+        n_in = getattr(est, "n_features_in_", len(features))
+        if not (hasattr(est, "predict") and scores) or n_in != len(features):
+            raise InputError(f"{type(est).__name__} is not a classifier of the model's "
+                             f"{len(features)} features", file=base / name)
+    return model
 
 
 def _score(est: Any, X: np.ndarray) -> np.ndarray:
