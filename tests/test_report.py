@@ -65,16 +65,22 @@ def run_dir(tmp_path_factory):
     return root
 
 
+def _html_outside_scripts(page: str) -> str:
+    """The page less its inlined scripts (BokehJS holds strings that look like attributes)."""
+    return re.sub(r"<script\b.*?</script>", "", page, flags=re.S)
+
+
 def _check_report(report: Path) -> str:
     index = report / "index.html"
     page = index.read_text()
+    assert not re.search(r"<script[^>]+src=", page), "the page must not load scripts from files"
     figures = sorted((report / "figures").glob("*.png"))
     assert figures, "no figures written"
     for png in figures:
         assert png.read_bytes()[:8] == PNG_MAGIC, png
         svg = png.with_suffix(".svg")
         assert svg.is_file() and b"<svg" in svg.read_bytes()[:2000], svg
-    refs = re.findall(r"""(?:src|href)=['"]([^'"]+)['"]""", page)
+    refs = re.findall(r"""(?:src|href)=['"]([^'"]+)['"]""", _html_outside_scripts(page))
     assert refs
     for ref in refs:
         if ref.startswith("data:image/png;base64,"):
@@ -83,7 +89,9 @@ def _check_report(report: Path) -> str:
             assert not re.match(r"^[a-z]+://", ref), f"external reference {ref}"
             assert (report / ref).is_file(), f"index.html references missing {ref}"
     embedded = sum(r.startswith("data:image/png") for r in refs)
-    assert embedded == len(figures)
+    live = set(re.findall(r"data-figure='([^']+)'", page))
+    assert embedded + len(live) == len(figures)
+    assert live <= {p.stem for p in figures}
     md = (report / "report.md").read_text()
     for link in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md):
         assert (report / link).is_file(), link
@@ -101,7 +109,14 @@ def test_report_through_the_cli_has_every_figure_and_no_missing_file(ers, run_di
             "dataset", "exits"} <= names
     assert set(summary["beats_baseline"]) == {"lane_keep", "lane_change"}
     for mode in ("lane keeping", "lane changing"):
-        assert f"{mode} (oracle mode), over every alpha &lt; 1" in page
+        for source in ("oracle", "predicted"):
+            assert re.search(f"<tr><td>{mode}</td><td>{source}</td>(<td>(yes|no)</td>){{3}}</tr>",
+                             page), (mode, source)
+    assert "`" not in _html_outside_scripts(page), "raw backticks in the HTML"
+    # The interactive figures are in the page; the static ones stay beside it for papers.
+    assert {"tradeoff", "tubes_lane_keep", "tubes_lane_change"} <= set(
+        re.findall(r"data-figure='([^']+)'", page))
+    assert "test drivers</td>" in page and "test logs</td>" in page
     md = (out / "report.md").read_text()
     assert "| alpha | accuracy (oracle) | precision (oracle) | cum. error m (oracle)" in md
     assert "intent_confusion" in names

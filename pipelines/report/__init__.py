@@ -2,7 +2,9 @@
 
 `build_report(run_dir, out_dir)` reads a run directory (docs/architecture.md), writes
 `index.html` (self-contained: figures embedded as data URIs), `report.md` (linking the PNGs) and
-`figures/*.png|svg`, and returns the path of `index.html`. Sets and metrics are required; every
+`figures/*.png|svg`, and returns the path of `index.html`. The trade-off, coverage and tube
+figures are interactive in the page (bokeh, its JavaScript inlined: the page works offline and
+from a file); their PNG and SVG stay beside it for papers. Sets and metrics are required; every
 other section is skipped, with a note, when its input is missing. The report folder is built
 beside the target and swapped in at the end, so a rerun replaces it whole and a failure leaves
 the previous report as it was.
@@ -14,6 +16,7 @@ import base64
 import html
 import logging
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass, field
@@ -22,7 +25,7 @@ from pathlib import Path
 from pipelines import __version__, config, contracts
 from pipelines.errors import UsageError
 from pipelines.evaluate import beats_baseline
-from pipelines.report import figures, tables
+from pipelines.report import figures, interactive, tables
 from pipelines.report._inputs import RunInputs, load_run
 
 log = logging.getLogger("ers")
@@ -36,6 +39,7 @@ class _Section:
     text: list[str] = field(default_factory=list)
     tables: list[tables.Table] = field(default_factory=list)
     figures: list[str] = field(default_factory=list)  # figure names (without extension)
+    interactive: dict[str, str] = field(default_factory=dict)  # figure name -> its live version
 
 
 def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
@@ -43,6 +47,8 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
     conf = config.defaults().get("report", {})
     tube_alphas = [float(a) for a in conf.get("tube_alphas", [1.0, 0.8, 0.5, 0.2])]
     max_traj = int(conf.get("max_trajectories", 300))
+    start_alpha = float(conf.get("start_alpha", 0.8))
+    tolerance = float(config.defaults().get("evaluate", {}).get("tolerance", 1e-6))
     run = load_run(run_dir)
     out = Path(out_dir)
     _check_replaceable(out)
@@ -51,12 +57,14 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
     try:
         staging.chmod(0o755)  # mkdtemp makes it private; a report is meant to be shared
         rendered: dict[str, tuple[bytes, bytes]] = {}
-        sections = _sections(run, rendered, tube_alphas, max_traj)
+        live: dict[str, object] = {}
+        sections = _sections(run, rendered, live, tube_alphas, max_traj, start_alpha, tolerance)
+        embedded = interactive.embed(live)
         for name, (png, svg) in rendered.items():
             contracts.write_bytes_atomic(png, staging / "figures" / f"{name}.png")
             contracts.write_bytes_atomic(svg, staging / "figures" / f"{name}.svg")
         title = f"ers report: {run.run_dir.resolve().name}"
-        contracts.write_bytes_atomic(_html(title, sections, rendered).encode(),
+        contracts.write_bytes_atomic(_html(title, sections, rendered, embedded).encode(),
                                      staging / "index.html")
         contracts.write_bytes_atomic(_markdown(title, sections).encode(), staging / "report.md")
         _swap(staging, out)
@@ -70,13 +78,17 @@ def build_report(run_dir: str | Path, out_dir: str | Path) -> Path:
 # content
 
 
-def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]], tube_alphas,
-              max_traj) -> list[_Section]:
-    def add(sec: _Section, name: str, fig) -> None:
+def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
+              live: dict[str, object], tube_alphas, max_traj, start_alpha: float,
+              tolerance: float) -> list[_Section]:
+    def add(sec: _Section, name: str, fig, model=None) -> None:
         if fig is None:
             return
         rendered[name] = figures.render(fig)
         sec.figures.append(name)
+        if model is not None:
+            live[name] = model
+            sec.interactive[name] = name
 
     metrics, sets = run.metrics, run.sets
     modes = sorted(set(metrics["mode"].unique().to_list()) | set(sets["mode"].unique()
@@ -85,10 +97,10 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]], tube_alp
 
     head = _Section("Headline")
     verdict = beats_baseline(metrics)
-    for mode in modes:
-        for source, v in verdict.get(mode, {}).items():
-            head.text.append(_verdict_sentence(mode, source, v))
-    if not head.text:
+    table = tables.verdicts(verdict, modes)
+    if table.rows:
+        head.tables.append(table)
+    else:
         head.text.append("No alpha below 1 was evaluated, so there is nothing to compare with "
                          "the uniform baseline.")
     head.text.append("Accuracy = share of held-out windows that stay inside their tube at every "
@@ -115,7 +127,8 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]], tube_alp
     trade = _Section("Accuracy / precision trade-off")
     trade.text.append("The ERS curve should lie above the dashed uniform-rejection baseline: at "
                       "equal precision, more held-out windows inside.")
-    add(trade, "tradeoff", figures.tradeoff(metrics, run.baseline_curve))
+    add(trade, "tradeoff", figures.tradeoff(metrics, run.baseline_curve),
+        interactive.tradeoff(metrics, run.baseline_curve))
     out.append(trade)
 
     leave = _Section("Where predictions fail")
@@ -144,7 +157,8 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]], tube_alp
                 "calibration drivers'; `[fit] calibration_unit = \"driver\"` makes it one about "
                 "new drivers, which needs many calibration drivers (K of them promise at most "
                 "K/(K+1)).")
-        add(cov, "coverage", figures.coverage(metrics, run.calibrated_metrics))
+        add(cov, "coverage", figures.coverage(metrics, run.calibrated_metrics),
+            interactive.coverage(metrics, run.calibrated_metrics))
         out.append(cov)
 
     area = _Section("Area reduction by rejection ratio")
@@ -154,10 +168,16 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]], tube_alp
     add(area, "area_reduction", figures.area_reduction(sets))
     out.append(area)
 
-    tube = _Section("Tubes over the training trajectories")
+    tube = _Section("Tubes over the trajectories")
+    tube.text.append("Move alpha to watch the tube shrink: training trajectories it keeps are "
+                     "grey, those it rejects red; held-out trajectories that stay inside green, "
+                     "those that leave purple, with their first exit marked x. The static "
+                     "figures (PNG/SVG) show a few alphas over the training trajectories.")
     for mode in sorted(sets["mode"].unique().to_list()):
         add(tube, f"tubes_{mode}", figures.tubes(sets, mode, tube_alphas, run.windows,
-                                                 run.membership, max_traj))
+                                                 run.membership, max_traj),
+            interactive.tubes(sets, mode, run.windows, run.membership, run.window_metrics,
+                              max_traj, start_alpha, tolerance))
     _note_missing(tube, run, ("windows", "membership"))
     out.append(tube)
 
@@ -187,16 +207,6 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]], tube_alp
             f"{k} = {v}" for k, v in sorted(meta.items()) if k.startswith("ers.")) + ".")
     out.append(settings)
     return out
-
-
-def _verdict_sentence(mode: str, source: str, v: dict) -> str:
-    def word(x):
-        return {True: "yes", False: "no", None: "not evaluated"}[x]
-
-    return (f"{figures.mode_label(mode)} ({source} mode), over every alpha < 1 — precision beats "
-            f"the uniform baseline: {word(v['precision'])}; accuracy beats it at equal alpha: "
-            f"{word(v['accuracy'])}; accuracy beats it at equal precision (trade-off curve): "
-            f"{word(v['tradeoff'])}.")
 
 
 def _note_missing(sec: _Section, run: RunInputs, keys) -> None:
@@ -234,24 +244,40 @@ margin-top:2em}table{border-collapse:collapse;margin:1em 0;font-size:.85em}
 th,td{border:1px solid #ccc;padding:.25em .6em;text-align:right}th{background:#f3f3f3}
 caption{caption-side:top;text-align:left;font-style:italic;padding:.3em 0}
 figure{margin:1em 0}img{max-width:100%;height:auto}figcaption{font-size:.8em;color:#555}
+code{background:#f3f3f3;padding:0 .2em;border-radius:3px}
 """
 
 
-def _html(title: str, sections: list[_Section], rendered: dict[str, tuple[bytes, bytes]]
-          ) -> str:
+def _text(t: str) -> str:
+    """Escaped paragraph text, `code` spans as <code>."""
+    return re.sub(r"`([^`]+)`", r"<code>\1</code>", html.escape(t))
+
+
+def _html(title: str, sections: list[_Section], rendered: dict[str, tuple[bytes, bytes]],
+          embedded: interactive.Embedded | None) -> str:
+    head = "" if embedded is None else embedded.resources
     parts = [(f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
-              f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>"),
+              f"<title>{html.escape(title)}</title><style>{_CSS}</style>{head}</head><body>"),
              f"<h1>{html.escape(title)}</h1>"]
     for sec in sections:
         parts.append(f"<h2>{html.escape(sec.title)}</h2>")
-        parts += [f"<p>{html.escape(t)}</p>" for t in sec.text]
+        parts += [f"<p>{_text(t)}</p>" for t in sec.text]
         parts += [t.html() for t in sec.tables]
         for name in sec.figures:
+            links = (f"<a href='figures/{name}.png'>PNG</a> · "
+                     f"<a href='figures/{name}.svg'>SVG</a>")
+            live = sec.interactive.get(name)
+            if embedded is not None and live in embedded.divs:
+                parts.append(f"<figure class='ers-live' data-figure='{html.escape(name)}'>"
+                             f"{embedded.divs[live]}<figcaption>interactive; static version for "
+                             f"papers: {links}</figcaption></figure>")
+                continue
             data = base64.b64encode(rendered[name][0]).decode()
             parts.append(f"<figure><img alt='{html.escape(name)}' "
-                         f"src='data:image/png;base64,{data}'><figcaption>"
-                         f"<a href='figures/{name}.png'>PNG</a> · "
-                         f"<a href='figures/{name}.svg'>SVG</a></figcaption></figure>")
+                         f"src='data:image/png;base64,{data}'><figcaption>{links}"
+                         f"</figcaption></figure>")
+    if embedded is not None:
+        parts.append(embedded.script)
     parts.append("</body></html>\n")
     return "\n".join(parts)
 

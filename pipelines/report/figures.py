@@ -57,7 +57,10 @@ def _share_panel(ax, mode: str, xlabel: str, ylabel: str, legend_loc: str,
     """Finish one mode's panel whose y axis is a share of windows (0 to 1)."""
     ax.set(title=mode_label(mode), xlabel=xlabel, ylabel=ylabel, ylim=(-0.02, 1.02))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=fontsize, loc=legend_loc)
+    if legend_loc == "below":  # outside the axes, so it hides no point
+        ax.legend(fontsize=fontsize, loc="upper center", bbox_to_anchor=(0.5, -0.16))
+    else:
+        ax.legend(fontsize=fontsize, loc=legend_loc)
 
 
 def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure | None:
@@ -70,7 +73,7 @@ def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure
     modes = sorted(metrics["mode"].unique().to_list())
     if not modes:
         return None
-    fig = _figure(5.0 * len(modes), 4.4)
+    fig = _figure(5.0 * len(modes), 5.4)
     axes = fig.subplots(1, len(modes), squeeze=False)[0]
     for ax, mode in zip(axes, modes):
         part = metrics.filter(pl.col("mode") == mode).sort("alpha", descending=True)
@@ -101,7 +104,7 @@ def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure
                         color=BASELINE, ms=3, lw=1.2, capsize=2,
                         label="uniform random rejection at the set alphas (mean ± std)")
         _share_panel(ax, mode, "precision  1 − size(ERS) / size(R(v₀))",
-                     "accuracy (share of test windows inside)", "upper right")
+                     "accuracy (share of test windows inside)", "below")
     fig.suptitle("Accuracy / precision trade-off (labels: alpha)", fontsize=10)
     return fig
 

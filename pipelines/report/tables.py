@@ -81,6 +81,26 @@ def results(metrics: pl.DataFrame, mode: str) -> Table:
                                "draws; cumulative error in metres)")
 
 
+def verdicts(verdict: dict, modes: list[str]) -> Table:
+    """The headline: per mode and mode source, does the ERS beat the uniform baseline?"""
+    def word(x) -> str:
+        return {True: "yes", False: "no", None: "not evaluated"}[x]
+
+    rows = [[mode_label(m), source, word(v["precision"]), word(v["accuracy"]),
+             word(v["tradeoff"])]
+            for m in modes for source, v in sorted(verdict.get(m, {}).items())]
+    return Table(["mode", "mode source", "precision beats the baseline",
+                  "accuracy beats it at equal alpha",
+                  "accuracy beats it at equal precision (trade-off)"], rows,
+                 "Does the ERS beat uniform random rejection at every alpha < 1?")
+
+
+def _names(values: list[str], cap: int = 12) -> str:
+    """A list of ids, the first `cap` named and the rest counted."""
+    shown = ", ".join(values[:cap])
+    return shown + (f" and {len(values) - cap} more" if len(values) > cap else "")
+
+
 def solver(sets: pl.DataFrame) -> Table:
     part = sets.sort(["mode", "alpha"], descending=[False, True])
     rows = [[mode_label(r["mode"]), f"{r['alpha']:.2f}", r["method"], f"{r['n_kept']}/{r['n_train']}",
@@ -114,6 +134,10 @@ def dataset(windows: pl.DataFrame | None, frames_summary: dict | None) -> Table:
             rows.append([f"windows: {mode_label(m)}, {s}", str(n)])
         rows.append(["window horizon (s)",
                      fmt(float((windows["x"].list.len()[0] - 1) * windows["dt"][0]), 1)])
+        test = windows.filter(pl.col("split") == "test")
+        rows += [["test drivers", _names(sorted(test["driver_id"].drop_nulls().unique()
+                                                .to_list())) or "—"],
+                 ["test logs", _names(sorted(test["log_id"].unique().to_list())) or "—"]]
     return Table(["quantity", "value"], rows, "Dataset")
 
 
