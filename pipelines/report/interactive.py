@@ -101,6 +101,7 @@ def _dots(f, source, x: str, y: str, colour: str, marker: str = "circle", size: 
 
 def _legend_outside(fig, items: list[tuple[str, list]]) -> None:
     """A legend beside the plot, never over the data."""
+    fig.toolbar.logo = None
     fig.add_layout(Legend(items=[LegendItem(label=k, renderers=r) for k, r in items if r],
                           label_text_font_size="8pt", spacing=0, padding=4), "below")
 
