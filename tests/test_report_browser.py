@@ -114,7 +114,7 @@ def test_report_in_headless_chromium(report, tmp_path):
         assert _model(page, "sel_lane_change", "data.y") != first_pick
         picked = _model(page, "explorer_info_lane_change", "text")
         second = _model(page, "explorer_rows_lane_change", "data.window[1]")
-        assert picked.startswith(second), picked
+        assert f"<b>{second}</b> (driver" in picked, picked
 
         shot = tmp_path / "report.png"
         page.screenshot(path=str(shot), full_page=True)

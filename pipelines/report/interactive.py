@@ -34,6 +34,7 @@ from pipelines.report.figures import (BASELINE, KEPT, ORACLE, PREDICTED, REJECTE
 
 TEST_INSIDE = "#2ca02c"
 TEST_LEFT = "#9467bd"
+PICKED = "#ff7f0e"
 EXIT = "#000000"
 _PANEL = {"width": 460, "height": 330}
 
@@ -116,8 +117,8 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
     """The tube of every fitted alpha over kept/rejected training and held-out trajectories.
 
     A slider picks alpha; below the tube panels an explorer lists the drawn held-out windows
-    that leave that tube (sortable, largest cumulative error first) and draws the one picked
-    against the tube, its first exit marked. Exit steps come from the per-window metrics, or
+    that leave that tube (sortable, largest cumulative error first); the one picked is drawn
+    thick over the tube panels, its first exit marked. Exit steps come from the per-window metrics, or
     are computed here from the windows when the run has none. The trajectories travel once,
     as flat float32 arrays; the page's script splits them by colour for the alpha shown (on
     load and on every slider move), so Python and the page never disagree on a colour.
@@ -185,6 +186,8 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
                  for k, c in colours.items()}
         r_exit = _dots(f, src["exits"], xs, "y", marker="x", size=8, colour=EXIT,
                        line_width=1.5)
+        r_pick = _line(f, src["sel"], xs, "y", line_color=PICKED, line_width=3)
+        _dots(f, src["sel_exit"], xs, "y", marker="x", size=14, colour=PICKED, line_width=3)
         f.add_tools(HoverTool(renderers=[r_exit], tooltips=[("window", "@window"),
                                                             ("first exit (s)", "@t{0.0}"),
                                                             ("cum. error (m)", "@cum{0.00}")]))
@@ -192,7 +195,8 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
                             ("training, rejected", [lines["rejected"]]),
                             ("held-out, inside", [lines["inside"]]),
                             ("held-out, left", [lines["left"]]),
-                            ("first exit", [r_exit]), ("tube", [r_tube])])
+                            ("first exit", [r_exit]), ("tube", [r_tube]),
+                            ("picked in the table", [r_pick])])
         f.legend.orientation = "horizontal"
         f.legend.ncols = 3
         figs.append(f)
@@ -211,7 +215,8 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
             "t0": [] if test is None else _round(test["t0"].to_list(), 1), "drawn": drawn}
     info = Div(text="", name=f"tube_info_{mode}", styles={"font-size": "0.85em"}, width=940)
     slider = Slider(start=0, end=max(1, len(alphas) - 1), value=start, step=1,
-                    title=f"alpha: {alphas[0]:g} at the left to {alphas[-1]:g} at the right",
+                    title=f"{mode_label(mode)}: alpha from {alphas[0]:g} (left) to "
+                          f"{alphas[-1]:g} (right)",
                     name=f"alpha_{mode}", width=470, disabled=len(alphas) < 2, show_value=False,
                     tags=[json.dumps(data)])
     rows = ColumnDataSource({k: [] for k in ("window", "driver", "log", "t0", "exit_t", "cum",
@@ -226,17 +231,8 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
                            formatter=NumberFormatter(format="0.00"))]
     table = DataTable(source=rows, columns=columns, width=500, height=300, sortable=True,
                       reorderable=False, index_position=None, name=f"explorer_table_{mode}")
-    ex = []
-    for kind in ("xy", "ty"):
-        f = figure(title="picked window against the tube", tools="pan,wheel_zoom,reset",
-                   x_axis_label=("x (m)" if kind == "xy" else "time since window start (s)"),
-                   y_axis_label="y (m)", width=330, height=300, name=f"explorer_{mode}_{kind}")
-        xs = "x" if kind == "xy" else "t"
-        draw_tube(f, kind)
-        _line(f, src["sel"], xs, "y", line_color=TEST_LEFT, line_width=2)
-        _dots(f, src["sel_exit"], xs, "y", marker="x", size=11, colour=EXIT, line_width=2)
-        ex.append(f)
-    ex_info = Div(text="", name=f"explorer_info_{mode}", styles={"font-size": "0.85em"})
+    ex_info = Div(text="", name=f"explorer_info_{mode}", styles={"font-size": "0.85em"},
+                  width=420)
 
     args = dict(tube=tube_src, train=store["train"], test=store["test"], rows=rows,
                 info=info, ex_info=ex_info, slider=slider,
@@ -244,11 +240,7 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
     update = CustomJS(args=args, code=_SLIDER_JS)
     slider.js_on_change("value", update)
     rows.selected.js_on_change("indices", CustomJS(args=args, code=_PICK_JS))
-    title = Div(text=f"<b>{mode_label(mode)}</b>", styles={"font-size": "1.05em"})
-    layout = column(title, slider, info, row(*figs),
-                    Div(text="<b>Held-out windows that leave the tube</b> at this alpha (click "
-                             "a row to draw it; click a column header to sort)", width=940),
-                    row(table, column(ex_info, row(*ex))), name=f"tubes_{mode}")
+    layout = column(slider, info, row(*figs), row(table, ex_info), name=f"tubes_{mode}")
     return Live(layout, [update])
 
 
@@ -259,7 +251,13 @@ def _flat(df: pl.DataFrame | None) -> dict[str, np.ndarray]:
     return {k: np.array(df[k].to_list(), dtype=np.float32).ravel() for k in ("x", "y")}
 
 
-_SLIDER_JS = """
+_HEAD_JS = """
+const HEAD = '<b>Held-out windows that leave the tube</b> at this alpha, in the table at the ' +
+  'left: click a row to draw that window (orange) over the tube above; click a column header ' +
+  'to sort.<br><br>';
+"""
+
+_SLIDER_JS = _HEAD_JS + """
 const cache = (window.ersData = window.ersData || {});
 const D = cache[slider.id] = cache[slider.id] || JSON.parse(slider.tags[0]);
 const i = slider.value, T = D.steps, b = D.bounds;
@@ -304,11 +302,11 @@ if (n) {
 } else {
   rows.selected.indices = [];
   sel.data = {x: [], y: [], t: []}; sel_exit.data = {x: [], y: [], t: []};
-  ex_info.text = 'No drawn held-out window leaves this tube.';
+  ex_info.text = HEAD + 'No drawn held-out window leaves this tube.';
 }
 """
 
-_PICK_JS = """
+_PICK_JS = _HEAD_JS + """
 const cache = (window.ersData = window.ersData || {});
 const D = cache[slider.id] = cache[slider.id] || JSON.parse(slider.tags[0]);
 const i = slider.value, T = D.steps, k = rows.selected.indices[0];
@@ -319,7 +317,7 @@ const X = Array.from(test.data.x.slice(j * T, (j + 1) * T));
 const Y = Array.from(test.data.y.slice(j * T, (j + 1) * T));
 sel.data = {x: X, y: Y, t: tt};
 sel_exit.data = {x: [X[f]], y: [Y[f]], t: [tt[f]]};
-ex_info.text = `${D.ids[j]} (driver ${D.drivers[j]}, log ${D.logs[j]}): leaves at ` +
+ex_info.text = HEAD + `<b>${D.ids[j]}</b> (driver ${D.drivers[j]}, log ${D.logs[j]}): leaves at ` +
                `${tt[f].toFixed(1)} s, cumulative error ${D.cum[i][j].toFixed(2)} m`;
 """
 
