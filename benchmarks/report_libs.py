@@ -5,8 +5,10 @@ alpha slider over `--alphas` tubes, `--n` training and `--n` test trajectories o
 points - once with bokeh (INLINE resources, Slider + CustomJS) and once with plotly (its bundled
 plotly.min.js, a range input calling Plotly.restyle), both drawing each trajectory once and
 recolouring on the slider. Loads each page from file:// in headless Chromium (playwright driving
-the system browser) and prints, as Markdown for docs/benchmarks-report.md, the page size and the
-time from navigation to the last figure drawn (median of `--repeat` loads).
+the system browser) and prints, as Markdown for docs/benchmarks-report.md, the page size, the
+time from navigation to the last figure drawn and the main thread's CPU time until then
+(Chrome's ThreadTime: on a loaded machine the wall time is mostly the wait for a core), medians
+of `--repeat` loads.
 
     /work/venv/bin/python benchmarks/report_libs.py [--n 300] [--alphas 10] [--steps 31]
         [--repeat 5] [--out /tmp/report-libs]
@@ -115,11 +117,8 @@ Plotly.restyle('p{m}', {{x: xs, y: ys}}, [0, 1]);}};}})();</script>""")
 
 
 DRAWN = {  # in-page test: every figure has drawn (non-empty canvas / svg)
-    "bokeh": "() => window.Bokeh && Bokeh.documents.length > 0 && "
-             "[...document.querySelectorAll('.bk-Column')].length > 0 && "
-             "Bokeh.documents[0].roots().length > 0 && "
-             "Bokeh.index && Object.keys(Bokeh.index).length > 0 && "
-             "Object.values(Bokeh.index).every(v => v.is_idle !== false)",
+    "bokeh": "() => window.Bokeh !== undefined && Bokeh.documents.length > 0 && "
+             "Bokeh.documents.every(d => d.is_idle)",
     "plotly": "() => document.querySelectorAll('.main-svg').length > 0 && "
               "[...document.querySelectorAll('.js-plotly-plot')].every(d => d._fullLayout)",
 }
@@ -142,21 +141,26 @@ def main() -> None:
     data = synthetic(args.n, args.alphas, args.steps)
     pages = {"bokeh": bokeh_page(data, args.modes), "plotly": plotly_page(data, args.modes),
              "plotly-webgl": plotly_page(data, args.modes, gl=True)}
-    print(f"| library | page size (MB) | first render, median of {args.repeat} (ms) |")
-    print("|---|---|---|")
+    print(f"| library | page size (MB) | first render, wall (ms) | main-thread CPU (ms) |")
+    print("|---|---|---|---|")
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=shutil.which("chromium"))
         for name, page_html in pages.items():
             path = out / f"{name}.html"
             path.write_text(page_html)
-            times = []
+            times, cpu = [], []
             for _ in range(args.repeat):
                 page = browser.new_page()
+                cdp = page.context.new_cdp_session(page)
+                cdp.send("Performance.enable")
                 page.goto(path.as_uri())
-                page.wait_for_function(DRAWN[name.split("-")[0]], timeout=20000)
+                page.wait_for_function(DRAWN[name.split("-")[0]], timeout=60000, polling="raf")
                 times.append(page.evaluate("() => performance.now()"))
+                cpu.append(1000.0 * next(m["value"] for m in cdp.send("Performance.getMetrics")
+                                         ["metrics"] if m["name"] == "ThreadTime"))
                 page.close()
-            print(f"| {name} | {path.stat().st_size / 1e6:.2f} | {statistics.median(times):.0f} |")
+            print(f"| {name} | {path.stat().st_size / 1e6:.2f} | {statistics.median(times):.0f} | "
+                  f"{statistics.median(cpu):.0f} |")
         browser.close()
 
 
