@@ -179,26 +179,19 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
                    y_axis_label="y (m, to the left)", tools="pan,wheel_zoom,box_zoom,reset,save",
                    name=f"tubes_{mode}_{kind}", width=470, height=400)
         xs = "x" if kind == "xy" else "t"
-        r_tube = draw_tube(f, kind)
-        lines = {k: _line(f, src[k], xs, "y", line_color=c,
-                          line_width=0.9 if k in ("inside", "left") else 0.7,
-                          line_alpha=0.75 if k in ("inside", "left") else 0.5)
-                 for k, c in colours.items()}
+        draw_tube(f, kind)
+        for k, c in colours.items():
+            _line(f, src[k], xs, "y", line_color=c,
+                  line_width=0.9 if k in ("inside", "left") else 0.7,
+                  line_alpha=0.75 if k in ("inside", "left") else 0.5)
         r_exit = _dots(f, src["exits"], xs, "y", marker="x", size=8, colour=EXIT,
                        line_width=1.5)
-        r_pick = _line(f, src["sel"], xs, "y", line_color=PICKED, line_width=3)
+        _line(f, src["sel"], xs, "y", line_color=PICKED, line_width=3)
         _dots(f, src["sel_exit"], xs, "y", marker="x", size=14, colour=PICKED, line_width=3)
         f.add_tools(HoverTool(renderers=[r_exit], tooltips=[("window", "@window"),
                                                             ("first exit (s)", "@t{0.0}"),
                                                             ("cum. error (m)", "@cum{0.00}")]))
-        _legend_outside(f, [("training, kept", [lines["kept"]]),
-                            ("training, rejected", [lines["rejected"]]),
-                            ("held-out, inside", [lines["inside"]]),
-                            ("held-out, left", [lines["left"]]),
-                            ("first exit", [r_exit]), ("tube", [r_tube]),
-                            ("picked in the table", [r_pick])])
-        f.legend.orientation = "horizontal"
-        f.legend.ncols = 3
+        f.toolbar.logo = None
         figs.append(f)
     figs[1].y_range = figs[0].y_range
 
@@ -240,8 +233,25 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
     update = CustomJS(args=args, code=_SLIDER_JS)
     slider.js_on_change("value", update)
     rows.selected.js_on_change("indices", CustomJS(args=args, code=_PICK_JS))
-    layout = column(slider, info, row(*figs), row(table, ex_info), name=f"tubes_{mode}")
+    key = Div(text=_key([("training, kept", KEPT, "line"), ("training, rejected", REJECTED, "line"),
+                         ("held-out, inside", TEST_INSIDE, "line"),
+                         ("held-out, left", TEST_LEFT, "line"), ("first exit", EXIT, "x"),
+                         ("tube", TUBE, "box"), ("picked in the table", PICKED, "line")]),
+              width=940)
+    layout = column(slider, info, key, row(*figs), row(table, ex_info), name=f"tubes_{mode}")
     return Live(layout, [update])
+
+
+def _key(items: list[tuple[str, str, str]]) -> str:
+    """A legend in HTML above the panels: bokeh's own draws no sample for a line with no data
+    (at alpha 1 nothing is rejected), and one Div is cheaper than a legend per panel."""
+    marks = {"line": "<span style='display:inline-block;width:18px;height:0;border-top:2px solid "
+                     "{c};vertical-align:middle'></span>",
+             "x": "<b style='color:{c}'>&#x2715;</b>",
+             "box": "<span style='display:inline-block;width:14px;height:10px;background:{c};"
+                    "opacity:.35;vertical-align:middle'></span>"}
+    return "<span style='font-size:0.8em'>" + " &nbsp; ".join(
+        marks[kind].format(c=colour) + " " + label for label, colour, kind in items) + "</span>"
 
 
 def _flat(df: pl.DataFrame | None) -> dict[str, np.ndarray]:
