@@ -18,7 +18,10 @@ def command(ctx, run_dir, output, config_path, seed, jobs, quiet, as_json):
     """Write the paper-style report of a run folder (sets and metrics required).
 
     Sections whose inputs are missing (frames, windows, intent, membership) are skipped with a
-    note. The HTML embeds its figures, so it opens anywhere as one file.
+    note. The HTML embeds its figures and their JavaScript, so it opens anywhere as one file,
+    offline: the trade-off, coverage and tube figures are interactive (an alpha slider over the
+    tubes, hover details, an explorer of held-out windows that leave their tube); every figure
+    is also written as PNG and SVG for papers.
 
     \b
     Example:

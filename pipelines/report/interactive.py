@@ -2,13 +2,14 @@
 
 Bokeh was chosen over plotly by page size and first render (docs/benchmarks-report.md): its
 JavaScript inlines in about 2 MB against plotly's 4.8 MB, and the heaviest figure (two tube
-panels per mode with hundreds of trajectories) draws in about a third of plotly's time in
-headless Chromium. Every trajectory is sent once; the alpha slider only recolours lines, moves
-the tube and refills the explorer's table, in a few lines of CustomJS.
+panels per mode with hundreds of trajectories) draws with about a third of plotly's CPU in
+headless Chromium. Every trajectory is sent once; the alpha slider only regroups lines by
+colour, moves the tube and refills the explorer's table, in a few lines of CustomJS.
 
-Each builder returns a bokeh layout (or None when its inputs are absent); `embed` turns them
-into one script, the divs to place in the page and the inlined library. Large tables are
-down-sampled with a seeded draw and the figure says how many of how many it draws.
+Each builder returns a `Live` (a bokeh layout and the callbacks that draw its first state), or
+None when its inputs are absent; `embed` turns them into one script, the divs to place in the
+page and the inlined library. Large tables are down-sampled with a seeded draw and the figure
+says how many of how many it draws.
 """
 
 from __future__ import annotations
