@@ -54,10 +54,10 @@ def _model(page, name: str, attr: str):
 
 def test_report_in_headless_chromium(report, tmp_path):
     exe = _browser()
-    sync_api = pytest.importorskip("playwright.sync_api",
-                                   reason="playwright is in the `test` extra")
+    from playwright.sync_api import sync_playwright  # the `test` extra: a missing one fails
+
     problems: list[str] = []
-    with sync_api.sync_playwright() as pw:
+    with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=exe)
         page = browser.new_page(viewport={"width": 1280, "height": 900})
         page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
