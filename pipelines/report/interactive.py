@@ -63,10 +63,11 @@ def embed(figs: dict[str, Live | None]) -> Embedded | None:
     if not figs:
         return None
     doc = Document()
-    for live in figs.values():
-        doc.add_root(live.model)
-        for cb in live.on_load:
-            doc.js_on_event("document_ready", cb)
+    with doc.models.freeze():  # one walk over the models, not one per root
+        for live in figs.values():
+            doc.add_root(live.model)
+            for cb in live.on_load:
+                doc.js_on_event("document_ready", cb)
     script, divs = components({k: v.model for k, v in figs.items()})
     res = Resources(mode="inline", components=["bokeh", "bokeh-widgets", "bokeh-tables"])
     return Embedded(res.render_js(), script, divs)
@@ -144,8 +145,8 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
     n_tr = 0 if train is None else train.height
     kept = [[1] * n_tr for _ in alphas]
     if train is not None and membership is not None:
-        mem = membership.filter(pl.col("mode") == mode)
         ids = train["window_id"].to_list()
+        mem = membership.filter((pl.col("mode") == mode) & pl.col("window_id").is_in(ids))
         for i, a in enumerate(alphas):
             sub = mem.filter(pl.col("alpha") == a)
             look = dict(zip(sub["window_id"].to_list(), sub["kept"].to_list()))
