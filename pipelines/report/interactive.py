@@ -120,8 +120,8 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
 
     A slider picks alpha; below the tube panels an explorer lists the drawn held-out windows
     that leave that tube (sortable, largest cumulative error first); the one picked is drawn
-    thick over the tube panels, its first exit marked. Exit steps come from the per-window metrics, or
-    are computed here from the windows when the run has none. The trajectories travel once,
+    thick over the tube panels, its first exit marked. Exit steps come from the per-window
+    metrics, or are computed here from the windows when the run has none. The trajectories travel once,
     as flat float32 arrays; the page's script splits them by colour for the alpha shown (on
     load and on every slider move), so Python and the page never disagree on a colour.
     """
@@ -160,8 +160,10 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
            for k in ("kept", "rejected", "inside", "left", "sel", "sel_exit")}
     src["exits"] = ColumnDataSource({**empty, "window": [], "cum": []}, name=f"exits_{mode}")
     # The first tube comes from here too, so every panel has data (and ranges) at first paint.
-    tube_src = ColumnDataSource({"left": bounds["lower_x"][start], "right": bounds["upper_x"][start],
-                                 "bottom": bounds["lower_y"][start], "top": bounds["upper_y"][start],
+    tube_src = ColumnDataSource({"left": bounds["lower_x"][start],
+                                 "right": bounds["upper_x"][start],
+                                 "bottom": bounds["lower_y"][start],
+                                 "top": bounds["upper_y"][start],
                                  "t": _round(np.arange(steps) * dt)}, name=f"tube_{mode}")
     colours = {"kept": KEPT, "rejected": REJECTED, "inside": TEST_INSIDE, "left": TEST_LEFT}
 
