@@ -121,9 +121,10 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
     A slider picks alpha; below the tube panels an explorer lists the drawn held-out windows
     that leave that tube (sortable, largest cumulative error first); the one picked is drawn
     thick over the tube panels, its first exit marked. Exit steps come from the per-window
-    metrics, or are computed here from the windows when the run has none. The trajectories travel once,
-    as flat float32 arrays; the page's script splits them by colour for the alpha shown (on
-    load and on every slider move), so Python and the page never disagree on a colour.
+    metrics, or are computed here from the windows when the run has none. The trajectories
+    travel once, as flat float32 arrays; the page's script splits them by colour for the alpha
+    shown (on load and on every slider move), so Python and the page never disagree on a
+    colour.
     """
     part = sets.filter(pl.col("mode") == mode).sort("alpha", descending=True)
     if part.height == 0:
