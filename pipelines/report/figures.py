@@ -24,7 +24,7 @@ BASELINE = "#555555"
 KEPT = "#7f7f7f"
 REJECTED = "#d62728"
 TUBE = "#1f77b4"
-STATUS_COLOURS = {"optimal": "#2ca02c", "work_limit": "#1f77b4", "time_limit": "#ff7f0e",
+STATUS_COLOURS = {"optimal": "#2ca02c", "work_limit": "#9467bd", "time_limit": "#ff7f0e",
                   "heuristic": "#7f7f7f"}
 MODE_LABELS = {"lane_keep": "lane keeping", "lane_change": "lane changing"}
 
