@@ -138,13 +138,23 @@ def _process_pool(workers: int):
         yield pool
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
+        _stop_workers(others)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _stop_workers(others: set) -> None:
+    """Terminate (then kill) every child process not in `others`, twice over: the pool may
+    still be starting a worker while the first ones are stopped."""
+    for _ in range(2):
         workers = [w for w in multiprocessing.active_children() if w not in others]
         for worker in workers:
             worker.terminate()
         for worker in workers:
             worker.join(5.0)
-        raise
-    pool.shutdown(wait=True)
+            if worker.is_alive():
+                worker.kill()
+                worker.join(1.0)
 
 
 def _pool(fn, args, ex: Executor) -> Iterator[Outcome]:

@@ -190,7 +190,7 @@ def test_sigterm_stops_a_long_fit_within_two_seconds(tmp_path):
     import sys
     import time
 
-    from tests.conftest import ROOT
+    from conftest import ROOT
 
     win = _windows(tmp_path / "windows", n_keep=3000, n_change=12, steps=50)
     conf = tmp_path / "ers.toml"
