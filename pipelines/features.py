@@ -50,14 +50,22 @@ SLOTS = (
     ("right_rear", -1, False),
 )
 SLOT_FIELDS = ("present", "gap", "rel_speed", "headway", "ttc")
+#: span (s) of the recent-history features (lateral displacement, speed change)
+HISTORY_SPAN = 1.0
+#: span (s) of the running maximum of the ego's speed, a causal proxy of its desired speed
+DESIRED_SPAN = 10.0
 EGO_FEATURES = ("f_speed", "f_accel", "f_lane_offset", "f_heading_rel", "f_lateral_speed",
                 "f_left_lane", "f_right_lane")
+#: added later (contracts grow by columns): history, desired speed and the speeds of the lanes
+HISTORY_FEATURES = ("f_lateral_shift_1s", "f_offset_toward_edge", "f_speed_change_1s",
+                    "f_speed_deficit", "f_lane_speed_rel", "f_left_lane_gain",
+                    "f_right_lane_gain")
 
 
 def feature_names() -> list[str]:
     """Every `f_*` column `environment_features` adds, in a fixed order."""
     return list(EGO_FEATURES) + [f"f_{slot}_{field}" for slot, _, _ in SLOTS
-                                 for field in SLOT_FIELDS]
+                                 for field in SLOT_FIELDS] + list(HISTORY_FEATURES)
 
 
 def _wrap(angle: pl.Expr) -> pl.Expr:
@@ -278,6 +286,7 @@ def environment_features(ego: pl.DataFrame, scene: pl.DataFrame, *, dt: float,
         f_right_lane=pl.col("right_lane"),
         _v=lon_speed,
     )
+    ego = _history(ego, scene, lon_speed, dt)
     near = _neighbours(ego, scene, lon_speed, neighbour_radius)
     for slot, _, ahead in SLOTS:
         gap, nv = near[slot]
@@ -305,6 +314,50 @@ def environment_features(ego: pl.DataFrame, scene: pl.DataFrame, *, dt: float,
         [pl.col(n).cast(pl.Float64).fill_nan(0.0).fill_null(0.0) for n in names])
     return ego
 
+
+
+def _history(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, dt: float
+             ) -> pl.DataFrame:
+    """The recent past and the speeds of the lanes (`HISTORY_FEATURES`), all causal.
+
+    `f_lateral_shift_1s`: change of the lateral road position `d` over the last
+    `HISTORY_SPAN` (m, + left; since the segment start when it is younger; `d` does not jump
+    when the lane index does); `f_offset_toward_edge`: |lane offset| (m) — how far the
+    vehicle has drifted off its lane centre; `f_speed_change_1s` (m/s); `f_speed_deficit`:
+    the running maximum of the ego's speed over the last `DESIRED_SPAN` minus its speed (m/s);
+    `f_lane_speed_rel`: the mean longitudinal speed of every agent in the ego's lane at this
+    step minus the ego's (m/s); `f_left_lane_gain` / `f_right_lane_gain`: the mean speed of
+    the lane beside minus that of the ego's lane (0 where no one drives beside).
+    """
+    n = max(1, round(HISTORY_SPAN / dt))
+    w = max(1, round(DESIRED_SPAN / dt))
+    first = pl.col("d").first().over("seg")
+    d_back = pl.coalesce(pl.col("d").shift(n).over("seg"), first)
+    v_back = pl.coalesce(pl.col("speed").shift(n).over("seg"), pl.col("speed").first().over("seg"))
+    lanes = scene.select("log_id", "k", "lane", _v=lon_speed).group_by("log_id", "k", "lane") \
+        .agg(_ls=pl.col("_v").mean())
+    side = lanes.rename({"_ls": "_side"})
+    ego = (
+        ego.with_columns(
+            f_lateral_shift_1s=pl.col("d") - d_back,
+            f_offset_toward_edge=pl.col("lane_offset").abs(),
+            f_speed_change_1s=pl.col("speed") - v_back,
+            f_speed_deficit=pl.col("speed").rolling_max(w, min_samples=1).over("seg")
+            - pl.col("speed"),
+        )
+        .join(lanes, on=["log_id", "k", "lane"], how="left", maintain_order="left")
+        .join(side.with_columns(pl.col("lane") - 1).rename({"_side": "_left"}),
+              on=["log_id", "k", "lane"], how="left", maintain_order="left")
+        .join(side.with_columns(pl.col("lane") + 1).rename({"_side": "_right"}),
+              on=["log_id", "k", "lane"], how="left", maintain_order="left")
+        .with_columns(
+            f_lane_speed_rel=pl.coalesce(pl.col("_ls") - pl.col("_v"), pl.lit(0.0)),
+            f_left_lane_gain=pl.coalesce(pl.col("_left") - pl.col("_ls"), pl.lit(0.0)),
+            f_right_lane_gain=pl.coalesce(pl.col("_right") - pl.col("_ls"), pl.lit(0.0)),
+        )
+        .drop("_ls", "_left", "_right")
+    )
+    return ego
 
 
 def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radius: float

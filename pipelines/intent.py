@@ -91,7 +91,8 @@ class IntentModel:
 
     def __init__(self, *, classifier: str, params: dict[str, Any], features: list[str],
                  pooled: Any, drivers: dict[str, Any] | None = None, dt: float = 0.1,
-                 alarm_threshold: float = 0.0, alarm_hold: int = 1, alarm_release: int = 0):
+                 alarm_threshold: float = 0.0, alarm_hold: int = 1, alarm_release: int = 0,
+                 decision_threshold: float = 0.0, detector: Any = None):
         self.classifier = classifier
         self.params = params
         self.features = list(features)
@@ -101,6 +102,10 @@ class IntentModel:
         self.alarm_threshold = alarm_threshold
         self.alarm_hold = alarm_hold
         self.alarm_release = alarm_release
+        #: a window is `lane_change` when its score exceeds this (tuned out-of-fold on train)
+        self.decision_threshold = decision_threshold
+        #: the step classifier of the online detector (None: the window classifier)
+        self.detector = detector
 
     def _matrix(self, df: pl.DataFrame, source: str = "<windows>") -> np.ndarray:
         missing = [c for c in self.features if c not in df.columns]
@@ -116,12 +121,13 @@ class IntentModel:
         return X
 
     def decision(self, df: pl.DataFrame, *, per_driver: bool = True) -> np.ndarray:
-        """A score per row, larger meaning `lane_change`; its sign gives the prediction."""
+        """A score per row, larger meaning `lane_change`; above `decision_threshold` it is
+        predicted `lane_change`."""
         return self._apply(_score, df, per_driver)
 
     def predict(self, windows: pl.DataFrame, *, per_driver: bool = True) -> np.ndarray:
         """The predicted mode (`lane_keep` / `lane_change`) of each row of `windows`."""
-        pred = self._apply(_predict, windows, per_driver)
+        pred = self.decision(windows, per_driver=per_driver) > self.decision_threshold
         return np.asarray(CLASSES, dtype=object)[pred.astype(int)].astype(str)
 
     def _apply(self, fn, df: pl.DataFrame, per_driver: bool) -> np.ndarray:
@@ -144,9 +150,15 @@ class IntentModel:
         tuned out-of-fold on the train split (docs/intent.md).
         """
         if score is None:
-            score = self.decision(steps)
+            score = self.step_scores(steps)
         return detector_alarms(score, steps["seg"].to_numpy(), self.alarm_threshold,
                                self.alarm_hold, self.alarm_release)
+
+    def step_scores(self, steps: pl.DataFrame) -> np.ndarray:
+        """The detector's score of each time step: its step classifier when it has one."""
+        if self.detector is None:
+            return self.decision(steps)
+        return _score(self.detector, self._matrix(steps, "<steps>"))
 
     # -- persistence ------------------------------------------------------------------------
 
@@ -168,6 +180,11 @@ class IntentModel:
             name = f"driver-{i:03d}.skops"
             contracts.write_bytes_atomic(sio.dumps(est), out / name)
             driver_files[driver] = name
+        detector = {"threshold": self.alarm_threshold, "hold_steps": self.alarm_hold,
+                    "release_steps": self.alarm_release}
+        if self.detector is not None:
+            detector["estimator"] = "detector.skops"
+            contracts.write_bytes_atomic(sio.dumps(self.detector), out / "detector.skops")
         if metrics is not None:
             contracts.write_parquet_atomic(metrics, out / "metrics.parquet")
         if summary is not None:
@@ -183,8 +200,8 @@ class IntentModel:
             "features": self.features,
             "classes": list(CLASSES),
             "dt": self.dt,
-            "detector": {"threshold": self.alarm_threshold, "hold_steps": self.alarm_hold,
-                         "release_steps": self.alarm_release},
+            "decision_threshold": self.decision_threshold,
+            "detector": detector,
             "pooled": files["pooled"],
             "drivers": driver_files,
             "trusted_types": TRUSTED_TYPES,
@@ -241,7 +258,10 @@ def load_model(model_dir: str | Path) -> IntentModel:
                            dt=float(doc.get("dt", 0.1)),
                            alarm_threshold=float(detector.get("threshold", 0.0)),
                            alarm_hold=int(detector.get("hold_steps", 1)),
-                           alarm_release=int(detector.get("release_steps", 0)))
+                           alarm_release=int(detector.get("release_steps", 0)),
+                           decision_threshold=float(doc.get("decision_threshold", 0.0)),
+                           detector=one(detector["estimator"]) if detector.get("estimator")
+                           else None)
     except KeyError as exc:
         raise InputError(f"model.json lacks key {exc}", file=meta_path) from None
 
@@ -250,10 +270,6 @@ def _score(est: Any, X: np.ndarray) -> np.ndarray:
     if hasattr(est, "decision_function"):
         return np.asarray(est.decision_function(X), dtype=float)
     return np.asarray(est.predict_proba(X)[:, 1], dtype=float) - 0.5
-
-
-def _predict(est: Any, X: np.ndarray) -> np.ndarray:
-    return np.asarray(est.predict(X)).astype(int)
 
 
 def _jsonable(value: Any) -> Any:
@@ -296,6 +312,7 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
 
 def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
            early_tolerance, detector_min_lead, max_tuning_steps, segment_settings):
+    detector_motion_lead = defaults()["train"]["detector_motion_lead"]
 
     started = time.perf_counter()
     conf = defaults()["train"]
@@ -375,13 +392,37 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     model = IntentModel(classifier=chosen, params=params, features=features, pooled=pooled,
                         drivers=drivers, dt=float(windows["dt"][0]))
 
+    # the window boundary: the threshold with the best out-of-fold accuracy on the train
+    # split at its own class prior (the subsampled lane_keep windows weigh for all of them)
+    tick = time.perf_counter()
+    oof_w = _out_of_fold_windows(families[chosen][0], params, X_train[fit_rows],
+                                 y_train[fit_rows], groups[fit_rows], cv_folds, seed)
+    model.decision_threshold, window_tuning = _tune_boundary(
+        oof_w, y_train[fit_rows], weight_keep=(y_train == 0).sum()
+        / max(1, (y_train[fit_rows] == 0).sum()))
+    timings["boundary_tuning"] = round(time.perf_counter() - tick, 3)
+    log.info("intent: window boundary %.3f (train out-of-fold: %s)", model.decision_threshold,
+             window_tuning)
+
     steps_test = None
     tick = time.perf_counter()
     if steps is not None:
         steps_train, steps_test = steps
-        oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
-                                  y_train[fit_rows], groups[fit_rows], steps_train, cv_folds,
-                                  seed)
+        # the detector's own classifier, fitted on time steps (a change from shortly before
+        # its crossing to its end vs lane keeping), so it reads the motion of a change under
+        # way and not only the scene at its start
+        sample, ys = _step_sample(steps_train, max_train_samples, seed, detector_motion_lead)
+        Xs = steps_train.rows[sample].select(features).to_numpy()
+        gs = np.asarray(split_groups(steps_train.rows[sample], "driver").to_list(),
+                        dtype=object)
+        if 0 < ys.sum() < len(ys):
+            oof = _out_of_fold_scores(families[chosen][0], params, features, Xs, ys, gs,
+                                      steps_train, cv_folds, seed)
+            model.detector = fit_model(families[chosen][0], params, Xs, ys)
+        else:
+            oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
+                                      y_train[fit_rows], groups[fit_rows], steps_train,
+                                      cv_folds, seed)
         model.alarm_threshold, model.alarm_hold, model.alarm_release, tuning = _tune_detector(
             oof, steps_train, detector_min_lead)
         timings["detector_tuning"] = round(time.perf_counter() - tick, 3)
@@ -399,7 +440,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         if steps_test is None:
             row.update(_Steps.empty())
         else:
-            score = model.decision(steps_test.rows, per_driver=use_drivers)
+            score = (model.step_scores(steps_test.rows) if model.detector is not None
+                     else model.decision(steps_test.rows, per_driver=use_drivers))
             row.update(steps_test.evaluate(model.alarms(steps_test.rows, score)))
             raw = steps_test.evaluate(score > 0)
             row.update({"raw_" + k: raw[k] for k in ("lead_time_median",
@@ -412,7 +454,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     summary = {
         "classifier": chosen, "params": params, "features": features,
         "per_driver_models": sorted(drivers), "cv_folds": cv_folds,
-        "cv_samples": len(fit_rows), "cv": cv_results, "detector_tuning": tuning,
+        "cv_samples": len(fit_rows), "cv": cv_results, "window_boundary": window_tuning,
+        "detector_tuning": tuning,
         "metrics": {r["predictor"]: {k: v for k, v in r.items() if k != "predictor"}
                     for r in rows},
         "timings": timings,
@@ -429,6 +472,76 @@ def _subsample(y: np.ndarray, cap: int, seed: int) -> np.ndarray:
     if len(keep) > room:
         keep = np.sort(np.random.default_rng(seed).choice(keep, size=room, replace=False))
     return np.sort(np.concatenate([change, keep]))
+
+
+def _step_sample(steps: "_Steps", cap: int, seed: int, motion_lead: float) -> tuple[
+        np.ndarray, np.ndarray]:
+    """Seeded rows of the train steps to fit the detector on, and their labels.
+
+    Positives are the steps of each signalled change from `motion_lead` seconds before its
+    crossing to its end (what a detector can see: the car moving towards the line), negatives
+    the `lane_keep` steps; the earlier steps after the blinker onset (the scene alone) and the
+    excluded ones are left out. Up to `cap` of each, drawn by `seed`."""
+    rng = np.random.default_rng(seed)
+    mark = np.zeros(steps.n + 1, dtype=np.int64)
+    ok = ~(np.isnan(steps.cross.astype(float)) | np.isnan(steps.hi.astype(float)))
+    back = round(motion_lead / steps.dt)
+    for c, h in zip(steps.cross[ok].astype(np.int64), steps.hi[ok].astype(np.int64)):
+        lo = c
+        while lo > 0 and c - lo < back and steps.seg[lo - 1] == steps.seg[c]:
+            lo -= 1
+        mark[lo] += 1
+        mark[h + 1] -= 1
+    pos = (np.cumsum(mark)[:-1] > 0) & (steps.state == "lane_change")
+    out = []
+    for rows in (np.flatnonzero(pos), np.flatnonzero(steps.state == "lane_keep")):
+        if len(rows) > cap:
+            rows = rng.choice(rows, size=cap, replace=False)
+        out.append(rows)
+    rows = np.sort(np.concatenate(out))
+    return rows, pos[rows].astype(int)
+
+
+def _out_of_fold_windows(est, params, X, y, groups, folds, seed) -> np.ndarray:
+    """Decision scores of the train windows, each from a model that never saw its driver."""
+    from sklearn.model_selection import StratifiedGroupKFold
+
+    scores = np.zeros(len(y))
+    if len(set(groups.tolist())) < 2:
+        return _score(fit_model(est, params, X, y), X)
+    cv = StratifiedGroupKFold(n_splits=max(2, min(folds, len(set(groups.tolist())))),
+                              shuffle=True, random_state=seed)
+    for fit_idx, held_idx in cv.split(X, y, groups):
+        if len(set(y[fit_idx].tolist())) < 2:
+            continue
+        scores[held_idx] = _score(fit_model(est, params, X[fit_idx], y[fit_idx]), X[held_idx])
+    return scores
+
+
+def _tune_boundary(score: np.ndarray, y: np.ndarray, weight_keep: float
+                   ) -> tuple[float, dict[str, Any]]:
+    """The threshold of best weighted accuracy over out-of-fold scores (lane_keep rows weigh
+    `weight_keep`, undoing their subsampling), by an exact sweep over every cut between
+    distinct scores; ties go to the threshold nearest 0."""
+    y = np.asarray(y) == 1
+    w = np.where(y, 1.0, float(weight_keep))
+    cuts = np.unique(score)                      # `score > cut` is one candidate rule each
+    cuts = np.concatenate([[cuts[0] - 1.0], cuts]) if len(cuts) else np.array([0.0])
+    order = np.argsort(score, kind="stable")
+    s_sorted = score[order]
+    # weight of positives / negatives at or below each cut
+    below = np.searchsorted(s_sorted, cuts, side="right")
+    cum_pos = np.concatenate([[0.0], np.cumsum(np.where(y[order], w[order], 0.0))])
+    cum_neg = np.concatenate([[0.0], np.cumsum(np.where(y[order], 0.0, w[order]))])
+    pos, neg = cum_pos[-1], cum_neg[-1]
+    correct = (pos - cum_pos[below]) + cum_neg[below]
+    acc = correct / w.sum()
+    best = np.flatnonzero(acc >= acc.max() - 1e-12)
+    i = int(best[np.argmin(np.abs(cuts[best]))])
+    tpr = (pos - cum_pos[below[i]]) / pos if pos else 0.0
+    tnr = cum_neg[below[i]] / neg if neg else 0.0
+    return float(cuts[i]), {"accuracy": round(float(acc[i]), 4),
+                            "balanced_accuracy": round(float(0.5 * (tpr + tnr)), 4)}
 
 
 def _weights(est, y: np.ndarray) -> dict[str, np.ndarray]:
@@ -638,21 +751,26 @@ def _out_of_fold_scores(est, params, features, X, y, groups, steps: _Steps, fold
     return scores
 
 
+#: the detector's candidate holds and releases (lattice steps)
+HOLDS = (1, 2, 3, 5, 8, 12)
+RELEASES = (0, 5, 10, 20)
+
+
 def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float
                    ) -> tuple[float, int, int, dict[str, Any]]:
     """Threshold and hold with the fewest false alarms whose median lead is at least `min_lead`.
 
     Candidates: thresholds at high quantiles of the lane-keeping scores (and 0, the
-    classifier's own boundary), holds of 1 to 5 steps, releases of 0 to 10 steps. When no candidate reaches `min_lead`
+    classifier's own boundary), holds `HOLDS`, releases `RELEASES`. When no candidate reaches `min_lead`
     the one with the longest median lead wins (fewest false alarms among equals).
     """
     keep = score[steps.state == "lane_keep"]
     if not len(keep) or steps.keep_minutes == 0:
         return 0.0, 1, 0, {"reason": "no lane keeping steps to tune on"}
-    qs = (0.9, 0.95, 0.98, 0.99, 0.995, 0.998, 0.999)
+    qs = (0.9, 0.95, 0.98, 0.99, 0.995, 0.998, 0.999, 0.9995, 0.9998, 0.9999)
     thresholds = sorted({0.0, *(float(np.quantile(keep, q)) for q in qs)})
     best = None
-    for th, hold, release in itertools.product(thresholds, (1, 2, 3, 5), (0, 5, 10)):
+    for th, hold, release in itertools.product(thresholds, HOLDS, RELEASES):
         res = steps.evaluate(steps.alarms(score, th, hold, release))
         fa = res["false_alarms_per_minute"] or 0.0
         lead = res["lead_time_median"]

@@ -8,6 +8,8 @@ import zipfile
 import numpy as np
 import polars as pl
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from _scenes import Car, Change, Scene, frames, many
 
 from pipelines import contracts
@@ -16,6 +18,7 @@ from pipelines.intent import (
     FORMAT_VERSION,
     IntentModel,
     _Steps,
+    _tune_boundary,
     detector_alarms,
     load_model,
     train_intent,
@@ -84,7 +87,8 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
     model = trained[0]
     model.save(tmp_path / "m", metrics=trained[1], summary=trained[2])
     names = sorted(p.name for p in (tmp_path / "m").iterdir())
-    assert names == ["metrics.json", "metrics.parquet", "model.json", "pooled.skops"]
+    assert names == ["detector.skops", "metrics.json", "metrics.parquet", "model.json",
+                     "pooled.skops"]
     with zipfile.ZipFile(tmp_path / "m" / "pooled.skops") as z:
         assert "schema.json" in z.namelist()
         assert not any(n.endswith((".pkl", ".pickle")) for n in z.namelist())
@@ -93,9 +97,42 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
     loaded = load_model(tmp_path / "m")
     assert (loaded.predict(w) == model.predict(w)).all()
     np.testing.assert_array_equal(loaded.decision(w), model.decision(w))
-    assert (loaded.alarm_threshold, loaded.alarm_hold, loaded.alarm_release) == \
-        (model.alarm_threshold, model.alarm_hold, model.alarm_release)
+    assert (loaded.alarm_threshold, loaded.alarm_hold, loaded.alarm_release,
+            loaded.decision_threshold) == (model.alarm_threshold, model.alarm_hold,
+                                           model.alarm_release, model.decision_threshold)
+    steps = timeline(data[0], **OPTS).rows
+    np.testing.assert_array_equal(loaded.step_scores(steps), model.step_scores(steps))
+    assert loaded.detector is not None
     assert set(model.predict(w)) <= {"lane_keep", "lane_change"}
+
+
+def test_predict_uses_the_tuned_boundary(data, trained):
+    _, w = data
+    model = trained[0]
+    score = model.decision(w)
+    for th in (np.quantile(score, 0.3), np.quantile(score, 0.8)):
+        model_th = IntentModel(classifier=model.classifier, params=model.params,
+                               features=model.features, pooled=model.pooled,
+                               decision_threshold=float(th))
+        assert ((model_th.predict(w) == "lane_change") == (score > th)).all()
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.floats(-5, 5), st.booleans()), min_size=2, max_size=40),
+       st.floats(0.5, 20.0))
+def test_boundary_has_the_best_weighted_accuracy(rows, weight):
+    score = np.array([r[0] for r in rows])
+    y = np.array([int(r[1]) for r in rows])
+    th, info = _tune_boundary(score, y, weight)
+    w = np.where(y == 1, 1.0, weight)
+
+    def acc(t):
+        return float((w * ((score > t) == (y == 1))).sum() / w.sum())
+
+    # brute force over every cut between sorted scores (and below all)
+    cuts = np.concatenate([[score.min() - 1], np.sort(score)])
+    assert acc(th) == pytest.approx(max(acc(t) for t in cuts), abs=1e-9)
+    assert info["accuracy"] == pytest.approx(acc(th), abs=1e-4)
 
 
 def test_gradient_boosting_round_trip(tmp_path, data):
