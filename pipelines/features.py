@@ -59,7 +59,7 @@ EGO_FEATURES = ("f_speed", "f_accel", "f_lane_offset", "f_heading_rel", "f_later
 #: added later (contracts grow by columns): history, desired speed and the speeds of the lanes
 HISTORY_FEATURES = ("f_lateral_shift_1s", "f_offset_toward_edge", "f_speed_change_1s",
                     "f_speed_deficit", "f_lane_speed_rel", "f_left_lane_gain",
-                    "f_right_lane_gain")
+                    "f_right_lane_gain", "f_lateral_velocity_fit")
 
 
 def feature_names() -> list[str]:
@@ -327,13 +327,22 @@ def _history(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, dt: flo
     the running maximum of the ego's speed over the last `DESIRED_SPAN` minus its speed (m/s);
     `f_lane_speed_rel`: the mean longitudinal speed of every agent in the ego's lane at this
     step minus the ego's (m/s); `f_left_lane_gain` / `f_right_lane_gain`: the mean speed of
-    the lane beside minus that of the ego's lane (0 where no one drives beside).
+    the lane beside minus that of the ego's lane (0 where no one drives beside);
+    `f_lateral_velocity_fit`: the least-squares slope of `d` over the last `HISTORY_SPAN`
+    (m/s, + left; `f_lateral_speed` until the segment has that many steps) — position noise
+    moves it far less than a two-point difference.
     """
     n = max(1, round(HISTORY_SPAN / dt))
     w = max(1, round(DESIRED_SPAN / dt))
     first = pl.col("d").first().over("seg")
     d_back = pl.coalesce(pl.col("d").shift(n).over("seg"), first)
     v_back = pl.coalesce(pl.col("speed").shift(n).over("seg"), pl.col("speed").first().over("seg"))
+    m = n + 1
+    kf = (pl.col("k") - pl.col("k").first().over("seg")).cast(pl.Float64)  # small: no cancellation
+    mean_k = kf.rolling_mean(m).over("seg")
+    slope = ((kf * pl.col("d")).rolling_mean(m).over("seg")
+             - mean_k * pl.col("d").rolling_mean(m).over("seg")) \
+        / ((kf * kf).rolling_mean(m).over("seg") - mean_k * mean_k) / dt
     lanes = scene.select("log_id", "k", "lane", _v=lon_speed).group_by("log_id", "k", "lane") \
         .agg(_ls=pl.col("_v").mean())
     side = lanes.rename({"_ls": "_side"})
@@ -344,6 +353,7 @@ def _history(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, dt: flo
             f_speed_change_1s=pl.col("speed") - v_back,
             f_speed_deficit=pl.col("speed").rolling_max(w, min_samples=1).over("seg")
             - pl.col("speed"),
+            f_lateral_velocity_fit=pl.coalesce(slope, pl.col("f_lateral_speed")),
         )
         .join(lanes, on=["log_id", "k", "lane"], how="left", maintain_order="left")
         .join(side.with_columns(pl.col("lane") - 1).rename({"_side": "_left"}),

@@ -395,11 +395,17 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     # the window boundary: the threshold with the best out-of-fold accuracy on the train
     # split at its own class prior (the subsampled lane_keep windows weigh for all of them)
     tick = time.perf_counter()
+    boundary = conf["boundary"]
+    if boundary not in ("accuracy", "balanced"):
+        raise UsageError(f"[train] boundary must be accuracy or balanced, got {boundary!r}")
     oof_w = _out_of_fold_windows(families[chosen][0], params, X_train[fit_rows],
                                  y_train[fit_rows], groups[fit_rows], cv_folds, seed)
-    model.decision_threshold, window_tuning = _tune_boundary(
+    threshold, window_tuning = _tune_boundary(
         oof_w, y_train[fit_rows], weight_keep=(y_train == 0).sum()
-        / max(1, (y_train[fit_rows] == 0).sum()))
+        / max(1, (y_train[fit_rows] == 0).sum()),
+        fixed=0.0 if boundary == "balanced" else None)
+    model.decision_threshold = threshold
+    window_tuning["boundary"] = boundary
     timings["boundary_tuning"] = round(time.perf_counter() - tick, 3)
     log.info("intent: window boundary %.3f (train out-of-fold: %s)", model.decision_threshold,
              window_tuning)
@@ -518,11 +524,12 @@ def _out_of_fold_windows(est, params, X, y, groups, folds, seed) -> np.ndarray:
     return scores
 
 
-def _tune_boundary(score: np.ndarray, y: np.ndarray, weight_keep: float
-                   ) -> tuple[float, dict[str, Any]]:
+def _tune_boundary(score: np.ndarray, y: np.ndarray, weight_keep: float,
+                   fixed: float | None = None) -> tuple[float, dict[str, Any]]:
     """The threshold of best weighted accuracy over out-of-fold scores (lane_keep rows weigh
     `weight_keep`, undoing their subsampling), by an exact sweep over every cut between
-    distinct scores; ties go to the threshold nearest 0."""
+    distinct scores; ties go to the threshold nearest 0. With `fixed`, that threshold and its
+    out-of-fold accuracy."""
     y = np.asarray(y) == 1
     w = np.where(y, 1.0, float(weight_keep))
     cuts = np.unique(score)                      # `score > cut` is one candidate rule each
@@ -536,8 +543,15 @@ def _tune_boundary(score: np.ndarray, y: np.ndarray, weight_keep: float
     pos, neg = cum_pos[-1], cum_neg[-1]
     correct = (pos - cum_pos[below]) + cum_neg[below]
     acc = correct / w.sum()
-    best = np.flatnonzero(acc >= acc.max() - 1e-12)
-    i = int(best[np.argmin(np.abs(cuts[best]))])
+    if fixed is not None:
+        cuts = np.concatenate([cuts, [fixed]])
+        below = np.concatenate([below, [np.searchsorted(s_sorted, fixed, side="right")]])
+        correct = (pos - cum_pos[below]) + cum_neg[below]
+        acc = correct / w.sum()
+        i = len(cuts) - 1
+    else:
+        best = np.flatnonzero(acc >= acc.max() - 1e-12)
+        i = int(best[np.argmin(np.abs(cuts[best]))])
     tpr = (pos - cum_pos[below[i]]) / pos if pos else 0.0
     tnr = cum_neg[below[i]] / neg if neg else 0.0
     return float(cuts[i]), {"accuracy": round(float(acc[i]), 4),
@@ -753,7 +767,7 @@ def _out_of_fold_scores(est, params, features, X, y, groups, steps: _Steps, fold
 
 #: the detector's candidate holds and releases (lattice steps)
 HOLDS = (1, 2, 3, 5, 8, 12)
-RELEASES = (0, 5, 10, 20)
+RELEASES = (0, 5, 10, 20, 30, 50)
 
 
 def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float
