@@ -417,14 +417,23 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         # the detector's own classifier, fitted on time steps (a change from shortly before
         # its crossing to its end vs lane keeping), so it reads the motion of a change under
         # way and not only the scene at its start
+        det_family = conf["detector_classifier"]
+        if det_family == "same":
+            det_est, det_params = families[chosen][0], params
+        elif det_family in CLASSIFIERS:
+            det_est = families[det_family][0]
+            det_params = {k: v[0] for k, v in families[det_family][1][0].items()}
+        else:
+            raise UsageError(f"[train] detector_classifier must be one of "
+                             f"{', '.join(CLASSIFIERS)}, same; got {det_family!r}")
         sample, ys = _step_sample(steps_train, max_train_samples, seed, detector_motion_lead)
         Xs = steps_train.rows[sample].select(features).to_numpy()
         gs = np.asarray(split_groups(steps_train.rows[sample], "driver").to_list(),
                         dtype=object)
         if 0 < ys.sum() < len(ys):
-            oof = _out_of_fold_scores(families[chosen][0], params, features, Xs, ys, gs,
+            oof = _out_of_fold_scores(det_est, det_params, features, Xs, ys, gs,
                                       steps_train, cv_folds, seed)
-            model.detector = fit_model(families[chosen][0], params, Xs, ys)
+            model.detector = fit_model(det_est, det_params, Xs, ys)
         else:
             oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
                                       y_train[fit_rows], groups[fit_rows], steps_train,

@@ -18,6 +18,7 @@ from pipelines.intent import (
     FORMAT_VERSION,
     IntentModel,
     _Steps,
+    _step_sample,
     _tune_boundary,
     detector_alarms,
     load_model,
@@ -259,3 +260,21 @@ def test_cli_train_end_to_end(ers, tmp_path, data):
     assert len(model.predict(w)) == w.height
     proc = ers("train", tmp_path / "w", "-o", "-", expect=2)
     assert b"folder" in proc.stderr
+
+
+def test_the_detector_learns_the_motion_of_a_change():
+    steps, tl = _steps()
+    ep = tl.episodes.row(0, named=True)
+    rows, y = _step_sample(steps, cap=10_000, seed=0, motion_lead=1.5)
+    t = steps.t[rows]
+    state = steps.state[rows]
+    # positives: the change's steps from 1.5 s before its crossing to its end
+    assert y.sum() > 0
+    assert (t[y == 1] >= ep["t_cross"] - 1.5 - 1e-9).all()
+    assert (state[y == 1] == "lane_change").all()
+    # negatives: lane keeping only; the change's earlier steps (scene alone) are left out
+    assert set(state[y == 0]) == {"lane_keep"}
+    early = (steps.state == "lane_change") & (steps.t < ep["t_cross"] - 1.5 - 1e-9)
+    assert early.any() and not np.isin(np.flatnonzero(early), rows).any()
+    capped, yc = _step_sample(steps, cap=5, seed=0, motion_lead=1.5)
+    assert yc.sum() == 5 and (yc == 0).sum() == 5
