@@ -286,8 +286,16 @@ def environment_features(ego: pl.DataFrame, scene: pl.DataFrame, *, dt: float,
         f_right_lane=pl.col("right_lane"),
         _v=lon_speed,
     )
-    ego = _history(ego, scene, lon_speed, dt)
-    near = _neighbours(ego, scene, lon_speed, neighbour_radius)
+    ego = _history(ego, dt)
+    near, lane_speed = _neighbours(ego, scene, lon_speed, neighbour_radius)
+    own, left, right = (lane_speed[r] for r in (0, 1, -1))
+    ego = ego.with_columns(_own=pl.Series(own), _left=pl.Series(left),
+                           _right=pl.Series(right)).with_columns(
+        [pl.col(c).fill_nan(None) for c in ("_own", "_left", "_right")]).with_columns(
+        f_lane_speed_rel=pl.coalesce(pl.col("_own") - pl.col("_v"), pl.lit(0.0)),
+        f_left_lane_gain=pl.coalesce(pl.col("_left") - pl.col("_own"), pl.lit(0.0)),
+        f_right_lane_gain=pl.coalesce(pl.col("_right") - pl.col("_own"), pl.lit(0.0)),
+    ).drop("_own", "_left", "_right")
     for slot, _, ahead in SLOTS:
         gap, nv = near[slot]
         ego = ego.with_columns(_gap=pl.Series(gap), _nv=pl.Series(nv)).with_columns(
@@ -316,8 +324,7 @@ def environment_features(ego: pl.DataFrame, scene: pl.DataFrame, *, dt: float,
 
 
 
-def _history(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, dt: float
-             ) -> pl.DataFrame:
+def _history(ego: pl.DataFrame, dt: float) -> pl.DataFrame:
     """The recent past and the speeds of the lanes (`HISTORY_FEATURES`), all causal.
 
     `f_lateral_shift_1s`: change of the lateral road position `d` over the last
@@ -325,9 +332,8 @@ def _history(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, dt: flo
     when the lane index does); `f_offset_toward_edge`: |lane offset| (m) — how far the
     vehicle has drifted off its lane centre; `f_speed_change_1s` (m/s); `f_speed_deficit`:
     the running maximum of the ego's speed over the last `DESIRED_SPAN` minus its speed (m/s);
-    `f_lane_speed_rel`: the mean longitudinal speed of every agent in the ego's lane at this
-    step minus the ego's (m/s); `f_left_lane_gain` / `f_right_lane_gain`: the mean speed of
-    the lane beside minus that of the ego's lane (0 where no one drives beside);
+    (the lane speeds `f_lane_speed_rel`, `f_left_lane_gain`, `f_right_lane_gain` come from
+    `_neighbours`' groups);
     `f_lateral_velocity_fit`: the least-squares slope of `d` over the last `HISTORY_SPAN`
     (m/s, + left; `f_lateral_speed` until the segment has that many steps) — position noise
     moves it far less than a two-point difference.
@@ -343,37 +349,22 @@ def _history(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, dt: flo
     slope = ((kf * pl.col("d")).rolling_mean(m).over("seg")
              - mean_k * pl.col("d").rolling_mean(m).over("seg")) \
         / ((kf * kf).rolling_mean(m).over("seg") - mean_k * mean_k) / dt
-    lanes = scene.select("log_id", "k", "lane", _v=lon_speed).group_by("log_id", "k", "lane") \
-        .agg(_ls=pl.col("_v").mean())
-    side = lanes.rename({"_ls": "_side"})
-    ego = (
-        ego.with_columns(
+    return ego.with_columns(
             f_lateral_shift_1s=pl.col("d") - d_back,
             f_offset_toward_edge=pl.col("lane_offset").abs(),
             f_speed_change_1s=pl.col("speed") - v_back,
             f_speed_deficit=pl.col("speed").rolling_max(w, min_samples=1).over("seg")
             - pl.col("speed"),
             f_lateral_velocity_fit=pl.coalesce(slope, pl.col("f_lateral_speed")),
-        )
-        .join(lanes, on=["log_id", "k", "lane"], how="left", maintain_order="left")
-        .join(side.with_columns(pl.col("lane") - 1).rename({"_side": "_left"}),
-              on=["log_id", "k", "lane"], how="left", maintain_order="left")
-        .join(side.with_columns(pl.col("lane") + 1).rename({"_side": "_right"}),
-              on=["log_id", "k", "lane"], how="left", maintain_order="left")
-        .with_columns(
-            f_lane_speed_rel=pl.coalesce(pl.col("_ls") - pl.col("_v"), pl.lit(0.0)),
-            f_left_lane_gain=pl.coalesce(pl.col("_left") - pl.col("_ls"), pl.lit(0.0)),
-            f_right_lane_gain=pl.coalesce(pl.col("_right") - pl.col("_ls"), pl.lit(0.0)),
-        )
-        .drop("_ls", "_left", "_right")
     )
-    return ego
 
 
 def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radius: float
                 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per slot, the gap along the road axis to the nearest neighbour and its longitudinal
-    speed (NaN where there is none), for every `ego` row.
+    speed (NaN where there is none), for every `ego` row; and per lane beside (0 own, +1 left,
+    -1 right) the mean longitudinal speed of every agent in that lane at that step (NaN where
+    the lane is empty).
 
     Sorted search instead of a join: the scene is sorted by (log, step, lane, s), and each ego
     row looks up its place in its own lane and the lanes beside it with one `searchsorted`
@@ -382,7 +373,8 @@ def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radi
     (Euclidean); ties in `s` go to the smallest agent id.
     """
     if ego.height == 0:
-        return {slot: (np.zeros(0), np.zeros(0)) for slot, _, _ in SLOTS}
+        return ({slot: (np.zeros(0), np.zeros(0)) for slot, _, _ in SLOTS},
+                {rel: np.zeros(0) for rel in (0, 1, -1)})
     cols = ["log_id", "k", "lane", "s", "x", "y", "agent_id"]
     logs = sorted(scene["log_id"].unique().to_list())
     code = {lg: i for i, lg in enumerate(logs)}
@@ -406,11 +398,20 @@ def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radi
     x_sc, y_sc, v_sc = sc["x"].to_numpy(), sc["y"].to_numpy(), sc["_v"].to_numpy()
     s_e, x_e, y_e = ego["s"].to_numpy(), ego["x"].to_numpy(), ego["y"].to_numpy()
     n = ego.height
-    out = {}
-    for slot, rel, ahead in SLOTS:
+    # mean longitudinal speed of each (log, step, lane) group: the lane speeds
+    lane_mean = np.bincount(rank, weights=v_sc, minlength=len(uniq)) \
+        / np.maximum(np.bincount(rank, minlength=len(uniq)), 1)
+    lookups, lane_speed = {}, {}
+    for rel in (0, 1, -1):
         g = group(ego, rel)
         pos = np.clip(np.searchsorted(uniq, g), 0, max(len(uniq) - 1, 0))
         ok = (uniq[pos] == g) if len(uniq) else np.zeros(n, dtype=bool)
+        lookups[rel] = (pos, ok)
+        lane_speed[rel] = np.where(ok, lane_mean[pos] if len(uniq) else 0.0, np.nan)
+    out = {}
+    for slot, rel, ahead in SLOTS:
+        pos, ok = lookups[rel]
+        ok = ok.copy()
         q = pos * span + (s_e - s_lo)
         if ahead:
             # a car level with the ego is a lead in an adjacent lane, never in its own
@@ -426,4 +427,4 @@ def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radi
         ok &= (x_sc[i] - x_e) ** 2 + (y_sc[i] - y_e) ** 2 <= radius ** 2
         gap = np.where(ok, np.abs(s_sc[i] - s_e), np.nan)
         out[slot] = (gap, np.where(ok, v_sc[i], np.nan))
-    return out
+    return out, lane_speed
