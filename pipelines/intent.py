@@ -417,6 +417,9 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         # the detector's own classifier, fitted on time steps (a change from shortly before
         # its crossing to its end vs lane keeping), so it reads the motion of a change under
         # way and not only the scene at its start
+        mode = conf["detector"]
+        if mode not in ("auto", "window", "steps"):
+            raise UsageError(f"[train] detector must be auto, window or steps; got {mode!r}")
         det_family = conf["detector_classifier"]
         if det_family == "same":
             det_est, det_params = families[chosen][0], params
@@ -426,20 +429,41 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         else:
             raise UsageError(f"[train] detector_classifier must be one of "
                              f"{', '.join(CLASSIFIERS)}, same; got {det_family!r}")
-        sample, ys = _step_sample(steps_train, max_train_samples, seed, detector_motion_lead)
-        Xs = steps_train.rows[sample].select(features).to_numpy()
-        gs = np.asarray(split_groups(steps_train.rows[sample], "driver").to_list(),
-                        dtype=object)
-        if 0 < ys.sum() < len(ys):
-            oof = _out_of_fold_scores(det_est, det_params, features, Xs, ys, gs,
-                                      steps_train, cv_folds, seed)
-            model.detector = fit_model(det_est, det_params, Xs, ys)
-        else:
+        candidates = {}
+        if mode in ("auto", "window"):
             oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
                                       y_train[fit_rows], groups[fit_rows], steps_train,
                                       cv_folds, seed)
-        model.alarm_threshold, model.alarm_hold, model.alarm_release, tuning = _tune_detector(
-            oof, steps_train, detector_min_lead)
+            candidates["window"] = (None, _tune_detector(oof, steps_train, detector_min_lead))
+        sample, ys = _step_sample(steps_train, max_train_samples, seed, detector_motion_lead)
+        if mode in ("auto", "steps") and 0 < ys.sum() < len(ys):
+            Xs = steps_train.rows[sample].select(features).to_numpy()
+            gs = np.asarray(split_groups(steps_train.rows[sample], "driver").to_list(),
+                            dtype=object)
+            oof = _out_of_fold_scores(det_est, det_params, features, Xs, ys, gs,
+                                      steps_train, cv_folds, seed)
+            candidates["steps"] = ((det_est, det_params, Xs, ys),
+                                   _tune_detector(oof, steps_train, detector_min_lead))
+        if not candidates:      # steps asked for, but the train steps lack one class
+            oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
+                                      y_train[fit_rows], groups[fit_rows], steps_train,
+                                      cv_folds, seed)
+            candidates["window"] = (None, _tune_detector(oof, steps_train, detector_min_lead))
+
+        def rank(item):
+            info = item[1][1][3]
+            lead = info.get("lead_time_median")
+            lead = -math.inf if lead is None else lead
+            fa = info.get("false_alarms_per_minute") or 0.0
+            ok = lead >= detector_min_lead
+            return (ok, -fa if ok else lead, -fa, item[0] == "window")
+
+        source, (fit_args, tuned) = max(candidates.items(), key=rank)
+        if fit_args is not None:
+            model.detector = fit_model(*fit_args)
+        model.alarm_threshold, model.alarm_hold, model.alarm_release, tuning = tuned
+        tuning = {**tuning, "source": source,
+                  "candidates": {k: v[1][3] for k, v in candidates.items()}}
         timings["detector_tuning"] = round(time.perf_counter() - tick, 3)
         log.info("intent: detector threshold %.3f, hold %d, release %d step(s) (train "
                  "out-of-fold: %s; %.1f s)", model.alarm_threshold, model.alarm_hold,

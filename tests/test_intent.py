@@ -88,8 +88,11 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
     model = trained[0]
     model.save(tmp_path / "m", metrics=trained[1], summary=trained[2])
     names = sorted(p.name for p in (tmp_path / "m").iterdir())
-    assert names == ["detector.skops", "metrics.json", "metrics.parquet", "model.json",
-                     "pooled.skops"]
+    expected = ["metrics.json", "metrics.parquet", "model.json", "pooled.skops"]
+    if model.detector is not None:
+        expected = ["detector.skops", *expected]
+    assert names == expected
+    assert trained[2]["detector_tuning"]["source"] == ("steps" if model.detector else "window")
     with zipfile.ZipFile(tmp_path / "m" / "pooled.skops") as z:
         assert "schema.json" in z.namelist()
         assert not any(n.endswith((".pkl", ".pickle")) for n in z.namelist())
@@ -103,7 +106,7 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
                                            model.alarm_release, model.decision_threshold)
     steps = timeline(data[0], **OPTS).rows
     np.testing.assert_array_equal(loaded.step_scores(steps), model.step_scores(steps))
-    assert loaded.detector is not None
+    assert (loaded.detector is None) == (model.detector is None)
     assert set(model.predict(w)) <= {"lane_keep", "lane_change"}
 
 
