@@ -340,23 +340,38 @@ def _history(ego: pl.DataFrame, dt: float) -> pl.DataFrame:
     """
     n = max(1, round(HISTORY_SPAN / dt))
     w = max(1, round(DESIRED_SPAN / dt))
-    first = pl.col("d").first().over("seg")
-    d_back = pl.coalesce(pl.col("d").shift(n).over("seg"), first)
-    v_back = pl.coalesce(pl.col("speed").shift(n).over("seg"), pl.col("speed").first().over("seg"))
+    # numpy on the rows in (seg, k) order, consecutive steps within a segment: one pass each
+    # instead of a window expression per segment
+    seg = ego["seg"].to_numpy()
+    rows = np.arange(len(seg))
+    start = np.maximum.accumulate(np.where(np.r_[True, seg[1:] != seg[:-1]], rows, 0)) \
+        if len(seg) else rows
+    age = rows - start
+    back = np.maximum(rows - n, start)
+    d = ego["d"].to_numpy().astype(float)
+    v = ego["speed"].to_numpy().astype(float)
     m = n + 1
-    kf = (pl.col("k") - pl.col("k").first().over("seg")).cast(pl.Float64)  # small: no cancellation
-    mean_k = kf.rolling_mean(m).over("seg")
-    slope = ((kf * pl.col("d")).rolling_mean(m).over("seg")
-             - mean_k * pl.col("d").rolling_mean(m).over("seg")) \
-        / ((kf * kf).rolling_mean(m).over("seg") - mean_k * mean_k) / dt
+    c = (m - 1) / 2.0
+    num = np.zeros(len(seg))
+    for lag in range(m):
+        num += (c - lag) * d[np.maximum(rows - lag, 0)]
+    slope = num / (m * (m * m - 1) / 12.0) / dt
+    full = age >= m - 1
+    # running maximum over the last w steps: the plain rolling maximum where the window lies
+    # inside the segment, the maximum since the segment start where it does not
+    roll = pl.Series(v).rolling_max(w, min_samples=1).to_numpy() if len(v) else v
+    offset = np.cumsum(np.r_[False, seg[1:] != seg[:-1]]) * (np.abs(v).max() * 2 + 1.0 if len(v) else 0)
+    since = np.maximum.accumulate(v + offset) - offset if len(v) else v
+    vmax = np.where(age >= w - 1, roll, since)
     return ego.with_columns(
-            f_lateral_shift_1s=pl.col("d") - d_back,
-            f_offset_toward_edge=pl.col("lane_offset").abs(),
-            f_speed_change_1s=pl.col("speed") - v_back,
-            f_speed_deficit=pl.col("speed").rolling_max(w, min_samples=1).over("seg")
-            - pl.col("speed"),
-            f_lateral_velocity_fit=pl.coalesce(slope, pl.col("f_lateral_speed")),
-    )
+        f_lateral_shift_1s=pl.Series(d - d[back]),
+        f_offset_toward_edge=pl.col("lane_offset").abs(),
+        f_speed_change_1s=pl.Series(v - v[back]),
+        f_speed_deficit=pl.Series(vmax - v),
+        _fit=pl.Series(slope), _full=pl.Series(full),
+    ).with_columns(
+        f_lateral_velocity_fit=pl.when("_full").then("_fit").otherwise("f_lateral_speed"),
+    ).drop("_fit", "_full")
 
 
 def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radius: float
