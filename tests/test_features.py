@@ -144,3 +144,34 @@ def test_neighbour_slots_match_a_brute_force_search(cars, start_lane):
             assert row[f"f_{slot}_present"] == (1.0 if near else 0.0), (slot, row["k"])
             if near:
                 assert row[f"f_{slot}_gap"] == pytest.approx(best[0], abs=1e-6)
+
+
+def test_history_features_against_brute_force():
+    """Least-squares lateral velocity, 1 s shifts, speed deficit and lane speeds, recomputed
+    row by row from the timeline's own positions and speeds."""
+    s = Scene(duration=20, speed=18.0, changes=[Change(6, 1)],
+              cars=[Car("slow", 30.0, 0, 12.0), Car("a", -10.0, 1, 24.0),
+                    Car("b", 60.0, 1, 20.0)])
+    df = frames(s).with_columns(speed=pl.col("speed") + 2.0 * (pl.col("t") / 7.0).sin())
+    rows = timeline(df, **OPTS).rows.sort("seg", "k")
+    dt = OPTS["dt"]
+    n = round(1.0 / dt)
+    w = round(10.0 / dt)
+    d, v = rows["d"].to_numpy(), rows["speed"].to_numpy()
+    fit, shift = rows["f_lateral_velocity_fit"].to_numpy(), rows["f_lateral_shift_1s"].to_numpy()
+    deficit = rows["f_speed_deficit"].to_numpy()
+    for i in range(len(rows)):
+        if i >= n:
+            t = np.arange(n + 1) * dt
+            assert fit[i] == pytest.approx(np.polyfit(t, d[i - n:i + 1], 1)[0], abs=1e-9)
+        assert shift[i] == pytest.approx(d[i] - d[max(0, i - n)], abs=1e-12)
+        assert deficit[i] == pytest.approx(v[max(0, i - w + 1):i + 1].max() - v[i], abs=1e-12)
+    # the lane speeds, before the change: lane 0 holds the ego and "slow" (12 m/s), lane 1
+    # "a" (24) and "b" (20), every speed column shifted by the same wave; no lane to the right
+    r = rows.filter(pl.col("k") == 20).row(0, named=True)
+    wave = r["f_speed"] - 18.0
+    own = (r["f_speed"] + 12.0 + wave) / 2
+    assert r["f_lane_speed_rel"] == pytest.approx(own - r["f_speed"], abs=0.05)
+    assert r["f_left_lane_gain"] == pytest.approx(22.0 + wave - own, abs=0.05)
+    assert r["f_right_lane_gain"] == 0.0
+    assert r["f_offset_toward_edge"] == pytest.approx(abs(r["f_lane_offset"]))
