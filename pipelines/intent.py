@@ -290,7 +290,10 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
                  classifier: str = "auto", cv_folds: int = 5, seed: int = 0,
                  per_driver: bool = False, max_train_samples: int | None = None,
                  early_tolerance: float | None = None, detector_min_lead: float | None = None,
-                 max_tuning_steps: int | None = None, segment_settings: dict[str, Any] | None = None
+                 max_tuning_steps: int | None = None, segment_settings: dict[str, Any] | None = None,
+                 boundary: str | None = None, detector: str | None = None,
+                 detector_classifier: str | None = None,
+                 detector_motion_lead: float | None = None
                  ) -> tuple[IntentModel, pl.DataFrame, dict[str, Any]]:
     """Fit theta on the train split, score it on the test split; see the module docstring.
 
@@ -307,15 +310,21 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
         return _train(windows, frames=frames, classifier=classifier, cv_folds=cv_folds,
                       seed=seed, per_driver=per_driver, max_train_samples=max_train_samples,
                       early_tolerance=early_tolerance, detector_min_lead=detector_min_lead,
-                      max_tuning_steps=max_tuning_steps, segment_settings=segment_settings)
+                      max_tuning_steps=max_tuning_steps, segment_settings=segment_settings,
+                      boundary=boundary, detector=detector,
+                      detector_classifier=detector_classifier,
+                      detector_motion_lead=detector_motion_lead)
 
 
 def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
-           early_tolerance, detector_min_lead, max_tuning_steps, segment_settings):
-    detector_motion_lead = defaults()["train"]["detector_motion_lead"]
+           early_tolerance, detector_min_lead, max_tuning_steps, segment_settings, boundary,
+           detector, detector_classifier, detector_motion_lead):
+    conf = {**defaults()["train"], **{k: v for k, v in dict(
+        boundary=boundary, detector=detector, detector_classifier=detector_classifier,
+        detector_motion_lead=detector_motion_lead).items() if v is not None}}
+    detector_motion_lead = conf["detector_motion_lead"]
 
     started = time.perf_counter()
-    conf = defaults()["train"]
     if max_train_samples is None:
         max_train_samples = conf["max_train_samples"]
     early_tolerance = conf["early_tolerance"] if early_tolerance is None else early_tolerance
