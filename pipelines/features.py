@@ -360,7 +360,8 @@ def _history(ego: pl.DataFrame, dt: float) -> pl.DataFrame:
     # running maximum over the last w steps: the plain rolling maximum where the window lies
     # inside the segment, the maximum since the segment start where it does not
     roll = pl.Series(v).rolling_max(w, min_samples=1).to_numpy() if len(v) else v
-    offset = np.cumsum(np.r_[False, seg[1:] != seg[:-1]]) * (np.abs(v).max() * 2 + 1.0 if len(v) else 0)
+    lift = np.abs(v).max() * 2 + 1.0 if len(v) else 0.0     # each segment above the last
+    offset = np.cumsum(np.r_[False, seg[1:] != seg[:-1]]) * lift
     since = np.maximum.accumulate(v + offset) - offset if len(v) else v
     vmax = np.where(age >= w - 1, roll, since)
     return ego.with_columns(

@@ -290,7 +290,8 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
                  classifier: str = "auto", cv_folds: int = 5, seed: int = 0,
                  per_driver: bool = False, max_train_samples: int | None = None,
                  early_tolerance: float | None = None, detector_min_lead: float | None = None,
-                 max_tuning_steps: int | None = None, segment_settings: dict[str, Any] | None = None,
+                 max_tuning_steps: int | None = None,
+                 segment_settings: dict[str, Any] | None = None,
                  boundary: str | None = None, detector: str | None = None,
                  detector_classifier: str | None = None,
                  detector_motion_lead: float | None = None
@@ -817,8 +818,9 @@ def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float
     """Threshold and hold with the fewest false alarms whose median lead is at least `min_lead`.
 
     Candidates: thresholds at high quantiles of the lane-keeping scores (and 0, the
-    classifier's own boundary), holds `HOLDS`, releases `RELEASES`. When no candidate reaches `min_lead`
-    the one with the longest median lead wins (fewest false alarms among equals).
+    classifier's own boundary), holds `HOLDS`, releases `RELEASES`. When no candidate
+    reaches `min_lead` the one with the longest median lead wins (fewest false alarms among
+    equals).
     """
     keep = score[steps.state == "lane_keep"]
     if not len(keep) or steps.keep_minutes == 0:
