@@ -144,6 +144,9 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "traffic_formats": ("sim-csv", "ngsim", "highd"),
     "aborted": ("exclude", "lane_change"),
     "frame": ("auto", "road", "heading"),
+    "boundary": ("balanced", "accuracy"),
+    "detector": ("window", "steps", "auto"),
+    "detector_classifier": ("svm", "logreg", "gbm", "same"),
 }
 #: sizes in MB are real numbers even where the default is a whole one (`stream_mb = 0.01`)
 _REAL_SUFFIX = "_mb"

@@ -50,14 +50,22 @@ SLOTS = (
     ("right_rear", -1, False),
 )
 SLOT_FIELDS = ("present", "gap", "rel_speed", "headway", "ttc")
+#: span (s) of the recent-history features (lateral displacement, speed change)
+HISTORY_SPAN = 1.0
+#: span (s) of the running maximum of the ego's speed, a causal proxy of its desired speed
+DESIRED_SPAN = 10.0
 EGO_FEATURES = ("f_speed", "f_accel", "f_lane_offset", "f_heading_rel", "f_lateral_speed",
                 "f_left_lane", "f_right_lane")
+#: added later (contracts grow by columns): history, desired speed and the speeds of the lanes
+HISTORY_FEATURES = ("f_lateral_shift_1s", "f_offset_toward_edge", "f_speed_change_1s",
+                    "f_speed_deficit", "f_lane_speed_rel", "f_left_lane_gain",
+                    "f_right_lane_gain", "f_lateral_velocity_fit")
 
 
 def feature_names() -> list[str]:
     """Every `f_*` column `environment_features` adds, in a fixed order."""
     return list(EGO_FEATURES) + [f"f_{slot}_{field}" for slot, _, _ in SLOTS
-                                 for field in SLOT_FIELDS]
+                                 for field in SLOT_FIELDS] + list(HISTORY_FEATURES)
 
 
 def _wrap(angle: pl.Expr) -> pl.Expr:
@@ -278,7 +286,16 @@ def environment_features(ego: pl.DataFrame, scene: pl.DataFrame, *, dt: float,
         f_right_lane=pl.col("right_lane"),
         _v=lon_speed,
     )
-    near = _neighbours(ego, scene, lon_speed, neighbour_radius)
+    ego = _history(ego, dt)
+    near, lane_speed = _neighbours(ego, scene, lon_speed, neighbour_radius)
+    own, left, right = (lane_speed[r] for r in (0, 1, -1))
+    ego = ego.with_columns(_own=pl.Series(own), _left=pl.Series(left),
+                           _right=pl.Series(right)).with_columns(
+        [pl.col(c).fill_nan(None) for c in ("_own", "_left", "_right")]).with_columns(
+        f_lane_speed_rel=pl.coalesce(pl.col("_own") - pl.col("_v"), pl.lit(0.0)),
+        f_left_lane_gain=pl.coalesce(pl.col("_left") - pl.col("_own"), pl.lit(0.0)),
+        f_right_lane_gain=pl.coalesce(pl.col("_right") - pl.col("_own"), pl.lit(0.0)),
+    ).drop("_own", "_left", "_right")
     for slot, _, ahead in SLOTS:
         gap, nv = near[slot]
         ego = ego.with_columns(_gap=pl.Series(gap), _nv=pl.Series(nv)).with_columns(
@@ -307,10 +324,63 @@ def environment_features(ego: pl.DataFrame, scene: pl.DataFrame, *, dt: float,
 
 
 
+def _history(ego: pl.DataFrame, dt: float) -> pl.DataFrame:
+    """The recent past and the speeds of the lanes (`HISTORY_FEATURES`), all causal.
+
+    `f_lateral_shift_1s`: change of the lateral road position `d` over the last
+    `HISTORY_SPAN` (m, + left; since the segment start when it is younger; `d` does not jump
+    when the lane index does); `f_offset_toward_edge`: |lane offset| (m) — how far the
+    vehicle has drifted off its lane centre; `f_speed_change_1s` (m/s); `f_speed_deficit`:
+    the running maximum of the ego's speed over the last `DESIRED_SPAN` minus its speed (m/s);
+    (the lane speeds `f_lane_speed_rel`, `f_left_lane_gain`, `f_right_lane_gain` come from
+    `_neighbours`' groups);
+    `f_lateral_velocity_fit`: the least-squares slope of `d` over the last `HISTORY_SPAN`
+    (m/s, + left; `f_lateral_speed` until the segment has that many steps) — position noise
+    moves it far less than a two-point difference.
+    """
+    n = max(1, round(HISTORY_SPAN / dt))
+    w = max(1, round(DESIRED_SPAN / dt))
+    # numpy on the rows in (seg, k) order, consecutive steps within a segment: one pass each
+    # instead of a window expression per segment
+    seg = ego["seg"].to_numpy()
+    rows = np.arange(len(seg))
+    start = np.maximum.accumulate(np.where(np.r_[True, seg[1:] != seg[:-1]], rows, 0)) \
+        if len(seg) else rows
+    age = rows - start
+    back = np.maximum(rows - n, start)
+    d = ego["d"].to_numpy().astype(float)
+    v = ego["speed"].to_numpy().astype(float)
+    m = n + 1
+    c = (m - 1) / 2.0
+    num = np.zeros(len(seg))
+    for lag in range(m):
+        num += (c - lag) * d[np.maximum(rows - lag, 0)]
+    slope = num / (m * (m * m - 1) / 12.0) / dt
+    full = age >= m - 1
+    # running maximum over the last w steps: the plain rolling maximum where the window lies
+    # inside the segment, the maximum since the segment start where it does not
+    roll = pl.Series(v).rolling_max(w, min_samples=1).to_numpy() if len(v) else v
+    lift = np.abs(v).max() * 2 + 1.0 if len(v) else 0.0     # each segment above the last
+    offset = np.cumsum(np.r_[False, seg[1:] != seg[:-1]]) * lift
+    since = np.maximum.accumulate(v + offset) - offset if len(v) else v
+    vmax = np.where(age >= w - 1, roll, since)
+    return ego.with_columns(
+        f_lateral_shift_1s=pl.Series(d - d[back]),
+        f_offset_toward_edge=pl.col("lane_offset").abs(),
+        f_speed_change_1s=pl.Series(v - v[back]),
+        f_speed_deficit=pl.Series(vmax - v),
+        _fit=pl.Series(slope), _full=pl.Series(full),
+    ).with_columns(
+        f_lateral_velocity_fit=pl.when("_full").then("_fit").otherwise("f_lateral_speed"),
+    ).drop("_fit", "_full")
+
+
 def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radius: float
                 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per slot, the gap along the road axis to the nearest neighbour and its longitudinal
-    speed (NaN where there is none), for every `ego` row.
+    speed (NaN where there is none), for every `ego` row; and per lane beside (0 own, +1 left,
+    -1 right) the mean longitudinal speed of every agent in that lane at that step (NaN where
+    the lane is empty).
 
     Sorted search instead of a join: the scene is sorted by (log, step, lane, s), and each ego
     row looks up its place in its own lane and the lanes beside it with one `searchsorted`
@@ -319,7 +389,8 @@ def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radi
     (Euclidean); ties in `s` go to the smallest agent id.
     """
     if ego.height == 0:
-        return {slot: (np.zeros(0), np.zeros(0)) for slot, _, _ in SLOTS}
+        return ({slot: (np.zeros(0), np.zeros(0)) for slot, _, _ in SLOTS},
+                {rel: np.zeros(0) for rel in (0, 1, -1)})
     cols = ["log_id", "k", "lane", "s", "x", "y", "agent_id"]
     logs = sorted(scene["log_id"].unique().to_list())
     code = {lg: i for i, lg in enumerate(logs)}
@@ -343,11 +414,20 @@ def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radi
     x_sc, y_sc, v_sc = sc["x"].to_numpy(), sc["y"].to_numpy(), sc["_v"].to_numpy()
     s_e, x_e, y_e = ego["s"].to_numpy(), ego["x"].to_numpy(), ego["y"].to_numpy()
     n = ego.height
-    out = {}
-    for slot, rel, ahead in SLOTS:
+    # mean longitudinal speed of each (log, step, lane) group: the lane speeds
+    lane_mean = np.bincount(rank, weights=v_sc, minlength=len(uniq)) \
+        / np.maximum(np.bincount(rank, minlength=len(uniq)), 1)
+    lookups, lane_speed = {}, {}
+    for rel in (0, 1, -1):
         g = group(ego, rel)
         pos = np.clip(np.searchsorted(uniq, g), 0, max(len(uniq) - 1, 0))
         ok = (uniq[pos] == g) if len(uniq) else np.zeros(n, dtype=bool)
+        lookups[rel] = (pos, ok)
+        lane_speed[rel] = np.where(ok, lane_mean[pos] if len(uniq) else 0.0, np.nan)
+    out = {}
+    for slot, rel, ahead in SLOTS:
+        pos, ok = lookups[rel]
+        ok = ok.copy()
         q = pos * span + (s_e - s_lo)
         if ahead:
             # a car level with the ego is a lead in an adjacent lane, never in its own
@@ -363,4 +443,4 @@ def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radi
         ok &= (x_sc[i] - x_e) ** 2 + (y_sc[i] - y_e) ** 2 <= radius ** 2
         gap = np.where(ok, np.abs(s_sc[i] - s_e), np.nan)
         out[slot] = (gap, np.where(ok, v_sc[i], np.nan))
-    return out
+    return out, lane_speed
