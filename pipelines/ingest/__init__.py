@@ -123,10 +123,7 @@ def choose_mapping(source: Source) -> Mapping:
         fits = [(len(need), name) for name, need in _preset_needs("csv") if need <= have]
         if fits:
             return load_mapping(max(fits, key=lambda f: (f[0], f[1]))[1])
-        raise InputError(f"no preset recognised for this CSV (header: "
-                         f"{show_list(header(source))}); choose one with --mapping: "
-                         f"{', '.join(preset_names())}, or a mapping file (docs/mappings.md)",
-                         file=source.label)
+        raise _no_preset(f"CSV (header: {show_list(header(source))})", source)
     topics = None if source.path is None else _topics(source.path)
     if topics is None:
         return load_mapping(AUTO_PRESETS["mcap"])
@@ -134,10 +131,13 @@ def choose_mapping(source: Source) -> Mapping:
             for name, (need, want) in _preset_needs("mcap") if need <= topics]
     if fits:
         return load_mapping(max(fits, key=lambda f: (f[0], f[1]))[1])
-    raise InputError(f"no preset recognised for this MCAP (topics: "
-                     f"{show_list(sorted(topics)) or 'none'}); choose one with --mapping: "
-                     f"{', '.join(preset_names())}, or a mapping file (docs/mappings.md)",
-                     file=source.label)
+    raise _no_preset(f"MCAP (topics: {show_list(sorted(topics)) or 'none'})", source)
+
+
+def _no_preset(what: str, source: Source) -> InputError:
+    return InputError(f"no preset recognised for this {what}; choose one with --mapping: "
+                      f"{', '.join(preset_names())}, or a mapping file (docs/mappings.md)",
+                      file=source.label)
 
 
 @functools.lru_cache(maxsize=4)
