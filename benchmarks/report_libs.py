@@ -141,7 +141,7 @@ def main() -> None:
     data = synthetic(args.n, args.alphas, args.steps)
     pages = {"bokeh": bokeh_page(data, args.modes), "plotly": plotly_page(data, args.modes),
              "plotly-webgl": plotly_page(data, args.modes, gl=True)}
-    print(f"| library | page size (MB) | first render, wall (ms) | main-thread CPU (ms) |")
+    print("| library | page size (MB) | first render, wall (ms) | main-thread CPU (ms) |")
     print("|---|---|---|---|")
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=shutil.which("chromium"))

@@ -28,7 +28,7 @@ def main() -> None:
     args = ap.parse_args()
     from playwright.sync_api import sync_playwright
 
-    print(f"| page | size (MB) | first render, wall (ms) | main-thread CPU (ms) |")
+    print("| page | size (MB) | first render, wall (ms) | main-thread CPU (ms) |")
     print("|---|---|---|---|")
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=shutil.which("chromium"))

@@ -9,7 +9,6 @@ stride, fitted greedily, a logistic intent model.
 from __future__ import annotations
 
 import fcntl
-import json
 import os
 import shutil
 import signal

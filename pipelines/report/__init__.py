@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipelines import __version__, config, contracts, outputs
-from pipelines.errors import UsageError
 from pipelines.evaluate import beats_baseline
 from pipelines.report import figures, interactive, tables
 from pipelines.report._inputs import RunInputs, load_run
