@@ -2,7 +2,7 @@
 
 Every stage folder ers writes (frames/, windows/, intent/, sets/, metrics/, report/, a bench
 folder, a run folder) holds a manifest, `.ers-manifest.json`: the stage that wrote it, every file
-it wrote with its size and SHA-256, the run it belongs to and a fingerprint of its settings. The
+it wrote with its size and SHA-256, and the run it belongs to. The
 rules (docs/architecture.md, "Outputs"):
 
 - A stage removes or replaces only files its previous manifest lists. Dot-files and any other
@@ -213,7 +213,6 @@ class Output:
     dest: Path  # the real folder (symlinks resolved)
     stage: str
     force: bool = False
-    fingerprint: dict[str, Any] = field(default_factory=dict)
     keep_ours: bool = False  # keep our previous files that this update does not rewrite
     previous: dict[str, Any] | None = None
     started: float = field(default_factory=time.time)
@@ -245,7 +244,7 @@ class Output:
             files.update({n: self.previous["files"][n] for n in carried})
         doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "stage": self.stage,
                "run": _RUN.get(), "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-               "fingerprint": self.fingerprint, "complete": True,
+               "complete": True,
                "files": dict(sorted(files.items()))}
         _write_json(stage / MANIFEST, doc)
         _chmod_tree(stage)
@@ -329,29 +328,27 @@ def target(dest: str | Path | Output, stage: str, *, force: bool = False, **kw: 
 
 
 @contextlib.contextmanager
-def claim(dest: str | Path, stage: str, *, force: bool = False,
-          fingerprint: dict[str, Any] | None = None, keep_ours: bool = False
+def claim(dest: str | Path, stage: str, *, force: bool = False, keep_ours: bool = False
           ) -> Iterator[Output]:
     """Lock `dest` for `stage`, refuse it if it holds files that are not ours, clean our litter.
 
     Hold the claim for the whole stage (so a refusal comes before the work, and a second writer
     is turned away at once); write with `Output.update()`.
     """
-    out = _prepare(Path(dest), stage, force, fingerprint or {}, keep_ours)
+    out = _prepare(Path(dest), stage, force, keep_ours)
     try:
         yield out
     finally:
         out.release()
 
 
-def _prepare(dest: Path, stage: str, force: bool, fingerprint: dict[str, Any],
-             keep_ours: bool) -> Output:
+def _prepare(dest: Path, stage: str, force: bool, keep_ours: bool) -> Output:
     if dest.is_symlink():
         dest = Path(os.path.realpath(dest))
     if dest.exists() and not dest.is_dir():
         raise UsageError(f"{dest}: exists and is not a folder")
     dest.parent.mkdir(parents=True, exist_ok=True)
-    out = Output(dest.absolute(), stage, force, fingerprint, keep_ours)
+    out = Output(dest.absolute(), stage, force, keep_ours)
     out._lock = _lock(out.dest)
     try:
         _clean_litter(out.dest, out.started)
