@@ -15,7 +15,10 @@ _UNPRINTABLE = re.compile(r"[^\x20-\x7e\u00a0-\ud7ff\ue000-\ufffd]")
 
 
 def _escape(text: str) -> str:
-    return _UNPRINTABLE.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), text)
+    """Characters outside the common printable ranges escaped, unless Python calls them
+    printable (letters and symbols beyond the BMP stay as they are)."""
+    return _UNPRINTABLE.sub(lambda m: m.group() if m.group().isprintable()
+                            else m.group().encode("unicode_escape").decode("ascii"), text)
 
 
 def show(value, limit: int = MAX_VALUE, ascii: bool = False) -> str:
