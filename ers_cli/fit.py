@@ -18,6 +18,7 @@ from ers_cli.options import (
     settings,
 )
 from pipelines import contracts, outputs
+from pipelines.conditioning import CONDITIONS, DIRECTIONS, LEFT, RIGHT
 from pipelines.errors import UsageError
 from pipelines.ers.sets import CALIBRATION_UNITS, CALIBRATIONS
 from pipelines.fingerprint import sets_metadata
@@ -49,8 +50,16 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
 @click.option("--weights", type=str, default=None,
               help="w_x,w_y of the tube size. [default: "
                    + ",".join(f"{w:g}" for w in default("fit", "weights")) + "]")
-@click.option("--mode", type=click.Choice(contracts.MODES), default=None,
-              help="Fit only this mode.")
+@click.option("--mode", type=click.Choice((*contracts.MODES, LEFT, RIGHT)), default=None,
+              help="Fit only this mode (per direction with --directions split).")
+@click.option("--condition", type=click.Choice(CONDITIONS),
+              default=default("fit", "condition"), show_default=True,
+              help="speed: tubes of x - v0 t, the motion beyond the start speed; none: of x "
+                   "as driven (the paper).")
+@click.option("--directions", type=click.Choice(DIRECTIONS),
+              default=default("fit", "directions"), show_default=True,
+              help="split: a lane-change tube per direction; mirror: right changes reflected "
+                   "onto left ones, one tube; pooled: one tube (the paper).")
 @click.option("--calibrate", type=click.Choice((*CALIBRATIONS, "both")),
               default=default("fit", "calibrate"), show_default=True,
               help="conformal: grow sets to hold new trajectories w.p. alpha; both: plain and "
@@ -69,7 +78,7 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
 @common_options("fit")
 @click.pass_context
 def command(ctx, windows, output, alphas, method, time_limit, work_limit, mip_gap, weights, mode,
-            calibrate, calibration_fraction, calibration_unit, beta, executor, scheduler,
+            condition, directions, calibrate, calibration_fraction, calibration_unit, beta, executor, scheduler,
             force, config_path, seed, jobs, quiet, as_json):
     """Fit the smallest tubes holding a fraction alpha of each mode's training windows.
 
@@ -87,7 +96,7 @@ def command(ctx, windows, output, alphas, method, time_limit, work_limit, mip_ga
                  time_limit=time_limit, work_limit=work_limit, mip_gap=mip_gap,
                  weights=parse_floats(weights, "--weights"), calibrate=calibrate,
                  calibration_fraction=calibration_fraction, calibration_unit=calibration_unit,
-                 beta=beta, seed=seed, jobs=jobs,
+                 beta=beta, seed=seed, jobs=jobs, condition=condition, directions=directions,
                  executor=executor, scheduler=scheduler)
     if s["alphas"] is None:
         s["alphas"] = s["_config"]["fit"]["alphas"]
@@ -113,7 +122,8 @@ def command(ctx, windows, output, alphas, method, time_limit, work_limit, mip_ga
                 executor=s["executor"], scheduler=s["scheduler"], progress=progress,
                 seed=s["seed"], source=source, calibrate=s["calibrate"],
                 calibration_fraction=s["calibration_fraction"], beta=s["beta"],
-                calibration_unit=s["calibration_unit"])
+                calibration_unit=s["calibration_unit"], condition=s["condition"],
+                directions=s["directions"])
         meta = sets_metadata(df, sets)  # which training windows: evaluate checks it
         if output == "-":
             with con.stdout as fh:

@@ -75,6 +75,16 @@ class Conditioning:
             return intent
         return np.where(intent == LANE_KEEP, LANE_KEEP, LANE_CHANGE).astype(object)
 
+    def fitted_mode(self, scored: str) -> str:
+        """The fitted mode behind a scored one (a mirrored left or right tube: `lane_change`)."""
+        if self.directions == "mirror" and scored in (LEFT, RIGHT):
+            return LANE_CHANGE
+        return scored
+
+    def reflected(self, scored: str) -> bool:
+        """Whether a scored tube is its fitted tube reflected (y -> -y)."""
+        return self.directions == "mirror" and scored == RIGHT
+
     def columns(self) -> dict[str, str]:
         """The set columns that record these choices."""
         return {CONDITION_COLUMN: self.condition, DIRECTIONS_COLUMN: self.directions}
@@ -138,6 +148,12 @@ class Conditioning:
         (n, T+1) each. y bounds need no placing."""
         off = self.offset(v0, np.asarray(lower_x).shape[0], dt)
         return np.asarray(lower_x)[None, :] + off, np.asarray(upper_x)[None, :] + off
+
+
+def base_mode(mode: str) -> str:
+    """The labelled mode (`lane_keep` / `lane_change`, the rows of the paper's table) of a
+    fitted or scored mode."""
+    return LANE_KEEP if mode == LANE_KEEP else LANE_CHANGE
 
 
 def intents(windows: pl.DataFrame, *, directed: bool = True, source: str = "<windows>"

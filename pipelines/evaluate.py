@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from pipelines import config, contracts, outputs, window_frame
+from pipelines import conditioning, config, contracts, outputs, window_frame
 from pipelines.errors import InputError, UsageError
 from pipelines.executor import Executor, tasks
 
@@ -279,7 +279,9 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
     sets = contracts.validate(sets, contracts.SETS, sets_source)
     if sets.height == 0:
         raise InputError("sets table holds no rows", file=sets_source)
-    tubes = _tubes(sets, sets_source)
+    # Tubes per scored mode (mirrored ones reflected back), each window in tube coordinates.
+    cond = conditioning.of_sets(sets, sets_source)
+    tubes = _tubes(cond.scoring_sets(sets), sets_source, cond.scored_modes)
     first_tube = next(iter(tubes.values()))
     steps, dt = first_tube.lower.shape[0], first_tube.dt
 
@@ -288,25 +290,36 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
         raise InputError(f"no windows with split == {split!r} "
                          f"(splits present: {sorted(windows['split'].unique().to_list())})",
                          file=windows_source, column="split")
-    X = _trajectories(test, steps, dt, windows_source)
-    names = list(contracts.MODES)  # mode codes index this list
-    true_code = _codes(test["mode"], names)
+    v0 = test["v0"].to_numpy()
+    X = cond.to_tube(_trajectories(test, steps, dt, windows_source), v0, dt)
+    names = list(cond.scored_modes)  # tube codes index this list
+    groups = list(contracts.MODES)  # rows of the paper's table: the labelled mode
+    group_code = _codes(test["mode"], groups)
+    true_code = _codes(pl.Series(cond.scored_mode(conditioning.intents(
+        test, directed=cond.directed, source=windows_source)).astype(str)), names)
     set_modes = sorted({m for m, _ in tubes})
-    for mode in sorted(set(test["mode"].unique().to_list()) - set(set_modes)):
+    set_groups = sorted({conditioning.base_mode(m) for m in set_modes})
+    for mode in sorted(set(test["mode"].unique().to_list()) - set(set_groups)):
         log.warning("no set for mode %s: its %s windows are not scored", mode, split)
 
     assigned = {"oracle": true_code}
     if model is not None:
-        pred = np.asarray(model.predict(test)).astype(str)
+        pred = np.asarray(model.predict_intent(test) if cond.directed
+                          else model.predict(test)).astype(str)
         if pred.shape != (test.height,):
             raise UsageError(f"intent model returned {pred.shape} predictions for "
                              f"{test.height} windows")
+        pred = cond.scored_mode(pred).astype(str)
         unknown = sorted(set(np.unique(pred)) - set(names))
         if unknown:
             raise UsageError(f"intent model predicts unknown mode(s) {unknown}")
         assigned["predicted"] = _codes(pl.Series(pred), names)
+    n_fitted = {(conditioning.base_mode(r["mode"]), float(r["alpha"])): 0
+                for r in sets.iter_rows(named=True)}
+    for r in sets.iter_rows(named=True):  # training windows behind a row of the table
+        n_fitted[(conditioning.base_mode(r["mode"]), float(r["alpha"]))] += \
+            int(r["n_train"]) + int(r.get("n_cal") or 0)
 
-    v0 = test["v0"].to_numpy()
     h0 = window_frame.start_headings(test)  # R(v0) in the windows' own frame
     r_size = {w: reachable_size(v0, steps, dt, a_lat, w, heading0=h0)
               for w in {t.weights for t in tubes.values()}}
@@ -337,12 +350,12 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
         "rows", "mode", "alpha", "source", "inside", "first", "cum", "prec", "used")}
     metric_rows = []
     for s_i, (source, src) in enumerate(assigned.items()):
-        for group in set_modes:
-            rows = np.flatnonzero(true_code == names.index(group))
+        for group in set_groups:
+            rows = np.flatnonzero(group_code == groups.index(group))
             if rows.size == 0:
                 continue
             used = src[rows]
-            for alpha in sorted(a for m, a in tubes if m == group):
+            for alpha in sorted({a for m, a in tubes if conditioning.base_mode(m) == group}):
                 missing = sorted({names[c] for c in np.unique(used) if (names[c], alpha)
                                   not in tubes})
                 if missing:
@@ -352,16 +365,18 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
                         f"intent model predicts for {count} {group} windows",
                         file=sets_source, column="mode")
                 cols = [np.empty(rows.size, dtype=d) for d in (bool, np.int64, float, float)]
+                size = np.empty(rows.size)
                 for c in np.unique(used):
                     sel = used == c
                     r = results[(names[c], alpha)]
                     for out, res in zip(cols, r):
                         out[sel] = res[rows[sel]]
+                    size[sel] = tubes[(names[c], alpha)].size
                 ins, first, cum, prec = cols
                 for k, v in (("rows", rows), ("inside", ins), ("first", first), ("cum", cum),
                              ("prec", prec), ("used", used)):
                     parts[k].append(v)
-                parts["mode"].append(np.full(rows.size, names.index(group), dtype=np.int64))
+                parts["mode"].append(np.full(rows.size, groups.index(group), dtype=np.int64))
                 parts["alpha"].append(np.full(rows.size, alpha))
                 parts["source"].append(np.full(rows.size, s_i, dtype=np.int64))
                 valid = np.isfinite(prec)
@@ -370,20 +385,21 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
                     "n_test": int(rows.size), "accuracy": float(ins.mean()),
                     "precision": float(prec[valid].mean()) if valid.any() else None,
                     "cumulative_error": float(cum.mean()),
-                    "n_train": tubes[(group, alpha)].n_train,
-                    "set_size": tubes[(group, alpha)].size,
-                    "mode_agreement": float((used == names.index(group)).mean()),
+                    "n_train": n_fitted[(group, alpha)],
+                    "set_size": float(size.mean()),
+                    "mode_agreement": float((used == true_code[rows]).mean()),
+                    **cond.columns(),
                 })
 
     if not metric_rows:
-        raise InputError(f"no {split} window has a mode the sets cover ({', '.join(set_modes)})",
+        raise InputError(f"no {split} window has a mode the sets cover ({', '.join(set_groups)})",
                          file=windows_source, column="mode")
     metrics = pl.DataFrame(metric_rows, schema_overrides={"precision": pl.Float64})
-    base = _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap,
-                     windows_source)
+    base = _baseline(windows, X, assigned, group_code, tubes, r_size, names, cond, draws, seed,
+                     tol, cap, windows_source)
     metrics = _attach_baseline(metrics, base)
     metrics = contracts.validate(metrics, contracts.METRICS).sort(list(contracts.METRICS.sort_by))
-    window_metrics = _window_frame(test["window_id"], parts, list(assigned), names)
+    window_metrics = _window_frame(test["window_id"], parts, list(assigned), groups, names)
     summary = _summary(metrics, split, draws, a_lat, tol, time.perf_counter() - started)
     summary.update(baseline_windows=cap, seed=seed, baseline_curve=_curve(base))
     return metrics, window_metrics, summary
@@ -408,13 +424,13 @@ def _codes(series: pl.Series, names: list[str]) -> np.ndarray:
 
 
 def _window_frame(ids: pl.Series, parts: dict[str, list[np.ndarray]], sources: list[str],
-                  names: list[str]) -> pl.DataFrame:
+                  groups: list[str], names: list[str]) -> pl.DataFrame:
     """The per-window table, built in contract order (source, mode, alpha, window_id)."""
     cat = {k: np.concatenate(v) if v else np.empty(0) for k, v in parts.items()}
     first = pl.Series("first_exit_step", cat["first"].astype(np.int64))
     df = pl.DataFrame({
         "window_id": ids.gather(cat["rows"].astype(np.int64)),
-        "mode": pl.Series(names).gather(cat["mode"].astype(np.int64)),
+        "mode": pl.Series(groups).gather(cat["mode"].astype(np.int64)),
         "alpha": cat["alpha"].astype(np.float64),
         "mode_source": pl.Series(sources).gather(cat["source"].astype(np.int64)),
         "inside": cat["inside"].astype(bool),
@@ -458,7 +474,8 @@ _SETTINGS = ("split", "lateral_acceleration", "baseline_draws", "baseline_window
 # inputs
 
 
-def _tubes(sets: pl.DataFrame, source: str) -> dict[tuple[str, float], _Tube]:
+def _tubes(sets: pl.DataFrame, source: str, modes: tuple[str, ...] = contracts.MODES
+           ) -> dict[tuple[str, float], _Tube]:
     has_w = "weights_x" in sets.columns and "weights_y" in sets.columns
     lengths = set()
     dts = set()
@@ -482,9 +499,9 @@ def _tubes(sets: pl.DataFrame, source: str) -> dict[tuple[str, float], _Tube]:
                              column="lower_x")
         w = (float(row["weights_x"]), float(row["weights_y"])) if has_w else (1.0, 1.0)
         key = (row["mode"], float(row["alpha"]))
-        if key[0] not in contracts.MODES:
+        if key[0] not in modes:
             raise InputError(f"unknown mode {key[0]!r}; expected one of "
-                             f"{', '.join(contracts.MODES)}", file=source, row=i, column="mode")
+                             f"{', '.join(modes)}", file=source, row=i, column="mode")
         if key in tubes:
             raise InputError(f"two sets for mode {key[0]} at alpha {key[1]:g}", file=source,
                              row=i, column="alpha")
@@ -532,7 +549,8 @@ def _n_keep(alpha: np.ndarray, n: int) -> np.ndarray:
     return np.clip(np.ceil(alpha * n - 1e-9).astype(np.int64), 1, n)
 
 
-def _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap, source):
+def _baseline(windows, X, assigned, group_code, tubes, r_size, names, cond, draws, seed, tol,
+              cap, source):
     """Mean and std over `draws` of the metrics of tubes over uniformly random training subsets.
 
     Per mode and draw, one random permutation of the mode's training trajectories; the subset
@@ -544,23 +562,28 @@ def _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap,
     number of alphas. With `cap` > 0, at most `cap` windows per labelled mode (a seeded
     sample) enter the baseline.
 
+    The training subsets are drawn from the windows each tube was fitted on, in its
+    coordinates (`conditioning`: a mirrored tube's left and right tubes share one draw).
+    Rows are grouped by labelled mode (`group_code`, codes into contracts.MODES).
+
     Returns {(source, group): (grid, acc_mean, acc_std, prec_mean, prec_std)}; {} without draws.
     """
     if draws == 0:
         return {}
-    true_code = assigned["oracle"]
+    group_names = list(contracts.MODES)
     set_modes = sorted({m for m, _ in tubes})
-    groups = [names.index(g) for g in set_modes if (true_code == names.index(g)).any()]
-    in_base = np.zeros(true_code.size, dtype=bool)
+    groups = [g for g in range(len(group_names)) if (group_code == g).any()
+              and any(conditioning.base_mode(m) == group_names[g] for m in set_modes)]
+    in_base = np.zeros(group_code.size, dtype=bool)
     sampler = np.random.default_rng(np.random.SeedSequence([seed, 7919]))
     for g in groups:
-        rows = np.flatnonzero(true_code == g)
+        rows = np.flatnonzero(group_code == g)
         if cap and rows.size > cap:
             rows = np.sort(sampler.choice(rows, cap, replace=False))
         in_base[rows] = True
     grid = np.unique(np.concatenate([[a for _, a in tubes], _DENSE_ALPHAS]))
     flat_test = X.reshape(X.shape[0], -1)
-    train = windows.filter(pl.col("split") == "train")
+    train = cond.fitting(windows.filter(pl.col("split") == "train"), source)
     acc = {(s, g): np.zeros((draws, grid.size)) for s in assigned for g in groups}
     psum = {(s, g): np.zeros((draws, grid.size)) for s in assigned for g in groups}
     usable = dict.fromkeys(acc, True)
@@ -568,22 +591,25 @@ def _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap,
         code = names.index(mode)
         mode_tubes = [t for (m, _), t in tubes.items() if m == mode]
         weights, dt = mode_tubes[0].weights, mode_tubes[0].dt
-        need = np.zeros(true_code.size, dtype=bool)
+        need = np.zeros(group_code.size, dtype=bool)
         for src in assigned.values():
             need |= (src == code) & in_base
         if not need.any():
             continue
-        rows_tr = train.filter(pl.col("mode") == mode)
+        rows_tr = train.filter(pl.col("mode") == cond.fitted_mode(mode))
         if rows_tr.height == 0:
             log.warning("no training windows of mode %s: no uniform baseline through it", mode)
             for key in acc:
-                if ((assigned[key[0]] == code) & (true_code == key[1]) & in_base).any():
+                if ((assigned[key[0]] == code) & (group_code == key[1]) & in_base).any():
                     usable[key] = False
             continue
         if rows_tr.height != mode_tubes[0].n_train:
             log.warning("mode %s: the windows hold %d training windows, the sets say n_train=%d",
                         mode, rows_tr.height, mode_tubes[0].n_train)
-        Xtr = _trajectories(rows_tr, X.shape[1], dt, source).reshape(rows_tr.height, -1)
+        Xtr = _trajectories(rows_tr, X.shape[1], dt, source)
+        if cond.reflected(mode):
+            Xtr[:, :, 1] *= -1.0
+        Xtr = Xtr.reshape(rows_tr.height, -1)
         n, C = Xtr.shape
         kgrid = _n_keep(grid, n) - 1  # prefix of length k -> index k - 1
         idx_need = np.flatnonzero(need)
@@ -593,11 +619,13 @@ def _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap,
         wvec = np.tile(np.asarray(weights, dtype=np.float64), X.shape[1]) * dt
         members = {}
         for key in acc:
-            sel = (assigned[key[0]][idx_need] == code) & (true_code[idx_need] == key[1])
+            sel = (assigned[key[0]][idx_need] == code) & (group_code[idx_need] == key[1])
             if sel.any():
                 rs = r_size[weights][idx_need[sel]]
                 members[key] = (np.flatnonzero(sel), float((1.0 / rs[rs > 0]).sum()))
-        rng = np.random.default_rng(np.random.SeedSequence([seed, code]))
+        # one draw sequence per fitted mode: a mirrored pair shares its subsets
+        rng = np.random.default_rng(np.random.SeedSequence(
+            [seed, cond.fitted_modes.index(cond.fitted_mode(mode))]))
         low = np.empty((C, n + 1), dtype=np.int32)
         high = np.empty((C, n + 1), dtype=np.int32)
         low[:, 0] = n
@@ -626,12 +654,13 @@ def _baseline(windows, X, assigned, tubes, r_size, names, draws, seed, tol, cap,
     for key, inside_counts in acc.items():
         if not usable[key]:
             continue
-        rows = (true_code == key[1]) & in_base
-        group_w = next(t.weights for (m, _), t in tubes.items() if names.index(m) == key[1])
+        rows = (group_code == key[1]) & in_base
+        group_w = next(t.weights for (m, _), t in tubes.items()
+                       if conditioning.base_mode(m) == group_names[key[1]])
         n_valid = int((r_size[group_w][rows] > 0).sum())
         a = inside_counts / int(rows.sum())
         p = 1.0 - psum[key] / n_valid if n_valid else np.full_like(a, np.nan)
-        out[(key[0], names[key[1]])] = (grid, a.mean(0), a.std(0, ddof=ddof), p.mean(0),
+        out[(key[0], group_names[key[1]])] = (grid, a.mean(0), a.std(0, ddof=ddof), p.mean(0),
                                         p.std(0, ddof=ddof))
     return out
 

@@ -92,7 +92,8 @@ class IntentModel:
     def __init__(self, *, classifier: str, params: dict[str, Any], features: list[str],
                  pooled: Any, drivers: dict[str, Any] | None = None, dt: float = 0.1,
                  alarm_threshold: float = 0.0, alarm_hold: int = 1, alarm_release: int = 0,
-                 decision_threshold: float = 0.0, detector: Any = None):
+                 decision_threshold: float = 0.0, detector: Any = None,
+                 direction: Any = None):
         self.classifier = classifier
         self.params = params
         self.features = list(features)
@@ -106,6 +107,9 @@ class IntentModel:
         self.decision_threshold = decision_threshold
         #: the step classifier of the online detector (None: the window classifier)
         self.detector = detector
+        #: which way a lane change goes (`left` / `right`), fitted on the train split's
+        #: lane_change windows; None for windows without directions (or models before it)
+        self.direction = direction
 
     def _matrix(self, df: pl.DataFrame, source: str = "<windows>") -> np.ndarray:
         missing = [c for c in self.features if c not in df.columns]
@@ -129,6 +133,22 @@ class IntentModel:
         """The predicted mode (`lane_keep` / `lane_change`) of each row of `windows`."""
         pred = self.decision(windows, per_driver=per_driver) > self.decision_threshold
         return np.asarray(CLASSES, dtype=object)[pred.astype(int)].astype(str)
+
+    def predict_intent(self, windows: pl.DataFrame, *, per_driver: bool = True) -> np.ndarray:
+        """The predicted intent (`lane_keep`, `lane_change_left`, `lane_change_right`) of each
+        row: the mode, and for a change its direction (pipelines/conditioning.py)."""
+        mode = self.predict(windows, per_driver=per_driver).astype(object)
+        change = mode == "lane_change"
+        if not change.any():
+            return mode.astype(str)
+        if self.direction is None:
+            raise UsageError("this intent model predicts no lane-change direction (its "
+                             "windows had none, or it predates directions): retrain it with "
+                             "`ers train` on windows from `ers segment`")
+        side = np.asarray(self.direction.predict(self._matrix(windows.filter(
+            pl.Series(change)))), dtype=object)
+        mode[change] = np.where(side == "left", "lane_change_left", "lane_change_right")
+        return mode.astype(str)
 
     def _apply(self, fn, df: pl.DataFrame, per_driver: bool) -> np.ndarray:
         """`fn(estimator, X)` by the pooled model, then by each known driver's own model."""
@@ -191,6 +211,9 @@ class IntentModel:
         if self.detector is not None:
             detector["estimator"] = "detector.skops"
             contracts.write_bytes_atomic(sio.dumps(self.detector), out / "detector.skops")
+        if self.direction is not None:
+            files["direction"] = "direction.skops"
+            contracts.write_bytes_atomic(sio.dumps(self.direction), out / files["direction"])
         if metrics is not None:
             contracts.write_parquet_atomic(metrics, out / "metrics.parquet")
         if summary is not None:
@@ -210,6 +233,7 @@ class IntentModel:
             "detector": detector,
             "pooled": files["pooled"],
             "drivers": driver_files,
+            "direction": files.get("direction"),
             "trusted_types": TRUSTED_TYPES,
         }
         contracts.write_bytes_atomic((json.dumps(doc, indent=2, default=_jsonable) + "\n")
@@ -293,7 +317,14 @@ def load_model(model_dir: str | Path) -> IntentModel:
                         alarm_threshold=threshold, alarm_hold=hold, alarm_release=release,
                         decision_threshold=decision_threshold,
                         detector=one(detector["estimator"]) if detector.get("estimator")
-                        else None)
+                        else None,
+                        direction=one(doc["direction"]) if doc.get("direction") else None)
+    if model.direction is not None and not (
+            hasattr(model.direction, "predict")
+            and set(getattr(model.direction, "classes_", ())) <= {"left", "right"}
+            and getattr(model.direction, "n_features_in_", len(features)) == len(features)):
+        raise InputError("the direction model is not a left/right classifier of the model's "
+                         f"{len(features)} features", file=base / str(doc["direction"]))
     for name, est in [(doc["pooled"], model.pooled), *zip(drivers.values(),
                                                           model.drivers.values())]:
         scores = hasattr(est, "decision_function") or hasattr(est, "predict_proba")
@@ -438,7 +469,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
             drivers[driver] = fit_model(families[chosen][0], params, X_train[rows],
                                         y_train[rows])
     model = IntentModel(classifier=chosen, params=params, features=features, pooled=pooled,
-                        drivers=drivers, dt=float(windows["dt"][0]))
+                        drivers=drivers, dt=float(windows["dt"][0]),
+                        direction=_direction_model(train, X_train, seed))
 
     # the window boundary: the threshold with the best out-of-fold accuracy on the train
     # split at its own class prior (the subsampled lane_keep windows weigh for all of them)
@@ -549,6 +581,29 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         "seconds": round(time.perf_counter() - started, 3),
     }
     return model, metrics, summary
+
+
+def _direction_model(train: pl.DataFrame, X: np.ndarray, seed: int) -> Any:
+    """Left or right, given a lane change: a logistic regression on the window features of the
+    train split's lane_change windows (lateral motion and lane gains tell the side well; one
+    side only gives a constant classifier). None when the windows carry no direction."""
+    from sklearn.dummy import DummyClassifier
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    if "direction" not in train.columns:
+        return None
+    side = train["direction"].to_numpy().astype(object)
+    rows = np.flatnonzero((train["mode"] == "lane_change").to_numpy()
+                          & np.isin(side, ["left", "right"]))
+    if rows.size == 0:
+        return None
+    y = side[rows].astype(str)
+    if np.unique(y).size == 1:
+        return DummyClassifier(strategy="most_frequent").fit(X[rows], y)
+    est = make_pipeline(StandardScaler(), LogisticRegression(max_iter=1000, random_state=seed))
+    return est.fit(X[rows], y)
 
 
 def _subsample(y: np.ndarray, cap: int, seed: int) -> np.ndarray:

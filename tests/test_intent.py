@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import zipfile
 
@@ -91,6 +92,8 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
     expected = [".ers-manifest.json", "metrics.json", "metrics.parquet", "model.json", "pooled.skops"]
     if model.detector is not None:
         expected = [expected[0], "detector.skops", *expected[1:]]
+    if model.direction is not None:
+        expected = sorted([*expected, "direction.skops"])
     assert names == expected
     assert trained[2]["detector_tuning"]["source"] == ("steps" if model.detector else "window")
     with zipfile.ZipFile(tmp_path / "m" / "pooled.skops") as z:
@@ -108,6 +111,27 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
     np.testing.assert_array_equal(loaded.step_scores(steps), model.step_scores(steps))
     assert (loaded.detector is None) == (model.detector is None)
     assert set(model.predict(w)) <= {"lane_keep", "lane_change"}
+    np.testing.assert_array_equal(loaded.predict_intent(w), model.predict_intent(w))
+
+
+def test_intent_adds_the_direction_of_a_predicted_change(data, trained):
+    """keep / left / right: the mode of `predict`, and for a change the side it goes, which
+    the lateral features tell apart on the train split's own changes."""
+    _, w = data
+    model = trained[0]
+    assert model.direction is not None
+    intent = model.predict_intent(w)
+    mode = model.predict(w)
+    assert ((intent == "lane_keep") == (mode == "lane_keep")).all()
+    assert set(intent) <= {"lane_keep", "lane_change_left", "lane_change_right"}
+    changes = (w["mode"] == "lane_change").to_numpy() & (mode == "lane_change")
+    truth = np.where(w["direction"].to_numpy()[changes] == "left", "lane_change_left",
+                     "lane_change_right")
+    assert (intent[changes] == truth).mean() >= 0.9
+    blind = copy.copy(model)  # a model without one refuses, it never guesses a side
+    blind.direction = None
+    with pytest.raises(UsageError, match="no lane-change direction"):
+        blind.predict_intent(w)
 
 
 def test_predict_uses_the_tuned_boundary(data, trained):

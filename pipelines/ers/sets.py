@@ -11,6 +11,7 @@ import polars as pl
 from pipelines import contracts
 from pipelines.calibration import calibrate as conformal
 from pipelines.calibration import support_count, violation_bound
+from pipelines.conditioning import Conditioning
 from pipelines.errors import InputError, UsageError
 from pipelines.ers.problem import ORIGIN_TOLERANCE, Tube
 from pipelines.ers.solve import fit_grid
@@ -95,7 +96,8 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
              jobs: int = 1, executor: str = "local", scheduler: str | None = None,
              progress=None, seed: int = 0, source: str = "<windows>", calibrate: str = "none",
              calibration_fraction: float = 0.3, beta: float = 1e-3,
-             calibration_unit: str = "window") -> tuple[pl.DataFrame, pl.DataFrame]:
+             calibration_unit: str = "window", condition: str = "none",
+             directions: str = "pooled") -> tuple[pl.DataFrame, pl.DataFrame]:
     """(sets, membership) tables per the contracts, one set per (mode, alpha) of the train split.
 
     Every set carries `violation_bound`, the scenario-theory bound on the chance that a new
@@ -106,6 +108,10 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     the plain and the conformal sets, told apart by the `calibration` column.
     `calibration_unit="driver"` makes the promise one about a random window of a new driver
     (docs/calibration.md).
+
+    `condition` and `directions` choose what a tube holds (pipelines/conditioning.py): `speed`
+    fits x - v0 t, `split` one lane-change tube per direction, `mirror` one tube of left changes
+    and reflected right ones. `mode` then names a fitted mode (e.g. `lane_change_left`).
 
     `work_limit` (work units per solve; 0 or None: none) makes the sets repeatable on any
     machine and load, `time_limit` staying the wall-clock cap (docs/solver.md).
@@ -128,13 +134,16 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     if calibration_unit not in CALIBRATION_UNITS:
         raise UsageError(f"unknown calibration unit {calibration_unit!r}; expected one of "
                          f"{', '.join(CALIBRATION_UNITS)}")
-    if mode is not None and mode not in contracts.MODES:
-        raise UsageError(f"unknown mode {mode!r}; expected one of {', '.join(contracts.MODES)}")
+    cond = Conditioning(condition, directions)
+    if mode is not None and mode not in cond.fitted_modes:
+        raise UsageError(f"unknown mode {mode!r}; directions = {directions!r} fits "
+                         f"{', '.join(cond.fitted_modes)}")
     ex = Executor.of(executor, jobs, scheduler)
     train = contracts.modelled(windows).filter(pl.col("split") == "train")
+    train = cond.fitting(train, source)
     if mode is not None:
         train = train.filter(pl.col("mode") == mode)
-    modes = [m for m in contracts.MODES if (train.get_column("mode") == m).any()]
+    modes = [m for m in cond.fitted_modes if (train.get_column("mode") == m).any()]
     if not modes:
         what = f"mode {mode}" if mode else "any mode"
         raise InputError(f"no training windows of {what}", file=source, column="split")
@@ -162,7 +171,8 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     set_rows, mem_rows = [], []
     for part, tubes in zip(parts, grids):
         for a, tube in zip(alphas, tubes):
-            set_rows.append(_set_row(part, a, tube, method, weights, beta))
+            set_rows.append({**_set_row(part, a, tube, method, weights, beta),
+                             **cond.columns()})
             mem_rows.append(pl.DataFrame({
                 "mode": [part.mode] * len(part.ids), "alpha": [a] * len(part.ids),
                 "window_id": part.ids, "kept": tube.kept.tolist(),

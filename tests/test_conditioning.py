@@ -1,0 +1,144 @@
+"""What a tube holds (speed offset, directions split or mirrored), through fit and evaluate:
+each choice against the plain tube of hand-transformed windows."""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+import pytest
+from test_evaluate import DT, driving, windows_frame
+
+from pipelines.conditioning import Conditioning, intents, of_sets
+from pipelines.errors import InputError, UsageError
+from pipelines.ers import fit_sets
+from pipelines.evaluate import containment, evaluate, reachable_size
+
+STEPS = 10
+FIT = dict(alphas=[1.0, 0.6], time_limit=20.0, seed=0)
+
+
+def traffic(seed: int = 0) -> pl.DataFrame:
+    """Lane keeping at 8-40 m/s and changes of 3.5 m to both sides."""
+    rng = np.random.default_rng(seed)
+    keep = driving(40, STEPS, seed)
+    v_keep = (keep[:, 1, 0] - keep[:, 0, 0]) / DT
+    speed = rng.uniform(8, 40, 40)
+    keep[:, :, 0] *= (speed / v_keep)[:, None]
+    left = driving(24, STEPS, seed + 1, lateral=3.5)
+    right = driving(24, STEPS, seed + 2, lateral=3.5)
+    right[:, :, 1] *= -1
+    X = np.concatenate([keep, left, right])
+    v0 = (X[:, 1, 0] - X[:, 0, 0]) / DT
+    modes = ["lane_keep"] * 40 + ["lane_change"] * 48
+    split = np.where(rng.random(X.shape[0]) < 0.7, "train", "test")
+    w = windows_frame(X, modes, split, v0=v0)
+    return w.with_columns(pl.Series("direction", [None] * 40 + ["left"] * 24 + ["right"] * 24,
+                                    dtype=pl.String))
+
+
+def test_fitting_shifts_by_the_constant_speed_path_and_mirrors_right_changes():
+    w = traffic()
+    t = np.arange(STEPS + 1) * DT
+    X = np.stack([np.array(w["x"].to_list()), np.array(w["y"].to_list())], axis=2)
+    v0 = w["v0"].to_numpy()
+    for directions, modes in (("pooled", {"lane_keep", "lane_change"}),
+                              ("split", {"lane_keep", "lane_change_left", "lane_change_right"}),
+                              ("mirror", {"lane_keep", "lane_change"})):
+        f = Conditioning("speed", directions).fitting(w)
+        assert set(f["mode"]) == modes
+        np.testing.assert_allclose(np.array(f["x"].to_list()), X[:, :, 0] - v0[:, None] * t)
+        y = np.array(f["y"].to_list())
+        right = (w["direction"] == "right").fill_null(False).to_numpy()
+        np.testing.assert_allclose(y[right], -X[right, :, 1] if directions == "mirror"
+                                   else X[right, :, 1])
+        np.testing.assert_allclose(y[~right], X[~right, :, 1])
+    plain = Conditioning().fitting(w)
+    assert plain["x"].to_list() == w["x"].to_list()
+
+
+def test_directed_choices_need_every_change_to_have_a_direction():
+    w = traffic().with_columns(pl.when(pl.col("window_id") == "w0050").then(None)
+                               .otherwise(pl.col("direction")).alias("direction"))
+    with pytest.raises(InputError, match="no direction for 1 lane_change") as e:
+        Conditioning("none", "split").fitting(w, "w.parquet")
+    assert e.value.row == 50
+    assert set(intents(w, directed=False)) == {"lane_keep", "lane_change", "lane_change_left",
+                                               "lane_change_right"}
+    Conditioning("none", "pooled").fitting(w)  # pooled sets do not need it
+    with pytest.raises(UsageError, match="unknown condition"):
+        Conditioning("fast")
+
+
+def test_a_mirrored_tube_is_reflected_for_right_changes():
+    w = traffic()
+    sets, _ = fit_sets(w, condition="none", directions="mirror", **FIT)
+    assert set(sets["mode"]) == {"lane_keep", "lane_change"}
+    assert of_sets(sets) == Conditioning("none", "mirror")
+    scored = of_sets(sets).scoring_sets(sets).filter(pl.col("alpha") == 1.0)
+    left = scored.filter(pl.col("mode") == "lane_change_left").row(0, named=True)
+    right = scored.filter(pl.col("mode") == "lane_change_right").row(0, named=True)
+    np.testing.assert_allclose(right["lower_y"], -np.array(left["upper_y"]))
+    np.testing.assert_allclose(right["upper_y"], -np.array(left["lower_y"]))
+    assert right["lower_x"] == left["lower_x"]
+
+
+@pytest.mark.parametrize("directions", ["pooled", "split", "mirror"])
+def test_evaluate_scores_each_window_in_its_own_tube_coordinates(directions):
+    """Every per-window figure equals the plain containment of the hand-transformed window
+    in the tube of its intent, and precision keeps its definition against R(v0)."""
+    w = traffic()
+    cond = Conditioning("speed", directions)
+    sets, _ = fit_sets(w, condition="speed", directions=directions, **FIT)
+    metrics, per_window, _ = evaluate(w, sets, baseline_draws=20)
+    assert set(metrics["condition"]) == {"speed"} and set(metrics["directions"]) == {directions}
+    test = w.filter(pl.col("split") == "test").sort("window_id")
+    X = np.stack([np.array(test["x"].to_list()), np.array(test["y"].to_list())], axis=2)
+    v0 = test["v0"].to_numpy()
+    T = cond.to_tube(X, v0, DT)
+    scored = cond.scoring_sets(sets)
+    intent = cond.scored_mode(intents(test, directed=cond.directed))
+    r_size = reachable_size(v0, STEPS + 1, DT, 4.0)
+    for alpha in (1.0, 0.6):
+        got = per_window.filter((pl.col("alpha") == alpha) & (pl.col("mode_source") == "oracle"))
+        got = got.sort("window_id")
+        assert got["window_id"].to_list() == test["window_id"].to_list()
+        for mode in set(intent):
+            row = scored.filter((pl.col("mode") == mode) & (pl.col("alpha") == alpha)).row(
+                0, named=True)
+            lo = np.stack([row["lower_x"], row["lower_y"]], axis=1)
+            hi = np.stack([row["upper_x"], row["upper_y"]], axis=1)
+            sel = intent == mode
+            inside, _, cum = containment(T[sel], lo, hi, 1e-6)
+            np.testing.assert_array_equal(got["inside"].to_numpy()[sel], inside)
+            np.testing.assert_allclose(got["cumulative_error"].to_numpy()[sel], cum)
+            size = DT * float((hi - lo).sum())
+            np.testing.assert_allclose(got["precision"].to_numpy()[sel],
+                                       1 - size / r_size[sel])
+    # at alpha = 1 the random subset is the whole training set: the baseline is the set
+    full = metrics.filter(pl.col("alpha") == 1.0)
+    np.testing.assert_allclose(full["baseline_accuracy"], full["accuracy"])
+    np.testing.assert_allclose(full["baseline_precision"], full["precision"])
+
+
+def test_speed_conditioning_shrinks_the_tubes_of_mixed_speeds():
+    w = traffic()
+    plain, _ = fit_sets(w, condition="none", **FIT)
+    speed, _ = fit_sets(w, condition="speed", **FIT)
+    size = {name: s.filter(pl.col("alpha") == 1.0).sort("mode")["objective"].to_numpy()
+            for name, s in (("none", plain), ("speed", speed))}
+    change, keep = 0, 1  # sorted modes; lane keeping spans 8-40 m/s, changes 12-18 m/s
+    assert size["speed"][keep] < 0.2 * size["none"][keep]
+    assert size["speed"][change] < size["none"][change]
+
+
+def test_split_fits_a_tube_per_direction_and_mode_names_one():
+    w = traffic()
+    sets, membership = fit_sets(w, directions="split", **FIT)
+    assert set(sets["mode"]) == {"lane_keep", "lane_change_left", "lane_change_right"}
+    left_ids = set(w.filter((pl.col("direction") == "left") & (pl.col("split") == "train"))
+                   ["window_id"])
+    assert set(membership.filter(pl.col("mode") == "lane_change_left")["window_id"]) == left_ids
+    one, _ = fit_sets(w, directions="split", mode="lane_change_right", **FIT)
+    assert set(one["mode"]) == {"lane_change_right"}
+    with pytest.raises(UsageError, match="fits lane_keep, lane_change$"):
+        fit_sets(w, directions="mirror", mode="lane_change_left", **FIT)
