@@ -1,7 +1,7 @@
 """Conformal sets on a finished run: per-cell accuracy and precision, and how much is luck.
 
-Reads a run folder written with `[fit] calibrate = "both"` (windows/, sets/) and prints, as
-Markdown for docs/calibration.md:
+Reads a run folder written with `[fit] calibrate = "both"` (windows/, sets/; any `condition`
+and `directions`, per fitted mode) and prints, as Markdown for docs/calibration.md:
 
 1. per (mode, alpha): held-out accuracy and precision of the plain set and of the conformal
    set as fitted, its inflation q, n_cal and promise; then the same fitting tube calibrated with
@@ -30,7 +30,8 @@ import numpy as np
 import polars as pl
 
 from pipelines import calibration as cal
-from pipelines import config
+from pipelines import config, contracts
+from pipelines.conditioning import of_sets
 from pipelines.ers.sets import mode_trajectories
 from pipelines.evaluate import containment, reachable_size
 
@@ -93,6 +94,9 @@ def study(run: str, tolerance: float, scales: bool = False) -> None:
     a_lat = float(config.defaults()["evaluate"]["lateral_acceleration"])
     windows = pl.read_parquet(f"{run}/windows/windows.parquet")
     sets = pl.read_parquet(f"{run}/sets/sets.parquet")
+    # every window as its set holds it (x - v0 t, a mirrored right change reflected): scoring a
+    # window so in the fitted tube is scoring it in its own tube (pipelines/conditioning.py)
+    windows = of_sets(sets).fitting(contracts.modelled(windows))
     mem = pl.read_parquet(f"{run}/sets/membership.parquet")
     train = windows.filter(pl.col("split") == "train")
     test = windows.filter(pl.col("split") == "test")

@@ -16,6 +16,7 @@ from typing import Any
 
 import polars as pl
 
+from pipelines.conditioning import base_mode
 from pipelines.errors import InputError
 
 log = logging.getLogger("ers")
@@ -40,8 +41,9 @@ def train_fingerprint(windows: pl.DataFrame, modes: list[str]) -> dict[str, dict
 
 
 def sets_metadata(windows: pl.DataFrame, sets: pl.DataFrame) -> dict[str, str]:
-    """The Parquet metadata that ties `sets` to the training windows they were fitted on."""
-    modes = sorted(set(sets["mode"].to_list()))
+    """The Parquet metadata that ties `sets` to the training windows they were fitted on
+    (per labelled mode: a tube per direction is fitted on that mode's windows)."""
+    modes = sorted({base_mode(m) for m in sets["mode"].to_list()})
     return {METADATA_KEY: json.dumps(train_fingerprint(windows, modes), sort_keys=True)}
 
 
