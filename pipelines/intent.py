@@ -53,6 +53,7 @@ METRICS_SCHEMA = {
     "lane_keep_alarm_fraction": pl.Float64(), "raw_lead_time_median": pl.Float64(),
     "raw_false_alarms_per_minute": pl.Float64(), "alarm_threshold": pl.Float64(),
     "alarm_hold_s": pl.Float64(), "alarm_release_s": pl.Float64(),
+    "direction_accuracy": pl.Float64(),
 }
 
 
@@ -743,7 +744,7 @@ def _window_metrics(model: IntentModel, test: pl.DataFrame, per_driver: bool) ->
         roc_auc_score,
     )
 
-    keys = ("accuracy", "balanced_accuracy", "f1", "roc_auc")
+    keys = ("accuracy", "balanced_accuracy", "f1", "roc_auc", "direction_accuracy")
     if test.height == 0:
         return {**{k: None for k in keys}, "tn": None, "fp": None, "fn": None, "tp": None}
     y = (test["mode"] == "lane_change").to_numpy().astype(int)
@@ -757,7 +758,21 @@ def _window_metrics(model: IntentModel, test: pl.DataFrame, per_driver: bool) ->
         "roc_auc": float(roc_auc_score(y, model.decision(test, per_driver=per_driver)))
         if both else None,
         "tn": tn, "fp": fp, "fn": fn, "tp": tp,
+        "direction_accuracy": _direction_accuracy(model, test),
     }
+
+
+def _direction_accuracy(model: IntentModel, test: pl.DataFrame) -> float | None:
+    """Share of the test lane changes whose side the direction classifier names (given that
+    it is a change; None without a direction classifier or directions)."""
+    if model.direction is None or "direction" not in test.columns:
+        return None
+    changes = test.filter((pl.col("mode") == "lane_change")
+                          & pl.col("direction").is_in(["left", "right"]))
+    if changes.height == 0:
+        return None
+    side = np.asarray(model.direction.predict(model._matrix(changes)), dtype=object)
+    return float((side == changes["direction"].to_numpy()).mean())
 
 
 def detector_alarms(score: np.ndarray, seg: np.ndarray, threshold: float, hold: int,

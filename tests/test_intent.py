@@ -128,6 +128,11 @@ def test_intent_adds_the_direction_of_a_predicted_change(data, trained):
     truth = np.where(w["direction"].to_numpy()[changes] == "left", "lane_change_left",
                      "lane_change_right")
     assert (intent[changes] == truth).mean() >= 0.9
+    test = w.filter(pl.col("split") == "test")
+    pooled = trained[1].filter(pl.col("predictor") == "pooled").row(0, named=True)
+    assert pooled["direction_accuracy"] == pytest.approx(float(
+        (model.direction.predict(model._matrix(test.filter(pl.col("mode") == "lane_change")))
+         == test.filter(pl.col("mode") == "lane_change")["direction"].to_numpy()).mean()))
     blind = copy.copy(model)  # a model without one refuses, it never guesses a side
     blind.direction = None
     with pytest.raises(UsageError, match="no lane-change direction"):
