@@ -142,3 +142,31 @@ def test_split_fits_a_tube_per_direction_and_mode_names_one():
     assert set(one["mode"]) == {"lane_change_right"}
     with pytest.raises(UsageError, match="fits lane_keep, lane_change$"):
         fit_sets(w, directions="mirror", mode="lane_change_left", **FIT)
+
+
+def test_cli_fits_mirrored_speed_sets_and_scores_them_with_the_side_classifier(ers, tmp_path):
+    from pipelines import contracts, intent
+
+    w = traffic()
+    side = np.where(w["direction"].to_numpy() == "left", 1.0,
+                    np.where(w["direction"].to_numpy() == "right", -1.0, 0.0))
+    noise = np.random.default_rng(3).normal(0, 0.2, (2, w.height))
+    w = w.with_columns(f_gap=pl.Series((w["mode"] == "lane_change").to_numpy() + noise[0]),
+                       f_side=pl.Series(side + noise[1]))
+    contracts.write_table(w, tmp_path / "windows", contracts.WINDOWS)
+    model, metrics, summary = intent.train_intent(w, classifier="logreg", cv_folds=2, seed=0)
+    model.save(tmp_path / "model", metrics=metrics, summary=summary)
+    ers("fit", tmp_path / "windows", "-o", tmp_path / "sets", "--condition", "speed",
+        "--directions", "mirror", "--alpha", "1,0.6", "-q")
+    sets = contracts.read_table(tmp_path / "sets", contracts.SETS)
+    assert set(sets["condition"]) == {"speed"} and set(sets["mode"]) == {"lane_keep",
+                                                                        "lane_change"}
+    ers("evaluate", tmp_path / "windows", "--sets", tmp_path / "sets", "--model",
+        tmp_path / "model", "-o", tmp_path / "metrics", "--baseline-draws", "5", "-q")
+    m = contracts.read_table(tmp_path / "metrics", contracts.METRICS)
+    assert set(m["mode"]) == {"lane_keep", "lane_change"}
+    assert set(m["directions"]) == {"mirror"} and set(m["mode_source"]) == {"oracle",
+                                                                           "predicted"}
+    per = pl.read_parquet(tmp_path / "metrics" / "windows.parquet")
+    used = per.filter((pl.col("mode") == "lane_change") & (pl.col("mode_source") == "oracle"))
+    assert set(used["used_mode"]) == {"lane_change_left", "lane_change_right"}
