@@ -18,7 +18,7 @@ from ers_cli.options import (
     settings,
 )
 from pipelines import contracts, outputs
-from pipelines.conditioning import CONDITIONS, DIRECTIONS, LEFT, RIGHT
+from pipelines.conditioning import CONDITIONS, DIRECTIONS_CHOICES, LEFT, RIGHT
 from pipelines.errors import UsageError
 from pipelines.ers.sets import CALIBRATION_UNITS, CALIBRATIONS
 from pipelines.fingerprint import sets_metadata
@@ -56,10 +56,11 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
               default=default("fit", "condition"), show_default=True,
               help="speed: tubes of x - v0 t, the motion beyond the start speed; none: of x "
                    "as driven (the paper).")
-@click.option("--directions", type=click.Choice(DIRECTIONS),
+@click.option("--directions", type=click.Choice(DIRECTIONS_CHOICES),
               default=default("fit", "directions"), show_default=True,
               help="split: a lane-change tube per direction; mirror: right changes reflected "
-                   "onto left ones, one tube; pooled: one tube (the paper).")
+                   "onto left ones, one tube; pooled: one tube (the paper); auto: mirror "
+                   "where every change has a direction, else pooled.")
 @click.option("--calibrate", type=click.Choice((*CALIBRATIONS, "both")),
               default=default("fit", "calibrate"), show_default=True,
               help="conformal: grow sets to hold new trajectories w.p. alpha; both: plain and "

@@ -29,6 +29,9 @@ from pipelines.errors import InputError, UsageError
 
 CONDITIONS = ("none", "speed")
 DIRECTIONS = ("pooled", "split", "mirror")
+#: `auto` (the default of `ers fit`): `mirror` where every lane change has a direction
+AUTO = "auto"
+DIRECTIONS_CHOICES = (AUTO, *DIRECTIONS)
 LANE_KEEP, LANE_CHANGE = contracts.MODES
 LEFT, RIGHT = "lane_change_left", "lane_change_right"
 #: what a driver does, as the sets of every `directions` choice can score it
@@ -148,6 +151,25 @@ class Conditioning:
         (n, T+1) each. y bounds need no placing."""
         off = self.offset(v0, np.asarray(lower_x).shape[0], dt)
         return np.asarray(lower_x)[None, :] + off, np.asarray(upper_x)[None, :] + off
+
+
+def resolve_directions(directions: str, windows: pl.DataFrame) -> tuple[str, str | None]:
+    """(directions, why) for a requested choice: `auto` is `mirror` when every lane_change
+    window has a direction, else `pooled` with the reason (windows from before directions, or
+    hand-made ones, still fit). An explicit choice is kept, and refused later if it cannot be
+    honoured."""
+    if directions != AUTO:
+        return directions, None
+    change = windows.filter(pl.col("mode") == LANE_CHANGE)
+    if change.height == 0:
+        return "mirror", None
+    if DIRECTION_COLUMN not in windows.columns:
+        return "pooled", "the windows have no direction column"
+    sided = pl.col(DIRECTION_COLUMN).is_in(["left", "right"]).fill_null(False)
+    missing = change.filter(~sided).height
+    if missing:
+        return "pooled", f"{missing} lane_change window(s) have no direction"
+    return "mirror", None
 
 
 def base_mode(mode: str) -> str:

@@ -170,3 +170,16 @@ def test_cli_fits_mirrored_speed_sets_and_scores_them_with_the_side_classifier(e
     per = pl.read_parquet(tmp_path / "metrics" / "windows.parquet")
     used = per.filter((pl.col("mode") == "lane_change") & (pl.col("mode_source") == "oracle"))
     assert set(used["used_mode"]) == {"lane_change_left", "lane_change_right"}
+
+
+def test_auto_mirrors_where_every_change_has_a_side_and_pools_otherwise(caplog):
+    w = traffic()
+    sets, _ = fit_sets(w, directions="auto", **FIT)
+    assert set(sets["directions"]) == {"mirror"}
+    for old in (w.drop("direction"),
+                w.with_columns(pl.lit(None, dtype=pl.String).alias("direction"))):
+        sets, _ = fit_sets(old, directions="auto", **FIT)
+        assert set(sets["directions"]) == {"pooled"}
+    assert "lane changes pooled into one tube" in caplog.text
+    with pytest.raises(InputError, match="no direction column"):
+        fit_sets(w.drop("direction"), directions="mirror", **FIT)

@@ -11,7 +11,7 @@ import polars as pl
 from pipelines import contracts
 from pipelines.calibration import calibrate as conformal
 from pipelines.calibration import support_count, violation_bound
-from pipelines.conditioning import Conditioning
+from pipelines.conditioning import Conditioning, resolve_directions
 from pipelines.errors import InputError, UsageError
 from pipelines.ers.problem import ORIGIN_TOLERANCE, Tube
 from pipelines.ers.solve import fit_grid
@@ -111,7 +111,8 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
 
     `condition` and `directions` choose what a tube holds (pipelines/conditioning.py): `speed`
     fits x - v0 t, `split` one lane-change tube per direction, `mirror` one tube of left changes
-    and reflected right ones. `mode` then names a fitted mode (e.g. `lane_change_left`).
+    and reflected right ones (`auto`: mirror where every change has a direction, else pooled).
+    `mode` then names a fitted mode (e.g. `lane_change_left`).
 
     `work_limit` (work units per solve; 0 or None: none) makes the sets repeatable on any
     machine and load, `time_limit` staying the wall-clock cap (docs/solver.md).
@@ -134,12 +135,15 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     if calibration_unit not in CALIBRATION_UNITS:
         raise UsageError(f"unknown calibration unit {calibration_unit!r}; expected one of "
                          f"{', '.join(CALIBRATION_UNITS)}")
+    train = contracts.modelled(windows).filter(pl.col("split") == "train")
+    directions, why = resolve_directions(directions, train)
+    if why:
+        log.warning("directions auto: lane changes pooled into one tube (%s)", why)
     cond = Conditioning(condition, directions)
     if mode is not None and mode not in cond.fitted_modes:
         raise UsageError(f"unknown mode {mode!r}; directions = {directions!r} fits "
                          f"{', '.join(cond.fitted_modes)}")
     ex = Executor.of(executor, jobs, scheduler)
-    train = contracts.modelled(windows).filter(pl.col("split") == "train")
     train = cond.fitting(train, source)
     if mode is not None:
         train = train.filter(pl.col("mode") == mode)
