@@ -121,13 +121,15 @@ def study(run: str, tolerance: float, scales: bool = False) -> None:
             Xk = mode_trajectories(kept, mode)[0]
             Xc = mode_trajectories(held, mode)[0]
             lo, hi = Xk.min(axis=0), Xk.max(axis=0)
-            check = cal.calibrate(Xc, lo, hi, alpha, cap=True)
-            stored = _tube(conf)
-            if not (np.allclose(check.lower, stored[0]) and np.allclose(check.upper, stored[1])):
+            g_cal = _groups(held)
+            by_window = cal.calibrate(Xc, lo, hi, alpha, cap=True)
+            by_driver = cal.calibrate(Xc, lo, hi, alpha, cap=True, groups=g_cal)
+            check = by_driver if conf.get("calibration_unit") == "driver" else by_window
+            stored = (by_window.lower, by_window.upper)  # window unit, whichever was fitted
+            fitted = _tube(conf)
+            if not (np.allclose(check.lower, fitted[0]) and np.allclose(check.upper, fitted[1])):
                 raise SystemExit(f"{mode} alpha {alpha}: the fitting tube rebuilt from "
                                  f"membership does not reproduce the stored conformal set")
-            g_cal = _groups(held)
-            by_driver = cal.calibrate(Xc, lo, hi, alpha, cap=True, groups=g_cal)
 
             def acc(lo_, hi_, X=Xt):
                 return float(containment(X, lo_, hi_, tolerance)[0].mean())
@@ -138,7 +140,7 @@ def study(run: str, tolerance: float, scales: bool = False) -> None:
                 "cal_drivers": len(set(g_cal)),
                 "plain_acc": acc(p_lo, p_hi), "plain_prec": _precision(p_lo, p_hi, dt, rs),
                 "conf_acc": acc(*stored), "conf_prec": _precision(*stored, dt, rs),
-                "q": conf["calibration_quantile"], "promise": conf["coverage_guarantee"],
+                "q": by_window.quantile, "promise": by_window.coverage,
                 "drv_acc": acc(by_driver.lower, by_driver.upper),
                 "drv_prec": _precision(by_driver.lower, by_driver.upper, dt, rs),
                 "drv_promise": by_driver.coverage})

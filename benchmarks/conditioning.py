@@ -192,12 +192,13 @@ def main() -> None:
                     help="directions of the variants")
     ap.add_argument("--calibrate", choices=("none", "conformal"), default="none",
                     help="conformal: every option's sets calibrated on held-out training "
-                         "drivers (driver unit)")
+                         "drivers")
+    ap.add_argument("--calibration-unit", choices=("window", "driver"), default="driver")
     ap.add_argument("--json", default=None, help="also write the figures here")
     args = ap.parse_args()
     models = dict(m.split("=", 1) for m in args.model)
     if args.calibrate == "conformal":
-        CALIBRATION.update(calibrate="conformal", calibration_unit="driver")
+        CALIBRATION.update(calibrate="conformal", calibration_unit=args.calibration_unit)
     options = (list(itertools.product(CONDITIONS, DIRECTIONS)) if args.options is None else
                [tuple(o.split("/")) for o in args.options.split(",")])
     out = {}

@@ -10,6 +10,7 @@ import polars as pl
 import pytest
 
 from pipelines import contracts
+from pipelines.conditioning import of_sets
 from pipelines.ers.instances import lane_keeping
 
 
@@ -45,7 +46,9 @@ def test_fit_writes_sets_and_membership(ers, tmp_path):
         kept_ids = mem.filter((pl.col("mode") == row["mode"]) & (pl.col("alpha") == row["alpha"])
                               & pl.col("kept")).get_column("window_id")
         assert kept_ids.len() == row["n_kept"]
-        kept = train.filter(pl.col("window_id").is_in(kept_ids.implode()))
+        # the tube holds the windows as fitted: x - v0 t by default (docs/conditioning.md)
+        assert (row["condition"], row["directions"]) == ("speed", "pooled")
+        kept = of_sets(sets).fitting(train.filter(pl.col("window_id").is_in(kept_ids.implode())))
         xs = np.array(kept.get_column("x").to_list())
         np.testing.assert_allclose(row["upper_x"], xs.max(axis=0))
         np.testing.assert_allclose(row["lower_x"], xs.min(axis=0))
