@@ -137,7 +137,7 @@ def test_conformal_sets_are_fitted_and_calibrated_on_disjoint_drivers(ers, tmp_p
         assert row["n_train"] + row["n_cal"] == n_mode
         assert row["coverage_guarantee"] <= 0.8 + 1e-12
     # the calibration drivers' windows: at least ceil((n+1) alpha) of the n lie inside
-    held = windows.filter(~pl.col("driver_id").is_in(list(fit_drivers)))
+    held = of_sets(sets).fitting(windows.filter(~pl.col("driver_id").is_in(list(fit_drivers))))
     for row in sets.iter_rows(named=True):
         part = held.filter(pl.col("mode") == row["mode"])
         inside = 0
