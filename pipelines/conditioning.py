@@ -116,7 +116,7 @@ class Conditioning:
         mirrored = np.zeros(windows.height, dtype=bool)
         if self.directions == "mirror":
             mirrored = intent == RIGHT
-            mode = np.where(mirrored, LANE_CHANGE, np.where(intent == LEFT, LANE_CHANGE, mode))
+            mode = np.where(intent == LANE_KEEP, LANE_KEEP, LANE_CHANGE)  # one change tube
         out = windows.with_columns(pl.Series("mode", mode.astype(str), dtype=pl.String))
         shift = self.condition != "none"
         if not (shift or mirrored.any()):
