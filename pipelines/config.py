@@ -46,12 +46,34 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     """Parse a TOML file, turning syntax errors into a one-line `UsageError` naming the file."""
     path = Path(path)
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
+        data = path.read_bytes()
     except FileNotFoundError:
         raise UsageError(f"{path}: no such config file") from None
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    return parse_toml(data, path)
+
+
+def parse_toml(data: bytes, path: str | Path, what: str = "config") -> dict[str, Any]:
+    """TOML bytes parsed; bytes that are not UTF-8 or not TOML are a one-line `UsageError`
+    naming the file and the byte offset or line (tomllib says "at end of document" for a
+    file cut inside a value: that is its last line)."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise UsageError(f"{path}: byte offset {exc.start}: not UTF-8 text "
+                         f"({data[exc.start:exc.start + 4]!r}); a {what} is a UTF-8 TOML "
+                         f"file") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"{path}: invalid TOML: {exc}") from None
+        reason = str(exc).splitlines()[0][:300] if str(exc) else "syntax error"
+        reason = reason.replace("(at end of document)",
+                                f"(at line {text.count(chr(10)) + 1}, the end of the file)")
+        raise UsageError(f"{path}: invalid TOML: {reason!s}".encode("ascii", "backslashreplace")
+                         .decode("ascii")) from None
+    except RecursionError:
+        raise UsageError(f"{path}: invalid TOML: nested too deeply") from None
 
 
 _DEFAULTS: dict[str, Any] | None = None

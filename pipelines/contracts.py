@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import glob as _glob
 import io
+import math
 import os
 import sys
 import tempfile
@@ -49,6 +50,12 @@ class Contract:
     #: column -> largest plausible |value| (values, or list elements, must also be finite)
     bounds: dict[str, float] = field(default_factory=dict)
     unique: tuple[str, ...] = ()
+    #: string columns that are identifiers: no control characters, at most `MAX_ID_CHARS`
+    ids: tuple[str, ...] = ()
+    #: column -> (low, high): non-null, non-NaN values must lie in the closed interval
+    ranges: dict[str, tuple[float, float]] = field(default_factory=dict)
+    #: groups of list columns of one length in every row (the tube's or window's T + 1)
+    same_length: tuple[tuple[str, ...], ...] = ()
 
     @property
     def file_name(self) -> str:
@@ -60,6 +67,9 @@ class Contract:
 MAX_COORDINATE_M = 1e7
 MAX_SPEED_MS = 150.0
 _TIME_S = 1e12  # finite and below ~30,000 years of seconds (epoch times are ~1.8e9)
+MAX_ID_CHARS = 256  # an id (log, agent, driver, window) longer than this is damage
+_DT_S = (1e-6, 1e3)  # a step length: positive, at most 1000 s
+_FRACTION = (0.0, 1.0)
 
 _F64 = pl.Float64()
 _STR = pl.String()
@@ -85,6 +95,8 @@ FRAMES = Contract(
     sort_by=("log_id", "agent_id", "t"),
     bounds={"t": _TIME_S, "x": MAX_COORDINATE_M, "y": MAX_COORDINATE_M, "heading": 1e3,
             "speed": MAX_SPEED_MS},
+    ids=("log_id", "agent_id", "driver_id"),
+    ranges={"lane": (-1e4, 1e4)},
 )
 # frames files also carry key-value metadata (pipelines/ingest/frames.py `metadata`): ers_stage,
 # source, mapping, blinker_derived, ers_version and, added for issue 14, the time origin
@@ -113,6 +125,9 @@ WINDOWS = Contract(
     bounds={"t0": _TIME_S, "dt": 1e3, "x": MAX_COORDINATE_M, "y": MAX_COORDINATE_M,
             "v0": MAX_SPEED_MS},
     unique=("window_id",),
+    ids=("window_id", "log_id", "agent_id", "driver_id"),
+    ranges={"dt": _DT_S},
+    same_length=(("x", "y"),),
 )
 
 #: Windows beyond the contract (all optional, written by `ers segment`; docs/architecture.md):
@@ -156,12 +171,16 @@ SETS = Contract(
     },
     allowed={"status": STATUSES},
     sort_by=("mode", "alpha"),
+    ranges={"alpha": _FRACTION, "dt": _DT_S},
+    same_length=(("lower_x", "upper_x", "lower_y", "upper_y"),),
 )
 
 MEMBERSHIP = Contract(
     "membership",
     {"mode": _STR, "alpha": _F64, "window_id": _STR, "kept": pl.Boolean()},
     sort_by=("mode", "alpha", "window_id"),
+    ids=("window_id",),
+    ranges={"alpha": _FRACTION},
 )
 
 #: Sets and metrics may carry plain and conformally calibrated rows side by side
@@ -185,6 +204,9 @@ METRICS = Contract(
                         "baseline_accuracy", "baseline_precision"}),
     allowed={"mode_source": MODE_SOURCES},
     sort_by=("mode", "mode_source", "alpha"),
+    ranges={"alpha": _FRACTION, "accuracy": _FRACTION, "baseline_accuracy": _FRACTION,
+            "precision": (-math.inf, 1.0), "baseline_precision": (-math.inf, 1.0),
+            "cumulative_error": (0.0, math.inf), "n_test": (0, math.inf)},
 )
 
 WINDOW_METRICS = Contract(
@@ -287,6 +309,43 @@ def _check_values(df: pl.DataFrame, contract: Contract, source) -> None:
             row = at if rows is None else int(rows[at])
             raise InputError(f"implausible value {float(values[at])!r} (expected finite, with "
                              f"|value| < {limit:g})", file=source, row=row, column=name)
+    for name, (low, high) in contract.ranges.items():
+        if name not in df.columns or not df.height:
+            continue
+        col = df.get_column(name).cast(pl.Float64)
+        outside = (col < low) | (col > high)
+        if outside.fill_null(False).any():
+            row = int(outside.fill_null(False).arg_true()[0])
+            raise InputError(f"value {col[row]!r} outside [{low:g}, {high:g}]", file=source,
+                             row=row, column=name)
+    for group in contract.same_length:
+        present = [c for c in group if c in df.columns]
+        if not present or not df.height:
+            continue
+        lengths = df.select(pl.col(c).list.len() for c in present)
+        want = lengths.row(0)[0]
+        for c in present:
+            off = lengths.get_column(c) != want
+            if off.fill_null(False).any():
+                row = int(off.fill_null(False).arg_true()[0])
+                raise InputError(f"{lengths.get_column(c)[row]} points where row 0's "
+                                 f"{present[0]} has {want}: every {', '.join(present)} list of "
+                                 f"a table is one length", file=source, row=row, column=c)
+    for name in contract.ids:
+        if name not in df.columns or not df.height:
+            continue
+        col = df.get_column(name)
+        distinct = col.drop_nulls().unique()  # an id repeats on every row of its agent
+        bad = distinct.filter(distinct.str.contains(r"[\x00-\x1f\x7f]")
+                              | (distinct.str.len_chars() > MAX_ID_CHARS))
+        if bad.len():
+            row = int(col.is_in(bad.implode()).arg_true()[0])
+            value = col[row]
+            shown = repr(value[:60]).encode("ascii", "backslashreplace").decode("ascii")
+            what = (f"is {len(value)} characters, more than {MAX_ID_CHARS}"
+                    if len(value) > MAX_ID_CHARS else "holds a control character")
+            raise InputError(f"{name} {shown} {what}: not an id (a damaged file?)",
+                             file=source, row=row, column=name)
     for name in contract.unique:
         if name in df.columns:
             again = ~df.get_column(name).is_first_distinct()
@@ -314,6 +373,14 @@ def _cast_column(df, name, dtype, contract, source) -> pl.Expr:
         raise InputError(
             f"{contract.name} column has type {have}, expected {dtype}", file=source, column=name
         )
+    if dtype.is_integer() and have.is_integer():
+        # a narrowing cast (Int64 -> Int32) that would overflow: the row, not a polars error
+        lost = df.get_column(name).cast(dtype, strict=False).is_null() \
+            & df.get_column(name).is_not_null()
+        if lost.any():
+            row = int(lost.arg_true()[0])
+            raise InputError(f"value {df.get_column(name)[row]} does not fit {dtype}",
+                             file=source, row=row, column=name)
     return pl.col(name).cast(dtype)
 
 
@@ -388,9 +455,50 @@ def _read_one(src, label: str, contract: Contract, columns: list[str] | None) ->
     except (pa.ArrowException, pl.exceptions.PolarsError, OSError, ValueError) as exc:
         # damaged (a page checksum, the footer) or not Parquet at all
         text = str(exc).splitlines()[0][:200] if str(exc) else ""
+        text = text.encode("ascii", "backslashreplace").decode("ascii")
         raise InputError(f"not a readable Parquet file ({type(exc).__name__}: {text})",
-                         file=label) from None
+                         file=label, offset=_damage_offset(src)) from None
     return _validated(df, label, contract, columns)
+
+
+def _damage_offset(src) -> int:
+    """Where a Parquet file that would not read is damaged: byte 0 (no leading magic), its
+    footer (a cut file, damaged metadata), or the first column chunk whose pages fail."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        if isinstance(src, (str, Path)):
+            with open(src, "rb") as fh:
+                head = fh.read(4)
+                fh.seek(0, 2)
+                size = fh.tell()
+                fh.seek(max(0, size - 8))
+                tail = fh.read(8)
+        else:
+            data = src.getvalue()
+            head, size, tail = data[:4], len(data), data[-8:]
+            src = io.BytesIO(data)
+    except OSError:
+        return 0
+    if head != b"PAR1" or size < 12:
+        return 0
+    if tail[4:] != b"PAR1":
+        return size - 4
+    footer = size - 8 - int.from_bytes(tail[:4], "little")
+    try:
+        pf = pq.ParquetFile(src, page_checksum_verification=True)
+    except (pa.ArrowException, OSError, ValueError):
+        return max(4, min(footer, size - 8))
+    meta = pf.metadata
+    for g in range(meta.num_row_groups):
+        for c in range(meta.num_columns):
+            chunk = meta.row_group(g).column(c)
+            try:
+                pf.read_row_group(g, columns=[chunk.path_in_schema.split(".")[0]])
+            except (pa.ArrowException, OSError, ValueError):
+                return chunk.dictionary_page_offset or chunk.data_page_offset
+    return max(4, footer)
 
 
 def _validated(df: pl.DataFrame, label: str, contract: Contract, columns: list[str] | None
@@ -400,7 +508,11 @@ def _validated(df: pl.DataFrame, label: str, contract: Contract, columns: list[s
                        contract.nullable, {c: v for c, v in contract.allowed.items()
                                            if c in columns},
                        bounds={c: v for c, v in contract.bounds.items() if c in columns},
-                       unique=tuple(c for c in contract.unique if c in columns))
+                       unique=tuple(c for c in contract.unique if c in columns),
+                       ids=tuple(c for c in contract.ids if c in columns),
+                       ranges={c: v for c, v in contract.ranges.items() if c in columns},
+                       same_length=tuple(tuple(c for c in g if c in columns)
+                                         for g in contract.same_length))
         return validate(df, sub, label)
     return validate(df, contract, label)
 

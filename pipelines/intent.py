@@ -233,10 +233,15 @@ def load_model(model_dir: str | Path) -> IntentModel:
         doc = json.loads(meta_path.read_text())
     except FileNotFoundError:
         raise InputError("no intent model here (model.json missing)", file=meta_path) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"model.json is not valid JSON ({exc})", file=meta_path) from None
+    except UnicodeDecodeError as exc:
+        raise InputError("model.json is not UTF-8 text", file=meta_path,
+                         offset=exc.start) from None
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise InputError(f"model.json is not valid JSON ({str(exc)[:200]})",
+                         file=meta_path) from None
     if not isinstance(doc, dict) or doc.get("format") != "ers-intent-model":
-        raise InputError("not an ers intent model file", file=meta_path)
+        raise InputError("not an ers intent model file (its key 'format' is not "
+                         "'ers-intent-model')", file=meta_path, column="format")
     version = doc.get("format_version")
     if version != FORMAT_VERSION:
         raise InputError(f"model format version {version!r} is not supported; this ers reads "
@@ -262,16 +267,19 @@ def load_model(model_dir: str | Path) -> IntentModel:
 
     def field(key: str, kind: type | tuple, default: Any = None) -> Any:
         value = doc.get(key, default)
+        kinds = kind if isinstance(kind, tuple) else (kind,)
         if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
             raise InputError(f"model.json field {key!r} is {type(value).__name__}, expected "
-                             f"{getattr(kind, '__name__', kind)}", file=meta_path, column=key)
+                             f"{' or '.join(k.__name__ for k in kinds)}", file=meta_path,
+                             column=key)
         return value
 
     for key in ("classifier", "features", "pooled"):
         if key not in doc:
             raise InputError(f"model.json lacks key {key!r}", file=meta_path)
     features = field("features", list)
-    if not features or not all(isinstance(f, str) for f in features):
+    if not features or not all(isinstance(f, str) and f.isprintable() and 0 < len(f) <= 256
+                               for f in features):
         raise InputError("model.json field 'features' must be a non-empty list of column "
                          "names", file=meta_path, column="features")
     detector, drivers = field("detector", dict, {}), field("drivers", dict, {})
@@ -283,10 +291,15 @@ def load_model(model_dir: str | Path) -> IntentModel:
     except (TypeError, ValueError):
         raise InputError("model.json field 'detector' holds a value that is not a number",
                          file=meta_path, column="detector") from None
-    if not (math.isfinite(dt) and dt > 0 and math.isfinite(threshold) and hold >= 1
-            and release >= 0 and math.isfinite(decision_threshold)):
-        raise InputError("model.json holds an impossible dt or detector setting",
-                         file=meta_path)
+    for key, fine in (("dt", 0 < dt <= 1e3), ("detector", math.isfinite(threshold)
+                                               and hold >= 1 and release >= 0),
+                      ("decision_threshold", math.isfinite(decision_threshold))):
+        if not fine:
+            raise InputError(f"model.json field {key!r} holds an impossible {key} value",
+                             file=meta_path, column=key)
+    if field("classifier", str) not in CLASSIFIERS:
+        raise InputError(f"model.json field 'classifier' is {doc['classifier'][:40]!r}, not "
+                         f"one of {', '.join(CLASSIFIERS)}", file=meta_path, column="classifier")
     model = IntentModel(classifier=field("classifier", str), params=field("params", dict, {}),
                         features=features, pooled=one(doc["pooled"]),
                         drivers={str(d): one(n) for d, n in drivers.items()}, dt=dt,

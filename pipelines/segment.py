@@ -25,7 +25,7 @@ import polars as pl
 
 from pipelines import contracts, window_frame
 from pipelines.config import defaults
-from pipelines.errors import UsageError
+from pipelines.errors import InputError, UsageError
 from pipelines.executor import Executor, tasks
 from pipelines.features import environment_features, feature_names, road_frame
 
@@ -369,6 +369,8 @@ def _log_windows(part: pl.DataFrame | str, rule: dict, cut: dict) -> pl.DataFram
     """The windows (no split yet) of one frames table or file, log by log."""
     frames = part if isinstance(part, pl.DataFrame) else \
         contracts.read_table(part, contracts.FRAMES)
+    if frames.height == 0 and isinstance(part, str):
+        raise InputError("frames table has no rows: nothing to segment", file=part)
     logs = frames.partition_by("log_id", maintain_order=True) if frames.height else [frames]
     return pl.concat([pick_windows(timeline(f, **rule), dt=rule["dt"], **cut) for f in logs],
                      how="vertical_relaxed")

@@ -137,7 +137,8 @@ def choose_mapping(source: Source) -> Mapping:
 def _no_preset(what: str, source: Source) -> InputError:
     return InputError(f"no preset recognised for this {what}; choose one with --mapping: "
                       f"{', '.join(preset_names())}, or a mapping file (docs/mappings.md)",
-                      file=source.label)
+                      file=source.label, row=1 if source.fmt == "csv" else None,
+                      offset=None if source.fmt == "csv" else 0)
 
 
 @functools.lru_cache(maxsize=4)

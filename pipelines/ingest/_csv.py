@@ -74,6 +74,13 @@ def header(source: Source) -> list[str]:
                          f"not a text "
                          f"CSV (another format, or a damaged file?)", file=source.label, row=1)
     try:
+        first.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"the header line is not UTF-8 text "
+                         f"({show(first[exc.start:exc.start + 4], ascii=True)} at byte offset "
+                         f"{exc.start}); save the file as UTF-8", file=source.label,
+                         row=1) from None
+    try:
         names = next(csv.reader([text]))
     except csv.Error as exc:
         raise InputError(f"unreadable header line ({exc})", file=source.label, row=1) from None
@@ -93,6 +100,19 @@ def check_last_line(tail: bytes, columns: int, line: int, label: str) -> None:
     if 0 < len(fields) < columns:
         raise InputError(f"the last line is cut short: {len(fields)} of {columns} fields "
                          f"and no line end (a truncated file?)", file=label, row=line)
+    # `...,none,` with no line end where the line before ends in a value: the cut fell just
+    # after the last comma, and polars would keep the row with its last field null
+    before = tail.rsplit(b"\n", 2)
+    if len(fields) == columns and fields[-1] == "" and len(before) == 3:
+        try:
+            prev = next(csv.reader([before[1].decode("utf-8", errors="replace").rstrip("\r")]),
+                        [])
+        except csv.Error:
+            return
+        if len(prev) == columns and prev[-1] != "":
+            raise InputError("the last line ends in an empty field and no line end, where the "
+                             "line before holds a value (a truncated file?)", file=label,
+                             row=line)
 
 
 class _Plan:
@@ -163,8 +183,9 @@ def read_csv(source: Source, mapping: Mapping) -> Raw:
     src = io.BytesIO(source.data) if source.data is not None else source.path
     df = plan.parse(src, source)
     if df.height == 0:
-        raise InputError("no data rows below the header", file=source.label)
+        raise InputError("no data rows below the header", file=source.label, row=2)
     check_last_line(_tail(source), plan.columns, df.height + 1, source.label)
+    check_field_counts(lambda: _stream(source), plan.columns, source.label)
     ego = None
     if mapping.ego.select == "column":
         col = df.get_column(mapping.ego.column)
@@ -177,6 +198,57 @@ def read_csv(source: Source, mapping: Mapping) -> Raw:
     return Raw(frame=frame, label=source.label, log_id=log_id, driver_id=driver_id,
                fields=frozenset(frame.columns), row_base=2,
                t_unit=mapping.time_unit)
+
+
+def _stream(source: Source):
+    return io.BytesIO(source.data) if source.data is not None else open_csv(source)
+
+
+def check_field_counts(stream, columns: int, label: str, row_base: int = 1) -> None:
+    """Refuse a line with more or fewer fields than the header (polars fills a short line
+    with nulls). Commas and line ends are counted first, in C; only when the counts do not
+    add up (a ragged line, a quoted comma, a blank line) are the lines parsed one by one.
+    `stream()` opens the text anew; its first line is line `row_base`."""
+    commas = breaks = 0
+    last = b"\n"
+    with stream() as fh:
+        while block := fh.read(1 << 24):
+            commas += block.count(b",")
+            breaks += block.count(b"\n")
+            last = block[-1:]
+    lines = breaks + (last != b"\n")
+    if commas == (columns - 1) * lines:
+        return
+    found = first_ragged(stream, columns)
+    if found is not None:
+        line, fields = found
+        raise InputError(_ragged_words(fields, columns), file=label, row=line + row_base - 1)
+
+
+def first_ragged(stream, columns: int) -> tuple[int, int] | None:
+    """(line, fields) of the first record whose field count is not `columns`, fields -1 for
+    a quote that is never closed and -2 for a field beyond the csv module's limit; None when
+    every record fits."""
+    with stream() as fh:
+        text = io.StringIO(fh.read().decode("utf-8-sig", errors="replace"), newline="")
+    reader = csv.reader(text, strict=True)
+    start = 1
+    try:
+        for fields in reader:
+            if fields and len(fields) != columns:
+                return start, len(fields)
+            start = reader.line_num + 1
+    except csv.Error as exc:
+        return start, -2 if "field larger" in str(exc) else -1
+    return None
+
+
+def _ragged_words(fields: int, columns: int) -> str:
+    if fields == -2:
+        return f"a field longer than {csv.field_size_limit()} characters: not driving data"
+    if fields == -1:
+        return "a quoted field is never closed"
+    return f"{fields} fields where the header has {columns}"
 
 
 def _tail(source: Source, size: int = 1 << 16) -> bytes:
@@ -246,7 +318,7 @@ class CsvChunks:
                 if not more:
                     break
         if self.rows == 0:
-            raise InputError("no data rows below the header", file=source.label)
+            raise InputError("no data rows below the header", file=source.label, row=2)
         check_last_line(tail, self.plan.columns, self.rows + 1, source.label)
         self.log_id = per_log["log_id"].value()
         self.driver_id = per_log["driver_id"].value()
@@ -303,7 +375,7 @@ class CsvBatches(CsvChunks):
             raise Refused(str(exc).splitlines()[0] if str(exc) else type(exc).__name__
                           ) from None
         if self.rows == 0:
-            raise InputError("no data rows below the header", file=source.label)
+            raise InputError("no data rows below the header", file=source.label, row=2)
         check_last_line(_tail(source), plan.columns, self.rows + 1, source.label)
         self.log_id = per_log["log_id"].value()
         self.driver_id = per_log["driver_id"].value()
@@ -425,7 +497,7 @@ def _diagnose(src, source: Source, types: dict, exc: Exception, row_base: int = 
     try:
         text = pl.read_csv(src, columns=numeric, infer_schema=False)
     except Exception:  # the file is malformed beyond one value (ragged lines, bad quoting)  # noqa: BLE001
-        return InputError(f"unreadable CSV: {_first(exc)}", file=source.label)
+        return _ragged_error(src, source, exc, row_base)
     for col in numeric:
         s = text.get_column(col).str.strip_chars()
         parsed = s.cast(pl.Float64, strict=False)
@@ -434,7 +506,23 @@ def _diagnose(src, source: Source, types: dict, exc: Exception, row_base: int = 
             row = int(bad.arg_true()[0])
             return InputError(f"non-numeric value {show(s[row])}", file=source.label,
                               row=row + row_base, column=col)
-    return InputError(f"unreadable CSV: {_first(exc)}", file=source.label)
+    return _ragged_error(src, source, exc, row_base)
+
+
+def _ragged_error(src, source: Source, exc: Exception, row_base: int) -> InputError:
+    """The line of a malformed file (too many fields, an open quote), with polars' words."""
+    if isinstance(src, io.BytesIO):
+        data = src.getvalue()
+        stream = lambda: io.BytesIO(data)  # noqa: E731
+    else:
+        stream = lambda: open(src, "rb")  # noqa: E731
+    columns = len(header(source))
+    found = first_ragged(stream, columns)
+    if found is None:
+        return InputError(f"unreadable CSV: {_first(exc)}", file=source.label)
+    line, fields = found
+    return InputError(_ragged_words(fields, columns), file=source.label,
+                      row=line + row_base - 2)
 
 
 def _bad_utf8(src) -> tuple[int, int, bytes] | None:

@@ -31,6 +31,7 @@ from pipelines.ingest.mapping import (
 _FLOATS = ("t", "x", "y", "heading", "speed", "vx", "vy", "qx", "qy", "qz", "qw", "lane")
 _REQUIRED = ("agent_id", "t", "x", "y")
 _SAFE_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-=+]*$")
+MAX_ID = 256  # characters of an agent or driver id; more is damage, never a name
 _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 MAX_POSITION_M = 1e7  # |x|, |y| at or beyond this (10,000 km) is no position on Earth's roads
 MAX_SPEED = 150.0  # m/s (540 km/h): no road vehicle
@@ -221,9 +222,10 @@ def check_log(raw: Raw, mapping: Mapping, facts: Facts, columns) -> None:
             raise InputError(f"no agent with ego id {', '.join(ids)}; agents include: "
                              f"{', '.join(agents)}", file=raw.label)
     log_id = raw.log_id
-    if not log_id or not _SAFE_ID.match(log_id):
+    if not log_id or not _SAFE_ID.match(log_id) or len(log_id) > MAX_ID:
+        row = raw.row_base if mapping.log_id.kind == "column" else None  # the first row's
         raise InputError(f"log id {show(log_id)} is not usable as a file name (letters, digits, "
-                         f"_ . - = +)", file=raw.label)
+                         f"_ . - = +)", file=raw.label, row=row)
 
 
 def finish(df: pl.DataFrame, behind: int, raw: Raw, mapping: Mapping
@@ -357,16 +359,18 @@ def _check_values(raw: Raw, df: pl.DataFrame, mapping: Mapping, facts: Facts, or
 
 
 def _check_ids(raw: Raw, df: pl.DataFrame, facts: Facts, order, name: str, values) -> None:
-    """Ids with control characters (NUL, line breaks): judged on the distinct `values` (an
-    id repeats on every row of its agent), located in the rows only when one is found."""
-    bad = [v for v in values if v is not None and _CONTROL.search(v)]
+    """Ids with control characters (NUL, line breaks) or longer than `MAX_ID`: judged on the
+    distinct `values` (an id repeats on every row of its agent), located in the rows only when
+    one is found."""
+    bad = [v for v in values if v is not None and (_CONTROL.search(v) or len(v) > MAX_ID)]
     if not bad:
         return
     col = df.get_column(name)
     i = int(col.is_in(bad).arg_true()[0])
+    what = (f"is longer than {MAX_ID} characters: not an id (a damaged file?)"
+            if len(col[i]) > MAX_ID else "holds a control character (NUL, line break, ...)")
     facts.note(f"control:{name}", order(i), InputError(
-        f"{name} {show(col[i])} holds a control character (NUL, line break, ...)",
-        file=raw.label, **raw.where(i), column=name))
+        f"{name} {show(col[i])} {what}", file=raw.label, **raw.where(i), column=name))
 
 
 def _blinker_states(col: pl.Series, spec) -> tuple[dict, list]:
@@ -464,11 +468,14 @@ def _join_signal(raw: Raw, mapping: Mapping, df: pl.DataFrame, sig: pl.DataFrame
 
 def _check_lanes(raw: Raw, df: pl.DataFrame, mapping: Mapping, facts: Facts, order) -> None:
     lane = pl.col("lane")
-    wrong = (lane != lane.round()) | ((lane - mapping.lane.first).abs() > MAX_LANES)
+    # NaN compares equal to itself in polars: not finite is named on its own
+    wrong = (~lane.is_finite() | (lane != lane.round())
+             | ((lane - mapping.lane.first).abs() > MAX_LANES))
     bad = df.select(wrong.fill_null(False).arg_true().first())[0, 0]
     if bad is not None:
         value = df["lane"][int(bad)]
-        what = ("is not an integer" if value != round(value) else
+        what = ("is not a finite number" if not math.isfinite(value) else
+                "is not an integer" if value != round(value) else
                 f"is not a lane number (more than {MAX_LANES} lanes from the first)")
         facts.note("lane_int", order(bad), InputError(
             f"lane {value:g} {what}", file=raw.label, **raw.where(bad), column="lane"))

@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipelines import config
 from pipelines.config import SOURCES_DIR
 from pipelines.errors import UsageError
-from pipelines.ingest._show import one_line, show
+from pipelines.ingest._show import show
 
 FORMATS = ("csv", "mcap")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "ros": 1e-9, "frame": None}
@@ -189,18 +189,7 @@ def read_toml(path: Path) -> dict:
         data = path.read_bytes()
     except OSError as exc:
         raise UsageError(f"{path}: cannot read ({exc.strerror})") from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise UsageError(f"{path}: byte offset {exc.start}: not UTF-8 text "
-                         f"({show(data[exc.start:exc.start + 4])}); a mapping is a UTF-8 TOML "
-                         f"file") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise UsageError(one_line(f"{path}: invalid TOML: {exc}")) from None
-    except RecursionError:
-        raise UsageError(f"{path}: invalid TOML: nested too deeply") from None
+    return config.parse_toml(data, path, "mapping")
 
 
 def _merge(base: dict, over: dict) -> dict:
