@@ -92,13 +92,15 @@ def small_csv() -> bytes:
         return b"".join(fh.readline() for _ in range(CSV_LINES))
 
 
-def small_mcap() -> bytes:
-    """The sample MCAP's schemas, channels, metadata and first messages, as a new MCAP file."""
+def small_mcap(src: bytes | None = None, edit=None) -> bytes:
+    """The sample MCAP's schemas, channels, metadata and first messages, as a new MCAP file;
+    `edit(topic, k, data)` may change the k-th message of a topic (None drops it)."""
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
     out = io.BytesIO()
-    with open(bundled("sample_data") / SAMPLE_MCAP, "rb") as fh:
+    with (io.BytesIO(src) if src is not None else
+          open(bundled("sample_data") / SAMPLE_MCAP, "rb")) as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
         writer = Writer(out)
@@ -113,8 +115,11 @@ def small_mcap() -> bytes:
         seen: dict[int, int] = {}
         for _schema, channel, msg in reader.iter_messages():
             seen[channel.id] = seen.get(channel.id, 0) + 1
-            if seen[channel.id] <= MCAP_MESSAGES:
-                writer.add_message(channels[channel.id], msg.log_time, msg.data,
+            data = msg.data
+            if edit is not None:
+                data = edit(channel.topic, seen[channel.id] - 1, data)
+            if seen[channel.id] <= MCAP_MESSAGES and data is not None:
+                writer.add_message(channels[channel.id], msg.log_time, data,
                                    msg.publish_time, msg.sequence)
             if min(seen.get(c, 0) for c in channels) >= MCAP_MESSAGES:
                 break
@@ -162,7 +167,7 @@ def with_mapping(text: bytes, mapping_name: str = "mapping.toml"):
         log = d / SAMPLE_CSV
         log.write_bytes(base.csv)
         bad = d / mapping_name
-        bad.write_bytes(text)
+        bad.write_bytes(text(d) if callable(text) else text)
         return ["ingest", log, "--mapping", bad, "-q"], bad
     return make
 
@@ -381,6 +386,14 @@ def _duplicate_time(lines: list[str]) -> list[str]:
     return lines[:egos[10]] + [lines[egos[10]]] + lines[egos[10]:]
 
 
+def _conflicting_time(lines: list[str]) -> list[str]:
+    """An ego row repeated at its time 30 m further on: which is true cannot be told."""
+    egos = _ego_rows(lines)
+    cells = lines[egos[12]].split(",")
+    cells[5] = f"{float(cells[5]) + 30.0:.3f}"
+    return lines[:egos[12] + 1] + [",".join(cells)] + lines[egos[12] + 1:]
+
+
 def _backwards_time(lines: list[str]) -> list[str]:
     """An ego row 2 s back in time, beyond the 0.5 s that is sorted silently."""
     egos = _ego_rows(lines)
@@ -388,6 +401,31 @@ def _backwards_time(lines: list[str]) -> list[str]:
     cells[4] = f"{float(cells[4]) - 2.0:.3f}"
     lines[egos[40]] = ",".join(cells)
     return lines
+
+
+def _ego_field(k: int, key: str, value) -> Callable[[Base], bytes]:
+    """The small MCAP with field `key` of the k-th ego state set to `value` (JSON)."""
+    def edit(topic: str, i: int, data: bytes) -> bytes:
+        if topic != "/ego/state" or i != k:
+            return data
+        doc = json.loads(data)
+        doc[key] = value
+        return json.dumps(doc, allow_nan=True).encode()
+    return lambda base: small_mcap(base.mcap, edit)
+
+
+def _ego_data(k: int, data_of: Callable[[bytes], bytes | None]) -> Callable[[Base], bytes]:
+    def edit(topic: str, i: int, data: bytes):
+        return data_of(data) if topic == "/ego/state" and i == k else data
+    return lambda base: small_mcap(base.mcap, edit)
+
+
+def _chain(d: Path, n: int) -> bytes:
+    """n mapping files, each extending the next: the last extends the preset."""
+    for i in range(1, n):
+        (d / f"m{i}.toml").write_text(f'extends = "m{i + 1}.toml"\n' if i + 1 < n
+                                      else 'extends = "sim-csv"\n')
+    return b'extends = "m1.toml"\n'
 
 
 def _delimited(sep: str) -> Callable[[Base], bytes]:
@@ -435,6 +473,8 @@ def cases() -> list[Case]:
     add(Case("accepted-csv-duplicated-row", ingest(lines_of(_duplicate_time)),
              check=same_frames))  # dropped, and counted in the summary
     add(Case("csv-time-backwards", ingest(lines_of(_backwards_time))))
+    add(Case("accepted-csv-same-time-twice-first-kept", ingest(lines_of(_conflicting_time)),
+             check=same_frames))  # ingest keeps the first row of an (agent, t) and counts it
     add(Case("accepted-csv-one-row", ingest(lines_of(_one_row)), check=frames_rows(1)))
     add(Case("csv-header-only", ingest(lines_of(lambda ls: ls[:1]))))
     add(Case("csv-duplicate-header",
@@ -479,6 +519,16 @@ def cases() -> list[Case]:
     for seed in range(2):
         add(Case(f"mcap-random-{seed}", ingest(noise(seed), SAMPLE_MCAP)))
     add(Case("mcap-csv-inside", ingest(csv, SAMPLE_MCAP)))
+    for key, value in (("x", float("nan")), ("x", 1e308), ("y", float("inf")),
+                       ("speed", -1e9), ("lane", 1e12), ("lane", 0.5), ("x", "12"),
+                       ("x", None), ("heading", [1])):
+        add(Case(f"mcap-ego-{key}-{value}", ingest(_ego_field(7, key, value), SAMPLE_MCAP)))
+    add(Case("mcap-ego-stamp-back-2s", ingest(_ego_field(
+        30, "stamp", {"sec": 1700000000, "nanosec": 0}), SAMPLE_MCAP)))
+    add(Case("mcap-ego-not-json", ingest(_ego_data(9, lambda b: b[:-3]), SAMPLE_MCAP)))
+    add(Case("mcap-ego-latin1", ingest(_ego_data(
+        9, lambda b: b.replace(b'"lane"', b'"l\xe9ne"')), SAMPLE_MCAP)))
+    add(Case("mcap-ego-a-list", ingest(_ego_data(4, lambda b: b"[1, 2, 3]"), SAMPLE_MCAP)))
 
     # -- frames Parquet -> segment
     for n in (0, 4, 100, 0.5, 0.99):
@@ -603,6 +653,10 @@ def cases() -> list[Case]:
     add(Case("mapping-cut", with_mapping(b'extends = "sim-c'), where="line \\d+|byte offset \\d+"))
     add(Case("mapping-extends-itself", with_mapping(b'extends = "mapping.toml"\n'),
              where="extends"))
+    add(Case("mapping-1500-chained-extends", with_mapping(lambda d: _chain(d, 1500)),
+             where="extends"))
+    add(Case("mapping-negative-lane-count", with_mapping(
+        b'extends = "sim-csv"\n[lane]\ncount = -3\n'), where="\\[lane\\]|count"))
     add(Case("mapping-rate-negative", with_mapping(
         b'extends = "sim-csv"\n[time]\nunit = "s"\nrate_hz = -25\n'), where="rate_hz|\\[time\\]"))
     add(Case("mapping-field-1e308", with_mapping(b'extends = "sim-csv"\n[fields]\nx = 1e308\n'),

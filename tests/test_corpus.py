@@ -18,9 +18,10 @@ from ers_cli.main import cli
 RAW = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\ufffd]")
 MAX_LINE = 1200
 CASES = cases()
-#: run again as subprocesses: one per reader family
-SUBPROCESS = ("csv-cut-last-line", "mcap-flips-0", "windows-page-flips-0",
-              "skops-crafted-os.system", "accepted-csv-bom-crlf")
+#: run again as subprocesses (the CSV, MCAP, TOML and Parquet readers, one accepted input);
+#: stages that import scikit-learn cost ~10 s of imports per process on a loaded machine
+SUBPROCESS = ("csv-cut-last-line", "mcap-flips-0", "mapping-latin1", "frames-zero-rows",
+              "accepted-csv-bom-crlf")
 
 
 def invoke(*args):

@@ -254,10 +254,13 @@ def test_mapping_auto_recognises_every_preset(tmp_path, ers, preset):
 
 def test_a_file_no_preset_fits_lists_the_presets_escaped(tmp_path, ers):
     src = tmp_path / "odd.csv"
-    src.write_bytes(b"when,\xffwhere\n1,2\n")
+    src.write_bytes(b"when,where\n1,2\n")
     err = _ingest(ers, src, tmp_path / "out", expect=2).stderr.decode()
-    assert "no preset recognised" in err and "'when', '\\xffwhere'" in err
+    assert "no preset recognised" in err and "'when', 'where'" in err
     assert "ngsim" in err and len(err.strip().splitlines()) == 1
+    src.write_bytes(b"when,\xffwhere\n1,2\n")  # not UTF-8: refused before any preset fits
+    err = _ingest(ers, src, tmp_path / "out", expect=2).stderr.decode()
+    assert "row 1: the header line is not UTF-8 text ('\\xffwhe' at byte offset 5)" in err
     src.write_bytes(b"when,\x01where\n1,2\n")
     err = _ingest(ers, src, tmp_path / "out", expect=2).stderr.decode()
     assert "row 1: the header line holds binary bytes ('when,\\x01where\\n')" in err

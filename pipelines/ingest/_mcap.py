@@ -406,9 +406,10 @@ def _one_message(entry, data: bytes, rec, where: int, label: str) -> None:
     try:
         handle(msg, rec, where)
     except (KeyError, AttributeError, IndexError) as exc:
-        raise InputError(f"topic {topic}: message lacks field {_first(exc)}; "
-                         f"check the mapping's field paths", file=label,
-                         offset=where) from None
+        what = f"lacks field {_first(exc)}" if isinstance(exc, KeyError) else \
+            f"does not have the mapped shape ({type(exc).__name__}: {_first(exc)})"
+        raise InputError(f"topic {topic}: message {what}; check the mapping's field paths",
+                         file=label, offset=where) from None
     except (TypeError, ValueError) as exc:
         raise InputError(f"topic {topic}: bad value ({_first(exc)})", file=label,
                          offset=where) from None
