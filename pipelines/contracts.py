@@ -328,7 +328,9 @@ def _check_values(df: pl.DataFrame, contract: Contract, source) -> None:
             off = lengths.get_column(c) != want
             if off.fill_null(False).any():
                 row = int(off.fill_null(False).arg_true()[0])
-                raise InputError(f"{lengths.get_column(c)[row]} points where row 0's "
+                named = next((f"{u} {str(df.get_column(u)[row])[:80]!r}: " for u in
+                              contract.unique if u in df.columns), "")
+                raise InputError(f"{named}{lengths.get_column(c)[row]} points where row 0's "
                                  f"{present[0]} has {want}: every {', '.join(present)} list of "
                                  f"a table is one length", file=source, row=row, column=c)
     for name in contract.ids:

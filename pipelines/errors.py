@@ -36,14 +36,21 @@ class InputError(ErsError):
         self.reason = message
         where = []
         if self.file is not None:
-            where.append(self.file)
+            where.append(printable(self.file, 1000))
         if row is not None:
             where.append(f"row {row}")
         if offset is not None:
             where.append(f"byte offset {offset}")
         if column is not None:
-            where.append(f"column '{column}'")
+            where.append(f"column '{printable(str(column))}'")
         super().__init__(f"{', '.join(where)}: {message}" if where else message)
+
+
+def printable(text: str, limit: int = 80) -> str:
+    """`text` with control characters escaped and cut to `limit` characters (the length
+    said): a column named by a hostile header or mapping stays one short line."""
+    shown = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text[:limit])
+    return shown if len(text) <= limit else f"{shown}... ({len(text)} characters)"
 
 
 class SolverError(ErsError):

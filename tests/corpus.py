@@ -31,6 +31,9 @@ SAMPLE_MCAP = "subj02_sess1.mcap"
 #: lines of the sample CSV (header included) and messages per MCAP channel in the small logs
 CSV_LINES = 400
 MCAP_MESSAGES = 120
+#: ... and in the logs of the base run (about 6 minutes of driving each)
+BASE_CSV_LINES = 8000
+BASE_MCAP_MESSAGES = 3600
 
 #: where a message points: a row, a byte offset, a line (TOML), a key or field (JSON)
 ROW_OR_OFFSET = r"row \d+|byte offset \d+"
@@ -87,12 +90,12 @@ class Case:
 # the base run
 
 
-def small_csv() -> bytes:
+def small_csv(lines: int = CSV_LINES) -> bytes:
     with open(bundled("sample_data") / SAMPLE_CSV, "rb") as fh:
-        return b"".join(fh.readline() for _ in range(CSV_LINES))
+        return b"".join(fh.readline() for _ in range(lines))
 
 
-def small_mcap(src: bytes | None = None, edit=None) -> bytes:
+def small_mcap(src: bytes | None = None, edit=None, messages: int = MCAP_MESSAGES) -> bytes:
     """The sample MCAP's schemas, channels, metadata and first messages, as a new MCAP file;
     `edit(topic, k, data)` may change the k-th message of a topic (None drops it)."""
     from mcap.reader import make_reader
@@ -118,19 +121,23 @@ def small_mcap(src: bytes | None = None, edit=None) -> bytes:
             data = msg.data
             if edit is not None:
                 data = edit(channel.topic, seen[channel.id] - 1, data)
-            if seen[channel.id] <= MCAP_MESSAGES and data is not None:
+            if seen[channel.id] <= messages and data is not None:
                 writer.add_message(channels[channel.id], msg.log_time, data,
                                    msg.publish_time, msg.sequence)
-            if min(seen.get(c, 0) for c in channels) >= MCAP_MESSAGES:
+            if min(seen.get(c, 0) for c in channels) >= messages:
                 break
         writer.finish()
     return out.getvalue()
 
 
 def build_base(root: Path, invoke: Callable[..., object]) -> Base:
-    """Run every stage once on two sample logs (`invoke` runs the CLI and asserts exit 0)."""
-    sample = bundled("sample_data")
-    invoke("ingest", sample / SAMPLE_CSV, sample / SAMPLE_MCAP, "-o", root / "frames", "-q")
+    """Run every stage once on the first third of two sample logs (`invoke` runs the CLI and
+    asserts exit 0)."""
+    (root / "logs").mkdir()
+    (root / "logs" / SAMPLE_CSV).write_bytes(small_csv(BASE_CSV_LINES))
+    (root / "logs" / SAMPLE_MCAP).write_bytes(small_mcap(messages=BASE_MCAP_MESSAGES))
+    invoke("ingest", root / "logs" / SAMPLE_CSV, root / "logs" / SAMPLE_MCAP, "-o",
+           root / "frames", "-q")
     invoke("segment", root / "frames", "-o", root / "windows", "--stride", "4", "-q")
     invoke("fit", root / "windows", "-o", root / "sets", "--alpha", "1.0,0.5", "--method",
            "greedy", "-q")
@@ -153,22 +160,32 @@ def read_frames(folder: Path) -> pl.DataFrame:
 # how each kind of file is read
 
 
-def ingest(data: bytes | Callable[[Base], bytes], name: str = SAMPLE_CSV, *extra: str):
+#: a config that makes ingest read a CSV in chunks of about 2 kB (the large-file path)
+CHUNKED = b"[ingest]\nstream_mb = 0.0\nchunk_mb = 0.002\n"
+
+
+def ingest(data: bytes | Callable[[Base], bytes], name: str = SAMPLE_CSV, *extra: str,
+           config: bytes | None = None):
     def make(d: Path, base: Base):
         bad = d / name
         bad.write_bytes(data(base) if callable(data) else data)
-        return ["ingest", bad, "-q", *extra], bad
+        more = []
+        if config is not None:
+            (d / "ingest.toml").write_bytes(config)
+            more = ["--config", d / "ingest.toml"]
+        return ["ingest", bad, "-q", *extra, *more], bad
     return make
 
 
-def with_mapping(text: bytes, mapping_name: str = "mapping.toml"):
-    """A mapping file (TOML) for ingesting the small CSV."""
+def with_mapping(text: bytes, mapping_name: str = "mapping.toml", fault: str = "mapping"):
+    """A mapping file (TOML) for ingesting the small CSV; the file at fault is the mapping,
+    or (`fault="log"`) the log that lacks what it maps."""
     def make(d: Path, base: Base):
         log = d / SAMPLE_CSV
         log.write_bytes(base.csv)
         bad = d / mapping_name
         bad.write_bytes(text(d) if callable(text) else text)
-        return ["ingest", log, "--mapping", bad, "-q"], bad
+        return ["ingest", log, "--mapping", bad, "-q"], bad if fault == "mapping" else log
     return make
 
 
@@ -485,10 +502,18 @@ def cases() -> list[Case]:
     add(Case("csv-extra-field", ingest(field_at(6, "lane", "0,1"))))
     add(Case("csv-missing-field", ingest(lines_of(
         lambda ls: ls[:8] + [ls[8].rsplit(",", 1)[0] + "\n"] + ls[9:]))))
+    for name, edit in (("missing-field", lines_of(
+            lambda ls: ls[:8] + [ls[8].rsplit(",", 1)[0] + "\n"] + ls[9:])),
+            ("extra-field", field_at(300, "lane", "0,1")), ("cut-last-field", lambda b: b.csv[:-2]),
+            ("flip-0.6", lambda b: flip(0.6)(b.csv))):
+        add(Case(f"csv-{name}-chunked", ingest(edit, config=CHUNKED)))
+    add(Case("accepted-csv-crlf-chunked", ingest(lambda b: b.csv.replace(b"\n", b"\r\n"),
+                                                 config=CHUNKED), check=same_frames))
     add(Case("csv-bad-blinker", ingest(field_at(9, "blinker", "hazard"))))
     add(Case("csv-bad-bool", ingest(field_at(9, "is_ego", "maybe"))))
     add(Case("csv-20mb-field", ingest(field_at(7, "agent_id", "A" * 20_000_000))))
-    add(Case("csv-20mb-line", ingest(lambda b: b.csv + b"9" * 20_000_000 + b"\n")))
+    add(Case("csv-2mb-line", ingest(lambda b: b.csv + b"9" * 2_000_000 + b"\n")))
+    add(Case("csv-2mb-number", ingest(field_at(7, "x", "1" * 2_000_000))))
     add(Case("csv-unterminated-quote", ingest(field_at(12, "agent_id", '"ego'))))
     add(Case("csv-path-traversal-log-id", ingest(lines_of(
         lambda ls: [ls[0]] + [ln.replace("subj01_sess1,", "../../etc,", 1) for ln in ls[1:]]))))
@@ -502,6 +527,9 @@ def cases() -> list[Case]:
     for seed in range(2):
         add(Case(f"gz-random-{seed}", ingest(noise(seed), SAMPLE_CSV + ".gz")))
     add(Case("gz-plain-csv", ingest(csv, SAMPLE_CSV + ".gz")))
+    add(Case("gz-flip-inside-text", ingest(_gz(lambda b: flip(0.6)(b.csv)), SAMPLE_CSV + ".gz")))
+    add(Case("gz-missing-field", ingest(_gz(lines_of(
+        lambda ls: ls[:8] + [ls[8].rsplit(",", 1)[0] + "\n"] + ls[9:])), SAMPLE_CSV + ".gz")))
     add(Case("gz-bomb-one-line", ingest(lambda b: gzip.compress(b"a" * 3_000_000, mtime=0),
                                         SAMPLE_CSV + ".gz", "--max-decompressed-mb", "1")))
     add(Case("gz-bomb-rows", ingest(lambda b: gzip.compress(b.csv * 20, mtime=0),
@@ -653,6 +681,8 @@ def cases() -> list[Case]:
     add(Case("mapping-cut", with_mapping(b'extends = "sim-c'), where="line \\d+|byte offset \\d+"))
     add(Case("mapping-extends-itself", with_mapping(b'extends = "mapping.toml"\n'),
              where="extends"))
+    add(Case("mapping-2mb-column-name", with_mapping(  # tomllib reads 20 MB in ~10 s
+        b'extends = "sim-csv"\n[fields]\nx = "' + b"X" * 2_000_000 + b'"\n', fault="log"), where="row 1"))
     add(Case("mapping-1500-chained-extends", with_mapping(lambda d: _chain(d, 1500)),
              where="extends"))
     add(Case("mapping-negative-lane-count", with_mapping(

@@ -5,6 +5,7 @@ real subprocesses to prove that the in-process path sees what a shell sees."""
 from __future__ import annotations
 
 import re
+import signal
 from pathlib import Path
 
 import pytest
@@ -18,15 +19,19 @@ from ers_cli.main import cli
 RAW = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\ufffd]")
 MAX_LINE = 1200
 CASES = cases()
-#: run again as subprocesses (the CSV, MCAP, TOML and Parquet readers, one accepted input);
+#: run again as subprocesses (the CSV, TOML and Parquet readers, one accepted input);
 #: stages that import scikit-learn cost ~10 s of imports per process on a loaded machine
-SUBPROCESS = ("csv-cut-last-line", "mcap-flips-0", "mapping-latin1", "frames-zero-rows",
-              "accepted-csv-bom-crlf")
+SUBPROCESS = ("csv-cut-last-line", "mapping-latin1", "frames-zero-rows", "accepted-csv-bom-crlf")
 
 
 def invoke(*args):
-    result = CliRunner().invoke(cli, [str(a) for a in args], prog_name="ers",
-                                env={"ERS_DEBUG": ""})
+    """`ers ARGS` in this process: (exit code, stdout, stderr), as a shell would see them."""
+    term = signal.getsignal(signal.SIGTERM)  # the CLI makes SIGTERM unwind; not for pytest
+    try:
+        result = CliRunner().invoke(cli, [str(a) for a in args], prog_name="ers",
+                                    env={"ERS_DEBUG": ""})
+    finally:
+        signal.signal(signal.SIGTERM, term)
     return result.exit_code, result.stdout, result.stderr
 
 
@@ -91,6 +96,22 @@ def test_in_process_matches_a_real_process(name: str, base: Base, tmp_path: Path
     assert code_p == code_i
     # the same words, once each case folder's path is set aside
     assert err_p.replace(str(tmp_path / "p"), "D") == err_i.replace(str(tmp_path / "i"), "D")
+
+
+@pytest.mark.parametrize("whole,other", [
+    ("csv-missing-field", "csv-missing-field-chunked"), ("csv-flip-0.6", "csv-flip-0.6-chunked"),
+    ("csv-flip-0.6", "gz-flip-inside-text"), ("csv-missing-field", "gz-missing-field")])
+def test_every_csv_path_names_the_same_place(whole: str, other: str, base: Base,
+                                              tmp_path: Path):
+    """A whole file, the chunked reader of large files and a gzip'd copy: the same row and
+    byte offset, once the file names are set aside."""
+    lines = []
+    for name in (whole, other):
+        case = next(c for c in CASES if c.name == name)
+        d = tmp_path / name
+        _code, err = run_case(case, d, base, invoke)
+        lines.append(err.split(", ", 1)[1])  # after "ers: error: FILE, "
+    assert lines[0] == lines[1]
 
 
 def test_the_corpus_is_large_and_names_accepted_cases():

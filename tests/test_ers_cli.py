@@ -75,7 +75,9 @@ def test_fit_pipes_parquet_with_clean_stdout(ers, tmp_path):
      "origin"),
 ])
 def test_fit_refuses_bad_windows(ers, tmp_path, mutate, needle):
-    win = _windows(tmp_path / "windows", mutate=mutate)
+    win = _windows(tmp_path / "windows")
+    mutate(pl.read_parquet(win)).write_parquet(win)  # as another tool would write it
+    (win.parent / ".ers-manifest.json").unlink(missing_ok=True)
     out = tmp_path / "sets"
     proc = ers("fit", win, "-o", out, "--alpha", "0.9", expect=2)
     assert needle in proc.stderr.decode()

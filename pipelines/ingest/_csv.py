@@ -154,7 +154,11 @@ class _Plan:
             # sorted and spilled as integers, not strings (frames.finish makes it a string)
             self.types[self.driver] = pl.Categorical()
 
-    def parse(self, src, source: Source, row_base: int = 2) -> pl.DataFrame:
+    def parse(self, src, source: Source, row_base: int = 2, byte_base: int = 0
+              ) -> pl.DataFrame:
+        """`src` parsed with the plan's types; its line 2 is the file's line `row_base`, its
+        byte b the file's byte `b + byte_base` (a chunk of a large file is parsed with the
+        header put before it)."""
         try:
             return pl.read_csv(src, columns=self.wanted, schema_overrides=self.types)
         except pl.exceptions.NoDataError:
@@ -162,7 +166,7 @@ class _Plan:
         except (pl.exceptions.ComputeError, pl.exceptions.InvalidOperationError) as exc:
             if isinstance(src, io.BytesIO):
                 src.seek(0)
-            raise _diagnose(src, source, self.types, exc, row_base) from None
+            raise _diagnose(src, source, self.types, exc, row_base, byte_base) from None
 
     def frame(self, df: pl.DataFrame, ego: pl.Series | None) -> pl.DataFrame:
         """The mapped fields under their frame names; `ego` is the parsed is_ego column (when
@@ -291,6 +295,7 @@ class CsvChunks:
             raise InputError(f"cannot read CSV ({exc.strerror or exc})",
                              file=source.label) from None
         tail = b""
+        consumed = len(head)  # bytes of the file before the next piece
         with fh:
             carry = b""
             while True:
@@ -314,17 +319,21 @@ class CsvChunks:
                 piece, carry = buf[:cut], buf[cut:]
                 if piece and not piece.isspace():
                     tail = piece[-(1 << 16):]
-                    yield self._chunk(head, piece, per_log)
+                    yield self._chunk(head, piece, per_log, consumed)
+                consumed += len(piece)
                 if not more:
                     break
         if self.rows == 0:
             raise InputError("no data rows below the header", file=source.label, row=2)
         check_last_line(tail, self.plan.columns, self.rows + 1, source.label)
+        if self.stream is None:  # stdin cannot be read twice
+            check_field_counts(lambda: open_csv(source), self.plan.columns, source.label)
         self.log_id = per_log["log_id"].value()
         self.driver_id = per_log["driver_id"].value()
 
-    def _chunk(self, head: bytes, piece: bytes, per_log: dict) -> Raw:
-        df = self.plan.parse(io.BytesIO(head + piece), self.source, row_base=2 + self.rows)
+    def _chunk(self, head: bytes, piece: bytes, per_log: dict, at: int) -> Raw:
+        df = self.plan.parse(io.BytesIO(head + piece), self.source, row_base=2 + self.rows,
+                             byte_base=at - len(head))
         return self._raw(df, per_log)
 
     def _raw(self, df: pl.DataFrame, per_log: dict) -> Raw:
@@ -377,6 +386,7 @@ class CsvBatches(CsvChunks):
         if self.rows == 0:
             raise InputError("no data rows below the header", file=source.label, row=2)
         check_last_line(_tail(source), plan.columns, self.rows + 1, source.label)
+        check_field_counts(lambda: open_csv(source), plan.columns, source.label)
         self.log_id = per_log["log_id"].value()
         self.driver_id = per_log["driver_id"].value()
 
@@ -483,15 +493,16 @@ def _per_log(df: pl.DataFrame, ref, source: Source, what: str) -> str | None:
     return source.resolve_ref(ref)
 
 
-def _diagnose(src, source: Source, types: dict, exc: Exception, row_base: int = 2
-              ) -> InputError:
+def _diagnose(src, source: Source, types: dict, exc: Exception, row_base: int = 2,
+              byte_base: int = 0) -> InputError:
     """Find the first line whose value polars could not parse, re-reading columns as text."""
     if "utf-8" in str(exc).lower():
         found = _bad_utf8(src)
         if found is not None:
             line, offset, bad = found
             return InputError(f"not UTF-8 text ({show(bad, ascii=True)} at byte offset "
-                              f"{offset}); save the file as UTF-8", file=source.label,
+                              f"{offset + byte_base}); save the file as UTF-8",
+                              file=source.label,
                               row=line + row_base - 2)
     numeric = [c for c, t in types.items() if t == pl.Float64()]
     try:
