@@ -238,12 +238,14 @@ _MADE_BY = ((FRAMES, "frames table (written by `ers ingest`)"),
 # validation
 
 
-def validate(df: pl.DataFrame, contract: Contract, source: str | Path = "<memory>") -> pl.DataFrame:
+def validate(df: pl.DataFrame, contract: Contract, source: str | Path = "<memory>", *,
+             ids: bool = True) -> pl.DataFrame:
     """Check and normalise `df` against `contract`; return it with the contract's exact dtypes.
 
     Integer columns may arrive as any integer type and float columns as any numeric type (other
     tools write them so); they are cast losslessly. Anything else is an `InputError` naming
-    `source` and the column.
+    `source` and the column. `ids=False` skips the id-column check (a hash of every id): for
+    tables a stage writes from checked inputs, and files their manifest's SHA-256 vouches for.
     """
     missing = [c for c in contract.columns if c not in df.columns]
     if missing:
@@ -280,11 +282,11 @@ def validate(df: pl.DataFrame, contract: Contract, source: str | Path = "<memory
                 f"unknown value {col[row]!r}; expected one of {', '.join(values)}",
                 file=source, row=row, column=name,
             )
-    _check_values(out, contract, source)
+    _check_values(out, contract, source, ids)
     return out
 
 
-def _check_values(df: pl.DataFrame, contract: Contract, source) -> None:
+def _check_values(df: pl.DataFrame, contract: Contract, source, ids: bool = True) -> None:
     """Finite values in plausible ranges, unique ids: damage (flipped bits, a unit error)
     stops here with the row named instead of reaching the solver as 4.8e296."""
     import numpy as np
@@ -333,7 +335,7 @@ def _check_values(df: pl.DataFrame, contract: Contract, source) -> None:
                 raise InputError(f"{named}{lengths.get_column(c)[row]} points where row 0's "
                                  f"{present[0]} has {want}: every {', '.join(present)} list of "
                                  f"a table is one length", file=source, row=row, column=c)
-    for name in contract.ids:
+    for name in contract.ids if ids else ():
         if name not in df.columns or not df.height:
             continue
         col = df.get_column(name)
@@ -446,7 +448,7 @@ def _read_one(src, label: str, contract: Contract, columns: list[str] | None) ->
         if isinstance(src, Path) and outputs.verified(src):
             try:
                 return _validated(pl.read_parquet(src, columns=columns), label, contract,
-                                  columns)
+                                  columns, ids=False)
             except pl.exceptions.ColumnNotFoundError as exc:
                 raise InputError(f"missing column: {exc}", file=label) from None
         pf = pq.ParquetFile(src, page_checksum_verification=True)
@@ -503,8 +505,8 @@ def _damage_offset(src) -> int:
     return max(4, footer)
 
 
-def _validated(df: pl.DataFrame, label: str, contract: Contract, columns: list[str] | None
-               ) -> pl.DataFrame:
+def _validated(df: pl.DataFrame, label: str, contract: Contract, columns: list[str] | None,
+               ids: bool = True) -> pl.DataFrame:
     if columns is not None:
         sub = Contract(contract.name, {c: t for c, t in contract.columns.items() if c in columns},
                        contract.nullable, {c: v for c, v in contract.allowed.items()
@@ -515,8 +517,8 @@ def _validated(df: pl.DataFrame, label: str, contract: Contract, columns: list[s
                        ranges={c: v for c, v in contract.ranges.items() if c in columns},
                        same_length=tuple(tuple(c for c in g if c in columns)
                                          for g in contract.same_length))
-        return validate(df, sub, label)
-    return validate(df, contract, label)
+        return validate(df, sub, label, ids=ids)
+    return validate(df, contract, label, ids=ids)
 
 
 def read_table_and_metadata(source: str | Path, contract: Contract
@@ -551,7 +553,7 @@ def write_table(df: pl.DataFrame, dest: str | Path | BinaryIO, contract: Contrac
     A folder gets `<contract>.parquet` inside it. The write is atomic: readers see the old file
     or the new one, never a half-written one. Returns the file written (None for a stream).
     """
-    df = validate(df, contract, "<output>")
+    df = validate(df, contract, "<output>", ids=False)
     if contract.sort_by:
         keys = list(contract.sort_by)
         if CALIBRATION_COLUMN in df.columns:

@@ -41,6 +41,7 @@ KEY = r"column '|field '|key '|names '"
 
 FIT = ("--alpha", "1.0", "--method", "greedy", "-q")
 EVAL = ("--baseline-draws", "5", "-q")
+TRAIN = ("--classifier", "logreg", "--cv-folds", "2", "-q")
 
 
 @dataclass
@@ -133,7 +134,7 @@ def small_mcap(src: bytes | None = None, edit=None, messages: int = MCAP_MESSAGE
 def build_base(root: Path, invoke: Callable[..., object]) -> Base:
     """Run every stage once on the first third of two sample logs (`invoke` runs the CLI and
     asserts exit 0)."""
-    (root / "logs").mkdir()
+    (root / "logs").mkdir(parents=True)
     (root / "logs" / SAMPLE_CSV).write_bytes(small_csv(BASE_CSV_LINES))
     (root / "logs" / SAMPLE_MCAP).write_bytes(small_mcap(messages=BASE_MCAP_MESSAGES))
     invoke("ingest", root / "logs" / SAMPLE_CSV, root / "logs" / SAMPLE_MCAP, "-o",
@@ -199,8 +200,9 @@ def with_config(text: bytes):
 
 
 def parquet(kind: str, edit: Callable[[bytes], bytes] | None = None,
-            table: Callable[[pl.DataFrame], pl.DataFrame] | None = None):
-    """A damaged copy of one stage table, given to the stage that reads it."""
+            table: Callable[[pl.DataFrame], pl.DataFrame] | None = None, by: str | None = None):
+    """A damaged copy of one stage table, given to the stage that reads it (`by`: train or
+    evaluate for windows, train for frames)."""
     def make(d: Path, base: Base):
         src = {"frames": base.frames_file(), "windows": base.windows,
                "sets": base.sets / "sets.parquet",
@@ -230,6 +232,11 @@ def parquet(kind: str, edit: Callable[[bytes], bytes] | None = None,
                 "sets": ["evaluate", base.windows, "--sets", folder, *EVAL],
                 "membership": ["report", folder, "-q"],
                 "metrics": ["report", folder, "-q"]}[kind]
+        if by is not None:
+            args = {("windows", "train"): ["train", bad, *TRAIN],
+                    ("windows", "evaluate"): ["evaluate", bad, "--sets", base.sets, *EVAL],
+                    ("frames", "train"): ["train", base.windows, "--frames", bad, *TRAIN]
+                    }[kind, by]
         return args, bad
     return make
 
@@ -606,6 +613,17 @@ def cases() -> list[Case]:
         mode=pl.lit("reverse")))))
     add(Case("windows-nul-in-id", parquet("windows", table=lambda df: df.with_columns(
         window_id=pl.col("window_id") + "\x00"))))
+
+    # -- the same damage seen by the other readers of windows and frames
+    for by in ("train", "evaluate"):
+        add(Case(f"windows-cut-to-{by}", parquet("windows", cut(0.5), by=by)))
+        add(Case(f"windows-page-flips-to-{by}", parquet("windows", page_flips(2), by=by)))
+        add(Case(f"windows-ragged-to-{by}", parquet("windows", table=lambda df: df.with_columns(
+            y=pl.when(pl.int_range(pl.len()) == 5).then(pl.col("y").list.head(4))
+            .otherwise(pl.col("y"))), by=by)))
+    add(Case("frames-cut-to-train", parquet("frames", cut(0.7), by="train")))
+    add(Case("frames-nul-to-train", parquet("frames", table=lambda df: df.with_columns(
+        log_id=pl.col("log_id") + "\x00"), by="train")))
 
     # -- sets and membership -> evaluate
     for n in (0, 0.5, 0.99):
