@@ -67,9 +67,10 @@ def run_case(case: Case, d: Path, base: Base, runner) -> tuple[int, str]:
     d.mkdir()
     args, bad = case.make(d, base)
     before = _listing(d)
-    code, _out, err = runner(*args, "-o", d / "out")
+    code, out, err = runner(*args, "-o", d / "out")
     judge(case, d, base, code, err)
     if not case.accepted:
+        assert not out, out[:200]  # nothing on stdout either
         line = err.strip()
         # the file, or its folder and its name ("intent: model.json does not match ...")
         assert str(bad) in line or (f"{bad.parent}: " in line and bad.name in line), line
