@@ -76,8 +76,9 @@ class Base:
 @dataclass(frozen=True)
 class Case:
     name: str
-    #: writes the input into the folder and returns (command args without -o, the file at fault)
-    make: Callable[[Path, Base], tuple[list, Path]]
+    #: writes the input into the folder and returns (command args without -o, the file at fault
+    #: or the name a message gives stdin, and optionally the bytes to give on stdin)
+    make: Callable[[Path, Base], tuple]
     where: str = ROW_OR_OFFSET
     #: for `accepted-` cases: checks the output folder
     check: Callable[[Path, Base], None] | None = None
@@ -175,6 +176,13 @@ def ingest(data: bytes | Callable[[Base], bytes], name: str = SAMPLE_CSV, *extra
             (d / "ingest.toml").write_bytes(config)
             more = ["--config", d / "ingest.toml"]
         return ["ingest", bad, "-q", *extra, *more], bad
+    return make
+
+
+def on_stdin(command: str, data: Callable[[Base], bytes], label: str, *extra: str):
+    """The bytes on stdin (`-`) of `ers ingest` or `ers fit`."""
+    def make(d: Path, base: Base):
+        return [command, "-", *extra], label, data(base)
     return make
 
 
@@ -392,13 +400,6 @@ def _crafted_skops(module: str, name: str) -> Callable[[bytes], bytes]:
 
 def _one_row(lines: list[str]) -> list[str]:
     return lines[:2]
-
-
-def _swap_rows(a: int, b: int):
-    def edit(lines: list[str]) -> list[str]:
-        lines[a], lines[b] = lines[b], lines[a]
-        return lines
-    return edit
 
 
 def _ego_rows(lines: list[str]) -> list[int]:
@@ -624,6 +625,17 @@ def cases() -> list[Case]:
     add(Case("frames-cut-to-train", parquet("frames", cut(0.7), by="train")))
     add(Case("frames-nul-to-train", parquet("frames", table=lambda df: df.with_columns(
         log_id=pl.col("log_id") + "\x00"), by="train")))
+
+    # -- stdin
+    add(Case("stdin-windows-random", on_stdin("fit", lambda b: noise(8, 3000), "<stdin>",
+                                              *FIT)))
+    add(Case("stdin-windows-cut", on_stdin("fit", lambda b: cut(0.6)(b.windows.read_bytes()),
+                                           "<stdin>", *FIT)))
+    add(Case("stdin-csv-missing-field", on_stdin("ingest", lines_of(
+        lambda ls: ls[:8] + [ls[8].rsplit(",", 1)[0] + "\n"] + ls[9:]), "<stdin>",
+        "--mapping", "sim-csv", "-q")))
+    add(Case("stdin-csv-nul-in-id", on_stdin("ingest", field_at(4, "agent_id", "ego\x00x"),
+                                             "<stdin>", "--mapping", "sim-csv", "-q")))
 
     # -- sets and membership -> evaluate
     for n in (0, 0.5, 0.99):

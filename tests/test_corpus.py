@@ -24,11 +24,11 @@ CASES = cases()
 SUBPROCESS = ("csv-cut-last-line", "mapping-latin1", "frames-zero-rows", "accepted-csv-bom-crlf")
 
 
-def invoke(*args):
+def invoke(*args, stdin: bytes | None = None):
     """`ers ARGS` in this process: (exit code, stdout, stderr), as a shell would see them."""
     term = signal.getsignal(signal.SIGTERM)  # the CLI makes SIGTERM unwind; not for pytest
     try:
-        result = CliRunner().invoke(cli, [str(a) for a in args], prog_name="ers",
+        result = CliRunner().invoke(cli, [str(a) for a in args], input=stdin, prog_name="ers",
                                     env={"ERS_DEBUG": ""})
     finally:
         signal.signal(signal.SIGTERM, term)
@@ -65,15 +65,19 @@ def judge(case: Case, d: Path, base: Base, code: int, err: str) -> None:
 def run_case(case: Case, d: Path, base: Base, runner) -> tuple[int, str]:
     """Write the case into the empty folder `d`, run it, check the promise; return code, stderr."""
     d.mkdir()
-    args, bad = case.make(d, base)
+    args, bad, *stdin = case.make(d, base)
     before = _listing(d)
-    code, out, err = runner(*args, "-o", d / "out")
+    code, out, err = runner(*args, "-o", d / "out", **({"stdin": stdin[0]} if stdin else {}))
     judge(case, d, base, code, err)
     if not case.accepted:
         assert not out, out[:200]  # nothing on stdout either
         line = err.strip()
-        # the file, or its folder and its name ("intent: model.json does not match ...")
-        assert str(bad) in line or (f"{bad.parent}: " in line and bad.name in line), line
+        # the file, or its folder and its name ("intent: model.json does not match ..."), or
+        # what stands for stdin
+        named = f"ers: error: {bad}," in line or f"ers: error: {bad}:" in line \
+            if isinstance(bad, str) else \
+            str(bad) in line or (f"{bad.parent}: " in line and bad.name in line)
+        assert named, line
         assert re.search(case.where, line), (case.where, line)
         assert _listing(d) == before, "something was written"
     return code, err

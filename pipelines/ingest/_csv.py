@@ -208,11 +208,11 @@ def _stream(source: Source):
     return io.BytesIO(source.data) if source.data is not None else open_csv(source)
 
 
-def check_field_counts(stream, columns: int, label: str, row_base: int = 1) -> None:
+def check_field_counts(stream, columns: int, label: str) -> None:
     """Refuse a line with more or fewer fields than the header (polars fills a short line
     with nulls). Commas and line ends are counted first, in C; only when the counts do not
     add up (a ragged line, a quoted comma, a blank line) are the lines parsed one by one.
-    `stream()` opens the text anew; its first line is line `row_base`."""
+    `stream()` opens the text anew (its first line is the header, row 1)."""
     commas = breaks = 0
     last = b"\n"
     with stream() as fh:
@@ -226,7 +226,7 @@ def check_field_counts(stream, columns: int, label: str, row_base: int = 1) -> N
     found = first_ragged(stream, columns)
     if found is not None:
         line, fields = found
-        raise InputError(_ragged_words(fields, columns), file=label, row=line + row_base - 1)
+        raise InputError(_ragged_words(fields, columns), file=label, row=line)
 
 
 def first_ragged(stream, columns: int) -> tuple[int, int] | None:
