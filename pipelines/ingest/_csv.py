@@ -74,6 +74,13 @@ def header(source: Source) -> list[str]:
                          f"not a text "
                          f"CSV (another format, or a damaged file?)", file=source.label, row=1)
     try:
+        first.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"the header line is not UTF-8 text "
+                         f"({show(first[exc.start:exc.start + 4], ascii=True)} at byte offset "
+                         f"{exc.start}); save the file as UTF-8", file=source.label,
+                         row=1) from None
+    try:
         names = next(csv.reader([text]))
     except csv.Error as exc:
         raise InputError(f"unreadable header line ({exc})", file=source.label, row=1) from None
@@ -93,6 +100,19 @@ def check_last_line(tail: bytes, columns: int, line: int, label: str) -> None:
     if 0 < len(fields) < columns:
         raise InputError(f"the last line is cut short: {len(fields)} of {columns} fields "
                          f"and no line end (a truncated file?)", file=label, row=line)
+    # `...,none,` with no line end where the line before ends in a value: the cut fell just
+    # after the last comma, and polars would keep the row with its last field null
+    before = tail.rsplit(b"\n", 2)
+    if len(fields) == columns and fields[-1] == "" and len(before) == 3:
+        try:
+            prev = next(csv.reader([before[1].decode("utf-8", errors="replace").rstrip("\r")]),
+                        [])
+        except csv.Error:
+            return
+        if len(prev) == columns and prev[-1] != "":
+            raise InputError("the last line ends in an empty field and no line end, where the "
+                             "line before holds a value (a truncated file?)", file=label,
+                             row=line)
 
 
 class _Plan:
@@ -134,7 +154,11 @@ class _Plan:
             # sorted and spilled as integers, not strings (frames.finish makes it a string)
             self.types[self.driver] = pl.Categorical()
 
-    def parse(self, src, source: Source, row_base: int = 2) -> pl.DataFrame:
+    def parse(self, src, source: Source, row_base: int = 2, byte_base: int = 0
+              ) -> pl.DataFrame:
+        """`src` parsed with the plan's types; its line 2 is the file's line `row_base`, its
+        byte b the file's byte `b + byte_base` (a chunk of a large file is parsed with the
+        header put before it)."""
         try:
             return pl.read_csv(src, columns=self.wanted, schema_overrides=self.types)
         except pl.exceptions.NoDataError:
@@ -142,7 +166,7 @@ class _Plan:
         except (pl.exceptions.ComputeError, pl.exceptions.InvalidOperationError) as exc:
             if isinstance(src, io.BytesIO):
                 src.seek(0)
-            raise _diagnose(src, source, self.types, exc, row_base) from None
+            raise _diagnose(src, source, self.types, exc, row_base, byte_base) from None
 
     def frame(self, df: pl.DataFrame, ego: pl.Series | None) -> pl.DataFrame:
         """The mapped fields under their frame names; `ego` is the parsed is_ego column (when
@@ -163,8 +187,9 @@ def read_csv(source: Source, mapping: Mapping) -> Raw:
     src = io.BytesIO(source.data) if source.data is not None else source.path
     df = plan.parse(src, source)
     if df.height == 0:
-        raise InputError("no data rows below the header", file=source.label)
+        raise InputError("no data rows below the header", file=source.label, row=2)
     check_last_line(_tail(source), plan.columns, df.height + 1, source.label)
+    check_field_counts(lambda: _stream(source), plan.columns, source.label)
     ego = None
     if mapping.ego.select == "column":
         col = df.get_column(mapping.ego.column)
@@ -177,6 +202,57 @@ def read_csv(source: Source, mapping: Mapping) -> Raw:
     return Raw(frame=frame, label=source.label, log_id=log_id, driver_id=driver_id,
                fields=frozenset(frame.columns), row_base=2,
                t_unit=mapping.time_unit)
+
+
+def _stream(source: Source):
+    return io.BytesIO(source.data) if source.data is not None else open_csv(source)
+
+
+def check_field_counts(stream, columns: int, label: str) -> None:
+    """Refuse a line with more or fewer fields than the header (polars fills a short line
+    with nulls). Commas and line ends are counted first, in C; only when the counts do not
+    add up (a ragged line, a quoted comma, a blank line) are the lines parsed one by one.
+    `stream()` opens the text anew (its first line is the header, row 1)."""
+    commas = breaks = 0
+    last = b"\n"
+    with stream() as fh:
+        while block := fh.read(1 << 24):
+            commas += block.count(b",")
+            breaks += block.count(b"\n")
+            last = block[-1:]
+    lines = breaks + (last != b"\n")
+    if commas == (columns - 1) * lines:
+        return
+    found = first_ragged(stream, columns)
+    if found is not None:
+        line, fields = found
+        raise InputError(_ragged_words(fields, columns), file=label, row=line)
+
+
+def first_ragged(stream, columns: int) -> tuple[int, int] | None:
+    """(line, fields) of the first record whose field count is not `columns`, fields -1 for
+    a quote that is never closed and -2 for a field beyond the csv module's limit; None when
+    every record fits."""
+    with stream() as fh:
+        text = io.StringIO(fh.read().decode("utf-8-sig", errors="replace"), newline="")
+    reader = csv.reader(text, strict=True)
+    start = 1
+    try:
+        for fields in reader:
+            if fields and len(fields) != columns:
+                return start, len(fields)
+            start = reader.line_num + 1
+    except csv.Error as exc:
+        return start, -2 if "field larger" in str(exc) else -1
+    return None
+
+
+def _ragged_words(fields: int, columns: int) -> str:
+    if fields == -2:
+        return f"a field longer than {csv.field_size_limit()} characters: not driving data"
+    if fields == -1:
+        return "a quoted field is never closed"
+    return f"{fields} fields where the header has {columns}"
 
 
 def _tail(source: Source, size: int = 1 << 16) -> bytes:
@@ -219,6 +295,7 @@ class CsvChunks:
             raise InputError(f"cannot read CSV ({exc.strerror or exc})",
                              file=source.label) from None
         tail = b""
+        consumed = len(head)  # bytes of the file before the next piece
         with fh:
             carry = b""
             while True:
@@ -242,17 +319,21 @@ class CsvChunks:
                 piece, carry = buf[:cut], buf[cut:]
                 if piece and not piece.isspace():
                     tail = piece[-(1 << 16):]
-                    yield self._chunk(head, piece, per_log)
+                    yield self._chunk(head, piece, per_log, consumed)
+                consumed += len(piece)
                 if not more:
                     break
         if self.rows == 0:
-            raise InputError("no data rows below the header", file=source.label)
+            raise InputError("no data rows below the header", file=source.label, row=2)
         check_last_line(tail, self.plan.columns, self.rows + 1, source.label)
+        if self.stream is None:  # stdin cannot be read twice
+            check_field_counts(lambda: open_csv(source), self.plan.columns, source.label)
         self.log_id = per_log["log_id"].value()
         self.driver_id = per_log["driver_id"].value()
 
-    def _chunk(self, head: bytes, piece: bytes, per_log: dict) -> Raw:
-        df = self.plan.parse(io.BytesIO(head + piece), self.source, row_base=2 + self.rows)
+    def _chunk(self, head: bytes, piece: bytes, per_log: dict, at: int) -> Raw:
+        df = self.plan.parse(io.BytesIO(head + piece), self.source, row_base=2 + self.rows,
+                             byte_base=at - len(head))
         return self._raw(df, per_log)
 
     def _raw(self, df: pl.DataFrame, per_log: dict) -> Raw:
@@ -303,8 +384,9 @@ class CsvBatches(CsvChunks):
             raise Refused(str(exc).splitlines()[0] if str(exc) else type(exc).__name__
                           ) from None
         if self.rows == 0:
-            raise InputError("no data rows below the header", file=source.label)
+            raise InputError("no data rows below the header", file=source.label, row=2)
         check_last_line(_tail(source), plan.columns, self.rows + 1, source.label)
+        check_field_counts(lambda: open_csv(source), plan.columns, source.label)
         self.log_id = per_log["log_id"].value()
         self.driver_id = per_log["driver_id"].value()
 
@@ -411,21 +493,22 @@ def _per_log(df: pl.DataFrame, ref, source: Source, what: str) -> str | None:
     return source.resolve_ref(ref)
 
 
-def _diagnose(src, source: Source, types: dict, exc: Exception, row_base: int = 2
-              ) -> InputError:
+def _diagnose(src, source: Source, types: dict, exc: Exception, row_base: int = 2,
+              byte_base: int = 0) -> InputError:
     """Find the first line whose value polars could not parse, re-reading columns as text."""
     if "utf-8" in str(exc).lower():
         found = _bad_utf8(src)
         if found is not None:
             line, offset, bad = found
             return InputError(f"not UTF-8 text ({show(bad, ascii=True)} at byte offset "
-                              f"{offset}); save the file as UTF-8", file=source.label,
+                              f"{offset + byte_base}); save the file as UTF-8",
+                              file=source.label,
                               row=line + row_base - 2)
     numeric = [c for c, t in types.items() if t == pl.Float64()]
     try:
         text = pl.read_csv(src, columns=numeric, infer_schema=False)
     except Exception:  # the file is malformed beyond one value (ragged lines, bad quoting)  # noqa: BLE001
-        return InputError(f"unreadable CSV: {_first(exc)}", file=source.label)
+        return _ragged_error(src, source, exc, row_base)
     for col in numeric:
         s = text.get_column(col).str.strip_chars()
         parsed = s.cast(pl.Float64, strict=False)
@@ -434,7 +517,23 @@ def _diagnose(src, source: Source, types: dict, exc: Exception, row_base: int = 
             row = int(bad.arg_true()[0])
             return InputError(f"non-numeric value {show(s[row])}", file=source.label,
                               row=row + row_base, column=col)
-    return InputError(f"unreadable CSV: {_first(exc)}", file=source.label)
+    return _ragged_error(src, source, exc, row_base)
+
+
+def _ragged_error(src, source: Source, exc: Exception, row_base: int) -> InputError:
+    """The line of a malformed file (too many fields, an open quote), with polars' words."""
+    if isinstance(src, io.BytesIO):
+        data = src.getvalue()
+        stream = lambda: io.BytesIO(data)  # noqa: E731
+    else:
+        stream = lambda: open(src, "rb")  # noqa: E731
+    columns = len(header(source))
+    found = first_ragged(stream, columns)
+    if found is None:
+        return InputError(f"unreadable CSV: {_first(exc)}", file=source.label)
+    line, fields = found
+    return InputError(_ragged_words(fields, columns), file=source.label,
+                      row=line + row_base - 2)
 
 
 def _bad_utf8(src) -> tuple[int, int, bytes] | None:
