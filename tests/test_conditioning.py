@@ -3,6 +3,8 @@ each choice against the plain tube of hand-transformed windows."""
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import polars as pl
 import pytest
@@ -172,14 +174,21 @@ def test_cli_fits_mirrored_speed_sets_and_scores_them_with_the_side_classifier(e
     assert set(used["used_mode"]) == {"lane_change_left", "lane_change_right"}
 
 
-def test_auto_mirrors_where_every_change_has_a_side_and_pools_otherwise(caplog):
+def test_auto_mirrors_where_every_change_has_a_side_and_pools_otherwise():
     w = traffic()
     sets, _ = fit_sets(w, directions="auto", **FIT)
     assert set(sets["directions"]) == {"mirror"}
-    for old in (w.drop("direction"),
-                w.with_columns(pl.lit(None, dtype=pl.String).alias("direction"))):
-        sets, _ = fit_sets(old, directions="auto", **FIT)
-        assert set(sets["directions"]) == {"pooled"}
-    assert "lane changes pooled into one tube" in caplog.text
+    said = logging.Handler()  # the CLI's own handlers may keep `ers` from the root logger
+    said.emit = lambda record: heard.append(record.getMessage())
+    heard: list[str] = []
+    logging.getLogger("ers").addHandler(said)
+    try:
+        for old in (w.drop("direction"),
+                    w.with_columns(pl.lit(None, dtype=pl.String).alias("direction"))):
+            sets, _ = fit_sets(old, directions="auto", **FIT)
+            assert set(sets["directions"]) == {"pooled"}
+    finally:
+        logging.getLogger("ers").removeHandler(said)
+    assert sum("lane changes pooled into one tube" in m for m in heard) == 2
     with pytest.raises(InputError, match="no direction column"):
         fit_sets(w.drop("direction"), directions="mirror", **FIT)
