@@ -25,6 +25,7 @@ COMMANDS = {
     "train": "train",
     "fit": "fit",
     "evaluate": "evaluate",
+    "predict": "predict",
     "report": "report",
     "run": "run",
     "bench": "bench",

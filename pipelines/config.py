@@ -138,6 +138,7 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "classifier": ("svm", "logreg", "gbm", "auto"),
     "method": ("exact", "nested", "greedy", "paper-milp", "leave-k-out"),
     "calibrate": ("none", "conformal", "both"),
+    "calibration": ("none", "conformal"),
     "calibration_unit": ("window", "driver"),
     "split": ("train", "test"),
     "scenario": ("ego", "traffic"),

@@ -204,13 +204,58 @@ WINDOW_METRICS = Contract(
 )
 
 
+#: `ers predict`: one row per (agent, moment, alpha, future step): the box of the predicted
+#: mode's tube at that step, placed in the world frame from the agent's pose at `t`
+#: (docs/predict.md). `x, y` is the box centre (m, world), `yaw` the direction (rad, world) of
+#: its `half_length` axis (the window frame's +x: the lane or the heading at `t`),
+#: `half_width` across it. Corners: centre +- half_length (cos yaw, sin yaw) +- half_width
+#: (-sin yaw, cos yaw) (`pipelines.predict.corners`). Rows come in (agent_id, t, alpha, step)
+#: order within a log's file. With `--check`, `step_inside` (the agent's lattice position at
+#: t + step dt lies in the box; null where the log does not hold it) and `inside` (every step
+#: of the prediction inside; null unless the whole horizon is held) are added. Parquet
+#: metadata `ers.predict` (JSON: sets, model, frame, dt, conditioning).
+PREDICTIONS = Contract(
+    "predictions",
+    {
+        "log_id": _STR,
+        "agent_id": _STR,
+        "t": _F64,
+        "mode": _STR,
+        "mode_score": _F64,
+        "alpha": _F64,
+        "step": pl.Int32(),
+        "x": _F64,
+        "y": _F64,
+        "yaw": _F64,
+        "half_length": _F64,
+        "half_width": _F64,
+    },
+    bounds={"t": _TIME_S, "x": MAX_COORDINATE_M, "y": MAX_COORDINATE_M, "yaw": 10.0,
+            "half_length": MAX_COORDINATE_M, "half_width": MAX_COORDINATE_M},
+)
+
+#: `ers predict --check`: per (mode, alpha) over every prediction whose horizon the log holds.
+PREDICTION_CHECKS = Contract(
+    "check",
+    {
+        "mode": _STR,
+        "alpha": _F64,
+        "n_predictions": pl.Int64(),
+        "n_checked": pl.Int64(),
+        "accuracy": _F64,
+    },
+    nullable=frozenset({"accuracy"}),
+    sort_by=("mode", "alpha"),
+)
+
 #: What each table is when a user hands one stage another stage's output.
 _MADE_BY = ((FRAMES, "frames table (written by `ers ingest`)"),
             (WINDOWS, "windows table (written by `ers segment`)"),
             (SETS, "sets table (written by `ers fit`)"),
             (MEMBERSHIP, "membership table (written by `ers fit`)"),
             (METRICS, "metrics table (written by `ers evaluate`)"),
-            (WINDOW_METRICS, "per-window metrics table (written by `ers evaluate`)"))
+            (WINDOW_METRICS, "per-window metrics table (written by `ers evaluate`)"),
+            (PREDICTIONS, "predictions table (written by `ers predict`)"))
 
 # ---------------------------------------------------------------------------------------------
 # validation
@@ -482,6 +527,43 @@ def _file_mode() -> int:
 
 
 _FILE_MODE = _file_mode()
+
+
+def write_parts_atomic(parts, path: str | Path, contract: Contract,
+                       metadata: dict[str, str] | None = None) -> int:
+    """Write an iterable of tables, each validated against `contract`, as the row groups of
+    one Parquet file at `path` (temporary file, fsync, rename): a table too large to hold in
+    memory at once, never seen half-written. The parts keep their order (the caller's sort).
+    Returns the rows written; no file is written when there are no parts."""
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    rows = 0
+    try:
+        os.fchmod(fd, _FILE_MODE)
+        with os.fdopen(fd, "wb") as fh:
+            writer = None
+            for part in parts:
+                table = validate(part, contract, "<output>").to_arrow()
+                if writer is None:
+                    schema = table.schema.with_metadata({**(table.schema.metadata or {}),
+                                                         **(metadata or {})})
+                    writer = pq.ParquetWriter(fh, schema, compression="zstd",
+                                              write_page_checksum=True)
+                writer.write_table(table.cast(schema))
+                rows += table.num_rows
+            if writer is None:
+                raise ValueError("no parts to write")
+            writer.close()
+            fh.flush()
+            outputs.fsync_file(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return rows
 
 
 def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
