@@ -42,7 +42,13 @@ def train_fingerprint(windows: pl.DataFrame, modes: list[str]) -> dict[str, dict
 def sets_metadata(windows: pl.DataFrame, sets: pl.DataFrame) -> dict[str, str]:
     """The Parquet metadata that ties `sets` to the training windows they were fitted on."""
     modes = sorted(set(sets["mode"].to_list()))
-    return {METADATA_KEY: json.dumps(train_fingerprint(windows, modes), sort_keys=True)}
+    meta = {METADATA_KEY: json.dumps(train_fingerprint(windows, modes), sort_keys=True)}
+    if "frame" in windows.columns and windows.height:  # `ers predict` refuses another frame
+        frames = sorted(set(windows.filter(pl.col("split") == "train")["frame"].drop_nulls()
+                            .to_list()))
+        if frames:
+            meta["ers.frame"] = frames[0] if len(frames) == 1 else "mixed"
+    return meta
 
 
 def check_fitted_on(windows: pl.DataFrame, metadata: dict[str, str], *, windows_source: str,

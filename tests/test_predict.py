@@ -1,0 +1,245 @@
+"""`ers predict` and `pipelines.predict` on three bundled sample logs taken through the real
+ingest, segment, train and fit: the boxes are the fitted tubes placed at each pose, `--check`
+reproduces `ers evaluate`'s oracle containment where the classifier agrees with the label,
+the MCAP reads back as Foxglove scenes, and bad input exits 2 with the reason."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from conftest import ROOT, run_ers
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipelines import contracts, window_frame
+from pipelines.predict import Predictor, corners, latest_steps, predict_frames
+from pipelines.predict.foxglove import expected_entities
+
+LOGS = ("subj01_sess1.csv", "subj02_sess1.mcap", "subj03_sess1.csv")
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """frames, windows, intent (logreg), sets (alpha 1 and 0.5) and metrics of three logs."""
+    w = tmp_path_factory.mktemp("predict")
+    logs = w / "logs"
+    logs.mkdir()
+    for name in LOGS:
+        shutil.copy(ROOT / "sample_data" / name, logs / name)
+    run_ers("ingest", logs, "-o", w / "frames", "-q")
+    run_ers("segment", w / "frames", "-o", w / "windows", "-q")
+    run_ers("train", w / "windows", "-o", w / "intent", "-q", "--classifier", "logreg",
+            "--cv-folds", "2")
+    run_ers("fit", w / "windows", "-o", w / "sets", "-q", "--alpha", "1,0.5")
+    run_ers("evaluate", w / "windows", "--sets", w / "sets", "--model", w / "intent", "-o",
+            w / "metrics", "-q", "--baseline-draws", "0")
+    return w
+
+
+@pytest.fixture(scope="module")
+def predictor(work):
+    return Predictor.load(work / "sets", work / "intent", windows=work / "windows")
+
+
+def _log(work, log_id):
+    return contracts.read_table(work / "frames" / f"{log_id}.parquet", contracts.FRAMES)
+
+
+def test_boxes_are_the_predicted_modes_tube_at_the_pose(work, predictor):
+    """Back in each prediction's window frame, every box spans its tube's bounds at that step;
+    the frame is the lane direction at the pose (the sets were fitted in the road frame)."""
+    assert predictor.frame == "road"
+    chunk = next(predict_frames(_log(work, "subj01_sess1"), predictor, agents="ego",
+                                stride=5.0))
+    rows = chunk.summary.filter(pl.col("alpha") == 1.0)
+    table = chunk.table.filter(pl.col("alpha") == 1.0)
+    assert set(table["step"].unique()) == set(range(1, 51))
+    # pick one prediction of each mode the classifier gave
+    for mode in rows["mode"].unique().to_list():
+        t = rows.filter(pl.col("mode") == mode)["t"][0]
+        boxes = table.filter(pl.col("t") == t).sort("step")
+        m = predictor.modes.index(mode)
+        # the pose at t: the first box's frame origin is the agent's lattice position
+        theta = boxes["yaw"][0]
+        c = corners(boxes["x"].to_numpy(), boxes["y"].to_numpy(), theta,
+                    boxes["half_length"].to_numpy(), boxes["half_width"].to_numpy())
+        # the window origin: the centre of the box minus its offset along the frame
+        lo_x, hi_x = predictor.lower_x[m, 1, 1:], predictor.upper_x[m, 1, 1:]
+        lo_y, hi_y = predictor.lower_y[m, 1, 1:], predictor.upper_y[m, 1, 1:]
+        cu, cv = 0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y)
+        x0 = boxes["x"].to_numpy() - (np.cos(theta) * cu - np.sin(theta) * cv)
+        y0 = boxes["y"].to_numpy() - (np.sin(theta) * cu + np.cos(theta) * cv)
+        assert np.allclose(x0, x0[0]) and np.allclose(y0, y0[0])
+        u, v = window_frame.to_window(c[..., 0], c[..., 1], x0[0], y0[0], theta)
+        assert np.allclose(u.min(axis=1), lo_x) and np.allclose(u.max(axis=1), hi_x)
+        assert np.allclose(v.min(axis=1), lo_y) and np.allclose(v.max(axis=1), hi_y)
+
+
+@settings(max_examples=30, deadline=None)
+@given(x=st.floats(-1e4, 1e4), y=st.floats(-1e4, 1e4), heading=st.floats(-3.14, 3.14),
+       speed=st.floats(0.0, 40.0), frame=st.sampled_from(["road", "heading"]))
+def test_predict_is_the_tube_in_the_pose_frame(predictor, x, y, heading, speed, frame):
+    """Any pose: box centres rotated back from the pose give the tube centres, half extents
+    the tube's half widths (condition none: no speed offset)."""
+    import copy
+
+    p = copy.copy(predictor)
+    p.frame = frame
+    lane_dir = heading + 0.1
+    feats = {f: [0.0] for f in p.model.features}
+    states = pl.DataFrame({"x": [x], "y": [y], "heading": [heading], "speed": [speed],
+                           "lane_dir": [lane_dir], **feats})
+    tubes = p.predict(states)
+    m = p.modes.index(tubes.mode[0])
+    theta = lane_dir if frame == "road" else heading
+    assert np.isclose(tubes.yaw[0], theta)
+    u, v = window_frame.to_window(tubes.x[0], tubes.y[0], x, y, theta)
+    assert np.allclose(u, 0.5 * (p.lower_x[m, :, 1:] + p.upper_x[m, :, 1:]), atol=1e-6)
+    assert np.allclose(v, 0.5 * (p.lower_y[m, :, 1:] + p.upper_y[m, :, 1:]), atol=1e-6)
+    assert np.allclose(tubes.half_width[0], 0.5 * (p.upper_y[m, :, 1:] - p.lower_y[m, :, 1:]))
+
+
+def test_predict_from_neighbours_is_the_stream_at_the_last_step(work, predictor):
+    """`predict(states, neighbours)` computes the features as segment does: the ego's last
+    lattice step gets the same mode, score and boxes as the streamed prediction there."""
+    frames = _log(work, "subj02_sess1")
+    ego = frames.filter(pl.col("is_ego"))
+    others = frames.filter(~pl.col("is_ego"))
+    tubes = predictor.predict(ego, others)
+    rows = latest_steps(ego, others, predictor.settings)
+    streamed = pl.concat([c.table for c in predict_frames(frames, predictor, agents="ego")])
+    last = streamed.filter(pl.col("t") == rows["t"][0]).sort("alpha", "step")
+    assert last["mode"][0] == tubes.mode[0]
+    assert np.isclose(last["mode_score"][0], tubes.mode_score[0])
+    assert np.allclose(last["x"].to_numpy(), tubes.x[0].reshape(-1))
+    assert np.allclose(last["y"].to_numpy(), tubes.y[0].reshape(-1))
+
+
+def test_check_reproduces_evaluate_where_the_classifier_agrees(work):
+    """Per held-out window whose predicted mode is its label, `--check`'s `inside` is
+    `ers evaluate`'s oracle `inside`; so are the accuracies per mode and alpha."""
+    windows = contracts.read_table(work / "windows", contracts.WINDOWS)
+    test = contracts.modelled(windows).filter(pl.col("split") == "test")
+    logs = sorted(test["log_id"].unique().to_list())
+    out = work / "pred-check"
+    run_ers("predict", *[work / "frames" / f"{lg}.parquet" for lg in logs][:1], "--sets",
+            work / "sets", "--model", work / "intent", "--windows", work / "windows", "-o",
+            out, "--agents", "ego", "--check", "-q")
+    got = pl.read_parquet(out / f"{logs[0]}.parquet").filter(pl.col("step") == 1)
+    per_window = contracts.read_table(work / "metrics" / "windows.parquet",
+                                      contracts.WINDOW_METRICS).filter(
+        pl.col("mode_source") == "oracle")
+    joined = (per_window.join(test.select("window_id", "log_id", "agent_id", "t0"),
+                              on="window_id")
+              .filter(pl.col("log_id") == logs[0])
+              .join(got.select("agent_id", pl.col("t").alias("t0"), "alpha",
+                               pl.col("mode").alias("predicted"),
+                               pl.col("inside").alias("online")),
+                    on=["agent_id", "t0", "alpha"], how="left"))
+    assert joined["online"].null_count() == 0, "every held-out window start was predicted"
+    agree = joined.filter(pl.col("predicted") == pl.col("mode"))
+    assert agree.height > 50 and agree["mode"].n_unique() == 2
+    assert (agree["inside"] == agree["online"]).all()
+    acc = agree.group_by("mode", "alpha").agg(pl.col("inside").mean().alias("a"),
+                                              pl.col("online").mean().alias("b"))
+    assert np.allclose(acc["a"].to_numpy(), acc["b"].to_numpy())
+    check = contracts.read_table(out / "check.parquet", contracts.PREDICTION_CHECKS)
+    rows = pl.read_parquet(out / f"{logs[0]}.parquet").filter(pl.col("step") == 1)
+    want = rows.group_by("mode", "alpha").agg(
+        pl.len().alias("n"), pl.col("inside").is_not_null().sum().alias("c"),
+        pl.col("inside").cast(pl.Float64).mean().alias("acc")).sort("mode", "alpha")
+    assert check["n_predictions"].to_list() == want["n"].to_list()
+    assert check["n_checked"].to_list() == want["c"].to_list()
+    assert np.allclose(check["accuracy"].to_numpy(), want["acc"].to_numpy())
+    # the log's end: predictions whose horizon runs past it are not checked
+    assert (check["n_checked"] < check["n_predictions"]).all()
+
+
+def test_cli_writes_one_file_per_log_and_keeps_foreign_files(work):
+    out = work / "pred-all"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    run_ers("predict", work / "frames", "--sets", work / "sets", "--model", work / "intent",
+            "-o", out, "--alpha", "1", "--stride", "10", "-q", "--force")
+    names = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    assert names == ["notes.txt"] + [f"{Path(n).stem}.parquet" for n in LOGS]
+    assert (out / "notes.txt").read_text() == "mine"
+    table = contracts.read_table(out / "subj03_sess1.parquet", contracts.PREDICTIONS)
+    frames = _log(work, "subj03_sess1")
+    # every agent of the log, at every 10 s lattice step where it is seen
+    assert table["agent_id"].n_unique() == frames["agent_id"].n_unique()
+    assert set((table["t"] % 10.0).round(6).unique().to_list()) <= {0.0, 10.0}
+    assert set(table["alpha"].unique()) == {1.0}
+    meta = json.loads(contracts.read_parquet_metadata(out / "subj03_sess1.parquet")
+                      ["ers.predict"])
+    assert meta["frame"] == "road" and meta["alphas"] == [1.0]
+
+
+def test_mcap_holds_one_scene_update_per_step(work):
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    out = work / "scene.mcap"
+    frames = work / "frames" / "subj01_sess1.parquet"
+    run_ers("predict", frames, "--sets", work / "sets", "--model", work / "intent", "-o",
+            work / "pred-scene", "--mcap", out, "--agents", "ego", "--stride", "20", "--alpha",
+            "1", "-q")
+    with open(out, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        schemas = {s.name for s in summary.schemas.values()}
+        msgs = list(reader.iter_decoded_messages())
+    assert schemas == {"foxglove.SceneUpdate"}
+    assert {c.topic for _, c, _, _ in msgs} == {"/ers/subj01_sess1/scene"}
+    preds = contracts.read_table(work / "pred-scene" / "subj01_sess1.parquet",
+                                 contracts.PREDICTIONS)
+    steps = sorted(preds["t"].unique().to_list())
+    assert len(steps) > 10 and len(msgs) == len(steps)
+    assert [m.log_time for _, _, m, _ in msgs] == [round(t * 1e9) for t in steps]
+    frames_df = contracts.read_table(frames, contracts.FRAMES)
+    want = expected_entities(frames_df, preds, 0.1)
+    got = [len(m.entities) for _, _, _, m in msgs]
+    assert got == want.tolist() and min(got) > 1  # the traffic around the ego, and its set
+    first = msgs[0][3]
+    assert first.deletions[0].type == 1  # ALL: each update is the whole scene
+    sets = [e for e in first.entities if e.id.startswith("set/")]
+    assert [e.id for e in sets] == ["set/ego/1"] and len(sets[0].cubes) == 50
+
+
+@pytest.mark.parametrize("case", ["alpha", "frame", "model_dt", "windows"])
+def test_bad_input_exits_2_with_the_reason(work, tmp_path, case):
+    frames = work / "frames" / "subj01_sess1.parquet"
+    args = ["predict", frames, "--sets", work / "sets", "--model", work / "intent", "-o",
+            tmp_path / "out", "--agents", "ego", "--stride", "50"]
+    if case == "alpha":
+        args += ["--alpha", "0.3"]
+        reason = "no set for mode lane_keep at alpha 0.3 (its sets are at alpha 0.5, 1)"
+    elif case == "frame":
+        conf = tmp_path / "c.toml"
+        conf.write_text('[segment]\nframe = "heading"\n')
+        args += ["--config", conf]
+        reason = "frame mismatch: the sets were fitted in the road frame"
+    elif case == "model_dt":
+        model = tmp_path / "intent"
+        shutil.copytree(work / "intent", model)
+        doc = json.loads((model / "model.json").read_text())
+        doc["dt"] = 0.2
+        (model / "model.json").unlink()
+        (model / ".ers-manifest.json").unlink()
+        (model / "model.json").write_text(json.dumps(doc))
+        args[args.index(work / "intent")] = model
+        reason = "sets and intent model were fitted on different windows"
+    else:
+        other = tmp_path / "windows"
+        run_ers("segment", work / "frames", "-o", other, "-q", "--seed", "7")
+        args += ["--windows", other]
+        reason = "fitted on other training windows than"
+    proc = run_ers(*args, expect=2)
+    err = proc.stderr.decode()
+    assert reason in err and err.count("\n") == 1, err
+    assert not (tmp_path / "out").exists()
