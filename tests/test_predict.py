@@ -80,18 +80,34 @@ def test_boxes_are_the_predicted_modes_tube_at_the_pose(work, predictor):
         assert np.allclose(v.min(axis=1), lo_y) and np.allclose(v.max(axis=1), hi_y)
 
 
-@settings(max_examples=30, deadline=None)
+@pytest.fixture(scope="module")
+def variants(work, predictor):
+    """The fixture's sets read as fitted with each (condition, directions) choice."""
+    from pipelines.intent import load_model
+
+    sets = contracts.read_table(work / "sets", contracts.SETS)
+    model = load_model(work / "intent")
+    return {(c, d): Predictor(sets.with_columns(condition=pl.lit(c), directions=pl.lit(d)),
+                              model, settings=predictor.settings, frame="road")
+            for c in ("none", "speed") for d in ("pooled", "mirror")}
+
+
+@settings(max_examples=40, deadline=None)
 @given(x=st.floats(-1e4, 1e4), y=st.floats(-1e4, 1e4), heading=st.floats(-3.14, 3.14),
-       speed=st.floats(0.0, 40.0), frame=st.sampled_from(["road", "heading"]))
-def test_predict_is_the_tube_in_the_pose_frame(predictor, x, y, heading, speed, frame):
-    """Any pose: box centres rotated back from the pose give the tube centres, half extents
-    the tube's half widths (condition none: no speed offset)."""
+       speed=st.floats(0.0, 40.0), frame=st.sampled_from(["road", "heading"]),
+       condition=st.sampled_from(["none", "speed"]),
+       directions=st.sampled_from(["pooled", "mirror"]), lateral=st.floats(-1.0, 1.0))
+def test_predict_is_the_tube_in_the_pose_frame(variants, x, y, heading, speed, frame,
+                                               condition, directions, lateral):
+    """Any pose: box centres rotated back from the pose give the tube centres, plus v0 t under
+    `speed`; half extents are the tube's half widths; a mirrored right change gets the left
+    tube reflected."""
     import copy
 
-    p = copy.copy(predictor)
+    p = copy.copy(variants[(condition, directions)])
     p.frame = frame
     lane_dir = heading + 0.1
-    feats = {f: [0.0] for f in p.model.features}
+    feats = {f: [lateral if "lateral" in f else 0.0] for f in p.model.features}
     states = pl.DataFrame({"x": [x], "y": [y], "heading": [heading], "speed": [speed],
                            "lane_dir": [lane_dir], **feats})
     tubes = p.predict(states)
@@ -99,9 +115,23 @@ def test_predict_is_the_tube_in_the_pose_frame(predictor, x, y, heading, speed, 
     theta = lane_dir if frame == "road" else heading
     assert np.isclose(tubes.yaw[0], theta)
     u, v = window_frame.to_window(tubes.x[0], tubes.y[0], x, y, theta)
-    assert np.allclose(u, 0.5 * (p.lower_x[m, :, 1:] + p.upper_x[m, :, 1:]), atol=1e-6)
+    shift = speed * 0.1 * np.arange(1, 51) if condition == "speed" else 0.0
+    assert np.allclose(u, 0.5 * (p.lower_x[m, :, 1:] + p.upper_x[m, :, 1:]) + shift, atol=1e-6)
     assert np.allclose(v, 0.5 * (p.lower_y[m, :, 1:] + p.upper_y[m, :, 1:]), atol=1e-6)
     assert np.allclose(tubes.half_width[0], 0.5 * (p.upper_y[m, :, 1:] - p.lower_y[m, :, 1:]))
+    if directions == "mirror" and tubes.mode[0] == "lane_change_right":
+        left = p.modes.index("lane_change_left")
+        assert np.allclose(p.lower_y[m], -p.upper_y[left])
+
+
+def test_mirrored_sets_predict_both_directions(variants, work):
+    """With directed sets the classifier's side picks the tube: left and right changes of the
+    sample get their own (reflected) tubes."""
+    p = variants[("none", "mirror")]
+    assert p.modes == ("lane_keep", "lane_change_left", "lane_change_right")
+    rows = pl.concat([c.summary for c in predict_frames(_log(work, "subj01_sess1"), p,
+                                                        agents="ego", stride=0.5)])
+    assert set(rows["mode"].unique()) == set(p.modes)
 
 
 def test_predict_from_neighbours_is_the_stream_at_the_last_step(work, predictor):

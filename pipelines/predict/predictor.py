@@ -183,13 +183,9 @@ class Predictor:
         """(intent, decision score) of each row: `lane_keep`, `lane_change_left`,
         `lane_change_right` (pooled sets do not need the direction)."""
         score = np.asarray(self.model.decision(rows), dtype=np.float64)
-        if hasattr(self.model, "predict_intent"):
+        if self.conditioning.directed:  # the direction matters: the model's side classifier
             return np.asarray(self.model.predict_intent(rows)).astype(object), score
-        if self.conditioning.directed:
-            raise UsageError(f"{self.sets_source}: the sets tell lane changes apart by "
-                             f"direction ({self.conditioning.directions}), but the intent "
-                             f"model predicts no direction")
-        change = score > self.model.decision_threshold
+        change = score > self.model.decision_threshold  # `IntentModel.predict`'s rule
         return np.where(change, conditioning.LEFT, conditioning.LANE_KEEP).astype(object), score
 
     def angles(self, rows: pl.DataFrame, source: str = "<states>") -> np.ndarray:
