@@ -1,11 +1,12 @@
 """The Parquet contracts between stages: schemas, validation on read, atomic writes.
 
 This module is the one place where the column names and types of `frames`, `windows`, `sets`,
-`membership`, `metrics` and `window_metrics` are written down (docs/architecture.md). Stages may add
-columns; they never rename or reinterpret these. Every stage reads through `read_table`, which
-checks the folder's manifest (`pipelines.outputs`), validates against the schema and names the
-file and column on failure, and writes through `write_table`, which never leaves a
-half-written file behind. Which files of a folder are ours, and how a stage folder is replaced
+`membership`, `metrics`, `window_metrics`, `predictions` and `check` (of predictions) are
+written down (docs/architecture.md). Stages may add columns; they never rename or reinterpret
+these. Every stage reads through `read_table`, which checks the folder's manifest
+(`pipelines.outputs`), validates against the schema and names the file and column on failure,
+and writes through `write_table` (or `write_parts_atomic` for a table written in parts), which
+never leaves a half-written file behind. Which files of a folder are ours, and how a stage folder is replaced
 as one, is `pipelines.outputs`.
 """
 
