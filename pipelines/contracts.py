@@ -205,16 +205,16 @@ WINDOW_METRICS = Contract(
 )
 
 
-#: `ers predict`: one row per (agent, moment, alpha, future step): the box of the predicted
-#: mode's tube at that step, placed in the world frame from the agent's pose at `t`
-#: (docs/predict.md). `x, y` is the box centre (m, world), `yaw` the direction (rad, world) of
-#: its `half_length` axis (the window frame's +x: the lane or the heading at `t`),
+#: `ers predict`: one row per (agent, moment `t`, alpha): the predicted mode's tube placed in
+#: the world frame from the agent's pose at `t` (docs/predict.md). Element i of the lists is
+#: future step i + 1 (time t + (i + 1) dt): `x, y` the box centre (m, world), `half_length`
+#: along `yaw` (rad, world: the window frame's +x, the lane or the heading at `t`) and
 #: `half_width` across it. Corners: centre +- half_length (cos yaw, sin yaw) +- half_width
-#: (-sin yaw, cos yaw) (`pipelines.predict.corners`). Rows come in (agent_id, t, alpha, step)
-#: order within a log's file. With `--check`, `step_inside` (the agent's lattice position at
-#: t + step dt lies in the box; null where the log does not hold it) and `inside` (every step
-#: of the prediction inside; null unless the whole horizon is held) are added. Parquet
-#: metadata `ers.predict` (JSON: sets, model, frame, dt, conditioning).
+#: (-sin yaw, cos yaw) (`pipelines.predict.corners`); one row per step: `pipelines.predict
+#: .by_step`. Rows come in (agent_id, t, alpha) order within a log's file. With `--check`,
+#: `step_inside` (list: the agent's lattice position at that step lies in the box; null where
+#: the log does not hold it) and `inside` (every step inside; null unless the whole horizon is
+#: held) are added. Parquet metadata `ers.predict` (JSON: sets, frame, dt, conditioning).
 PREDICTIONS = Contract(
     "predictions",
     {
@@ -224,12 +224,11 @@ PREDICTIONS = Contract(
         "mode": _STR,
         "mode_score": _F64,
         "alpha": _F64,
-        "step": pl.Int32(),
-        "x": _F64,
-        "y": _F64,
         "yaw": _F64,
-        "half_length": _F64,
-        "half_width": _F64,
+        "x": _LIST_F64,
+        "y": _LIST_F64,
+        "half_length": _LIST_F64,
+        "half_width": _LIST_F64,
     },
     bounds={"t": _TIME_S, "x": MAX_COORDINATE_M, "y": MAX_COORDINATE_M, "yaw": 10.0,
             "half_length": MAX_COORDINATE_M, "half_width": MAX_COORDINATE_M},
@@ -535,7 +534,9 @@ def write_parts_atomic(parts, path: str | Path, contract: Contract,
     """Write an iterable of tables, each validated against `contract`, as the row groups of
     one Parquet file at `path` (temporary file, fsync, rename): a table too large to hold in
     memory at once, never seen half-written. The parts keep their order (the caller's sort).
-    Returns the rows written; no file is written when there are no parts."""
+    Only string columns are dictionary-encoded (float columns rarely repeat; trying costs a
+    third of the write). Returns the rows written; no parts is a `ValueError`."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     path = Path(path)
@@ -551,8 +552,11 @@ def write_parts_atomic(parts, path: str | Path, contract: Contract,
                 if writer is None:
                     schema = table.schema.with_metadata({**(table.schema.metadata or {}),
                                                          **(metadata or {})})
+                    strings = [f.name for f in schema if f.type in (pa.string(),
+                                                                     pa.large_string())]
                     writer = pq.ParquetWriter(fh, schema, compression="zstd",
-                                              write_page_checksum=True)
+                                              write_page_checksum=True,
+                                              use_dictionary=strings)
                 writer.write_table(table.cast(schema))
                 rows += table.num_rows
             if writer is None:

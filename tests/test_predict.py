@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipelines import contracts, window_frame
-from pipelines.predict import Predictor, corners, latest_steps, predict_frames
+from pipelines.predict import Predictor, by_step, corners, latest_steps, predict_frames
 from pipelines.predict.foxglove import expected_entities
 
 LOGS = ("subj01_sess1.csv", "subj02_sess1.mcap", "subj03_sess1.csv")
@@ -57,8 +57,9 @@ def test_boxes_are_the_predicted_modes_tube_at_the_pose(work, predictor):
     chunk = next(predict_frames(_log(work, "subj01_sess1"), predictor, agents="ego",
                                 stride=5.0))
     rows = chunk.summary.filter(pl.col("alpha") == 1.0)
-    table = chunk.table.filter(pl.col("alpha") == 1.0)
+    table = by_step(chunk.table.filter(pl.col("alpha") == 1.0))
     assert set(table["step"].unique()) == set(range(1, 51))
+    assert table.height == 50 * rows.height
     # pick one prediction of each mode the classifier gave
     for mode in rows["mode"].unique().to_list():
         t = rows.filter(pl.col("mode") == mode)["t"][0]
@@ -143,7 +144,7 @@ def test_predict_from_neighbours_is_the_stream_at_the_last_step(work, predictor)
     tubes = predictor.predict(ego, others)
     rows = latest_steps(ego, others, predictor.settings)
     streamed = pl.concat([c.table for c in predict_frames(frames, predictor, agents="ego")])
-    last = streamed.filter(pl.col("t") == rows["t"][0]).sort("alpha", "step")
+    last = by_step(streamed.filter(pl.col("t") == rows["t"][0])).sort("alpha", "step")
     assert last["mode"][0] == tubes.mode[0]
     assert np.isclose(last["mode_score"][0], tubes.mode_score[0])
     assert np.allclose(last["x"].to_numpy(), tubes.x[0].reshape(-1))
@@ -160,7 +161,7 @@ def test_check_reproduces_evaluate_where_the_classifier_agrees(work):
     run_ers("predict", *[work / "frames" / f"{lg}.parquet" for lg in logs][:1], "--sets",
             work / "sets", "--model", work / "intent", "--windows", work / "windows", "-o",
             out, "--agents", "ego", "--check", "-q")
-    got = pl.read_parquet(out / f"{logs[0]}.parquet").filter(pl.col("step") == 1)
+    got = contracts.read_table(out / f"{logs[0]}.parquet", contracts.PREDICTIONS)
     per_window = contracts.read_table(work / "metrics" / "windows.parquet",
                                       contracts.WINDOW_METRICS).filter(
         pl.col("mode_source") == "oracle")
@@ -179,7 +180,16 @@ def test_check_reproduces_evaluate_where_the_classifier_agrees(work):
                                               pl.col("online").mean().alias("b"))
     assert np.allclose(acc["a"].to_numpy(), acc["b"].to_numpy())
     check = contracts.read_table(out / "check.parquet", contracts.PREDICTION_CHECKS)
-    rows = pl.read_parquet(out / f"{logs[0]}.parquet").filter(pl.col("step") == 1)
+    rows = got
+    # a prediction is inside when every step is; a step is unknown only past the log's end
+    steps = by_step(got)
+    every = steps.group_by("agent_id", "t", "alpha").agg(
+        pl.col("step_inside").all().alias("all"), pl.col("step_inside").null_count().alias("u"),
+        pl.col("inside").first())
+    assert (every.filter(pl.col("u") == 0)["all"] == every.filter(pl.col("u") == 0)["inside"]
+            ).all()
+    assert every.filter(pl.col("u") > 0)["inside"].null_count() == every.filter(
+        pl.col("u") > 0).height
     want = rows.group_by("mode", "alpha").agg(
         pl.len().alias("n"), pl.col("inside").is_not_null().sum().alias("c"),
         pl.col("inside").cast(pl.Float64).mean().alias("acc")).sort("mode", "alpha")

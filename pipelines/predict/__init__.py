@@ -6,8 +6,8 @@ and lattice step of frames, log by log; `write_mcap` draws them for Foxglove. Se
 docs/predict.md.
 """
 
-from pipelines.predict.predictor import Predictor, Tubes, corners, latest_steps
+from pipelines.predict.predictor import Predictor, Tubes, by_step, corners, latest_steps
 from pipelines.predict.stream import Chunk, check_table, predict_frames
 
-__all__ = ["Chunk", "Predictor", "Tubes", "check_table", "corners", "latest_steps",
+__all__ = ["Chunk", "Predictor", "Tubes", "by_step", "check_table", "corners", "latest_steps",
            "predict_frames"]

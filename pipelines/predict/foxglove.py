@@ -69,12 +69,12 @@ class SceneWriter:
                 for agent, x, y, h in here.select("agent_id", "x", "y", "heading").iter_rows():
                     entity = _entity(update, f"agent/{agent}", stamp)
                     _cube(entity, x, y, h, VEHICLE_SIZE, POSE_COLOUR)
-            for (agent, alpha, mode), boxes in group.partition_by(
-                    "agent_id", "alpha", "mode", as_dict=True, maintain_order=True).items():
+            for agent, alpha, mode, yaw, xs, ys, hls, hws in group.select(
+                    "agent_id", "alpha", "mode", "yaw", "x", "y", "half_length",
+                    "half_width").iter_rows():
                 entity = _entity(update, f"set/{agent}/{alpha:g}", stamp)
                 colour = COLOURS.get(mode, (0.6, 0.6, 0.6, 0.25))
-                for x, y, yaw, hl, hw in boxes.sort("step").select(
-                        "x", "y", "yaw", "half_length", "half_width").iter_rows():
+                for x, y, hl, hw in zip(xs, ys, hls, hws):
                     _cube(entity, x, y, yaw, (max(2 * hl, 1e-3), max(2 * hw, 1e-3), SET_HEIGHT),
                           colour)
             self._writer.write_message(topic(log_id), update, log_time=stamp,

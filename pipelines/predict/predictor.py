@@ -56,6 +56,15 @@ class Tubes:
                        self.half_width)
 
 
+def by_step(predictions: pl.DataFrame) -> pl.DataFrame:
+    """A `predictions` table with one row per future step: the lists exploded, `step` 1..T."""
+    lists = [c for c in ("x", "y", "half_length", "half_width", "step_inside")
+             if c in predictions.columns]
+    return predictions.with_columns(
+        step=pl.int_ranges(1, pl.col("x").list.len() + 1, dtype=pl.Int32)).explode(
+        [*lists, "step"])
+
+
 def corners(x, y, yaw, half_length, half_width) -> np.ndarray:
     """World corners (..., 4, 2) of oriented boxes (any broadcastable shapes): rear right,
     front right, front left, rear left."""

@@ -28,9 +28,9 @@ CHUNK_AGENT_STEPS = 20_000
 
 @dataclass(frozen=True)
 class Chunk:
-    """Consecutive predictions of one log: `table` (contract `PREDICTIONS`, long: one row per
-    agent-step, alpha and future step) and `summary` (one row per agent-step and alpha:
-    log_id, agent_id, t, mode, mode_score, alpha and, with check, `inside`)."""
+    """Consecutive predictions of one log: `table` (contract `PREDICTIONS`: one row per
+    agent-step and alpha, the future steps as lists) and `summary` (the same rows' log_id,
+    agent_id, t, mode, mode_score, alpha and, with check, `inside`)."""
 
     log_id: str
     table: pl.DataFrame
@@ -105,41 +105,42 @@ def _chunk(log_id: str, rows: pl.DataFrame, pick: np.ndarray, predictor: Predict
            steps: int, check: bool, tol: float, last: bool, poses) -> Chunk:
     now = rows[pick]
     tubes = predictor.predict(now, source=f"log {log_id!r}")
-    n, A, T = tubes.x.shape
-    summary = now.select("log_id", "agent_id", "t").with_columns(
-        mode=pl.Series(tubes.mode), mode_score=pl.Series(tubes.mode_score))
-    summary = summary.with_columns(alpha=pl.lit(tubes.alphas.tolist(), pl.List(pl.Float64))) \
-        .explode("alpha")
     step_in = inside = None
     if check:
         step_in, inside = _containment(now, rows, pick, predictor, tubes, steps, tol)
-        summary = summary.with_columns(inside=_nullable_bool(inside.reshape(-1)))
-    return Chunk(log_id, _long(now, tubes, step_in, inside), summary, last, poses)
+    table = _rows(now, tubes, step_in, inside)
+    keep = ["log_id", "agent_id", "t", "mode", "mode_score", "alpha"] + (["inside"] if check
+                                                                          else [])
+    return Chunk(log_id, table, table.select(keep), last, poses)
 
 
-def _long(now: pl.DataFrame, tubes: Tubes, step_in: np.ndarray | None,
+def _rows(now: pl.DataFrame, tubes: Tubes, step_in: np.ndarray | None,
           inside: np.ndarray | None) -> pl.DataFrame:
-    """The `PREDICTIONS` rows of a chunk: (agent-step, alpha, step) in C order of the arrays."""
+    """The `PREDICTIONS` rows of a chunk: one per (agent-step, alpha), in C order of the
+    arrays, the T future steps as list elements (Arrow lists straight from the arrays)."""
+    import pyarrow as pa
+
     n, A, T = tubes.x.shape
-    idx = np.repeat(np.arange(n), A * T)
-    cols = {
-        "log_id": now["log_id"].gather(idx),
-        "agent_id": now["agent_id"].gather(idx),
-        "t": pl.Series("t", now["t"].to_numpy()[idx]),
-        "mode": pl.Series("mode", tubes.mode).gather(idx),
-        "mode_score": pl.Series("mode_score", tubes.mode_score[idx]),
-        "alpha": pl.Series("alpha", np.tile(np.repeat(tubes.alphas, T), n)),
-        "step": pl.Series("step", np.tile(np.arange(1, T + 1, dtype=np.int32), n * A)),
-        "x": pl.Series("x", tubes.x.reshape(-1)),
-        "y": pl.Series("y", tubes.y.reshape(-1)),
-        "yaw": pl.Series("yaw", tubes.yaw[idx]),
-        "half_length": pl.Series("half_length", tubes.half_length.reshape(-1)),
-        "half_width": pl.Series("half_width", tubes.half_width.reshape(-1)),
-    }
+    idx = np.repeat(np.arange(n), A)
+    offsets = pa.array(np.arange(0, n * A * T + 1, T, dtype=np.int32))
+
+    def lists(values: np.ndarray, mask: np.ndarray | None = None) -> pl.Series:
+        flat = pa.array(values.reshape(-1), mask=None if mask is None else mask.reshape(-1))
+        return pl.from_arrow(pa.ListArray.from_arrays(offsets, flat))
+
+    out = now.select("log_id", "agent_id", "t")[idx].with_columns(
+        pl.Series("mode", tubes.mode[idx], dtype=pl.String),
+        pl.Series("mode_score", tubes.mode_score[idx]),
+        pl.Series("alpha", np.tile(tubes.alphas, n)),
+        pl.Series("yaw", tubes.yaw[idx]),
+        lists(tubes.x).alias("x"), lists(tubes.y).alias("y"),
+        lists(tubes.half_length).alias("half_length"),
+        lists(tubes.half_width).alias("half_width"),
+    )
     if step_in is not None:
-        cols["step_inside"] = _nullable_bool(step_in.reshape(-1))
-        cols["inside"] = _nullable_bool(np.repeat(inside.reshape(-1), T))
-    return pl.DataFrame({k: v.alias(k) for k, v in cols.items()})
+        out = out.with_columns(lists(step_in == 1, step_in < 0).alias("step_inside"),
+                               _nullable_bool(inside.reshape(-1)).alias("inside"))
+    return out
 
 
 def _nullable_bool(codes: np.ndarray) -> pl.Series:
