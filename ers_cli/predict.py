@@ -67,13 +67,14 @@ def command(ctx, frames, sets_path, model_dir, output, windows_path, alphas, age
                          f"inside it (the folder holds only what `ers predict` lists)")
     with console(quiet, as_json) as con:
         from pipelines.predict import Predictor, check_table, predict_frames
+        from pipelines.predict.stream import ahead
 
         seg = dict(s["_config"].get("segment", {}))
         predictor = Predictor.load(sets_path, model_dir, windows=windows_path, alphas=wanted,
                                    calibration=s["calibration"], settings=seg,
                                    accept_mismatch=accept_mismatch)
-        chunks = predict_frames(frames, predictor, agents=s["agents"], stride=s["stride"],
-                                check=check)
+        chunks = ahead(predict_frames(frames, predictor, agents=s["agents"],
+                                      stride=s["stride"], check=check))
         meta = {"ers.predict": json.dumps(predictor.describe(), sort_keys=True)}
         mcap = output if scene_only else mcap_path
         if scene_only:

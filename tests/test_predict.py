@@ -200,86 +200,97 @@ def test_check_reproduces_evaluate_where_the_classifier_agrees(work):
     assert (check["n_checked"] < check["n_predictions"]).all()
 
 
-def test_cli_writes_one_file_per_log_and_keeps_foreign_files(work):
-    out = work / "pred-all"
-    out.mkdir()
-    (out / "notes.txt").write_text("mine")
-    run_ers("predict", work / "frames", "--sets", work / "sets", "--model", work / "intent",
-            "-o", out, "--alpha", "1", "--stride", "10", "-q", "--force")
-    names = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
-    assert names == ["notes.txt"] + [f"{Path(n).stem}.parquet" for n in LOGS]
-    assert (out / "notes.txt").read_text() == "mine"
-    table = contracts.read_table(out / "subj03_sess1.parquet", contracts.PREDICTIONS)
-    frames = _log(work, "subj03_sess1")
-    # every agent of the log, at every 10 s lattice step where it is seen
-    assert table["agent_id"].n_unique() == frames["agent_id"].n_unique()
-    assert set((table["t"] % 10.0).round(6).unique().to_list()) <= {0.0, 10.0}
-    assert set(table["alpha"].unique()) == {1.0}
-    meta = json.loads(contracts.read_parquet_metadata(out / "subj03_sess1.parquet")
-                      ["ers.predict"])
-    assert meta["frame"] == "road" and meta["alphas"] == [1.0]
-
-
-def test_mcap_holds_one_scene_update_per_step(work):
+def test_cli_writes_one_file_per_log_keeps_foreign_files_and_draws_scenes(work):
+    """Every agent of every log at every 30 s step, one Parquet file per log beside a foreign
+    file kept as it was; the MCAP holds one Foxglove SceneUpdate per predicted step with the
+    step's agents and sets."""
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
 
-    out = work / "scene.mcap"
-    frames = work / "frames" / "subj01_sess1.parquet"
-    run_ers("predict", frames, "--sets", work / "sets", "--model", work / "intent", "-o",
-            work / "pred-scene", "--mcap", out, "--agents", "ego", "--stride", "20", "--alpha",
-            "1", "-q")
-    with open(out, "rb") as fh:
+    out, scene = work / "pred-all", work / "scene.mcap"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    run_ers("predict", work / "frames", "--sets", work / "sets", "--model", work / "intent",
+            "-o", out, "--alpha", "1", "--stride", "30", "-q", "--force", "--mcap", scene)
+    names = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    assert names == ["notes.txt"] + [f"{Path(n).stem}.parquet" for n in LOGS]
+    assert (out / "notes.txt").read_text() == "mine"
+    with open(scene, "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
-        summary = reader.get_summary()
-        schemas = {s.name for s in summary.schemas.values()}
+        schemas = {s.name for s in reader.get_summary().schemas.values()}
         msgs = list(reader.iter_decoded_messages())
     assert schemas == {"foxglove.SceneUpdate"}
-    assert {c.topic for _, c, _, _ in msgs} == {"/ers/subj01_sess1/scene"}
-    preds = contracts.read_table(work / "pred-scene" / "subj01_sess1.parquet",
-                                 contracts.PREDICTIONS)
-    steps = sorted(preds["t"].unique().to_list())
-    assert len(steps) > 10 and len(msgs) == len(steps)
-    assert [m.log_time for _, _, m, _ in msgs] == [round(t * 1e9) for t in steps]
-    frames_df = contracts.read_table(frames, contracts.FRAMES)
-    want = expected_entities(frames_df, preds, 0.1)
-    got = [len(m.entities) for _, _, _, m in msgs]
-    assert got == want.tolist() and min(got) > 1  # the traffic around the ego, and its set
-    first = msgs[0][3]
-    assert first.deletions[0].type == 1  # ALL: each update is the whole scene
-    sets = [e for e in first.entities if e.id.startswith("set/")]
-    assert [e.id for e in sets] == ["set/ego/1"] and len(sets[0].cubes) == 50
+    assert sorted({c.topic for _, c, _, _ in msgs}) == [
+        f"/ers/{Path(n).stem}/scene" for n in LOGS]
+    for name in LOGS:
+        log_id = Path(name).stem
+        table = contracts.read_table(out / f"{log_id}.parquet", contracts.PREDICTIONS)
+        frames = _log(work, log_id)
+        # every agent of the log, at the 30 s lattice steps where it is seen
+        assert table["agent_id"].n_unique() == frames.filter(
+            ((pl.col("t") / 30).round() * 30 - pl.col("t")).abs() < 0.05)["agent_id"].n_unique()
+        assert ((table["t"] / 30).round() * 30 - table["t"]).abs().max() < 1e-9
+        assert set(table["alpha"].unique()) == {1.0}
+        assert table["x"].list.len().unique().to_list() == [50]
+        meta = json.loads(contracts.read_parquet_metadata(out / f"{log_id}.parquet")
+                          ["ers.predict"])
+        assert meta["frame"] == "road" and meta["alphas"] == [1.0]
+        mine = [m for _, c, m, d in msgs if c.topic == f"/ers/{log_id}/scene"]
+        updates = [d for _, c, _, d in msgs if c.topic == f"/ers/{log_id}/scene"]
+        steps = sorted(table["t"].unique().to_list())
+        assert [m.log_time for m in mine] == [round(t * 1e9) for t in steps]
+        assert [len(u.entities) for u in updates] == \
+            expected_entities(frames, table, 0.1).tolist()
+        first = updates[0]
+        assert first.deletions[0].type == 1  # ALL: each update is the whole scene
+        sets = [e for e in first.entities if e.id.startswith("set/")]
+        assert len(sets) == table.filter(pl.col("t") == steps[0]).height
+        assert all(len(e.cubes) == 50 for e in sets)
+        assert len(first.entities) > len(sets)  # the agents' poses
 
 
-@pytest.mark.parametrize("case", ["alpha", "frame", "model_dt", "windows"])
-def test_bad_input_exits_2_with_the_reason(work, tmp_path, case):
-    frames = work / "frames" / "subj01_sess1.parquet"
-    args = ["predict", frames, "--sets", work / "sets", "--model", work / "intent", "-o",
-            tmp_path / "out", "--agents", "ego", "--stride", "50"]
-    if case == "alpha":
-        args += ["--alpha", "0.3"]
-        reason = "no set for mode lane_keep at alpha 0.3 (its sets are at alpha 0.5, 1)"
-    elif case == "frame":
-        conf = tmp_path / "c.toml"
-        conf.write_text('[segment]\nframe = "heading"\n')
-        args += ["--config", conf]
-        reason = "frame mismatch: the sets were fitted in the road frame"
-    elif case == "model_dt":
-        model = tmp_path / "intent"
-        shutil.copytree(work / "intent", model)
-        doc = json.loads((model / "model.json").read_text())
-        doc["dt"] = 0.2
-        (model / "model.json").unlink()
-        (model / ".ers-manifest.json").unlink()
-        (model / "model.json").write_text(json.dumps(doc))
-        args[args.index(work / "intent")] = model
-        reason = "sets and intent model were fitted on different windows"
-    else:
-        other = tmp_path / "windows"
-        run_ers("segment", work / "frames", "-o", other, "-q", "--seed", "7")
-        args += ["--windows", other]
-        reason = "fitted on other training windows than"
-    proc = run_ers(*args, expect=2)
+def _load(work, **kw):
+    kw.setdefault("windows", None)
+    return Predictor.load(work / "sets", kw.pop("model", work / "intent"), **kw)
+
+
+def test_bad_input_is_refused_with_the_reason(work, tmp_path):
+    from pipelines.errors import InputError, UsageError
+
+    with pytest.raises(UsageError, match=r"no set for mode lane_keep at alpha 0\.3 \(its "
+                                         r"sets are at alpha 0\.5, 1\)"):
+        _load(work, alphas=[0.3])
+    with pytest.raises(UsageError, match="frame mismatch: the sets were fitted in the road "
+                                         "frame, prediction was asked for the heading frame"):
+        _load(work, settings={"frame": "heading"})
+    model = tmp_path / "intent"
+    shutil.copytree(work / "intent", model)
+    doc = json.loads((model / "model.json").read_text())
+    doc["dt"] = 0.2
+    (model / ".ers-manifest.json").unlink()
+    (model / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="sets and intent model were fitted on different "
+                                         "windows: the sets' dt is 0.1 s, the model's 0.2 s"):
+        _load(work, model=model)
+    windows = contracts.read_table(work / "windows", contracts.WINDOWS)
+    fewer = windows.filter(pl.col("window_id") != windows.filter(
+        pl.col("split") == "train")["window_id"][0])
+    contracts.write_table(fewer, tmp_path / "windows.parquet", contracts.WINDOWS)
+    with pytest.raises(InputError, match="fitted on other training windows than"):
+        _load(work, windows=tmp_path / "windows.parquet")
+    _load(work, windows=tmp_path / "windows.parquet", accept_mismatch=True)
+    p = _load(work)
+    with pytest.raises(UsageError, match="stride 0.15 s is not a positive multiple"):
+        next(predict_frames(_log(work, "subj01_sess1"), p, stride=0.15))
+    with pytest.raises(InputError, match="no agent nobody in the frames"):
+        next(predict_frames(_log(work, "subj01_sess1"), p, agents="nobody"))
+
+
+def test_cli_exits_2_with_one_line_and_writes_nothing(work, tmp_path):
+    proc = run_ers("predict", work / "frames" / "subj01_sess1.parquet", "--sets",
+                   work / "sets", "--model", work / "intent", "-o", tmp_path / "out",
+                   "--alpha", "0.3", expect=2)
     err = proc.stderr.decode()
-    assert reason in err and err.count("\n") == 1, err
+    assert err.startswith("ers: error: ") and err.count("\n") == 1, err
+    assert "no set for mode lane_keep at alpha 0.3" in err
     assert not (tmp_path / "out").exists()

@@ -101,6 +101,47 @@ def predict_frames(frames: pl.DataFrame | str | Path, predictor: Predictor, *,
                          column="agent_id")
 
 
+def ahead(items: Iterator, depth: int = 2) -> Iterator:
+    """`items`, produced by a background thread up to `depth` ahead of the consumer: the
+    next chunk is computed (polars, numpy) while the last one is written (pyarrow), both of
+    which release the GIL. An exception in the producer is raised in the consumer."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done = object()
+    stop = threading.Event()
+
+    def produce() -> None:
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        q.put((item, None), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put((done, None))
+        except BaseException as exc:  # handed to the consumer
+            q.put((done, exc))
+
+    worker = threading.Thread(target=produce, name="ers-predict", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item, exc = q.get()
+            if item is done:
+                if exc is not None:
+                    raise exc
+                return
+            yield item
+    finally:
+        stop.set()
+        worker.join(timeout=5)
+
+
 def _chunk(log_id: str, rows: pl.DataFrame, pick: np.ndarray, predictor: Predictor,
            steps: int, check: bool, tol: float, last: bool, poses) -> Chunk:
     now = rows[pick]
