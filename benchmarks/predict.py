@@ -15,7 +15,8 @@ commands). Measured:
 - throughput: `ers predict FRAMES --alpha A -o OUT` in its own process (wall time, peak RSS
   from os.wait4, agent-steps from its --json summary).
 
-    /work/venv/bin/python benchmarks/predict.py --bed DIR [--alpha 1] [--repeats 300] [--json]
+    /work/venv/bin/python benchmarks/predict.py --bed DIR [--frames FRAMES] [--alpha 1]
+        [--repeats 300] [--skip-throughput] [--json]
 """
 
 from __future__ import annotations
@@ -49,14 +50,18 @@ def latency(bed: Path, alpha: float, repeats: int) -> dict:
     scene = rows.filter(pl.col("k") == busiest)
     out = {"log": log_id, "agents_at_busiest_step": scene.height}
 
-    def median_ms(fn) -> float:
+    def median_ms(fn) -> list[float]:
+        """The median of `repeats` calls, in each of 3 rounds (a loaded machine moves them)."""
         fn()
-        ts = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            fn()
-            ts.append(time.perf_counter() - t)
-        return round(float(np.median(ts)) * 1e3, 3)
+        out = []
+        for _ in range(3):
+            ts = []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                fn()
+                ts.append(time.perf_counter() - t)
+            out.append(round(float(np.median(ts)) * 1e3, 3))
+        return out
 
     for n in (1, 200):
         states = scene.head(n) if scene.height >= n else \
@@ -74,9 +79,10 @@ def latency(bed: Path, alpha: float, repeats: int) -> dict:
     return out
 
 
-def throughput(bed: Path, alpha: float) -> dict:
+def throughput(bed: Path, alpha: float, frames: Path | None = None) -> dict:
     with tempfile.TemporaryDirectory(dir=bed) as tmp:
-        cmd = [sys.executable, "-m", "ers_cli", "predict", str(bed / "frames"), "--sets",
+        cmd = [sys.executable, "-m", "ers_cli", "predict", str(frames or bed / "frames"),
+               "--sets",
                str(bed / "sets"), "--model", str(bed / "intent"), "--windows",
                str(bed / "windows"), "--alpha", str(alpha), "-o", str(Path(tmp) / "pred"),
                "--json", "-q"]
@@ -104,6 +110,8 @@ def main() -> None:
     ap.add_argument("--bed", type=Path, required=True)
     ap.add_argument("--alpha", type=float, default=1.0)
     ap.add_argument("--repeats", type=int, default=300)
+    ap.add_argument("--frames", type=Path, default=None,
+                    help="frames to predict for the throughput (default: the bed's)")
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
@@ -111,7 +119,7 @@ def main() -> None:
     result = {"utc": started, "load_before": os.getloadavg(),
               "latency": latency(a.bed, a.alpha, a.repeats)}
     if not a.skip_throughput:
-        result["throughput"] = throughput(a.bed, a.alpha)
+        result["throughput"] = throughput(a.bed, a.alpha, a.frames)
     result["load_after"] = os.getloadavg()
     print(json.dumps(result, indent=2) if a.json else result)
 

@@ -35,6 +35,8 @@ def test_wrong_input_path_exits_2_with_one_line(ers, tmp_path, name):
         "evaluate": ["evaluate", tmp_path / "missing", "--sets", tmp_path / "s", "-o",
                      tmp_path / "out"],
         "report": ["report", tmp_path / "missing", "-o", tmp_path / "out"],
+        "predict": ["predict", tmp_path / "missing", "--sets", tmp_path / "missing", "--model",
+                    tmp_path / "missing", "-o", tmp_path / "out"],
     }[name]
     proc = ers(*args, expect=2)
     lines = proc.stderr.decode().strip().splitlines()
