@@ -100,6 +100,7 @@ def throughput(bed: Path, alpha: float, frames: Path | None = None) -> dict:
         size = sum(f.stat().st_size for f in (Path(tmp) / "pred").glob("*.parquet"))
     return {"command": "ers " + " ".join(cmd[3:]), "seconds": round(wall, 2),
             "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
+            "cpu_seconds": round(usage.ru_utime + usage.ru_stime, 2),
             "agent_steps": summary["agent_steps"], "rows": summary["rows"],
             "logs": summary["logs"], "parquet_mb": round(size / 2**20, 1),
             "agent_steps_per_s": round(summary["agent_steps"] / wall)}

@@ -547,21 +547,24 @@ def write_parts_atomic(parts, path: str | Path, contract: Contract,
         os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as fh:
             writer = None
-            for part in parts:
-                table = validate(part, contract, "<output>").to_arrow()
-                if writer is None:
-                    schema = table.schema.with_metadata({**(table.schema.metadata or {}),
-                                                         **(metadata or {})})
-                    strings = [f.name for f in schema if f.type in (pa.string(),
-                                                                     pa.large_string())]
-                    writer = pq.ParquetWriter(fh, schema, compression="zstd",
-                                              write_page_checksum=True,
-                                              use_dictionary=strings)
-                writer.write_table(table.cast(schema))
-                rows += table.num_rows
+            try:
+                for part in parts:
+                    table = validate(part, contract, "<output>").to_arrow()
+                    if writer is None:
+                        schema = table.schema.with_metadata({**(table.schema.metadata or {}),
+                                                             **(metadata or {})})
+                        strings = [f.name for f in schema if f.type in (pa.string(),
+                                                                         pa.large_string())]
+                        writer = pq.ParquetWriter(fh, schema, compression="zstd",
+                                                  write_page_checksum=True,
+                                                  use_dictionary=strings)
+                    writer.write_table(table.cast(schema))
+                    rows += table.num_rows
+            finally:
+                if writer is not None:
+                    writer.close()
             if writer is None:
                 raise ValueError("no parts to write")
-            writer.close()
             fh.flush()
             outputs.fsync_file(fh)
         os.replace(tmp, path)

@@ -294,3 +294,41 @@ def test_cli_exits_2_with_one_line_and_writes_nothing(work, tmp_path):
     assert err.startswith("ers: error: ") and err.count("\n") == 1, err
     assert "no set for mode lane_keep at alpha 0.3" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_parts_are_written_as_one_file_or_not_at_all(tmp_path):
+    """`write_parts_atomic`: the parts' rows in order, validated; a bad part leaves no file
+    (nor a temporary one) behind."""
+    from pipelines.errors import InputError
+
+    def part(t0, n, x=1.0):
+        return pl.DataFrame({"log_id": "a", "agent_id": "b", "t": np.arange(n) + t0,
+                             "mode": "lane_keep", "mode_score": 0.0, "alpha": 1.0, "yaw": 0.0,
+                             "x": [[x, x]] * n, "y": [[0.0, 0.0]] * n,
+                             "half_length": [[1.0, 1.0]] * n, "half_width": [[1.0, 1.0]] * n})
+
+    path = tmp_path / "a.parquet"
+    assert contracts.write_parts_atomic(iter([part(0, 3), part(3, 2)]), path,
+                                        contracts.PREDICTIONS, {"k": "v"}) == 5
+    back = contracts.read_table(path, contracts.PREDICTIONS)
+    assert back["t"].to_list() == [0.0, 1.0, 2.0, 3.0, 4.0]
+    assert contracts.read_parquet_metadata(path)["k"] == "v"
+    with pytest.raises(InputError, match="implausible value"):
+        contracts.write_parts_atomic(iter([part(0, 3), part(3, 1, x=float("nan"))]),
+                                     tmp_path / "b.parquet", contracts.PREDICTIONS)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.parquet"]
+
+
+def test_ahead_keeps_order_and_hands_over_the_producers_error():
+    from pipelines.predict.stream import ahead
+
+    assert list(ahead(iter(range(50)), depth=2)) == list(range(50))
+
+    def broken():
+        yield 1
+        raise ValueError("bad log")
+
+    got = ahead(broken())
+    assert next(got) == 1
+    with pytest.raises(ValueError, match="bad log"):
+        next(got)
