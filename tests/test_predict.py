@@ -173,7 +173,7 @@ def test_check_reproduces_evaluate_where_the_classifier_agrees(work):
                                pl.col("inside").alias("online")),
                     on=["agent_id", "t0", "alpha"], how="left"))
     assert joined["online"].null_count() == 0, "every held-out window start was predicted"
-    agree = joined.filter(pl.col("predicted") == pl.col("mode"))
+    agree = joined.filter(pl.col("predicted") == pl.col("used_mode"))  # the labelled set's
     assert agree.height > 50 and agree["mode"].n_unique() == 2
     assert (agree["inside"] == agree["online"]).all()
     acc = agree.group_by("mode", "alpha").agg(pl.col("inside").mean().alias("a"),
