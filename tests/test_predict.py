@@ -25,7 +25,8 @@ LOGS = ("subj01_sess1.csv", "subj02_sess1.mcap", "subj03_sess1.csv")
 
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):
-    """frames, windows, intent (logreg), sets (alpha 1 and 0.5) and metrics of three logs."""
+    """frames, windows, intent (logreg), sets (alpha 1 and 0.5; informative: speed-conditioned,
+    right changes mirrored onto left) and metrics of three logs."""
     w = tmp_path_factory.mktemp("predict")
     logs = w / "logs"
     logs.mkdir()
@@ -35,7 +36,8 @@ def work(tmp_path_factory):
     run_ers("segment", w / "frames", "-o", w / "windows", "-q")
     run_ers("train", w / "windows", "-o", w / "intent", "-q", "--classifier", "logreg",
             "--cv-folds", "2")
-    run_ers("fit", w / "windows", "-o", w / "sets", "-q", "--alpha", "1,0.5")
+    run_ers("fit", w / "windows", "-o", w / "sets", "-q", "--alpha", "1,0.5", "--condition",
+            "speed", "--directions", "mirror")
     run_ers("evaluate", w / "windows", "--sets", w / "sets", "--model", w / "intent", "-o",
             w / "metrics", "-q", "--baseline-draws", "0")
     return w
@@ -51,34 +53,41 @@ def _log(work, log_id):
 
 
 def test_boxes_are_the_predicted_modes_tube_at_the_pose(work, predictor):
-    """Back in each prediction's window frame, every box spans its tube's bounds at that step;
-    the frame is the lane direction at the pose (the sets were fitted in the road frame)."""
+    """Back in the window frame of the pose at t, every box spans its scored tube's bounds at
+    that step, placed for the speed at t; the frame is the lane direction at the pose (the
+    sets were fitted in the road frame)."""
+    from pipelines.predict.scene import scene_steps
+
     assert predictor.frame == "road"
-    chunk = next(predict_frames(_log(work, "subj01_sess1"), predictor, agents="ego",
-                                stride=5.0))
+    assert predictor.modes == ("lane_keep", "lane_change_left", "lane_change_right")
+    frames = _log(work, "subj01_sess1")
+    chunk = next(predict_frames(frames, predictor, agents="ego", stride=0.5))
     rows = chunk.summary.filter(pl.col("alpha") == 1.0)
     table = by_step(chunk.table.filter(pl.col("alpha") == 1.0))
     assert set(table["step"].unique()) == set(range(1, 51))
     assert table.height == 50 * rows.height
-    # pick one prediction of each mode the classifier gave
-    for mode in rows["mode"].unique().to_list():
+    poses = scene_steps(frames, predictor.settings, "ego")
+    modes = rows["mode"].unique().to_list()
+    assert len(modes) == 3, "the classifier calls keeping and changes to both sides"
+    for mode in modes:
         t = rows.filter(pl.col("mode") == mode)["t"][0]
+        pose = poses.filter(pl.col("t") == t)
+        x0, y0, v0, theta = (pose[c][0] for c in ("x", "y", "speed", "lane_dir"))
         boxes = table.filter(pl.col("t") == t).sort("step")
+        assert np.allclose(boxes["yaw"].to_numpy(), theta)
         m = predictor.modes.index(mode)
-        # the pose at t: the first box's frame origin is the agent's lattice position
-        theta = boxes["yaw"][0]
+        lo_x, hi_x = predictor.conditioning.place(predictor.lower_x[m, 1],
+                                                  predictor.upper_x[m, 1], np.array([v0]),
+                                                  predictor.dt)
         c = corners(boxes["x"].to_numpy(), boxes["y"].to_numpy(), theta,
                     boxes["half_length"].to_numpy(), boxes["half_width"].to_numpy())
-        # the window origin: the centre of the box minus its offset along the frame
-        lo_x, hi_x = predictor.lower_x[m, 1, 1:], predictor.upper_x[m, 1, 1:]
-        lo_y, hi_y = predictor.lower_y[m, 1, 1:], predictor.upper_y[m, 1, 1:]
-        cu, cv = 0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y)
-        x0 = boxes["x"].to_numpy() - (np.cos(theta) * cu - np.sin(theta) * cv)
-        y0 = boxes["y"].to_numpy() - (np.sin(theta) * cu + np.cos(theta) * cv)
-        assert np.allclose(x0, x0[0]) and np.allclose(y0, y0[0])
-        u, v = window_frame.to_window(c[..., 0], c[..., 1], x0[0], y0[0], theta)
-        assert np.allclose(u.min(axis=1), lo_x) and np.allclose(u.max(axis=1), hi_x)
-        assert np.allclose(v.min(axis=1), lo_y) and np.allclose(v.max(axis=1), hi_y)
+        u, v = window_frame.to_window(c[..., 0], c[..., 1], x0, y0, theta)
+        assert np.allclose(u.min(axis=1), lo_x[0, 1:]) and np.allclose(u.max(axis=1),
+                                                                      hi_x[0, 1:])
+        assert np.allclose(v.min(axis=1), predictor.lower_y[m, 1, 1:])
+        assert np.allclose(v.max(axis=1), predictor.upper_y[m, 1, 1:])
+    # under `speed` the boxes move on with the speed at t, the tube itself does not
+    assert predictor.conditioning.condition == "speed"
 
 
 @pytest.fixture(scope="module")
@@ -174,9 +183,9 @@ def test_check_reproduces_evaluate_where_the_classifier_agrees(work):
                     on=["agent_id", "t0", "alpha"], how="left"))
     assert joined["online"].null_count() == 0, "every held-out window start was predicted"
     agree = joined.filter(pl.col("predicted") == pl.col("used_mode"))  # the labelled set's
-    assert agree.height > 50 and agree["mode"].n_unique() == 2
+    assert agree.height > 50 and agree["used_mode"].n_unique() == 3  # keep, left, right
     assert (agree["inside"] == agree["online"]).all()
-    acc = agree.group_by("mode", "alpha").agg(pl.col("inside").mean().alias("a"),
+    acc = agree.group_by("used_mode", "alpha").agg(pl.col("inside").mean().alias("a"),
                                               pl.col("online").mean().alias("b"))
     assert np.allclose(acc["a"].to_numpy(), acc["b"].to_numpy())
     check = contracts.read_table(out / "check.parquet", contracts.PREDICTION_CHECKS)
