@@ -289,6 +289,17 @@ def test_bad_input_is_refused_with_the_reason(work, tmp_path):
         _load(work, windows=tmp_path / "windows.parquet")
     _load(work, windows=tmp_path / "windows.parquet", accept_mismatch=True)
     p = _load(work)
+    frames = _log(work, "subj01_sess1")
+    import copy
+
+    flat = copy.copy(p)  # a log without lane indices, and none derived: no road frame
+    flat.settings = {**p.settings, "lane_width": 0.0}
+    no_lanes = frames.with_columns(pl.lit(None, pl.Int32).alias("lane"))
+    with pytest.raises(UsageError, match="has no lanes .* but the sets were fitted in the "
+                                         "road frame"):
+        next(predict_frames(no_lanes, flat, agents="ego"))
+    assert p.predict(frames.head(0).with_columns(
+        [pl.lit(0.0).alias(f) for f in p.model.features])).x.shape == (0, 2, 50)
     with pytest.raises(UsageError, match="stride 0.15 s is not a positive multiple"):
         next(predict_frames(_log(work, "subj01_sess1"), p, stride=0.15))
     with pytest.raises(InputError, match="no agent nobody in the frames"):

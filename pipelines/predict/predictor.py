@@ -222,13 +222,17 @@ class Predictor:
             states = latest_steps(states, neighbours, self.settings)
         rows = states
         n = rows.height
+        A, T = len(self.alphas), self.lower_x.shape[2] - 1
+        if n == 0:
+            empty = np.zeros((0, A, T))
+            return Tubes(np.zeros(0, dtype=str), np.zeros(0), self.alphas, empty, empty,
+                         np.zeros(0), empty, empty)
         theta = self.angles(rows, source)
         intent, score = self.intents(rows)
         mode = self.conditioning.scored_mode(intent)
         v0 = rows["speed"].to_numpy().astype(np.float64)
         x0 = rows["x"].to_numpy().astype(np.float64)
         y0 = rows["y"].to_numpy().astype(np.float64)
-        A, T = len(self.alphas), self.lower_x.shape[2] - 1
         cx = np.empty((n, A, T))
         cy = np.empty((n, A, T))
         hl = np.empty((n, A, T))
