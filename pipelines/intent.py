@@ -113,11 +113,17 @@ class IntentModel:
         self.direction = direction
 
     def _matrix(self, df: pl.DataFrame, source: str = "<windows>") -> np.ndarray:
-        missing = [c for c in self.features if c not in df.columns]
+        have = set(df.columns)
+        missing = [c for c in self.features if c not in have]
         if missing:
             raise InputError(f"the model needs feature column(s) {', '.join(missing)}",
                              file=source, column=missing[0])
-        X = df.select([pl.col(c).cast(pl.Float64) for c in self.features]).to_numpy()
+        # column by column: a query per call cost ~0.5 ms, the whole budget of a one-agent
+        # prediction (`ers predict`, docs/benchmarks-predict.md)
+        cols = [df.get_column(c) for c in self.features]
+        X = np.column_stack([s.to_numpy() if s.dtype == pl.Float64 else
+                             s.cast(pl.Float64).to_numpy() for s in cols]) if df.height else \
+            np.zeros((0, len(self.features)))
         bad = ~np.isfinite(X)
         if bad.any():
             row, col = np.argwhere(bad)[0]

@@ -60,11 +60,12 @@ def frame_angle(rows: pl.DataFrame, frame: str, source: str = "<frames>") -> np.
         raise UsageError(f"{source}: the sets are in the road frame but the states carry no "
                          f"lane_dir (the lane direction at the vehicle)")
     if "lane_source" in rows.columns:
-        none = rows.filter(pl.col("lane_source") == "none")
-        if none.height:
-            raise UsageError(f"{source}: log {none['log_id'][0]!r} has no lanes (no lane "
-                             f"index and lane_width 0), so its windows would be in the heading "
-                             f"frame, but the sets were fitted in the road frame")
+        none = np.flatnonzero((rows["lane_source"] == "none").to_numpy())
+        if len(none):
+            log = rows["log_id"][int(none[0])] if "log_id" in rows.columns else "?"
+            raise UsageError(f"{source}: log {log!r} has no lanes (no lane index and "
+                             f"lane_width 0), so its windows would be in the heading frame, "
+                             f"but the sets were fitted in the road frame")
     return rows["lane_dir"].to_numpy().astype(np.float64)
 
 
