@@ -304,6 +304,8 @@ def test_bad_input_is_refused_with_the_reason(work, tmp_path):
         next(predict_frames(_log(work, "subj01_sess1"), p, stride=0.15))
     with pytest.raises(InputError, match="no agent nobody in the frames"):
         next(predict_frames(_log(work, "subj01_sess1"), p, agents="nobody"))
+    with pytest.raises(InputError, match="no agent ego in the frames"):
+        next(predict_frames(frames.filter(~pl.col("is_ego")), p, agents="ego"))
 
 
 def test_cli_exits_2_with_one_line_and_writes_nothing(work, tmp_path):

@@ -69,7 +69,8 @@ def predict_frames(frames: pl.DataFrame | str | Path, predictor: Predictor, *,
 
     `check` adds each box's `step_inside` and each prediction's `inside` (`tolerance` metres
     outside a box still count as inside, as in `ers evaluate`; default `[evaluate]
-    tolerance`). Logs where no requested agent has a lattice step yield nothing.
+    tolerance`). Logs where no requested agent has a lattice step yield nothing; frames
+    where none has one are an `InputError`.
     """
     from pipelines.config import defaults
 
@@ -95,9 +96,10 @@ def predict_frames(frames: pl.DataFrame | str | Path, predictor: Predictor, *,
             last = start + chunk >= len(at)
             yield _chunk(log_id, rows, pick, predictor, steps, check, tol, last,
                          log if last else None)
-    if not found and explicit:
+    if not found:
         where = "<frames>" if isinstance(frames, pl.DataFrame) else str(frames)
-        raise InputError(f"no agent {', '.join(agents)} in the frames", file=where,
+        which = ", ".join(agents) if explicit else agents
+        raise InputError(f"no agent {which} in the frames (nothing to predict)", file=where,
                          column="agent_id")
 
 
