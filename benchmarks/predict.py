@@ -38,7 +38,6 @@ sys.path.insert(0, str(ROOT))
 
 
 def latency(bed: Path, alpha: float, repeats: int) -> dict:
-    from pipelines import contracts
     from pipelines.predict import Predictor
     from pipelines.predict.scene import scene_steps
     from pipelines.predict.stream import log_frames
@@ -75,7 +74,6 @@ def latency(bed: Path, alpha: float, repeats: int) -> dict:
     others = recent.filter(pl.col("agent_id") != agent)
     out["predict_from_frames_1_ms"] = median_ms(lambda: p.predict(me, others))
     out["frames_rows_for_that"] = recent.height
-    del contracts
     return out
 
 

@@ -230,6 +230,10 @@ class Predictor:
         theta = self.angles(rows, source)
         intent, score = self.intents(rows)
         mode = self.conditioning.scored_mode(intent)
+        unknown = sorted(set(mode.tolist()) - set(self.modes))
+        if unknown:
+            raise UsageError(f"the intent model predicts mode(s) {unknown}, which the sets "
+                             f"{self.sets_source} do not hold")
         v0 = rows["speed"].to_numpy().astype(np.float64)
         x0 = rows["x"].to_numpy().astype(np.float64)
         y0 = rows["y"].to_numpy().astype(np.float64)
