@@ -167,9 +167,10 @@ def test_check_reproduces_evaluate_where_the_classifier_agrees(work):
     test = contracts.modelled(windows).filter(pl.col("split") == "test")
     logs = sorted(test["log_id"].unique().to_list())
     out = work / "pred-check"
-    run_ers("predict", *[work / "frames" / f"{lg}.parquet" for lg in logs][:1], "--sets",
-            work / "sets", "--model", work / "intent", "--windows", work / "windows", "-o",
-            out, "--agents", "ego", "--check", "-q")
+    proc = run_ers("predict", work / "frames" / f"{logs[0]}.parquet", "--sets",
+                   work / "sets", "--model", work / "intent", "--windows", work / "windows",
+                   "-o", out, "--agents", "ego", "--check", "-q", "--json")
+    summary = json.loads(proc.stdout)
     got = contracts.read_table(out / f"{logs[0]}.parquet", contracts.PREDICTIONS)
     per_window = contracts.read_table(work / "metrics" / "windows.parquet",
                                       contracts.WINDOW_METRICS).filter(
@@ -207,6 +208,8 @@ def test_check_reproduces_evaluate_where_the_classifier_agrees(work):
     assert np.allclose(check["accuracy"].to_numpy(), want["acc"].to_numpy())
     # the log's end: predictions whose horizon runs past it are not checked
     assert check["n_checked"].sum() < check["n_predictions"].sum()
+    assert summary["check"] == check.to_dicts() and summary["logs"] == 1
+    assert summary["agent_steps"] == got.height // 2  # two alphas
 
 
 def test_cli_writes_one_file_per_log_keeps_foreign_files_and_draws_scenes(work):
