@@ -1,11 +1,12 @@
 """The Parquet contracts between stages: schemas, validation on read, atomic writes.
 
 This module is the one place where the column names and types of `frames`, `windows`, `sets`,
-`membership`, `metrics` and `window_metrics` are written down (docs/architecture.md). Stages may add
-columns; they never rename or reinterpret these. Every stage reads through `read_table`, which
-checks the folder's manifest (`pipelines.outputs`), validates against the schema and names the
-file and column on failure, and writes through `write_table`, which never leaves a
-half-written file behind. Which files of a folder are ours, and how a stage folder is replaced
+`membership`, `metrics`, `window_metrics`, `predictions` and `check` (of predictions) are
+written down (docs/architecture.md). Stages may add columns; they never rename or reinterpret
+these. Every stage reads through `read_table`, which checks the folder's manifest
+(`pipelines.outputs`), validates against the schema and names the file and column on failure,
+and writes through `write_table` (or `write_parts_atomic` for a table written in parts), which
+never leaves a half-written file behind. Which files of a folder are ours, and how a stage folder is replaced
 as one, is `pipelines.outputs`.
 """
 
@@ -226,13 +227,57 @@ WINDOW_METRICS = Contract(
 )
 
 
+#: `ers predict`: one row per (agent, moment `t`, alpha): the predicted mode's tube placed in
+#: the world frame from the agent's pose at `t` (docs/predict.md). Element i of the lists is
+#: future step i + 1 (time t + (i + 1) dt): `x, y` the box centre (m, world), `half_length`
+#: along `yaw` (rad, world: the window frame's +x, the lane or the heading at `t`) and
+#: `half_width` across it. Corners: centre +- half_length (cos yaw, sin yaw) +- half_width
+#: (-sin yaw, cos yaw) (`pipelines.predict.corners`); one row per step: `pipelines.predict
+#: .by_step`. Rows come in (agent_id, t, alpha) order within a log's file. With `--check`,
+#: `step_inside` (list: the agent's lattice position at that step lies in the box; null where
+#: the log does not hold it) and `inside` (every step inside; null unless the whole horizon is
+#: held) are added. Parquet metadata `ers.predict` (JSON: sets, frame, dt, conditioning).
+PREDICTIONS = Contract(
+    "predictions",
+    {
+        "log_id": _STR,
+        "agent_id": _STR,
+        "t": _F64,
+        "mode": _STR,
+        "mode_score": _F64,
+        "alpha": _F64,
+        "yaw": _F64,
+        "x": _LIST_F64,
+        "y": _LIST_F64,
+        "half_length": _LIST_F64,
+        "half_width": _LIST_F64,
+    },
+    bounds={"t": _TIME_S, "x": MAX_COORDINATE_M, "y": MAX_COORDINATE_M, "yaw": 10.0,
+            "half_length": MAX_COORDINATE_M, "half_width": MAX_COORDINATE_M},
+)
+
+#: `ers predict --check`: per (mode, alpha) over every prediction whose horizon the log holds.
+PREDICTION_CHECKS = Contract(
+    "check",
+    {
+        "mode": _STR,
+        "alpha": _F64,
+        "n_predictions": pl.Int64(),
+        "n_checked": pl.Int64(),
+        "accuracy": _F64,
+    },
+    nullable=frozenset({"accuracy"}),
+    sort_by=("mode", "alpha"),
+)
+
 #: What each table is when a user hands one stage another stage's output.
 _MADE_BY = ((FRAMES, "frames table (written by `ers ingest`)"),
             (WINDOWS, "windows table (written by `ers segment`)"),
             (SETS, "sets table (written by `ers fit`)"),
             (MEMBERSHIP, "membership table (written by `ers fit`)"),
             (METRICS, "metrics table (written by `ers evaluate`)"),
-            (WINDOW_METRICS, "per-window metrics table (written by `ers evaluate`)"))
+            (WINDOW_METRICS, "per-window metrics table (written by `ers evaluate`)"),
+            (PREDICTIONS, "predictions table (written by `ers predict`)"))
 
 # ---------------------------------------------------------------------------------------------
 # validation
@@ -598,6 +643,51 @@ def _file_mode() -> int:
 
 
 _FILE_MODE = _file_mode()
+
+
+def write_parts_atomic(parts, path: str | Path, contract: Contract,
+                       metadata: dict[str, str] | None = None) -> int:
+    """Write an iterable of tables, each validated against `contract`, as the row groups of
+    one Parquet file at `path` (temporary file, fsync, rename): a table too large to hold in
+    memory at once, never seen half-written. The parts keep their order (the caller's sort).
+    Only string columns are dictionary-encoded (float columns rarely repeat; trying costs a
+    third of the write). Returns the rows written; no parts is a `ValueError`."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    rows = 0
+    try:
+        os.fchmod(fd, _FILE_MODE)
+        with os.fdopen(fd, "wb") as fh:
+            writer = None
+            try:
+                for part in parts:
+                    table = validate(part, contract, "<output>").to_arrow()
+                    if writer is None:
+                        schema = table.schema.with_metadata({**(table.schema.metadata or {}),
+                                                             **(metadata or {})})
+                        strings = [f.name for f in schema if f.type in (pa.string(),
+                                                                         pa.large_string())]
+                        writer = pq.ParquetWriter(fh, schema, compression="zstd",
+                                                  write_page_checksum=True,
+                                                  use_dictionary=strings)
+                    writer.write_table(table.cast(schema))
+                    rows += table.num_rows
+            finally:
+                if writer is not None:
+                    writer.close()
+            if writer is None:
+                raise ValueError("no parts to write")
+            fh.flush()
+            outputs.fsync_file(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return rows
 
 
 def write_parquet_atomic(df: pl.DataFrame, path: str | Path,

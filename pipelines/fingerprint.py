@@ -42,9 +42,16 @@ def train_fingerprint(windows: pl.DataFrame, modes: list[str]) -> dict[str, dict
 
 def sets_metadata(windows: pl.DataFrame, sets: pl.DataFrame) -> dict[str, str]:
     """The Parquet metadata that ties `sets` to the training windows they were fitted on
-    (per labelled mode: a tube per direction is fitted on that mode's windows)."""
+    (per labelled mode: a tube per direction is fitted on that mode's windows), and the frame
+    of those windows (`ers.frame`: `ers predict` refuses another)."""
     modes = sorted({base_mode(m) for m in sets["mode"].to_list()})
-    return {METADATA_KEY: json.dumps(train_fingerprint(windows, modes), sort_keys=True)}
+    meta = {METADATA_KEY: json.dumps(train_fingerprint(windows, modes), sort_keys=True)}
+    if "frame" in windows.columns and windows.height:
+        frames = sorted(set(windows.filter(pl.col("split") == "train")["frame"].drop_nulls()
+                            .to_list()))
+        if frames:
+            meta["ers.frame"] = frames[0] if len(frames) == 1 else "mixed"
+    return meta
 
 
 def check_fitted_on(windows: pl.DataFrame, metadata: dict[str, str], *, windows_source: str,
