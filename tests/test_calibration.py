@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from pipelines import calibration as cal
 from pipelines import contracts
+from pipelines.conditioning import of_sets
 from pipelines.report.tables import promise_kept
 
 
@@ -210,6 +211,7 @@ def test_fit_cli_calibrates_by_driver(ers, tmp_path):
     windows = pl.read_parquet(win)
     mem = pl.read_parquet(out / "membership.parquet")
     held = windows.filter(~pl.col("window_id").is_in(mem["window_id"].implode()))
+    held = of_sets(sets).fitting(held)  # as the sets hold them (x - v0 t by default)
     k = held["driver_id"].n_unique()
     assert k == 3
     # three calibration drivers are too few for a promise about other drivers: said on stderr
