@@ -168,16 +168,15 @@ def test_exits_computed_from_windows_agree_with_the_evaluation(run_dir):
     """Without per-window metrics the tube figure computes first exits and cumulative errors
     itself; on the same windows and sets they must be the evaluation's."""
     from pipelines.report._inputs import load_run
-    from pipelines.report.interactive import _exits
+    from pipelines.report.tubeview import exits
 
     run = load_run(run_dir)
     for mode in ("lane_keep", "lane_change"):
         part = run.sets.filter(pl.col("mode") == mode).sort("alpha", descending=True)
-        alphas = part["alpha"].to_list()
         test = run.windows.filter((pl.col("mode") == mode) & (pl.col("split") == "test")) \
             .sort("window_id")
-        stored = _exits(test, mode, part, alphas, run.window_metrics, 1e-6)
-        computed = _exits(test, mode, part, alphas, None, 1e-6)
+        stored = exits(test, mode, part, run.window_metrics, 1e-6)
+        computed = exits(test, mode, part, None, 1e-6)
         assert stored[0] == computed[0]
         assert any(f >= 0 for row in stored[0] for f in row)  # some window leaves
         np.testing.assert_allclose(stored[1], computed[1], rtol=1e-9, atol=1e-9)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from pipelines import __version__, config, contracts, outputs
 from pipelines.evaluate import beats_baseline
-from pipelines.report import figures, interactive, tables
+from pipelines.report import figures, interactive, tables, tubeview
 from pipelines.report._inputs import RunInputs, load_run
 
 log = logging.getLogger("ers")
@@ -164,15 +164,25 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
     out.append(area)
 
     tube = _Section("Tubes over the trajectories")
-    tube.text.append("Move alpha to watch the tube shrink: training trajectories it keeps are "
+    cond = run.conditioning
+    where = ("Each tube is drawn in the coordinates it holds: x - v0 t, the displacement from the "
+             "constant-speed path of the window start (a window's predicted set is its own "
+             "v0 t plus the tube), and y. " if cond.condition == "speed" else "")
+    if cond.directions != "pooled":
+        where += ("Lane changes to the left and to the right have a tube each"
+                  + (" (one tube fitted on both, right changes reflected onto the left)"
+                     if cond.directions == "mirror" else "") + ". ")
+    tube.text.append(f"Sets fitted with condition `{cond.condition}`, directions "
+                     f"`{cond.directions}`. " + where +
+                     "Move alpha to watch the tube shrink: training trajectories it keeps are "
                      "grey, those it rejects red; held-out trajectories that stay inside green, "
                      "those that leave purple, with their first exit marked x. The static "
-                     "figures (PNG/SVG) show a few alphas over the training trajectories.")
-    for mode in sorted(sets["mode"].unique().to_list()):
-        add(tube, f"tubes_{mode}", figures.tubes(sets, mode, tube_alphas, run.windows,
-                                                 run.membership, max_traj),
-            interactive.tubes(sets, mode, run.windows, run.membership, run.window_metrics,
-                              max_traj, start_alpha, tolerance))
+                     "figures (PNG/SVG) show a few alphas. Drawn samples always hold the "
+                     "training windows that define the tube edges.")
+    for view in tubeview.views(sets, cond, run.windows, run.membership, run.window_metrics,
+                               max_traj, tolerance):
+        add(tube, f"tubes_{view.mode}", figures.tubes(view, tube_alphas),
+            interactive.tubes(view, start_alpha))
     _note_missing(tube, run, ("windows", "membership"))
     out.append(tube)
 

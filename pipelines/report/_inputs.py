@@ -11,6 +11,7 @@ from typing import Any
 import polars as pl
 
 from pipelines import contracts, outputs
+from pipelines.conditioning import Conditioning, of_sets
 from pipelines.errors import InputError
 
 log = logging.getLogger("ers")
@@ -31,6 +32,7 @@ class RunInputs:
     calibrated_sets: pl.DataFrame | None = None  # conformal sets beside the plain ones
     calibrated_metrics: pl.DataFrame | None = None
     missing: dict[str, str] = field(default_factory=dict)  # piece -> why it is absent
+    conditioning: Conditioning = field(default_factory=Conditioning)  # how the sets hold windows
 
 
 #: The stage folders of a run that the report reads (checked to come from one run).
@@ -105,6 +107,7 @@ def load_run(run_dir: str | Path, *, force: bool = False) -> RunInputs:
     else:
         out.missing["intent"] = "no intent/metrics.parquet"
     _split_calibrated(out)
+    out.conditioning = of_sets(out.sets, str(sets_dir / "sets.parquet"))
     return out
 
 

@@ -14,9 +14,9 @@ import polars as pl
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PatchCollection
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 
-from pipelines import contracts, window_frame
 
 ORACLE = "#1f77b4"
 PREDICTED = "#ff7f0e"
@@ -24,9 +24,13 @@ BASELINE = "#555555"
 KEPT = "#7f7f7f"
 REJECTED = "#d62728"
 TUBE = "#1f77b4"
+TEST_INSIDE = "#2ca02c"
+TEST_LEFT = "#9467bd"
+EXIT = "#000000"
 STATUS_COLOURS = {"optimal": "#2ca02c", "work_limit": "#9467bd", "time_limit": "#ff7f0e",
                   "heuristic": "#7f7f7f"}
-MODE_LABELS = {"lane_keep": "lane keeping", "lane_change": "lane changing"}
+MODE_LABELS = {"lane_keep": "lane keeping", "lane_change": "lane changing",
+               "lane_change_left": "lane changing, left", "lane_change_right": "lane changing, right"}
 
 
 def _figure(width: float, height: float) -> Figure:
@@ -195,83 +199,80 @@ def area_reduction(sets: pl.DataFrame) -> Figure | None:
     return fig
 
 
-def _bounds(row: dict) -> tuple[np.ndarray, ...]:
-    return tuple(np.asarray(row[k], dtype=float) for k in ("lower_x", "upper_x", "lower_y",
-                                                          "upper_y"))
-
-
-def tubes(sets: pl.DataFrame, mode: str, alphas: list[float], windows: pl.DataFrame | None,
-          membership: pl.DataFrame | None, max_trajectories: int, seed: int = 0
-          ) -> Figure | None:
-    """The tubes at several alphas over the mode's training trajectories, rejected in red."""
-    part = sets.filter(pl.col("mode") == mode)
-    if part.height == 0:
-        return None
-    have = np.array(sorted(part["alpha"].unique().to_list(), reverse=True))
-    shown = []
+def tubes(view, alphas: list[float]) -> Figure | None:
+    """One scored mode's tubes at several alphas, in the tube's coordinates, over its training
+    trajectories (rejected in red) and held-out ones (leaving in purple, first exit x)."""
+    have = np.array(view.alphas)
+    shown: list[int] = []
     for a in alphas:
-        best = float(have[np.argmin(np.abs(have - a))])
+        best = int(np.argmin(np.abs(have - a)))
         if best not in shown:
             shown.append(best)
-    train = None
-    if windows is not None:
-        train = contracts.modelled(windows).filter(
-            (pl.col("split") == "train") & (pl.col("mode") == mode)).sort("window_id")
-        if train.height > max_trajectories:
-            rng = np.random.default_rng(seed)
-            pick = np.sort(rng.choice(train.height, max_trajectories, replace=False))
-            train = train[pick]
-    fig = _figure(3.6 * len(shown), 6.2)
+    fig = _figure(3.6 * len(shown), 6.6)
     axes = fig.subplots(2, len(shown), squeeze=False)
-    dt = float(part["dt"][0])
-    for col, alpha in enumerate(shown):
-        row = part.filter(pl.col("alpha") == alpha).row(0, named=True)
-        lx, ux, ly, uy = _bounds(row)
-        t = np.arange(lx.size) * dt
+    t = np.arange(view.steps) * view.dt
+    lines = []  # (array (n, T, 2) in x, y; colour; width; zorder) per group, per alpha
+    for col, i in enumerate(shown):
+        lx, ux, ly, uy = view.bounds(i)
+        row = view.part.row(i, named=True)
         ax_xy, ax_ty = axes[0, col], axes[1, col]
-        boxes = [Rectangle((lx[i], ly[i]), ux[i] - lx[i], uy[i] - ly[i]) for i in range(lx.size)]
+        boxes = [Rectangle((lx[k], ly[k]), ux[k] - lx[k], uy[k] - ly[k]) for k in range(lx.size)]
         # The tube goes over the trajectories so that it stays visible among many red lines.
-        ax_xy.add_collection(PatchCollection(boxes, facecolor=TUBE, alpha=0.25, edgecolor=TUBE,
+        ax_xy.add_collection(PatchCollection(boxes, facecolor=TUBE, alpha=0.06, edgecolor=TUBE,
                                              linewidth=0.4, zorder=4))
-        ax_ty.fill_between(t, ly, uy, color=TUBE, alpha=0.25, lw=0, zorder=4)
+        ax_ty.fill_between(t, ly, uy, color=TUBE, alpha=0.2, lw=0, zorder=4)
         ax_ty.plot(t, ly, color=TUBE, lw=1.0, zorder=5)
         ax_ty.plot(t, uy, color=TUBE, lw=1.0, zorder=5)
-        n_rej = None
-        if train is not None and train.height:
-            X = np.array(train["x"].to_list(), dtype=float)
-            Y = np.array(train["y"].to_list(), dtype=float)
-            kept = np.ones(train.height, dtype=bool)
-            if membership is not None:
-                mem = membership.filter((pl.col("mode") == mode) & (pl.col("alpha") == alpha))
-                lookup = dict(zip(mem["window_id"].to_list(), mem["kept"].to_list()))
-                kept = np.array([lookup.get(w, True) for w in train["window_id"].to_list()])
-            n_rej = int((~kept).sum())
-            for mask, colour, lw, z in ((kept, KEPT, 0.5, 3), (~kept, REJECTED, 0.6, 2)):
-                if not mask.any():
-                    continue
-                ax_xy.add_collection(LineCollection(np.stack([X[mask], Y[mask]], axis=2),
-                                                    colors=colour, linewidths=lw, alpha=0.6,
-                                                    zorder=z))
-                ts = np.broadcast_to(t, X[mask].shape)
-                ax_ty.add_collection(LineCollection(np.stack([ts, Y[mask]], axis=2),
-                                                    colors=colour, linewidths=lw, alpha=0.6,
-                                                    zorder=z))
+        groups = []
+        if view.train is not None and view.train.height:
+            X, Y = _xy(view.train)
+            k = np.asarray(view.kept[i], dtype=bool)
+            groups += [(X[k], Y[k], KEPT, 0.5, 3), (X[~k], Y[~k], REJECTED, 0.6, 2)]
+        n_left = None
+        if view.test is not None and view.test.height:
+            X, Y = _xy(view.test)
+            f = np.asarray(view.first[i])
+            out = f >= 0
+            n_left = int(out.sum())
+            groups += [(X[~out], Y[~out], TEST_INSIDE, 0.6, 3), (X[out], Y[out], TEST_LEFT, 0.7, 3)]
+            rows = np.flatnonzero(out)
+            ex, ey = X[rows, f[out]], Y[rows, f[out]]
+            ax_xy.scatter(ex, ey, marker="x", s=14, lw=0.9, color=EXIT, zorder=6)
+            ax_ty.scatter(t[f[out]], ey, marker="x", s=14, lw=0.9, color=EXIT, zorder=6)
+        for X, Y, colour, lw, z in groups:
+            if not len(X):
+                continue
+            ax_xy.add_collection(LineCollection(np.stack([X, Y], axis=2), colors=colour,
+                                                linewidths=lw, alpha=0.6, zorder=z))
+            ts = np.broadcast_to(t, X.shape)
+            ax_ty.add_collection(LineCollection(np.stack([ts, Y], axis=2), colors=colour,
+                                                linewidths=lw, alpha=0.6, zorder=z))
         ax_xy.autoscale_view()
         ax_ty.autoscale_view()
-        kept_txt = f"kept {row['n_kept']}/{row['n_train']}"
-        shown_txt = "" if n_rej is None else f", {n_rej} drawn in red"
-        ax_xy.set_title(f"alpha = {alpha:g} ({kept_txt}{shown_txt})", fontsize=8)
-        ax_xy.set_xlabel(window_frame.x_label(windows))
+        title = f"alpha = {row['alpha']:g}: kept {row['n_kept']}/{row['n_train']}"
+        if n_left is not None:
+            title += f"\n{n_left} of {view.test.height} drawn held-out leave"
+        ax_xy.set_title(title, fontsize=8)
+        ax_xy.set_xlabel(view.x_label, fontsize=8)
         ax_ty.set_xlabel("time since window start (s)")
         if col == 0:
             ax_xy.set_ylabel("y (m, to the left)")
             ax_ty.set_ylabel("y (m, to the left)")
         for ax in (ax_xy, ax_ty):
             ax.grid(alpha=0.3)
-    note = "" if train is not None else " (no windows table: tubes only)"
-    fig.suptitle(f"ERS tubes, {mode_label(mode)}: training trajectories kept (grey) and "
-                 f"rejected (red){note}", fontsize=10)
+    if view.train is not None:
+        handles = [Line2D([], [], color=c, lw=1.5, label=lab) for lab, c in
+                   (("training, kept", KEPT), ("training, rejected", REJECTED),
+                    ("held-out, inside", TEST_INSIDE), ("held-out, leaves", TEST_LEFT))]
+        handles.append(Line2D([], [], color=EXIT, marker="x", ls="none", label="first exit"))
+        fig.legend(handles=handles, loc="outside lower center", ncols=5, fontsize=7,
+                   frameon=False)
+    fig.suptitle(f"ERS tubes, {mode_label(view.mode)}. {view.drawn()}", fontsize=9, wrap=True)
     return fig
+
+
+def _xy(df: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    return (np.array(df["x"].to_list(), dtype=float), np.array(df["y"].to_list(), dtype=float))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -29,14 +29,11 @@ from bokeh.models import (ColumnDataSource, CustomJS, DataTable, Div, HoverTool,
 from bokeh.plotting import figure
 from bokeh.resources import Resources
 
-from pipelines.evaluate import containment_many
-from pipelines.report.figures import (BASELINE, KEPT, ORACLE, PREDICTED, REJECTED, TUBE,
-                                      mode_label)
+from pipelines.report.figures import (BASELINE, EXIT, KEPT, ORACLE, PREDICTED, REJECTED,
+                                      TEST_INSIDE, TEST_LEFT, TUBE, mode_label)
+from pipelines.report.tubeview import TubeView
 
-TEST_INSIDE = "#2ca02c"
-TEST_LEFT = "#9467bd"
 PICKED = "#ff7f0e"
-EXIT = "#000000"
 _PANEL = {"width": 460, "height": 330}
 
 
@@ -113,46 +110,27 @@ def _legend_outside(fig, items: list[tuple[str, list]]) -> None:
 # tubes with an alpha slider
 
 
-def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
-          membership: pl.DataFrame | None, window_metrics: pl.DataFrame | None,
-          max_trajectories: int, start_alpha: float, tolerance: float, seed: int = 0):
-    """The tube of every fitted alpha over kept/rejected training and held-out trajectories.
+def tubes(view: TubeView, start_alpha: float):
+    """The tube of every fitted alpha of one scored mode over kept/rejected training and
+    held-out trajectories, in the tube's coordinates (`tubeview`).
 
     A slider picks alpha; below the tube panels an explorer lists the drawn held-out windows
     that leave that tube (sortable, largest cumulative error first); the one picked is drawn
-    thick over the tube panels, its first exit marked. Exit steps come from the per-window
-    metrics, or are computed here from the windows when the run has none. The trajectories
-    travel once, as flat float32 arrays; the page's script splits them by colour for the alpha
-    shown (on load and on every slider move), so Python and the page never disagree on a
-    colour.
+    thick over the tube panels, its first exit marked. The trajectories travel once, as flat
+    float32 arrays; the page's script splits them by colour for the alpha shown (on load and
+    on every slider move), so Python and the page never disagree on a colour.
     """
-    part = sets.filter(pl.col("mode") == mode).sort("alpha", descending=True)
-    if part.height == 0:
-        return None
-    alphas = part["alpha"].to_list()
-    dt = float(part["dt"][0])
-    steps = len(part["lower_x"][0])
+    mode, part = view.mode, view.part
+    alphas = view.alphas
+    dt, steps = view.dt, view.steps
     bounds = {k: [_round(v) for v in part[k].to_list()]
               for k in ("lower_x", "upper_x", "lower_y", "upper_y")}
     start = int(np.argmin(np.abs(np.asarray(alphas) - start_alpha)))
-
-    train = test = None
-    n_train = n_test = 0
-    if windows is not None:
-        mine = windows.filter(pl.col("mode") == mode).sort("window_id")
-        tr, te = mine.filter(pl.col("split") == "train"), mine.filter(pl.col("split") == "test")
-        n_train, n_test = tr.height, te.height
-        train, test = _sample(tr, max_trajectories, seed), _sample(te, max_trajectories, seed)
+    train, test = view.train, view.test
     n_tr = 0 if train is None else train.height
-    kept = [[1] * n_tr for _ in alphas]
-    if train is not None and membership is not None:
-        ids = train["window_id"].to_list()
-        mem = membership.filter((pl.col("mode") == mode) & pl.col("window_id").is_in(ids))
-        for i, a in enumerate(alphas):
-            sub = mem.filter(pl.col("alpha") == a)
-            look = dict(zip(sub["window_id"].to_list(), sub["kept"].to_list()))
-            kept[i] = [int(look.get(w, True)) for w in ids]
-    first, cum = _exits(test, mode, part, alphas, window_metrics, tolerance)
+    kept = view.kept if view.kept is not None else [[1] * n_tr for _ in alphas]
+    first = view.first if view.first is not None else [[] for _ in alphas]
+    cum = view.cum if view.cum is not None else [[] for _ in alphas]
 
     store = {"train": ColumnDataSource(_flat(train), name=f"train_{mode}"),
              "test": ColumnDataSource(_flat(test), name=f"test_{mode}")}
@@ -179,7 +157,7 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
     figs = []
     for kind in ("xy", "ty"):
         f = figure(title=("bird's-eye view" if kind == "xy" else "lateral offset over time"),
-                   x_axis_label=("x (m, along the start heading)" if kind == "xy" else
+                   x_axis_label=(view.x_label if kind == "xy" else
                                  "time since window start (s)"),
                    y_axis_label="y (m, to the left)", tools="pan,wheel_zoom,box_zoom,reset,save",
                    name=f"tubes_{mode}_{kind}", width=470, height=400)
@@ -200,9 +178,7 @@ def tubes(sets: pl.DataFrame, mode: str, windows: pl.DataFrame | None,
         figs.append(f)
     figs[1].y_range = figs[0].y_range
 
-    drawn = (f"Drawn: {n_tr} of {n_train} training and {0 if test is None else test.height} "
-             f"of {n_test} held-out windows (seeded random sample)." if windows is not None
-             else "No windows table in the run folder: tubes only.")
+    drawn = view.drawn() + (" " + view.note if view.note else "")
 
     data = {"alphas": alphas, "kept": kept, "first": first, "cum": [_round(c, 2) for c in cum],
             "bounds": bounds, "n_kept": part["n_kept"].to_list(),
@@ -335,40 +311,6 @@ sel_exit.data = {x: [X[f]], y: [Y[f]], t: [tt[f]]};
 ex_info.text = HEAD + `<b>${D.ids[j]}</b> (driver ${D.drivers[j]}, log ${D.logs[j]}): leaves at ` +
                `${tt[f].toFixed(1)} s, cumulative error ${D.cum[i][j].toFixed(2)} m`;
 """
-
-
-def _exits(test: pl.DataFrame | None, mode: str, part: pl.DataFrame, alphas: list[float],
-           window_metrics: pl.DataFrame | None, tolerance: float
-           ) -> tuple[list[list[int]], list[list[float]]]:
-    """First exit step (-1: inside) and cumulative error of each drawn test window per alpha."""
-    if test is None or test.height == 0:
-        return [[] for _ in alphas], [[] for _ in alphas]
-    ids = test["window_id"].to_list()
-    if window_metrics is not None:
-        wm = window_metrics.filter((pl.col("mode_source") == "oracle") & (pl.col("mode") == mode)
-                                   & pl.col("window_id").is_in(ids))
-        first, cum = [], []
-        for a in alphas:
-            sub = wm.filter(pl.col("alpha") == a)
-            look = dict(zip(sub["window_id"].to_list(),
-                            zip(sub["first_exit_step"].to_list(),
-                                sub["cumulative_error"].to_list())))
-            if len(look) < len(ids):
-                break
-            first.append([-1 if look[w][0] is None else int(look[w][0]) for w in ids])
-            cum.append([float(look[w][1]) for w in ids])
-        else:
-            return first, cum
-    # No per-window metrics for these windows: the same containment the evaluation uses.
-    Xx = np.array(test["x"].to_list(), dtype=float)
-    Xy = np.array(test["y"].to_list(), dtype=float)
-    lower = np.stack([np.stack([np.asarray(r, float) for r in part["lower_x"]]),
-                      np.stack([np.asarray(r, float) for r in part["lower_y"]])], axis=2)
-    upper = np.stack([np.stack([np.asarray(r, float) for r in part["upper_x"]]),
-                      np.stack([np.asarray(r, float) for r in part["upper_y"]])], axis=2)
-    _, first_a, cum_a = containment_many(Xx, Xy, lower, upper, tolerance)
-    return first_a.tolist(), cum_a.tolist()
-
 
 
 # ---------------------------------------------------------------------------------------------

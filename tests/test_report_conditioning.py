@@ -1,0 +1,146 @@
+"""The report of sets fitted with a conditioning (issue 16): tubes drawn in the coordinates
+they hold (x - v0 t under `speed`), one panel per direction when lane changes are split or
+mirrored, the drawn sample reaching every tube edge, and exits that agree with containment
+tested in the window frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+import pytest
+from test_evaluate import DT, driving, nested_tubes, sets_frame, windows_frame
+
+from pipelines import contracts
+from pipelines.conditioning import Conditioning, intents
+from pipelines.evaluate import evaluate, write_evaluation
+from pipelines.report import tubeview
+
+ALPHAS = [1.0, 0.5]
+N = 24  # windows per intent: 16 train, 8 test
+
+
+def _windows() -> pl.DataFrame:
+    keep = driving(N, steps=8, seed=3)
+    left = driving(N, steps=8, seed=4, lateral=3.5)
+    right = driving(N, steps=8, seed=5, lateral=-3.5)
+    X = np.concatenate([keep, left, right])
+    modes = ["lane_keep"] * N + ["lane_change"] * (2 * N)
+    splits = (["train"] * 16 + ["test"] * 8) * 3
+    v0 = X[:, 1, 0] / DT  # the speed over the first step
+    w = windows_frame(X, modes, splits, v0=v0)
+    return w.with_columns(direction=pl.Series([None] * N + ["left"] * N + ["right"] * N,
+                                              dtype=pl.String),
+                          driver_id=pl.Series([f"d{i % 4}" for i in range(3 * N)]))
+
+
+def _fit(w: pl.DataFrame, cond: Conditioning) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """Sets (pointwise min/max of nested subsets, in tube coordinates) and membership."""
+    fitting = cond.fitting(w).filter(pl.col("split") == "train")
+    tubes, mem = {}, []
+    for mode in cond.fitted_modes:
+        part = fitting.filter(pl.col("mode") == mode)
+        X = np.stack([np.array(part["x"].to_list()), np.array(part["y"].to_list())], axis=2)
+        nested = nested_tubes(X, mode, ALPHAS)
+        tubes.update(nested)
+        for a in ALPHAS:
+            lo, hi, _ = nested[(mode, a)]
+            inside = ((X >= lo - 1e-12) & (X <= hi + 1e-12)).all(axis=(1, 2))
+            mem += [{"mode": mode, "alpha": a, "window_id": i, "kept": bool(k)}
+                    for i, k in zip(part["window_id"], inside)]
+    sets = sets_frame(tubes).with_columns(**{k: pl.lit(v) for k, v in cond.columns().items()})
+    return sets, pl.DataFrame(mem)
+
+
+@pytest.fixture(scope="module")
+def speed_split_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("speed_split")
+    w = _windows()
+    contracts.write_table(w, root / "windows", contracts.WINDOWS)
+    cond = Conditioning("speed", "split")
+    sets, mem = _fit(w, cond)
+    contracts.write_table(sets, root / "sets", contracts.SETS)
+    contracts.write_table(mem, root / "sets" / "membership.parquet", contracts.MEMBERSHIP)
+    # metrics of the labelled modes (from pooled sets: the table only needs to be one), and
+    # per-window metrics of these sets, tested in the window frame
+    pooled, _ = _fit(w, Conditioning())
+    metrics, _, summary = evaluate(w, pooled.drop("condition", "directions"), baseline_draws=5)
+    metrics = metrics.with_columns(**{k: pl.lit(v) for k, v in cond.columns().items()})
+    write_evaluation(root / "metrics", metrics, _window_metrics(w, sets, cond), summary)
+    return root
+
+
+def _first_exits(raw: pl.DataFrame, cond: Conditioning, row: dict) -> np.ndarray:
+    """First exit step (-1 inside) of window-frame trajectories against a placed tube."""
+    Xw, Yw = np.array(raw["x"].to_list()), np.array(raw["y"].to_list())
+    lx, ux, ly, uy = (np.asarray(row[k]) for k in ("lower_x", "upper_x", "lower_y", "upper_y"))
+    plx, pux = cond.place(lx, ux, raw["v0"].to_numpy(), DT)
+    out = (Xw < plx - 1e-9) | (Xw > pux + 1e-9) | (Yw < ly - 1e-9) | (Yw > uy + 1e-9)
+    return np.where(out.any(axis=1), out.argmax(axis=1), -1)
+
+
+def _window_metrics(w: pl.DataFrame, sets: pl.DataFrame, cond: Conditioning) -> pl.DataFrame:
+    test = w.filter(pl.col("split") == "test")
+    intent = cond.scored_mode(intents(test, directed=cond.directed))
+    rows = []
+    for row in cond.scoring_sets(sets).iter_rows(named=True):
+        raw = test.filter(pl.Series(intent == row["mode"])).sort("window_id")
+        first = _first_exits(raw, cond, row)
+        rows += [{"window_id": i, "mode": tubeview.base_mode(row["mode"]), "alpha": row["alpha"],
+                  "mode_source": "oracle", "inside": bool(f < 0),
+                  "first_exit_step": None if f < 0 else int(f), "cumulative_error": float(f >= 0)}
+                 for i, f in zip(raw["window_id"], first)]
+    return pl.DataFrame(rows, schema_overrides={"first_exit_step": pl.Int64})
+
+
+@pytest.mark.parametrize("cond", [Conditioning("speed", "split"), Conditioning("none", "mirror"),
+                                  Conditioning("speed", "pooled")], ids=str)
+def test_drawn_sample_reaches_every_tube_edge_and_exits_match_window_frame(cond):
+    w = _windows()
+    sets, mem = _fit(w, cond)
+    cap = 12  # fewer than the 16 training windows of a mode: the sample is drawn
+    views = tubeview.views(sets, cond, w, mem, None, cap, 1e-9)
+    assert [v.mode for v in views] == sorted(cond.scored_modes)
+    for view in views:
+        assert view.train.height == cap
+        assert view.n_train == (32 if view.mode == "lane_change" else 16)
+        X = np.stack([np.array(view.train[k].to_list()) for k in ("x", "y")], axis=2)
+        for i in range(len(view.alphas)):
+            lx, ux, ly, uy = view.bounds(i)
+            kept = np.asarray(view.kept[i], dtype=bool)
+            own = X[kept]
+            if cond.directions == "mirror" and view.mode != "lane_keep":
+                # the shared tube's edges may come from the other side: only inclusion holds
+                assert (own[:, :, 1] <= uy + 1e-9).all() and (own[:, :, 1] >= ly - 1e-9).all()
+                continue
+            np.testing.assert_allclose(own[:, :, 0].min(axis=0), lx, atol=1e-9)
+            np.testing.assert_allclose(own[:, :, 0].max(axis=0), ux, atol=1e-9)
+            np.testing.assert_allclose(own[:, :, 1].min(axis=0), ly, atol=1e-9)
+            np.testing.assert_allclose(own[:, :, 1].max(axis=0), uy, atol=1e-9)
+        # first exits, brute force in the window frame against the placed tube
+        raw = w.filter(pl.col("window_id").is_in(view.test["window_id"].implode())) \
+            .sort("window_id")
+        for i in range(len(view.alphas)):
+            want = _first_exits(raw, cond, view.part.row(i, named=True))
+            assert view.first[i] == want.tolist()
+        assert any(f >= 0 for row in view.first for f in row)  # some window leaves
+    if cond.directed:
+        right = next(v for v in views if v.mode == "lane_change_right")
+        assert np.array(right.test["y"].to_list())[:, -1].mean() < 0  # right changes, as driven
+        if cond.directions == "mirror":
+            left = next(v for v in views if v.mode == "lane_change_left")
+            np.testing.assert_allclose(right.bounds(0)[3], -left.bounds(0)[2])
+
+
+def test_report_of_speed_split_sets_draws_each_direction_in_tube_coordinates(ers,
+                                                                            speed_split_run,
+                                                                            tmp_path):
+    out = tmp_path / "report"
+    ers("report", speed_split_run, "-o", out, "-q")
+    names = {p.stem for p in (out / "figures").glob("*.png")}
+    assert {"tubes_lane_keep", "tubes_lane_change_left", "tubes_lane_change_right"} <= names
+    assert "tubes_lane_change" not in names
+    page = (out / "index.html").read_text()
+    assert page.count("x - v0 t (m") >= 3  # one bird's-eye axis per scored mode
+    assert "condition <code>speed</code>, directions <code>split</code>" in page
+    svg = (out / "figures" / "tubes_lane_change_right.svg").read_text()
+    assert "x - v0 t (m" in svg and "lane changing, right" in svg
