@@ -144,3 +144,35 @@ def test_report_of_speed_split_sets_draws_each_direction_in_tube_coordinates(ers
     assert "condition <code>speed</code>, directions <code>split</code>" in page
     svg = (out / "figures" / "tubes_lane_change_right.svg").read_text()
     assert "x - v0 t (m" in svg and "lane changing, right" in svg
+
+
+def test_share_figure_legends_cover_no_plotted_point(speed_split_run):
+    """A legend never hides a point or the baseline (a new user found one over them)."""
+    from pipelines.report import figures
+    from pipelines.report._inputs import load_run
+
+    run = load_run(speed_split_run)
+    for fig in (figures.tradeoff(run.metrics, run.baseline_curve),
+                figures.exits(run.window_metrics, run.sets, [1.0, 0.5])):
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        for ax in fig.axes:
+            legend = ax.get_legend()
+            assert legend is not None
+            box = legend.get_window_extent(renderer)
+            pts = [ax.transData.transform(line.get_xydata()) for line in ax.get_lines()]
+            pts = np.concatenate([p for p in pts if len(p)])
+            pts = pts[np.isfinite(pts).all(axis=1)]
+            assert len(pts) > 10
+            inside = ((pts[:, 0] >= box.x0) & (pts[:, 0] <= box.x1)
+                      & (pts[:, 1] >= box.y0) & (pts[:, 1] <= box.y1))
+            assert not inside.any(), f"legend over {inside.sum()} points of {ax.get_title()}"
+
+
+def test_html_shows_code_spans_in_tables_and_text_never_raw_backticks():
+    from pipelines.report.tables import Table, inline
+
+    assert inline("use `none` & <b>") == "use <code>none</code> &amp; &lt;b&gt;"
+    assert "`" not in inline("an odd ` one")
+    page = Table(["`mode`"], [["`a`"]], "caption `x`").html()
+    assert "`" not in page and page.count("<code>") == 3

@@ -15,7 +15,6 @@ from __future__ import annotations
 import base64
 import html
 import logging
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -253,9 +252,7 @@ code{background:#f3f3f3;padding:0 .2em;border-radius:3px}
 """
 
 
-def _text(t: str) -> str:
-    """Escaped paragraph text, `code` spans as <code>."""
-    return re.sub(r"`([^`]+)`", r"<code>\1</code>", html.escape(t))
+_text = tables.inline
 
 
 def _html(title: str, sections: list[_Section], rendered: dict[str, tuple[bytes, bytes]],

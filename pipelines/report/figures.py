@@ -59,15 +59,14 @@ def mode_label(mode: str) -> str:
 # evaluation
 
 
-def _share_panel(ax, mode: str, xlabel: str, ylabel: str, legend_loc: str,
-                 fontsize: int = 7) -> None:
-    """Finish one mode's panel whose y axis is a share of windows (0 to 1)."""
+def _share_panel(ax, mode: str, xlabel: str, ylabel: str, fontsize: int = 7) -> None:
+    """Finish one mode's panel whose y axis is a share of windows (0 to 1); its legend goes
+    below the axes, where it hides no point and no baseline."""
     ax.set(title=mode_label(mode), xlabel=xlabel, ylabel=ylabel, ylim=(-0.02, 1.02))
     ax.grid(alpha=0.3)
-    if legend_loc == "below":  # outside the axes, so it hides no point
-        ax.legend(fontsize=fontsize, loc="upper center", bbox_to_anchor=(0.5, -0.16))
-    else:
-        ax.legend(fontsize=fontsize, loc=legend_loc)
+    labels = ax.get_legend_handles_labels()[1]
+    ax.legend(fontsize=fontsize, loc="upper center", bbox_to_anchor=(0.5, -0.16),
+              ncols=2 if len(labels) > 3 and max(map(len, labels)) < 24 else 1)
 
 
 def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure | None:
@@ -111,7 +110,7 @@ def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure
                         color=BASELINE, ms=3, lw=1.2, capsize=2,
                         label="uniform random rejection at the set alphas (mean ± std)")
         _share_panel(ax, mode, "precision  1 − size(ERS) / size(R(v₀))",
-                     "accuracy (share of test windows inside)", "below")
+                     "accuracy (share of test windows inside)")
     fig.suptitle("Accuracy / precision trade-off (labels: alpha)", fontsize=10)
     return fig
 
@@ -125,7 +124,7 @@ def coverage(plain: pl.DataFrame, calibrated: pl.DataFrame) -> Figure | None:
     modes = sorted(set(plain["mode"].to_list()) & set(calibrated["mode"].to_list()))
     if not modes:
         return None
-    fig = _figure(5.0 * len(modes), 4.2)
+    fig = _figure(5.0 * len(modes), 4.9)
     axes = fig.subplots(1, len(modes), squeeze=False)[0]
     for ax, mode in zip(axes, modes):
         ax.plot([0, 1], [0, 1], color=BASELINE, ls="--", lw=1, label="accuracy = alpha")
@@ -135,7 +134,7 @@ def coverage(plain: pl.DataFrame, calibrated: pl.DataFrame) -> Figure | None:
                                 ).sort("alpha")
             ax.plot(part["alpha"], part["accuracy"], marker="o", color=colour, label=label)
         _share_panel(ax, mode, "alpha (promised share inside)",
-                     "held-out accuracy (share inside)", "lower right", fontsize=8)
+                     "held-out accuracy (share inside)", fontsize=8)
         ax.set(xlim=(0, 1.02), ylim=(0, 1.02))
     fig.suptitle("Coverage of held-out trajectories (labelled mode)")
     return fig
@@ -153,7 +152,7 @@ def exits(window_metrics: pl.DataFrame | None, sets: pl.DataFrame, alphas: list[
     dt = float(sets["dt"][0])
     steps = len(sets["lower_x"][0])
     t = np.arange(steps) * dt
-    fig = _figure(5.0 * len(modes), 3.8)
+    fig = _figure(5.0 * len(modes), 4.5)
     axes = fig.subplots(1, len(modes), squeeze=False)[0]
     for ax, mode in zip(axes, modes):
         part = wm.filter(pl.col("mode") == mode)
@@ -165,7 +164,7 @@ def exits(window_metrics: pl.DataFrame | None, sets: pl.DataFrame, alphas: list[
             counts = np.bincount(first, minlength=steps)[:steps].cumsum()
             ax.step(t, counts / max(1, sub.height), where="post", label=f"alpha = {alpha:g}")
         _share_panel(ax, mode, "time since window start (s)",
-                     "share of test windows outside by then", "center right")
+                     "share of test windows outside by then")
     fig.suptitle("When held-out windows leave their tube (first exit, labelled mode)", fontsize=10)
     return fig
 
@@ -211,7 +210,6 @@ def tubes(view, alphas: list[float]) -> Figure | None:
     fig = _figure(3.6 * len(shown), 6.6)
     axes = fig.subplots(2, len(shown), squeeze=False)
     t = np.arange(view.steps) * view.dt
-    lines = []  # (array (n, T, 2) in x, y; colour; width; zorder) per group, per alpha
     for col, i in enumerate(shown):
         lx, ux, ly, uy = view.bounds(i)
         row = view.part.row(i, named=True)

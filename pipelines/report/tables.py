@@ -4,11 +4,17 @@ from __future__ import annotations
 
 import html
 import math
+import re
 from dataclasses import dataclass
 
 import polars as pl
 
 from pipelines.report.figures import mode_label
+
+
+def inline(text: str) -> str:
+    """Text for HTML: escaped, its Markdown `code` spans as <code> (never raw backticks)."""
+    return re.sub(r"`([^`]+)`", r"<code>\1</code>", html.escape(text)).replace("`", "&#96;")
 
 
 @dataclass
@@ -18,10 +24,10 @@ class Table:
     caption: str = ""
 
     def html(self) -> str:
-        head = "".join(f"<th>{html.escape(h)}</th>" for h in self.header)
-        body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>"
+        head = "".join(f"<th>{inline(h)}</th>" for h in self.header)
+        body = "".join("<tr>" + "".join(f"<td>{inline(c)}</td>" for c in row) + "</tr>"
                        for row in self.rows)
-        cap = f"<caption>{html.escape(self.caption)}</caption>" if self.caption else ""
+        cap = f"<caption>{inline(self.caption)}</caption>" if self.caption else ""
         return f"<table>{cap}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
     def markdown(self) -> str:
