@@ -12,10 +12,14 @@ from ers_cli.options import common_options, console, force_option, output_option
 @click.command("report")
 @click.argument("run_dir")
 @output_option(help="Report folder (its files replaced as one): index.html, report.md, figures/.")
+@click.option("--compare", "compare", type=str, default=None, metavar="METRICS_DIR",
+              help="A second evaluate output (its folder or metrics.parquet), e.g. of the "
+                   "paper's none/pooled sets: its table of each mode is shown beside the run's, "
+                   "each labelled by its condition and directions.")
 @force_option
 @common_options("report", json_help="Print the report's files and headline verdicts as JSON.")
 @click.pass_context
-def command(ctx, run_dir, output, force, config_path, seed, jobs, quiet, as_json):
+def command(ctx, run_dir, output, compare, force, config_path, seed, jobs, quiet, as_json):
     """Write the paper-style report of a run folder (sets and metrics required).
 
     Sections whose inputs are missing (frames, windows, intent, membership) are skipped with a
@@ -25,8 +29,9 @@ def command(ctx, run_dir, output, force, config_path, seed, jobs, quiet, as_json
     is also written as PNG and SVG for papers.
 
     \b
-    Example:
+    Examples:
       ers report out/ -o out/report
+      ers report out/ -o out/report --compare paper/metrics
     """
     if output == "-":
         raise click.BadParameter("the report is a folder; give a path", param_hint="-o")
@@ -36,7 +41,7 @@ def command(ctx, run_dir, output, force, config_path, seed, jobs, quiet, as_json
         from pipelines.evaluate import beats_baseline
         from pipelines.report import build_report
 
-        index = build_report(run_dir, output, force=force)
+        index = build_report(run_dir, output, force=force, compare=compare)
         figures = sorted(p.name for p in (Path(output) / "figures").glob("*.png"))
         metrics = contracts.read_table(Path(run_dir) / "metrics" / "metrics.parquet",
                                        contracts.METRICS)

@@ -21,7 +21,7 @@ from pathlib import Path
 from pipelines import __version__, config, contracts, outputs
 from pipelines.evaluate import beats_baseline
 from pipelines.report import figures, interactive, tables, tubeview
-from pipelines.report._inputs import RunInputs, load_run
+from pipelines.report._inputs import RunInputs, choices_label, load_compare, load_run
 
 log = logging.getLogger("ers")
 
@@ -33,13 +33,17 @@ class _Section:
     title: str
     text: list[str] = field(default_factory=list)
     tables: list[tables.Table] = field(default_factory=list)
+    side: list[list[tables.Table]] = field(default_factory=list)  # tables shown side by side
     figures: list[str] = field(default_factory=list)  # figure names (without extension)
     interactive: dict[str, str] = field(default_factory=dict)  # figure name -> its live version
 
 
-def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = False) -> Path:
+def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = False,
+                 compare: str | Path | None = None) -> Path:
     """Write the report of `run_dir` into `out_dir` (our files replaced as one, `outputs`);
-    return `index.html`. `force` writes beside foreign files and reports a mixed run."""
+    return `index.html`. `force` writes beside foreign files and reports a mixed run.
+    `compare`, a second evaluate output (e.g. of the paper's none/pooled sets), puts its
+    table of each mode beside the run's."""
     conf = config.defaults().get("report", {})
     tube_alphas = [float(a) for a in conf.get("tube_alphas", [1.0, 0.8, 0.5, 0.2])]
     max_traj = int(conf.get("max_trajectories", 300))
@@ -48,6 +52,8 @@ def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = Fals
     out = Path(out_dir)
     with outputs.claim(out, "report", force=force) as target:
         run = load_run(run_dir, force=force)
+        if compare is not None:
+            run.compare = load_compare(compare)
         with target.update() as staging:
             _write(run, staging, tube_alphas, max_traj, start_alpha, tolerance)
     return out / "index.html"
@@ -114,8 +120,18 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
     res.text.append("Rows per alpha, as in the paper's table. `predicted` rows use the set of "
                     "the mode the intent classifier predicts at the window start, grouped by the "
                     "labelled mode.")
-    for mode in sorted(metrics["mode"].unique().to_list()):
-        res.tables.append(tables.results(metrics, mode))
+    ours = choices_label(metrics, run.conditioning)
+    modes_evaluated = sorted(metrics["mode"].unique().to_list())
+    if run.compare is not None:
+        label, other = run.compare
+        res.text.append(f"The paper's columns (labelled mode) for this run's sets ({ours}) "
+                        f"beside the compared evaluation's ({label}); this run's full tables "
+                        "follow.")
+        for mode in sorted(set(modes_evaluated) | set(other["mode"].to_list())):
+            res.side.append([tables.paper(m, mode, lab) for m, lab in
+                             ((metrics, ours), (other, label))])
+    for mode in modes_evaluated:
+        res.tables.append(tables.results(metrics, mode, ours))
     out.append(res)
 
     trade = _Section("Accuracy / precision trade-off")
@@ -249,6 +265,7 @@ th,td{border:1px solid #ccc;padding:.25em .6em;text-align:right}th{background:#f
 caption{caption-side:top;text-align:left;font-style:italic;padding:.3em 0}
 figure{margin:1em 0}img{max-width:100%;height:auto}figcaption{font-size:.8em;color:#555}
 code{background:#f3f3f3;padding:0 .2em;border-radius:3px}
+.side{display:flex;flex-wrap:wrap;gap:1.5em;align-items:flex-start}.side table{margin:.5em 0}
 """
 
 
@@ -264,6 +281,8 @@ def _html(title: str, sections: list[_Section], rendered: dict[str, tuple[bytes,
     for sec in sections:
         parts.append(f"<h2>{html.escape(sec.title)}</h2>")
         parts += [f"<p>{_text(t)}</p>" for t in sec.text]
+        parts += ["<div class='side'>" + "".join(t.html() for t in group) + "</div>"
+                  for group in sec.side]
         parts += [t.html() for t in sec.tables]
         for name in sec.figures:
             links = (f"<a href='figures/{name}.png'>PNG</a> · "
@@ -290,7 +309,7 @@ def _markdown(title: str, sections: list[_Section]) -> str:
         lines += [f"## {sec.title}", ""]
         for t in sec.text:
             lines += [t, ""]
-        for t in sec.tables:
+        for t in [t for group in sec.side for t in group] + sec.tables:
             lines += [t.markdown(), ""]
         for name in sec.figures:
             lines += [f"![{name}](figures/{name}.png)", ""]

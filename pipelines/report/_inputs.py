@@ -11,7 +11,8 @@ from typing import Any
 import polars as pl
 
 from pipelines import contracts, outputs
-from pipelines.conditioning import Conditioning, of_sets
+from pipelines.conditioning import (CONDITION_COLUMN, DIRECTIONS_COLUMN, Conditioning,
+                                    of_sets)
 from pipelines.errors import InputError
 
 log = logging.getLogger("ers")
@@ -33,6 +34,7 @@ class RunInputs:
     calibrated_metrics: pl.DataFrame | None = None
     missing: dict[str, str] = field(default_factory=dict)  # piece -> why it is absent
     conditioning: Conditioning = field(default_factory=Conditioning)  # how the sets hold windows
+    compare: tuple[str, pl.DataFrame] | None = None  # (its label, metrics) shown beside ours
 
 
 #: The stage folders of a run that the report reads (checked to come from one run).
@@ -134,3 +136,36 @@ def _optional(out: RunInputs, label: str, path: Path, contract) -> pl.DataFrame 
         log.info("report: %s missing, its section is skipped", path)
         return None
     return contracts.read_table(path, contract)
+
+
+def choices_label(metrics: pl.DataFrame, fallback: Conditioning, source: str = "<metrics>"
+                  ) -> str:
+    """`condition ..., directions ...` of a metrics table (its columns, else `fallback`)."""
+    cond = fallback
+    if {CONDITION_COLUMN, DIRECTIONS_COLUMN} & set(metrics.columns):
+        cond = of_sets(metrics, source)
+    return f"condition {cond.condition}, directions {cond.directions}"
+
+
+def load_compare(path: str | Path) -> tuple[str, pl.DataFrame]:
+    """A second evaluate output to show beside the run's: (label, plain metrics rows). Its
+    choices come from its columns, else from the sets folder beside it, else none/pooled."""
+    p = Path(path)
+    file = p / "metrics.parquet" if p.is_dir() else p
+    if not file.is_file():
+        raise InputError("no metrics.parquet to compare with (give an `ers evaluate` output "
+                         "folder or its metrics.parquet)", file=p)
+    metrics = contracts.read_table(file, contracts.METRICS)
+    col = contracts.CALIBRATION_COLUMN
+    if col in metrics.columns and (metrics[col] == "none").any():
+        metrics = metrics.filter(pl.col(col) == "none")
+    if metrics.height == 0:
+        raise InputError("table has no rows: nothing to compare with", file=file)
+    fallback = Conditioning()
+    sets = file.parent.parent / "sets" / "sets.parquet"
+    if sets.is_file():
+        try:
+            fallback = of_sets(pl.read_parquet(sets), str(sets))
+        except (OSError, pl.exceptions.PolarsError, InputError):
+            pass  # the label then says none/pooled, as for metrics written before the columns
+    return choices_label(metrics, fallback, str(file)), metrics

@@ -56,8 +56,9 @@ def _pm(mean, std) -> str:
     return fmt(mean) if std is None else f"{fmt(mean)} ± {fmt(std)}"
 
 
-def results(metrics: pl.DataFrame, mode: str) -> Table:
-    """The paper's table for one mode: alpha | accuracy | precision | cumulative error."""
+def results(metrics: pl.DataFrame, mode: str, label: str = "") -> Table:
+    """The paper's table for one mode: alpha | accuracy | precision | cumulative error.
+    `label` (the sets' condition and directions) heads the caption."""
     part = metrics.filter(pl.col("mode") == mode)
     sources = [s for s in ("oracle", "predicted") if s in set(part["mode_source"])]
     header = ["alpha"]
@@ -82,9 +83,22 @@ def results(metrics: pl.DataFrame, mode: str) -> Table:
                 _pm(o["baseline_precision"], o.get("baseline_precision_std")),
                 fmt(o.get("baseline_accuracy_at_precision"), 2), str(o["n_test"])]
         rows.append(row)
-    return Table(header, rows, f"{mode_label(mode)}: held-out metrics per alpha (baseline: "
+    head = f"{mode_label(mode)}" + (f", {label}" if label else "")
+    if not rows:
+        return Table(header, rows, f"{head}: not evaluated")
+    return Table(header, rows, f"{head}: held-out metrics per alpha (baseline: "
                                "uniform random rejection on the labelled mode, mean ± std over "
                                "draws; cumulative error in metres)")
+
+
+def paper(metrics: pl.DataFrame, mode: str, label: str) -> Table:
+    """The paper's own columns for one mode (oracle mode), to set beside another run's."""
+    part = metrics.filter((pl.col("mode") == mode) & (pl.col("mode_source") == "oracle")) \
+        .sort("alpha", descending=True)
+    rows = [[f"{r['alpha']:.2f}", fmt(r["accuracy"], 2), fmt(r["precision"], 2),
+             fmt(r["cumulative_error"], 2), str(r["n_test"])] for r in part.iter_rows(named=True)]
+    return Table(["alpha", "accuracy", "precision", "cum. error m", "n test"], rows,
+                 f"{mode_label(mode)}, {label}" + ("" if rows else ": not evaluated"))
 
 
 def verdicts(verdict: dict, modes: list[str]) -> Table:
