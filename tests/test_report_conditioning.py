@@ -13,7 +13,8 @@ import pytest
 from test_evaluate import DT, driving, nested_tubes, sets_frame, windows_frame
 
 from pipelines import contracts
-from pipelines.conditioning import Conditioning, intents
+from pipelines.conditioning import Conditioning
+from pipelines.ers.sets import fit_sets
 from pipelines.evaluate import evaluate, write_evaluation
 from pipelines.report import tubeview
 
@@ -55,19 +56,15 @@ def _fit(w: pl.DataFrame, cond: Conditioning) -> tuple[pl.DataFrame, pl.DataFram
 
 @pytest.fixture(scope="module")
 def speed_split_run(tmp_path_factory):
+    """A run folder of speed/split sets through the real fit and evaluate."""
     root = tmp_path_factory.mktemp("speed_split")
     w = _windows()
     contracts.write_table(w, root / "windows", contracts.WINDOWS)
-    cond = Conditioning("speed", "split")
-    sets, mem = _fit(w, cond)
+    sets, mem = fit_sets(w, alphas=ALPHAS, condition="speed", directions="split")
     contracts.write_table(sets, root / "sets", contracts.SETS)
     contracts.write_table(mem, root / "sets" / "membership.parquet", contracts.MEMBERSHIP)
-    # metrics of the labelled modes (from pooled sets: the table only needs to be one), and
-    # per-window metrics of these sets, tested in the window frame
-    pooled, _ = _fit(w, Conditioning())
-    metrics, _, summary = evaluate(w, pooled.drop("condition", "directions"), baseline_draws=5)
-    metrics = metrics.with_columns(**{k: pl.lit(v) for k, v in cond.columns().items()})
-    write_evaluation(root / "metrics", metrics, _window_metrics(w, sets, cond), summary)
+    metrics, per_window, summary = evaluate(w, sets, baseline_draws=5)
+    write_evaluation(root / "metrics", metrics, per_window, summary)
     return root
 
 
@@ -78,20 +75,6 @@ def _first_exits(raw: pl.DataFrame, cond: Conditioning, row: dict) -> np.ndarray
     plx, pux = cond.place(lx, ux, raw["v0"].to_numpy(), DT)
     out = (Xw < plx - 1e-9) | (Xw > pux + 1e-9) | (Yw < ly - 1e-9) | (Yw > uy + 1e-9)
     return np.where(out.any(axis=1), out.argmax(axis=1), -1)
-
-
-def _window_metrics(w: pl.DataFrame, sets: pl.DataFrame, cond: Conditioning) -> pl.DataFrame:
-    test = w.filter(pl.col("split") == "test")
-    intent = cond.scored_mode(intents(test, directed=cond.directed))
-    rows = []
-    for row in cond.scoring_sets(sets).iter_rows(named=True):
-        raw = test.filter(pl.Series(intent == row["mode"])).sort("window_id")
-        first = _first_exits(raw, cond, row)
-        rows += [{"window_id": i, "mode": tubeview.base_mode(row["mode"]), "alpha": row["alpha"],
-                  "mode_source": "oracle", "inside": bool(f < 0),
-                  "first_exit_step": None if f < 0 else int(f), "cumulative_error": float(f >= 0)}
-                 for i, f in zip(raw["window_id"], first)]
-    return pl.DataFrame(rows, schema_overrides={"first_exit_step": pl.Int64})
 
 
 @pytest.mark.parametrize("cond", [Conditioning("speed", "split"), Conditioning("none", "mirror"),
@@ -136,6 +119,18 @@ def test_drawn_sample_reaches_every_tube_edge_and_exits_match_window_frame(cond)
 def test_report_of_speed_split_sets_draws_each_direction_in_tube_coordinates(ers,
                                                                             speed_split_run,
                                                                             tmp_path):
+    from pipelines.report._inputs import load_run
+
+    run = load_run(speed_split_run)
+    assert run.conditioning == Conditioning("speed", "split")
+    views = tubeview.views(run.sets, run.conditioning, run.windows, run.membership,
+                           run.window_metrics, 300, 1e-6)
+    for view in views:  # evaluate's first exits are where the drawn window leaves the tube
+        raw = run.windows.filter(pl.col("window_id").is_in(view.test["window_id"].implode())
+                                 ).sort("window_id")
+        for i in range(len(view.alphas)):
+            assert view.first[i] == _first_exits(raw, run.conditioning,
+                                                 view.part.row(i, named=True)).tolist()
     out = tmp_path / "report"
     ers("report", speed_split_run, "-o", out, "-q")
     names = {p.stem for p in (out / "figures").glob("*.png")}
