@@ -31,9 +31,32 @@ def _windows() -> pl.DataFrame:
     splits = (["train"] * 16 + ["test"] * 8) * 3
     v0 = X[:, 1, 0] / DT  # the speed over the first step
     w = windows_frame(X, modes, splits, v0=v0)
+    rng = np.random.default_rng(6)
     return w.with_columns(direction=pl.Series([None] * N + ["left"] * N + ["right"] * N,
                                               dtype=pl.String),
-                          driver_id=pl.Series([f"d{i % 4}" for i in range(3 * N)]))
+                          driver_id=pl.Series([f"d{i % 4}" for i in range(3 * N)]),
+                          agent_id=pl.Series([f"a{i:02d}" for i in range(3 * N)]),
+                          frame=pl.lit("road"),
+                          heading0=pl.Series(rng.uniform(-0.05, 0.05, 3 * N)))
+
+
+def _frames(w: pl.DataFrame) -> pl.DataFrame:
+    """Each window's vehicle on the map: a pose at t0 (position, heading), the window's
+    points turned into the world with theta = heading - heading0, one frame per step."""
+    from pipelines.window_frame import to_world
+
+    rng = np.random.default_rng(7)
+    parts = []
+    for r in w.iter_rows(named=True):
+        x0, y0, heading = rng.uniform(-500, 500), rng.uniform(-500, 500), rng.uniform(-3, 3)
+        px, py = to_world(np.array(r["x"]), np.array(r["y"]), x0, y0, heading - r["heading0"])
+        n = len(px)
+        parts.append(pl.DataFrame({
+            "log_id": r["log_id"], "agent_id": r["agent_id"], "driver_id": r["driver_id"],
+            "is_ego": True, "t": r["t0"] + np.arange(n) * DT, "x": px, "y": py,
+            "heading": np.full(n, heading), "speed": np.full(n, r["v0"]), "blinker": "none",
+            "lane": pl.Series([0] * n, dtype=pl.Int32)}))
+    return pl.concat(parts)
 
 
 def _fit(w: pl.DataFrame, cond: Conditioning) -> tuple[pl.DataFrame, pl.DataFrame]:
@@ -59,6 +82,7 @@ def speed_split_run(tmp_path_factory):
     """A run folder of speed/split sets through the real fit and evaluate."""
     root = tmp_path_factory.mktemp("speed_split")
     w = _windows()
+    contracts.write_table(_frames(w), root / "frames", contracts.FRAMES)
     contracts.write_table(w, root / "windows", contracts.WINDOWS)
     sets, mem = fit_sets(w, alphas=ALPHAS, condition="speed", directions="split")
     contracts.write_table(sets, root / "sets", contracts.SETS)
@@ -143,6 +167,46 @@ def test_report_of_speed_split_sets_draws_each_direction_in_tube_coordinates(ers
     assert page.count("<caption>lane keeping, condition speed, directions split:") == 1
     svg = (out / "figures" / "tubes_lane_change_right.svg").read_text()
     assert "x - v0 t (m" in svg and "lane changing, right" in svg
+    assert "world" in names and "Predicted sets on the map" in page
+
+
+def _inside_box(p: np.ndarray, box: np.ndarray, theta: float, tol: float = 1e-6) -> bool:
+    """Whether p lies in a box whose corners run lower-left, lower-right, upper-right,
+    upper-left in a frame turned by `theta` (boxes may be thin as a line)."""
+    along, across = np.array([np.cos(theta), np.sin(theta)]), np.array([-np.sin(theta),
+                                                                        np.cos(theta)])
+    d = p - box[0]
+    width, height = (box[1] - box[0]) @ along, (box[3] - box[0]) @ across
+    assert abs((box[1] - box[0]) @ across) < 1e-6 and abs((box[3] - box[0]) @ along) < 1e-6
+    return bool(-tol <= d @ along <= width + tol and -tol <= d @ across <= height + tol)
+
+
+def test_world_placement_follows_the_frames_and_boxes_hold_the_path(speed_split_run):
+    """On the map, a window's path is its vehicle's frames, and each step's predicted box
+    (its tube placed with v0 t, turned with theta = heading - heading0) holds the path
+    wherever evaluate says the window is inside."""
+    from pipelines.report import world
+    from pipelines.report._inputs import load_run
+
+    run = load_run(speed_split_run)
+    frames = pl.read_parquet(run.frames_files)
+    views = tubeview.views(run.sets, run.conditioning, run.windows, run.membership,
+                           run.window_metrics, 300, 1e-6)
+    shown = world.cases(views, run.windows, run.frames_files, run.conditioning, 1.0)
+    assert len(shown) == 2 * len(views)
+    assert {c.mode for c in shown} == {"lane_keep", "lane_change_left", "lane_change_right"}
+    assert any(c.first_exit >= 0 for c in shown)
+    for case in shown:
+        r = run.windows.filter(pl.col("window_id") == case.window_id).row(0, named=True)
+        own = frames.filter(pl.col("agent_id") == r["agent_id"]).sort("t")
+        np.testing.assert_allclose(case.path, own.select("x", "y").to_numpy(), atol=1e-6)
+        theta = own["heading"][0] - r["heading0"]
+        inside = [_inside_box(p, q, theta) for p, q in zip(case.path, case.boxes)]
+        if case.first_exit < 0:
+            assert all(inside)
+        else:
+            assert inside[:case.first_exit] == [True] * case.first_exit
+            assert not inside[case.first_exit]
 
 
 def test_share_figure_legends_cover_no_plotted_point(speed_split_run):

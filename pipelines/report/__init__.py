@@ -20,7 +20,7 @@ from pathlib import Path
 
 from pipelines import __version__, config, contracts, outputs
 from pipelines.evaluate import beats_baseline
-from pipelines.report import figures, interactive, tables, tubeview
+from pipelines.report import figures, interactive, tables, tubeview, world
 from pipelines.report._inputs import RunInputs, choices_label, load_compare, load_run
 
 log = logging.getLogger("ers")
@@ -194,12 +194,24 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
                      "those that leave purple, with their first exit marked x. The static "
                      "figures (PNG/SVG) show a few alphas. Drawn samples always hold the "
                      "training windows that define the tube edges.")
-    for view in tubeview.views(sets, cond, run.windows, run.membership, run.window_metrics,
-                               max_traj, tolerance):
+    views = tubeview.views(sets, cond, run.windows, run.membership, run.window_metrics,
+                           max_traj, tolerance)
+    for view in views:
         add(tube, f"tubes_{view.mode}", figures.tubes(view, tube_alphas),
             interactive.tubes(view, start_alpha))
     _note_missing(tube, run, ("windows", "membership"))
     out.append(tube)
+
+    if run.windows is not None and run.frames_files:
+        onmap = _Section("Predicted sets on the map")
+        shown = world.cases(views, run.windows, run.frames_files, cond, start_alpha)
+        onmap.text.append("A few held-out vehicles: the set predicted at the window start (its "
+                          "labelled mode's tube at the alpha nearest "
+                          f"{start_alpha:g}, placed in the window's frame"
+                          + (" with its own v0 t" if cond.condition == "speed" else "")
+                          + ") drawn in world coordinates over the path the vehicle drove.")
+        add(onmap, "world", figures.world(shown))
+        out.append(onmap)
 
     sol = _Section("Solver")
     sol.tables.append(tables.solver(sets))

@@ -28,6 +28,7 @@ class RunInputs:
     window_metrics: pl.DataFrame | None = None
     baseline_curve: pl.DataFrame | None = None  # the baseline on a dense alpha grid
     frames_summary: dict[str, Any] | None = None
+    frames_files: list | None = None  # the frames Parquet files, read on demand
     intent_metrics: pl.DataFrame | None = None
     intent_summary: dict[str, Any] | None = None
     calibrated_sets: pl.DataFrame | None = None  # conformal sets beside the plain ones
@@ -79,6 +80,7 @@ def load_run(run_dir: str | Path, *, force: bool = False) -> RunInputs:
     frames = run / "frames"
     if frames.is_dir() and any(frames.rglob("*.parquet")):
         files = contracts.resolve_parquet(frames, contracts.FRAMES)
+        out.frames_files = files
         lf = pl.scan_parquet(files)
         # drivers as the split groups them (a row without a driver stands for its log), and
         # hours summed over the modelled vehicles, not over logs

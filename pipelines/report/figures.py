@@ -12,7 +12,7 @@ import io
 import numpy as np
 import polars as pl
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.collections import LineCollection, PatchCollection, PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
@@ -271,6 +271,49 @@ def tubes(view, alphas: list[float]) -> Figure | None:
 
 def _xy(df: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     return (np.array(df["x"].to_list(), dtype=float), np.array(df["y"].to_list(), dtype=float))
+
+
+def world(cases) -> Figure | None:
+    """Small multiples: each held-out window's predicted set (a box per step, placed in the
+    window's frame and turned into the world) over the path the vehicle drove."""
+    if not cases:
+        return None
+    cols = min(3, len(cases))
+    rows = -(-len(cases) // cols)
+    fig = _figure(3.9 * cols, 3.5 * rows + 0.5)
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax, case in zip(axes, cases):
+        ax.add_collection(PolyCollection(case.boxes, facecolor=TUBE, alpha=0.07, edgecolor=TUBE,
+                                         linewidth=0.3, zorder=2))
+        if len(case.context):
+            ax.plot(case.context[:, 0], case.context[:, 1], color=KEPT, lw=0.8, ls=":",
+                    zorder=3)
+        leaves = case.first_exit >= 0
+        ax.plot(case.path[:, 0], case.path[:, 1], color=TEST_LEFT if leaves else TEST_INSIDE,
+                lw=1.6, zorder=4)
+        ax.plot(*case.path[0], "o", color="black", ms=3, zorder=5)
+        what = "stays inside"
+        if leaves:
+            ax.plot(*case.path[case.first_exit], "x", color=EXIT, ms=7, mew=1.5, zorder=6)
+            what = f"leaves at {case.first_exit * case.dt:.1f} s"
+        ax.autoscale_view()
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=7)
+        ax.set_title(f"{case.window_id}\n{mode_label(case.mode)}, alpha {case.alpha:g}: {what}",
+                     fontsize=7)
+        ax.set_xlabel("world x (m)", fontsize=7)
+        ax.set_ylabel("world y (m; axes not to the same scale)", fontsize=7)
+    for ax in axes[len(cases):]:
+        ax.set_axis_off()
+    handles = [Patch(facecolor=TUBE, alpha=0.3, label="predicted set (a box per step)"),
+               Line2D([], [], color=TEST_INSIDE, lw=1.6, label="path driven, inside"),
+               Line2D([], [], color=TEST_LEFT, lw=1.6, label="path driven, leaves"),
+               Line2D([], [], color=KEPT, lw=0.8, ls=":", label="its frames 3 s before and after"),
+               Line2D([], [], color=EXIT, marker="x", ls="none", label="first exit")]
+    fig.legend(handles=handles, loc="outside lower center", ncols=5, fontsize=7, frameon=False)
+    fig.suptitle("Held-out vehicles: predicted sets in world coordinates along their actual "
+                 "paths (start: dot)", fontsize=9)
+    return fig
 
 
 # ---------------------------------------------------------------------------------------------
