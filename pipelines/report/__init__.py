@@ -47,6 +47,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = Fals
     conf = config.defaults().get("report", {})
     tube_alphas = [float(a) for a in conf.get("tube_alphas", [1.0, 0.8, 0.5, 0.2])]
     max_traj = int(conf.get("max_trajectories", 300))
+    static_traj = int(conf.get("static_trajectories", 100))
     start_alpha = float(conf.get("start_alpha", 0.8))
     tolerance = float(config.defaults().get("evaluate", {}).get("tolerance", 1e-6))
     out = Path(out_dir)
@@ -55,7 +56,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = Fals
         if compare is not None:
             run.compare = load_compare(compare)
         with target.update() as staging:
-            _write(run, staging, tube_alphas, max_traj, start_alpha, tolerance)
+            _write(run, staging, tube_alphas, (max_traj, static_traj), start_alpha, tolerance)
     return out / "index.html"
 
 
@@ -194,10 +195,11 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
                      "those that leave purple, with their first exit marked x. The static "
                      "figures (PNG/SVG) show a few alphas. Drawn samples always hold the "
                      "training windows that define the tube edges.")
+    max_traj, static_traj = max_traj
     views = tubeview.views(sets, cond, run.windows, run.membership, run.window_metrics,
                            max_traj, tolerance)
     for view in views:
-        add(tube, f"tubes_{view.mode}", figures.tubes(view, tube_alphas),
+        add(tube, f"tubes_{view.mode}", figures.tubes(view, tube_alphas, static_traj),
             interactive.tubes(view, start_alpha))
     _note_missing(tube, run, ("windows", "membership"))
     out.append(tube)

@@ -33,10 +33,19 @@ MODE_LABELS = {"lane_keep": "lane keeping", "lane_change": "lane changing",
                "lane_change_left": "lane changing, left", "lane_change_right": "lane changing, right"}
 
 
-def _figure(width: float, height: float) -> Figure:
-    fig = Figure(figsize=(width, height), dpi=110, layout="constrained")
+def _figure(width: float, height: float, layout: str | None = "constrained") -> Figure:
+    fig = Figure(figsize=(width, height), dpi=110, layout=layout)
     FigureCanvasAgg(fig)
     return fig
+
+
+def _margins(fig: Figure, left: float, right: float, top: float, bottom: float,
+             wspace: float, hspace: float) -> None:
+    """A fixed layout, margins in inches: for the figures with many panels, where the
+    constrained layout costs a fifth of the drawing (docs/benchmarks-report.md)."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
+                        wspace=wspace, hspace=hspace)
 
 
 def render(fig: Figure) -> tuple[bytes, bytes]:
@@ -198,18 +207,24 @@ def area_reduction(sets: pl.DataFrame) -> Figure | None:
     return fig
 
 
-def tubes(view, alphas: list[float]) -> Figure | None:
+def tubes(view, alphas: list[float], cap: int) -> Figure | None:
     """One scored mode's tubes at several alphas, in the tube's coordinates, over its training
-    trajectories (rejected in red) and held-out ones (leaving in purple, first exit x)."""
+    trajectories (rejected in red) and held-out ones (leaving in purple, first exit x): at most
+    `cap` of each (and every window that defines a tube edge), which is what a static figure
+    can show and what it costs to draw."""
+    rows_tr, rows_te = view.subset(cap)
     have = np.array(view.alphas)
     shown: list[int] = []
     for a in alphas:
         best = int(np.argmin(np.abs(have - a)))
         if best not in shown:
             shown.append(best)
-    fig = _figure(3.6 * len(shown), 6.6)
-    axes = fig.subplots(2, len(shown), squeeze=False)
+    fig = _figure(3.6 * len(shown), 6.6, layout=None)
+    # one scale per row across alphas: the eye compares tubes, and shared ticks cost less
+    axes = fig.subplots(2, len(shown), squeeze=False, sharex="row", sharey=True)
     t = np.arange(view.steps) * view.dt
+    train_xy = _xy(view.train[rows_tr]) if rows_tr.size else None
+    test_xy = _xy(view.test[rows_te]) if rows_te.size else None
     for col, i in enumerate(shown):
         lx, ux, ly, uy = view.bounds(i)
         row = view.part.row(i, named=True)
@@ -222,14 +237,14 @@ def tubes(view, alphas: list[float]) -> Figure | None:
         ax_ty.plot(t, ly, color=TUBE, lw=1.0, zorder=5)
         ax_ty.plot(t, uy, color=TUBE, lw=1.0, zorder=5)
         groups = []
-        if view.train is not None and view.train.height:
-            X, Y = _xy(view.train)
-            k = np.asarray(view.kept[i], dtype=bool)
+        if rows_tr.size:
+            X, Y = train_xy
+            k = np.asarray(view.kept[i], dtype=bool)[rows_tr]
             groups += [(X[k], Y[k], KEPT, 0.5, 3), (X[~k], Y[~k], REJECTED, 0.6, 2)]
         n_left = None
-        if view.test is not None and view.test.height:
-            X, Y = _xy(view.test)
-            f = np.asarray(view.first[i])
+        if rows_te.size:
+            X, Y = test_xy
+            f = np.asarray(view.first[i])[rows_te]
             out = f >= 0
             n_left = int(out.sum())
             groups += [(X[~out], Y[~out], TEST_INSIDE, 0.6, 3), (X[out], Y[out], TEST_LEFT, 0.7, 3)]
@@ -249,7 +264,7 @@ def tubes(view, alphas: list[float]) -> Figure | None:
         ax_ty.autoscale_view()
         title = f"alpha = {row['alpha']:g}: kept {row['n_kept']}/{row['n_train']}"
         if n_left is not None:
-            title += f"\n{n_left} of {view.test.height} drawn held-out leave"
+            title += f"\n{n_left} of {rows_te.size} drawn held-out leave"
         ax_xy.set_title(title, fontsize=8)
         ax_xy.set_xlabel(view.x_label, fontsize=8)
         ax_ty.set_xlabel("time since window start (s)")
@@ -258,14 +273,16 @@ def tubes(view, alphas: list[float]) -> Figure | None:
             ax_ty.set_ylabel("y (m, to the left)")
         for ax in (ax_xy, ax_ty):
             ax.grid(alpha=0.3)
+            ax.tick_params(labelleft=col == 0)
     if view.train is not None:
         handles = [Line2D([], [], color=c, lw=1.5, label=lab) for lab, c in
                    (("training, kept", KEPT), ("training, rejected", REJECTED),
                     ("held-out, inside", TEST_INSIDE), ("held-out, leaves", TEST_LEFT))]
         handles.append(Line2D([], [], color=EXIT, marker="x", ls="none", label="first exit"))
-        fig.legend(handles=handles, loc="outside lower center", ncols=5, fontsize=7,
-                   frameon=False)
-    fig.suptitle(f"ERS tubes, {mode_label(view.mode)}. {view.drawn()}", fontsize=9, wrap=True)
+        fig.legend(handles=handles, loc="lower center", ncols=5, fontsize=7, frameon=False)
+    fig.suptitle(f"ERS tubes, {mode_label(view.mode)}. {view.drawn(rows_tr.size, rows_te.size)}",
+                 fontsize=9)
+    _margins(fig, left=0.6, right=0.15, top=0.75, bottom=0.8, wspace=0.06, hspace=0.38)
     return fig
 
 
@@ -278,9 +295,9 @@ def world(cases) -> Figure | None:
     window's frame and turned into the world) over the path the vehicle drove."""
     if not cases:
         return None
-    cols = min(3, len(cases))
+    cols = min(4, len(cases))
     rows = -(-len(cases) // cols)
-    fig = _figure(3.9 * cols, 3.5 * rows + 0.5)
+    fig = _figure(3.4 * cols, 3.3 * rows + 0.5, layout=None)
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
     for ax, case in zip(axes, cases):
         ax.add_collection(PolyCollection(case.boxes, facecolor=TUBE, alpha=0.07, edgecolor=TUBE,
@@ -310,9 +327,10 @@ def world(cases) -> Figure | None:
                Line2D([], [], color=TEST_LEFT, lw=1.6, label="path driven, leaves"),
                Line2D([], [], color=KEPT, lw=0.8, ls=":", label="its frames 3 s before and after"),
                Line2D([], [], color=EXIT, marker="x", ls="none", label="first exit")]
-    fig.legend(handles=handles, loc="outside lower center", ncols=5, fontsize=7, frameon=False)
+    fig.legend(handles=handles, loc="lower center", ncols=5, fontsize=7, frameon=False)
     fig.suptitle("Held-out vehicles: predicted sets in world coordinates along their actual "
                  "paths (start: dot)", fontsize=9)
+    _margins(fig, left=0.6, right=0.15, top=0.85, bottom=0.85, wspace=0.4, hspace=0.6)
     return fig
 
 

@@ -38,6 +38,7 @@ class TubeView:
     n_train: int = 0  # windows of the mode in the run
     n_test: int = 0
     n_edge: int = 0  # drawn training windows that define some tube edge
+    edge: np.ndarray | None = None  # per drawn training window: defines some tube edge
     kept: list | None = None  # per alpha, per drawn training window: 1 kept, 0 rejected
     first: list | None = None  # per alpha, per drawn test window: first exit step, -1 inside
     cum: list | None = None  # per alpha, per drawn test window: cumulative error (m)
@@ -52,15 +53,25 @@ class TubeView:
         return tuple(np.asarray(row[k], dtype=float) for k in ("lower_x", "upper_x", "lower_y",
                                                               "upper_y"))
 
-    def drawn(self) -> str:
-        """The sample size, said on the figure."""
+    def drawn(self, n_train: int | None = None, n_test: int | None = None) -> str:
+        """The sample size, said on the figure (of `subset`'s sizes when given)."""
         if self.train is None:
             return "No windows table in the run folder: tubes only."
+        n_train = self.train.height if n_train is None else n_train
+        n_test = (0 if self.test is None else self.test.height) if n_test is None else n_test
         edge = (f", including the {self.n_edge} that define the tube edges"
-                if self.n_edge and self.train.height < self.n_train else "")
-        return (f"Drawn: {self.train.height} of {self.n_train} training windows{edge}, "
-                f"{0 if self.test is None else self.test.height} of {self.n_test} held-out "
-                "(the rest a seeded random sample).")
+                if self.n_edge and n_train < self.n_train else "")
+        return (f"Drawn: {n_train} of {self.n_train} training windows{edge}, "
+                f"{n_test} of {self.n_test} held-out (the rest a seeded random sample).")
+
+    def subset(self, cap: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of the drawn training and test windows for a smaller figure: every edge
+        window and a seeded draw of the rest, up to `cap` each (sorted)."""
+        n_tr = 0 if self.train is None else self.train.height
+        n_te = 0 if self.test is None else self.test.height
+        must = np.flatnonzero(self.edge) if self.edge is not None else np.zeros(0, dtype=int)
+        return (_pick(n_tr, max(cap, must.size), must, seed),
+                _pick(n_te, cap, np.zeros(0, dtype=int), seed))
 
 
 def x_label(cond: Conditioning, windows: pl.DataFrame | None) -> str:
@@ -136,7 +147,8 @@ def _fill(view: TubeView, cond: Conditioning, mine: pl.DataFrame,
     edge = _edges(tr, kept, cap)
     pick = _pick(tr.height, cap, edge, seed)
     view.train = tr[pick]
-    view.n_edge = int(np.isin(pick, edge).sum())
+    view.edge = np.isin(pick, edge)
+    view.n_edge = int(view.edge.sum())
     view.kept = kept[:, pick].astype(int).tolist()
     view.test = te[_pick(te.height, cap, np.zeros(0, dtype=int), seed)]
     view.first, view.cum = exits(view.test, view.base, view.part, window_metrics, tolerance)
