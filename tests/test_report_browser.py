@@ -52,7 +52,7 @@ def _model(page, name: str, attr: str):
     return page.evaluate(f"() => Bokeh.documents[0].get_model_by_name({name!r}).{attr}")
 
 
-def test_report_in_headless_chromium(report, tmp_path):
+def test_report_in_headless_chromium(report, tmp_path, record_property):
     exe = _browser()
     from playwright.sync_api import sync_playwright  # the `test` extra: a missing one fails
 
@@ -66,6 +66,12 @@ def test_report_in_headless_chromium(report, tmp_path):
         page.on("requestfailed", lambda r: problems.append(f"request failed: {r.url}"))
         page.goto((report / "index.html").as_uri())
         page.wait_for_function(IDLE, timeout=30_000)
+        # First render: navigation start until every figure is drawn (issue 20's target is
+        # 2 s on 2 idle cores; a loaded machine only waits longer, so it is recorded, not
+        # asserted: docs/benchmarks-report.md)
+        first_ms = page.evaluate("() => performance.now()")
+        record_property("first_render_ms", round(first_ms))
+        (tmp_path / "first_render_ms.txt").write_text(f"{first_ms:.0f}\n")
 
         # Every interactive figure draws something coloured; the static ones are real images.
         figures = page.query_selector_all("figure.ers-live")
