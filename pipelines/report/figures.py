@@ -30,7 +30,8 @@ EXIT = "#000000"
 STATUS_COLOURS = {"optimal": "#2ca02c", "work_limit": "#9467bd", "time_limit": "#ff7f0e",
                   "heuristic": "#7f7f7f"}
 MODE_LABELS = {"lane_keep": "lane keeping", "lane_change": "lane changing",
-               "lane_change_left": "lane changing, left", "lane_change_right": "lane changing, right"}
+               "lane_change_left": "lane changing, left",
+               "lane_change_right": "lane changing, right"}
 
 
 def _figure(width: float, height: float, layout: str | None = "constrained") -> Figure:
@@ -285,8 +286,9 @@ def tubes(view, alphas: list[float], cap: int) -> Figure | None:
                     ("held-out, inside", TEST_INSIDE), ("held-out, leaves", TEST_LEFT))]
         handles.append(Line2D([], [], color=EXIT, marker="x", ls="none", label="first exit"))
         fig.legend(handles=handles, loc="lower center", ncols=5, fontsize=7, frameon=False)
-    fig.suptitle(f"ERS tubes, {mode_label(view.mode)}. {view.drawn(rows_tr.size, rows_te.size)}",
-                 fontsize=9)
+    note = f"\n{view.note}" if view.note else ""
+    fig.suptitle(f"ERS tubes, {mode_label(view.mode)}. {view.drawn(rows_tr.size, rows_te.size)}"
+                 f"{note}", fontsize=9)
     _margins(fig, left=0.6, right=0.15, top=0.75, bottom=0.8, wspace=0.06, hspace=0.38)
     return fig
 

@@ -216,8 +216,8 @@ def tubes(view: TubeView, start_alpha: float):
     rows.selected.js_on_change("indices", CustomJS(args=args, code=_PICK_JS))
     key = Div(text=_key([("training, kept", KEPT, "line"), ("training, rejected", REJECTED, "line"),
                          ("held-out, inside", TEST_INSIDE, "line"),
-                         ("held-out, left", TEST_LEFT, "line"), ("first exit", EXIT, "x"),
-                         ("tube", TUBE, "box"), ("picked in the table", PICKED, "line")]),
+                         ("held-out, leaves the tube", TEST_LEFT, "line"),
+                         ("first exit", EXIT, "x"), ("tube", TUBE, "box"), ("picked in the table", PICKED, "line")]),
               width=940)
     layout = column(slider, info, key, row(*figs), row(table, ex_info), name=f"tubes_{mode}")
     return Live(layout, [update])
