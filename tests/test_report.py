@@ -113,6 +113,8 @@ def test_report_through_the_cli_has_every_figure_and_no_missing_file(ers, run_di
             assert re.search(f"<tr><td>{mode}</td><td>{source}</td>(<td>(yes|no)</td>){{3}}</tr>",
                              page), (mode, source)
     assert "`" not in _html_outside_scripts(page), "raw backticks in the HTML"
+    assert "<div class='side'>" not in page  # no --compare: one paper table per mode
+    assert page.count("<caption>lane keeping, condition none, directions pooled:") == 1
     # The interactive figures are in the page; the static ones stay beside it for papers.
     assert {"tradeoff", "tubes_lane_keep", "tubes_lane_change"} <= set(
         re.findall(r"data-figure='([^']+)'", page))

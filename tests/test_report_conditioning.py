@@ -143,6 +143,9 @@ def test_drawn_sample_reaches_every_tube_edge_and_exits_match_window_frame(cond)
 def test_report_of_speed_split_sets_draws_each_direction_in_tube_coordinates(ers,
                                                                             speed_split_run,
                                                                             tmp_path):
+    """Through the CLI, with `--compare` a none/pooled evaluation of the same windows: its
+    paper table beside the run's per mode, each labelled by its choices, its numbers the
+    compared metrics'. (Without `--compare` one table per mode: tests/test_report.py.)"""
     from pipelines.report._inputs import load_run
 
     run = load_run(speed_split_run)
@@ -155,19 +158,44 @@ def test_report_of_speed_split_sets_draws_each_direction_in_tube_coordinates(ers
         for i in range(len(view.alphas)):
             assert view.first[i] == _first_exits(raw, run.conditioning,
                                                  view.part.row(i, named=True)).tolist()
+    w = _windows()
+    pooled, _ = _fit(w, Conditioning())
+    metrics, per_window, summary = evaluate(w, pooled.drop("condition", "directions"),
+                                            baseline_draws=5)
+    write_evaluation(tmp_path / "paper", metrics, per_window, summary)  # no choice columns
     out = tmp_path / "report"
-    ers("report", speed_split_run, "-o", out, "-q")
+    ers("report", speed_split_run, "-o", out, "--compare", tmp_path / "paper", "-q")
     names = {p.stem for p in (out / "figures").glob("*.png")}
     assert {"tubes_lane_keep", "tubes_lane_change_left", "tubes_lane_change_right"} <= names
     assert "tubes_lane_change" not in names
     page = (out / "index.html").read_text()
     assert page.count("x - v0 t (m") >= 3  # one bird's-eye axis per scored mode
     assert "condition <code>speed</code>, directions <code>split</code>" in page
-    assert "<div class='side'>" not in page  # no --compare: one table per mode, as before
     assert page.count("<caption>lane keeping, condition speed, directions split:") == 1
     svg = (out / "figures" / "tubes_lane_change_right.svg").read_text()
     assert "x - v0 t (m" in svg and "lane changing, right" in svg
     assert "world" in names and "Predicted sets on the map" in page
+    sides = re.findall(r"<div class='side'>(.*?)</div>", page, flags=re.S)
+    assert len(sides) == 2  # lane changing, lane keeping
+    for side, mode in zip(sides, ("lane_change", "lane_keep")):
+        caps = re.findall(r"<caption>([^<]*)</caption>", side)
+        assert caps[0].endswith("condition speed, directions split")
+        assert caps[1].endswith("condition none, directions pooled")
+        second = side.split("</table>")[1]
+        row = metrics.filter((pl.col("mode") == mode) & (pl.col("mode_source") == "oracle")
+                             & (pl.col("alpha") == 0.5)).row(0, named=True)
+        assert (f"<tr><td>0.50</td><td>{row['accuracy']:.2f}</td>"
+                f"<td>{row['precision']:.2f}</td>") in second
+    md = (out / "report.md").read_text()
+    assert md.count("condition none, directions pooled*") == 2
+
+
+def test_compare_with_no_metrics_exits_2_with_one_line(ers, speed_split_run, tmp_path):
+    proc = ers("report", speed_split_run, "-o", tmp_path / "bad", "--compare",
+               tmp_path / "nowhere", expect=2)
+    err = proc.stderr.decode()
+    assert "nowhere" in err and "metrics.parquet" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "bad").exists()
 
 
 def _inside_box(p: np.ndarray, box: np.ndarray, theta: float, tol: float = 1e-6) -> bool:
@@ -239,32 +267,3 @@ def test_html_shows_code_spans_in_tables_and_text_never_raw_backticks():
     assert "`" not in inline("an odd ` one")
     page = Table(["`mode`"], [["`a`"]], "caption `x`").html()
     assert "`" not in page and page.count("<code>") == 3
-
-
-def test_compare_puts_the_none_pooled_table_beside_the_runs(ers, speed_split_run, tmp_path):
-    """`--compare` with a second evaluate output: both paper tables per mode, side by side,
-    each labelled by its choices; its numbers are the compared metrics'."""
-    w = _windows()
-    pooled, _ = _fit(w, Conditioning())
-    metrics, per_window, summary = evaluate(w, pooled.drop("condition", "directions"),
-                                            baseline_draws=5)
-    write_evaluation(tmp_path / "paper", metrics, per_window, summary)  # no choice columns
-    out = tmp_path / "report"
-    ers("report", speed_split_run, "-o", out, "--compare", tmp_path / "paper", "-q")
-    page = (out / "index.html").read_text()
-    sides = re.findall(r"<div class='side'>(.*?)</div>", page, flags=re.S)
-    assert len(sides) == 2  # lane changing, lane keeping
-    for side, mode in zip(sides, ("lane_change", "lane_keep")):
-        caps = re.findall(r"<caption>([^<]*)</caption>", side)
-        assert caps[0].endswith("condition speed, directions split")
-        assert caps[1].endswith("condition none, directions pooled")
-        second = side.split("</table>")[1]
-        row = metrics.filter((pl.col("mode") == mode) & (pl.col("mode_source") == "oracle")
-                             & (pl.col("alpha") == 0.5)).row(0, named=True)
-        assert (f"<tr><td>0.50</td><td>{row['accuracy']:.2f}</td>"
-                f"<td>{row['precision']:.2f}</td>") in second
-    md = (out / "report.md").read_text()
-    assert md.count("condition none, directions pooled*") == 2
-    proc = ers("report", speed_split_run, "-o", tmp_path / "bad", "--compare",
-               tmp_path / "nowhere", expect=2)
-    assert "nowhere" in proc.stderr.decode() and len(proc.stderr.decode().splitlines()) == 1
