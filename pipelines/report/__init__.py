@@ -15,14 +15,13 @@ from __future__ import annotations
 import base64
 import html
 import logging
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipelines import __version__, config, contracts, outputs
 from pipelines.evaluate import beats_baseline
-from pipelines.report import figures, interactive, tables
-from pipelines.report._inputs import RunInputs, load_run
+from pipelines.report import figures, interactive, tables, tubeview, world
+from pipelines.report._inputs import RunInputs, choices_label, load_compare, load_run
 
 log = logging.getLogger("ers")
 
@@ -34,23 +33,30 @@ class _Section:
     title: str
     text: list[str] = field(default_factory=list)
     tables: list[tables.Table] = field(default_factory=list)
+    side: list[list[tables.Table]] = field(default_factory=list)  # tables shown side by side
     figures: list[str] = field(default_factory=list)  # figure names (without extension)
     interactive: dict[str, str] = field(default_factory=dict)  # figure name -> its live version
 
 
-def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = False) -> Path:
+def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = False,
+                 compare: str | Path | None = None) -> Path:
     """Write the report of `run_dir` into `out_dir` (our files replaced as one, `outputs`);
-    return `index.html`. `force` writes beside foreign files and reports a mixed run."""
+    return `index.html`. `force` writes beside foreign files and reports a mixed run.
+    `compare`, a second evaluate output (e.g. of the paper's none/pooled sets), puts its
+    table of each mode beside the run's."""
     conf = config.defaults().get("report", {})
     tube_alphas = [float(a) for a in conf.get("tube_alphas", [1.0, 0.8, 0.5, 0.2])]
     max_traj = int(conf.get("max_trajectories", 300))
+    static_traj = int(conf.get("static_trajectories", 100))
     start_alpha = float(conf.get("start_alpha", 0.8))
     tolerance = float(config.defaults().get("evaluate", {}).get("tolerance", 1e-6))
     out = Path(out_dir)
     with outputs.claim(out, "report", force=force) as target:
         run = load_run(run_dir, force=force)
+        if compare is not None:
+            run.compare = load_compare(compare)
         with target.update() as staging:
-            _write(run, staging, tube_alphas, max_traj, start_alpha, tolerance)
+            _write(run, staging, tube_alphas, (max_traj, static_traj), start_alpha, tolerance)
     return out / "index.html"
 
 
@@ -115,8 +121,18 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
     res.text.append("Rows per alpha, as in the paper's table. `predicted` rows use the set of "
                     "the mode the intent classifier predicts at the window start, grouped by the "
                     "labelled mode.")
-    for mode in sorted(metrics["mode"].unique().to_list()):
-        res.tables.append(tables.results(metrics, mode))
+    ours = choices_label(metrics, run.conditioning)
+    modes_evaluated = sorted(metrics["mode"].unique().to_list())
+    if run.compare is not None:
+        label, other = run.compare
+        res.text.append(f"The paper's columns (labelled mode) for this run's sets ({ours}) "
+                        f"beside the compared evaluation's ({label}); this run's full tables "
+                        "follow.")
+        for mode in sorted(set(modes_evaluated) | set(other["mode"].to_list())):
+            res.side.append([tables.paper(m, mode, lab) for m, lab in
+                             ((metrics, ours), (other, label))])
+    for mode in modes_evaluated:
+        res.tables.append(tables.results(metrics, mode, ours))
     out.append(res)
 
     trade = _Section("Accuracy / precision trade-off")
@@ -164,17 +180,40 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
     out.append(area)
 
     tube = _Section("Tubes over the trajectories")
-    tube.text.append("Move alpha to watch the tube shrink: training trajectories it keeps are "
+    cond = run.conditioning
+    where = ("Each tube is drawn in the coordinates it holds: x - v0 t, the displacement from the "
+             "constant-speed path of the window start (a window's predicted set is its own "
+             "v0 t plus the tube), and y. " if cond.condition == "speed" else "")
+    if cond.directions != "pooled":
+        where += ("Lane changes to the left and to the right have a tube each"
+                  + (" (one tube fitted on both, right changes reflected onto the left)"
+                     if cond.directions == "mirror" else "") + ". ")
+    tube.text.append(f"Sets fitted with condition `{cond.condition}`, directions "
+                     f"`{cond.directions}`. " + where +
+                     "Move alpha to watch the tube shrink: training trajectories it keeps are "
                      "grey, those it rejects red; held-out trajectories that stay inside green, "
                      "those that leave purple, with their first exit marked x. The static "
-                     "figures (PNG/SVG) show a few alphas over the training trajectories.")
-    for mode in sorted(sets["mode"].unique().to_list()):
-        add(tube, f"tubes_{mode}", figures.tubes(sets, mode, tube_alphas, run.windows,
-                                                 run.membership, max_traj),
-            interactive.tubes(sets, mode, run.windows, run.membership, run.window_metrics,
-                              max_traj, start_alpha, tolerance))
+                     "figures (PNG/SVG) show a few alphas. Drawn samples always hold the "
+                     "training windows that define the tube edges.")
+    max_traj, static_traj = max_traj
+    views = tubeview.views(sets, cond, run.windows, run.membership, run.window_metrics,
+                           max_traj, tolerance)
+    for view in views:
+        add(tube, f"tubes_{view.mode}", figures.tubes(view, tube_alphas, static_traj),
+            interactive.tubes(view, start_alpha))
     _note_missing(tube, run, ("windows", "membership"))
     out.append(tube)
+
+    if run.windows is not None and run.frames_files:
+        onmap = _Section("Predicted sets on the map")
+        shown = world.cases(views, run.windows, run.frames_files, cond, start_alpha)
+        onmap.text.append("A few held-out vehicles: the set predicted at the window start (its "
+                          "labelled mode's tube at the alpha nearest "
+                          f"{start_alpha:g}, placed in the window's frame"
+                          + (" with its own v0 t" if cond.condition == "speed" else "")
+                          + ") drawn in world coordinates over the path the vehicle drove.")
+        add(onmap, "world", figures.world(shown))
+        out.append(onmap)
 
     sol = _Section("Solver")
     sol.tables.append(tables.solver(sets))
@@ -240,12 +279,11 @@ th,td{border:1px solid #ccc;padding:.25em .6em;text-align:right}th{background:#f
 caption{caption-side:top;text-align:left;font-style:italic;padding:.3em 0}
 figure{margin:1em 0}img{max-width:100%;height:auto}figcaption{font-size:.8em;color:#555}
 code{background:#f3f3f3;padding:0 .2em;border-radius:3px}
+.side{display:flex;flex-wrap:wrap;gap:1.5em;align-items:flex-start}.side table{margin:.5em 0}
 """
 
 
-def _text(t: str) -> str:
-    """Escaped paragraph text, `code` spans as <code>."""
-    return re.sub(r"`([^`]+)`", r"<code>\1</code>", html.escape(t))
+_text = tables.inline
 
 
 def _html(title: str, sections: list[_Section], rendered: dict[str, tuple[bytes, bytes]],
@@ -257,6 +295,8 @@ def _html(title: str, sections: list[_Section], rendered: dict[str, tuple[bytes,
     for sec in sections:
         parts.append(f"<h2>{html.escape(sec.title)}</h2>")
         parts += [f"<p>{_text(t)}</p>" for t in sec.text]
+        parts += ["<div class='side'>" + "".join(t.html() for t in group) + "</div>"
+                  for group in sec.side]
         parts += [t.html() for t in sec.tables]
         for name in sec.figures:
             links = (f"<a href='figures/{name}.png'>PNG</a> · "
@@ -283,7 +323,7 @@ def _markdown(title: str, sections: list[_Section]) -> str:
         lines += [f"## {sec.title}", ""]
         for t in sec.text:
             lines += [t, ""]
-        for t in sec.tables:
+        for t in [t for group in sec.side for t in group] + sec.tables:
             lines += [t.markdown(), ""]
         for name in sec.figures:
             lines += [f"![{name}](figures/{name}.png)", ""]

@@ -12,11 +12,11 @@ import io
 import numpy as np
 import polars as pl
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.collections import LineCollection, PatchCollection, PolyCollection
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 
-from pipelines import contracts, window_frame
 
 ORACLE = "#1f77b4"
 PREDICTED = "#ff7f0e"
@@ -24,21 +24,37 @@ BASELINE = "#555555"
 KEPT = "#7f7f7f"
 REJECTED = "#d62728"
 TUBE = "#1f77b4"
+TEST_INSIDE = "#2ca02c"
+TEST_LEFT = "#9467bd"
+EXIT = "#000000"
 STATUS_COLOURS = {"optimal": "#2ca02c", "work_limit": "#9467bd", "time_limit": "#ff7f0e",
                   "heuristic": "#7f7f7f"}
-MODE_LABELS = {"lane_keep": "lane keeping", "lane_change": "lane changing"}
+MODE_LABELS = {"lane_keep": "lane keeping", "lane_change": "lane changing",
+               "lane_change_left": "lane changing, left",
+               "lane_change_right": "lane changing, right"}
 
 
-def _figure(width: float, height: float) -> Figure:
-    fig = Figure(figsize=(width, height), dpi=110, layout="constrained")
+def _figure(width: float, height: float, layout: str | None = "constrained") -> Figure:
+    fig = Figure(figsize=(width, height), dpi=110, layout=layout)
     FigureCanvasAgg(fig)
     return fig
+
+
+def _margins(fig: Figure, left: float, right: float, top: float, bottom: float,
+             wspace: float, hspace: float) -> None:
+    """A fixed layout, margins in inches, for figures whose text has a known size: the
+    constrained layout costs a fifth of their drawing (docs/benchmarks-report.md)."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
+                        wspace=wspace, hspace=hspace)
 
 
 def render(fig: Figure) -> tuple[bytes, bytes]:
     """PNG and SVG bytes of `fig`, free of timestamps so reruns give identical files."""
     png, svg = io.BytesIO(), io.BytesIO()
-    fig.savefig(png, format="png", metadata={"Software": None})
+    # zlib level 3: 40% less encoding CPU than the default 6 for 3% more bytes
+    fig.savefig(png, format="png", metadata={"Software": None},
+                pil_kwargs={"compress_level": 3})
     fig.set_layout_engine("none")  # keep the laid-out positions; layout is most of the cost
     import matplotlib
 
@@ -55,15 +71,14 @@ def mode_label(mode: str) -> str:
 # evaluation
 
 
-def _share_panel(ax, mode: str, xlabel: str, ylabel: str, legend_loc: str,
-                 fontsize: int = 7) -> None:
-    """Finish one mode's panel whose y axis is a share of windows (0 to 1)."""
+def _share_panel(ax, mode: str, xlabel: str, ylabel: str, fontsize: int = 7) -> None:
+    """Finish one mode's panel whose y axis is a share of windows (0 to 1); its legend goes
+    below the axes, where it hides no point and no baseline."""
     ax.set(title=mode_label(mode), xlabel=xlabel, ylabel=ylabel, ylim=(-0.02, 1.02))
     ax.grid(alpha=0.3)
-    if legend_loc == "below":  # outside the axes, so it hides no point
-        ax.legend(fontsize=fontsize, loc="upper center", bbox_to_anchor=(0.5, -0.16))
-    else:
-        ax.legend(fontsize=fontsize, loc=legend_loc)
+    labels = ax.get_legend_handles_labels()[1]
+    ax.legend(fontsize=fontsize, loc="upper center", bbox_to_anchor=(0.5, -0.16),
+              ncols=2 if len(labels) > 3 and max(map(len, labels)) < 24 else 1)
 
 
 def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure | None:
@@ -76,7 +91,7 @@ def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure
     modes = sorted(metrics["mode"].unique().to_list())
     if not modes:
         return None
-    fig = _figure(5.0 * len(modes), 5.4)
+    fig = _figure(5.0 * len(modes), 5.4, layout=None)
     axes = fig.subplots(1, len(modes), squeeze=False)[0]
     for ax, mode in zip(axes, modes):
         part = metrics.filter(pl.col("mode") == mode).sort("alpha", descending=True)
@@ -107,8 +122,9 @@ def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure
                         color=BASELINE, ms=3, lw=1.2, capsize=2,
                         label="uniform random rejection at the set alphas (mean ± std)")
         _share_panel(ax, mode, "precision  1 − size(ERS) / size(R(v₀))",
-                     "accuracy (share of test windows inside)", "below")
+                     "accuracy (share of test windows inside)")
     fig.suptitle("Accuracy / precision trade-off (labels: alpha)", fontsize=10)
+    _margins(fig, left=0.65, right=0.2, top=0.55, bottom=1.55, wspace=0.25, hspace=0)
     return fig
 
 
@@ -121,7 +137,7 @@ def coverage(plain: pl.DataFrame, calibrated: pl.DataFrame) -> Figure | None:
     modes = sorted(set(plain["mode"].to_list()) & set(calibrated["mode"].to_list()))
     if not modes:
         return None
-    fig = _figure(5.0 * len(modes), 4.2)
+    fig = _figure(5.0 * len(modes), 4.9, layout=None)
     axes = fig.subplots(1, len(modes), squeeze=False)[0]
     for ax, mode in zip(axes, modes):
         ax.plot([0, 1], [0, 1], color=BASELINE, ls="--", lw=1, label="accuracy = alpha")
@@ -131,9 +147,10 @@ def coverage(plain: pl.DataFrame, calibrated: pl.DataFrame) -> Figure | None:
                                 ).sort("alpha")
             ax.plot(part["alpha"], part["accuracy"], marker="o", color=colour, label=label)
         _share_panel(ax, mode, "alpha (promised share inside)",
-                     "held-out accuracy (share inside)", "lower right", fontsize=8)
+                     "held-out accuracy (share inside)", fontsize=8)
         ax.set(xlim=(0, 1.02), ylim=(0, 1.02))
     fig.suptitle("Coverage of held-out trajectories (labelled mode)")
+    _margins(fig, left=0.65, right=0.2, top=0.6, bottom=1.25, wspace=0.25, hspace=0)
     return fig
 
 
@@ -149,7 +166,7 @@ def exits(window_metrics: pl.DataFrame | None, sets: pl.DataFrame, alphas: list[
     dt = float(sets["dt"][0])
     steps = len(sets["lower_x"][0])
     t = np.arange(steps) * dt
-    fig = _figure(5.0 * len(modes), 3.8)
+    fig = _figure(5.0 * len(modes), 4.5, layout=None)
     axes = fig.subplots(1, len(modes), squeeze=False)[0]
     for ax, mode in zip(axes, modes):
         part = wm.filter(pl.col("mode") == mode)
@@ -161,8 +178,9 @@ def exits(window_metrics: pl.DataFrame | None, sets: pl.DataFrame, alphas: list[
             counts = np.bincount(first, minlength=steps)[:steps].cumsum()
             ax.step(t, counts / max(1, sub.height), where="post", label=f"alpha = {alpha:g}")
         _share_panel(ax, mode, "time since window start (s)",
-                     "share of test windows outside by then", "center right")
+                     "share of test windows outside by then")
     fig.suptitle("When held-out windows leave their tube (first exit, labelled mode)", fontsize=10)
+    _margins(fig, left=0.65, right=0.2, top=0.55, bottom=1.1, wspace=0.25, hspace=0)
     return fig
 
 
@@ -195,82 +213,131 @@ def area_reduction(sets: pl.DataFrame) -> Figure | None:
     return fig
 
 
-def _bounds(row: dict) -> tuple[np.ndarray, ...]:
-    return tuple(np.asarray(row[k], dtype=float) for k in ("lower_x", "upper_x", "lower_y",
-                                                          "upper_y"))
-
-
-def tubes(sets: pl.DataFrame, mode: str, alphas: list[float], windows: pl.DataFrame | None,
-          membership: pl.DataFrame | None, max_trajectories: int, seed: int = 0
-          ) -> Figure | None:
-    """The tubes at several alphas over the mode's training trajectories, rejected in red."""
-    part = sets.filter(pl.col("mode") == mode)
-    if part.height == 0:
-        return None
-    have = np.array(sorted(part["alpha"].unique().to_list(), reverse=True))
-    shown = []
+def tubes(view, alphas: list[float], cap: int) -> Figure | None:
+    """One scored mode's tubes at several alphas, in the tube's coordinates, over its training
+    trajectories (rejected in red) and held-out ones (leaving in purple, first exit x): at most
+    `cap` of each (and every window that defines a tube edge), which is what a static figure
+    can show and what it costs to draw."""
+    rows_tr, rows_te = view.subset(cap)
+    have = np.array(view.alphas)
+    shown: list[int] = []
     for a in alphas:
-        best = float(have[np.argmin(np.abs(have - a))])
+        best = int(np.argmin(np.abs(have - a)))
         if best not in shown:
             shown.append(best)
-    train = None
-    if windows is not None:
-        train = contracts.modelled(windows).filter(
-            (pl.col("split") == "train") & (pl.col("mode") == mode)).sort("window_id")
-        if train.height > max_trajectories:
-            rng = np.random.default_rng(seed)
-            pick = np.sort(rng.choice(train.height, max_trajectories, replace=False))
-            train = train[pick]
-    fig = _figure(3.6 * len(shown), 6.2)
-    axes = fig.subplots(2, len(shown), squeeze=False)
-    dt = float(part["dt"][0])
-    for col, alpha in enumerate(shown):
-        row = part.filter(pl.col("alpha") == alpha).row(0, named=True)
-        lx, ux, ly, uy = _bounds(row)
-        t = np.arange(lx.size) * dt
+    fig = _figure(3.6 * len(shown), 6.6, layout=None)
+    # one scale per row across alphas: the eye compares tubes, and shared ticks cost less
+    axes = fig.subplots(2, len(shown), squeeze=False, sharex="row", sharey=True)
+    t = np.arange(view.steps) * view.dt
+    train_xy = _xy(view.train[rows_tr]) if rows_tr.size else None
+    test_xy = _xy(view.test[rows_te]) if rows_te.size else None
+    for col, i in enumerate(shown):
+        lx, ux, ly, uy = view.bounds(i)
+        row = view.part.row(i, named=True)
         ax_xy, ax_ty = axes[0, col], axes[1, col]
-        boxes = [Rectangle((lx[i], ly[i]), ux[i] - lx[i], uy[i] - ly[i]) for i in range(lx.size)]
+        boxes = [Rectangle((lx[k], ly[k]), ux[k] - lx[k], uy[k] - ly[k]) for k in range(lx.size)]
         # The tube goes over the trajectories so that it stays visible among many red lines.
-        ax_xy.add_collection(PatchCollection(boxes, facecolor=TUBE, alpha=0.25, edgecolor=TUBE,
+        ax_xy.add_collection(PatchCollection(boxes, facecolor=TUBE, alpha=0.06, edgecolor=TUBE,
                                              linewidth=0.4, zorder=4))
-        ax_ty.fill_between(t, ly, uy, color=TUBE, alpha=0.25, lw=0, zorder=4)
+        ax_ty.fill_between(t, ly, uy, color=TUBE, alpha=0.2, lw=0, zorder=4)
         ax_ty.plot(t, ly, color=TUBE, lw=1.0, zorder=5)
         ax_ty.plot(t, uy, color=TUBE, lw=1.0, zorder=5)
-        n_rej = None
-        if train is not None and train.height:
-            X = np.array(train["x"].to_list(), dtype=float)
-            Y = np.array(train["y"].to_list(), dtype=float)
-            kept = np.ones(train.height, dtype=bool)
-            if membership is not None:
-                mem = membership.filter((pl.col("mode") == mode) & (pl.col("alpha") == alpha))
-                lookup = dict(zip(mem["window_id"].to_list(), mem["kept"].to_list()))
-                kept = np.array([lookup.get(w, True) for w in train["window_id"].to_list()])
-            n_rej = int((~kept).sum())
-            for mask, colour, lw, z in ((kept, KEPT, 0.5, 3), (~kept, REJECTED, 0.6, 2)):
-                if not mask.any():
-                    continue
-                ax_xy.add_collection(LineCollection(np.stack([X[mask], Y[mask]], axis=2),
-                                                    colors=colour, linewidths=lw, alpha=0.6,
-                                                    zorder=z))
-                ts = np.broadcast_to(t, X[mask].shape)
-                ax_ty.add_collection(LineCollection(np.stack([ts, Y[mask]], axis=2),
-                                                    colors=colour, linewidths=lw, alpha=0.6,
-                                                    zorder=z))
+        groups = []
+        if rows_tr.size:
+            X, Y = train_xy
+            k = np.asarray(view.kept[i], dtype=bool)[rows_tr]
+            groups += [(X[k], Y[k], KEPT, 0.5, 3), (X[~k], Y[~k], REJECTED, 0.6, 2)]
+        n_left = None
+        if rows_te.size:
+            X, Y = test_xy
+            f = np.asarray(view.first[i])[rows_te]
+            out = f >= 0
+            n_left = int(out.sum())
+            groups += [(X[~out], Y[~out], TEST_INSIDE, 0.6, 3), (X[out], Y[out], TEST_LEFT, 0.7, 3)]
+            rows = np.flatnonzero(out)
+            ex, ey = X[rows, f[out]], Y[rows, f[out]]
+            ax_xy.scatter(ex, ey, marker="x", s=14, lw=0.9, color=EXIT, zorder=6)
+            ax_ty.scatter(t[f[out]], ey, marker="x", s=14, lw=0.9, color=EXIT, zorder=6)
+        for X, Y, colour, lw, z in groups:
+            if not len(X):
+                continue
+            ax_xy.add_collection(LineCollection(np.stack([X, Y], axis=2), colors=colour,
+                                                linewidths=lw, alpha=0.6, zorder=z))
+            ts = np.broadcast_to(t, X.shape)
+            ax_ty.add_collection(LineCollection(np.stack([ts, Y], axis=2), colors=colour,
+                                                linewidths=lw, alpha=0.6, zorder=z))
         ax_xy.autoscale_view()
         ax_ty.autoscale_view()
-        kept_txt = f"kept {row['n_kept']}/{row['n_train']}"
-        shown_txt = "" if n_rej is None else f", {n_rej} drawn in red"
-        ax_xy.set_title(f"alpha = {alpha:g} ({kept_txt}{shown_txt})", fontsize=8)
-        ax_xy.set_xlabel(window_frame.x_label(windows))
+        title = f"alpha = {row['alpha']:g}: kept {row['n_kept']}/{row['n_train']}"
+        if n_left is not None:
+            title += f"\n{n_left} of {rows_te.size} drawn held-out leave"
+        ax_xy.set_title(title, fontsize=8)
+        ax_xy.set_xlabel(view.x_label, fontsize=8)
         ax_ty.set_xlabel("time since window start (s)")
         if col == 0:
             ax_xy.set_ylabel("y (m, to the left)")
             ax_ty.set_ylabel("y (m, to the left)")
         for ax in (ax_xy, ax_ty):
             ax.grid(alpha=0.3)
-    note = "" if train is not None else " (no windows table: tubes only)"
-    fig.suptitle(f"ERS tubes, {mode_label(mode)}: training trajectories kept (grey) and "
-                 f"rejected (red){note}", fontsize=10)
+            ax.tick_params(labelleft=col == 0)
+    if view.train is not None:
+        handles = [Line2D([], [], color=c, lw=1.5, label=lab) for lab, c in
+                   (("training, kept", KEPT), ("training, rejected", REJECTED),
+                    ("held-out, inside", TEST_INSIDE), ("held-out, leaves", TEST_LEFT))]
+        handles.append(Line2D([], [], color=EXIT, marker="x", ls="none", label="first exit"))
+        fig.legend(handles=handles, loc="lower center", ncols=5, fontsize=7, frameon=False)
+    note = f"\n{view.note}" if view.note else ""
+    fig.suptitle(f"ERS tubes, {mode_label(view.mode)}. {view.drawn(rows_tr.size, rows_te.size)}"
+                 f"{note}", fontsize=9)
+    _margins(fig, left=0.6, right=0.15, top=0.75, bottom=0.8, wspace=0.06, hspace=0.38)
+    return fig
+
+
+def _xy(df: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    return (np.array(df["x"].to_list(), dtype=float), np.array(df["y"].to_list(), dtype=float))
+
+
+def world(cases) -> Figure | None:
+    """Small multiples: each held-out window's predicted set (a box per step, placed in the
+    window's frame and turned into the world) over the path the vehicle drove."""
+    if not cases:
+        return None
+    cols = min(4, len(cases))
+    rows = -(-len(cases) // cols)
+    fig = _figure(3.4 * cols, 3.3 * rows + 0.5, layout=None)
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax, case in zip(axes, cases):
+        ax.add_collection(PolyCollection(case.boxes, facecolor=TUBE, alpha=0.07, edgecolor=TUBE,
+                                         linewidth=0.3, zorder=2))
+        if len(case.context):
+            ax.plot(case.context[:, 0], case.context[:, 1], color=KEPT, lw=0.8, ls=":",
+                    zorder=3)
+        leaves = case.first_exit >= 0
+        ax.plot(case.path[:, 0], case.path[:, 1], color=TEST_LEFT if leaves else TEST_INSIDE,
+                lw=1.6, zorder=4)
+        ax.plot(*case.path[0], "o", color="black", ms=3, zorder=5)
+        what = "stays inside"
+        if leaves:
+            ax.plot(*case.path[case.first_exit], "x", color=EXIT, ms=7, mew=1.5, zorder=6)
+            what = f"leaves at {case.first_exit * case.dt:.1f} s"
+        ax.autoscale_view()
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=7)
+        ax.set_title(f"{case.window_id}\n{mode_label(case.mode)}, alpha {case.alpha:g}: {what}",
+                     fontsize=7)
+        ax.set_xlabel("world x (m)", fontsize=7)
+        ax.set_ylabel("world y (m; axes not to the same scale)", fontsize=7)
+    for ax in axes[len(cases):]:
+        ax.set_axis_off()
+    handles = [Patch(facecolor=TUBE, alpha=0.3, label="predicted set (a box per step)"),
+               Line2D([], [], color=TEST_INSIDE, lw=1.6, label="path driven, inside"),
+               Line2D([], [], color=TEST_LEFT, lw=1.6, label="path driven, leaves"),
+               Line2D([], [], color=KEPT, lw=0.8, ls=":", label="its frames 3 s before and after"),
+               Line2D([], [], color=EXIT, marker="x", ls="none", label="first exit")]
+    fig.legend(handles=handles, loc="lower center", ncols=5, fontsize=7, frameon=False)
+    fig.suptitle("Held-out vehicles: predicted sets in world coordinates along their actual "
+                 "paths (start: dot)", fontsize=9)
+    _margins(fig, left=0.6, right=0.15, top=0.85, bottom=0.85, wspace=0.4, hspace=0.6)
     return fig
 
 
