@@ -29,7 +29,7 @@ def command(ctx, run_dir, output, compare, force, config_path, seed, jobs, quiet
     is also written as PNG and SVG for papers.
 
     \b
-    Examples:
+    Example:
       ers report out/ -o out/report
       ers report out/ -o out/report --compare paper/metrics
     """

@@ -181,14 +181,18 @@ def test_auto_mirrors_where_every_change_has_a_side_and_pools_otherwise():
     said = logging.Handler()  # the CLI's own handlers may keep `ers` from the root logger
     said.emit = lambda record: heard.append(record.getMessage())
     heard: list[str] = []
-    logging.getLogger("ers").addHandler(said)
+    ers_log = logging.getLogger("ers")
+    level = ers_log.level  # an in-process `-q` run before this one may have raised it
+    ers_log.addHandler(said)
+    ers_log.setLevel(logging.WARNING)
     try:
         for old in (w.drop("direction"),
                     w.with_columns(pl.lit(None, dtype=pl.String).alias("direction"))):
             sets, _ = fit_sets(old, directions="auto", **FIT)
             assert set(sets["directions"]) == {"pooled"}
     finally:
-        logging.getLogger("ers").removeHandler(said)
+        ers_log.removeHandler(said)
+        ers_log.setLevel(level)
     assert sum("lane changes pooled into one tube" in m for m in heard) == 2
     with pytest.raises(InputError, match="no direction column"):
         fit_sets(w.drop("direction"), directions="mirror", **FIT)
