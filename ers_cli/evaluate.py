@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from ers_cli.options import (
+    accept_mismatch_option,
     common_options,
     console,
     default,
@@ -39,9 +40,7 @@ from pipelines import contracts, outputs
               default=default("evaluate", "baseline_windows"), show_default=True,
               help="At most this many test windows per mode (seeded sample) enter the baseline; "
                    "0 = all.")
-@click.option("--accept-mismatch", is_flag=True,
-              help="Evaluate sets fitted on other training windows than WINDOWS (refused "
-                   "otherwise).")
+@accept_mismatch_option
 @executor_options
 @force_option
 @common_options("evaluate", json_help="Print the headline numbers as JSON on stdout.")
@@ -68,7 +67,8 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
         from pipelines.fingerprint import check_fitted_on
 
         target = None if output == "-" else held.enter_context(
-            outputs.claim(output, "evaluate", force=force))
+            outputs.claim(output, "evaluate", force=force, accept_mismatch=accept_mismatch,
+                          inputs={"windows": windows, "sets": sets_path, "intent": model_dir}))
         win = contracts.read_table(windows, contracts.WINDOWS)
         sets, sets_meta = contracts.read_table_and_metadata(sets_path, contracts.SETS)
         sets_source = str(contracts.resolve_parquet(sets_path, contracts.SETS)[0]) \

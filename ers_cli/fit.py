@@ -99,7 +99,7 @@ def command(ctx, windows, output, alphas, method, time_limit, work_limit, mip_ga
         raise UsageError("-o takes a folder (it holds sets.parquet and membership.parquet)")
     with console(quiet, as_json) as con, contextlib.ExitStack() as held:
         target = None if output == "-" else held.enter_context(
-            outputs.claim(output, "fit", force=force))
+            outputs.claim(output, "fit", force=force, inputs={"windows": windows}))
         df = contracts.read_table(windows, contracts.WINDOWS)
         source = "<stdin>" if windows == "-" else str(windows)
         with con.progress("fitting") as progress:

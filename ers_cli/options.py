@@ -40,8 +40,15 @@ def force_option(fn: Callable) -> Callable:
     """`--force`: write into a folder that holds files ers did not write (they are kept)."""
     return click.option("--force", is_flag=True,
                         help="Write into an output folder that holds files ers did not write "
-                             "or another stage's output (those files are kept), and use "
-                             "inputs from different runs.")(fn)
+                             "or another stage's output (those files are kept).")(fn)
+
+
+def accept_mismatch_option(fn: Callable) -> Callable:
+    """`--accept-mismatch`: use inputs that do not come from one chain of stages."""
+    return click.option("--accept-mismatch", is_flag=True,
+                        help="Use inputs that do not come from one chain of stages (sets fitted "
+                             "on other training windows, folders of different runs, an output "
+                             "re-made after the one made from it); refused otherwise.")(fn)
 
 
 def common_options(section: str | None, *, json_help: str = "Print a JSON summary on stdout."):

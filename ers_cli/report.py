@@ -6,16 +6,24 @@ from pathlib import Path
 
 import click
 
-from ers_cli.options import common_options, console, force_option, output_option, settings
+from ers_cli.options import (
+    accept_mismatch_option,
+    common_options,
+    console,
+    force_option,
+    output_option,
+    settings,
+)
 
 
 @click.command("report")
 @click.argument("run_dir")
 @output_option(help="Report folder (its files replaced as one): index.html, report.md, figures/.")
+@accept_mismatch_option
 @force_option
 @common_options("report", json_help="Print the report's files and headline verdicts as JSON.")
 @click.pass_context
-def command(ctx, run_dir, output, force, config_path, seed, jobs, quiet, as_json):
+def command(ctx, run_dir, output, accept_mismatch, force, config_path, seed, jobs, quiet, as_json):
     """Write the paper-style report of a run folder (sets and metrics required).
 
     Sections whose inputs are missing (frames, windows, intent, membership) are skipped with a
@@ -36,7 +44,7 @@ def command(ctx, run_dir, output, force, config_path, seed, jobs, quiet, as_json
         from pipelines.evaluate import beats_baseline
         from pipelines.report import build_report
 
-        index = build_report(run_dir, output, force=force)
+        index = build_report(run_dir, output, force=force, accept_mismatch=accept_mismatch)
         figures = sorted(p.name for p in (Path(output) / "figures").glob("*.png"))
         metrics = contracts.read_table(Path(run_dir) / "metrics" / "metrics.parquet",
                                        contracts.METRICS)

@@ -22,17 +22,24 @@ from pipelines.run import run_pipeline
               help="Run folder (one subfolder per stage).")
 @click.option("-i", "--input", "inputs", multiple=True,
               help="Logs to ingest instead of the config's [run] inputs (repeatable).")
+@click.option("--fresh", is_flag=True,
+              help="Redo every stage (by default a stage whose folder is whole and whose "
+                   "inputs and settings are unchanged is kept).")
 @executor_options
 @force_option
 @common_options("run")
 @click.pass_context
-def command(ctx, config_file, output, inputs, executor, scheduler, force, config_path, seed, jobs,
+def command(ctx, config_file, output, inputs, fresh, executor, scheduler, force, config_path, seed, jobs,
             quiet, as_json):
     """Run ingest -> segment -> train -> fit -> evaluate -> report from one config.
 
     With no CONFIG_FILE, runs the bundled demo (configs/sample.toml: the defaults of
     configs/default.toml with a few overrides) on sample_data/ into ./ers-out/. A config may
     also be given as --config; flags override its values.
+
+    A rerun into the same folder resumes: each stage whose folder is whole and was made from
+    the same inputs with the same settings is kept (verified against its manifest); the others
+    are redone. An interrupted run is marked incomplete in the run folder's manifest.
 
     \b
     Example:
@@ -48,5 +55,6 @@ def command(ctx, config_file, output, inputs, executor, scheduler, force, config
     for key in ("seed", "jobs", "executor", "scheduler"):
         conf[key] = s[key]
     with console(quiet, as_json) as con:
-        summary = run_pipeline(conf, s["output"], inputs=list(inputs) or None, force=force)
+        summary = run_pipeline(conf, s["output"], inputs=list(inputs) or None, force=force,
+                               fresh=fresh)
         con.result(summary, f"report: {summary['report']}")

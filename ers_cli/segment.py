@@ -69,7 +69,8 @@ def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, m
     with console(quiet, as_json) as con, contextlib.ExitStack() as held:
         from pipelines.segment import segment, windows_metadata
 
-        target = held.enter_context(outputs.claim(output, "segment", force=force)) \
+        target = held.enter_context(outputs.claim(output, "segment", force=force,
+                                                    inputs={"frames": frames})) \
             if folder else None
         # files are read by the tasks themselves, log by log; a pipe only here
         source = contracts.read_table(frames, contracts.FRAMES) if frames == "-" else frames

@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from ers_cli.options import (
+    accept_mismatch_option,
     common_options,
     console,
     default,
@@ -31,11 +32,12 @@ from pipelines.errors import UsageError
               show_default=True, help="Grouped CV folds on the train split.")
 @click.option("--per-driver", is_flag=True,
               help="Also fit one model per train driver (pooled model as fallback).")
+@accept_mismatch_option
 @force_option
 @common_options("train")
 @click.pass_context
-def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver, force,
-            config_path, seed, jobs, quiet, as_json):
+def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver,
+            accept_mismatch, force, config_path, seed, jobs, quiet, as_json):
     """Train the mode classifier on the train split and score it on the test split.
 
     The metrics (accuracy, balanced accuracy, F1, ROC AUC, confusion matrix and, with
@@ -49,7 +51,9 @@ def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver,
     s = settings(ctx, "train", classifier=classifier, cv_folds=cv_folds, seed=seed, jobs=jobs)
     if output == "-":
         raise UsageError("a model is a folder of files; give -o a folder, not '-'")
-    with console(quiet, as_json) as con, outputs.claim(output, "train", force=force) as target:
+    with console(quiet, as_json) as con, outputs.claim(
+            output, "train", force=force, accept_mismatch=accept_mismatch,
+            inputs={"windows": windows, "frames": frames_path}) as target:
         from pipelines.intent import train_intent
         from pipelines.segment import segment_options
 

@@ -33,6 +33,7 @@ import errno
 import fcntl
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
@@ -52,6 +53,11 @@ FORMAT_VERSION = 1
 
 #: The run id stamped on every manifest written inside `ers run` (None outside it).
 _RUN: contextvars.ContextVar[str | None] = contextvars.ContextVar("ers_run", default=None)
+#: The inputs and settings hash `ers run` records on the manifest of the stage it is running.
+_LINEAGE: contextvars.ContextVar[tuple[dict[str, Any], str | None] | None] = \
+    contextvars.ContextVar("ers_lineage", default=None)
+
+log = logging.getLogger("ers")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -73,6 +79,11 @@ class _Faults:
 
 
 _FAULTS = _Faults()
+
+
+def fault_point(kind: str) -> None:
+    """A named kill point for the fault tests (`ERS_FAULT=stage:N`: after the Nth stage)."""
+    _FAULTS.point(kind)
 
 
 def _rename(src: Path, dst: Path) -> None:
@@ -105,6 +116,13 @@ def file_digest(path: Path) -> dict[str, Any]:
         while chunk := fh.read(1 << 20):
             h.update(chunk)
     return {"size": path.stat().st_size, "sha256": h.hexdigest()}
+
+
+def content_id(files: dict[str, dict[str, Any]]) -> str:
+    """The id of a folder's content: a SHA-256 over its files' names, sizes and hashes (two
+    writes of the same bytes share it, so an identical rerun does not look like another one)."""
+    doc = {n: [f.get("size"), f.get("sha256")] for n, f in sorted(files.items())}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
 def read_manifest(folder: str | Path) -> dict[str, Any] | None:
@@ -216,6 +234,7 @@ class Output:
     keep_ours: bool = False  # keep our previous files that this update does not rewrite
     previous: dict[str, Any] | None = None
     started: float = field(default_factory=time.time)
+    inputs: dict[str, Any] | None = None  # lineage of the inputs (role -> entry), see `lineage`
     _lock: int | None = None
 
     @contextlib.contextmanager
@@ -242,10 +261,12 @@ class Output:
         if self.keep_ours and self.dest.is_dir():
             carried = sorted(n for n in ours if n not in files and (self.dest / n).is_file())
             files.update({n: self.previous["files"][n] for n in carried})
+        recorded, settings = _LINEAGE.get() or (None, None)
+        inputs = self.inputs if self.inputs is not None else recorded
         doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "stage": self.stage,
                "run": _RUN.get(), "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-               "complete": True,
-               "files": dict(sorted(files.items()))}
+               "complete": True, "id": content_id(files), "inputs": inputs or {},
+               "settings": settings, "files": dict(sorted(files.items()))}
         _write_json(stage / MANIFEST, doc)
         _chmod_tree(stage)
         self.previous = doc  # a second update() in the same claim builds on this one
@@ -328,15 +349,20 @@ def target(dest: str | Path | Output, stage: str, *, force: bool = False, **kw: 
 
 
 @contextlib.contextmanager
-def claim(dest: str | Path, stage: str, *, force: bool = False, keep_ours: bool = False
+def claim(dest: str | Path, stage: str, *, force: bool = False, keep_ours: bool = False,
+          inputs: dict[str, str | Path | None] | None = None, accept_mismatch: bool = False
           ) -> Iterator[Output]:
     """Lock `dest` for `stage`, refuse it if it holds files that are not ours, clean our litter.
 
     Hold the claim for the whole stage (so a refusal comes before the work, and a second writer
-    is turned away at once); write with `Output.update()`.
+    is turned away at once); write with `Output.update()`. `inputs` (role -> the folder or file
+    the stage reads) are checked to come from one chain of stages (`lineage`) and recorded on
+    the new manifest.
     """
     out = _prepare(Path(dest), stage, force, keep_ours)
     try:
+        if inputs is not None:
+            out.inputs = lineage(inputs, accept=accept_mismatch)
         yield out
     finally:
         out.release()
@@ -525,35 +551,88 @@ def write_manifest(folder: Path, doc: dict[str, Any]) -> None:
         raise
 
 
-def check_run(run_dir: str | Path, parts: tuple[str, ...], *, force: bool = False
-              ) -> dict[str, Any] | None:
-    """Refuse a run folder whose stage folders come from different `ers run`s.
+@contextlib.contextmanager
+def recording(inputs: dict[str, Any], settings: str | None) -> Iterator[None]:
+    """Record `inputs` (a `lineage`) and the `settings` hash on every stage manifest written in
+    the block (`ers run`, whose stages write through library functions that claim inside)."""
+    token = _LINEAGE.set((inputs, settings))
+    try:
+        yield
+    finally:
+        _LINEAGE.reset(token)
 
-    Each stage folder written by `ers run` carries the run's id; the run folder's own manifest
-    names the last run and whether it finished. A stage folder of another run (an interrupted
-    rerun left the old sets beside new frames) is an `InputError` unless `force`. Folders
-    written by a single-stage command carry no run id and are taken as the user put them.
-    Returns the run manifest (None when the folder has none).
+
+def _manifest_folder(path: str | Path | None) -> Path | None:
+    """The folder whose manifest covers `path` (a stage folder, or a file inside one)."""
+    if path is None or str(path) == "-":
+        return None
+    p = Path(path)
+    if p.is_dir():
+        return p
+    if p.is_file() and (p.parent / MANIFEST).is_file():
+        return p.parent
+    return None
+
+
+def lineage(paths: dict[str, str | Path | None], *, accept: bool = False, note: str = ""
+            ) -> dict[str, dict[str, Any]]:
+    """Check that the stage folders in `paths` (role -> folder or file) come from one chain of
+    stages, and return what a new manifest records of them (role -> stage, content id, run).
+
+    Every manifest records the content ids of the folders its stage read. Folders are mixed
+    when one recorded another stage's output whose content is not the one given beside it:
+    sets fitted on windows re-cut since, a metrics folder of sets refitted since, stage folders
+    of two `ers run`s after an interrupted one. That is an `InputError` naming both folders and
+    their runs unless `accept` (then a warning). Folders without a manifest, or whose manifest
+    records no inputs (made by hand, another tool, an older ers) cannot be proven mixed and pass.
     """
+    found: dict[str, dict[str, Any]] = {}
+    for role, path in paths.items():
+        folder = _manifest_folder(path)
+        manifest = read_manifest(folder) if folder is not None else None
+        if manifest is None:
+            continue
+        found[role] = {"stage": manifest["stage"],
+                       "id": manifest.get("id") or content_id(manifest["files"]),
+                       "run": manifest.get("run"), "path": str(folder),
+                       "_written": manifest.get("written"),
+                       "_inputs": manifest.get("inputs") or {}}
+    for role_b, b in found.items():
+        for rec in b["_inputs"].values():
+            if not isinstance(rec, dict):
+                continue
+            for role_a, a in found.items():
+                if role_a == role_b or rec.get("stage") != a["stage"] or rec.get("id") == a["id"]:
+                    continue
+                text = (f"{b['path']} ({_which(b)}) was made from another `ers {a['stage']}` "
+                        f"output than {a['path']} ({_which(a)}){note}")
+                if accept:
+                    log.warning("%s; using them anyway (--accept-mismatch)", text)
+                    continue
+                raise InputError(f"inputs from different runs: {text}; rerun `ers "
+                                 f"{b['stage']}` on {a['path']}, or pass --accept-mismatch")
+    return {role: {k: v for k, v in e.items() if not k.startswith("_")}
+            for role, e in found.items()}
+
+
+def _which(entry: dict[str, Any]) -> str:
+    if entry.get("run"):
+        return f"run {entry['run'][:12]}"
+    return f"written {entry.get('_written') or 'at an unknown time'}"
+
+
+def check_run(run_dir: str | Path, parts: tuple[str, ...], *, accept: bool = False
+              ) -> dict[str, Any] | None:
+    """Refuse a run folder whose stage folders do not come from one chain of stages (`lineage`:
+    an interrupted rerun left the old sets beside new windows), unless `accept`. Returns the
+    run manifest (None when the folder has none)."""
     run_dir = Path(run_dir)
     top = read_manifest(run_dir) if run_dir.is_dir() else None
     if top is not None and top.get("stage") != "run":
         top = None
-    ids = {}
-    for part in parts:
-        folder = run_dir / part
-        m = read_manifest(folder) if folder.is_dir() else None
-        if m is not None and m.get("run"):
-            ids[part] = m["run"]
-    want = top.get("run") if top else (next(iter(ids.values())) if ids else None)
-    bad = [p for p, r in ids.items() if r != want]
-    if bad and not force:
-        same = [p for p, r in ids.items() if r == want]
-        state = ""
-        if top is not None and not top.get("complete"):
-            done = ", ".join(top.get("stages", {})) or "none"
-            state = f" (the last `ers run` did not finish; stages done: {done})"
-        raise InputError(f"{bad[0]}/ comes from another `ers run` than "
-                         f"{', '.join(p + '/' for p in same) or 'the run folder'}{state}; rerun "
-                         f"`ers run`, or pass --force to use the mix", file=run_dir)
+    note = ""
+    if top is not None and not top.get("complete"):
+        done = ", ".join(top.get("stages", {})) or "none"
+        note = f"; the last `ers run` did not finish (stages done: {done})"
+    lineage({p: run_dir / p for p in parts if (run_dir / p).is_dir()}, accept=accept, note=note)
     return top

@@ -2,10 +2,13 @@
 
 Each stage writes its own folder under the run directory through the same library functions the
 single-stage commands use, so `ers run` and a hand-typed chain of commands give the same files.
-A rerun rewrites every stage, each stage folder swapped in as one (`pipelines.outputs`). The run
-folder's manifest names the run, its config hash, its inputs and the stages done; every stage
-folder carries the run's id, so a run interrupted half-way is visible as such and the report
-refuses to mix its new stages with the old ones.
+Each stage folder is swapped in as one (`pipelines.outputs`) and its manifest records the content
+ids of the folders it was made from and a hash of the settings it used. A rerun therefore
+resumes: a stage whose folder is whole (verified against its manifest), whose settings are the
+same and whose inputs are the very folders now on disk is kept as it is; every other stage, and
+all below it, is redone (`fresh` redoes all). The run folder's manifest names the run, its config
+hash, its inputs and the stages done (and which were kept), so an interrupted run is visible as
+such, and the report refuses stage folders that do not come from one chain of stages.
 """
 
 from __future__ import annotations
@@ -21,12 +24,24 @@ from typing import Any
 
 from pipelines import config as cfg
 from pipelines import contracts, outputs
-from pipelines.errors import UsageError
+from pipelines.errors import InputError, UsageError
 from pipelines.executor import Executor
 
 log = logging.getLogger("ers")
 
 STAGES = ("ingest", "segment", "train", "fit", "evaluate", "report")
+
+#: The folder each stage writes, and the stages (by folder) it reads.
+FOLDERS = {"ingest": "frames", "segment": "windows", "train": "intent", "fit": "sets",
+           "evaluate": "metrics", "report": "report"}
+READS = {"ingest": (), "segment": ("frames",), "train": ("windows", "frames"),
+         "fit": ("windows",), "evaluate": ("windows", "sets", "intent"),
+         "report": ("frames", "windows", "intent", "sets", "metrics")}
+#: The config sections whose values change what a stage writes, and the stages that draw on
+#: the seed.
+SECTIONS = {"ingest": ("ingest",), "segment": ("segment",), "train": ("train", "segment"),
+            "fit": ("fit",), "evaluate": ("evaluate",), "report": ()}
+SEEDED = ("segment", "train", "fit", "evaluate")
 
 
 def resolve_inputs(conf: dict[str, Any], inputs: list[str] | None) -> list[str]:
@@ -42,9 +57,10 @@ def resolve_inputs(conf: dict[str, Any], inputs: list[str] | None) -> list[str]:
 
 
 def run_pipeline(conf: dict[str, Any], out_dir: str | Path, inputs: list[str] | None = None,
-                 progress: Callable[[int, int], None] | None = None, *, force: bool = False
-                 ) -> dict[str, Any]:
-    """Run every stage with the settings in `conf` (a merged config, see `config.load_config`).
+                 progress: Callable[[int, int], None] | None = None, *, force: bool = False,
+                 fresh: bool = False) -> dict[str, Any]:
+    """Run every stage with the settings in `conf` (a merged config, see `config.load_config`),
+    keeping the stages of a previous run that are up to date unless `fresh`.
 
     With the Dask executor the stages share one client (one LocalCluster for the whole run).
     `force` lets the run (and each stage) write beside files ers did not write.
@@ -53,26 +69,30 @@ def run_pipeline(conf: dict[str, Any], out_dir: str | Path, inputs: list[str] | 
     sources = resolve_inputs(conf, inputs)
     if not sources:
         raise UsageError("no inputs to ingest: give paths or set [run] inputs in the config")
-    spread = {k: conf[k] for k in ("jobs", "executor", "scheduler")}
     with outputs.claim(out, "run", force=force) as target:
         run_id = uuid.uuid4().hex
         out.mkdir(parents=True, exist_ok=True)
+        logs = _fingerprints(sources)
         manifest = {"stage": "run", "run": run_id, "complete": False,
-                    "config_sha256": _config_hash(conf), "inputs": _fingerprints(sources),
-                    "stages": {}}
+                    "config_sha256": _config_hash(conf), "inputs": logs, "stages": {},
+                    "kept": []}
         outputs.write_manifest(target.dest, manifest)
         with outputs.run_scope(run_id), \
                 Executor.of(conf["executor"], conf["jobs"], conf["scheduler"]).session():
-            summary = _stages(conf, out, sources, spread, progress, force,
-                              lambda name: _stage_done(target.dest, manifest, name))
+            summary = _Run(conf, out, sources, logs, progress, force, fresh,
+                           lambda name, kept: _stage_done(target.dest, manifest, name, kept)
+                           ).all()
         manifest["complete"] = True
         outputs.write_manifest(target.dest, manifest)
         return summary
 
 
-def _stage_done(folder: Path, manifest: dict[str, Any], name: str) -> None:
+def _stage_done(folder: Path, manifest: dict[str, Any], name: str, kept: bool) -> None:
     manifest["stages"][name] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    if kept:
+        manifest["kept"].append(name)
     outputs.write_manifest(folder, manifest)
+    outputs.fault_point("stage")
 
 
 def _config_hash(conf: dict[str, Any]) -> str:
@@ -95,84 +115,164 @@ def _fingerprints(sources: list[str]) -> list[dict[str, Any]]:
     return out
 
 
-def _stages(conf, out: Path, sources: list[str], spread: dict[str, Any], progress, force,
-            done: Callable[[str], None]) -> dict[str, Any]:
-    from pipelines.ers import fit_sets
-    from pipelines.evaluate import evaluate, write_evaluation
-    from pipelines.fingerprint import sets_metadata
-    from pipelines.ingest import ingest
-    from pipelines.intent import train_intent
-    from pipelines.report import build_report
-    from pipelines.segment import segment, windows_metadata
-
-    seed = conf["seed"]
-    summary: dict[str, Any] = {"output": str(out), "stages": {}}
-    started = time.perf_counter()
-
-    def stage(i: int, name: str) -> float:
-        log.info(f"[{i}/{len(STAGES)}] {name}")
-        if progress:
-            progress(i - 1, len(STAGES))
-        return time.perf_counter()
-
-    t = stage(1, "ingest")
-    ing = dict(conf["ingest"])
-    summary["stages"]["ingest"] = ingest(sources, out / "frames", fmt=ing.pop("format"),
-                                         force=force, **spread, **ing)
-    _done("ingest", t, summary, done)
-
-    t = stage(2, "segment")
-    windows = segment(out / "frames", seed=seed, **spread, **conf["segment"])
-    with outputs.claim(out / "windows", "segment", force=force) as target, \
-            target.update() as staged:
-        contracts.write_table(windows, staged, contracts.WINDOWS,
-                              metadata=windows_metadata(windows, conf["segment"]))
-    summary["stages"]["segment"] = {"windows": windows.height}
-    _done("segment", t, summary, done)
-
-    t = stage(3, "train")
-    frames = contracts.read_table(out / "frames", contracts.FRAMES)
-    model, intent_metrics, intent_summary = train_intent(
-        windows, frames=frames, seed=seed, segment_settings=conf["segment"], **conf["train"])
-    model.save(out / "intent", metrics=intent_metrics, summary=intent_summary, force=force)
-    summary["stages"]["train"] = intent_summary
-    _done("train", t, summary, done)
-
-    t = stage(4, "fit")
-    fit = dict(conf["fit"])
-    sets, membership = fit_sets(windows, weights=tuple(fit.pop("weights")), seed=seed, **spread,
-                                **fit)
-    with outputs.claim(out / "sets", "fit", force=force) as target, target.update() as staged:
-        contracts.write_table(sets, staged, contracts.SETS,
-                              metadata=sets_metadata(windows, sets))
-        contracts.write_table(membership, staged, contracts.MEMBERSHIP)
-    summary["stages"]["fit"] = {"sets": sets.height,
-                                "optimal": int((sets["status"] == "optimal").sum()),
-                                "max_gap": float(sets["gap"].max())}
-    _done("fit", t, summary, done)
-
-    t = stage(5, "evaluate")
-    ev = conf["evaluate"]
-    metrics, window_metrics, eval_summary = evaluate(windows, sets, model=model, seed=seed,
-                                                     **spread, **ev)
-    write_evaluation(out / "metrics", metrics, window_metrics, eval_summary, force=force)
-    eval_summary.pop("baseline_curve", None)
-    summary["stages"]["evaluate"] = eval_summary
-    _done("evaluate", t, summary, done)
-
-    t = stage(6, "report")
-    index = build_report(out, out / "report", force=force)
-    summary["report"] = str(index)
-    _done("report", t, summary, done)
-    if progress:
-        progress(len(STAGES), len(STAGES))
-    summary["seconds"] = round(time.perf_counter() - started, 2)
-    return summary
+def settings_hash(conf: dict[str, Any], stage: str) -> str:
+    """What decides a stage's output beside its inputs: its config sections, the seed, the
+    version of ers, and the content of a mapping file the ingest settings name."""
+    doc: dict[str, Any] = {"ers": _version(), "seed": conf["seed"] if stage in SEEDED else None,
+                           **{sec: conf.get(sec, {}) for sec in SECTIONS[stage]}}
+    mapping = Path(str(conf.get("ingest", {}).get("mapping", ""))) if stage == "ingest" else None
+    if mapping is not None and mapping.is_file():
+        doc["mapping_sha256"] = outputs.file_digest(mapping)["sha256"]
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _done(name: str, started: float, summary: dict[str, Any], done: Callable[[str], None]
-          ) -> None:
-    done(name)
-    seconds = time.perf_counter() - started
-    summary.setdefault("seconds_per_stage", {})[name] = round(seconds, 2)
-    log.info(f"      {name} done in {seconds:.1f} s")
+def _version() -> str:
+    from pipelines import __version__
+
+    return __version__
+
+
+def _same_inputs(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Two lineages name the same folders' contents (paths and run ids aside)."""
+    def key(lin: dict[str, Any]) -> dict[str, tuple]:
+        return {r: (e.get("stage"), e.get("id")) for r, e in lin.items() if isinstance(e, dict)}
+    return key(a) == key(b)
+
+
+class _Run:
+    """The stages of one `ers run`, each redone or kept, and the tables they hand on."""
+
+    def __init__(self, conf, out: Path, sources: list[str], logs: list[dict[str, Any]], progress,
+                 force: bool, fresh: bool, done: Callable[[str, bool], None]):
+        self.conf, self.out, self.sources, self.progress = conf, out, sources, progress
+        self.force, self.fresh, self.done = force, fresh, done
+        self.spread = {k: conf[k] for k in ("jobs", "executor", "scheduler")}
+        digest = hashlib.sha256(json.dumps(logs, sort_keys=True).encode()).hexdigest()
+        self.logs = {"logs": {"stage": "logs", "id": digest, "run": None, "path": None}}
+        self.summary: dict[str, Any] = {"output": str(out), "stages": {}}
+        self._tables: dict[str, Any] = {}
+
+    def all(self) -> dict[str, Any]:
+        started = time.perf_counter()
+        for i, name in enumerate(STAGES, 1):
+            log.info(f"[{i}/{len(STAGES)}] {name}")
+            if self.progress:
+                self.progress(i - 1, len(STAGES))
+            t = time.perf_counter()
+            inputs = self.logs if name == "ingest" else outputs.lineage(
+                {f: self.out / f for f in READS[name]})
+            settings = settings_hash(self.conf, name)
+            kept = not self.fresh and self._up_to_date(name, inputs, settings)
+            if kept:
+                self.summary["stages"][name] = {"kept": True}
+            else:
+                with outputs.recording(inputs, settings):
+                    getattr(self, name)()
+            self.done(name, kept)
+            seconds = time.perf_counter() - t
+            self.summary.setdefault("seconds_per_stage", {})[name] = round(seconds, 2)
+            log.info(f"      {name} {'kept (up to date)' if kept else 'done'} in {seconds:.1f} s")
+        self.summary["report"] = str(self.out / "report" / "index.html")
+        if self.progress:
+            self.progress(len(STAGES), len(STAGES))
+        self.summary["seconds"] = round(time.perf_counter() - started, 2)
+        return self.summary
+
+    def _up_to_date(self, name: str, inputs: dict[str, Any], settings: str) -> bool:
+        """The stage's folder is whole and was made by this stage, with these settings, from
+        the folders now on disk."""
+        folder = self.out / FOLDERS[name]
+        try:
+            manifest = outputs.read_manifest(folder) if folder.is_dir() else None
+            if (manifest is None or manifest["stage"] != name or not manifest.get("complete")
+                    or manifest.get("settings") != settings
+                    or not _same_inputs(manifest.get("inputs") or {}, inputs)):
+                return False
+            outputs.verify(folder)
+        except InputError:
+            return False
+        return True
+
+    # -- what the later stages take from the earlier ones (read back when those were kept) ---
+
+    def table(self, name: str):
+        if name not in self._tables:
+            if name == "windows":
+                self._tables[name] = contracts.read_table(self.out / "windows", contracts.WINDOWS)
+            elif name == "sets":
+                self._tables[name] = contracts.read_table(self.out / "sets", contracts.SETS)
+            elif name == "model":
+                from pipelines.intent import load_model
+
+                self._tables[name] = load_model(self.out / "intent")
+        return self._tables[name]
+
+    # -- the stages ----------------------------------------------------------------------------
+
+    def ingest(self) -> None:
+        from pipelines.ingest import ingest
+
+        ing = dict(self.conf["ingest"])
+        self.summary["stages"]["ingest"] = ingest(self.sources, self.out / "frames",
+                                                  fmt=ing.pop("format"), force=self.force,
+                                                  **self.spread, **ing)
+
+    def segment(self) -> None:
+        from pipelines.segment import segment, windows_metadata
+
+        conf = self.conf
+        windows = segment(self.out / "frames", seed=conf["seed"], **self.spread,
+                          **conf["segment"])
+        with outputs.claim(self.out / "windows", "segment", force=self.force) as target, \
+                target.update() as staged:
+            contracts.write_table(windows, staged, contracts.WINDOWS,
+                                  metadata=windows_metadata(windows, conf["segment"]))
+        self._tables["windows"] = windows
+        self.summary["stages"]["segment"] = {"windows": windows.height}
+
+    def train(self) -> None:
+        from pipelines.intent import train_intent
+
+        conf = self.conf
+        frames = contracts.read_table(self.out / "frames", contracts.FRAMES)
+        model, intent_metrics, intent_summary = train_intent(
+            self.table("windows"), frames=frames, seed=conf["seed"],
+            segment_settings=conf["segment"], **conf["train"])
+        model.save(self.out / "intent", metrics=intent_metrics, summary=intent_summary,
+                   force=self.force)
+        self._tables["model"] = model
+        self.summary["stages"]["train"] = intent_summary
+
+    def fit(self) -> None:
+        from pipelines.ers import fit_sets
+        from pipelines.fingerprint import sets_metadata
+
+        windows = self.table("windows")
+        fit = dict(self.conf["fit"])
+        sets, membership = fit_sets(windows, weights=tuple(fit.pop("weights")),
+                                    seed=self.conf["seed"], **self.spread, **fit)
+        with outputs.claim(self.out / "sets", "fit", force=self.force) as target, \
+                target.update() as staged:
+            contracts.write_table(sets, staged, contracts.SETS,
+                                  metadata=sets_metadata(windows, sets))
+            contracts.write_table(membership, staged, contracts.MEMBERSHIP)
+        self._tables["sets"] = sets
+        self.summary["stages"]["fit"] = {"sets": sets.height,
+                                         "optimal": int((sets["status"] == "optimal").sum()),
+                                         "max_gap": float(sets["gap"].max())}
+
+    def evaluate(self) -> None:
+        from pipelines.evaluate import evaluate, write_evaluation
+
+        metrics, window_metrics, eval_summary = evaluate(
+            self.table("windows"), self.table("sets"), model=self.table("model"),
+            seed=self.conf["seed"], **self.spread, **self.conf["evaluate"])
+        write_evaluation(self.out / "metrics", metrics, window_metrics, eval_summary,
+                         force=self.force)
+        eval_summary.pop("baseline_curve", None)
+        self.summary["stages"]["evaluate"] = eval_summary
+
+    def report(self) -> None:
+        from pipelines.report import build_report
+
+        build_report(self.out, self.out / "report", force=self.force)

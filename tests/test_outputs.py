@@ -222,17 +222,83 @@ def test_in_place_fallback_commits_with_the_manifest(tmp_path, monkeypatch):
     assert not (dest / ".ers-manifest.pending").exists()
 
 
+def _stage(folder, stage: str, text: str, inputs: dict | None = None,
+           run: str | None = None) -> dict:
+    """Write a one-file stage folder as the CLI does: inputs checked and recorded."""
+    with outputs.run_scope(run), outputs.claim(folder, stage, inputs=inputs) as out:
+        _write(out, {"t.parquet": text})
+    return outputs.read_manifest(folder)
+
+
+def test_a_manifest_records_its_inputs_content_ids(tmp_path):
+    w = _stage(tmp_path / "windows", "segment", "w1")
+    s = _stage(tmp_path / "sets", "fit", "s1", {"windows": tmp_path / "windows"})
+    assert s["inputs"] == {"windows": {"stage": "segment", "id": w["id"], "run": None,
+                                       "path": str(tmp_path / "windows")}}
+    # the id is the content's: the same bytes written again keep it, other bytes change it
+    assert _stage(tmp_path / "windows", "segment", "w1")["id"] == w["id"]
+    assert _stage(tmp_path / "windows", "segment", "w2")["id"] != w["id"]
+    # a file inside a stage folder stands for its folder; stdin and no input record nothing
+    got = outputs.lineage({"windows": tmp_path / "windows" / "t.parquet", "model": None,
+                           "piped": "-"})
+    assert list(got) == ["windows"] and got["windows"]["path"] == str(tmp_path / "windows")
+
+
+def test_inputs_remade_after_their_downstream_are_refused_naming_both(tmp_path, caplog):
+    w, s = tmp_path / "windows", tmp_path / "sets"
+    _stage(w, "segment", "w1", run="a" * 32)
+    _stage(s, "fit", "s1", {"windows": w}, run="a" * 32)
+    outputs.lineage({"windows": w, "sets": s})  # one chain: passes
+    _stage(w, "segment", "w2", run="b" * 32)  # windows re-cut after the sets were fitted
+    for order in ({"windows": w, "sets": s}, {"sets": s, "windows": w}):
+        with pytest.raises(InputError) as err:
+            outputs.lineage(order)
+        text = str(err.value)
+        assert "\n" not in text and "inputs from different runs" in text
+        assert f"{s} (run {'a' * 12}) was made from another `ers segment` output than {w} " \
+               f"(run {'b' * 12})" in text and "--accept-mismatch" in text
+    with caplog.at_level("WARNING", logger="ers"):
+        assert set(outputs.lineage({"windows": w, "sets": s}, accept=True)) == {"windows", "sets"}
+    assert "using them anyway" in caplog.text
+    # a claim with those inputs is refused before anything is written
+    with pytest.raises(InputError):
+        _stage(tmp_path / "metrics", "evaluate", "m", {"windows": w, "sets": s})
+    assert not (tmp_path / "metrics").exists()
+
+
+def test_the_staged_chain_and_unrecorded_folders_pass(tmp_path):
+    """Single-stage commands run one by one form one chain; folders without a manifest, or
+    whose manifest records no inputs (an older ers), cannot be proven mixed."""
+    f, w = tmp_path / "frames", tmp_path / "windows"
+    _stage(f, "ingest", "f")
+    _stage(w, "segment", "w", {"frames": f})
+    _stage(tmp_path / "intent", "train", "i", {"windows": w, "frames": f})
+    _stage(tmp_path / "sets", "fit", "s", {"windows": w})
+    _stage(tmp_path / "metrics", "evaluate", "m", {"windows": w, "sets": tmp_path / "sets",
+                                                   "intent": tmp_path / "intent"})
+    parts = ("frames", "windows", "intent", "sets", "metrics")
+    outputs.check_run(tmp_path, parts)
+    hand = tmp_path / "hand"
+    hand.mkdir()
+    (hand / "t.parquet").write_text("x")
+    old = tmp_path / "old"
+    _stage(old, "fit", "s")
+    doc = json.loads((old / outputs.MANIFEST).read_text())
+    del doc["inputs"], doc["id"]
+    (old / outputs.MANIFEST).write_text(json.dumps(doc))
+    assert set(outputs.lineage({"windows": hand, "sets": old, "frames": f})) == {"sets", "frames"}
+
+
 def test_check_run_refuses_stage_folders_of_two_runs(tmp_path):
     run = tmp_path / "out"
-    for run_id, parts in (("old", ("frames", "sets")), ("new", ("frames",))):
-        run.mkdir(exist_ok=True)
-        outputs.write_manifest(run, {"stage": "run", "run": run_id, "complete": run_id == "old",
-                                     "stages": {"ingest": "t"}})
-        with outputs.run_scope(run_id):
-            for part in parts:
-                with outputs.claim(run / part, part) as out:
-                    _write(out, {"t.parquet": run_id})
-    with pytest.raises(InputError, match=r"sets/ comes from another `ers run`.*did not finish"):
-        outputs.check_run(run, ("frames", "sets"))
-    assert outputs.check_run(run, ("frames", "sets"), force=True)["run"] == "new"
-    assert outputs.check_run(run, ("frames",))["run"] == "new"
+    run.mkdir()
+    _stage(run / "windows", "segment", "old", run="old")
+    _stage(run / "sets", "fit", "old", {"windows": run / "windows"}, run="old")
+    outputs.write_manifest(run, {"stage": "run", "run": "new", "complete": False,
+                                 "stages": {"ingest": "t", "segment": "t"}})
+    _stage(run / "windows", "segment", "new", run="new")
+    with pytest.raises(InputError, match=r"sets \(run old\) was made from another `ers segment` "
+                                         r".*did not finish \(stages done: ingest, segment\)"):
+        outputs.check_run(run, ("windows", "sets"))
+    assert outputs.check_run(run, ("windows", "sets"), accept=True)["run"] == "new"
+    assert outputs.check_run(run, ("windows",))["run"] == "new"

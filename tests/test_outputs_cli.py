@@ -246,6 +246,36 @@ def test_evaluate_refuses_a_model_folder_mixed_from_two_trainings(inputs, tmp_pa
 
 
 # ---------------------------------------------------------------------------------------------
+# inputs from different runs
+
+
+def test_single_stages_refuse_inputs_of_different_runs(inputs, tmp_path):
+    """Sets fitted on other windows than the ones given, and a report over sets refitted after
+    their metrics: exit 2 naming both folders, unless --accept-mismatch. The staged chain of the
+    `inputs` fixture itself passes (the other tests run on it)."""
+    recut = tmp_path / "windows"
+    run_ers("segment", inputs / "frames", "-o", recut, "--stride", "3", "-q")
+    args = ["evaluate", recut, "--sets", inputs / "sets", *EVAL]
+    line = _one_line(run_ers(*args, "-o", tmp_path / "m", expect=2))
+    assert line.startswith("ers: error: inputs from different runs: ")
+    assert f"{inputs / 'sets'} (written " in line and f"than {recut} (written " in line
+    assert "another `ers segment` output" in line and "--accept-mismatch" in line
+    assert not (tmp_path / "m").exists()
+    run_ers(*args, "-o", tmp_path / "m", "--accept-mismatch")
+    assert outputs.verify(tmp_path / "m")["inputs"]["sets"]["path"] == str(inputs / "sets")
+
+    run = tmp_path / "run"
+    for part in ("frames", "windows", "sets", "metrics"):
+        shutil.copytree(inputs / part, run / part)
+    run_ers("fit", run / "windows", "-o", run / "sets", "--alpha", "0.9,0.5", "--method",
+            "greedy", "-q")
+    line = _one_line(run_ers("report", run, "-o", tmp_path / "r", expect=2))
+    assert f"{run / 'metrics'} (written " in line
+    assert f"another `ers fit` output than {run / 'sets'}" in line
+    assert not (tmp_path / "r").exists()
+
+
+# ---------------------------------------------------------------------------------------------
 # ers run
 
 
@@ -273,9 +303,10 @@ def test_run_keeps_foreign_files_and_an_interrupted_run_is_visible_and_refused(
     assert list(first["stages"]) == ["ingest", "segment", "train", "fit", "evaluate", "report"]
     sets_before = _tree_digest(out / "sets")
 
-    # kill the rerun as fit swaps its folder in: rename 1 is the run manifest, then each stage
-    # renames its folder in and the run manifest records it (2 renames a stage)
-    proc = _killed(["run", run_config, "-o", out, "-q", "--seed", "1"], "rename:8")
+    # kill the rerun as fit swaps its folder in: rename 1 is the run manifest, the frames are
+    # kept (the seed does not change them) and recorded (2), then each stage renames its folder
+    # in and the run manifest records it (2 renames a stage)
+    proc = _killed(["run", run_config, "-o", out, "-q", "--seed", "1"], "rename:7")
     assert proc.returncode == 137, proc.stderr.decode()
     now = outputs.read_manifest(out)
     assert now["complete"] is False and now["run"] != first["run"]
@@ -286,8 +317,8 @@ def test_run_keeps_foreign_files_and_an_interrupted_run_is_visible_and_refused(
         outputs.verify(out / sub)
     refused = run_ers("report", out, "-o", tmp_path / "r", expect=2)
     line = _one_line(refused)
-    assert "comes from another `ers run`" in line and "did not finish" in line
-    assert "--force" in line
+    assert "inputs from different runs" in line and "did not finish" in line
+    assert "--accept-mismatch" in line
 
     run_ers("run", run_config, "-o", out, "-q", "--seed", "1", timeout=600)
     assert outputs.read_manifest(out)["complete"] is True

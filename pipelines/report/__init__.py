@@ -38,9 +38,11 @@ class _Section:
     interactive: dict[str, str] = field(default_factory=dict)  # figure name -> its live version
 
 
-def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = False) -> Path:
+def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = False,
+                 accept_mismatch: bool = False) -> Path:
     """Write the report of `run_dir` into `out_dir` (our files replaced as one, `outputs`);
-    return `index.html`. `force` writes beside foreign files and reports a mixed run."""
+    return `index.html`. `force` writes beside foreign files, `accept_mismatch` reports stage
+    folders that do not come from one chain of stages."""
     conf = config.defaults().get("report", {})
     tube_alphas = [float(a) for a in conf.get("tube_alphas", [1.0, 0.8, 0.5, 0.2])]
     max_traj = int(conf.get("max_trajectories", 300))
@@ -48,7 +50,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = Fals
     tolerance = float(config.defaults().get("evaluate", {}).get("tolerance", 1e-6))
     out = Path(out_dir)
     with outputs.claim(out, "report", force=force) as target:
-        run = load_run(run_dir, force=force)
+        run = load_run(run_dir, accept_mismatch=accept_mismatch)
         with target.update() as staging:
             _write(run, staging, tube_alphas, max_traj, start_alpha, tolerance)
     return out / "index.html"

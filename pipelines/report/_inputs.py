@@ -37,15 +37,15 @@ class RunInputs:
 PARTS = ("frames", "windows", "intent", "sets", "metrics")
 
 
-def load_run(run_dir: str | Path, *, force: bool = False) -> RunInputs:
+def load_run(run_dir: str | Path, *, accept_mismatch: bool = False) -> RunInputs:
     """Read `run_dir`; sets and metrics are required, the rest is skipped (and noted) if absent.
 
     Every stage folder with a manifest must match it, and all must come from one `ers run`
-    (`outputs.check_run`; `force` accepts a mix)."""
+    (`outputs.check_run`; `accept_mismatch` accepts a mix)."""
     run = Path(run_dir)
     if not run.is_dir():
         raise InputError("no such run folder", file=run)
-    outputs.check_run(run, PARTS, force=force)
+    outputs.check_run(run, PARTS, accept=accept_mismatch)
     for part in PARTS:
         if (run / part).is_dir():
             outputs.verify(run / part)
