@@ -275,4 +275,5 @@ class _Run:
     def report(self) -> None:
         from pipelines.report import build_report
 
-        build_report(self.out, self.out / "report", force=self.force)
+        index = build_report(self.out, self.out / "report", force=self.force)
+        self.summary["stages"]["report"] = {"index": str(index)}
