@@ -65,13 +65,25 @@ log = logging.getLogger("ers")
 
 
 class _Faults:
+    """`ERS_FAULT=KIND:N` exits at the Nth point of KIND; `ERS_SNAPSHOT=FOLDER=INTO` copies
+    FOLDER to INTO/NNN-KIND at every point, as a kill there would leave it (nothing but names
+    changes between points, and the copy is taken before the point's own syscall)."""
+
     def __init__(self) -> None:
         spec = os.environ.get("ERS_FAULT", "")
         self.kind, _, n = spec.partition(":")
         self.at = int(n) if n.isdigit() else 0
         self.seen = 0
+        folder, _, into = os.environ.get("ERS_SNAPSHOT", "").partition("=")
+        self.snapshot = (Path(folder), Path(into)) if folder and into else None
+        self.points = 0
 
     def point(self, kind: str) -> None:
+        if self.snapshot is not None:
+            self.points += 1
+            folder, into = self.snapshot
+            if folder.is_dir():
+                shutil.copytree(folder, into / f"{self.points:03d}-{kind}", symlinks=True)
         if self.at and kind == self.kind:
             self.seen += 1
             if self.seen == self.at:
