@@ -56,8 +56,8 @@ def clean(tmp_path_factory):
     return conf, root / "out"
 
 
-def _killed(args: list, point: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, ERS_FAULT=point, ERS_DEBUG="")
+def _killed(args: list, point: str, **env: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, ERS_FAULT=point, ERS_DEBUG="", **env)
     return subprocess.run([sys.executable, "-m", "ers_cli", *map(str, args)], cwd=ROOT,
                           env=env, capture_output=True, timeout=600)
 
@@ -103,48 +103,52 @@ def test_a_run_killed_after_fit_resumes_without_redoing_the_stages_done(clean, t
     _same_tables(out, reference)
 
 
-def _run_ids(out: Path) -> dict[str, str | None]:
-    ids = {}
-    for sub in FOLDERS.values():
-        manifest = outputs.verify(out / sub)  # every stage folder is whole, old or new
-        ids[sub] = manifest["run"]
-    return ids
+def _state(out: Path, reference: dict[str, str]) -> tuple:
+    """Which stage folders are still the clean run's (by run id), and the stages recorded; every
+    stage folder must be whole, old or new."""
+    top = outputs.read_manifest(out)
+    folders = tuple("old" if outputs.verify(out / sub)["run"] == reference[sub] else "new"
+                    for sub in FOLDERS.values())
+    return folders, tuple(top["stages"]), top["complete"]
 
 
-def test_no_kill_of_a_rerun_leaves_an_unmarked_mix(clean, tmp_path):
-    """Kill a rerun (other alphas: fit, evaluate and the report are redone) at every rename
-    of the output code, one point after another until the run gets through: after each kill
-    every stage folder is whole, and when the redone stages carry two runs' ids the run folder
-    says it is incomplete and the manifest check refuses it (0 mixes that pass).
-
-    Renames are the only points where names on disk change; a kill at an fsync leaves the
-    names of the rename before it (the per-stage fault tests also kill at every fsync)."""
+def test_no_point_of_a_rerun_leaves_an_unmarked_mix(clean, tmp_path):
+    """A rerun with other alphas (fit, evaluate and the report are redone) with ERS_SNAPSHOT:
+    the run folder as a kill -9 at each rename, fsync and stage record would leave it. In every
+    copy each stage folder is whole, and when the redone stages are of two runs the run folder
+    says it is incomplete and the manifest check refuses it: 0 mixes that pass. Two real kills
+    (the first and the last point that leave a mix) leave what their copies show."""
     conf, reference = clean
+    ref = {sub: outputs.read_manifest(reference / sub)["run"] for sub in FOLDERS.values()}
     other = _config(tmp_path / "other.toml", alphas="1.0, 0.8")
     parts = tuple(FOLDERS.values())
-    outcomes = []
-    for n in range(1, 40):
-        out = tmp_path / f"k{n}"
-        shutil.copytree(reference, out, symlinks=True)
-        proc = _killed(["run", other, "-o", out, "-q"], f"rename:{n}")
-        if proc.returncode == 0:
-            break
-        assert proc.returncode == 137, proc.stderr.decode()
-        top = outputs.read_manifest(out)
-        redone = {_run_ids(out)[sub] for sub in ("sets", "metrics", "report")}
+    out, snaps = tmp_path / "out", tmp_path / "snaps"
+    shutil.copytree(reference, out, symlinks=True)
+    proc = _killed(["run", other, "-o", out, "-q"], "none:0", ERS_SNAPSHOT=f"{out}={snaps}")
+    assert proc.returncode == 0, proc.stderr.decode()
+    points = sorted(snaps.iterdir())
+    assert {p.name.split("-", 1)[1] for p in points} == {"rename", "fsync", "stage"}
+    mixed_renames = []
+    renames = 0
+    for snap in points:
+        renames += snap.name.endswith("-rename")
+        folders, stages, complete = _state(snap, ref)
+        redone = set(folders[list(parts).index(sub)] for sub in ("sets", "metrics", "report"))
         if len(redone) > 1:
-            outcomes.append("mixed")
-            assert top["complete"] is False
+            assert not complete, snap.name
             with pytest.raises(InputError, match="inputs from different runs.*did not finish"):
-                outputs.check_run(out, parts)
+                outputs.check_run(snap, parts)
+            if snap.name.endswith("-rename"):
+                mixed_renames.append((renames, snap))
         else:
-            outcomes.append("whole")
-            outputs.check_run(out, parts)
-        shutil.rmtree(out)
-    else:
-        pytest.fail("the rerun never got through")
-    # before the first swap, between swaps, after the last one
-    assert outcomes.count("mixed") >= 2 and outcomes[0] == "whole", outcomes
+            outputs.check_run(snap, parts)
+    assert len(mixed_renames) >= 2, [p.name for p in points]
+    for n, snap in (mixed_renames[0], mixed_renames[-1]):
+        killed = tmp_path / f"k{n}"
+        shutil.copytree(reference, killed, symlinks=True)
+        proc = _killed(["run", other, "-o", killed, "-q"], f"rename:{n}")
+        assert proc.returncode == 137, proc.stderr.decode()
+        assert _state(killed, ref) == _state(snap, ref)
     # the run that got through kept what the other alphas do not change, redid the rest
     top = outputs.read_manifest(out)
     assert top["complete"] is True and top["kept"] == list(STAGES[:3])
