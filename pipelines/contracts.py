@@ -368,23 +368,21 @@ def read_table(source: str | Path, contract: Contract, *, columns: list[str] | N
 def _read_one(src, label: str, contract: Contract, columns: list[str] | None) -> pl.DataFrame:
     """Read one Parquet file, verifying its page checksums (where the writer stored them).
 
-    A file whose bytes were just checked against its folder's manifest (SHA-256) is read by
-    polars directly, which is faster than the checksumming pyarrow reader."""
+    The checksums are checked by walking the pages (`parquet_pages`, one CRC32 pass), then
+    polars reads the file: together faster than pyarrow's checksumming reader. A file whose
+    bytes were just checked against its folder's manifest (SHA-256) is not walked again."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
+
+    from pipelines import parquet_pages
 
     try:
-        if isinstance(src, Path) and outputs.verified(src):
-            try:
-                return _validated(pl.read_parquet(src, columns=columns), label, contract,
-                                  columns)
-            except pl.exceptions.ColumnNotFoundError as exc:
-                raise InputError(f"missing column: {exc}", file=label) from None
-        pf = pq.ParquetFile(src, page_checksum_verification=True)
-        missing = [c for c in columns or () if c not in pf.schema_arrow.names]
-        if missing:
-            raise InputError(f"missing column: {missing[0]}", file=label, column=missing[0])
-        df = pl.from_arrow(pf.read(columns=columns))
+        if not (isinstance(src, Path) and outputs.verified(src)):
+            parquet_pages.verify(src.getvalue() if isinstance(src, io.BytesIO) else src)
+        try:
+            df = pl.read_parquet(src, columns=columns)
+        except pl.exceptions.ColumnNotFoundError as exc:
+            missing = str(exc).splitlines()[0] if str(exc) else "?"
+            raise InputError(f"missing column: {missing}", file=label) from None
     except (pa.ArrowException, pl.exceptions.PolarsError, OSError, ValueError) as exc:
         # damaged (a page checksum, the footer) or not Parquet at all
         text = str(exc).splitlines()[0][:200] if str(exc) else ""
@@ -468,10 +466,18 @@ def write_parquet(df: pl.DataFrame, sink, metadata: dict[str, str] | None = None
     checksums (the cost is in docs/benchmarks-safety.md)."""
     import pyarrow.parquet as pq
 
+    import pyarrow as pa
+
     table = df.to_arrow()
     if metadata:
         table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
-    pq.write_table(table, sink, compression="zstd", write_page_checksum=True)
+    # dictionary pages for text columns only (as polars does): a dictionary over float columns
+    # costs time and, for our tables, no space
+    text = [f.name for f in table.schema if pa.types.is_string(f.type)
+            or pa.types.is_large_string(f.type) or pa.types.is_string_view(f.type)
+            or pa.types.is_dictionary(f.type)]
+    pq.write_table(table, sink, compression="zstd", write_page_checksum=True,
+                   use_dictionary=text or False)
 
 
 def _file_mode() -> int:
