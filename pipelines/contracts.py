@@ -12,6 +12,7 @@ as one, is `pipelines.outputs`.
 from __future__ import annotations
 
 import glob as _glob
+import hashlib
 import io
 import os
 import sys
@@ -490,6 +491,31 @@ def _file_mode() -> int:
 _FILE_MODE = _file_mode()
 
 
+class _Hashing(io.RawIOBase):
+    """A write-only file that hashes what passes through it (the manifest's SHA-256 without
+    reading the file back)."""
+
+    def __init__(self, fh):
+        self._fh = fh
+        self.sha256 = hashlib.sha256()
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data) -> int:
+        self.sha256.update(data)
+        return self._fh.write(data)
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+    def flush(self) -> None:
+        self._fh.flush()
+
+    def close(self) -> None:  # the caller closes the real file after its fsync
+        super().close()
+
+
 def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
                          metadata: dict[str, str] | None = None) -> None:
     """Write `df` to `path` through a temporary file in the same folder, fsync, rename."""
@@ -499,10 +525,12 @@ def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
     try:
         os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as fh:
-            write_parquet(df, fh, metadata)
+            sink = _Hashing(fh)
+            write_parquet(df, sink, metadata)
             fh.flush()
             outputs.fsync_file(fh)
         os.replace(tmp, path)
+        outputs.remember_digest(path, sink.sha256.hexdigest())
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -520,6 +548,7 @@ def write_bytes_atomic(data: bytes, path: str | Path) -> None:
             fh.flush()
             outputs.fsync_file(fh)
         os.replace(tmp, path)
+        outputs.remember_digest(path, hashlib.sha256(data).hexdigest())
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -34,6 +34,7 @@ import fcntl
 import hashlib
 import json
 import logging
+import mmap
 import os
 import re
 import shutil
@@ -123,11 +124,39 @@ def fsync_file(fh) -> None:
 
 
 def file_digest(path: Path) -> dict[str, Any]:
-    h = hashlib.sha256()
     with open(path, "rb") as fh:
-        while chunk := fh.read(1 << 20):
-            h.update(chunk)
-    return {"size": path.stat().st_size, "sha256": h.hexdigest()}
+        size = os.fstat(fh.fileno()).st_size
+        if not size:
+            return {"size": 0, "sha256": hashlib.sha256().hexdigest()}
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+            return {"size": size, "sha256": hashlib.sha256(mm).hexdigest()}
+
+
+#: SHA-256 of the files this process wrote, by identity: hashed as the bytes went out
+#: (`contracts`), so the commit need not read them back.
+_WRITTEN: dict[tuple, dict[str, Any]] = {}
+
+
+def remember_digest(path: str | Path, sha256: str) -> None:
+    """Record the SHA-256 of a file just written (as it is now) for the manifest."""
+    st = os.stat(path)
+    _WRITTEN[tuple(_identity(st))] = {"size": st.st_size, "sha256": sha256}
+
+
+def _digest(path: Path) -> dict[str, Any]:
+    """`file_digest`, taken from `remember_digest` when the file is the one written then."""
+    st = path.stat()
+    known = _WRITTEN.pop(tuple(_identity(st)), None)
+    return {**(known or file_digest(path)), "stat": _identity(st)}
+
+
+def _identity(st: os.stat_result) -> list[int]:
+    """Which file this is and when it last changed: device, inode, size, mtime and ctime (ns).
+
+    A file that still has the identity recorded when it was written is that very file,
+    unchanged since (any write moves its ctime, which no user call can set back; a copy or
+    another run's file is another inode)."""
+    return [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
 
 
 def content_id(files: dict[str, dict[str, Any]]) -> str:
@@ -169,7 +198,10 @@ def verify(folder: str | Path, names: list[str] | None = None) -> dict[str, Any]
 
     Returns the manifest (None for a folder without one: made by hand or by an older ers, and
     read as it is). A file missing, of another size or another hash is an `InputError`: the
-    folder is damaged, half written by a run that was killed, or mixed from two runs.
+    folder is damaged, half written by a run that was killed, or mixed from two runs. A file
+    that still has the identity (`_identity`) recorded when it was written is not hashed again:
+    it is the file written then, and the page checksums of a Parquet file still catch damage
+    to its bytes (`verified` tells the reader which files were hashed).
     """
     folder = Path(folder)
     manifest = read_manifest(folder)
@@ -189,6 +221,8 @@ def verify(folder: str | Path, names: list[str] | None = None) -> dict[str, Any]
         except OSError:
             key = None
         if key in _VERIFIED:
+            continue
+        if key is not None and want.get("stat") == _identity(st) and path.is_file():
             continue
         if not path.is_file():
             raise InputError(f"{name} listed in the folder's manifest is missing (damaged or "
@@ -268,7 +302,7 @@ class Output:
         new = sorted(str(p.relative_to(stage)) for p in stage.rglob("*")
                      if not p.is_dir() or p.is_symlink())
         ours = self._ours()
-        files = {n: file_digest(stage / n) for n in new}
+        files = {n: _digest(stage / n) for n in new}
         carried: list[str] = []
         if self.keep_ours and self.dest.is_dir():
             carried = sorted(n for n in ours if n not in files and (self.dest / n).is_file())

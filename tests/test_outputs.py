@@ -302,3 +302,22 @@ def test_check_run_refuses_stage_folders_of_two_runs(tmp_path):
         outputs.check_run(run, ("windows", "sets"))
     assert outputs.check_run(run, ("windows", "sets"), accept=True)["run"] == "new"
     assert outputs.check_run(run, ("windows",))["run"] == "new"
+
+
+def test_a_file_changed_in_place_is_hashed_even_with_its_mtime_put_back(tmp_path):
+    """Files that keep the identity recorded at writing are not hashed again; any write moves
+    the ctime, so a same-size change with the old mtime restored is still refused."""
+    dest = tmp_path / "sets"
+    with outputs.claim(dest, "fit") as out:
+        _write(out, {"sets.parquet": "abcd", "membership.parquet": "efgh"})
+    recorded = outputs.read_manifest(dest)["files"]["sets.parquet"]["stat"]
+    assert recorded[1] == (dest / "sets.parquet").stat().st_ino
+    outputs.verify(dest)
+    st = (dest / "sets.parquet").stat()
+    time.sleep(0.01)
+    with open(dest / "sets.parquet", "r+") as fh:
+        fh.write("abcX")
+    os.utime(dest / "sets.parquet", ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert (dest / "sets.parquet").stat().st_mtime_ns == st.st_mtime_ns
+    with pytest.raises(InputError, match="sets.parquet does not match"):
+        outputs.verify(dest)

@@ -388,3 +388,14 @@ def test_run_workers_die_with_their_parent_under_kill_9(run_config, tmp_path):
     _kill_parent_and_check_workers(
         [sys.executable, "-m", "ers_cli", "run", str(run_config), "-o", str(tmp_path / "out"),
          "--jobs", "2", "-q"])
+
+
+def test_dask_workers_die_with_their_parent_under_kill_9(tmp_path):
+    """The LocalCluster's worker processes (and multiprocessing's resource tracker) too."""
+    pytest.importorskip("distributed")
+    from test_ers_cli import _windows
+
+    win = _windows(tmp_path / "windows", n_keep=200, n_change=200, steps=20)
+    _kill_parent_and_check_workers(
+        [sys.executable, "-m", "ers_cli", "fit", str(win), "-o", str(tmp_path / "sets"),
+         "--jobs", "2", "--alpha", "0.5", "--time-limit", "120", "--executor", "dask", "-q"])
