@@ -4,11 +4,18 @@
 Run it from two checkouts (before and after a change) and compare:
 
     python benchmarks/parquet_io.py --windows 200000 --frames 5000000 --repeats 3
+
+On a shared machine the load moves between two runs more than the change does; `--interleaved`
+times, in one process and alternating round by round, this checkout's write + read of a bare
+file against the same `write_table` (checks, sort, fsync) with polars' own writer and a plain
+polars read + `validate` (what `contracts` did before page checksums), and prints the best of
+each and their ratio.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import tempfile
@@ -81,13 +88,55 @@ def time_round_trip(df: pl.DataFrame, contract, repeats: int) -> dict[str, float
     return res
 
 
+@contextlib.contextmanager
+def _polars_writer():
+    """`contracts.write_table` as before page checksums: the same checks, sort, temporary file
+    and fsync, written by polars."""
+    ours = contracts.write_parquet
+    contracts.write_parquet = lambda df, sink, metadata=None: df.write_parquet(
+        sink, metadata=metadata)
+    try:
+        yield
+    finally:
+        contracts.write_parquet = ours
+
+
+def interleaved(df: pl.DataFrame, contract, rounds: int) -> dict[str, float]:
+    """Best write + read of a bare file: ours (checksums, value checks) against plain polars
+    (validated as before), alternating so that both see the same load."""
+    best = {"plain": float("inf"), "ours": float("inf")}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / f"{contract.name}.parquet"
+        for _ in range(rounds):
+            for kind in ("plain", "ours"):
+                t = time.perf_counter()
+                if kind == "plain":
+                    with _polars_writer():
+                        contracts.write_table(df, path, contract)
+                    contracts.validate(pl.read_parquet(path), contract, str(path))
+                else:
+                    contracts.write_table(df, path, contract)
+                    contracts.read_table(path, contract)
+                best[kind] = min(best[kind], time.perf_counter() - t)
+    return {"plain_s": round(best["plain"], 3), "ours_s": round(best["ours"], 3),
+            "ratio": round(best["ours"] / best["plain"], 2)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--windows", type=int, default=200_000)
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--frames", type=int, default=5_000_000)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--interleaved", type=int, default=0, metavar="ROUNDS",
+                    help="Time ours against plain polars alternately, ROUNDS rounds.")
     a = ap.parse_args()
+    if a.interleaved:
+        print(json.dumps({
+            "windows": interleaved(windows_table(a.windows, a.steps), contracts.WINDOWS,
+                                   a.interleaved),
+            "frames": interleaved(frames_table(a.frames), contracts.FRAMES, a.interleaved)}))
+        return
     out = {"windows": time_round_trip(windows_table(a.windows, a.steps), contracts.WINDOWS,
                                       a.repeats),
            "frames": time_round_trip(frames_table(a.frames), contracts.FRAMES, a.repeats)}
