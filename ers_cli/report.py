@@ -6,7 +6,14 @@ from pathlib import Path
 
 import click
 
-from ers_cli.options import common_options, console, force_option, output_option, settings
+from ers_cli.options import (
+    accept_mismatch_option,
+    common_options,
+    console,
+    force_option,
+    output_option,
+    settings,
+)
 
 
 @click.command("report")
@@ -16,10 +23,12 @@ from ers_cli.options import common_options, console, force_option, output_option
               help="A second evaluate output (its folder or metrics.parquet), e.g. of the "
                    "paper's none/pooled sets: its table of each mode is shown beside the run's, "
                    "each labelled by its condition and directions.")
+@accept_mismatch_option
 @force_option
 @common_options("report", json_help="Print the report's files and headline verdicts as JSON.")
 @click.pass_context
-def command(ctx, run_dir, output, compare, force, config_path, seed, jobs, quiet, as_json):
+def command(ctx, run_dir, output, compare, accept_mismatch, force, config_path, seed, jobs,
+            quiet, as_json):
     """Write the paper-style report of a run folder (sets and metrics required).
 
     Sections whose inputs are missing (frames, windows, intent, membership) are skipped with a
@@ -41,7 +50,8 @@ def command(ctx, run_dir, output, compare, force, config_path, seed, jobs, quiet
         from pipelines.evaluate import beats_baseline
         from pipelines.report import build_report
 
-        index = build_report(run_dir, output, force=force, compare=compare)
+        index = build_report(run_dir, output, force=force, compare=compare,
+                             accept_mismatch=accept_mismatch)
         figures = sorted(p.name for p in (Path(output) / "figures").glob("*.png"))
         metrics = contracts.read_table(Path(run_dir) / "metrics" / "metrics.parquet",
                                        contracts.METRICS)

@@ -13,6 +13,7 @@ as one, is `pipelines.outputs`.
 from __future__ import annotations
 
 import glob as _glob
+import hashlib
 import io
 import math
 import os
@@ -484,30 +485,31 @@ def read_table(source: str | Path, contract: Contract, *, columns: list[str] | N
 def _read_one(src, label: str, contract: Contract, columns: list[str] | None) -> pl.DataFrame:
     """Read one Parquet file, verifying its page checksums (where the writer stored them).
 
-    A file whose bytes were just checked against its folder's manifest (SHA-256) is read by
-    polars directly, which is faster than the checksumming pyarrow reader."""
+    The checksums are checked by walking the pages (`parquet_pages`, one CRC32 pass), then
+    polars reads the file: together faster than pyarrow's checksumming reader. A file whose
+    bytes were just checked against its folder's manifest (SHA-256) is not walked again."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
+    from pipelines import parquet_pages
+
+    verified = False
     try:
-        if isinstance(src, Path) and outputs.verified(src):
-            try:
-                return _validated(pl.read_parquet(src, columns=columns), label, contract,
-                                  columns, ids=False)
-            except pl.exceptions.ColumnNotFoundError as exc:
-                raise InputError(f"missing column: {exc}", file=label) from None
-        pf = pq.ParquetFile(src, page_checksum_verification=True)
-        missing = [c for c in columns or () if c not in pf.schema_arrow.names]
-        if missing:
-            raise InputError(f"missing column: {missing[0]}", file=label, column=missing[0])
-        df = pl.from_arrow(pf.read(columns=columns))
+        # a file whose bytes its folder's manifest vouches for: no page walk, no id re-check
+        verified = isinstance(src, Path) and outputs.verified(src)
+        if not verified:
+            parquet_pages.verify(src.getvalue() if isinstance(src, io.BytesIO) else src)
+        try:
+            df = pl.read_parquet(src, columns=columns)
+        except pl.exceptions.ColumnNotFoundError as exc:
+            missing = str(exc).splitlines()[0] if str(exc) else "?"
+            raise InputError(f"missing column: {missing}", file=label) from None
     except (pa.ArrowException, pl.exceptions.PolarsError, OSError, ValueError) as exc:
         # damaged (a page checksum, the footer) or not Parquet at all
         text = str(exc).splitlines()[0][:200] if str(exc) else ""
         text = text.encode("ascii", "backslashreplace").decode("ascii")
         raise InputError(f"not a readable Parquet file ({type(exc).__name__}: {text})",
                          file=label, offset=_damage_offset(src)) from None
-    return _validated(df, label, contract, columns)
+    return _validated(df, label, contract, columns, ids=not verified)
 
 
 def _damage_offset(src) -> int:
@@ -629,10 +631,18 @@ def write_parquet(df: pl.DataFrame, sink, metadata: dict[str, str] | None = None
     checksums (the cost is in docs/benchmarks-safety.md)."""
     import pyarrow.parquet as pq
 
+    import pyarrow as pa
+
     table = df.to_arrow()
     if metadata:
         table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
-    pq.write_table(table, sink, compression="zstd", write_page_checksum=True)
+    # dictionary pages for text columns only (as polars does): a dictionary over float columns
+    # costs time and, for our tables, no space
+    text = [f.name for f in table.schema if pa.types.is_string(f.type)
+            or pa.types.is_large_string(f.type) or pa.types.is_string_view(f.type)
+            or pa.types.is_dictionary(f.type)]
+    pq.write_table(table, sink, compression="zstd", write_page_checksum=True,
+                   use_dictionary=text or False)
 
 
 def _file_mode() -> int:
@@ -643,6 +653,31 @@ def _file_mode() -> int:
 
 
 _FILE_MODE = _file_mode()
+
+
+class _Hashing(io.RawIOBase):
+    """A write-only file that hashes what passes through it (the manifest's SHA-256 without
+    reading the file back)."""
+
+    def __init__(self, fh):
+        self._fh = fh
+        self.sha256 = hashlib.sha256()
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, data) -> int:
+        self.sha256.update(data)
+        return self._fh.write(data)
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+    def flush(self) -> None:
+        self._fh.flush()
+
+    def close(self) -> None:  # the caller closes the real file after its fsync
+        super().close()
 
 
 def write_parts_atomic(parts, path: str | Path, contract: Contract,
@@ -662,6 +697,7 @@ def write_parts_atomic(parts, path: str | Path, contract: Contract,
     try:
         os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as fh:
+            sink = _Hashing(fh)
             writer = None
             try:
                 for part in parts:
@@ -671,7 +707,7 @@ def write_parts_atomic(parts, path: str | Path, contract: Contract,
                                                              **(metadata or {})})
                         strings = [f.name for f in schema if f.type in (pa.string(),
                                                                          pa.large_string())]
-                        writer = pq.ParquetWriter(fh, schema, compression="zstd",
+                        writer = pq.ParquetWriter(sink, schema, compression="zstd",
                                                   write_page_checksum=True,
                                                   use_dictionary=strings)
                     writer.write_table(table.cast(schema))
@@ -684,6 +720,7 @@ def write_parts_atomic(parts, path: str | Path, contract: Contract,
             fh.flush()
             outputs.fsync_file(fh)
         os.replace(tmp, path)
+        outputs.remember_digest(path, sink.sha256.hexdigest())
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -699,10 +736,12 @@ def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
     try:
         os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as fh:
-            write_parquet(df, fh, metadata)
+            sink = _Hashing(fh)
+            write_parquet(df, sink, metadata)
             fh.flush()
             outputs.fsync_file(fh)
         os.replace(tmp, path)
+        outputs.remember_digest(path, sink.sha256.hexdigest())
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -720,6 +759,7 @@ def write_bytes_atomic(data: bytes, path: str | Path) -> None:
             fh.flush()
             outputs.fsync_file(fh)
         os.replace(tmp, path)
+        outputs.remember_digest(path, hashlib.sha256(data).hexdigest())
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

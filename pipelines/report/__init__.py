@@ -39,11 +39,11 @@ class _Section:
 
 
 def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = False,
-                 compare: str | Path | None = None) -> Path:
+                 compare: str | Path | None = None, accept_mismatch: bool = False) -> Path:
     """Write the report of `run_dir` into `out_dir` (our files replaced as one, `outputs`);
-    return `index.html`. `force` writes beside foreign files and reports a mixed run.
-    `compare`, a second evaluate output (e.g. of the paper's none/pooled sets), puts its
-    table of each mode beside the run's."""
+    return `index.html`. `force` writes beside foreign files, `accept_mismatch` reports stage
+    folders that do not come from one chain of stages. `compare`, a second evaluate output
+    (e.g. of the paper's none/pooled sets), puts its table of each mode beside the run's."""
     conf = config.defaults().get("report", {})
     tube_alphas = [float(a) for a in conf.get("tube_alphas", [1.0, 0.8, 0.5, 0.2])]
     max_traj = int(conf.get("max_trajectories", 300))
@@ -52,7 +52,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = Fals
     tolerance = float(config.defaults().get("evaluate", {}).get("tolerance", 1e-6))
     out = Path(out_dir)
     with outputs.claim(out, "report", force=force) as target:
-        run = load_run(run_dir, force=force)
+        run = load_run(run_dir, accept_mismatch=accept_mismatch)
         if compare is not None:
             run.compare = load_compare(compare)
         with target.update() as staging:
