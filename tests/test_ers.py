@@ -260,6 +260,55 @@ def test_block_sums_never_exceed_the_tube(inst, per_comp, seed):
         assert B.size(kept) <= C.size(kept) + 1e-9 * max(1.0, C.size(kept))
 
 
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(larger_instances(), st.sampled_from([(1,), (1, 2), (2, 3, 5)]))
+def test_block_dual_never_exceeds_the_optimum_and_gives_real_sets(inst, levels):
+    """The dual on block sums (large instances' bound for K >= 0.45 N), every K, finished
+    or stopped by its deadline at once: below the optimum, cut sets are masks of C."""
+    import time
+
+    from pipelines.ers import _budget
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers.bounds import block_lagrangian
+
+    X, weights = inst
+    C = make_coords(X, 0.1, weights)
+    with _budget.active(_budget.Budget(30.0)):
+        for K, best in enumerate(_optimum_per_k(C), start=1):
+            slack = 1e-9 * max(1.0, best)
+            for deadline, incumbent in ((time.perf_counter() + 5.0, None),
+                                        (time.perf_counter() + 5.0, best * 1.3),
+                                        (time.perf_counter() - 1.0, best)):
+                bound, sets = block_lagrangian(C, K, deadline, incumbent=incumbent,
+                                               levels=levels)
+                assert bound <= best + slack
+                for s in sets:
+                    assert s.shape == (C.n,) and s.dtype == bool
+
+
+def test_large_instances_get_the_block_dual_within_their_time_limit(monkeypatch):
+    """Where the graph on every coordinate is too large for min cuts (here 2,500 windows at
+    alpha 0.7: 900k elements; the solver does this from BLOCK_DUAL_MIN_N windows, lowered
+    here to keep the test small), the dual on block sums bounds far above the separable
+    bound, inside the time limit."""
+    import time
+
+    from pipelines.ers import solve
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers.bounds import separable_bound
+
+    monkeypatch.setattr(solve, "BLOCK_DUAL_MIN_N", 0)
+    X = lane_keeping(2500, 50, seed=4)
+    K = n_keep(0.7, 2500)
+    sep = separable_bound(make_coords(X, 0.1, (1.0, 1.0)), K)
+    t0 = time.perf_counter()
+    t = fit_tube(X, 0.7, time_limit=2.0)
+    elapsed = time.perf_counter() - t0
+    _check_tube(X, t, K, 0.1, (1.0, 1.0))
+    assert elapsed <= 2.5
+    assert t.bound >= sep * 1.1
+
+
 @settings(max_examples=25, deadline=None)
 @given(larger_instances(), st.floats(0.0, 1.5))
 def test_branch_and_bound_cutoff_caps_a_valid_bound(inst, share):

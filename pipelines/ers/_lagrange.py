@@ -66,11 +66,12 @@ def graph_elements(n: int, K: int, d: int) -> int:
     return n + 6 * (n - K) * d
 
 
-def engine_fits(C: Coords, K: int, deadline: float | None) -> bool:
+def engine_fits(C: Coords, K: int, deadline: float | None,
+                limit: int = MAX_ELEMENTS) -> bool:
     """Whether building a cut engine and its first cut can end before `deadline` (in
-    `_budget.now()` units), on a graph of at most MAX_ELEMENTS."""
+    `_budget.now()` units), on a graph of at most `limit` elements."""
     elements = graph_elements(C.n, K, C.d)
-    if elements > MAX_ELEMENTS:
+    if elements > limit:
         return False
     if deadline is None:
         return True

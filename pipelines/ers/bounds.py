@@ -45,3 +45,83 @@ def lagrangian_bound(C: Coords, K: int, deadline: float | None = None) -> float:
         return float(dual(CutEngine(C, K), none, none, deadline=deadline)[0])
     except DeadlineReached as stop:
         return max(float(stop.bound), separable_bound(C, K))
+
+
+# Blocks of steps per component for `block_lagrangian`, tried in turn while time remains;
+# more blocks bound tighter and cost more (graph n + 12 k blocks elements). On
+# `lane_keeping(1000, 50)` the dual on 5 blocks per component was within 0.3-0.8% of the
+# dual on the 100 coordinates, on 10 within 0.05-0.2%.
+BLOCK_DUAL_LEVELS = (1, 2, 3, 5, 10)
+# the first level is the finest whose graph has at most this many elements (coarser ones
+# only where none has): at N=20,000 and alpha 0.5 the 2-block dual cost 2-3 s of a 12 s solve
+# and was then superseded; at N=100,000 only the 1-block graph is small
+BLOCK_DUAL_START_ELEMENTS = 400_000
+# No graph above this is built for it (min cuts cannot be interrupted): at N=20,000 and
+# alpha 0.5 the dual on 3 blocks per component (380k elements) took 2.8 s, on 5 (620k) 5.3 s
+BLOCK_DUAL_MAX_ELEMENTS = 2_500_000
+FRESH_CUT_MARGIN = 3.0  # times the foreseen first cut of a level that must fit before it
+
+
+def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | None = None,
+                     levels=BLOCK_DUAL_LEVELS, max_elements: int = BLOCK_DUAL_MAX_ELEMENTS):
+    """(bound, sets): the Lagrangian (LP) bound of the rank formulation on block sums of
+    steps, for many trajectories, where the graph on every coordinate is far too large.
+
+    A block sum's range never exceeds the sum of its coordinates' ranges, so every set is no
+    larger on block sums and a bound there bounds the original (`_boxes._block_coords`). The
+    levels of `levels` are tried coarse to fine, each started at the last one's multiplier,
+    while FRESH_CUT_MARGIN times the foreseen build and first cut end before `deadline` (a
+    `_budget.now()` value), the first one at the multiplier an `incumbent` size suggests;
+    a dual stopped by the deadline still gives a valid bound. `sets` are the cut sets either
+    side of the last finished dual's multiplier (kept masks of about K trajectories, good
+    starts for peeling). At N=20,000 (lane keeping, alpha 0.5-0.9) its bound left gaps of
+    0.9-2.5% where the box search had left 0.6-15%.
+    """
+    from pipelines.ers import _budget
+    from pipelines.ers._boxes import _block_coords
+    from pipelines.ers._coords import SORT_COST, SORT_SECONDS
+    from pipelines.ers._lagrange import (BUILD_RATE, CutEngine, DeadlineReached, dual,
+                                         engine_fits, first_cut_seconds, graph_elements)
+
+    best, sets, lam = -np.inf, [], None
+    if K >= C.n or C.d == 0 or K <= 1:
+        return best, sets
+    if incumbent is not None and np.isfinite(incumbent):
+        # what each rejection saves on average: the dual's natural scale (as at the branch
+        # and bound's root); from lam = 0 the first level spent 4 cuts climbing
+        lam = max((C.size(np.ones(C.n, bool)) - incumbent) / (C.n - K), 1e-9)
+    budget = _budget.current()
+    none = np.zeros(C.n, bool)
+    small = [p for p in levels if graph_elements(C.n, K, min(2 * p, C.d)) <=
+             BLOCK_DUAL_START_ELEMENTS]
+    if small:
+        levels = [p for p in levels if p >= small[-1]]
+    for per_comp in levels:
+        if per_comp != levels[0] and 2 * per_comp >= C.d:
+            break  # (the last level was the coordinates themselves)
+        cols = 2 * per_comp
+        if not budget.fits(deadline, SORT_SECONDS * C.n * (cols + C.d),
+                           SORT_COST * C.n * cols / _budget.ELEMENTS_PER_UNIT):
+            break
+        _budget.charge_elements(2 * C.n * C.d)
+        B = _block_coords(C, per_comp)
+        if B.d == 0 or not engine_fits(B, K, deadline, limit=max_elements):
+            break
+        elements = graph_elements(B.n, K, B.d)
+        # a fresh graph's first cut varied up to twice its foresight (620k elements: 2.96 s
+        # foreseen 1.5 s), and ran a solve 1.75 s past its limit
+        if not budget.fits(deadline, FRESH_CUT_MARGIN * elements * BUILD_RATE
+                           + FRESH_CUT_MARGIN * first_cut_seconds(elements),
+                           FRESH_CUT_MARGIN * _budget.cut_units(2 * elements)):
+            break
+        try:
+            b, lam, s_lo, s_hi = dual(CutEngine(B, K), none, none, lam_hint=lam,
+                                      deadline=deadline)
+        except DeadlineReached as stop:
+            best = max(best, float(stop.bound))
+            break
+        if np.isfinite(b):
+            best = max(best, float(b))
+            sets = [s_hi, s_lo]
+        budget.report(bound=best)
+    return best, sets

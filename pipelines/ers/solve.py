@@ -17,9 +17,10 @@ from pipelines.ers import _budget
 from pipelines.ers._bnb import branch_and_bound, neighbourhood_search
 from pipelines.ers._boxes import BoxSearch
 from pipelines.ers._coords import SORT_COST, Coords, make_coords
-from pipelines.ers.bounds import lagrangian_bound, separable_bound
+from pipelines.ers._lagrange import MAX_ELEMENTS, graph_elements
+from pipelines.ers.bounds import block_lagrangian, lagrangian_bound, separable_bound
 from pipelines.ers.exact import solve_rank_milp
-from pipelines.ers.heuristics import multi_start, peel, swap_search
+from pipelines.ers.heuristics import grow, multi_start, peel, swap_search
 from pipelines.ers.problem import Tube, check_trajectories, n_keep, relative_gap, tube_of, tube_size
 
 METHODS = ("exact", "greedy", "nested", "paper-milp", "leave-k-out")
@@ -30,6 +31,11 @@ PROBE_SHARE = 0.25
 PREV_FIRST_FROM = 4000  # from this many trajectories a grid's warm-up peels the last set first
 LNS_BELOW = 0.5  # kept fractions up to this get a neighbourhood search after the warm-up
 LNS_SHARE = 0.25  # of the time limit, at most, for it
+BLOCK_DUAL_FROM = 0.45  # kept fractions from which large instances get the block-sum dual
+# ... from this many trajectories: below, the box search did better in short solves (2,500
+# windows, alpha 0.7, 3 s: 8.1% against 7-11%, one cut of 1.2 s on a 92k-element graph)
+BLOCK_DUAL_MIN_N = 8000
+SETS_SHARE = 0.1  # of the time limit, at most, to turn its cut sets into kept sets
 NESTED_BOUND_SHARE = 0.25  # of the time limit, for the unrestricted bound of a nested set
 
 
@@ -154,6 +160,28 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         return kept, bound, "optimal", 0
     if method == "greedy":
         return kept, bound, "heuristic", 0
+    if engine == "bnb" and allowed is None and K >= BLOCK_DUAL_FROM * n \
+            and n >= BLOCK_DUAL_MIN_N and graph_elements(n, K, C.d) > MAX_ELEMENTS:
+        # too many trajectories for min cuts on every coordinate (the branch and bound's
+        # graph): the same dual on block sums of steps, whose graph is a few times smaller
+        # and whose bound, at N=20,000, alpha 0.5-0.9, beat the box search's 2-6 times over
+        b, sets = block_lagrangian(C, K, deadline, incumbent=obj)
+        bound = max(bound, b)
+        # the cut sets hold about K trajectories: peeled or grown to K and polished, within
+        # a share of the limit (on 100k trajectories a swap search takes what it is given)
+        stop = min(deadline, now() + SETS_SHARE * time_limit)
+        for s in sets:
+            if not s.any():
+                continue
+            cand = peel(C, K, s, deadline=stop) if s.sum() >= K else \
+                grow(C, K, s, deadline=stop)
+            cand = swap_search(C, cand, deadline=stop)
+            val = C.size(cand)
+            if val < obj - 1e-12:
+                kept, obj = cand, val
+        budget.report(bound=bound, incumbent=obj)
+        if relative_gap(obj, bound) <= mip_gap:
+            return kept, bound, "optimal", 0
     box = None
     nodes = 0
     left = deadline - now()
