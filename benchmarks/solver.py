@@ -8,9 +8,9 @@ Instances: lane-keeping-like (smooth curves of 50 steps, correlated noise, a few
 heavy-tailed (Student-t spreads) and, for `lanechange`, the simulator's lane-change windows
 (`ers simulate` -> `ingest` -> `segment`, generated into a temporary folder); `timelimit` runs
 the bundled sample's lane-keeping training windows at a short limit; `scale` the grid at
-20k-100k trajectories (overruns, gaps, peak RSS, a work limit run twice, the previous code
-beside it with `--previous PATH`). One process, one solve at
-a time: the machine is shared.
+20k-100k trajectories (overruns, gaps, peak RSS, a work limit run twice, and with
+`--previous PATH` the previous code's grid on the same instance, run at the same time).
+Otherwise one process, one solve at a time: the machine is shared.
 """
 
 from __future__ import annotations
@@ -183,37 +183,72 @@ def _peak_rss_mb() -> float:
 PREVIOUS = """
 import sys, time, json
 sys.path.insert(0, {root!r})
-from pipelines.ers import fit_tube
-from pipelines.ers.instances import lane_keeping
-X = lane_keeping({n}, 50, seed=21)
-t0 = time.perf_counter()
-t = fit_tube(X, {alpha}, time_limit={limit})
-print(json.dumps(dict(objective=t.objective, bound=t.bound, gap=t.gap, status=t.status,
-                      seconds=time.perf_counter() - t0, nodes=t.nodes)))
+from pipelines.ers import fit_grid
+from pipelines.ers.instances import heavy_tailed, lane_keeping
+X = {make}({n}, 50, seed=21)
+tubes = fit_grid(X, {grid!r}, time_limit={limit})
+print(json.dumps([dict(objective=t.objective, bound=t.bound, gap=t.gap, status=t.status,
+                       seconds=t.seconds) for t in tubes]))
 """
+
+
+def _previous(args, make: str, n: int, limit: float):
+    """The previous code's whole grid on the same instance, started in a process of its own
+    so that it runs beside the current code, under the same load."""
+    import subprocess
+
+    if not args.previous:
+        return None
+    code = PREVIOUS.format(root=args.previous, make=make, n=n, grid=GRID, limit=limit)
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _previous_rows(proc) -> list[dict] | None:
+    import json
+
+    if proc is None:
+        return None
+    out, err = proc.communicate(timeout=7200)
+    if proc.returncode != 0:
+        print(f"scale: previous code failed: {err[-500:]}", file=sys.stderr)
+        return None
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def scale(args):
     """The grid at 20k-100k trajectories: time limits held (worst overrun), gaps, peak RSS;
-    two runs under one work limit compared; the previous code beside it where feasible."""
-    import json
-    import subprocess
-
+    two runs under one work limit compared; with `--previous`, the previous code's grid on
+    the same instance at the same time (`prev_gap`, and `gap_ratio` = gap / prev_gap)."""
     limits = dict(zip(args.scale_sizes, args.scale_time_limits))
     for n in args.scale_sizes:
         kinds = (("lane-keeping", lane_keeping), ("heavy-tailed", heavy_tailed))
         for name, make in kinds[: 2 if n <= args.heavy_up_to else 1]:
-            X = make(n, 50, seed=21)
             limit = limits[n]
+            prev = _previous(args, make.__name__, n, limit)
+            X = make(n, 50, seed=21)
             t0 = time.perf_counter()
             tubes = fit_grid(X, GRID, time_limit=limit)
             total = time.perf_counter() - t0
-            for a, t in zip(GRID, tubes):
-                _row("scale", name, n, a, "exact", t, limit=limit, overrun=t.seconds - limit)
+            old = _previous_rows(prev)
+            for j, (a, t) in enumerate(zip(GRID, tubes)):
+                extra = {}
+                if old is not None:
+                    o = old[j]
+                    extra = dict(prev_objective=o["objective"], prev_bound=o["bound"],
+                                 prev_gap=o["gap"], prev_overrun=o["seconds"] - limit,
+                                 gap_ratio=t.gap / o["gap"] if o["gap"] > 0 else None)
+                _row("scale", name, n, a, "exact", t, limit=limit, overrun=t.seconds - limit,
+                     **extra)
+            extra = {}
+            if old is not None:
+                extra = dict(prev_gap=max(o["gap"] for o in old),
+                             prev_overrun=max(o["seconds"] for o in old) - limit)
             _row("scale", name, n, float("nan"), "exact (whole grid)", None, seconds=total,
                  gap=max(t.gap for t in tubes), limit=limit,
                  overrun=max(t.seconds for t in tubes) - limit, rss_mb=_peak_rss_mb(),
-                 status=f"{sum(t.status == 'optimal' for t in tubes)}/{len(tubes)} optimal")
+                 status=f"{sum(t.status == 'optimal' for t in tubes)}/{len(tubes)} optimal",
+                 **extra)
             del X, tubes
     n = args.scale_sizes[0]
     X = lane_keeping(n, 50, seed=21)
@@ -224,17 +259,6 @@ def scale(args):
                     and t.status == u.status)
         _row("scale", "lane-keeping", n, a, f"exact, work limit {args.scale_work_limit:g}", t,
              agrees=same, other_seconds=u.seconds)
-    if args.previous:
-        for a in (0.9, 0.5):
-            code = PREVIOUS.format(root=args.previous, n=n, alpha=a, limit=limits[n])
-            out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                                 timeout=3600)
-            if out.returncode != 0:
-                print(f"scale: previous code failed: {out.stderr[-500:]}", file=sys.stderr)
-                continue
-            r = json.loads(out.stdout.strip().splitlines()[-1])
-            _row("scale", "lane-keeping", n, a, "previous code", None, **r, limit=limits[n],
-                 overrun=r["seconds"] - limits[n])
 
 
 def _fmt(v, key):
@@ -242,8 +266,12 @@ def _fmt(v, key):
         return ""
     if key == "gap":
         return f"{v:.1e}"
-    if key in ("seconds", "overrun", "other_seconds"):
-        return f"{v:+.2f}" if key == "overrun" else f"{v:.2f}"
+    if key in ("prev_gap",):
+        return f"{v:.1e}"
+    if key == "gap_ratio":
+        return f"{v:.2f}"
+    if key in ("seconds", "overrun", "other_seconds", "prev_overrun"):
+        return f"{v:+.2f}" if key.endswith("overrun") else f"{v:.2f}"
     if key == "rss_mb":
         return f"{v:.0f}"
     if key == "speedup":
@@ -258,6 +286,8 @@ def write_doc(path: Path, argv: list[str]) -> None:
             "status", "seconds", "nodes", "speedup", "agrees", "limit", "overrun"]
     if any("rss_mb" in r or "other_seconds" in r for r in ROWS):
         cols += ["other_seconds", "rss_mb"]
+    if any("prev_gap" in r for r in ROWS):
+        cols += ["prev_objective", "prev_bound", "prev_gap", "gap_ratio", "prev_overrun"]
     lines = [
         "# ERS solver benchmarks",
         "",
@@ -322,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--heavy-up-to", type=int, default=20000,
                    help="heavy-tailed instances too up to this N")
     p.add_argument("--previous", default=None,
-                   help="a checkout of the previous code, run beside at the first size")
+                   help="a checkout of the previous code: its scale grids run beside")
     p.add_argument("--quick", action="store_true", help="fewer k values and methods")
     p.add_argument("--doc", default=str(ROOT / "docs" / "benchmarks-solver.md"))
     args = p.parse_args(argv)

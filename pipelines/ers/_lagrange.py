@@ -200,7 +200,7 @@ class DeadlineReached(Exception):
 
 def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
          lam_hint: float | None = None, enough: float = np.inf, max_iter: int = 60,
-         deadline: float | None = None):
+         deadline: float | None = None, hint_step: float = 2.0):
     """Maximise L over lam under the fixings.
 
     Returns (bound, lam, S_below, S_above): the nested cut sets either side of the optimal
@@ -208,7 +208,10 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
     The search stops as soon as a bound reaches `enough` (the node can be pruned). No cut
     starts that, at the pace of the last one, would end past `deadline` (a
     `_budget.now()` value): `DeadlineReached` then carries the best L(lam) found, which
-    weak duality makes a valid lower bound.
+    weak duality makes a valid lower bound. From `lam_hint` the first step is by the factor
+    `hint_step` (down or up): a hint known to be close wants a small one, since a cut's
+    time follows how far its set moves (on 100k trajectories, a halved multiplier moved the
+    set from 90,184 to 80,467 members and the cut took 16 s after one of 3 s).
     """
     K = engine.K
     seen = [-np.inf]
@@ -237,7 +240,7 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
         else:
             lo = (lam_hint, s, ns, fs)
     if lo is None:
-        lam = 0.0 if hi is None else hi[0] * 0.5
+        lam = 0.0 if hi is None else hi[0] / hint_step
         prev = None
         while True:
             v, s, ns, fs = at(lam)
@@ -249,7 +252,7 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
             return fs, lam, s, s
         lo = (lam, s, ns, fs)
     if hi is None:
-        lam = max(lo[0] * 2.0, 1e-3)
+        lam = max(lo[0] * (2.0 if lam_hint is None or lo[0] != lam_hint else hint_step), 1e-3)
         prev = None
         while True:
             v, s, ns, fs = at(lam)

@@ -8,6 +8,8 @@ alpha are in `_boxes.py` (a search, not a formula).
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from pipelines.ers._coords import Coords
@@ -60,6 +62,8 @@ BLOCK_DUAL_START_ELEMENTS = 400_000
 # alpha 0.5 the dual on 3 blocks per component (380k elements) took 2.8 s, on 5 (620k) 5.3 s
 BLOCK_DUAL_MAX_ELEMENTS = 2_500_000
 FRESH_CUT_MARGIN = 3.0  # times the foreseen first cut of a level that must fit before it
+HINT_STEP = 1.1  # first step from the last level's multiplier (close: a small one)
+LEVEL_GROWTH = 2.0  # a level's dual is foreseen at this times the last one's, per 1.5 power
 
 
 def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | None = None,
@@ -92,6 +96,7 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
         lam = max((C.size(np.ones(C.n, bool)) - incumbent) / (C.n - K), 1e-9)
     budget = _budget.current()
     none = np.zeros(C.n, bool)
+    last = None  # (seconds, work units, graph elements) of the last level's dual
     small = [p for p in levels if graph_elements(C.n, K, min(2 * p, C.d)) <=
              BLOCK_DUAL_START_ELEMENTS]
     if small:
@@ -114,12 +119,23 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
                            + FRESH_CUT_MARGIN * first_cut_seconds(elements),
                            FRESH_CUT_MARGIN * _budget.cut_units(2 * elements)):
             break
+        if last is not None:
+            # the whole dual, foreseen from the last level's: cut times grew faster than the
+            # graphs (N=100,000, alpha 0.9: 340k, 460k, 700k, 1.3M elements, 2.0, 1.5, 3.9 s,
+            # then 10 s for one cut), and under load a level ran a solve 23 s past its limit
+            spent, spent_units, was = last
+            grow = LEVEL_GROWTH * (elements / was) ** 1.5
+            if not budget.fits(deadline, grow * spent, grow * spent_units):
+                break
+        t_level, u_level = time.perf_counter(), budget.work
         try:
             b, lam, s_lo, s_hi = dual(CutEngine(B, K), none, none, lam_hint=lam,
-                                      deadline=deadline)
+                                      deadline=deadline,
+                                      hint_step=HINT_STEP if last is not None else 2.0)
         except DeadlineReached as stop:
             best = max(best, float(stop.bound))
             break
+        last = (time.perf_counter() - t_level, budget.work - u_level, elements)
         if np.isfinite(b):
             best = max(best, float(b))
             sets = [s_hi, s_lo]
