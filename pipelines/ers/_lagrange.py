@@ -83,8 +83,13 @@ def engine_fits(C: Coords, K: int, deadline: float | None,
 class CutEngine:
     """Min cuts of one rank model under changing multiplier and fixings."""
 
-    def __init__(self, C: Coords, K: int, model: RankModel | None = None):
+    def __init__(self, C: Coords, K: int, model: RankModel | None = None,
+                 reuse: bool = True):
+        """`reuse=False`: every cut on a fresh graph. Reusing the search trees is several
+        times faster while the multiplier moves little, but after large moves one cut on
+        `heavy_tailed(20000, 50)` block sums (260k elements, fresh cuts 1 s) took 174 s."""
         started = time.perf_counter()
+        self.reuse = reuse
         m = model if model is not None else build(C, K, window_rows=False)
         self.C, self.K, self.model = C, K, m
         self.n = n = C.n
@@ -131,6 +136,8 @@ class CutEngine:
             ) -> tuple[float, np.ndarray]:
         """(min over closed sets of offset + cost - lam |S|, the minimal minimiser's kept mask)."""
         started = time.perf_counter()
+        if not self.reuse and not self.fresh:
+            self._reset()
         n = self.n
         want = np.full(n, float(lam))
         want[forced | self.always] = self.big

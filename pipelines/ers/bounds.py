@@ -67,7 +67,8 @@ LEVEL_GROWTH = 2.0  # a level's dual is foreseen at this times the last one's, p
 
 
 def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | None = None,
-                     levels=BLOCK_DUAL_LEVELS, max_elements: int = BLOCK_DUAL_MAX_ELEMENTS):
+                     levels=BLOCK_DUAL_LEVELS, max_elements: int = BLOCK_DUAL_MAX_ELEMENTS,
+                     hints: dict | None = None):
     """(bound, sets): the Lagrangian (LP) bound of the rank formulation on block sums of
     steps, for many trajectories, where the graph on every coordinate is far too large.
 
@@ -76,9 +77,13 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
     levels of `levels` are tried coarse to fine, each started at the last one's multiplier,
     while FRESH_CUT_MARGIN times the foreseen build and first cut end before `deadline` (a
     `_budget.now()` value), the first one at the multiplier an `incumbent` size suggests;
-    a dual stopped by the deadline still gives a valid bound. `sets` are the cut sets either
+    a dual stopped by the deadline still gives a valid bound. Every cut is on a fresh graph:
+    its time is then foreseeable from the first one's (reused search trees made one cut
+    174 s where fresh ones took 1 s). `sets` are the cut sets either
     side of the last finished dual's multiplier (kept masks of about K trajectories, good
-    starts for peeling). At N=20,000 (lane keeping, alpha 0.5-0.9) its bound left gaps of
+    starts for peeling). `hints` maps a level to a multiplier found at a neighbouring K (the
+    last alpha of a grid): the level starts there, by small steps, and records its own.
+    At N=20,000 (lane keeping, alpha 0.5-0.9) its bound left gaps of
     0.9-2.5% where the box search had left 0.6-15%.
     """
     from pipelines.ers import _budget
@@ -128,14 +133,19 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
             if not budget.fits(deadline, grow * spent, grow * spent_units):
                 break
         t_level, u_level = time.perf_counter(), budget.work
+        close = last is not None
+        if hints is not None and hints.get(per_comp):
+            lam, close = hints[per_comp], True
         try:
-            b, lam, s_lo, s_hi = dual(CutEngine(B, K), none, none, lam_hint=lam,
+            b, lam, s_lo, s_hi = dual(CutEngine(B, K, reuse=False), none, none, lam_hint=lam,
                                       deadline=deadline,
-                                      hint_step=HINT_STEP if last is not None else 2.0)
+                                      hint_step=HINT_STEP if close else 2.0)
         except DeadlineReached as stop:
             best = max(best, float(stop.bound))
             break
         last = (time.perf_counter() - t_level, budget.work - u_level, elements)
+        if hints is not None and np.isfinite(b) and lam > 0:
+            hints[per_comp] = float(lam)
         if np.isfinite(b):
             best = max(best, float(b))
             sets = [s_hi, s_lo]

@@ -75,26 +75,28 @@ def _check_weights(weights) -> tuple[float, float]:
 
 def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: float,
                mip_gap: float, seed: int, allowed: np.ndarray | None = None,
-               engine: str = "bnb", budget: _budget.Budget | None = None
-               ) -> tuple[np.ndarray, float, str, int]:
+               engine: str = "bnb", budget: _budget.Budget | None = None,
+               hints: dict | None = None) -> tuple[np.ndarray, float, str, int]:
     """(kept, bound, status, nodes) on prepared coordinates; `starts` are masks to peel from.
 
     `budget` (default: `time_limit` seconds from now) is what the solve may spend; every share
-    below is one of its limit, in its units (seconds, or work units).
+    below is one of its limit, in its units (seconds, or work units). `hints` carries the
+    block dual's multipliers from one alpha of a grid to the next (`block_lagrangian`).
     """
     if budget is None:
         budget = _budget.Budget(time_limit)
     with _budget.active(budget):
         kept, bound, status, nodes = _solve_budgeted(C, K, starts, method=method,
                                                      mip_gap=mip_gap, seed=seed,
-                                                     allowed=allowed, engine=engine)
+                                                     allowed=allowed, engine=engine,
+                                                     hints=hints)
     if status == "time_limit":
         status = "work_limit" if budget.stopped_by == "work_limit" else "time_limit"
     return kept, bound, status, nodes
 
 
 def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: float, seed: int,
-                    allowed: np.ndarray | None, engine: str
+                    allowed: np.ndarray | None, engine: str, hints: dict | None = None
                     ) -> tuple[np.ndarray, float, str, int]:
     budget = _budget.current()
     time_limit = budget.limit
@@ -165,7 +167,7 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         # too many trajectories for min cuts on every coordinate (the branch and bound's
         # graph): the same dual on block sums of steps, whose graph is a few times smaller
         # and whose bound, at N=20,000, alpha 0.5-0.9, beat the box search's 2-6 times over
-        b, sets = block_lagrangian(C, K, deadline, incumbent=obj)
+        b, sets = block_lagrangian(C, K, deadline, incumbent=obj, hints=hints)
         bound = max(bound, b)
         # the cut sets hold about K trajectories: peeled or grown to K and polished, within
         # a share of the limit (on 100k trajectories a swap search takes what it is given)
@@ -336,6 +338,7 @@ def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "e
             raise UsageError(f"warm_start must be a boolean mask of length {n}")
     prev: np.ndarray | None = None
     bounds: dict[int, float] = {}
+    hints: dict = {}  # the block dual's multipliers, per level, from the last alpha
     for done, i in enumerate(order):
         budget = first if done == 0 else _budget.Budget(
             time_limit, work_limit, f"alpha {alphas[i]:g} (N={n})", on_bound,
@@ -346,7 +349,8 @@ def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "e
         starts = [prev] + ([start_mask] if start_mask is not None else [])
         kept, bound, status, nodes = _solve_one(
             C, K, starts, method="greedy" if method == "greedy" else "exact",
-            time_limit=time_limit, mip_gap=mip_gap, seed=seed, allowed=allowed, budget=budget)
+            time_limit=time_limit, mip_gap=mip_gap, seed=seed, allowed=allowed, budget=budget,
+            hints=hints)
         if nested:
             # the restricted optimum proves nothing about the unrestricted problem
             with _budget.active(budget):
