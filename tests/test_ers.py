@@ -273,17 +273,42 @@ def test_block_dual_never_exceeds_the_optimum_and_gives_real_sets(inst, levels):
 
     X, weights = inst
     C = make_coords(X, 0.1, weights)
+    hints: dict = {}  # multipliers carried from K to K - 1, as along a grid
     with _budget.active(_budget.Budget(30.0)):
-        for K, best in enumerate(_optimum_per_k(C), start=1):
+        for K, best in reversed(list(enumerate(_optimum_per_k(C), start=1))):
             slack = 1e-9 * max(1.0, best)
-            for deadline, incumbent in ((time.perf_counter() + 5.0, None),
-                                        (time.perf_counter() + 5.0, best * 1.3),
-                                        (time.perf_counter() - 1.0, best)):
+            for deadline, incumbent, carried in ((time.perf_counter() + 5.0, None, None),
+                                                 (time.perf_counter() + 5.0, best * 1.3, hints),
+                                                 (time.perf_counter() - 1.0, best, hints)):
                 bound, sets = block_lagrangian(C, K, deadline, incumbent=incumbent,
-                                               levels=levels)
+                                               levels=levels, hints=carried)
                 assert bound <= best + slack
                 for s in sets:
                     assert s.shape == (C.n,) and s.dtype == bool
+
+
+@settings(max_examples=25, deadline=None)
+@given(larger_instances(), st.lists(st.floats(0.0, 5.0), min_size=1, max_size=6))
+def test_fresh_and_reused_cuts_agree(inst, lams):
+    """The block dual cuts on fresh graphs, the branch and bound on reused search trees:
+    both are exact min cuts, so every multiplier gives the same value and the same minimal
+    set whichever way it was cut."""
+    from pipelines.ers import _budget
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers._lagrange import CutEngine
+
+    X, weights = inst
+    C = make_coords(X, 0.1, weights)
+    if C.d == 0:
+        return
+    none = np.zeros(C.n, bool)
+    with _budget.active(_budget.Budget(30.0)):
+        for K in range(1, C.n):
+            fresh, reused = CutEngine(C, K, reuse=False), CutEngine(C, K)
+            for lam in lams:
+                (v1, s1), (v2, s2) = fresh.cut(lam, none, none), reused.cut(lam, none, none)
+                assert v1 == pytest.approx(v2, rel=1e-9, abs=1e-9)
+                assert np.array_equal(s1, s2)
 
 
 def test_large_instances_get_the_block_dual_within_their_time_limit(monkeypatch):
