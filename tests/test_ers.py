@@ -311,13 +311,11 @@ def test_fresh_and_reused_cuts_agree(inst, lams):
                 assert np.array_equal(s1, s2)
 
 
-def test_large_instances_get_the_block_dual_within_their_time_limit(monkeypatch):
+def test_large_instances_get_the_block_dual(monkeypatch):
     """Where the graph on every coordinate is too large for min cuts (here 2,500 windows at
     alpha 0.7: 900k elements; the solver does this from BLOCK_DUAL_MIN_N windows, lowered
     here to keep the test small), the dual on block sums bounds far above the separable
-    bound, inside the time limit."""
-    import time
-
+    bound. A work limit, not seconds: the same steps on any load."""
     from pipelines.ers import solve
     from pipelines.ers._coords import make_coords
     from pipelines.ers.bounds import separable_bound
@@ -326,11 +324,9 @@ def test_large_instances_get_the_block_dual_within_their_time_limit(monkeypatch)
     X = lane_keeping(2500, 50, seed=4)
     K = n_keep(0.7, 2500)
     sep = separable_bound(make_coords(X, 0.1, (1.0, 1.0)), K)
-    t0 = time.perf_counter()
-    t = fit_tube(X, 0.7, time_limit=2.0)
-    elapsed = time.perf_counter() - t0
+    t = fit_tube(X, 0.7, work_limit=300.0, time_limit=120.0)
     _check_tube(X, t, K, 0.1, (1.0, 1.0))
-    assert elapsed <= 2.5
+    assert t.status == "work_limit"
     assert t.bound >= sep * 1.1
 
 

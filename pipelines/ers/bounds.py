@@ -63,6 +63,8 @@ BLOCK_DUAL_START_ELEMENTS = 400_000
 BLOCK_DUAL_MAX_ELEMENTS = 2_500_000
 FRESH_CUT_MARGIN = 3.0  # times the foreseen first cut of a level that must fit before it
 HINT_STEP = 1.1  # first step from the last level's multiplier (close: a small one)
+DUAL_CUTS = 12  # cuts a dual is foreseen to take (8-15 measured) when choosing the first level
+START_SHARE = 0.4  # of the time left, at most, for the first level's foreseen dual
 LEVEL_GROWTH = 2.0  # a level's dual is foreseen at this times the last one's, per 1.5 power
 
 
@@ -102,10 +104,21 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
     budget = _budget.current()
     none = np.zeros(C.n, bool)
     last = None  # (seconds, work units, graph elements) of the last level's dual
-    small = [p for p in levels if graph_elements(C.n, K, min(2 * p, C.d)) <=
-             BLOCK_DUAL_START_ELEMENTS]
-    if small:
-        levels = [p for p in levels if p >= small[-1]]
+    # the first level: the finest whose graph is small and whose whole dual, foreseen at
+    # DUAL_CUTS first cuts, takes at most START_SHARE of the time left (the cut rates seen
+    # lately, hence the load, decide: at load 13-15 the 260k-element level of
+    # heavy_tailed(20000, 50) at alpha 0.9 did not finish in 12 s, and left the box search
+    # no time), else the coarsest
+    left = deadline - budget.now()
+
+    def quick(p):
+        el = graph_elements(C.n, K, min(2 * p, C.d))
+        return el <= BLOCK_DUAL_START_ELEMENTS and (
+            _budget.cut_units(DUAL_CUTS * el) <= START_SHARE * left if budget.by_work else
+            DUAL_CUTS * first_cut_seconds(el) <= START_SHARE * left)
+
+    small = [p for p in levels if quick(p)]
+    levels = [p for p in levels if p >= (small[-1] if small else levels[0])]
     for per_comp in levels:
         if per_comp != levels[0] and 2 * per_comp >= C.d:
             break  # (the last level was the coordinates themselves)

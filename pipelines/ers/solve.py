@@ -134,11 +134,17 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
     within = None  # the set peeled from `ceiling`, the previous alpha's set: never larger
     # on many trajectories peeling everything costs seconds: the previous alpha's set first
     order = [*starts, pool] if ceiling is not None and n >= PREV_FIRST_FROM else [pool, *starts]
+    # too many trajectories for min cuts on every coordinate (the branch and bound's graph):
+    # the same dual on block sums of steps, whose graph is a few times smaller
+    block_dual = method != "greedy" and engine == "bnb" and allowed is None \
+        and K >= BLOCK_DUAL_FROM * n and n >= BLOCK_DUAL_MIN_N \
+        and graph_elements(n, K, C.d) > MAX_ELEMENTS
     for start in order:
         if start is None or start.sum() < K or (start & ~pool).any():
             continue
-        if kept is not None and now() > warm and start is not ceiling:
-            break
+        if kept is not None and start is not ceiling and (
+                now() > warm or (block_dual and start is pool)):
+            break  # (where the block dual runs, its cut sets are better than a full peel)
         cand = swap_search(C, peel(C, K, start, deadline=warm), allowed=allowed, deadline=warm)
         val = C.size(cand)
         if start is ceiling:
@@ -146,7 +152,8 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         if val < obj - 1e-12:
             kept, obj = cand, val
         budget.report(incumbent=obj)
-    if method != "greedy" and K <= MULTI_START_BELOW * n:
+    if method != "greedy" and K <= MULTI_START_BELOW * n and not block_dual:
+        # (where the block dual runs, its cut sets are the better starts)
         kept = multi_start(C, K, starts=8, allowed=allowed, incumbent=kept, deadline=warm)
         obj = C.size(kept)
     if method != "greedy" and allowed is None and K <= LNS_BELOW * n:
@@ -162,11 +169,8 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         return kept, bound, "optimal", 0
     if method == "greedy":
         return kept, bound, "heuristic", 0
-    if engine == "bnb" and allowed is None and K >= BLOCK_DUAL_FROM * n \
-            and n >= BLOCK_DUAL_MIN_N and graph_elements(n, K, C.d) > MAX_ELEMENTS:
-        # too many trajectories for min cuts on every coordinate (the branch and bound's
-        # graph): the same dual on block sums of steps, whose graph is a few times smaller
-        # and whose bound, at N=20,000, alpha 0.5-0.9, beat the box search's 2-6 times over
+    if block_dual:
+        # at N=20,000, alpha 0.5-0.9, its bound beat the box search's 2-6 times over
         b, sets = block_lagrangian(C, K, deadline, incumbent=obj, hints=hints)
         bound = max(bound, b)
         # the cut sets hold about K trajectories: peeled or grown to K and polished, within
