@@ -207,7 +207,8 @@ class DeadlineReached(Exception):
 
 def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
          lam_hint: float | None = None, enough: float = np.inf, max_iter: int = 60,
-         deadline: float | None = None, hint_step: float = 2.0):
+         deadline: float | None = None, hint_step: float = 2.0,
+         reuse_within: float | None = None):
     """Maximise L over lam under the fixings.
 
     Returns (bound, lam, S_below, S_above): the nested cut sets either side of the optimal
@@ -219,6 +220,11 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
     `hint_step` (down or up): a hint known to be close wants a small one, since a cut's
     time follows how far its set moves (on 100k trajectories, a halved multiplier moved the
     set from 90,184 to 80,467 members and the cut took 16 s after one of 3 s).
+    `reuse_within`: the engine reuses its search trees only while the bracket's cut sets
+    differ by at most this share of the trajectories (the last steps, where cuts of reused
+    trees took 0.05-0.3 s on 100k trajectories against 1-3 s fresh), and cuts on a fresh
+    graph before (where the set jumps by thousands, a reused cut took up to 174 s);
+    None leaves the engine as it is.
     """
     K = engine.K
     seen = [-np.inf]
@@ -227,7 +233,9 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
         empty = np.zeros(engine.n, bool)
         return np.inf, 0.0, empty, empty
 
-    def at(lam):
+    def at(lam, narrow=False):
+        if reuse_within is not None:
+            engine.reuse = narrow
         # a cut is not interruptible: do not start one that the slowest cut says would overrun
         if deadline is not None and not _budget.current().fits(
                 deadline, engine.last_seconds, engine.last_units):
@@ -278,7 +286,8 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
         (_, _, n_lo, f_lo), (_, _, n_hi, f_hi) = lo, hi
         lam = (f_hi - f_lo) / (n_hi - n_lo)
         line = f_lo + lam * (K - n_lo)
-        v, s, ns, fs = at(lam)
+        v, s, ns, fs = at(lam, reuse_within is not None
+                          and n_hi - n_lo <= reuse_within * engine.n)
         L = v + lam * K
         if L > best[0]:
             best = (L, lam)

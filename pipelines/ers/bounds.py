@@ -62,6 +62,7 @@ BLOCK_DUAL_START_ELEMENTS = 400_000
 # alpha 0.5 the dual on 3 blocks per component (380k elements) took 2.8 s, on 5 (620k) 5.3 s
 BLOCK_DUAL_MAX_ELEMENTS = 2_500_000
 FRESH_CUT_MARGIN = 3.0  # times the foreseen first cut of a level that must fit before it
+REUSE_WITHIN = 0.05  # search trees are reused once the dual's bracket is this narrow
 HINT_STEP = 1.1  # first step from the last level's multiplier (close: a small one)
 DUAL_CUTS = 12  # cuts a dual is foreseen to take (8-15 measured) when choosing the first level
 START_SHARE = 0.4  # of the time left, at most, for the first level's foreseen dual
@@ -79,9 +80,9 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
     levels of `levels` are tried coarse to fine, each started at the last one's multiplier,
     while FRESH_CUT_MARGIN times the foreseen build and first cut end before `deadline` (a
     `_budget.now()` value), the first one at the multiplier an `incumbent` size suggests;
-    a dual stopped by the deadline still gives a valid bound. Every cut is on a fresh graph:
-    its time is then foreseeable from the first one's (reused search trees made one cut
-    174 s where fresh ones took 1 s). `sets` are the cut sets either
+    a dual stopped by the deadline still gives a valid bound. Cuts are on a fresh graph until
+    the dual's bracket is narrow (REUSE_WITHIN): their time is then foreseeable from the first
+    one's (reused search trees made one cut 174 s where fresh ones took 1 s). `sets` are the cut sets either
     side of the last finished dual's multiplier (kept masks of about K trajectories, good
     starts for peeling). `hints` maps a level to a multiplier found at a neighbouring K (the
     last alpha of a grid): the level starts there, by small steps, and records its own.
@@ -152,7 +153,8 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
         try:
             b, lam, s_lo, s_hi = dual(CutEngine(B, K, reuse=False), none, none, lam_hint=lam,
                                       deadline=deadline,
-                                      hint_step=HINT_STEP if close else 2.0)
+                                      hint_step=HINT_STEP if close else 2.0,
+                                      reuse_within=REUSE_WITHIN)
         except DeadlineReached as stop:
             best = max(best, float(stop.bound))
             break
