@@ -60,9 +60,9 @@ BLOCK_DUAL_LEVELS = (1, 2, 3, 5, 10)
 BLOCK_DUAL_START_ELEMENTS = 400_000
 # No graph above this is built for it (min cuts cannot be interrupted): at N=20,000 and
 # alpha 0.5 the dual on 3 blocks per component (380k elements) took 2.8 s, on 5 (620k) 5.3 s
-BLOCK_DUAL_MAX_ELEMENTS = 2_500_000
+BLOCK_DUAL_MAX_ELEMENTS = 1_000_000
 FRESH_CUT_MARGIN = 3.0  # times the foreseen first cut of a level that must fit before it
-REUSE_WITHIN = 0.05  # search trees are reused once the dual's bracket is this narrow
+REUSE_WITHIN = 0.01  # search trees are reused once the dual's bracket is this narrow
 HINT_STEP = 1.1  # first step from the last level's multiplier (close: a small one)
 DUAL_CUTS = 12  # cuts a dual is foreseen to take (8-15 measured) when choosing the first level
 START_SHARE = 0.4  # of the time left, at most, for the first level's foreseen dual
