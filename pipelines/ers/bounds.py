@@ -84,9 +84,9 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
     the dual's bracket is narrow (REUSE_WITHIN): their time is then foreseeable from the first
     one's (reused search trees made one cut 174 s where fresh ones took 1 s). `sets` are the
     cut sets either side of the last finished dual's multiplier (kept masks of about K
-    trajectories, good starts for peeling). `hints` maps a level to a multiplier found at a neighbouring K (the
-    last alpha of a grid): the level starts there, by small steps, and records its own.
-    At N=20,000 (lane keeping, alpha 0.5-0.9) its bound left gaps of
+    trajectories, good starts for peeling). `hints` maps a level to a multiplier found at a
+    neighbouring K (the last alpha of a grid): the level starts there, by small steps, and
+    records its own. At N=20,000 (lane keeping, alpha 0.5-0.9) its bound left gaps of
     0.9-2.5% where the box search had left 0.6-15%.
     """
     from pipelines.ers import _budget
