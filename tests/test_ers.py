@@ -260,6 +260,77 @@ def test_block_sums_never_exceed_the_tube(inst, per_comp, seed):
         assert B.size(kept) <= C.size(kept) + 1e-9 * max(1.0, C.size(kept))
 
 
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(larger_instances(), st.sampled_from([(1,), (1, 2), (2, 3, 5)]))
+def test_block_dual_never_exceeds_the_optimum_and_gives_real_sets(inst, levels):
+    """The dual on block sums (large instances' bound for K >= 0.45 N), every K, finished
+    or stopped by its deadline at once: below the optimum, cut sets are masks of C."""
+    import time
+
+    from pipelines.ers import _budget
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers.bounds import block_lagrangian
+
+    X, weights = inst
+    C = make_coords(X, 0.1, weights)
+    hints: dict = {}  # multipliers carried from K to K - 1, as along a grid
+    with _budget.active(_budget.Budget(30.0)):
+        for K, best in reversed(list(enumerate(_optimum_per_k(C), start=1))):
+            slack = 1e-9 * max(1.0, best)
+            for deadline, incumbent, carried in ((time.perf_counter() + 5.0, None, None),
+                                                 (time.perf_counter() + 5.0, best * 1.3, hints),
+                                                 (time.perf_counter() - 1.0, best, hints)):
+                bound, sets = block_lagrangian(C, K, deadline, incumbent=incumbent,
+                                               levels=levels, hints=carried)
+                assert bound <= best + slack
+                for s in sets:
+                    assert s.shape == (C.n,) and s.dtype == bool
+
+
+@settings(max_examples=25, deadline=None)
+@given(larger_instances(), st.lists(st.floats(0.0, 5.0), min_size=1, max_size=6))
+def test_fresh_and_reused_cuts_agree(inst, lams):
+    """The block dual cuts on fresh graphs, the branch and bound on reused search trees:
+    both are exact min cuts, so every multiplier gives the same value whichever way it was
+    cut (at a breakpoint the two may return different minimisers: hypothesis found lam = 0
+    with two equal trajectories)."""
+    from pipelines.ers import _budget
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers._lagrange import CutEngine
+
+    X, weights = inst
+    C = make_coords(X, 0.1, weights)
+    if C.d == 0:
+        return
+    none = np.zeros(C.n, bool)
+    with _budget.active(_budget.Budget(30.0)):
+        for K in range(1, C.n):
+            fresh, reused = CutEngine(C, K, reuse=False), CutEngine(C, K)
+            for lam in lams:
+                (v1, s1), (v2, s2) = fresh.cut(lam, none, none), reused.cut(lam, none, none)
+                assert v1 == pytest.approx(v2, rel=1e-9, abs=1e-9)
+                assert s1.shape == s2.shape == (C.n,)
+
+
+def test_large_instances_get_the_block_dual(monkeypatch):
+    """Where the graph on every coordinate is too large for min cuts (here 2,500 windows at
+    alpha 0.7: 900k elements; the solver does this from BLOCK_DUAL_MIN_N windows, lowered
+    here to keep the test small), the dual on block sums bounds far above the separable
+    bound. A work limit, not seconds: the same steps on any load."""
+    from pipelines.ers import solve
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers.bounds import separable_bound
+
+    monkeypatch.setattr(solve, "BLOCK_DUAL_MIN_N", 0)
+    X = lane_keeping(2500, 50, seed=4)
+    K = n_keep(0.7, 2500)
+    sep = separable_bound(make_coords(X, 0.1, (1.0, 1.0)), K)
+    t = fit_tube(X, 0.7, work_limit=300.0, time_limit=120.0)
+    _check_tube(X, t, K, 0.1, (1.0, 1.0))
+    assert t.status == "work_limit"
+    assert t.bound >= sep * 1.1
+
+
 @settings(max_examples=25, deadline=None)
 @given(larger_instances(), st.floats(0.0, 1.5))
 def test_branch_and_bound_cutoff_caps_a_valid_bound(inst, share):

@@ -66,11 +66,12 @@ def graph_elements(n: int, K: int, d: int) -> int:
     return n + 6 * (n - K) * d
 
 
-def engine_fits(C: Coords, K: int, deadline: float | None) -> bool:
+def engine_fits(C: Coords, K: int, deadline: float | None,
+                limit: int = MAX_ELEMENTS) -> bool:
     """Whether building a cut engine and its first cut can end before `deadline` (in
-    `_budget.now()` units), on a graph of at most MAX_ELEMENTS."""
+    `_budget.now()` units), on a graph of at most `limit` elements."""
     elements = graph_elements(C.n, K, C.d)
-    if elements > MAX_ELEMENTS:
+    if elements > limit:
         return False
     if deadline is None:
         return True
@@ -82,8 +83,13 @@ def engine_fits(C: Coords, K: int, deadline: float | None) -> bool:
 class CutEngine:
     """Min cuts of one rank model under changing multiplier and fixings."""
 
-    def __init__(self, C: Coords, K: int, model: RankModel | None = None):
+    def __init__(self, C: Coords, K: int, model: RankModel | None = None,
+                 reuse: bool = True):
+        """`reuse=False`: every cut on a fresh graph. Reusing the search trees is several
+        times faster while the multiplier moves little, but after large moves one cut on
+        `heavy_tailed(20000, 50)` block sums (260k elements, fresh cuts 1 s) took 174 s."""
         started = time.perf_counter()
+        self.reuse = reuse
         m = model if model is not None else build(C, K, window_rows=False)
         self.C, self.K, self.model = C, K, m
         self.n = n = C.n
@@ -130,6 +136,8 @@ class CutEngine:
             ) -> tuple[float, np.ndarray]:
         """(min over closed sets of offset + cost - lam |S|, the minimal minimiser's kept mask)."""
         started = time.perf_counter()
+        if not self.reuse and not self.fresh:
+            self._reset()
         n = self.n
         want = np.full(n, float(lam))
         want[forced | self.always] = self.big
@@ -199,7 +207,8 @@ class DeadlineReached(Exception):
 
 def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
          lam_hint: float | None = None, enough: float = np.inf, max_iter: int = 60,
-         deadline: float | None = None):
+         deadline: float | None = None, hint_step: float = 2.0,
+         reuse_within: float | None = None):
     """Maximise L over lam under the fixings.
 
     Returns (bound, lam, S_below, S_above): the nested cut sets either side of the optimal
@@ -207,7 +216,15 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
     The search stops as soon as a bound reaches `enough` (the node can be pruned). No cut
     starts that, at the pace of the last one, would end past `deadline` (a
     `_budget.now()` value): `DeadlineReached` then carries the best L(lam) found, which
-    weak duality makes a valid lower bound.
+    weak duality makes a valid lower bound. From `lam_hint` the first step is by the factor
+    `hint_step` (down or up): a hint known to be close wants a small one, since a cut's
+    time follows how far its set moves (on 100k trajectories, a halved multiplier moved the
+    set from 90,184 to 80,467 members and the cut took 16 s after one of 3 s).
+    `reuse_within`: the engine reuses its search trees only while the bracket's cut sets
+    differ by at most this share of the trajectories (the last steps, where cuts of reused
+    trees took 0.05-0.3 s on 100k trajectories against 1-3 s fresh), and cuts on a fresh
+    graph before (where the set jumps by thousands, a reused cut took up to 174 s);
+    None leaves the engine as it is.
     """
     K = engine.K
     seen = [-np.inf]
@@ -216,7 +233,9 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
         empty = np.zeros(engine.n, bool)
         return np.inf, 0.0, empty, empty
 
-    def at(lam):
+    def at(lam, narrow=False):
+        if reuse_within is not None:
+            engine.reuse = narrow
         # a cut is not interruptible: do not start one that the slowest cut says would overrun
         if deadline is not None and not _budget.current().fits(
                 deadline, engine.last_seconds, engine.last_units):
@@ -236,7 +255,7 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
         else:
             lo = (lam_hint, s, ns, fs)
     if lo is None:
-        lam = 0.0 if hi is None else hi[0] * 0.5
+        lam = 0.0 if hi is None else hi[0] / hint_step
         prev = None
         while True:
             v, s, ns, fs = at(lam)
@@ -248,7 +267,7 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
             return fs, lam, s, s
         lo = (lam, s, ns, fs)
     if hi is None:
-        lam = max(lo[0] * 2.0, 1e-3)
+        lam = max(lo[0] * (2.0 if lam_hint is None or lo[0] != lam_hint else hint_step), 1e-3)
         prev = None
         while True:
             v, s, ns, fs = at(lam)
@@ -267,7 +286,8 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
         (_, _, n_lo, f_lo), (_, _, n_hi, f_hi) = lo, hi
         lam = (f_hi - f_lo) / (n_hi - n_lo)
         line = f_lo + lam * (K - n_lo)
-        v, s, ns, fs = at(lam)
+        v, s, ns, fs = at(lam, reuse_within is not None
+                          and n_hi - n_lo <= reuse_within * engine.n)
         L = v + lam * K
         if L > best[0]:
             best = (L, lam)

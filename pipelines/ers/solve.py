@@ -17,9 +17,10 @@ from pipelines.ers import _budget
 from pipelines.ers._bnb import branch_and_bound, neighbourhood_search
 from pipelines.ers._boxes import BoxSearch
 from pipelines.ers._coords import SORT_COST, Coords, make_coords
-from pipelines.ers.bounds import lagrangian_bound, separable_bound
+from pipelines.ers._lagrange import MAX_ELEMENTS, graph_elements
+from pipelines.ers.bounds import block_lagrangian, lagrangian_bound, separable_bound
 from pipelines.ers.exact import solve_rank_milp
-from pipelines.ers.heuristics import multi_start, peel, swap_search
+from pipelines.ers.heuristics import grow, multi_start, peel, swap_search
 from pipelines.ers.problem import Tube, check_trajectories, n_keep, relative_gap, tube_of, tube_size
 
 METHODS = ("exact", "greedy", "nested", "paper-milp", "leave-k-out")
@@ -30,6 +31,11 @@ PROBE_SHARE = 0.25
 PREV_FIRST_FROM = 4000  # from this many trajectories a grid's warm-up peels the last set first
 LNS_BELOW = 0.5  # kept fractions up to this get a neighbourhood search after the warm-up
 LNS_SHARE = 0.25  # of the time limit, at most, for it
+BLOCK_DUAL_FROM = 0.45  # kept fractions from which large instances get the block-sum dual
+# ... from this many trajectories: below, the box search did better in short solves (2,500
+# windows, alpha 0.7, 3 s: 8.1% against 7-11%, one cut of 1.2 s on a 92k-element graph)
+BLOCK_DUAL_MIN_N = 8000
+SETS_SHARE = 0.1  # of the time limit, at most, to turn its cut sets into kept sets
 NESTED_BOUND_SHARE = 0.25  # of the time limit, for the unrestricted bound of a nested set
 
 
@@ -69,26 +75,28 @@ def _check_weights(weights) -> tuple[float, float]:
 
 def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: float,
                mip_gap: float, seed: int, allowed: np.ndarray | None = None,
-               engine: str = "bnb", budget: _budget.Budget | None = None
-               ) -> tuple[np.ndarray, float, str, int]:
+               engine: str = "bnb", budget: _budget.Budget | None = None,
+               hints: dict | None = None) -> tuple[np.ndarray, float, str, int]:
     """(kept, bound, status, nodes) on prepared coordinates; `starts` are masks to peel from.
 
     `budget` (default: `time_limit` seconds from now) is what the solve may spend; every share
-    below is one of its limit, in its units (seconds, or work units).
+    below is one of its limit, in its units (seconds, or work units). `hints` carries the
+    block dual's multipliers from one alpha of a grid to the next (`block_lagrangian`).
     """
     if budget is None:
         budget = _budget.Budget(time_limit)
     with _budget.active(budget):
         kept, bound, status, nodes = _solve_budgeted(C, K, starts, method=method,
                                                      mip_gap=mip_gap, seed=seed,
-                                                     allowed=allowed, engine=engine)
+                                                     allowed=allowed, engine=engine,
+                                                     hints=hints)
     if status == "time_limit":
         status = "work_limit" if budget.stopped_by == "work_limit" else "time_limit"
     return kept, bound, status, nodes
 
 
 def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: float, seed: int,
-                    allowed: np.ndarray | None, engine: str
+                    allowed: np.ndarray | None, engine: str, hints: dict | None = None
                     ) -> tuple[np.ndarray, float, str, int]:
     budget = _budget.current()
     time_limit = budget.limit
@@ -126,11 +134,17 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
     within = None  # the set peeled from `ceiling`, the previous alpha's set: never larger
     # on many trajectories peeling everything costs seconds: the previous alpha's set first
     order = [*starts, pool] if ceiling is not None and n >= PREV_FIRST_FROM else [pool, *starts]
+    # too many trajectories for min cuts on every coordinate (the branch and bound's graph):
+    # the same dual on block sums of steps, whose graph is a few times smaller
+    block_dual = method != "greedy" and engine == "bnb" and allowed is None \
+        and K >= BLOCK_DUAL_FROM * n and n >= BLOCK_DUAL_MIN_N \
+        and graph_elements(n, K, C.d) > MAX_ELEMENTS
     for start in order:
         if start is None or start.sum() < K or (start & ~pool).any():
             continue
-        if kept is not None and now() > warm and start is not ceiling:
-            break
+        if kept is not None and start is not ceiling and (
+                now() > warm or (block_dual and start is pool)):
+            break  # (where the block dual runs, its cut sets are better than a full peel)
         cand = swap_search(C, peel(C, K, start, deadline=warm), allowed=allowed, deadline=warm)
         val = C.size(cand)
         if start is ceiling:
@@ -138,7 +152,8 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         if val < obj - 1e-12:
             kept, obj = cand, val
         budget.report(incumbent=obj)
-    if method != "greedy" and K <= MULTI_START_BELOW * n:
+    if method != "greedy" and K <= MULTI_START_BELOW * n and not block_dual:
+        # (where the block dual runs, its cut sets are the better starts)
         kept = multi_start(C, K, starts=8, allowed=allowed, incumbent=kept, deadline=warm)
         obj = C.size(kept)
     if method != "greedy" and allowed is None and K <= LNS_BELOW * n:
@@ -154,6 +169,25 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         return kept, bound, "optimal", 0
     if method == "greedy":
         return kept, bound, "heuristic", 0
+    if block_dual:
+        # at N=20,000, alpha 0.5-0.9, its bound beat the box search's 2-6 times over
+        b, sets = block_lagrangian(C, K, deadline, incumbent=obj, hints=hints)
+        bound = max(bound, b)
+        # the cut sets hold about K trajectories: peeled or grown to K and polished, within
+        # a share of the limit (on 100k trajectories a swap search takes what it is given)
+        stop = min(deadline, now() + SETS_SHARE * time_limit)
+        for s in sets:
+            if not s.any():
+                continue
+            cand = peel(C, K, s, deadline=stop) if s.sum() >= K else \
+                grow(C, K, s, deadline=stop)
+            cand = swap_search(C, cand, deadline=stop)
+            val = C.size(cand)
+            if val < obj - 1e-12:
+                kept, obj = cand, val
+        budget.report(bound=bound, incumbent=obj)
+        if relative_gap(obj, bound) <= mip_gap:
+            return kept, bound, "optimal", 0
     box = None
     nodes = 0
     left = deadline - now()
@@ -308,6 +342,7 @@ def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "e
             raise UsageError(f"warm_start must be a boolean mask of length {n}")
     prev: np.ndarray | None = None
     bounds: dict[int, float] = {}
+    hints: dict = {}  # the block dual's multipliers, per level, from the last alpha
     for done, i in enumerate(order):
         budget = first if done == 0 else _budget.Budget(
             time_limit, work_limit, f"alpha {alphas[i]:g} (N={n})", on_bound,
@@ -318,7 +353,8 @@ def fit_grid(X, alphas, *, dt: float = 0.1, weights=(1.0, 1.0), method: str = "e
         starts = [prev] + ([start_mask] if start_mask is not None else [])
         kept, bound, status, nodes = _solve_one(
             C, K, starts, method="greedy" if method == "greedy" else "exact",
-            time_limit=time_limit, mip_gap=mip_gap, seed=seed, allowed=allowed, budget=budget)
+            time_limit=time_limit, mip_gap=mip_gap, seed=seed, allowed=allowed, budget=budget,
+            hints=hints)
         if nested:
             # the restricted optimum proves nothing about the unrestricted problem
             with _budget.active(budget):
