@@ -104,7 +104,6 @@ def build(C: Coords, K: int, *, window_rows: bool = True,
         up.append(np.full(m, rup))
 
     if k > 0 and d:
-        dd = np.arange(d)
         # implications: b_i <= u_{r-1} for r >= K; b_i <= l_r for r <= k-1
         ranks_top = np.arange(K, n)
         rows(order[:, K:], u0[:, None] + (ranks_top - 1 - (K - 1))[None, :], 1.0, -1.0,
