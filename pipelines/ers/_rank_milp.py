@@ -118,7 +118,6 @@ def build(C: Coords, K: int, *, window_rows: bool = True,
             # u_p + l_{p+1-K} >= 1 for p = K-1 .. n-2  ->  q = p-(K-1), l index q
             q = np.arange(k)
             rows(u0[:, None] + q[None, :], l0[:, None] + q[None, :], 1.0, 1.0, 1.0, np.inf)
-        del dd
     if r1:
         a1 = np.concatenate(r1)
         a2 = np.concatenate(r2)
