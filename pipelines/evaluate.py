@@ -14,6 +14,7 @@ number of alphas.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import time
@@ -314,9 +315,8 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
         if unknown:
             raise UsageError(f"intent model predicts unknown mode(s) {unknown}")
         assigned["predicted"] = _codes(pl.Series(pred), names)
-    n_fitted = {(conditioning.base_mode(r["mode"]), float(r["alpha"])): 0
-                for r in sets.iter_rows(named=True)}
-    for r in sets.iter_rows(named=True):  # training windows behind a row of the table
+    n_fitted: dict[tuple[str, float], int] = collections.Counter()  # windows behind a row
+    for r in sets.iter_rows(named=True):
         n_fitted[(conditioning.base_mode(r["mode"]), float(r["alpha"]))] += \
             int(r["n_train"]) + int(r.get("n_cal") or 0)
 
