@@ -29,19 +29,25 @@ from pipelines.executor import Executor
 
 log = logging.getLogger("ers")
 
-STAGES = ("ingest", "segment", "train", "fit", "evaluate", "report")
+STAGES = ("ingest", "segment", "train", "fit", "evaluate", "paper", "report")
+#: `paper` runs only with `[run] paper_table = true`: the paper's tube (no conditioning, one
+#: lane-change tube, plain sets) fitted and scored like the run's sets, for the report to set
+#: its table beside theirs (docs/conditioning.md)
+PAPER_TUBE = {"condition": "none", "directions": "pooled", "calibrate": "none"}
 
 #: The folder each stage writes, and the stages (by folder) it reads.
 FOLDERS = {"ingest": "frames", "segment": "windows", "train": "intent", "fit": "sets",
-           "evaluate": "metrics", "report": "report"}
+           "evaluate": "metrics", "paper": "paper", "report": "report"}
 READS = {"ingest": (), "segment": ("frames",), "train": ("windows", "frames"),
          "fit": ("windows",), "evaluate": ("windows", "sets", "intent"),
+         "paper": ("windows", "intent"),
          "report": ("frames", "windows", "intent", "sets", "metrics")}
 #: The config sections whose values change what a stage writes, and the stages that draw on
 #: the seed.
 SECTIONS = {"ingest": ("ingest",), "segment": ("segment",), "train": ("train", "segment"),
-            "fit": ("fit",), "evaluate": ("evaluate",), "report": ()}
-SEEDED = ("segment", "train", "fit", "evaluate")
+            "fit": ("fit",), "evaluate": ("evaluate",), "paper": ("fit", "evaluate"),
+            "report": ()}
+SEEDED = ("segment", "train", "fit", "evaluate", "paper")
 
 
 def resolve_inputs(conf: dict[str, Any], inputs: list[str] | None) -> list[str]:
@@ -154,10 +160,11 @@ class _Run:
 
     def all(self) -> dict[str, Any]:
         started = time.perf_counter()
-        for i, name in enumerate(STAGES, 1):
-            log.info(f"[{i}/{len(STAGES)}] {name}")
+        stages = [s for s in STAGES if s != "paper" or self.conf["run"]["paper_table"]]
+        for i, name in enumerate(stages, 1):
+            log.info(f"[{i}/{len(stages)}] {name}")
             if self.progress:
-                self.progress(i - 1, len(STAGES))
+                self.progress(i - 1, len(stages))
             t = time.perf_counter()
             inputs = self.logs if name == "ingest" else outputs.lineage(
                 {f: self.out / f for f in READS[name]})
@@ -174,7 +181,7 @@ class _Run:
             log.info(f"      {name} {'kept (up to date)' if kept else 'done'} in {seconds:.1f} s")
         self.summary["report"] = str(self.out / "report" / "index.html")
         if self.progress:
-            self.progress(len(STAGES), len(STAGES))
+            self.progress(len(stages), len(stages))
         self.summary["seconds"] = round(time.perf_counter() - started, 2)
         return self.summary
 
@@ -272,8 +279,32 @@ class _Run:
         eval_summary.pop("baseline_curve", None)
         self.summary["stages"]["evaluate"] = eval_summary
 
+    def paper(self) -> None:
+        from pipelines.ers import fit_sets
+        from pipelines.evaluate import evaluate
+        from pipelines.fingerprint import sets_metadata
+
+        windows = self.table("windows")
+        fit = {**self.conf["fit"], **PAPER_TUBE}
+        sets, membership = fit_sets(windows, weights=tuple(fit.pop("weights")),
+                                    seed=self.conf["seed"], **self.spread, **fit)
+        metrics, window_metrics, _ = evaluate(
+            windows, sets, model=self.table("model"), seed=self.conf["seed"], **self.spread,
+            **self.conf["evaluate"])
+        with outputs.claim(self.out / "paper", "paper", force=self.force) as target, \
+                target.update() as staged:
+            contracts.write_table(sets, staged, contracts.SETS,
+                                  metadata=sets_metadata(windows, sets))
+            contracts.write_table(membership, staged, contracts.MEMBERSHIP)
+            contracts.write_table(metrics, staged / "metrics.parquet", contracts.METRICS)
+            contracts.write_table(window_metrics, staged / "windows.parquet",
+                                  contracts.WINDOW_METRICS)
+        self.summary["stages"]["paper"] = {"sets": sets.height, **PAPER_TUBE}
+
     def report(self) -> None:
         from pipelines.report import build_report
 
-        index = build_report(self.out, self.out / "report", force=self.force)
+        compare = self.out / "paper" / "metrics.parquet"
+        index = build_report(self.out, self.out / "report", force=self.force,
+                             compare=compare if self.conf["run"]["paper_table"] else None)
         self.summary["stages"]["report"] = {"index": str(index)}

@@ -157,3 +157,18 @@ def test_run_and_the_staged_commands_write_the_same_tables(tmp_path):
             _table(st / name).drop("seconds", strict=False)), name
     for name in ("metrics/metrics.parquet", "metrics/windows.parquet"):
         assert _table(run / name).equals(_table(st / name)), name
+
+
+def test_the_demo_sets_the_papers_tube_beside_its_own(run_dir):
+    """`[run] paper_table` (on in the demo): the paper's tube fitted and scored into paper/,
+    and the report's tables labelled by what each set holds."""
+    out, summary = run_dir
+    paper = contracts.read_table(out / "paper", contracts.SETS)
+    own = contracts.read_table(out / "sets", contracts.SETS)
+    assert set(paper["condition"]) == {"none"} and set(paper["directions"]) == {"pooled"}
+    assert set(own["condition"]) == {"speed"} and set(own["directions"]) == {"mirror"}
+    metrics = contracts.read_table(out / "paper" / "metrics.parquet", contracts.METRICS)
+    assert set(metrics["mode"]) == {"lane_keep", "lane_change"}
+    assert summary["stages"]["paper"]["sets"] == paper.height
+    md = (out / "report" / "report.md").read_text()
+    assert "condition none, directions pooled" in md and "condition speed, directions mirror" in md
