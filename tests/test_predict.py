@@ -23,7 +23,7 @@ from pipelines.predict.foxglove import expected_entities
 LOGS = ("subj01_sess1.csv", "subj02_sess1.mcap", "subj03_sess1.csv")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")  # shared with tests/test_report_scene.py
 def work(tmp_path_factory):
     """frames, windows, intent (logreg), sets (alpha 1 and 0.5; informative: speed-conditioned,
     right changes mirrored onto left) and metrics of three logs."""

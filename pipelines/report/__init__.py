@@ -21,6 +21,7 @@ from pathlib import Path
 from pipelines import __version__, config, contracts, outputs
 from pipelines.evaluate import beats_baseline
 from pipelines.report import figures, interactive, tables, tubeview, world
+from pipelines.report import scene as test_scene
 from pipelines.report._inputs import RunInputs, choices_label, load_compare, load_run
 
 log = logging.getLogger("ers")
@@ -215,6 +216,8 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
         add(onmap, "world", figures.world(shown))
         out.append(onmap)
 
+    out.append(_scene_section(run, add, start_alpha))
+
     sol = _Section("Solver")
     sol.tables.append(tables.solver(sets))
     add(sol, "solver", figures.solver(sets))
@@ -241,6 +244,28 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
             f"{k} = {v}" for k, v in sorted(meta.items()) if k.startswith("ers.")) + ".")
     out.append(settings)
     return out
+
+
+def _scene_section(run: RunInputs, add, start_alpha: float) -> _Section:
+    """One test scene over time with the sets `ers predict` gives its vehicles."""
+    sec = _Section("One test scene")
+    sc, why = test_scene.build(run.run_dir, run.windows, run.frames_files, start_alpha)
+    if sc is None:
+        sec.text.append(f"Skipped the test scene: {why}.")
+        return sec
+    who = "; ".join(f"{a}: {figures.mode_label(m)} (score {s:.2f})"
+                    for a, m, s in zip(sc.agents, sc.modes, sc.scores))
+    sec.text.append(
+        f"Log {sc.log_id} at t = {sc.t:g} s, the start of test window {sc.window_id} (the test "
+        f"window start with the most other vehicles within {test_scene.RADIUS:g} m), drawn at "
+        + ", ".join(f"t + {o:.1f} s" for o in sc.offsets) + ". Its vehicle and the nearest "
+        "others are predicted at t as `ers predict` does (pipelines.predict: the mode the "
+        f"intent classifier gives at t, that mode's set at alpha {sc.alpha:g}, the fitted "
+        f"alpha nearest {start_alpha:g}); each panel fills the boxes of the steps up to its "
+        "time and outlines the rest, over the path each drove (solid up to the panel's time). "
+        f"Modes: {who}. Grey: the other vehicles.")
+    add(sec, "scene", figures.scene(sc))
+    return sec
 
 
 def _note_missing(sec: _Section, run: RunInputs, keys) -> None:

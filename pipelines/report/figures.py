@@ -473,3 +473,74 @@ def dataset(windows: pl.DataFrame) -> Figure | None:
     ax.grid(alpha=0.3, axis="y")
     ax.set_title("Maneuver windows per mode and split", fontsize=10)
     return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# one test scene
+
+SCENE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b")
+CAR = (2.25, 0.9)  # half length, half width of a drawn vehicle (m)
+
+
+def scene(sc) -> Figure | None:
+    """Small multiples of one test scene at t and later: every vehicle's pose, and for the
+    predicted ones the boxes of the steps up to the panel's time (the rest outlined) over the
+    path they drove."""
+    if sc is None:
+        return None
+    from pipelines.predict import corners
+
+    n = len(sc.offsets)
+    pts = np.concatenate([sc.boxes.reshape(-1, 2)] + [p for p in sc.paths if len(p)])
+    lo, hi = pts.min(axis=0) - 8.0, pts.max(axis=0) + 8.0
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    wide = half[1] < 0.5 * half[0]  # a road along x: panels one above the other
+    if wide:
+        half[1] = max(half[1], 0.1 * half[0])
+        panel_h = 9.0 * half[1] / half[0]
+        fig = _figure(10.0, n * (panel_h + 0.55) + 1.2, layout=None)
+        axes = fig.subplots(n, 1, squeeze=False).ravel()
+    else:
+        half[0] = max(half[0], 0.5 * half[1])
+        fig = _figure(3.3 * n, 3.2 * half[1] / half[0] + 1.6, layout=None)
+        axes = fig.subplots(1, n, squeeze=False).ravel()
+    lo, hi = mid - half, mid + half
+    colour = {a: SCENE_COLOURS[i % len(SCENE_COLOURS)] for i, a in enumerate(sc.agents)}
+    for ax, off, poses in zip(axes, sc.offsets, sc.poses):
+        k = int(round(off / sc.dt))
+        for i, agent in enumerate(sc.agents):
+            c = colour[agent]
+            ax.add_collection(PolyCollection(sc.boxes[i], facecolor="none", edgecolor=c,
+                                             linewidth=0.2, alpha=0.4, zorder=2))
+            if k:
+                ax.add_collection(PolyCollection(sc.boxes[i, :k], facecolor=c, alpha=0.12,
+                                                 edgecolor=c, linewidth=0.3, zorder=2))
+            path = sc.paths[i]
+            if len(path):
+                ax.plot(path[:, 0], path[:, 1], color=c, lw=1.0, ls=":", zorder=3)
+                ax.plot(path[:k + 1, 0], path[:k + 1, 1], color=c, lw=1.4, zorder=3)
+        car = corners(poses["x"].to_numpy(), poses["y"].to_numpy(),
+                      poses["heading"].to_numpy(), *CAR)
+        face = [colour.get(a, KEPT) for a in poses["agent_id"]]
+        ax.add_collection(PolyCollection(car, facecolor=face, edgecolor="black",
+                                         linewidth=0.4, zorder=4))
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal", adjustable="box")
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=6)
+        ax.set_title(f"t + {off:.1f} s", fontsize=8)
+        ax.set_ylabel("world y (m)", fontsize=7)
+    axes[-1].set_xlabel("world x (m)", fontsize=7)
+    handles = [Patch(facecolor=colour[a], alpha=0.5,
+                     label=f"{a}: {mode_label(m)}" + (" (the test window's)" if i == 0 else ""))
+               for i, (a, m) in enumerate(zip(sc.agents, sc.modes))]
+    handles += [Patch(facecolor=KEPT, edgecolor="black", label="other vehicles"),
+                Line2D([], [], color="black", lw=1.0, ls=":", label="path driven")]
+    fig.legend(handles=handles, loc="lower center", ncols=min(6, len(handles)), fontsize=7,
+               frameon=False)
+    fig.suptitle(f"Log {sc.log_id} at t = {sc.t:g} s: sets predicted at t (alpha "
+                 f"{sc.alpha:g}), filled up to each panel's time", fontsize=9)
+    _margins(fig, left=0.6, right=0.15, top=0.45, bottom=0.9, wspace=0.3,
+             hspace=0.55 if wide else 0.3)
+    return fig
