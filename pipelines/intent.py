@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from pipelines import __version__, contracts, outputs
+from pipelines import __version__, contracts, fingerprint, outputs
 from pipelines.config import defaults
 from pipelines.errors import InputError, UsageError
 from pipelines.segment import segment_options, split_groups, timeline_by_log
@@ -94,7 +94,7 @@ class IntentModel:
                  pooled: Any, drivers: dict[str, Any] | None = None, dt: float = 0.1,
                  alarm_threshold: float = 0.0, alarm_hold: int = 1, alarm_release: int = 0,
                  decision_threshold: float = 0.0, detector: Any = None,
-                 direction: Any = None):
+                 direction: Any = None, fitted_on: dict[str, Any] | None = None):
         self.classifier = classifier
         self.params = params
         self.features = list(features)
@@ -111,6 +111,9 @@ class IntentModel:
         #: which way a lane change goes (`left` / `right`), fitted on the train split's
         #: lane_change windows; None for windows without directions (or models before it)
         self.direction = direction
+        #: the training windows' fingerprint (`pipelines.fingerprint`, as the sets record
+        #: theirs), so that sets and a model of different windows are told apart
+        self.fitted_on = fitted_on
 
     def _matrix(self, df: pl.DataFrame, source: str = "<windows>") -> np.ndarray:
         have = set(df.columns)
@@ -242,6 +245,7 @@ class IntentModel:
             "drivers": driver_files,
             "direction": files.get("direction"),
             "trusted_types": TRUSTED_TYPES,
+            **({fingerprint.METADATA_KEY: self.fitted_on} if self.fitted_on else {}),
         }
         contracts.write_bytes_atomic((json.dumps(doc, indent=2, default=_jsonable) + "\n")
                                      .encode(), out / MODEL_FILE)
@@ -338,7 +342,9 @@ def load_model(model_dir: str | Path) -> IntentModel:
                         decision_threshold=decision_threshold,
                         detector=one(detector["estimator"]) if detector.get("estimator")
                         else None,
-                        direction=one(doc["direction"]) if doc.get("direction") else None)
+                        direction=one(doc["direction"]) if doc.get("direction") else None,
+                        fitted_on=doc.get(fingerprint.METADATA_KEY)
+                        if isinstance(doc.get(fingerprint.METADATA_KEY), dict) else None)
     if model.direction is not None and not (
             hasattr(model.direction, "predict")
             and set(getattr(model.direction, "classes_", ())) <= {"left", "right"}
@@ -427,6 +433,9 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                          f"{', '.join(CLASSIFIERS)}, auto")
     if cv_folds < 2:
         raise UsageError(f"cv_folds must be at least 2, got {cv_folds}")
+    # as `ers fit` records its sets' windows: over the table as given, excluded rows included
+    fitted_on = fingerprint.train_fingerprint(windows, sorted(set(
+        windows.filter(pl.col("split") == "train")["mode"].to_list())))
     windows = contracts.modelled(windows)
     features = contracts.feature_columns(windows)
     if not features:
@@ -490,7 +499,7 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                                         y_train[rows])
     model = IntentModel(classifier=chosen, params=params, features=features, pooled=pooled,
                         drivers=drivers, dt=float(windows["dt"][0]),
-                        direction=_direction_model(train, X_train, seed))
+                        direction=_direction_model(train, X_train, seed), fitted_on=fitted_on)
 
     # the window boundary: the threshold with the best out-of-fold accuracy on the train
     # split at its own class prior (the subsampled lane_keep windows weigh for all of them)

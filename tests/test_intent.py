@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from _scenes import Car, Change, Scene, frames, many
 
-from pipelines import contracts
+from pipelines import contracts, fingerprint
 from pipelines.errors import InputError, UsageError
 from pipelines.intent import (
     FORMAT_VERSION,
@@ -101,6 +101,9 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
         assert not any(n.endswith((".pkl", ".pickle")) for n in z.namelist())
     doc = json.loads((tmp_path / "m" / "model.json").read_text())
     assert doc["format_version"] == FORMAT_VERSION
+    # the training windows, fingerprinted as `ers fit` records its sets' (predict compares)
+    assert doc[fingerprint.METADATA_KEY] == fingerprint.train_fingerprint(
+        w, ["lane_change", "lane_keep"])
     loaded = load_model(tmp_path / "m")
     assert (loaded.predict(w) == model.predict(w)).all()
     np.testing.assert_array_equal(loaded.decision(w), model.decision(w))

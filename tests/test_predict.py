@@ -16,7 +16,7 @@ from conftest import ROOT, run_ers
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipelines import contracts, window_frame
+from pipelines import contracts, fingerprint, window_frame
 from pipelines.predict import Predictor, by_step, corners, latest_steps, predict_frames
 from pipelines.predict.foxglove import expected_entities
 
@@ -284,6 +284,12 @@ def test_bad_input_is_refused_with_the_reason(work, tmp_path):
     with pytest.raises(InputError, match="sets and intent model were fitted on different "
                                          "windows: the sets' dt is 0.1 s, the model's 0.2 s"):
         _load(work, model=model)
+    doc = json.loads((work / "intent" / "model.json").read_text())  # trained on other windows
+    doc[fingerprint.METADATA_KEY]["lane_keep"]["sha256"] = "0" * 64
+    (model / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match=r"fitted on different windows \(mode lane_keep: "):
+        _load(work, model=model)
+    _load(work, model=model, accept_mismatch=True)
     windows = contracts.read_table(work / "windows", contracts.WINDOWS)
     fewer = windows.filter(pl.col("window_id") != windows.filter(
         pl.col("split") == "train")["window_id"][0])

@@ -161,7 +161,8 @@ class Predictor:
         source = str(contracts.resolve_parquet(sets, contracts.SETS)[0])
         table = _calibration_group(table, calibration, source)
         intent = load_model(model)
-        _check_model_windows(meta, model, source)
+        if not accept_mismatch:
+            _check_model_windows(meta, model, source)
         seg = dict(defaults()["segment"])
         seg.update(settings or {})
         fitted = meta.get(FRAME_KEY) or None
