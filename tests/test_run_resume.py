@@ -21,7 +21,12 @@ from conftest import ROOT, run_ers
 
 from pipelines import outputs
 from pipelines.errors import InputError
-from pipelines.run import FOLDERS, STAGES
+from pipelines.run import FOLDERS as ALL_FOLDERS
+from pipelines.run import STAGES as ALL_STAGES
+
+# these runs leave `[run] paper_table` off: no `paper` stage
+STAGES = tuple(s for s in ALL_STAGES if s != "paper")
+FOLDERS = {s: f for s, f in ALL_FOLDERS.items() if s != "paper"}
 
 SAMPLES = [ROOT / "sample_data" / n for n in
            ("subj01_sess1.csv", "subj02_sess1.mcap", "subj03_sess1.csv")]
