@@ -12,6 +12,7 @@ as one, is `pipelines.outputs`.
 
 from __future__ import annotations
 
+import contextlib
 import glob as _glob
 import hashlib
 import io
@@ -21,6 +22,7 @@ import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Iterator
 from typing import BinaryIO
 
 import polars as pl
@@ -680,43 +682,18 @@ class _Hashing(io.RawIOBase):
         super().close()
 
 
-def write_parts_atomic(parts, path: str | Path, contract: Contract,
-                       metadata: dict[str, str] | None = None) -> int:
-    """Write an iterable of tables, each validated against `contract`, as the row groups of
-    one Parquet file at `path` (temporary file, fsync, rename): a table too large to hold in
-    memory at once, never seen half-written. The parts keep their order (the caller's sort).
-    Only string columns are dictionary-encoded (float columns rarely repeat; trying costs a
-    third of the write). Returns the rows written; no parts is a `ValueError`."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
+@contextlib.contextmanager
+def _atomic(path: str | Path) -> Iterator[_Hashing]:
+    """A file at `path` that appears whole or not at all: written to a temporary file in the
+    same folder, fsynced and renamed, its SHA-256 taken on the way (for the manifest)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    rows = 0
     try:
         os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as fh:
             sink = _Hashing(fh)
-            writer = None
-            try:
-                for part in parts:
-                    table = validate(part, contract, "<output>").to_arrow()
-                    if writer is None:
-                        schema = table.schema.with_metadata({**(table.schema.metadata or {}),
-                                                             **(metadata or {})})
-                        strings = [f.name for f in schema if f.type in (pa.string(),
-                                                                         pa.large_string())]
-                        writer = pq.ParquetWriter(sink, schema, compression="zstd",
-                                                  write_page_checksum=True,
-                                                  use_dictionary=strings)
-                    writer.write_table(table.cast(schema))
-                    rows += table.num_rows
-            finally:
-                if writer is not None:
-                    writer.close()
-            if writer is None:
-                raise ValueError("no parts to write")
+            yield sink
             fh.flush()
             outputs.fsync_file(fh)
         os.replace(tmp, path)
@@ -724,42 +701,50 @@ def write_parts_atomic(parts, path: str | Path, contract: Contract,
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_parts_atomic(parts, path: str | Path, contract: Contract,
+                       metadata: dict[str, str] | None = None) -> int:
+    """Write an iterable of tables, each validated against `contract`, as the row groups of
+    one Parquet file at `path` (`_atomic`): a table too large to hold in memory at once,
+    never seen half-written. The parts keep their order (the caller's sort). Only string
+    columns are dictionary-encoded (float columns rarely repeat; trying costs a third of the
+    write). Returns the rows written; no parts is a `ValueError`."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rows = 0
+    with _atomic(path) as sink:
+        writer = None
+        try:
+            for part in parts:
+                table = validate(part, contract, "<output>").to_arrow()
+                if writer is None:
+                    schema = table.schema.with_metadata({**(table.schema.metadata or {}),
+                                                         **(metadata or {})})
+                    strings = [f.name for f in schema if f.type in (pa.string(),
+                                                                     pa.large_string())]
+                    writer = pq.ParquetWriter(sink, schema, compression="zstd",
+                                              write_page_checksum=True,
+                                              use_dictionary=strings)
+                writer.write_table(table.cast(schema))
+                rows += table.num_rows
+        finally:
+            if writer is not None:
+                writer.close()
+        if writer is None:
+            raise ValueError("no parts to write")
     return rows
 
 
 def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
                          metadata: dict[str, str] | None = None) -> None:
-    """Write `df` to `path` through a temporary file in the same folder, fsync, rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, _FILE_MODE)
-        with os.fdopen(fd, "wb") as fh:
-            sink = _Hashing(fh)
-            write_parquet(df, sink, metadata)
-            fh.flush()
-            outputs.fsync_file(fh)
-        os.replace(tmp, path)
-        outputs.remember_digest(path, sink.sha256.hexdigest())
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write `df` to `path` whole or not at all (`_atomic`)."""
+    with _atomic(path) as sink:
+        write_parquet(df, sink, metadata)
 
 
 def write_bytes_atomic(data: bytes, path: str | Path) -> None:
     """Atomic write of an arbitrary file (JSON, PNG, HTML) beside Parquet outputs."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, _FILE_MODE)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            outputs.fsync_file(fh)
-        os.replace(tmp, path)
-        outputs.remember_digest(path, hashlib.sha256(data).hexdigest())
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with _atomic(path) as sink:
+        sink.write(data)

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
-import pyarrow.parquet as pq
 
 from pipelines import contracts
 from pipelines.config import bundled
+from test_integrity import _data_pages  # one reader of a Parquet file's page span
 
 SAMPLE_CSV = "subj01_sess1.csv"
 SAMPLE_MCAP = "subj02_sess1.mcap"
@@ -328,22 +328,9 @@ def field_at(row: int, column: str, value: str) -> Callable[[Base], bytes]:
     return lines_of(edit)
 
 
-def _data_pages(data: bytes) -> tuple[float, float]:
-    """The span of the column chunks of a Parquet file, as fractions of its size."""
-    meta = pq.read_metadata(io.BytesIO(data))
-    starts, ends = [], []
-    for g in range(meta.num_row_groups):
-        for c in range(meta.num_columns):
-            col = meta.row_group(g).column(c)
-            start = col.dictionary_page_offset or col.data_page_offset
-            starts.append(start)
-            ends.append(start + col.total_compressed_size)
-    return min(starts) / len(data), max(ends) / len(data)
-
-
 def page_flips(seed: int, n: int = 40) -> Callable[[bytes], bytes]:
     def f(b: bytes) -> bytes:
-        lo, hi = _data_pages(b)
+        lo, hi = (x / len(b) for x in _data_pages(io.BytesIO(b)))
         return flips(seed, n, lo, hi)(b)
     return f
 
