@@ -55,20 +55,9 @@ def run_option(windows: pl.DataFrame, model, condition: str, directions: str,
                        work_limit=work_limit, time_limit=time_limit, seed=0, **CALIBRATION)
     fit_s = time.perf_counter() - started
     metrics, _, _ = evaluate(windows, sets, model=model, baseline_draws=draws, seed=0)
-    cells = _cells(metrics)
-    dominated = {}
-    for mode, paper in PAPER.items():
-        ours = cells["oracle"].get(mode, {})
-        dominated[mode] = all(a in ours and ours[a][0] >= pa and ours[a][1] >= pp
-                              for a, (pa, pp) in zip(ALPHAS, paper))
-    gap = None
-    if "predicted" in cells:
-        gap = max(abs(cells["predicted"][m][a][0] - cells["oracle"][m][a][0])
-                  for m in cells["oracle"] for a in cells["oracle"][m])
-    return {"condition": condition, "directions": directions, "cells": cells,
-            "dominates_paper": dominated, "beats_baseline": beats_baseline(metrics),
-            "predicted_gap": gap, "max_gap": float(sets["gap"].max()),
-            "fit_seconds": round(fit_s, 1)}
+    out = _summary(condition, directions, [metrics], [sets], fit_s)
+    out["beats_baseline"] = beats_baseline(metrics)
+    return out
 
 
 def _cells(metrics: pl.DataFrame) -> dict:
@@ -79,8 +68,9 @@ def _cells(metrics: pl.DataFrame) -> dict:
     return cells
 
 
-def _summary(condition, directions, metrics_parts, sets_parts, model, seconds) -> dict:
-    """Pool per-part metrics (each part's rows weighted by its test windows)."""
+def _summary(condition, directions, metrics_parts, sets_parts, seconds) -> dict:
+    """Pool per-part metrics (each part's rows weighted by its test windows; one part: its
+    own figures) into the cells and verdicts the tables print."""
     m = pl.concat(metrics_parts, how="diagonal_relaxed")
     w = pl.col("n_test").cast(pl.Float64)
     pooled = m.group_by("mode", "mode_source", "alpha").agg(
@@ -115,7 +105,7 @@ def run_bands(windows, model, directions, work_limit, time_limit, draws, k: int 
                            work_limit=work_limit, time_limit=time_limit, seed=0)
         metrics.append(evaluate(part, sets, model=model, baseline_draws=0, seed=0)[0])
         sets_parts.append(sets)
-    return _summary(f"bands{k}", directions, metrics, sets_parts, model,
+    return _summary(f"bands{k}", directions, metrics, sets_parts,
                     time.perf_counter() - started)
 
 
@@ -148,7 +138,7 @@ def run_scale(windows, model, directions, work_limit, time_limit, draws) -> dict
                           / pl.col("_r")).alias("precision"))
     prec = pw.group_by("mode", "mode_source", "alpha").agg(pl.col("precision").mean())
     metrics = metrics.drop("precision").join(prec, on=["mode", "mode_source", "alpha"])
-    return _summary("scale", directions, [metrics], [sets], model, seconds)
+    return _summary("scale", directions, [metrics], [sets], seconds)
 
 
 def markdown(name: str, n: dict, results: list[dict]) -> str:
