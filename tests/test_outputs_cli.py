@@ -284,7 +284,9 @@ def run_config(tmp_path_factory):
     conf = tmp_path_factory.mktemp("conf") / "fast.toml"
     conf.write_text(
         "jobs = 1\n[segment]\nstride = 4.0\n[fit]\nalphas = [1.0, 0.5]\nmethod = \"greedy\"\n"
-        "[train]\nclassifier = \"logreg\"\ncv_folds = 2\n[evaluate]\nbaseline_draws = 10\n"
+        "[train]\nclassifier = \"logreg\"\ncv_folds = 2\ndetector = \"window\"\n"
+        "[evaluate]\nbaseline_draws = 10\n[report]\nmax_trajectories = 40\n"
+        "static_trajectories = 20\n"
         "[run]\ninputs = [" + ", ".join(f'"{p}"' for p in SAMPLES) + "]\n")
     return conf
 

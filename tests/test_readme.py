@@ -24,7 +24,7 @@ def test_ci_runs_exactly_the_readme_test_command():
 
 
 #: the README recipe's commands made small: fewer drivers and lane changes, two alphas
-SHORTER = {"simulate": ["--subjects", "5", "--lane-changes", "60"],
+SHORTER = {"simulate": ["--subjects", "3", "--lane-changes", "40"],
            "train": ["--classifier", "logreg"],
            "fit": ["--alpha", "0.9,0.5", "--time-limit", "2"]}
 
@@ -50,6 +50,6 @@ def test_the_stage_by_stage_recipe_runs_as_written(tmp_path, ers):
     assert sorted(p.suffix for p in (tmp_path / "logs").rglob("subj01_sess1.*")) == [".csv",
                                                                                        ".mcap"]
     said = [line for line in logs["ingest"].splitlines() if "both CSV and MCAP" in line]
-    assert len(said) == 1 and said[0].startswith("5 log(s)") and "CSV copies" in said[0]
-    assert len(list((tmp_path / "out/frames").glob("*.parquet"))) == 5
+    assert len(said) == 1 and said[0].startswith("3 log(s)") and "CSV copies" in said[0]
+    assert len(list((tmp_path / "out/frames").glob("*.parquet"))) == 3
     assert (tmp_path / "out/report/index.html").is_file()

@@ -2,7 +2,8 @@
 is not up to date, and no kill leaves stage folders of two runs that the manifests let pass.
 
 Real runs through the CLI on three sample logs with the cheapest settings (a long stride,
-greedy fits, a logistic intent model, a small baseline); ERS_FAULT kills the process like
+greedy fits, a logistic intent model whose scores also serve as the detector, a small
+baseline, few trajectories drawn); ERS_FAULT kills the process like
 kill -9 at the chosen point (pipelines/outputs.py).
 """
 
@@ -39,8 +40,12 @@ method = "greedy"
 [train]
 classifier = "logreg"
 cv_folds = 2
+detector = "window"
 [evaluate]
 baseline_draws = 10
+[report]
+max_trajectories = 40
+static_trajectories = 20
 [run]
 inputs = [{inputs}]
 """
