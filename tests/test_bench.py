@@ -15,6 +15,9 @@ from pipelines.errors import UsageError
 from pipelines.ers.baselines import paper_milp
 from pipelines.ers.instances import lane_keeping
 
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("bench_dir")
+
 PROVENANCE = {"cores", "cpu_model", "ers_version", "ers_commit", "highspy_version", "numpy_version",
               "seed"}
 FIGURES = {

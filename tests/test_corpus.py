@@ -15,6 +15,9 @@ from corpus import Base, Case, build_base, cases
 
 from ers_cli.main import cli
 
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("corpus_base")
+
 #: control characters, C1 controls, the replacement character: raw bytes echoed
 RAW = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\ufffd]")
 MAX_LINE = 1200

@@ -23,6 +23,9 @@ from conftest import ROOT, run_ers
 
 from pipelines import contracts, outputs
 
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("fault_done")
+
 SAMPLES = [ROOT / "sample_data" / n for n in ("subj01_sess1.csv", "subj03_sess1.csv",
                                               "subj02_sess1.mcap")]
 

@@ -16,6 +16,9 @@ from test_ers_cli import _windows
 from pipelines import contracts
 from pipelines.errors import InputError
 
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("model_dir")
+
 
 def _one_line(proc) -> str:
     lines = proc.stderr.decode().strip().splitlines()

@@ -27,6 +27,9 @@ from pipelines.intent import (
 )
 from pipelines.segment import segment, segment_options, timeline
 
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("intent_data")
+
 OPTS = segment_options()
 ARGS = {k: OPTS[k] for k in ("horizon", "dt", "stride", "test_fraction", "split_by", "max_gap",
                              "neighbour_radius")}

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
-from conftest import ROOT, run_ers
+from conftest import PREDICT_LOGS as LOGS
+from conftest import run_ers
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -20,28 +21,8 @@ from pipelines import contracts, fingerprint, window_frame
 from pipelines.predict import Predictor, by_step, corners, latest_steps, predict_frames
 from pipelines.predict.foxglove import expected_entities
 
-LOGS = ("subj01_sess1.csv", "subj02_sess1.mcap", "subj03_sess1.csv")
-
-
-@pytest.fixture(scope="session")  # shared with tests/test_report_scene.py
-def work(tmp_path_factory):
-    """frames, windows, intent (logreg), sets (alpha 1 and 0.5; informative: speed-conditioned,
-    right changes mirrored onto left) and metrics of three logs."""
-    w = tmp_path_factory.mktemp("predict")
-    logs = w / "logs"
-    logs.mkdir()
-    for name in LOGS:
-        shutil.copy(ROOT / "sample_data" / name, logs / name)
-    run_ers("ingest", logs, "-o", w / "frames", "-q")
-    run_ers("segment", w / "frames", "-o", w / "windows", "-q")
-    run_ers("train", w / "windows", "-o", w / "intent", "-q", "--classifier", "logreg",
-            "--cv-folds", "2")
-    run_ers("fit", w / "windows", "-o", w / "sets", "-q", "--alpha", "1,0.5", "--condition",
-            "speed", "--directions", "mirror")
-    run_ers("evaluate", w / "windows", "--sets", w / "sets", "--model", w / "intent", "-o",
-            w / "metrics", "-q", "--baseline-draws", "0")
-    return w
-
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("predict_work")
 
 @pytest.fixture(scope="module")
 def predictor(work):

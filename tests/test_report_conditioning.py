@@ -18,6 +18,9 @@ from pipelines.ers.sets import fit_sets
 from pipelines.evaluate import evaluate, write_evaluation
 from pipelines.report import tubeview
 
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("speed_split_run")
+
 ALPHAS = [1.0, 0.5]
 N = 24  # windows per intent: 16 train, 8 test
 

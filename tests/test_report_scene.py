@@ -1,5 +1,5 @@
-"""The report's test scene (issue 17): on a run of real stages (tests/test_predict.py's `work`,
-shared per session), the scene is the test window start with the most vehicles around it, its
+"""The report's test scene (issue 17): on a run of real stages (the session fixture `work`
+of tests/conftest.py), the scene is the test window start with the most vehicles around it, its
 boxes are the Predictor's, the figure is in the page and report.md, and a run without an
 intent model skips it with a note."""
 
@@ -7,11 +7,14 @@ from __future__ import annotations
 
 import numpy as np
 import polars as pl
-from test_predict import work  # noqa: F401  (the session-scoped run folder)
+import pytest
 
 from pipelines import contracts
 from pipelines.predict import Predictor
 from pipelines.report import scene
+
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("predict_work")
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -31,7 +34,7 @@ def _near_counts(windows: pl.DataFrame, frames: pl.DataFrame) -> dict[str, int]:
     return out
 
 
-def test_scene_is_the_busiest_test_start_and_draws_the_predictors_boxes(work):  # noqa: F811
+def test_scene_is_the_busiest_test_start_and_draws_the_predictors_boxes(work):
     windows = contracts.read_table(work / "windows", contracts.WINDOWS)
     files = contracts.resolve_parquet(work / "frames", contracts.FRAMES)
     sc, why = scene.build(work, windows, files, 0.8)
@@ -60,7 +63,7 @@ def test_scene_is_the_busiest_test_start_and_draws_the_predictors_boxes(work):  
     assert np.allclose(end.select("x", "y").to_numpy()[0], sc.paths[0][-1], atol=1.0)
 
 
-def test_report_holds_the_scene_and_skips_it_without_a_model(ers, work, tmp_path):  # noqa: F811
+def test_report_holds_the_scene_and_skips_it_without_a_model(ers, work, tmp_path):
     out = tmp_path / "report"
     ers("report", work, "-o", out, "-q")
     png = (out / "figures" / "scene.png").read_bytes()

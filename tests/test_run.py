@@ -9,6 +9,9 @@ import pytest
 from pipelines import contracts
 from pipelines.report.tables import promise_kept
 
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("demo_run")
+
 STAGES_WITH_ONE_TABLE = ("frames", "windows")
 
 

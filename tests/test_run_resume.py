@@ -25,6 +25,9 @@ from pipelines.errors import InputError
 from pipelines.run import FOLDERS as ALL_FOLDERS
 from pipelines.run import STAGES as ALL_STAGES
 
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("clean_run")
+
 # these runs leave `[run] paper_table` off: no `paper` stage
 STAGES = tuple(s for s in ALL_STAGES if s != "paper")
 FOLDERS = {s: f for s, f in ALL_FOLDERS.items() if s != "paper"}

@@ -15,6 +15,9 @@ from hypothesis import strategies as st
 from pipelines.simulate import _lateral, simulate
 from pipelines.simulate.writers import CSV_COLUMNS, EPOCH_S, SCHEMAS, TOPICS
 
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("simulated_logs")
+
 DT = 0.1
 LENGTH = 4.5
 

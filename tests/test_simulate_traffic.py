@@ -14,6 +14,9 @@ from pipelines.simulate import traffic_writers as tw
 from pipelines.simulate.traffic import TrafficSpec, simulate_traffic
 from pipelines.simulate.traffic_logs import simulate_traffic_logs
 
+# its tests share one expensive fixture: one xdist worker runs them all
+pytestmark = pytest.mark.xdist_group("traffic_bed")
+
 SMALL = {"logs": 2, "duration_s": 30.0, "vehicles": 40, "length_m": 800.0, "seed": 5}
 WIDTH = 3.7
 FT = 0.3048
