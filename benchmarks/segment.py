@@ -8,12 +8,18 @@
    `ers ingest`): every vehicle an ego with its neighbours; the logs are repeated under new
    log ids until `--traffic-frames` frames (target: 1 million frames < 10 s), segmented log by
    log as `ers segment` does, with the peak RSS of this process.
-3. Intent (with `--frames DIR`, e.g. `ers simulate` + `ers ingest` output): `segment`, then
+3. Memory (with `--traffic DIR --memory OUT`): the traffic logs repeated under new log ids up
+   to `--traffic-frames` frames, written to OUT/frames one checksummed file per log (as
+   `ers ingest` writes them); then `ers segment` and `ers train --frames` run as separate
+   processes, each with its peak RSS, wall and CPU time (`os.wait4`). Target (issue 14): each
+   <= 2 GB at 10 M rows.
+4. Intent (with `--frames DIR`, e.g. `ers simulate` + `ers ingest` output): `segment`, then
    `train_intent` with the frames, on held-out drivers (targets: test accuracy >= 0.9, median
    lead time >= 1.0 s, < 1 false alarm per 10 minutes of lane keeping).
 
     /work/venv/bin/python benchmarks/segment.py [--frames-count 1000000] [--repeat 3]
         [--frames DIR] [--classifier auto] [--traffic DIR --traffic-frames 1000000]
+        [--memory OUT [--stages segment,train]]
 
 Figures go to docs/benchmarks-intent.md with the command that produced them.
 """
@@ -24,6 +30,7 @@ import argparse
 import json
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import polars as pl
@@ -99,7 +106,6 @@ def traffic(frames_dir: str, n_frames: int, repeat: int) -> dict:
     """Segment full-traffic frames (each log repeated under new ids up to `n_frames`)."""
     import resource
     import tempfile
-    from pathlib import Path
 
     base = contracts.read_table(frames_dir, contracts.FRAMES)
     copies = max(1, math.ceil(n_frames / base.height))
@@ -123,6 +129,63 @@ def traffic(frames_dir: str, n_frames: int, repeat: int) -> dict:
             "best_s": round(min(times), 3), "frames_per_s": round(base.height * copies
                                                                     / min(times)),
             "peak_rss_mb": round(peak, 1)}
+
+
+def repeated_logs(frames_dir: str, n_frames: int, out: Path) -> dict:
+    """The logs of `frames_dir` repeated under new log ids (`<log>-copy<c>`) until at least
+    `n_frames` rows, one contract file per log in `out` (page checksums, as ingest writes)."""
+    base = contracts.read_table(frames_dir, contracts.FRAMES)
+    copies = max(1, math.ceil(n_frames / base.height))
+    out.mkdir(parents=True, exist_ok=True)
+    logs = base.partition_by("log_id", as_dict=True)
+    for c in range(copies):
+        for (lg,), df in logs.items():
+            contracts.write_table(df.with_columns(log_id=pl.lit(f"{lg}-copy{c}")),
+                                  out / f"{lg}-copy{c}.parquet", contracts.FRAMES)
+    return {"frames": base.height * copies, "logs": len(logs) * copies,
+            "vehicles_per_log": round(base.group_by("log_id").agg(pl.col("agent_id")
+                                                                  .n_unique())["agent_id"]
+                                      .mean(), 1)}
+
+
+def stage_process(*args: str) -> dict:
+    """Run `python -m ers_cli ARGS` from the checkout: exit code, wall, CPU and peak RSS."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    env = dict(os.environ, PYTHONPATH=str(root))
+    start = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "ers_cli", *map(str, args)], cwd=root,
+                            env=env, stdout=subprocess.DEVNULL)
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return {"exit": proc.returncode, "wall_s": round(time.perf_counter() - start, 1),
+            "cpu_s": round(usage.ru_utime + usage.ru_stime, 1),
+            "peak_rss_mb": round(usage.ru_maxrss / 1024, 1)}
+
+
+def memory(frames_dir: str, n_frames: int, out: str, stages: list[str]) -> dict:
+    """`ers segment` and `ers train --frames` on many repeated traffic logs, as processes."""
+    out_dir = Path(out)
+    frames = out_dir / "frames"
+    built = repeated_logs(frames_dir, n_frames, frames)
+    runs = {}
+    if "segment" in stages:
+        runs["segment"] = stage_process("segment", frames, "-o", out_dir / "windows", "-q",
+                                        "--force")
+    if "train" in stages:
+        runs["train"] = stage_process("train", out_dir / "windows", "--frames", frames, "-o",
+                                      out_dir / "intent", "-q", "--force")
+    windows = out_dir / "windows" / "windows.parquet"
+    if windows.is_file():
+        import pyarrow.parquet as pq
+
+        meta = pq.ParquetFile(windows).metadata
+        built.update(windows=meta.num_rows, windows_row_groups=meta.num_row_groups,
+                     windows_file_mb=round(windows.stat().st_size / 2**20, 1))
+    return {**built, **runs}
 
 
 def intent(frames_dir: str, classifier: str) -> dict:
@@ -155,11 +218,16 @@ def main() -> None:
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--traffic", default=None, help="frames folder of full traffic")
     ap.add_argument("--traffic-frames", type=int, default=1_000_000)
+    ap.add_argument("--memory", default=None,
+                    help="folder for the memory run (with --traffic): frames, windows, intent")
+    ap.add_argument("--stages", default="segment,train")
     a = ap.parse_args()
     out = {}
     if not a.skip_throughput:
         out["throughput"] = throughput(a.frames_count, a.repeat)
-    if a.traffic:
+    if a.traffic and a.memory:
+        out["memory"] = memory(a.traffic, a.traffic_frames, a.memory, a.stages.split(","))
+    elif a.traffic:
         out["traffic"] = traffic(a.traffic, a.traffic_frames, a.repeat)
     if a.frames:
         out["intent"] = intent(a.frames, a.classifier)

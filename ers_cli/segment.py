@@ -66,37 +66,39 @@ def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, m
                  jobs=jobs,
                  executor=executor, scheduler=scheduler)
     folder = output != "-" and Path(output).suffix != ".parquet"
+    args = dict(horizon=s["horizon"], dt=s["dt"], stride=s["stride"],
+                test_fraction=s["test_fraction"], split_by=s["split_by"], max_gap=s["max_gap"],
+                neighbour_radius=s["neighbour_radius"], seed=s["seed"],
+                settle_offset=s["settle_offset"], settle_lateral_speed=s["settle_lateral_speed"],
+                blinker_lookback=s["blinker_lookback"], ttc_cap=s["ttc_cap"],
+                headway_cap=s["headway_cap"], lane_width=s["lane_width"], frame=s["frame"],
+                aborted=s["aborted"], lane_change_tail=s["lane_change_tail"], jobs=s["jobs"],
+                executor=s["executor"], scheduler=s["scheduler"])
     with console(quiet, as_json) as con, contextlib.ExitStack() as held:
-        from pipelines.segment import segment, windows_metadata
+        from pipelines.segment import segment, segment_to_file, windows_metadata
 
         target = held.enter_context(outputs.claim(output, "segment", force=force,
                                                     inputs={"frames": frames})) \
             if folder else None
         # files are read by the tasks themselves, log by log; a pipe only here
         source = contracts.read_table(frames, contracts.FRAMES) if frames == "-" else frames
-        windows = segment(source, horizon=s["horizon"], dt=s["dt"], stride=s["stride"],
-                          test_fraction=s["test_fraction"], split_by=s["split_by"],
-                          max_gap=s["max_gap"], neighbour_radius=s["neighbour_radius"],
-                          seed=s["seed"], settle_offset=s["settle_offset"],
-                          settle_lateral_speed=s["settle_lateral_speed"],
-                          blinker_lookback=s["blinker_lookback"], ttc_cap=s["ttc_cap"],
-                          headway_cap=s["headway_cap"], lane_width=s["lane_width"],
-                          frame=s["frame"], aborted=s["aborted"],
-                          lane_change_tail=s["lane_change_tail"], jobs=s["jobs"],
-                          executor=s["executor"], scheduler=s["scheduler"])
-        meta = windows_metadata(windows, s)
-        if folder:
-            with target.update() as stage:
-                contracts.write_table(windows, stage, contracts.WINDOWS, metadata=meta)
-            path = contracts.output_file(output, contracts.WINDOWS)
-        else:
+        if output == "-":  # a pipe: the table in memory, then one write
+            windows = segment(source, **args)
             path = contracts.write_table(windows, con.sink(output), contracts.WINDOWS,
-                                         metadata=meta)
-        counts = {f"{m}/{sp}": n for m, sp, n in
-                  windows.group_by("mode", "split").len().sort("mode", "split").iter_rows()}
-        summary = {"windows": windows.height, "counts": counts, "frames": _rows(source),
+                                         metadata=windows_metadata(windows, s))
+            n = windows.height
+            counts = {f"{m}/{sp}": c for m, sp, c in windows.group_by("mode", "split").len()
+                      .sort("mode", "split").iter_rows()}
+        else:  # a file: streamed to it log by log (pipelines.segment.segment_to_file)
+            with target.update() if folder else contextlib.nullcontext(None) as stage:
+                path = contracts.output_file(stage if folder else output, contracts.WINDOWS)
+                done = segment_to_file(source, path, settings=s, **args)
+            if folder:
+                path = contracts.output_file(output, contracts.WINDOWS)
+            n, counts = done["windows"], done["counts"]
+        summary = {"windows": n, "counts": counts, "frames": _rows(source),
                    "output": str(path) if path else "stdout"}
-        con.result(summary, f"wrote {windows.height} windows ({counts}) to "
+        con.result(summary, f"wrote {n} windows ({counts}) to "
                             f"{path if path else 'stdout'}")
 
 

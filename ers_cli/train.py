@@ -54,15 +54,19 @@ def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver,
     with console(quiet, as_json) as con, outputs.claim(
             output, "train", force=force, accept_mismatch=accept_mismatch,
             inputs={"windows": windows, "frames": frames_path}) as target:
-        from pipelines.intent import train_intent
+        from pipelines.intent import read_windows, train_intent
         from pipelines.segment import segment_options
 
-        win = contracts.read_table(windows, contracts.WINDOWS)
+        # without the positions (their fingerprint read from the files); the frames are read
+        # one log at a time where the timeline is built
+        win, fitted_on = read_windows(windows)
         seg = _segment_settings(windows, s["_config"])
-        frames = None if frames_path is None else contracts.read_table(frames_path,
-                                                                       contracts.FRAMES)
+        frames = None if frames_path is None else (
+            contracts.read_table(frames_path, contracts.FRAMES) if frames_path == "-"
+            else frames_path)
         model, metrics, summary = train_intent(
-            win, frames=frames, classifier=s["classifier"], cv_folds=s["cv_folds"],
+            win, frames=frames, fitted_on=fitted_on, classifier=s["classifier"],
+            cv_folds=s["cv_folds"],
             seed=s["seed"], per_driver=per_driver, max_train_samples=s["max_train_samples"],
             early_tolerance=s["early_tolerance"], detector_min_lead=s["detector_min_lead"],
             max_tuning_steps=s["max_tuning_steps"],

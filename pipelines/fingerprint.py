@@ -40,6 +40,60 @@ def train_fingerprint(windows: pl.DataFrame, modes: list[str]) -> dict[str, dict
     return out
 
 
+def train_fingerprint_from_files(files: list, windows: pl.DataFrame, modes: list[str]
+                                 ) -> dict[str, dict[str, Any]] | None:
+    """`train_fingerprint` of the windows in Parquet `files`, read without holding x and y.
+
+    `windows` holds `window_id`, `mode` and `split` of the files' rows in file order (as
+    `contracts.read_table` reads them); the positions are read a row group at a time, twice
+    per column (lengths, then values), into the same digest. None when a mode's train windows
+    are not in `window_id` order in the files or a window has no positions: the caller then
+    reads x and y and calls `train_fingerprint`.
+    """
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    train = windows.get_column("split") == "train"
+    masks, digests = {}, {}
+    for mode in sorted(modes):
+        mask = (train & (windows.get_column("mode") == mode)).to_numpy()
+        ids = windows.get_column("window_id").filter(pl.Series(mask))
+        if not ids.is_sorted():
+            return None
+        masks[mode] = mask
+        digests[mode] = hashlib.sha256("\n".join(ids.to_list()).encode())
+
+    def chunks(name: str):
+        at = 0
+        for f in files:
+            pf = pq.ParquetFile(f)
+            for g in range(pf.num_row_groups):
+                col = pf.read_row_group(g, columns=[name]).column(0).combine_chunks()
+                yield at, col
+                at += len(col)
+
+    for name in ("x", "y"):
+        lengths: dict[str, list] = {mode: [] for mode in masks}
+        for at, col in chunks(name):
+            n = pc.list_value_length(col).to_numpy(zero_copy_only=False).astype("<i8")
+            if (n <= 0).any():
+                return None
+            for mode, mask in masks.items():
+                lengths[mode].append(n[mask[at:at + len(n)]])
+        for mode in masks:
+            digests[mode].update(np.concatenate(lengths[mode] or [np.zeros(0, "<i8")])
+                                 .astype("<i8").tobytes())
+        for at, col in chunks(name):
+            for mode, mask in masks.items():
+                part = col.filter(pa.array(mask[at:at + len(col)]))
+                digests[mode].update(pc.list_flatten(part).to_numpy(zero_copy_only=False)
+                                     .astype("<f8").tobytes())
+    return {mode: {"n": int(masks[mode].sum()), "sha256": digests[mode].hexdigest()}
+            for mode in masks}
+
+
 def sets_metadata(windows: pl.DataFrame, sets: pl.DataFrame) -> dict[str, str]:
     """The Parquet metadata that ties `sets` to the training windows they were fitted on
     (per labelled mode: a tube per direction is fitted on that mode's windows), and the frame

@@ -381,7 +381,7 @@ def _jsonable(value: Any) -> Any:
 # training
 
 
-def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
+def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | None = None,
                  classifier: str = "auto", cv_folds: int = 5, seed: int = 0,
                  per_driver: bool = False, max_train_samples: int | None = None,
                  early_tolerance: float | None = None, detector_min_lead: float | None = None,
@@ -389,14 +389,17 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
                  segment_settings: dict[str, Any] | None = None,
                  boundary: str | None = None, detector: str | None = None,
                  detector_classifier: str | None = None,
-                 detector_motion_lead: float | None = None
+                 detector_motion_lead: float | None = None,
+                 fitted_on: dict[str, Any] | None = None
                  ) -> tuple[IntentModel, pl.DataFrame, dict[str, Any]]:
     """Fit theta on the train split, score it on the test split; see the module docstring.
 
     Returns the model, a metrics table (one row per predictor: `pooled`, and `per_driver` when
     asked) and a JSON-able summary including the CV scores of every candidate. The lead-time
     evaluation (needs `frames`) rebuilds the per-step timeline with `segment_settings` (default:
-    the `[segment]` config with the windows' `dt`).
+    the `[segment]` config with the windows' `dt`). `frames` may be a frames file or folder,
+    read one log at a time. `fitted_on`: the windows' training fingerprint when the caller
+    took it (`read_windows`, whose windows carry no x, y); else it is taken from `windows`.
     """
     from threadpoolctl import threadpool_limits
 
@@ -409,12 +412,33 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
                       max_tuning_steps=max_tuning_steps, segment_settings=segment_settings,
                       boundary=boundary, detector=detector,
                       detector_classifier=detector_classifier,
-                      detector_motion_lead=detector_motion_lead)
+                      detector_motion_lead=detector_motion_lead, fitted_on=fitted_on)
+
+
+def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | None]:
+    """The windows `train_intent` needs, without their x, y positions (the largest columns,
+    used only for the training fingerprint), and that fingerprint read from the files.
+
+    Returns the table and the fingerprint; for stdin, or files whose train windows are not
+    in id order, the whole table and None (`train_intent` then takes it from the table)."""
+    import pyarrow.parquet as pq
+
+    if str(source) == contracts.STDIO:
+        return contracts.read_table(source, contracts.WINDOWS), None
+    files = contracts.resolve_parquet(source, contracts.WINDOWS)
+    names = [n for n in dict.fromkeys(n for f in files for n in pq.read_schema(f).names)
+             if n not in ("x", "y")]
+    windows = contracts.read_table(source, contracts.WINDOWS, columns=names)
+    modes = sorted(set(windows.filter(pl.col("split") == "train")["mode"].to_list()))
+    fitted_on = fingerprint.train_fingerprint_from_files(files, windows, modes)
+    if fitted_on is None:
+        return contracts.read_table(source, contracts.WINDOWS), None
+    return windows, fitted_on
 
 
 def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
            early_tolerance, detector_min_lead, max_tuning_steps, segment_settings, boundary,
-           detector, detector_classifier, detector_motion_lead):
+           detector, detector_classifier, detector_motion_lead, fitted_on=None):
     conf = {**defaults()["train"], **{k: v for k, v in dict(
         boundary=boundary, detector=detector, detector_classifier=detector_classifier,
         detector_motion_lead=detector_motion_lead).items() if v is not None}}
@@ -434,8 +458,9 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     if cv_folds < 2:
         raise UsageError(f"cv_folds must be at least 2, got {cv_folds}")
     # as `ers fit` records its sets' windows: over the table as given, excluded rows included
-    fitted_on = fingerprint.train_fingerprint(windows, sorted(set(
-        windows.filter(pl.col("split") == "train")["mode"].to_list())))
+    if fitted_on is None:
+        fitted_on = fingerprint.train_fingerprint(windows, sorted(set(
+            windows.filter(pl.col("split") == "train")["mode"].to_list())))
     windows = contracts.modelled(windows)
     features = contracts.feature_columns(windows)
     if not features:
@@ -459,7 +484,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     if frames is not None and test.height:
         opts = dict(segment_settings or segment_options())
         opts["dt"] = float(windows["dt"][0])
-        tl = timeline_by_log(frames, **opts, egos=windows.select("log_id", "agent_id"))
+        tl = timeline_by_log(frames, **opts, egos=windows.select("log_id", "agent_id"),
+                             keep=list(_Steps.COLUMNS))
         split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
         steps = (_Steps(tl, split_of, "train", early_tolerance, max_steps=max_tuning_steps,
                         seed=seed),
@@ -825,11 +851,13 @@ def detector_alarms(score: np.ndarray, seg: np.ndarray, threshold: float, hold: 
 class _Steps:
     """The per-step truth of some ego agents, and the lead-time / false-alarm rules on it."""
 
+    #: the timeline columns it uses, beside the features
+    COLUMNS = ("log_id", "agent_id", "driver_id", "seg", "k", "t", "state")
+
     def __init__(self, tl, split_of: pl.DataFrame, split: str, early_tolerance: float,
                  max_steps: int | None = None, seed: int = 0):
         egos = split_of.filter(pl.col("split") == split).select("log_id", "agent_id")
-        keep = ["log_id", "agent_id", "driver_id", "seg", "k", "t", "state",
-                *contracts.feature_columns(tl.rows)]
+        keep = [*self.COLUMNS, *contracts.feature_columns(tl.rows)]
         self.rows = tl.rows.select(keep).join(egos, on=["log_id", "agent_id"], how="semi") \
             .sort("seg", "k")
         if max_steps is not None and self.rows.height > max_steps:

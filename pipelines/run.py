@@ -225,25 +225,25 @@ class _Run:
                                                   **self.spread, **ing)
 
     def segment(self) -> None:
-        from pipelines.segment import segment, windows_metadata
+        from pipelines.segment import segment_to_file
 
         conf = self.conf
-        windows = segment(self.out / "frames", seed=conf["seed"], **self.spread,
-                          **conf["segment"])
+        # streamed log by log as `ers segment` does; later stages read the file back
         with outputs.claim(self.out / "windows", "segment", force=self.force) as target, \
                 target.update() as staged:
-            contracts.write_table(windows, staged, contracts.WINDOWS,
-                                  metadata=windows_metadata(windows, conf["segment"]))
-        self._tables["windows"] = windows
-        self.summary["stages"]["segment"] = {"windows": windows.height}
+            done = segment_to_file(self.out / "frames",
+                                   contracts.output_file(staged, contracts.WINDOWS),
+                                   settings=conf["segment"], seed=conf["seed"], **self.spread,
+                                   **conf["segment"])
+        self._tables.pop("windows", None)
+        self.summary["stages"]["segment"] = {"windows": done["windows"]}
 
     def train(self) -> None:
         from pipelines.intent import train_intent
 
         conf = self.conf
-        frames = contracts.read_table(self.out / "frames", contracts.FRAMES)
         model, intent_metrics, intent_summary = train_intent(
-            self.table("windows"), frames=frames, seed=conf["seed"],
+            self.table("windows"), frames=self.out / "frames", seed=conf["seed"],
             segment_settings=conf["segment"], **conf["train"])
         model.save(self.out / "intent", metrics=intent_metrics, summary=intent_summary,
                    force=self.force)

@@ -17,6 +17,7 @@ Windows are in the road or the heading frame (`pipelines.window_frame`).
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -166,21 +167,60 @@ def timeline(frames: pl.DataFrame, *, dt: float, max_gap: float, neighbour_radiu
     return Timeline(rows, episodes, dt)
 
 
-def timeline_by_log(frames: pl.DataFrame, **kw) -> Timeline:
+def timeline_by_log(frames: pl.DataFrame | str | Path, *, keep: list[str] | None = None,
+                    **kw) -> Timeline:
     """`timeline` log by log, joined into one (segment numbers stay distinct and increasing):
-    the same rows and maneuvers, with only one log's intermediate tables in memory at once."""
-    parts = frames.partition_by("log_id", maintain_order=True) if frames.height else [frames]
+    the same rows and maneuvers, with only one log's intermediate tables in memory at once.
+
+    `frames` is a frames table or a frames file, folder or glob, read one log at a time
+    (`frames_by_log`). `keep`, when given, trims each log's rows to those columns and the
+    `f_*` features before they are joined (a caller that needs no positions)."""
     rows, episodes, offset = [], [], 0
     tl = None
-    for part in sorted(parts, key=lambda p: p["log_id"][0] if p.height else ""):
+    for part in frames_by_log(frames):
         tl = timeline(part, **kw)
-        rows.append(tl.rows.with_columns(pl.col("seg") + offset))
+        r = tl.rows if keep is None else tl.rows.select(
+            *keep, *(c for c in contracts.feature_columns(tl.rows) if c not in keep))
+        rows.append(r.with_columns(pl.col("seg") + offset))
         episodes.append(tl.episodes.with_columns(pl.col("seg") + offset))
         if tl.rows.height:
             offset += int(tl.rows["seg"].max()) + 1
     assert tl is not None
     return Timeline(pl.concat(rows, how="vertical_relaxed"),
                     pl.concat(episodes, how="vertical_relaxed"), tl.dt)
+
+
+def frames_by_log(frames: pl.DataFrame | str | Path) -> Iterator[pl.DataFrame]:
+    """The frames of each log in log-id order, from a table or from files (file, folder,
+    glob): each file's log ids are read first (one column), then each log from the files that
+    hold it, the last file read kept for the next log (so a file of many logs is read once
+    when its logs come in order)."""
+    if isinstance(frames, pl.DataFrame):
+        parts = frames.partition_by("log_id", maintain_order=True) if frames.height else [frames]
+        yield from sorted(parts, key=lambda p: p["log_id"][0] if p.height else "")
+        return
+    where: dict[str | None, list[Path]] = {}
+    where_count: dict[Path, int] = {}
+    for f in contracts.resolve_parquet(frames, contracts.FRAMES):
+        try:
+            ids = pl.read_parquet(f, columns=["log_id"])["log_id"].unique().to_list()
+        except (pl.exceptions.PolarsError, OSError):
+            ids = [None]  # not readable as frames: `read_table` below names what is wrong
+        where_count[f] = len(ids)
+        for lg in ids:
+            where.setdefault(lg, []).append(f)
+    if not where:
+        yield contracts.read_table(frames, contracts.FRAMES)
+        return
+    held: tuple[Path, pl.DataFrame] | None = None
+    for lg in sorted(where, key=lambda v: (v is not None, v or "")):
+        parts = []
+        for f in where[lg]:
+            if held is None or held[0] != f:
+                held = (f, contracts.read_table(f, contracts.FRAMES))
+            whole = lg is None or where_count[f] == 1
+            parts.append(held[1] if whole else held[1].filter(pl.col("log_id") == lg))
+        yield pl.concat(parts, how="vertical_relaxed") if len(parts) > 1 else parts[0]
 
 
 def _label(ego: pl.DataFrame, *, dt: float, settle_offset: float, settle_lateral_speed: float,
@@ -333,16 +373,33 @@ def segment(frames: pl.DataFrame | str | Path, *, horizon: float, dt: float, str
     of them. Unset settings (`settle_offset`, `settle_lateral_speed`, `blinker_lookback`,
     `ttc_cap`, `headway_cap`, `lane_width`, `frame`, `aborted`, `lane_change_tail`) come
     from `configs/default.toml`. Rows come sorted by `window_id`, so the table does not depend
-    on how the logs were split into tasks or files.
+    on how the logs were split into tasks or files. `segment_to_file` writes the same table
+    without holding it.
     """
+    ex, rule, cut, parts = _plan(frames, horizon=horizon, dt=dt, stride=stride,
+                                 test_fraction=test_fraction, split_by=split_by,
+                                 max_gap=max_gap, neighbour_radius=neighbour_radius,
+                                 settle_offset=settle_offset,
+                                 settle_lateral_speed=settle_lateral_speed,
+                                 blinker_lookback=blinker_lookback, ttc_cap=ttc_cap,
+                                 headway_cap=headway_cap, lane_width=lane_width, frame=frame,
+                                 aborted=aborted, lane_change_tail=lane_change_tail, jobs=jobs,
+                                 executor=executor, scheduler=scheduler)
+    found: list[pl.DataFrame | None] = [None] * len(parts)
+    for outcome in tasks(_log_windows, [(p, rule, cut) for p in parts], ex):
+        found[outcome.index] = outcome.unwrap(f"segment {_what(parts[outcome.index])}")
+    windows = pl.concat(found, how="vertical_relaxed").sort("window_id")  # type: ignore[arg-type]
+    return assign_split(windows, test_fraction=test_fraction, split_by=split_by, seed=seed)
+
+
+def _plan(frames, *, horizon, dt, stride, test_fraction, split_by, max_gap, neighbour_radius,
+          jobs=1, executor="local", scheduler=None, **settings
+          ) -> tuple[Executor, dict, dict, list]:
+    """Check the settings; the executor, the rule and cut settings and the tasks' inputs."""
     _check(horizon=horizon, dt=dt, stride=stride, test_fraction=test_fraction,
            split_by=split_by, max_gap=max_gap, neighbour_radius=neighbour_radius)
     ex = Executor.of(executor, jobs, scheduler)
-    opts = segment_options(settle_offset=settle_offset,
-                           settle_lateral_speed=settle_lateral_speed,
-                           blinker_lookback=blinker_lookback, ttc_cap=ttc_cap,
-                           headway_cap=headway_cap, lane_width=lane_width, frame=frame,
-                           aborted=aborted, lane_change_tail=lane_change_tail)
+    opts = segment_options(**settings)
     if opts["frame"] not in ("auto", *window_frame.FRAMES):
         raise UsageError(f"frame must be auto, road or heading, got {opts['frame']!r}")
     if opts["aborted"] not in ABORTED:
@@ -356,21 +413,122 @@ def segment(frames: pl.DataFrame | str | Path, *, horizon: float, dt: float, str
         parts: list = frames.partition_by("log_id", maintain_order=True) or [frames]
     else:
         parts = [str(p.absolute()) for p in contracts.resolve_parquet(frames, contracts.FRAMES)]
-    found: list[pl.DataFrame | None] = [None] * len(parts)
-    for outcome in tasks(_log_windows, [(p, rule, cut) for p in parts], ex):
-        part = parts[outcome.index]
-        what = part if isinstance(part, str) else f"log {part['log_id'].first()!r}"
-        found[outcome.index] = outcome.unwrap(f"segment {what}")
-    windows = pl.concat(found, how="vertical_relaxed").sort("window_id")  # type: ignore[arg-type]
-    return assign_split(windows, test_fraction=test_fraction, split_by=split_by, seed=seed)
+    return ex, rule, cut, parts
 
 
-def _log_windows(part: pl.DataFrame | str, rule: dict, cut: dict) -> pl.DataFrame:
-    """The windows (no split yet) of one frames table or file, log by log."""
+def _what(part) -> str:
+    return part if isinstance(part, str) else f"log {part['log_id'].first()!r}"
+
+
+def segment_to_file(frames: pl.DataFrame | str | Path, path: str | Path, *, settings: dict,
+                    seed: int, **kw) -> dict:
+    """`segment`'s table written to the Parquet file `path` without holding it in memory.
+
+    Each task writes the windows of each of its logs to a spill file (Arrow IPC, in a
+    temporary folder beside `path`) and returns only their groups and counts. The split is
+    then drawn over the groups of every log, as `assign_split` does, and the spills are
+    written in `window_id` order as the row groups of one file (`write_parts_atomic`:
+    validated, page checksums, atomic), with `windows_metadata`. Peak memory is one log's
+    windows (a few logs' when their ids share a prefix). The rows, their order, the split and
+    the metadata are those of `segment` + `contracts.write_table`. `kw`: `segment`'s keyword
+    arguments; `settings`: the `[segment]` section for the metadata. Returns the windows
+    count and the `mode/split` counts.
+    """
+    import shutil
+    import tempfile
+
+    ex, rule, cut, parts = _plan(frames, **kw)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    spill = Path(tempfile.mkdtemp(prefix=f".{path.name}.spill-", dir=path.parent))
+    try:
+        logs: list[dict] = []
+        args = [(p, rule, cut, str(spill / f"{i:06d}")) for i, p in enumerate(parts)]
+        for outcome in tasks(_spill_windows, args, ex):
+            logs.extend(outcome.unwrap(f"segment {_what(parts[outcome.index])}"))
+        counts = pl.concat([lg["counts"] for lg in logs], how="vertical_relaxed") \
+            .rename({kw["split_by"]: "group"})
+        test = test_groups(counts["group"].unique().to_list(),
+                           test_fraction=kw["test_fraction"], split_by=kw["split_by"],
+                           seed=seed)
+        frames_seen = sorted({f for lg in logs for f in lg["frames"]})
+        derived = sorted({lg["log_id"] for lg in logs if lg["derived"]})
+        meta = _metadata(frames_seen, derived, settings)
+
+        def ordered():
+            wrote, empty = False, None
+            for batch in _by_window_order(logs):
+                part = pl.concat([pl.read_ipc(lg["file"]) for lg in batch],
+                                 how="vertical_relaxed")
+                if part.height == 0:
+                    empty = part if empty is None else empty
+                    continue
+                wrote = True
+                yield _with_split(part.sort("window_id") if len(batch) > 1 else part, test,
+                                  kw["split_by"])
+            if not wrote:  # no windows at all: one empty part gives the file its schema
+                yield _with_split(empty if empty is not None else _empty_windows(
+                    feature_names()), test, kw["split_by"])
+
+        if sum(lg["rows"] for lg in logs):
+            n = contracts.write_parts_atomic(ordered(), path, contracts.WINDOWS, metadata=meta)
+        else:  # no windows at all: an empty table, as `contracts.write_table` writes it
+            n = 0
+            contracts.write_table(next(ordered()), path, contracts.WINDOWS, metadata=meta)
+    finally:
+        shutil.rmtree(spill, ignore_errors=True)
+    counts = counts.with_columns(split=pl.when(pl.col("group").is_in(list(test)))
+                                 .then(pl.lit("test")).otherwise(pl.lit("train")))
+    by = {f"{m}/{sp}": int(c) for m, sp, c in counts.group_by("mode", "split")
+          .agg(pl.col("len").sum()).sort("mode", "split").iter_rows()}
+    return {"windows": n, "counts": by}
+
+
+def _spill_windows(part: pl.DataFrame | str, rule: dict, cut: dict, prefix: str) -> list[dict]:
+    """One task of `segment_to_file`: each log's windows to `prefix-<i>.arrow`; their log,
+    file, (group, mode) counts, frames and whether the log's lanes were derived."""
+    frames = _read_frames(part)
+    logs = frames.partition_by("log_id", maintain_order=True) if frames.height else [frames]
+    out = []
+    for i, f in enumerate(logs):
+        w = pick_windows(timeline(f, **rule), dt=rule["dt"], **cut).sort("window_id")
+        file = f"{prefix}-{i:05d}.arrow"
+        w.write_ipc(file, compression="lz4")
+        counts = w.select(driver=split_groups(w, "driver"), log=split_groups(w, "log"),
+                          mode="mode").group_by("driver", "log", "mode").len()
+        out.append({"log_id": f["log_id"][0] if f.height else "", "file": file,
+                    "rows": w.height, "counts": counts,
+                    "frames": set(w[window_frame.FRAME_COLUMN].unique().to_list()),
+                    "derived": bool((w["lane_source"] == "derived").any())})
+    return out
+
+
+def _by_window_order(logs: list[dict]) -> Iterator[list[dict]]:
+    """The spilled logs in the order of their window ids (`<log_id>/...`), in batches: logs
+    whose id followed by `/` is a prefix of the next one's (ids with a `/`, or one log in
+    several files) may interleave, so they are merged and sorted together."""
+    order = sorted(logs, key=lambda lg: lg["log_id"] + "/")
+    batch: list[dict] = []
+    for lg in order:
+        if batch and not (lg["log_id"] + "/").startswith(batch[-1]["log_id"] + "/"):
+            yield batch
+            batch = []
+        batch.append(lg)
+    if batch:
+        yield batch
+
+
+def _read_frames(part: pl.DataFrame | str) -> pl.DataFrame:
     frames = part if isinstance(part, pl.DataFrame) else \
         contracts.read_table(part, contracts.FRAMES)
     if frames.height == 0 and isinstance(part, str):
         raise InputError("frames table has no rows: nothing to segment", file=part)
+    return frames
+
+
+def _log_windows(part: pl.DataFrame | str, rule: dict, cut: dict) -> pl.DataFrame:
+    """The windows (no split yet) of one frames table or file, log by log."""
+    frames = _read_frames(part)
     logs = frames.partition_by("log_id", maintain_order=True) if frames.height else [frames]
     return pl.concat([pick_windows(timeline(f, **rule), dt=rule["dt"], **cut) for f in logs],
                      how="vertical_relaxed")
@@ -380,15 +538,20 @@ def windows_metadata(windows: pl.DataFrame, settings: dict) -> dict[str, str]:
     """The Parquet key-value metadata of a windows file: the `[segment]` settings it was cut
     with (`ers.segment`, JSON), its frame (`ers.frame`: road, heading or mixed) and the logs
     whose lanes were derived from positions (`ers.derived_lanes`, a JSON list)."""
+    frames = sorted(set(windows[window_frame.FRAME_COLUMN].unique().to_list())) \
+        if window_frame.FRAME_COLUMN in windows.columns and windows.height else []
+    derived = sorted(windows.filter(pl.col("lane_source") == "derived")["log_id"].unique()
+                     .to_list()) if "lane_source" in windows.columns else []
+    return _metadata(frames, derived, settings)
+
+
+def _metadata(frames: list[str], derived: list[str], settings: dict) -> dict[str, str]:
+    """`windows_metadata` from the frames the windows are in and the derived-lane logs."""
     import json
 
     keys = ("horizon", "dt", "stride", "test_fraction", "split_by", "max_gap",
             "neighbour_radius", *RULE_KEYS, *WINDOW_KEYS)
     opts = segment_options(**{k: settings.get(k) for k in keys})
-    frames = sorted(set(windows[window_frame.FRAME_COLUMN].unique().to_list())) \
-        if window_frame.FRAME_COLUMN in windows.columns and windows.height else []
-    derived = sorted(windows.filter(pl.col("lane_source") == "derived")["log_id"].unique()
-                     .to_list()) if "lane_source" in windows.columns else []
     return {"ers.segment": json.dumps({k: opts[k] for k in keys}),
             "ers.frame": frames[0] if len(frames) == 1 else ("mixed" if frames else ""),
             "ers.derived_lanes": json.dumps(derived)}
@@ -578,7 +741,14 @@ def assign_split(df: pl.DataFrame, *, test_fraction: float, split_by: str, seed:
     `test_fraction > 0` and there are two or more groups, at least one is held out.
     """
     groups = split_groups(df, split_by)
-    names = sorted(set(groups.to_list()))
+    return _with_split(df, test_groups(groups.unique().to_list(), test_fraction=test_fraction,
+                                       split_by=split_by, seed=seed), split_by)
+
+
+def test_groups(groups: list[str], *, test_fraction: float, split_by: str, seed: int
+                ) -> set[str]:
+    """The groups `assign_split` holds out, from the set of groups alone."""
+    names = sorted(set(groups))
     n_test = round(test_fraction * len(names))
     if test_fraction > 0 and len(names) >= 2:
         n_test = min(max(n_test, 1), len(names) - 1)
@@ -587,7 +757,11 @@ def assign_split(df: pl.DataFrame, *, test_fraction: float, split_by: str, seed:
         if test_fraction > 0:
             log.warning("only one %s: every window goes to the train split", split_by)
     rng = np.random.default_rng(seed)
-    test = {names[i] for i in rng.permutation(len(names))[:n_test]}
+    return {names[i] for i in rng.permutation(len(names))[:n_test]}
+
+
+def _with_split(df: pl.DataFrame, test: set[str], split_by: str) -> pl.DataFrame:
+    groups = split_groups(df, split_by)
     split = np.where(np.isin(np.asarray(groups.to_list(), dtype=object), list(test)),
                      "test", "train") if test else np.full(df.height, "train")
     return df.with_columns(split=pl.Series(split, dtype=pl.String))

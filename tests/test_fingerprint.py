@@ -98,3 +98,24 @@ def test_evaluate_refuses_sets_fitted_on_other_windows(tmp_path, ers):
     ers("evaluate", tmp_path / "other", "--sets", "-", "-o", "-", stdin=piped, expect=2)
     assert ers("evaluate", tmp_path / "windows", "--sets", "-", "-o", "-", "-q",
                stdin=piped).stdout[:4] == b"PAR1"
+
+
+def test_the_fingerprint_from_files_is_the_one_of_the_table(tmp_path):
+    """Positions read a row group at a time, over two files: the digest of the whole table;
+    windows out of id order are handed back (None) for the in-memory digest."""
+    import pyarrow.parquet as pq
+
+    from pipelines.fingerprint import train_fingerprint_from_files
+
+    w = _windows(n=40)
+    files = [tmp_path / "a.parquet", tmp_path / "b.parquet"]
+    pq.write_table(w[:25].to_arrow(), files[0], row_group_size=7)
+    pq.write_table(w[25:].to_arrow(), files[1], row_group_size=4)
+    meta = pl.read_parquet(files, columns=["window_id", "mode", "split"])
+    assert train_fingerprint_from_files(files, meta, MODES) == train_fingerprint(w, MODES)
+    moved = pl.concat([w[:24], w[24:25].with_columns(x=pl.col("x").list.eval(pl.element() + 1))])
+    pq.write_table(moved.to_arrow(), files[0], row_group_size=7)
+    assert train_fingerprint_from_files(files, meta, MODES)["lane_keep"] \
+        != train_fingerprint(w, MODES)["lane_keep"]
+    assert train_fingerprint_from_files(files[::-1], pl.read_parquet(
+        files[::-1], columns=["window_id", "mode", "split"]), MODES) is None

@@ -450,3 +450,108 @@ def test_one_file_of_traffic_splits_by_vehicle_driver():
                                        pl.col("split").first().alias("split"))
     assert (per["n"] == 1).all() and per.height == 11
     assert (per["split"] == "test").sum() == round(ARGS["test_fraction"] * 11)
+
+
+# ---------------------------------------------------------------------------------------------
+# streaming: segment_to_file writes segment's table log by log
+
+
+@pytest.mark.parametrize("split_by", ["driver", "log"])
+def test_streamed_windows_are_the_in_memory_table(tmp_path, split_by):
+    """Log ids that share a prefix (`a`, `a-b`, `a/b`: ids `a/...` and `a/b/...` interleave)
+    and one log in two files: the streamed file holds `segment`'s rows, order, split and
+    metadata, in more than one row group."""
+    import pyarrow.parquet as pq
+
+    from pipelines.segment import segment_to_file, windows_metadata
+
+    scenes = [Scene(log_id=lg, driver_id=f"d{i % 3}", duration=15,
+                    changes=[Change(4, 1)] if i % 2 else [], cars=[Car("c1", 40, 0, 15.0)])
+              for i, lg in enumerate(["a", "a-b", "a/b", "b", "c"])]
+    df = many(scenes)
+    src = tmp_path / "frames"
+    src.mkdir()
+    for lg, part in df.partition_by("log_id", as_dict=True).items():
+        name = lg[0].replace("/", "_")
+        if lg[0] == "c":  # one log in two files, its agents split between them
+            part.filter(pl.col("is_ego")).write_parquet(src / "c1.parquet")
+            part.filter(~pl.col("is_ego")).write_parquet(src / "c2.parquet")
+        else:
+            part.write_parquet(src / f"{name}.parquet")
+    args = {**ARGS, "split_by": split_by, "seed": 3}
+    want = segment(src, **args)
+    path = tmp_path / "w" / "windows.parquet"
+    got = segment_to_file(src, path, settings=OPTS, **args)
+    table = contracts.read_table(path, contracts.WINDOWS)
+    assert table.equals(want) and want.height > 0
+    assert set(want["split"]) == {"train", "test"}
+    assert got["windows"] == want.height
+    assert got["counts"] == {f"{m}/{s}": n for m, s, n in want.group_by("mode", "split").len()
+                             .sort("mode", "split").iter_rows()}
+    assert contracts.read_parquet_metadata(path) == windows_metadata(want, OPTS)
+    assert pq.ParquetFile(path).metadata.num_row_groups > 1
+    assert [p.name for p in path.parent.iterdir()] == ["windows.parquet"]  # no spill left
+
+
+def test_streamed_windows_of_no_window_at_all_are_an_empty_table(tmp_path):
+    from pipelines.segment import segment_to_file
+
+    df = frames(Scene(duration=2))  # shorter than the horizon
+    path = tmp_path / "windows.parquet"
+    assert segment_to_file(df, path, settings=OPTS, **ARGS, seed=0)["windows"] == 0
+    # (pl.read_parquet: contracts.read_table's page walk refuses any empty table today)
+    assert pl.read_parquet(path).equals(cut(df))
+
+
+@pytest.fixture(scope="module")
+def traffic_frames(tmp_path_factory):
+    """A small traffic bed (2 logs x 40 s, 30 vehicles each, every one an ego), ingested."""
+    from conftest import run_ers
+
+    tmp = tmp_path_factory.mktemp("traffic")
+    run_ers("simulate", "--scenario", "traffic", "--logs", "2", "--duration", "40",
+            "--vehicles", "30", "--formats", "sim-csv", "-o", tmp / "sim", "-q")
+    run_ers("ingest", tmp / "sim" / "sim-csv", "-o", tmp / "frames", "--mapping", "sim-csv",
+            "-q")
+    return tmp / "frames"
+
+
+@pytest.mark.parametrize("bed", ["sample", "traffic"])
+def test_cli_streamed_windows_equal_the_piped_table(ers, tmp_path, bed, request):
+    """`ers segment -o DIR` (streamed log by log) and `-o -` (the table in memory, then one
+    write) give the same table and metadata, on the sample and on a small traffic bed."""
+    if bed == "sample":
+        f = tmp_path / "frames"
+        ers("ingest", "sample_data", "-o", f, "-q")
+    else:
+        f = request.getfixturevalue("traffic_frames")
+    ers("segment", f, "-o", tmp_path / "w", "-q")
+    piped = ers("segment", f, "-o", "-", "-q").stdout
+    streamed = tmp_path / "w" / "windows.parquet"
+    want = pl.read_parquet(io.BytesIO(piped))
+    assert want.height > 0 and pl.read_parquet(streamed).equals(want)
+    assert (contracts.read_parquet_metadata(streamed)
+            == contracts.read_parquet_metadata(io.BytesIO(piped)))
+
+
+def test_train_reads_windows_without_positions_and_frames_by_log(traffic_frames, tmp_path):
+    """`read_windows` (no x, y; their fingerprint from the file) and frames read log by log
+    from their folder train the model that the whole tables in memory train."""
+    from pipelines.intent import read_windows, train_intent
+    from pipelines.segment import segment_to_file
+
+    path = tmp_path / "windows.parquet"
+    segment_to_file(traffic_frames, path, settings=OPTS, **ARGS, seed=0)
+    win, fitted_on = read_windows(path)
+    assert fitted_on is not None and "x" not in win.columns
+    kw = {"classifier": "logreg", "cv_folds": 2, "seed": 0}
+    m1, metrics1, s1 = train_intent(win, frames=traffic_frames, fitted_on=fitted_on, **kw)
+    m2, metrics2, s2 = train_intent(contracts.read_table(path, contracts.WINDOWS),
+                                    frames=contracts.read_table(traffic_frames,
+                                                                contracts.FRAMES), **kw)
+    assert m1.fitted_on == m2.fitted_on
+    assert metrics1.equals(metrics2)
+    assert metrics1["lane_changes"][0] > 0
+    drop = ("seconds", "timings")
+    assert {k: v for k, v in s1.items() if k not in drop} \
+        == {k: v for k, v in s2.items() if k not in drop}
