@@ -170,7 +170,14 @@ def memory(frames_dir: str, n_frames: int, out: str, stages: list[str]) -> dict:
     """`ers segment` and `ers train --frames` on many repeated traffic logs, as processes."""
     out_dir = Path(out)
     frames = out_dir / "frames"
-    built = repeated_logs(frames_dir, n_frames, frames)
+    if any(frames.glob("*.parquet")):  # built by an earlier run: reused (said in the output)
+        import pyarrow.parquet as pq
+
+        files = sorted(frames.glob("*.parquet"))
+        built = {"frames": sum(pq.ParquetFile(f).metadata.num_rows for f in files),
+                 "logs": len(files), "reused_frames": True}
+    else:
+        built = repeated_logs(frames_dir, n_frames, frames)
     runs = {}
     if "segment" in stages:
         runs["segment"] = stage_process("segment", frames, "-o", out_dir / "windows", "-q",

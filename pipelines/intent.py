@@ -27,7 +27,7 @@ import polars as pl
 from pipelines import __version__, contracts, fingerprint, outputs
 from pipelines.config import defaults
 from pipelines.errors import InputError, UsageError
-from pipelines.segment import segment_options, split_groups, timeline_by_log
+from pipelines.segment import segment_options, split_groups
 
 log = logging.getLogger("ers")
 
@@ -484,13 +484,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     if frames is not None and test.height:
         opts = dict(segment_settings or segment_options())
         opts["dt"] = float(windows["dt"][0])
-        tl = timeline_by_log(frames, **opts, egos=windows.select("log_id", "agent_id"),
-                             keep=list(_Steps.COLUMNS))
         split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
-        steps = (_Steps(tl, split_of, "train", early_tolerance, max_steps=max_tuning_steps,
-                        seed=seed),
-                 _Steps(tl, split_of, "test", early_tolerance))
-        del tl
+        steps = _step_tables(frames, opts, split_of, early_tolerance, max_tuning_steps, seed)
     timings["timeline"] = round(time.perf_counter() - tick, 3)
 
     fit_rows = _subsample(y_train, max_train_samples, seed)
@@ -848,6 +843,60 @@ def detector_alarms(score: np.ndarray, seg: np.ndarray, threshold: float, hold: 
     return above
 
 
+def _sampled_segments(sizes: pl.DataFrame, max_steps: int, seed: int) -> np.ndarray:
+    """Whole segments drawn by `seed` while their rows stay under `max_steps` (at least one);
+    `sizes`: `seg`, `len` sorted by `seg`."""
+    order = np.random.default_rng(seed).permutation(sizes.height)
+    total = np.cumsum(sizes["len"].to_numpy()[order])
+    return sizes["seg"].to_numpy()[order[: max(1, np.searchsorted(total, max_steps))]]
+
+
+def _step_tables(frames, opts: dict, split_of: pl.DataFrame, early_tolerance: float,
+                 max_steps: int | None, seed: int) -> tuple["_Steps", "_Steps"]:
+    """The train and test `_Steps`, their timeline built one log at a time (`frames`: a table
+    or frames files): each log's rows of train agents go to a spill file (Arrow IPC, a
+    temporary folder) and only the `max_steps` rows of the segments `_Steps` would draw are
+    read back; the rows of test agents stay. The same tables as from the whole timeline."""
+    import shutil
+    import tempfile
+
+    from pipelines.segment import Timeline, timelines_by_log
+
+    egos = {sp: split_of.filter(pl.col("split") == sp).select("log_id", "agent_id")
+            for sp in ("train", "test")}
+    spill = Path(tempfile.mkdtemp(prefix="ers-steps-"))
+    try:
+        test_rows, episodes, files, sizes, empty, dt = [], [], [], [], None, None
+        for i, tl in enumerate(timelines_by_log(frames, **opts, keep=list(_Steps.COLUMNS),
+                                                egos=split_of.select("log_id", "agent_id"))):
+            dt, empty = tl.dt, tl.rows.clear() if empty is None else empty
+            episodes.append(tl.episodes)
+            train = tl.rows.join(egos["train"], on=["log_id", "agent_id"], how="semi")
+            if train.height:
+                files.append(spill / f"{i:06d}.arrow")
+                train.write_ipc(files[-1], compression="lz4")
+                sizes.append(train.group_by("seg").len())
+            test_rows.append(tl.rows.join(egos["test"], on=["log_id", "agent_id"],
+                                          how="semi"))
+            del tl, train
+        eps = pl.concat(episodes, how="vertical_relaxed")
+        sizes = pl.concat(sizes).sort("seg") if sizes else None
+        chosen = None
+        if max_steps is not None and sizes is not None and sizes["len"].sum() > max_steps:
+            chosen = _sampled_segments(sizes, max_steps, seed).tolist()
+        train = pl.concat([pl.read_ipc(f) if chosen is None else
+                           pl.read_ipc(f).filter(pl.col("seg").is_in(chosen))
+                           for f in files] or [empty], how="vertical_relaxed")
+    finally:
+        shutil.rmtree(spill, ignore_errors=True)
+    steps_train = _Steps(Timeline(train, eps, dt), split_of, "train", early_tolerance,
+                         max_steps=max_steps, seed=seed)
+    del train
+    test = Timeline(pl.concat(test_rows, how="vertical_relaxed"), eps, dt)
+    del test_rows
+    return steps_train, _Steps(test, split_of, "test", early_tolerance)
+
+
 class _Steps:
     """The per-step truth of some ego agents, and the lead-time / false-alarm rules on it."""
 
@@ -862,10 +911,8 @@ class _Steps:
             .sort("seg", "k")
         if max_steps is not None and self.rows.height > max_steps:
             # whole segments, drawn by seed, so runs and lane changes stay intact
-            sizes = self.rows.group_by("seg").len().sort("seg")
-            order = np.random.default_rng(seed).permutation(sizes.height)
-            total = np.cumsum(sizes["len"].to_numpy()[order])
-            chosen = sizes["seg"].to_numpy()[order[: max(1, np.searchsorted(total, max_steps))]]
+            chosen = _sampled_segments(self.rows.group_by("seg").len().sort("seg"),
+                                       max_steps, seed)
             self.rows = self.rows.filter(pl.col("seg").is_in(chosen.tolist()))
         self.dt = tl.dt
         rows = self.rows

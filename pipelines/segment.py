@@ -175,19 +175,24 @@ def timeline_by_log(frames: pl.DataFrame | str | Path, *, keep: list[str] | None
     `frames` is a frames table or a frames file, folder or glob, read one log at a time
     (`frames_by_log`). `keep`, when given, trims each log's rows to those columns and the
     `f_*` features before they are joined (a caller that needs no positions)."""
-    rows, episodes, offset = [], [], 0
-    tl = None
+    parts = list(timelines_by_log(frames, keep=keep, **kw))
+    return Timeline(pl.concat([p.rows for p in parts], how="vertical_relaxed"),
+                    pl.concat([p.episodes for p in parts], how="vertical_relaxed"), parts[0].dt)
+
+
+def timelines_by_log(frames: pl.DataFrame | str | Path, *, keep: list[str] | None = None,
+                     **kw) -> Iterator[Timeline]:
+    """The timeline of each log in log-id order, its segment numbers offset past the previous
+    logs' (as `timeline_by_log` joins them), for callers that reduce each log as it comes."""
+    offset = 0
     for part in frames_by_log(frames):
         tl = timeline(part, **kw)
         r = tl.rows if keep is None else tl.rows.select(
             *keep, *(c for c in contracts.feature_columns(tl.rows) if c not in keep))
-        rows.append(r.with_columns(pl.col("seg") + offset))
-        episodes.append(tl.episodes.with_columns(pl.col("seg") + offset))
+        yield Timeline(r.with_columns(pl.col("seg") + offset),
+                       tl.episodes.with_columns(pl.col("seg") + offset), tl.dt)
         if tl.rows.height:
             offset += int(tl.rows["seg"].max()) + 1
-    assert tl is not None
-    return Timeline(pl.concat(rows, how="vertical_relaxed"),
-                    pl.concat(episodes, how="vertical_relaxed"), tl.dt)
 
 
 def frames_by_log(frames: pl.DataFrame | str | Path) -> Iterator[pl.DataFrame]:

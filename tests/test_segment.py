@@ -555,3 +555,26 @@ def test_train_reads_windows_without_positions_and_frames_by_log(traffic_frames,
     drop = ("seconds", "timings")
     assert {k: v for k, v in s1.items() if k not in drop} \
         == {k: v for k, v in s2.items() if k not in drop}
+
+
+@pytest.mark.parametrize("max_steps", [None, 3000])
+def test_step_tables_built_log_by_log_are_those_of_the_whole_timeline(traffic_frames,
+                                                                      max_steps):
+    """Train rows spilled per log and drawn back by segment, test rows kept: the step tables
+    `_Steps` builds from the whole timeline, also when it samples whole segments."""
+    from pipelines.intent import _step_tables, _Steps
+    from pipelines.segment import segment_options, timeline_by_log
+
+    w = segment(traffic_frames, **ARGS, seed=0)
+    split_of = w.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
+    opts = segment_options()
+    got = _step_tables(traffic_frames, opts, split_of, 1.0, max_steps, 0)
+    tl = timeline_by_log(traffic_frames, **opts, egos=w.select("log_id", "agent_id"))
+    want = (_Steps(tl, split_of, "train", 1.0, max_steps=max_steps, seed=0),
+            _Steps(tl, split_of, "test", 1.0))
+    for a, b in zip(got, want):
+        assert a.rows.equals(b.rows) and a.rows.height > 0
+        assert np.array_equal(a.lo, b.lo) and np.array_equal(a.cross, b.cross)
+        assert a.keep_minutes == b.keep_minutes
+    if max_steps:
+        assert got[0].rows.height <= max_steps < tl.rows.height
