@@ -415,25 +415,36 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | N
                       detector_motion_lead=detector_motion_lead, fitted_on=fitted_on)
 
 
-def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | None]:
-    """The windows `train_intent` needs, without their x, y positions (the largest columns,
-    used only for the training fingerprint), and that fingerprint read from the files.
+#: window columns `train_intent` reads beside the features (and `window_id`, x, y for the
+#: training fingerprint)
+TRAIN_COLUMNS = ("log_id", "agent_id", "driver_id", "mode", "split", "dt", "direction",
+                 contracts.EXCLUDED_COLUMN)
 
-    Returns the table and the fingerprint; for stdin, or files whose train windows are not
-    in id order, the whole table and None (`train_intent` then takes it from the table)."""
+
+def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | None]:
+    """The windows `train_intent` models, and their training fingerprint read from the files.
+
+    The fingerprint is taken over every window (`excluded` ones too) with the positions read
+    a row group at a time; the table returned holds only `TRAIN_COLUMNS` and the features of
+    the modelled windows (`contracts.modelled`, its `excluded` column dropped), so training
+    holds no positions (two thirds of the bytes) and no second copy. For stdin, or files
+    whose train windows are not in id order: the whole table and None (`train_intent` then
+    takes the fingerprint from the table)."""
     import pyarrow.parquet as pq
 
     if str(source) == contracts.STDIO:
         return contracts.read_table(source, contracts.WINDOWS), None
     files = contracts.resolve_parquet(source, contracts.WINDOWS)
     names = [n for n in dict.fromkeys(n for f in files for n in pq.read_schema(f).names)
-             if n not in ("x", "y")]
+             if n in (*TRAIN_COLUMNS, "window_id") or n.startswith(contracts.FEATURE_PREFIX)]
     windows = contracts.read_table(source, contracts.WINDOWS, columns=names)
     modes = sorted(set(windows.filter(pl.col("split") == "train")["mode"].to_list()))
     fitted_on = fingerprint.train_fingerprint_from_files(files, windows, modes)
     if fitted_on is None:
+        del windows
         return contracts.read_table(source, contracts.WINDOWS), None
-    return windows, fitted_on
+    windows = contracts.modelled(windows.drop("window_id"))
+    return windows.drop(contracts.EXCLUDED_COLUMN, strict=False), fitted_on
 
 
 def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
