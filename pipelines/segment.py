@@ -453,9 +453,9 @@ def segment_to_file(frames: pl.DataFrame | str | Path, path: str | Path, *, sett
             logs.extend(outcome.unwrap(f"segment {_what(parts[outcome.index])}"))
         counts = pl.concat([lg["counts"] for lg in logs], how="vertical_relaxed") \
             .rename({kw["split_by"]: "group"})
-        test = test_groups(counts["group"].unique().to_list(),
-                           test_fraction=kw["test_fraction"], split_by=kw["split_by"],
-                           seed=seed)
+        test = held_out_groups(counts["group"].unique().to_list(),
+                               test_fraction=kw["test_fraction"], split_by=kw["split_by"],
+                               seed=seed)
         frames_seen = sorted({f for lg in logs for f in lg["frames"]})
         derived = sorted({lg["log_id"] for lg in logs if lg["derived"]})
         meta = _metadata(frames_seen, derived, settings)
@@ -746,12 +746,13 @@ def assign_split(df: pl.DataFrame, *, test_fraction: float, split_by: str, seed:
     `test_fraction > 0` and there are two or more groups, at least one is held out.
     """
     groups = split_groups(df, split_by)
-    return _with_split(df, test_groups(groups.unique().to_list(), test_fraction=test_fraction,
-                                       split_by=split_by, seed=seed), split_by)
+    test = held_out_groups(groups.unique().to_list(), test_fraction=test_fraction,
+                           split_by=split_by, seed=seed)
+    return _with_split(df, test, split_by)
 
 
-def test_groups(groups: list[str], *, test_fraction: float, split_by: str, seed: int
-                ) -> set[str]:
+def held_out_groups(groups: list[str], *, test_fraction: float, split_by: str, seed: int
+                    ) -> set[str]:
     """The groups `assign_split` holds out, from the set of groups alone."""
     names = sorted(set(groups))
     n_test = round(test_fraction * len(names))
