@@ -427,15 +427,18 @@ def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | Non
     The fingerprint is taken over every window (`excluded` ones too) with the positions read
     a row group at a time; the table returned holds only `TRAIN_COLUMNS` and the features of
     the modelled windows (`contracts.modelled`, its `excluded` column dropped), so training
-    holds no positions (two thirds of the bytes) and no second copy. For stdin, or files
-    whose train windows are not in id order: the whole table and None (`train_intent` then
-    takes the fingerprint from the table)."""
+    holds no positions (two thirds of the bytes) and no second copy. For stdin, files of
+    different columns, or files whose train windows are not in id order: the whole table and
+    None (`train_intent` then takes the fingerprint from the table)."""
     import pyarrow.parquet as pq
 
     if str(source) == contracts.STDIO:
         return contracts.read_table(source, contracts.WINDOWS), None
     files = contracts.resolve_parquet(source, contracts.WINDOWS)
-    names = [n for n in dict.fromkeys(n for f in files for n in pq.read_schema(f).names)
+    schemas = {tuple(pq.read_schema(f).names) for f in files}
+    if len(schemas) > 1:  # files of other layouts: read whole, as `read_table` joins them
+        return contracts.read_table(source, contracts.WINDOWS), None
+    names = [n for n in schemas.pop()
              if n in (*TRAIN_COLUMNS, "window_id") or n.startswith(contracts.FEATURE_PREFIX)]
     windows = contracts.read_table(source, contracts.WINDOWS, columns=names)
     modes = sorted(set(windows.filter(pl.col("split") == "train")["mode"].to_list()))
