@@ -27,7 +27,7 @@ import polars as pl
 from pipelines import __version__, contracts, fingerprint, outputs
 from pipelines.config import defaults
 from pipelines.errors import InputError, UsageError
-from pipelines.segment import segment_options, split_groups, timeline_by_log
+from pipelines.segment import segment_options, split_groups
 
 log = logging.getLogger("ers")
 
@@ -381,7 +381,7 @@ def _jsonable(value: Any) -> Any:
 # training
 
 
-def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
+def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | None = None,
                  classifier: str = "auto", cv_folds: int = 5, seed: int = 0,
                  per_driver: bool = False, max_train_samples: int | None = None,
                  early_tolerance: float | None = None, detector_min_lead: float | None = None,
@@ -389,14 +389,17 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
                  segment_settings: dict[str, Any] | None = None,
                  boundary: str | None = None, detector: str | None = None,
                  detector_classifier: str | None = None,
-                 detector_motion_lead: float | None = None
+                 detector_motion_lead: float | None = None,
+                 fitted_on: dict[str, Any] | None = None
                  ) -> tuple[IntentModel, pl.DataFrame, dict[str, Any]]:
     """Fit theta on the train split, score it on the test split; see the module docstring.
 
     Returns the model, a metrics table (one row per predictor: `pooled`, and `per_driver` when
     asked) and a JSON-able summary including the CV scores of every candidate. The lead-time
     evaluation (needs `frames`) rebuilds the per-step timeline with `segment_settings` (default:
-    the `[segment]` config with the windows' `dt`).
+    the `[segment]` config with the windows' `dt`). `frames` may be a frames file or folder,
+    read one log at a time. `fitted_on`: the windows' training fingerprint when the caller
+    took it (`read_windows`, whose windows carry no x, y); else it is taken from `windows`.
     """
     from threadpoolctl import threadpool_limits
 
@@ -409,12 +412,47 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
                       max_tuning_steps=max_tuning_steps, segment_settings=segment_settings,
                       boundary=boundary, detector=detector,
                       detector_classifier=detector_classifier,
-                      detector_motion_lead=detector_motion_lead)
+                      detector_motion_lead=detector_motion_lead, fitted_on=fitted_on)
+
+
+#: window columns `train_intent` reads beside the features (and `window_id`, x, y for the
+#: training fingerprint)
+TRAIN_COLUMNS = ("log_id", "agent_id", "driver_id", "mode", "split", "dt", "direction",
+                 contracts.EXCLUDED_COLUMN)
+
+
+def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | None]:
+    """The windows `train_intent` models, and their training fingerprint read from the files.
+
+    The fingerprint is taken over every window (`excluded` ones too) with the positions read
+    a row group at a time; the table returned holds only `TRAIN_COLUMNS` and the features of
+    the modelled windows (`contracts.modelled`, its `excluded` column dropped), so training
+    holds no positions (two thirds of the bytes) and no second copy. For stdin, files of
+    different columns, or files whose train windows are not in id order: the whole table and
+    None (`train_intent` then takes the fingerprint from the table)."""
+    import pyarrow.parquet as pq
+
+    if str(source) == contracts.STDIO:
+        return contracts.read_table(source, contracts.WINDOWS), None
+    files = contracts.resolve_parquet(source, contracts.WINDOWS)
+    schemas = {tuple(pq.read_schema(f).names) for f in files}
+    if len(schemas) > 1:  # files of other layouts: read whole, as `read_table` joins them
+        return contracts.read_table(source, contracts.WINDOWS), None
+    names = [n for n in schemas.pop()
+             if n in (*TRAIN_COLUMNS, "window_id") or n.startswith(contracts.FEATURE_PREFIX)]
+    windows = contracts.read_table(source, contracts.WINDOWS, columns=names)
+    modes = sorted(set(windows.filter(pl.col("split") == "train")["mode"].to_list()))
+    fitted_on = fingerprint.train_fingerprint_from_files(files, windows, modes)
+    if fitted_on is None:
+        del windows
+        return contracts.read_table(source, contracts.WINDOWS), None
+    windows = contracts.modelled(windows.drop("window_id"))
+    return windows.drop(contracts.EXCLUDED_COLUMN, strict=False), fitted_on
 
 
 def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
            early_tolerance, detector_min_lead, max_tuning_steps, segment_settings, boundary,
-           detector, detector_classifier, detector_motion_lead):
+           detector, detector_classifier, detector_motion_lead, fitted_on=None):
     conf = {**defaults()["train"], **{k: v for k, v in dict(
         boundary=boundary, detector=detector, detector_classifier=detector_classifier,
         detector_motion_lead=detector_motion_lead).items() if v is not None}}
@@ -434,8 +472,9 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     if cv_folds < 2:
         raise UsageError(f"cv_folds must be at least 2, got {cv_folds}")
     # as `ers fit` records its sets' windows: over the table as given, excluded rows included
-    fitted_on = fingerprint.train_fingerprint(windows, sorted(set(
-        windows.filter(pl.col("split") == "train")["mode"].to_list())))
+    if fitted_on is None:
+        fitted_on = fingerprint.train_fingerprint(windows, sorted(set(
+            windows.filter(pl.col("split") == "train")["mode"].to_list())))
     windows = contracts.modelled(windows)
     features = contracts.feature_columns(windows)
     if not features:
@@ -459,12 +498,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     if frames is not None and test.height:
         opts = dict(segment_settings or segment_options())
         opts["dt"] = float(windows["dt"][0])
-        tl = timeline_by_log(frames, **opts, egos=windows.select("log_id", "agent_id"))
         split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
-        steps = (_Steps(tl, split_of, "train", early_tolerance, max_steps=max_tuning_steps,
-                        seed=seed),
-                 _Steps(tl, split_of, "test", early_tolerance))
-        del tl
+        steps = _step_tables(frames, opts, split_of, early_tolerance, max_tuning_steps, seed)
     timings["timeline"] = round(time.perf_counter() - tick, 3)
 
     fit_rows = _subsample(y_train, max_train_samples, seed)
@@ -822,22 +857,76 @@ def detector_alarms(score: np.ndarray, seg: np.ndarray, threshold: float, hold: 
     return above
 
 
+def _sampled_segments(sizes: pl.DataFrame, max_steps: int, seed: int) -> np.ndarray:
+    """Whole segments drawn by `seed` while their rows stay under `max_steps` (at least one);
+    `sizes`: `seg`, `len` sorted by `seg`."""
+    order = np.random.default_rng(seed).permutation(sizes.height)
+    total = np.cumsum(sizes["len"].to_numpy()[order])
+    return sizes["seg"].to_numpy()[order[: max(1, np.searchsorted(total, max_steps))]]
+
+
+def _step_tables(frames, opts: dict, split_of: pl.DataFrame, early_tolerance: float,
+                 max_steps: int | None, seed: int) -> tuple["_Steps", "_Steps"]:
+    """The train and test `_Steps`, their timeline built one log at a time (`frames`: a table
+    or frames files): each log's rows of train agents go to a spill file (Arrow IPC, a
+    temporary folder) and only the `max_steps` rows of the segments `_Steps` would draw are
+    read back; the rows of test agents stay. The same tables as from the whole timeline."""
+    import shutil
+    import tempfile
+
+    from pipelines.segment import Timeline, timelines_by_log
+
+    egos = {sp: split_of.filter(pl.col("split") == sp).select("log_id", "agent_id")
+            for sp in ("train", "test")}
+    spill = Path(tempfile.mkdtemp(prefix="ers-steps-"))
+    try:
+        test_rows, episodes, files, sizes, empty, dt = [], [], [], [], None, None
+        for i, tl in enumerate(timelines_by_log(frames, **opts, keep=list(_Steps.COLUMNS),
+                                                egos=split_of.select("log_id", "agent_id"))):
+            dt, empty = tl.dt, tl.rows.clear() if empty is None else empty
+            episodes.append(tl.episodes)
+            train = tl.rows.join(egos["train"], on=["log_id", "agent_id"], how="semi")
+            if train.height:
+                files.append(spill / f"{i:06d}.arrow")
+                train.write_ipc(files[-1], compression="lz4")
+                sizes.append(train.group_by("seg").len())
+            test_rows.append(tl.rows.join(egos["test"], on=["log_id", "agent_id"],
+                                          how="semi"))
+            del tl, train
+        eps = pl.concat(episodes, how="vertical_relaxed")
+        sizes = pl.concat(sizes).sort("seg") if sizes else None
+        chosen = None
+        if max_steps is not None and sizes is not None and sizes["len"].sum() > max_steps:
+            chosen = _sampled_segments(sizes, max_steps, seed).tolist()
+        train = pl.concat([pl.read_ipc(f) if chosen is None else
+                           pl.read_ipc(f).filter(pl.col("seg").is_in(chosen))
+                           for f in files] or [empty], how="vertical_relaxed")
+    finally:
+        shutil.rmtree(spill, ignore_errors=True)
+    steps_train = _Steps(Timeline(train, eps, dt), split_of, "train", early_tolerance,
+                         max_steps=max_steps, seed=seed)
+    del train
+    test = Timeline(pl.concat(test_rows, how="vertical_relaxed"), eps, dt)
+    del test_rows
+    return steps_train, _Steps(test, split_of, "test", early_tolerance)
+
+
 class _Steps:
     """The per-step truth of some ego agents, and the lead-time / false-alarm rules on it."""
+
+    #: the timeline columns it uses, beside the features
+    COLUMNS = ("log_id", "agent_id", "driver_id", "seg", "k", "t", "state")
 
     def __init__(self, tl, split_of: pl.DataFrame, split: str, early_tolerance: float,
                  max_steps: int | None = None, seed: int = 0):
         egos = split_of.filter(pl.col("split") == split).select("log_id", "agent_id")
-        keep = ["log_id", "agent_id", "driver_id", "seg", "k", "t", "state",
-                *contracts.feature_columns(tl.rows)]
+        keep = [*self.COLUMNS, *contracts.feature_columns(tl.rows)]
         self.rows = tl.rows.select(keep).join(egos, on=["log_id", "agent_id"], how="semi") \
             .sort("seg", "k")
         if max_steps is not None and self.rows.height > max_steps:
             # whole segments, drawn by seed, so runs and lane changes stay intact
-            sizes = self.rows.group_by("seg").len().sort("seg")
-            order = np.random.default_rng(seed).permutation(sizes.height)
-            total = np.cumsum(sizes["len"].to_numpy()[order])
-            chosen = sizes["seg"].to_numpy()[order[: max(1, np.searchsorted(total, max_steps))]]
+            chosen = _sampled_segments(self.rows.group_by("seg").len().sort("seg"),
+                                       max_steps, seed)
             self.rows = self.rows.filter(pl.col("seg").is_in(chosen.tolist()))
         self.dt = tl.dt
         rows = self.rows
