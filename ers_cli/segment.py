@@ -43,12 +43,15 @@ from pipelines import contracts, outputs
 @click.option("--aborted", type=click.Choice(["exclude", "lane_change"]),
               default=default("segment", "aborted"), show_default=True,
               help="Blinker episodes without a crossing: kept out of the sets, or lane_change.")
+@click.option("--smooth", type=click.FloatRange(min=0), default=default("segment", "smooth"),
+              show_default=True, metavar="SECONDS",
+              help="Smooth each window's points over this span (local quadratic; 0: as logged).")
 @executor_options
 @force_option
 @common_options("segment")
 @click.pass_context
 def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, max_gap,
-            neighbour_radius, frame, aborted, executor, scheduler, force, config_path, seed,
+            neighbour_radius, frame, aborted, smooth, executor, scheduler, force, config_path, seed,
             jobs, quiet, as_json):
     """Cut blinker-labelled maneuver windows, in the ego frame, from frames.
 
@@ -62,9 +65,8 @@ def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, m
     """
     s = settings(ctx, "segment", horizon=horizon, dt=dt, stride=stride,
                  test_fraction=test_fraction, split_by=split_by, max_gap=max_gap,
-                 neighbour_radius=neighbour_radius, frame=frame, aborted=aborted, seed=seed,
-                 jobs=jobs,
-                 executor=executor, scheduler=scheduler)
+                 neighbour_radius=neighbour_radius, frame=frame, aborted=aborted, smooth=smooth,
+                 seed=seed, jobs=jobs, executor=executor, scheduler=scheduler)
     folder = output != "-" and Path(output).suffix != ".parquet"
     args = dict(horizon=s["horizon"], dt=s["dt"], stride=s["stride"],
                 test_fraction=s["test_fraction"], split_by=s["split_by"], max_gap=s["max_gap"],
@@ -72,7 +74,8 @@ def command(ctx, frames, output, horizon, dt, stride, test_fraction, split_by, m
                 settle_offset=s["settle_offset"], settle_lateral_speed=s["settle_lateral_speed"],
                 blinker_lookback=s["blinker_lookback"], ttc_cap=s["ttc_cap"],
                 headway_cap=s["headway_cap"], lane_width=s["lane_width"], frame=s["frame"],
-                aborted=s["aborted"], lane_change_tail=s["lane_change_tail"], jobs=s["jobs"],
+                aborted=s["aborted"], lane_change_tail=s["lane_change_tail"],
+                smooth=s["smooth"], jobs=s["jobs"],
                 executor=s["executor"], scheduler=s["scheduler"])
     with console(quiet, as_json) as con, contextlib.ExitStack() as held:
         from pipelines.segment import segment, segment_to_file, windows_metadata

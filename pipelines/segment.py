@@ -359,7 +359,7 @@ def _episodes_frame(ego, kinds, on_rows, cross_rows, end_rows, dirs=()) -> pl.Da
 #: the `[segment]` settings that shape the windows of one log (beyond horizon and stride)
 RULE_KEYS = ("settle_offset", "settle_lateral_speed", "blinker_lookback", "ttc_cap",
              "headway_cap", "lane_width")
-WINDOW_KEYS = ("frame", "aborted", "lane_change_tail")
+WINDOW_KEYS = ("frame", "aborted", "lane_change_tail", "smooth")
 
 
 def segment(frames: pl.DataFrame | str | Path, *, horizon: float, dt: float, stride: float,
@@ -368,7 +368,8 @@ def segment(frames: pl.DataFrame | str | Path, *, horizon: float, dt: float, str
             settle_lateral_speed: float | None = None, blinker_lookback: float | None = None,
             ttc_cap: float | None = None, headway_cap: float | None = None,
             lane_width: float | None = None, frame: str | None = None,
-            aborted: str | None = None, lane_change_tail: float | None = None, jobs: int = 1,
+            aborted: str | None = None, lane_change_tail: float | None = None,
+            smooth: float | None = None, jobs: int = 1,
             executor: str = "local", scheduler: str | None = None) -> pl.DataFrame:
     """Cut maneuver windows (contract `WINDOWS`) from frames, with features and a split.
 
@@ -376,9 +377,9 @@ def segment(frames: pl.DataFrame | str | Path, *, horizon: float, dt: float, str
     part of. Logs are independent (neighbours are looked up within a log), so each log is one
     task for the executor (`jobs` local workers or Dask); only the split is decided over all
     of them. Unset settings (`settle_offset`, `settle_lateral_speed`, `blinker_lookback`,
-    `ttc_cap`, `headway_cap`, `lane_width`, `frame`, `aborted`, `lane_change_tail`) come
-    from `configs/default.toml`. Rows come sorted by `window_id`, so the table does not depend
-    on how the logs were split into tasks or files. `segment_to_file` writes the same table
+    `ttc_cap`, `headway_cap`, `lane_width`, `frame`, `aborted`, `lane_change_tail`,
+    `smooth`) come from `configs/default.toml`. Rows come sorted by `window_id`, so the table
+    does not depend on how the logs were split into tasks or files. `segment_to_file` writes the same table
     without holding it.
     """
     ex, rule, cut, parts = _plan(frames, horizon=horizon, dt=dt, stride=stride,
@@ -388,7 +389,8 @@ def segment(frames: pl.DataFrame | str | Path, *, horizon: float, dt: float, str
                                  settle_lateral_speed=settle_lateral_speed,
                                  blinker_lookback=blinker_lookback, ttc_cap=ttc_cap,
                                  headway_cap=headway_cap, lane_width=lane_width, frame=frame,
-                                 aborted=aborted, lane_change_tail=lane_change_tail, jobs=jobs,
+                                 aborted=aborted, lane_change_tail=lane_change_tail,
+                                 smooth=smooth, jobs=jobs,
                                  executor=executor, scheduler=scheduler)
     found: list[pl.DataFrame | None] = [None] * len(parts)
     for outcome in tasks(_log_windows, [(p, rule, cut) for p in parts], ex):
@@ -587,7 +589,8 @@ def windows_from_timeline(tl: Timeline, *, horizon: float, dt: float, stride: fl
 
 def pick_windows(tl: Timeline, *, horizon: float, dt: float, stride: float,
                  frame: str = "auto", aborted: str = "exclude",
-                 lane_change_tail: float | None = None) -> pl.DataFrame:
+                 lane_change_tail: float | None = None, smooth: float | None = None
+                 ) -> pl.DataFrame:
     """Window starts on a timeline, transformed to the window frame; `split` is left null.
 
     `frame`: `road`, `heading`, or `auto` (road where the log has lanes, given or derived).
@@ -595,6 +598,8 @@ def pick_windows(tl: Timeline, *, horizon: float, dt: float, stride: float,
     (`exclude`) or enter the lane_change sets like the others (`lane_change`).
     `lane_change_tail`: a signalled window starts at the blinker onset, or later so that the
     crossing lies at least this long before its end (docs/segmentation.md, section 3).
+    `smooth`: each window's points are smoothed over this span (s; 0: the logged points),
+    `window_frame.smooth`.
     """
     if frame not in ("auto", *window_frame.FRAMES):
         raise UsageError(f"frame must be auto, road or heading, got {frame!r}")
@@ -602,6 +607,8 @@ def pick_windows(tl: Timeline, *, horizon: float, dt: float, stride: float,
         raise UsageError(f"aborted must be one of {', '.join(ABORTED)}, got {aborted!r}")
     if lane_change_tail is None:
         lane_change_tail = defaults()["segment"]["lane_change_tail"]
+    if smooth is None:
+        smooth = defaults()["segment"]["smooth"]
     rows = tl.rows
     n_steps = round(horizon / dt)
     n = rows.height
@@ -651,6 +658,7 @@ def pick_windows(tl: Timeline, *, horizon: float, dt: float, stride: float,
                                     theta[:, None])
     ex[:, 0] = 0.0
     ey[:, 0] = 0.0
+    ex, ey = window_frame.smooth(ex, ey, window_frame.smoothing_points(smooth, dt, n_steps + 1))
 
     t0 = picked["t"].to_numpy()
     decimals = max(2, int(np.ceil(-np.log10(dt) - 1e-9)))

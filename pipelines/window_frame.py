@@ -46,6 +46,33 @@ def to_world(u: np.ndarray, v: np.ndarray, x0: np.ndarray, y0: np.ndarray,
     return x0 + c * u - s * v, y0 + s * u + c * v
 
 
+def smoothing_points(seconds: float, dt: float, n_points: int) -> int:
+    """The samples a `[segment] smooth` span of `seconds` covers (rounded down to an odd
+    count, at most a window's `n_points`); below 3 there is nothing to smooth."""
+    k = min(int(round(seconds / dt)) + 1 if seconds > 0 else 1, n_points)
+    k -= 1 - k % 2
+    return k if k >= 3 else 1
+
+
+def smooth(u: np.ndarray, v: np.ndarray, points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each window's points (rows of `u`, `v`) with the logging noise filtered out: a local
+    quadratic (Savitzky-Golay) over `points` samples, fitted to the first and last samples at
+    the ends, and the origin moved to the smoothed start so that every window starts at 0.
+
+    White position noise makes each step's extreme an independent draw, so a held-out window
+    leaves a tube of noisy training windows at some early step by centimetres far more often
+    than 1 - alpha says (docs/segmentation.md, section 4); the motion itself, over a 5 s
+    horizon, changes little within a second or two.
+    """
+    if points < 3:
+        return u, v
+    from scipy.signal import savgol_filter
+
+    su, sv = (savgol_filter(np.asarray(a, dtype=np.float64), points, 2, axis=-1, mode="interp")
+              for a in (u, v))
+    return su - su[..., :1], sv - sv[..., :1]
+
+
 def angle_in_window(angle: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """A world-frame angle (a heading) in the window frame, wrapped into (-pi, pi]."""
     d = np.asarray(angle, dtype=np.float64) - theta

@@ -9,7 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipelines.evaluate import reachable_box, reachable_extent
-from pipelines.window_frame import angle_in_window, to_window, to_world
+from pipelines.window_frame import (angle_in_window, smooth, smoothing_points, to_window,
+                                    to_world)
 
 coord = st.floats(-1e4, 1e4)
 angle = st.floats(-math.pi, math.pi)
@@ -100,3 +101,38 @@ def test_reachable_extent_bounds_every_path_and_is_reached(phi, v, seed):
         head = phi + np.clip(want, -k * sig, k * sig)
         reach = (np.cos(head) if axis == 0 else np.sin(head) * np.sign(target)).sum() * ds
         assert abs(reach - extreme) <= tol
+
+
+def test_smoothing_spans_an_odd_number_of_points_within_the_window():
+    assert smoothing_points(1.5, 0.1, 51) == 15
+    assert smoothing_points(1.0, 0.1, 51) == 11
+    assert smoothing_points(9.0, 0.1, 51) == 51       # at most the window
+    assert smoothing_points(9.0, 0.1, 50) == 49       # ... and odd
+    assert smoothing_points(0.0, 0.1, 51) == 1        # off
+    assert smoothing_points(0.1, 0.1, 51) == 1        # 2 points: nothing to smooth
+    u = np.arange(12.0)[None, :] ** 1.5
+    assert smooth(u, u, 1)[0] is u
+
+
+@settings(max_examples=30, deadline=None)
+@given(a=st.floats(-5, 5), b=st.floats(-40, 40), c=st.floats(-3, 3), points=st.sampled_from(
+    [3, 5, 9, 15, 21]))
+def test_smoothing_keeps_quadratic_motion_and_starts_every_window_at_zero(a, b, c, points):
+    """A local quadratic leaves constant-acceleration motion as it is, ends included."""
+    t = np.arange(51) * 0.1
+    u = np.stack([b * t + 0.5 * a * t ** 2, c * t ** 2])
+    su, sv = smooth(u, u[::-1], points)
+    np.testing.assert_allclose(su, u - u[:, :1], atol=1e-8)
+    np.testing.assert_allclose(sv[:, 0], 0.0, atol=1e-12)
+
+
+def test_smoothing_removes_most_of_white_position_noise():
+    rng = np.random.default_rng(0)
+    t = np.arange(51) * 0.1
+    truth = np.tile(20.0 * t + 0.3 * t ** 2, (2000, 1))
+    noisy = truth + rng.normal(0.0, 0.05, truth.shape)
+    noisy -= noisy[:, :1]
+    su, _ = smooth(noisy, noisy, smoothing_points(1.5, 0.1, 51))
+    raw_err = np.abs(noisy - truth).max(axis=1)
+    err = np.abs(su - truth).max(axis=1)
+    assert np.median(err) < 0.5 * np.median(raw_err)

@@ -136,6 +136,8 @@ class Predictor:
         self.lower_y, self.upper_y = np.stack(lo_y), np.stack(hi_y)
         self.model = model
         self.settings = {k: settings[k] for k in SCENE_KEYS}
+        #: windows' `[segment] smooth` span (s): `--check` smooths the futures the same way
+        self.smooth = float(settings.get("smooth") or 0.0)
         if frame not in ("auto", *window_frame.FRAMES):
             raise UsageError(f"frame must be auto, road or heading, got {frame!r}")
         self.frame = frame
@@ -170,7 +172,8 @@ class Predictor:
             win, wmeta = contracts.read_table_and_metadata(windows, contracts.WINDOWS)
             fingerprint.check_fitted_on(win, meta, windows_source=str(windows),
                                         sets_source=source, accept=accept_mismatch)
-            seg.update(json.loads(wmeta.get("ers.segment", "{}")))
+            cut = json.loads(wmeta.get("ers.segment", "{}"))
+            seg.update({"smooth": 0.0, **cut})  # windows cut before smoothing existed
             found = _windows_frame(win)
             if fitted and found and fitted != found:
                 raise InputError(f"sets record frame {fitted!r}, their windows {found!r}",
@@ -260,12 +263,20 @@ class Predictor:
         return Tubes(mode.astype(str), score, self.alphas, cx, cy, theta, hl, hw)
 
     def tube_coordinates(self, rows: pl.DataFrame, mode: np.ndarray, fx: np.ndarray,
-                         fy: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                         fy: np.ndarray, theta: np.ndarray, held: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
         """World points (n, T) after each row into its tube's coordinates (`Conditioning
-        .to_tube` of the window-frame points), for containment against the unplaced tube."""
+        .to_tube` of the window-frame points), for containment against the unplaced tube.
+        Smoothed as segment smooths a window's points where all T are `held` (a future cut
+        short by the log's end is compared as logged)."""
         u, v = window_frame.to_window(fx, fy, rows["x"].to_numpy()[:, None],
                                       rows["y"].to_numpy()[:, None], theta[:, None])
-        X = np.stack([np.c_[np.zeros(len(u)), u], np.c_[np.zeros(len(v)), v]], axis=-1)
+        u, v = np.c_[np.zeros(len(u)), u], np.c_[np.zeros(len(v)), v]
+        whole = np.ones(len(u), dtype=bool) if held is None else held.all(axis=1)
+        points = window_frame.smoothing_points(self.smooth, self.dt, u.shape[1])
+        if points >= 3 and whole.any():
+            u[whole], v[whole] = window_frame.smooth(u[whole], v[whole], points)
+        X = np.stack([u, v], axis=-1)
         X = self.conditioning.to_tube(X, rows["speed"].to_numpy(), self.dt)
         return X[:, 1:, 0], X[:, 1:, 1]
 

@@ -198,7 +198,7 @@ def _containment(now, rows, pick, predictor: Predictor, tubes: Tubes, steps: int
     (the log does not hold that step). A step is inside when both coordinates lie within
     `tol` of their interval, as `evaluate.containment_many` counts it."""
     fx, fy, held = futures(rows, pick, steps)
-    px, py = predictor.tube_coordinates(now, tubes.mode, fx, fy, tubes.yaw)
+    px, py = predictor.tube_coordinates(now, tubes.mode, fx, fy, tubes.yaw, held)
     n, A, T = tubes.x.shape
     codes = np.full((n, A, T), -1, dtype=np.int8)
     mode = tubes.mode
