@@ -251,16 +251,25 @@ class IntentModel:
                                      .encode(), out / MODEL_FILE)
 
 
-def load_model(model_dir: str | Path) -> IntentModel:
+def load_model(model_dir: str | Path, *, read: Any = None) -> IntentModel:
     """Read a model saved by `IntentModel.save`, refusing other format versions.
 
     Loading never executes code from the files: skops reconstructs only default-trusted
-    scikit-learn/numpy types plus `TRUSTED_TYPES`, and refuses anything else.
+    scikit-learn/numpy types plus `TRUSTED_TYPES`, and refuses anything else. `read(file)`
+    replaces skops' loader for each estimator file (the report's numpy one,
+    pipelines/report/numpy_classifiers.py).
     """
     import zipfile
 
-    import skops.io as sio
-    from skops.io.exceptions import UntrustedTypesFoundException
+    untrusted: tuple = ()
+    if read is None:
+        import skops.io as sio
+        from skops.io.exceptions import UntrustedTypesFoundException
+
+        untrusted = (UntrustedTypesFoundException,)
+
+        def read(file: Path) -> Any:
+            return sio.load(file, trusted=TRUSTED_TYPES)
 
     path = Path(model_dir)
     meta_path = path / MODEL_FILE if path.is_dir() or not path.suffix else path
@@ -292,11 +301,11 @@ def load_model(model_dir: str | Path) -> IntentModel:
                              f"folder", file=meta_path)
         file = base / name
         try:
-            return sio.load(file, trusted=TRUSTED_TYPES)
+            return read(file)
         except FileNotFoundError:
             raise InputError("model file missing", file=file) from None
-        except (UntrustedTypesFoundException, zipfile.BadZipFile, ValueError, KeyError,
-                TypeError, AttributeError, OSError) as exc:
+        except (*untrusted, zipfile.BadZipFile, ValueError, KeyError, TypeError,
+                AttributeError, OSError) as exc:
             raise InputError(f"refusing to load model file ({type(exc).__name__}: {exc})",
                              file=file) from None
 

@@ -1,7 +1,8 @@
 """The report's test scene (issue 17): on a run of real stages (tests/test_predict.py's `work`,
 shared per session), the scene is the test window start with the most vehicles around it, its
-boxes are the Predictor's, the figure is in the page and report.md, and a run without an
-intent model skips it with a note."""
+boxes, modes and scores are the Predictor's (its model rebuilt with numpy, as skops' scores),
+the figure is in the page and report.md, and a run without an intent model skips it with a
+note."""
 
 from __future__ import annotations
 
@@ -10,8 +11,9 @@ import polars as pl
 from test_predict import work  # noqa: F401  (the session-scoped run folder)
 
 from pipelines import contracts
+from pipelines.intent import load_model
 from pipelines.predict import Predictor
-from pipelines.report import scene
+from pipelines.report import numpy_classifiers, scene
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -54,6 +56,13 @@ def test_scene_is_the_busiest_test_start_and_draws_the_predictors_boxes(work):  
     order = [sc.agents.index(a) for a in sorted(sc.agents)]
     np.testing.assert_allclose(sc.boxes[order], tubes.corners()[:, 0], atol=1e-9)
     assert [sc.modes[i] for i in order] == tubes.mode.tolist()
+    np.testing.assert_allclose(sc.scores[order], tubes.mode_score, rtol=1e-9, atol=1e-12)
+    # the scene's model is rebuilt with numpy (no scikit-learn import), scoring as skops' does
+    light = load_model(work / "intent", read=numpy_classifiers.read)
+    assert not isinstance(light.pooled, numpy_classifiers.Deferred)
+    np.testing.assert_allclose(light.decision(windows), p.model.decision(windows), rtol=1e-9,
+                               atol=1e-12)
+    assert (light.predict_intent(windows) == p.model.predict_intent(windows)).all()
     # every vehicle of the log is drawn in each panel, at its pose then
     assert len(sc.poses) == len(sc.offsets) == scene.PANELS and sc.offsets[0] == 0.0
     end = sc.poses[-1].filter(pl.col("agent_id") == sc.agents[0])
@@ -75,3 +84,48 @@ def test_report_holds_the_scene_and_skips_it_without_a_model(ers, work, tmp_path
     sc, why = scene.build(tmp_path, windows, files, 0.8)  # a folder without intent/
     assert sc is None and "no intent model" in why
     assert scene.build(work, windows, None, 0.8)[1].startswith("no frames")
+
+
+def test_numpy_classifiers_score_as_scikit_learn(tmp_path):
+    """Each kind `ers train` writes, saved by skops and rebuilt with numpy, scores and predicts
+    as scikit-learn does; another kind (gradient boosting) and a damaged file go to skops."""
+    import pytest
+    import skops.io as sio
+    from sklearn.dummy import DummyClassifier
+    from sklearn.ensemble import GradientBoostingClassifier
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    from pipelines.errors import InputError
+    from pipelines.report.numpy_classifiers import Deferred, read
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(120, 5)) * [1.0, 5.0, 0.1, 2.0, 1.0] + [0.0, 3.0, 0.0, -1.0, 0.0]
+    y = np.where(X[:, 0] + 0.3 * X[:, 1] + rng.normal(scale=0.5, size=120) > 1.0, "right",
+                 "left")
+    Xq = rng.normal(size=(40, 5)) * 2.0
+    made = {
+        "svm_rbf": make_pipeline(StandardScaler(), SVC(kernel="rbf", class_weight="balanced")),
+        "svm_linear": make_pipeline(StandardScaler(), SVC(kernel="linear", C=10.0)),
+        "svm_poly": SVC(kernel="poly", degree=2, coef0=1.0),
+        "logreg": make_pipeline(StandardScaler(), LogisticRegression(max_iter=1000)),
+        "dummy": DummyClassifier(strategy="most_frequent"),
+        "gbm": GradientBoostingClassifier(n_estimators=5, max_depth=2, random_state=0),
+    }
+    for name, est in made.items():
+        est.fit(X, y if name != "svm_poly" else (y == "right").astype(int))
+        file = tmp_path / f"{name}.skops"
+        sio.dump(est, file)
+        light = read(file)
+        assert isinstance(light, Deferred) == (name == "gbm"), name
+        assert list(light.classes_) == list(est.classes_), name
+        assert (light.predict(Xq) == est.predict(Xq)).all(), name
+        if hasattr(est, "decision_function"):
+            np.testing.assert_allclose(light.decision_function(Xq), est.decision_function(Xq),
+                                       rtol=1e-9, atol=1e-12, err_msg=name)
+    bad = tmp_path / "bad.skops"
+    bad.write_bytes(b"PK\x03\x04 not a zip")
+    with pytest.raises(InputError, match="refusing to load model file"):
+        read(bad).decision_function(Xq)

@@ -146,21 +146,23 @@ class Predictor:
     @classmethod
     def load(cls, sets: str | Path, model: str | Path, *, windows: str | Path | None = None,
              alphas: list[float] | None = None, calibration: str | None = None,
-             settings: dict | None = None, accept_mismatch: bool = False) -> "Predictor":
+             settings: dict | None = None, accept_mismatch: bool = False,
+             read: Any = None) -> "Predictor":
         """From a SETS folder or file of `ers fit` and an INTENT folder of `ers train`.
 
         `windows` (optional): the windows the sets were fitted on; they give the segment
         settings (their Parquet metadata) and the frame, and the sets must have been fitted on
         their training windows (`fingerprint.check_fitted_on`). Without them the settings are
         `settings` or the `[segment]` config. `calibration` picks a group of sets written by
-        `ers fit --calibrate both` (default: the plain sets, `none`).
+        `ers fit --calibrate both` (default: the plain sets, `none`). `read`: the model's
+        estimator loader (`pipelines.intent.load_model`; default skops).
         """
         from pipelines.intent import load_model
 
         table, meta = contracts.read_table_and_metadata(sets, contracts.SETS)
         source = str(contracts.resolve_parquet(sets, contracts.SETS)[0])
         table = _calibration_group(table, calibration, source)
-        intent = load_model(model)
+        intent = load_model(model, read=read)
         if not accept_mismatch:
             _check_model_windows(meta, model, source)
         seg = dict(defaults()["segment"])

@@ -78,6 +78,7 @@ def build(run_dir: Path, windows: pl.DataFrame | None, frames_files, alpha: floa
           ) -> tuple[Scene | None, str | None]:
     """(the scene, None) or (None, why it is skipped)."""
     from pipelines.predict import Predictor, latest_steps
+    from pipelines.report import numpy_classifiers
 
     if not frames_files:
         return None, "no frames/ folder in the run folder"
@@ -105,7 +106,7 @@ def build(run_dir: Path, windows: pl.DataFrame | None, frames_files, alpha: floa
         near_alpha = min(fitted, key=lambda a: (abs(a - alpha), -a))
         predictor = Predictor.load(run_dir / "sets", run_dir / "intent",
                                    windows=run_dir / "windows", alphas=[near_alpha],
-                                   accept_mismatch=True)
+                                   accept_mismatch=True, read=numpy_classifiers.read)
         past = frames.filter(pl.col("t") <= t0 + 1e-9)
         rows = latest_steps(past.filter(pl.col("agent_id").is_in(ids)),
                             past.filter(~pl.col("agent_id").is_in(ids)), predictor.settings)
