@@ -16,6 +16,7 @@ from matplotlib.collections import LineCollection, PatchCollection, PolyCollecti
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
+from matplotlib.ticker import FuncFormatter, NullFormatter
 
 
 ORACLE = "#1f77b4"
@@ -371,6 +372,10 @@ def solver(sets: pl.DataFrame) -> Figure | None:
                  fontsize=10)
     for ax in (ax_t, ax_g):
         ax.grid(alpha=0.3, axis="y")
+        # plain numbers (0.01, 1e-06): the default 10^k labels are mathtext, parsed and laid
+        # out for each of the PNG and the SVG, a quarter of this figure's drawing
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(NullFormatter())
     return fig
 
 
@@ -508,13 +513,20 @@ def scene(sc) -> Figure | None:
     colour = {a: SCENE_COLOURS[i % len(SCENE_COLOURS)] for i, a in enumerate(sc.agents)}
     for ax, off, poses in zip(axes, sc.offsets, sc.poses):
         k = int(round(off / sc.dt))
+        # each box once: filled up to the panel's time, outlined after it (two collections
+        # for all agents: the figure's cost is its polygon count)
+        c_of = [colour[a] for a in sc.agents]
+        if k:
+            ax.add_collection(PolyCollection(
+                sc.boxes[:, :k].reshape(-1, 4, 2), alpha=0.12, linewidth=0.3, zorder=2,
+                facecolor=np.repeat(c_of, k), edgecolor=np.repeat(c_of, k)))
+        if k < sc.boxes.shape[1]:
+            rest = sc.boxes.shape[1] - k
+            ax.add_collection(PolyCollection(
+                sc.boxes[:, k:].reshape(-1, 4, 2), facecolor="none", linewidth=0.2, alpha=0.4,
+                edgecolor=np.repeat(c_of, rest), zorder=2))
         for i, agent in enumerate(sc.agents):
             c = colour[agent]
-            ax.add_collection(PolyCollection(sc.boxes[i], facecolor="none", edgecolor=c,
-                                             linewidth=0.2, alpha=0.4, zorder=2))
-            if k:
-                ax.add_collection(PolyCollection(sc.boxes[i, :k], facecolor=c, alpha=0.12,
-                                                 edgecolor=c, linewidth=0.3, zorder=2))
             path = sc.paths[i]
             if len(path):
                 ax.plot(path[:, 0], path[:, 1], color=c, lw=1.0, ls=":", zorder=3)
