@@ -230,6 +230,9 @@ def tubes(view, alphas: list[float], cap: int) -> Figure | None:
     # one scale per row across alphas: the eye compares tubes, and shared ticks cost less
     axes = fig.subplots(2, len(shown), squeeze=False, sharex="row", sharey=True)
     t = np.arange(view.steps) * view.dt
+    # limits set once per shared axis below: autoscaling after each collection walks every
+    # shared sibling, two fifths of building this figure
+    extent: dict[str, list[float]] = {"x": [], "y": []}
     train_xy = _xy(view.train[rows_tr]) if rows_tr.size else None
     test_xy = _xy(view.test[rows_te]) if rows_te.size else None
     for col, i in enumerate(shown):
@@ -239,7 +242,9 @@ def tubes(view, alphas: list[float], cap: int) -> Figure | None:
         boxes = [Rectangle((lx[k], ly[k]), ux[k] - lx[k], uy[k] - ly[k]) for k in range(lx.size)]
         # The tube goes over the trajectories so that it stays visible among many red lines.
         ax_xy.add_collection(PatchCollection(boxes, facecolor=TUBE, alpha=0.06, edgecolor=TUBE,
-                                             linewidth=0.4, zorder=4))
+                                             linewidth=0.4, zorder=4), autolim=False)
+        extent["x"] += [lx.min(), ux.max()]
+        extent["y"] += [ly.min(), uy.max()]
         ax_ty.fill_between(t, ly, uy, color=TUBE, alpha=0.2, lw=0, zorder=4)
         ax_ty.plot(t, ly, color=TUBE, lw=1.0, zorder=5)
         ax_ty.plot(t, uy, color=TUBE, lw=1.0, zorder=5)
@@ -263,12 +268,14 @@ def tubes(view, alphas: list[float], cap: int) -> Figure | None:
             if not len(X):
                 continue
             ax_xy.add_collection(LineCollection(np.stack([X, Y], axis=2), colors=colour,
-                                                linewidths=lw, alpha=0.6, zorder=z))
+                                                linewidths=lw, alpha=0.6, zorder=z),
+                                 autolim=False)
             ts = np.broadcast_to(t, X.shape)
             ax_ty.add_collection(LineCollection(np.stack([ts, Y], axis=2), colors=colour,
-                                                linewidths=lw, alpha=0.6, zorder=z))
-        ax_xy.autoscale_view()
-        ax_ty.autoscale_view()
+                                                linewidths=lw, alpha=0.6, zorder=z),
+                                 autolim=False)
+            extent["x"] += [X.min(), X.max()]
+            extent["y"] += [Y.min(), Y.max()]
         title = f"alpha = {row['alpha']:g}: kept {row['n_kept']}/{row['n_train']}"
         if n_left is not None:
             title += f"\n{n_left} of {rows_te.size} drawn held-out leave"
@@ -287,6 +294,12 @@ def tubes(view, alphas: list[float], cap: int) -> Figure | None:
                     ("held-out, inside", TEST_INSIDE), ("held-out, leaves", TEST_LEFT))]
         handles.append(Line2D([], [], color=EXIT, marker="x", ls="none", label="first exit"))
         fig.legend(handles=handles, loc="lower center", ncols=5, fontsize=7, frameon=False)
+    for set_lim, lo_hi in ((axes[0, 0].set_xlim, extent["x"]),
+                           (axes[1, 0].set_xlim, [t[0], t[-1]]),
+                           (axes[0, 0].set_ylim, extent["y"])):
+        lo, hi = float(np.min(lo_hi)), float(np.max(lo_hi))
+        pad = 0.05 * (hi - lo) or 0.5  # matplotlib's default margin
+        set_lim(lo - pad, hi + pad)  # shared: the whole row (x) or figure (y)
     note = f"\n{view.note}" if view.note else ""
     fig.suptitle(f"ERS tubes, {mode_label(view.mode)}. {view.drawn(rows_tr.size, rows_te.size)}"
                  f"{note}", fontsize=9)
