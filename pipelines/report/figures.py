@@ -187,7 +187,7 @@ def exits(window_metrics: pl.DataFrame | None, sets: pl.DataFrame, alphas: list[
 
 def area_reduction(sets: pl.DataFrame) -> Figure | None:
     """(size(alpha=1) − size(alpha)) / size(alpha=1) against the rejection ratio 1 − alpha."""
-    fig = _figure(5.5, 4.2)
+    fig = _figure(5.5, 4.2, layout=None)
     ax = fig.subplots()
     drawn = False
     for mode in sorted(sets["mode"].unique().to_list()):
@@ -211,6 +211,7 @@ def area_reduction(sets: pl.DataFrame) -> Figure | None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("Area reduction by rejection ratio (typical set: where it flattens)", fontsize=9)
+    _margins(fig, left=0.65, right=0.15, top=0.35, bottom=0.55, wspace=0, hspace=0)
     return fig
 
 
@@ -367,7 +368,7 @@ def solver(sets: pl.DataFrame) -> Figure | None:
     labels = [f"{mode_label(m)}\n{a:g}" for m, a in part.select("mode", "alpha").iter_rows()]
     pos = np.arange(part.height)
     colours = [STATUS_COLOURS.get(s, "#000000") for s in part["status"]]
-    fig = _figure(max(6.0, 0.45 * part.height + 2), 5.2)
+    fig = _figure(max(6.0, 0.45 * part.height + 2), 5.2, layout=None)
     ax_t, ax_g = fig.subplots(2, 1, sharex=True)
     ax_t.bar(pos, part["seconds"].to_numpy(), color=colours)
     ax_t.set_ylabel("solve time (s)")
@@ -389,6 +390,7 @@ def solver(sets: pl.DataFrame) -> Figure | None:
         # out for each of the PNG and the SVG, a quarter of this figure's drawing
         ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
         ax.yaxis.set_minor_formatter(NullFormatter())
+    _margins(fig, left=0.95, right=0.15, top=0.35, bottom=1.2, wspace=0, hspace=0.12)
     return fig
 
 
@@ -400,7 +402,7 @@ def confusion(intent_metrics: pl.DataFrame) -> Figure | None:
     rows = intent_metrics.drop_nulls(list(need))
     if rows.height == 0:
         return None
-    fig = _figure(3.4 * rows.height, 3.4)
+    fig = _figure(3.4 * rows.height + 0.6, 3.4, layout=None)
     axes = fig.subplots(1, rows.height, squeeze=False)[0]
     for ax, row in zip(axes, rows.iter_rows(named=True)):
         m = np.array([[row["tn"], row["fp"]], [row["fn"], row["tp"]]], dtype=float)
@@ -416,6 +418,7 @@ def confusion(intent_metrics: pl.DataFrame) -> Figure | None:
         ax.set_ylabel("labelled mode")
         ax.set_title(str(row.get("predictor", "")), fontsize=9)
     fig.suptitle("Intent classifier on the test windows", fontsize=10)
+    _margins(fig, left=1.15, right=0.15, top=0.6, bottom=0.6, wspace=0.5, hspace=0)
     return fig
 
 
@@ -476,7 +479,7 @@ def dataset(windows: pl.DataFrame) -> Figure | None:
         return None
     counts = windows.group_by(["mode", "split"]).len()
     modes = sorted(counts["mode"].unique().to_list())
-    fig = _figure(5.0, 3.2)
+    fig = _figure(5.0, 3.2, layout=None)
     ax = fig.subplots()
     width = 0.38
     for k, (split, colour) in enumerate((("train", ORACLE), ("test", PREDICTED))):
@@ -490,6 +493,7 @@ def dataset(windows: pl.DataFrame) -> Figure | None:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     ax.set_title("Maneuver windows per mode and split", fontsize=10)
+    _margins(fig, left=0.75, right=0.15, top=0.35, bottom=0.4, wspace=0, hspace=0)
     return fig
 
 
