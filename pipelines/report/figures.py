@@ -16,6 +16,7 @@ from matplotlib.collections import LineCollection, PatchCollection, PolyCollecti
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
+from matplotlib.ticker import FuncFormatter, NullFormatter
 
 
 ORACLE = "#1f77b4"
@@ -186,7 +187,7 @@ def exits(window_metrics: pl.DataFrame | None, sets: pl.DataFrame, alphas: list[
 
 def area_reduction(sets: pl.DataFrame) -> Figure | None:
     """(size(alpha=1) − size(alpha)) / size(alpha=1) against the rejection ratio 1 − alpha."""
-    fig = _figure(5.5, 4.2)
+    fig = _figure(5.5, 4.2, layout=None)
     ax = fig.subplots()
     drawn = False
     for mode in sorted(sets["mode"].unique().to_list()):
@@ -210,6 +211,7 @@ def area_reduction(sets: pl.DataFrame) -> Figure | None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("Area reduction by rejection ratio (typical set: where it flattens)", fontsize=9)
+    _margins(fig, left=0.65, right=0.15, top=0.35, bottom=0.55, wspace=0, hspace=0)
     return fig
 
 
@@ -229,6 +231,9 @@ def tubes(view, alphas: list[float], cap: int) -> Figure | None:
     # one scale per row across alphas: the eye compares tubes, and shared ticks cost less
     axes = fig.subplots(2, len(shown), squeeze=False, sharex="row", sharey=True)
     t = np.arange(view.steps) * view.dt
+    # limits set once per shared axis below: autoscaling after each collection walks every
+    # shared sibling, two fifths of building this figure
+    extent: dict[str, list[float]] = {"x": [], "y": []}
     train_xy = _xy(view.train[rows_tr]) if rows_tr.size else None
     test_xy = _xy(view.test[rows_te]) if rows_te.size else None
     for col, i in enumerate(shown):
@@ -238,7 +243,9 @@ def tubes(view, alphas: list[float], cap: int) -> Figure | None:
         boxes = [Rectangle((lx[k], ly[k]), ux[k] - lx[k], uy[k] - ly[k]) for k in range(lx.size)]
         # The tube goes over the trajectories so that it stays visible among many red lines.
         ax_xy.add_collection(PatchCollection(boxes, facecolor=TUBE, alpha=0.06, edgecolor=TUBE,
-                                             linewidth=0.4, zorder=4))
+                                             linewidth=0.4, zorder=4), autolim=False)
+        extent["x"] += [lx.min(), ux.max()]
+        extent["y"] += [ly.min(), uy.max()]
         ax_ty.fill_between(t, ly, uy, color=TUBE, alpha=0.2, lw=0, zorder=4)
         ax_ty.plot(t, ly, color=TUBE, lw=1.0, zorder=5)
         ax_ty.plot(t, uy, color=TUBE, lw=1.0, zorder=5)
@@ -262,12 +269,14 @@ def tubes(view, alphas: list[float], cap: int) -> Figure | None:
             if not len(X):
                 continue
             ax_xy.add_collection(LineCollection(np.stack([X, Y], axis=2), colors=colour,
-                                                linewidths=lw, alpha=0.6, zorder=z))
+                                                linewidths=lw, alpha=0.6, zorder=z),
+                                 autolim=False)
             ts = np.broadcast_to(t, X.shape)
             ax_ty.add_collection(LineCollection(np.stack([ts, Y], axis=2), colors=colour,
-                                                linewidths=lw, alpha=0.6, zorder=z))
-        ax_xy.autoscale_view()
-        ax_ty.autoscale_view()
+                                                linewidths=lw, alpha=0.6, zorder=z),
+                                 autolim=False)
+            extent["x"] += [X.min(), X.max()]
+            extent["y"] += [Y.min(), Y.max()]
         title = f"alpha = {row['alpha']:g}: kept {row['n_kept']}/{row['n_train']}"
         if n_left is not None:
             title += f"\n{n_left} of {rows_te.size} drawn held-out leave"
@@ -286,6 +295,12 @@ def tubes(view, alphas: list[float], cap: int) -> Figure | None:
                     ("held-out, inside", TEST_INSIDE), ("held-out, leaves", TEST_LEFT))]
         handles.append(Line2D([], [], color=EXIT, marker="x", ls="none", label="first exit"))
         fig.legend(handles=handles, loc="lower center", ncols=5, fontsize=7, frameon=False)
+    for set_lim, lo_hi in ((axes[0, 0].set_xlim, extent["x"]),
+                           (axes[1, 0].set_xlim, [t[0], t[-1]]),
+                           (axes[0, 0].set_ylim, extent["y"])):
+        lo, hi = float(np.min(lo_hi)), float(np.max(lo_hi))
+        pad = 0.05 * (hi - lo) or 0.5  # matplotlib's default margin
+        set_lim(lo - pad, hi + pad)  # shared: the whole row (x) or figure (y)
     note = f"\n{view.note}" if view.note else ""
     fig.suptitle(f"ERS tubes, {mode_label(view.mode)}. {view.drawn(rows_tr.size, rows_te.size)}"
                  f"{note}", fontsize=9)
@@ -353,7 +368,7 @@ def solver(sets: pl.DataFrame) -> Figure | None:
     labels = [f"{mode_label(m)}\n{a:g}" for m, a in part.select("mode", "alpha").iter_rows()]
     pos = np.arange(part.height)
     colours = [STATUS_COLOURS.get(s, "#000000") for s in part["status"]]
-    fig = _figure(max(6.0, 0.45 * part.height + 2), 5.2)
+    fig = _figure(max(6.0, 0.45 * part.height + 2), 5.2, layout=None)
     ax_t, ax_g = fig.subplots(2, 1, sharex=True)
     ax_t.bar(pos, part["seconds"].to_numpy(), color=colours)
     ax_t.set_ylabel("solve time (s)")
@@ -371,6 +386,11 @@ def solver(sets: pl.DataFrame) -> Figure | None:
                  fontsize=10)
     for ax in (ax_t, ax_g):
         ax.grid(alpha=0.3, axis="y")
+        # plain numbers (0.01, 1e-06): the default 10^k labels are mathtext, parsed and laid
+        # out for each of the PNG and the SVG, a quarter of this figure's drawing
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(NullFormatter())
+    _margins(fig, left=0.95, right=0.15, top=0.35, bottom=1.2, wspace=0, hspace=0.12)
     return fig
 
 
@@ -382,7 +402,7 @@ def confusion(intent_metrics: pl.DataFrame) -> Figure | None:
     rows = intent_metrics.drop_nulls(list(need))
     if rows.height == 0:
         return None
-    fig = _figure(3.4 * rows.height, 3.4)
+    fig = _figure(3.4 * rows.height + 0.6, 3.4, layout=None)
     axes = fig.subplots(1, rows.height, squeeze=False)[0]
     for ax, row in zip(axes, rows.iter_rows(named=True)):
         m = np.array([[row["tn"], row["fp"]], [row["fn"], row["tp"]]], dtype=float)
@@ -398,6 +418,7 @@ def confusion(intent_metrics: pl.DataFrame) -> Figure | None:
         ax.set_ylabel("labelled mode")
         ax.set_title(str(row.get("predictor", "")), fontsize=9)
     fig.suptitle("Intent classifier on the test windows", fontsize=10)
+    _margins(fig, left=1.15, right=0.15, top=0.6, bottom=0.6, wspace=0.5, hspace=0)
     return fig
 
 
@@ -458,7 +479,7 @@ def dataset(windows: pl.DataFrame) -> Figure | None:
         return None
     counts = windows.group_by(["mode", "split"]).len()
     modes = sorted(counts["mode"].unique().to_list())
-    fig = _figure(5.0, 3.2)
+    fig = _figure(5.0, 3.2, layout=None)
     ax = fig.subplots()
     width = 0.38
     for k, (split, colour) in enumerate((("train", ORACLE), ("test", PREDICTED))):
@@ -472,6 +493,7 @@ def dataset(windows: pl.DataFrame) -> Figure | None:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     ax.set_title("Maneuver windows per mode and split", fontsize=10)
+    _margins(fig, left=0.75, right=0.15, top=0.35, bottom=0.4, wspace=0, hspace=0)
     return fig
 
 
@@ -508,13 +530,20 @@ def scene(sc) -> Figure | None:
     colour = {a: SCENE_COLOURS[i % len(SCENE_COLOURS)] for i, a in enumerate(sc.agents)}
     for ax, off, poses in zip(axes, sc.offsets, sc.poses):
         k = int(round(off / sc.dt))
+        # each box once: filled up to the panel's time, outlined after it (two collections
+        # for all agents: the figure's cost is its polygon count)
+        c_of = [colour[a] for a in sc.agents]
+        if k:
+            ax.add_collection(PolyCollection(
+                sc.boxes[:, :k].reshape(-1, 4, 2), alpha=0.12, linewidth=0.3, zorder=2,
+                facecolor=np.repeat(c_of, k), edgecolor=np.repeat(c_of, k)))
+        if k < sc.boxes.shape[1]:
+            rest = sc.boxes.shape[1] - k
+            ax.add_collection(PolyCollection(
+                sc.boxes[:, k:].reshape(-1, 4, 2), facecolor="none", linewidth=0.2, alpha=0.4,
+                edgecolor=np.repeat(c_of, rest), zorder=2))
         for i, agent in enumerate(sc.agents):
             c = colour[agent]
-            ax.add_collection(PolyCollection(sc.boxes[i], facecolor="none", edgecolor=c,
-                                             linewidth=0.2, alpha=0.4, zorder=2))
-            if k:
-                ax.add_collection(PolyCollection(sc.boxes[i, :k], facecolor=c, alpha=0.12,
-                                                 edgecolor=c, linewidth=0.3, zorder=2))
             path = sc.paths[i]
             if len(path):
                 ax.plot(path[:, 0], path[:, 1], color=c, lw=1.0, ls=":", zorder=3)
