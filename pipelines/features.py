@@ -60,12 +60,16 @@ EGO_FEATURES = ("f_speed", "f_accel", "f_lane_offset", "f_heading_rel", "f_later
 HISTORY_FEATURES = ("f_lateral_shift_1s", "f_offset_toward_edge", "f_speed_change_1s",
                     "f_speed_deficit", "f_lane_speed_rel", "f_left_lane_gain",
                     "f_right_lane_gain", "f_lateral_velocity_fit")
+#: added later: the lateral motion toward a lane that exists (a change can only go there)
+TOWARD_FEATURES = ("f_lateral_velocity_toward_lane", "f_lateral_shift_toward_lane",
+                   "f_offset_toward_lane")
 
 
 def feature_names() -> list[str]:
     """Every `f_*` column `environment_features` adds, in a fixed order."""
     return list(EGO_FEATURES) + [f"f_{slot}_{field}" for slot, _, _ in SLOTS
-                                 for field in SLOT_FIELDS] + list(HISTORY_FEATURES)
+                                 for field in SLOT_FIELDS] + list(HISTORY_FEATURES) \
+        + list(TOWARD_FEATURES)
 
 
 def _wrap(angle: pl.Expr) -> pl.Expr:
@@ -336,7 +340,8 @@ def _history(ego: pl.DataFrame, dt: float) -> pl.DataFrame:
     `_neighbours`' groups);
     `f_lateral_velocity_fit`: the least-squares slope of `d` over the last `HISTORY_SPAN`
     (m/s, + left; `f_lateral_speed` until the segment has that many steps) — position noise
-    moves it far less than a two-point difference.
+    moves it far less than a two-point difference. `TOWARD_FEATURES`: that slope, the 1 s
+    shift and the lane offset as components toward an adjacent lane that exists (`_toward`).
     """
     n = max(1, round(HISTORY_SPAN / dt))
     w = max(1, round(DESIRED_SPAN / dt))
@@ -372,7 +377,22 @@ def _history(ego: pl.DataFrame, dt: float) -> pl.DataFrame:
         _fit=pl.Series(slope), _full=pl.Series(full),
     ).with_columns(
         f_lateral_velocity_fit=pl.when("_full").then("_fit").otherwise("f_lateral_speed"),
-    ).drop("_fit", "_full")
+    ).drop("_fit", "_full").with_columns(
+        f_lateral_velocity_toward_lane=_toward("f_lateral_velocity_fit"),
+        f_lateral_shift_toward_lane=_toward("f_lateral_shift_1s"),
+        f_offset_toward_lane=_toward("f_lane_offset"),
+    )
+
+
+def _toward(column: str) -> pl.Expr:
+    """A lateral quantity (+ left) as a component toward an adjacent lane that exists: its
+    size when both do, signed toward the only one (negative: away from it), and minus its
+    size when there is none. Wander toward the road edge then never looks like the start of a
+    lane change, which the signed value alone cannot tell a shallow classifier."""
+    v = pl.col(column)
+    left, right = pl.col("f_left_lane") > 0.5, pl.col("f_right_lane") > 0.5
+    return (pl.when(left & right).then(v.abs()).when(left).then(v).when(right).then(-v)
+            .otherwise(-v.abs()))
 
 
 def _neighbours(ego: pl.DataFrame, scene: pl.DataFrame, lon_speed: pl.Expr, radius: float

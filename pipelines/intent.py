@@ -54,7 +54,13 @@ METRICS_SCHEMA = {
     "raw_false_alarms_per_minute": pl.Float64(), "alarm_threshold": pl.Float64(),
     "alarm_hold_s": pl.Float64(), "alarm_release_s": pl.Float64(),
     "direction_accuracy": pl.Float64(),
+    "recall_lane_keep": pl.Float64(), "recall_lane_change": pl.Float64(),
+    "detection_accuracy": pl.Float64(), "detection_balanced_accuracy": pl.Float64(),
+    "detection_recall_lane_keep": pl.Float64(), "detection_recall_lane_change": pl.Float64(),
 }
+#: the detector's per-window figures (docs/intent.md, "Detection accuracy")
+DETECTION_KEYS = ("detection_accuracy", "detection_balanced_accuracy",
+                  "detection_recall_lane_keep", "detection_recall_lane_change")
 
 
 def _families(seed: int) -> dict[str, tuple[Any, list[dict[str, list]]]]:
@@ -590,7 +596,10 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         else:
             score = (model.step_scores(steps_test.rows) if model.detector is not None
                      else model.decision(steps_test.rows, per_driver=use_drivers))
-            row.update(steps_test.evaluate(model.alarms(steps_test.rows, score)))
+            alarm = model.alarms(steps_test.rows, score)
+            row.update(steps_test.evaluate(alarm))
+            horizon = int(test["x"].list.len().max()) - 1 if test.height else 0
+            row.update(steps_test.window_detection(alarm, test, horizon))
             raw = steps_test.evaluate(score > 0)
             row.update({"raw_" + k: raw[k] for k in ("lead_time_median",
                                                      "false_alarms_per_minute")})
@@ -772,7 +781,8 @@ def _window_metrics(model: IntentModel, test: pl.DataFrame, per_driver: bool) ->
         roc_auc_score,
     )
 
-    keys = ("accuracy", "balanced_accuracy", "f1", "roc_auc", "direction_accuracy")
+    keys = ("accuracy", "balanced_accuracy", "f1", "roc_auc", "direction_accuracy",
+            "recall_lane_keep", "recall_lane_change")
     if test.height == 0:
         return {**{k: None for k in keys}, "tn": None, "fp": None, "fn": None, "tp": None}
     y = (test["mode"] == "lane_change").to_numpy().astype(int)
@@ -786,6 +796,8 @@ def _window_metrics(model: IntentModel, test: pl.DataFrame, per_driver: bool) ->
         "roc_auc": float(roc_auc_score(y, model.decision(test, per_driver=per_driver)))
         if both else None,
         "tn": tn, "fp": fp, "fn": fn, "tp": tp,
+        "recall_lane_keep": tn / (tn + fp) if tn + fp else None,
+        "recall_lane_change": tp / (tp + fn) if tp + fn else None,
         "direction_accuracy": _direction_accuracy(model, test),
     }
 
@@ -847,6 +859,7 @@ class _Steps:
         k = rows["k"].to_numpy()
         self.state = rows["state"].to_numpy()
         self.same_prev = np.concatenate([[False], self.seg[1:] == self.seg[:-1]])
+        self.k = k
         early = round(early_tolerance / tl.dt)
         idx = np.arange(n)
         changing = self.state == "lane_change"
@@ -880,7 +893,7 @@ class _Steps:
         keys = ("lane_changes", "detected", "lead_time_median", "lead_time_p10",
                 "lead_time_p90", "false_alarms", "lane_keep_minutes", "false_alarms_per_minute",
                 "lane_keep_alarm_fraction", "raw_lead_time_median",
-                "raw_false_alarms_per_minute")
+                "raw_false_alarms_per_minute", *DETECTION_KEYS)
         return dict.fromkeys(keys)
 
     def alarms(self, score: np.ndarray, threshold: float, hold: int, release: int = 0
@@ -890,10 +903,10 @@ class _Steps:
         one alarm)."""
         return detector_alarms(score, self.seg, threshold, hold, release)
 
-    def evaluate(self, alarm: np.ndarray) -> dict:
+    def _first_alarms(self, alarm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per signalled change with a crossing: its crossing row, whether an alarm came in
+        `[onset - early_tolerance, completion]`, and the lead time (-inf when none did)."""
         n = self.n
-        run_start = alarm & ~(self.same_prev & np.roll(alarm, 1))
-        false = int((run_start & self.may_start_false).sum())
         idx = np.arange(n)
         next_alarm = np.minimum.accumulate(np.where(alarm, idx, n)[::-1])[::-1]
         ok = ~(np.isnan(self.lo.astype(float)) | np.isnan(self.hi.astype(float)))
@@ -903,6 +916,54 @@ class _Steps:
         first = next_alarm[lo] if len(lo) else np.zeros(0, dtype=np.int64)
         hit = first <= hi
         leads = np.where(hit, self.t[cross] - self.t[np.minimum(first, n - 1)], -math.inf)
+        return cross, hit, leads
+
+    def window_detection(self, alarm: np.ndarray, windows: pl.DataFrame, horizon: int) -> dict:
+        """The detector's verdict on each window of these agents (docs/intent.md, "Detection
+        accuracy"): a `lane_change` window is called right when a change crossing inside it
+        [t0, t0 + horizon] was alarmed at or before its crossing (lead >= 0; a window holding
+        no crossing: when any alarm is on in it); a `lane_keep` window when no step of it
+        carries an alarm that counts as false (a `lane_keep` step not within `early_tolerance`
+        before a change, the false-alarm rule applied to every alarm step, not only onsets)."""
+        if not windows.height or not self.n:
+            return dict.fromkeys(DETECTION_KEYS)
+        key = self.rows.select("log_id", "agent_id", "k").with_row_index("_r")
+        starts = windows.select(
+            "log_id", "agent_id", k=(pl.col("t0") / self.dt).round().cast(pl.Int64),
+            _lc=pl.col("mode") == "lane_change").join(
+            key, on=["log_id", "agent_id", "k"], how="left", maintain_order="left")
+        starts = starts.filter(pl.col("_r").is_not_null())
+        r0 = starts["_r"].to_numpy().astype(np.int64)
+        is_lc = starts["_lc"].to_numpy()
+        idx = np.arange(self.n)
+        seg_end = np.minimum.accumulate(np.where(np.r_[self.seg[1:] != self.seg[:-1], True],
+                                                 idx, self.n)[::-1])[::-1]
+        r1 = np.minimum(r0 + horizon, seg_end[r0])
+
+        def count(mask: np.ndarray) -> np.ndarray:
+            c = np.concatenate([[0], np.cumsum(mask.astype(np.int64))])
+            return c[r1 + 1] - c[r0]
+
+        cross, hit, leads = self._first_alarms(alarm)
+        crossing = np.zeros(self.n, dtype=bool)
+        in_time = np.zeros(self.n, dtype=bool)
+        crossing[cross] = True
+        in_time[cross[hit & (leads >= 0)]] = True
+        lc_right = np.where(count(crossing) > 0, count(in_time) > 0, count(alarm) > 0)
+        lk_right = count(alarm & self.may_start_false) == 0
+        right = np.where(is_lc, lc_right, lk_right)
+        rec_lc = float(right[is_lc].mean()) if is_lc.any() else None
+        rec_lk = float(right[~is_lc].mean()) if (~is_lc).any() else None
+        return {"detection_accuracy": float(right.mean()),
+                "detection_balanced_accuracy": 0.5 * (rec_lc + rec_lk)
+                if rec_lc is not None and rec_lk is not None else None,
+                "detection_recall_lane_keep": rec_lk, "detection_recall_lane_change": rec_lc}
+
+    def evaluate(self, alarm: np.ndarray) -> dict:
+        n = self.n
+        run_start = alarm & ~(self.same_prev & np.roll(alarm, 1))
+        false = int((run_start & self.may_start_false).sum())
+        cross, hit, leads = self._first_alarms(alarm)
 
         def pct(q: float) -> float | None:
             if not len(leads):

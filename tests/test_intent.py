@@ -316,3 +316,56 @@ def test_the_detector_learns_the_motion_of_a_change():
     assert early.any() and not np.isin(np.flatnonzero(early), rows).any()
     capped, yc = _step_sample(steps, cap=5, seed=0, motion_lead=1.5)
     assert yc.sum() == 5 and (yc == 0).sum() == 5
+
+
+def _scene_windows(tl) -> tuple[_Steps, pl.DataFrame]:
+    df = frames(Scene(duration=40, changes=[Change(10, 1)]))
+    w = segment(df, **ARGS, seed=0).with_columns(split=pl.lit("test"))
+    split_of = pl.DataFrame({"log_id": ["log-a"], "agent_id": ["ego"], "split": ["test"]})
+    return _Steps(tl, split_of, "test", early_tolerance=2.0), contracts.modelled(w)
+
+
+def test_detection_accuracy_counts_windows_by_the_detector_verdict():
+    _, tl = _steps()
+    steps, w = _scene_windows(tl)
+    horizon = int(w["x"].list.len().max()) - 1
+    modes = w["mode"].value_counts().sort("mode")
+    assert modes["mode"].to_list() == ["lane_change", "lane_keep"]
+    on = steps.window_detection(np.ones(steps.n, bool), w, horizon)
+    off = steps.window_detection(np.zeros(steps.n, bool), w, horizon)
+    # always on: every change in time, no lane keeping window clean; silent: the reverse
+    assert on["detection_recall_lane_change"] == 1.0 and on["detection_recall_lane_keep"] == 0.0
+    assert off["detection_recall_lane_change"] == 0.0 and off["detection_recall_lane_keep"] == 1.0
+    assert on["detection_balanced_accuracy"] == off["detection_balanced_accuracy"] == 0.5
+    share_keep = float((w["mode"] == "lane_keep").mean())
+    assert off["detection_accuracy"] == pytest.approx(share_keep)
+    # an alarm of 0.5 s up to the crossing: every window right; one step after it: late
+    ep = tl.episodes.row(0, named=True)
+    cross = int(np.flatnonzero(steps.k == ep["k_cross"])[0])
+    brief = np.zeros(steps.n, bool)
+    brief[cross - 5: cross + 1] = True
+    res = steps.window_detection(brief, w, horizon)
+    assert res["detection_accuracy"] == 1.0
+    late = np.zeros(steps.n, bool)
+    late[cross + 1: cross + 6] = True
+    assert steps.window_detection(late, w, horizon)["detection_recall_lane_change"] == 0.0
+
+
+def test_motion_toward_a_lane_starts_with_the_lateral_move():
+    # two lanes, the ego in the right one; blinker at 10 s, the move from 11.5 s for 4 s
+    _, tl = _steps()
+    rows = tl.rows.filter(pl.col("agent_id") == "ego").sort("t")
+    t = rows["t"].to_numpy()
+    toward = rows["f_lateral_velocity_toward_lane"].to_numpy()
+    shift = rows["f_lateral_shift_toward_lane"].to_numpy()
+    assert np.abs(toward[t < 11.4]).max() < 0.05 and np.abs(shift[t < 11.4]).max() < 0.05
+    # moving left toward the only lane beside: positive, and large before the crossing
+    ep = tl.episodes.row(0, named=True)
+    moving = (t > 12.0) & (t < ep["t_cross"])
+    assert (toward[moving] > 0.1).all() and (shift[moving] > 0.05).all()
+    # in the left lane afterwards the lane beside is on the right: the same motion reads
+    # negative there (away from it), and a drift toward the road edge never reads positive
+    after = (t > ep["t_cross"] + 0.5) & (t < ep["t_cross"] + 1.5)
+    assert (toward[after] < 0).all()
+    first = t[np.argmax(toward > 0.2)]
+    assert 11.5 < first < ep["t_cross"]
