@@ -142,6 +142,7 @@ _RANGES: dict[str, tuple] = {
                      "traffic_length_m", "max_decompressed_mb"], _POSITIVE),
     **dict.fromkeys(["jobs", "subjects", "lane_changes", "sessions", "chunk_rows",
                      "bucket_rows", "max_train_samples", "max_tuning_steps", "max_trajectories",
+                     "detector_max_samples",
                      "static_trajectories",
                      "repeats", "distribution_n", "sigma_sizes", "sigma_draws", "timing_n",
                      "timing_k", "timing_steps", "extended_n", "nested_n", "max_combinations",

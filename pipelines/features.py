@@ -62,7 +62,10 @@ HISTORY_FEATURES = ("f_lateral_shift_1s", "f_offset_toward_edge", "f_speed_chang
                     "f_right_lane_gain", "f_lateral_velocity_fit")
 #: added later: the lateral motion toward a lane that exists (a change can only go there)
 TOWARD_FEATURES = ("f_lateral_velocity_toward_lane", "f_lateral_shift_toward_lane",
-                   "f_offset_toward_lane")
+                   "f_offset_toward_lane", "f_lateral_velocity_now", "f_lateral_accel_now")
+#: span (s) of the quadratic fit of the lateral position whose end point gives the lateral
+#: velocity and acceleration *now* (a straight-line fit lags by half its span)
+QUAD_SPAN = 1.5
 
 
 def feature_names() -> list[str]:
@@ -341,7 +344,10 @@ def _history(ego: pl.DataFrame, dt: float) -> pl.DataFrame:
     `f_lateral_velocity_fit`: the least-squares slope of `d` over the last `HISTORY_SPAN`
     (m/s, + left; `f_lateral_speed` until the segment has that many steps) — position noise
     moves it far less than a two-point difference. `TOWARD_FEATURES`: that slope, the 1 s
-    shift and the lane offset as components toward an adjacent lane that exists (`_toward`).
+    shift and the lane offset as components toward an adjacent lane that exists (`_toward`),
+    and the velocity and acceleration at the last step of a quadratic least-squares fit of
+    `d` over the last `QUAD_SPAN` (the start of a lane change, which accelerates sideways,
+    shows there half a second before the straight-line slope sees it).
     """
     n = max(1, round(HISTORY_SPAN / dt))
     w = max(1, round(DESIRED_SPAN / dt))
@@ -362,6 +368,16 @@ def _history(ego: pl.DataFrame, dt: float) -> pl.DataFrame:
         num += (c - lag) * d[np.maximum(rows - lag, 0)]
     slope = num / (m * (m * m - 1) / 12.0) / dt
     full = age >= m - 1
+    # least squares d(tau) = a + b tau + c tau^2 over the last QUAD_SPAN (tau <= 0; the
+    # earliest position repeated while the segment is younger): b and 2c at tau = 0
+    q = max(3, round(QUAD_SPAN / dt) + 1)
+    tau = -np.arange(q) * dt
+    pinv = np.linalg.pinv(np.stack([np.ones(q), tau, tau * tau], axis=1))
+    vel, acc = np.zeros(len(seg)), np.zeros(len(seg))
+    for lag in range(q):
+        past = d[np.maximum(rows - lag, start)]
+        vel += pinv[1, lag] * past
+        acc += 2.0 * pinv[2, lag] * past
     # running maximum over the last w steps: the plain rolling maximum where the window lies
     # inside the segment, the maximum since the segment start where it does not
     roll = pl.Series(v).rolling_max(w, min_samples=1).to_numpy() if len(v) else v
@@ -374,24 +390,30 @@ def _history(ego: pl.DataFrame, dt: float) -> pl.DataFrame:
         f_offset_toward_edge=pl.col("lane_offset").abs(),
         f_speed_change_1s=pl.Series(v - v[back]),
         f_speed_deficit=pl.Series(vmax - v),
-        _fit=pl.Series(slope), _full=pl.Series(full),
+        _fit=pl.Series(slope), _full=pl.Series(full), _qv=pl.Series(vel),
+        _qa=pl.Series(acc),
     ).with_columns(
         f_lateral_velocity_fit=pl.when("_full").then("_fit").otherwise("f_lateral_speed"),
     ).drop("_fit", "_full").with_columns(
         f_lateral_velocity_toward_lane=_toward("f_lateral_velocity_fit"),
         f_lateral_shift_toward_lane=_toward("f_lateral_shift_1s"),
         f_offset_toward_lane=_toward("f_lane_offset"),
-    )
+        f_lateral_velocity_now=_toward("_qv"),
+        f_lateral_accel_now=_toward("_qa", side="_qv"),
+    ).drop("_qv", "_qa")
 
 
-def _toward(column: str) -> pl.Expr:
+def _toward(column: str, side: str | None = None) -> pl.Expr:
     """A lateral quantity (+ left) as a component toward an adjacent lane that exists: its
     size when both do, signed toward the only one (negative: away from it), and minus its
     size when there is none. Wander toward the road edge then never looks like the start of a
-    lane change, which the signed value alone cannot tell a shallow classifier."""
+    lane change, which the signed value alone cannot tell a shallow classifier. With `side`
+    (another lateral column), where both lanes exist the sign is that column's direction
+    instead of the size: an acceleration along the current lateral motion reads positive."""
     v = pl.col(column)
     left, right = pl.col("f_left_lane") > 0.5, pl.col("f_right_lane") > 0.5
-    return (pl.when(left & right).then(v.abs()).when(left).then(v).when(right).then(-v)
+    both = v.abs() if side is None else v * pl.col(side).sign()
+    return (pl.when(left & right).then(both).when(left).then(v).when(right).then(-v)
             .otherwise(-v.abs()))
 
 

@@ -550,7 +550,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                                       y_train[fit_rows], groups[fit_rows], steps_train,
                                       cv_folds, seed)
             candidates["window"] = (None, _tune_detector(oof, steps_train, detector_min_lead))
-        sample, ys = _step_sample(steps_train, max_train_samples, seed, detector_motion_lead)
+        sample, ys = _step_sample(steps_train, int(conf["detector_max_samples"]), seed,
+                                  detector_motion_lead)
         if mode in ("auto", "steps") and 0 < ys.sum() < len(ys):
             Xs = steps_train.rows[sample].select(features).to_numpy()
             gs = np.asarray(split_groups(steps_train.rows[sample], "driver").to_list(),

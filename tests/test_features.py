@@ -175,3 +175,37 @@ def test_history_features_against_brute_force():
     assert r["f_left_lane_gain"] == pytest.approx(22.0 + wave - own, abs=0.05)
     assert r["f_right_lane_gain"] == 0.0
     assert r["f_offset_toward_edge"] == pytest.approx(abs(r["f_lane_offset"]))
+
+
+def test_lateral_motion_now_and_toward_a_lane_against_brute_force():
+    """The quadratic fit's end-point velocity and acceleration (np.polyfit over the last 1.5 s)
+    and the components toward an existing lane, row by row; two lanes, so the ego sees one
+    lane beside it, on the left before its change and on the right after it."""
+    from pipelines.features import QUAD_SPAN
+
+    s = Scene(duration=20, speed=18.0, changes=[Change(6, 1)])
+    rows = timeline(frames(s), **OPTS).rows.sort("seg", "k")
+    dt = OPTS["dt"]
+    q = round(QUAD_SPAN / dt)
+    d = rows["d"].to_numpy()
+    left, right = rows["f_left_lane"].to_numpy(), rows["f_right_lane"].to_numpy()
+    assert set(zip(left, right)) == {(1.0, 0.0), (0.0, 1.0)}
+    side = np.where(left > 0.5, 1.0, -1.0)
+    vel, acc = rows["f_lateral_velocity_now"].to_numpy(), rows["f_lateral_accel_now"].to_numpy()
+    checks = 0
+    for i in range(q, len(rows)):
+        t = -np.arange(q + 1)[::-1] * dt
+        c2, c1, _ = np.polyfit(t, d[i - q:i + 1], 2)
+        assert vel[i] == pytest.approx(side[i] * c1, abs=1e-6)
+        assert acc[i] == pytest.approx(side[i] * 2 * c2, abs=1e-5)
+        checks += 1
+    assert checks > 100
+    for name, base in (("f_lateral_velocity_toward_lane", "f_lateral_velocity_fit"),
+                       ("f_lateral_shift_toward_lane", "f_lateral_shift_1s"),
+                       ("f_offset_toward_lane", "f_lane_offset")):
+        assert rows[name].to_numpy() == pytest.approx(side * rows[base].to_numpy(), abs=1e-12)
+    # the end-point velocity sees the move sooner than the straight-line slope does
+    tt = rows["t"].to_numpy()
+    first = {c: tt[np.argmax(rows[c].to_numpy() > 0.2)]
+             for c in ("f_lateral_velocity_now", "f_lateral_velocity_toward_lane")}
+    assert 7.5 < first["f_lateral_velocity_now"] < first["f_lateral_velocity_toward_lane"]
