@@ -15,8 +15,10 @@ process (peak RSS from os.wait4, wall time), and the figures against the ground 
   1.2 m;
 - the alpha = 1 lane_keep tube's width upper_y - lower_y at its last step, against the lane
   width (with --fit);
-- the intent classifier's test accuracy, median detection lead and false alarms as `ers train`
-  reports them (metrics.json), converted to false alarms per 10 minutes of lane keeping;
+- the intent classifier's test figures as `ers train` reports them (metrics.json): the window
+  classifier's accuracy, balanced accuracy and per-class recall at t0, the online detector's
+  per-window accuracy, balanced accuracy and per-class recall (docs/intent.md, "Detection
+  accuracy"), its median lead and false alarms, converted to per 10 minutes of lane keeping;
 - peak RSS and wall time of every stage. Figures taken on a shared machine are loaded.
 
     /work/venv/bin/python benchmarks/traffic.py [--bed DIR | --logs 2 --duration 240]
@@ -251,8 +253,11 @@ def intent_figures(folder: Path) -> dict:
     m = json.loads(path.read_text())
     pooled = m.get("metrics", {}).get("pooled", {})
     keys = ("classifier", "n_train", "n_test", "accuracy", "balanced_accuracy", "roc_auc",
-            "lane_changes", "detected", "lead_time_median", "lead_time_p90", "false_alarms",
-            "lane_keep_minutes", "false_alarms_per_minute")
+            "recall_lane_keep", "recall_lane_change", "detection_accuracy",
+            "detection_balanced_accuracy", "detection_recall_lane_keep",
+            "detection_recall_lane_change", "lane_changes", "detected", "lead_time_median",
+            "lead_time_p10", "lead_time_p90", "false_alarms", "lane_keep_minutes",
+            "false_alarms_per_minute", "lane_keep_alarm_fraction")
     out = {k: pooled[k] for k in keys if k in pooled}
     if isinstance(out.get("false_alarms_per_minute"), (int, float)):
         out["false_alarms_per_10_minutes"] = round(10.0 * out["false_alarms_per_minute"], 3)
