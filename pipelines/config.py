@@ -139,6 +139,7 @@ _RANGES: dict[str, tuple] = {
     **dict.fromkeys(["time_limit", "horizon", "dt", "stride", "max_gap", "neighbour_radius",
                      "settle_offset", "settle_lateral_speed", "ttc_cap", "headway_cap",
                      "lateral_acceleration", "chunk_mb", "weights", "traffic_duration_s",
+                     "detector_false_alarm_budget",
                      "traffic_length_m", "max_decompressed_mb"], _POSITIVE),
     **dict.fromkeys(["jobs", "subjects", "lane_changes", "sessions", "chunk_rows",
                      "bucket_rows", "max_train_samples", "max_tuning_steps", "max_trajectories",

@@ -513,8 +513,12 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     boundary = conf["boundary"]
     if boundary not in ("accuracy", "balanced"):
         raise UsageError(f"[train] boundary must be accuracy or balanced, got {boundary!r}")
-    oof_w = _out_of_fold_windows(families[chosen][0], params, X_train[fit_rows],
-                                 y_train[fit_rows], groups[fit_rows], cv_folds, seed)
+    mode = conf["detector"]
+    if mode not in ("auto", "window", "steps"):
+        raise UsageError(f"[train] detector must be auto, window or steps; got {mode!r}")
+    oof_w, oof_window_steps = _out_of_fold_windows(
+        families[chosen][0], params, X_train[fit_rows], y_train[fit_rows], groups[fit_rows],
+        cv_folds, seed, steps=steps[0] if steps is not None else None, features=features)
     threshold, window_tuning = _tune_boundary(
         oof_w, y_train[fit_rows], weight_keep=(y_train == 0).sum()
         / max(1, (y_train[fit_rows] == 0).sum()),
@@ -532,10 +536,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         # the detector's own classifier, fitted on time steps (a change from shortly before
         # its crossing to its end vs lane keeping), so it reads the motion of a change under
         # way and not only the scene at its start
-        mode = conf["detector"]
-        if mode not in ("auto", "window", "steps"):
-            raise UsageError(f"[train] detector must be auto, window or steps; got {mode!r}")
         det_family = conf["detector_classifier"]
+        budget = float(conf["detector_false_alarm_budget"])
         if det_family == "same":
             det_est, det_params = families[chosen][0], params
         elif det_family in CLASSIFIERS:
@@ -546,10 +548,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                              f"{', '.join(CLASSIFIERS)}, same; got {det_family!r}")
         candidates = {}
         if mode in ("auto", "window"):
-            oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
-                                      y_train[fit_rows], groups[fit_rows], steps_train,
-                                      cv_folds, seed)
-            candidates["window"] = (None, _tune_detector(oof, steps_train, detector_min_lead))
+            candidates["window"] = (None, _tune_detector(oof_window_steps, steps_train,
+                                                         detector_min_lead, budget))
         sample, ys = _step_sample(steps_train, int(conf["detector_max_samples"]), seed,
                                   detector_motion_lead)
         if mode in ("auto", "steps") and 0 < ys.sum() < len(ys):
@@ -559,20 +559,14 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
             oof = _out_of_fold_scores(det_est, det_params, features, Xs, ys, gs,
                                       steps_train, cv_folds, seed)
             candidates["steps"] = ((det_est, det_params, Xs, ys),
-                                   _tune_detector(oof, steps_train, detector_min_lead))
+                                   _tune_detector(oof, steps_train, detector_min_lead, budget))
         if not candidates:      # steps asked for, but the train steps lack one class
-            oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
-                                      y_train[fit_rows], groups[fit_rows], steps_train,
-                                      cv_folds, seed)
-            candidates["window"] = (None, _tune_detector(oof, steps_train, detector_min_lead))
+            candidates["window"] = (None, _tune_detector(oof_window_steps, steps_train,
+                                                         detector_min_lead, budget))
 
         def rank(item):
-            info = item[1][1][3]
-            lead = info.get("lead_time_median")
-            lead = -math.inf if lead is None else lead
-            fa = info.get("false_alarms_per_minute") or 0.0
-            ok = lead >= detector_min_lead
-            return (ok, -fa if ok else lead, -fa, item[0] == "window")
+            return (*_detector_key(item[1][1][3], detector_min_lead, budget),
+                    item[0] == "window")
 
         source, (fit_args, tuned) = max(candidates.items(), key=rank)
         if fit_args is not None:
@@ -683,20 +677,40 @@ def _step_sample(steps: "_Steps", cap: int, seed: int, motion_lead: float) -> tu
     return rows, pos[rows].astype(int)
 
 
-def _out_of_fold_windows(est, params, X, y, groups, folds, seed) -> np.ndarray:
-    """Decision scores of the train windows, each from a model that never saw its driver."""
+def _out_of_fold_windows(est, params, X, y, groups, folds, seed, steps: "_Steps | None" = None,
+                         features: list[str] | None = None
+                         ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Decision scores of the train windows, each from a model that never saw its driver.
+
+    With `steps`, the same fold models also score the train steps of the drivers they held
+    out (the window detector's out-of-fold step scores, `_out_of_fold_scores` with the same
+    folds), so no fold model is fitted twice."""
     from sklearn.model_selection import StratifiedGroupKFold
 
     scores = np.zeros(len(y))
+    step_scores, Xs, step_groups = None, None, None
+    if steps is not None:
+        step_groups = np.asarray(split_groups(steps.rows, "driver").to_list(), dtype=object)
+        Xs = steps.rows.select(features).to_numpy()
+        step_scores = np.zeros(steps.n)
     if len(set(groups.tolist())) < 2:
-        return _score(fit_model(est, params, X, y), X)
+        fitted = fit_model(est, params, X, y)
+        if steps is not None:
+            log.warning("intent: one train driver; the detector is tuned in-sample")
+            step_scores = _score(fitted, Xs)
+        return _score(fitted, X), step_scores
     cv = StratifiedGroupKFold(n_splits=max(2, min(folds, len(set(groups.tolist())))),
                               shuffle=True, random_state=seed)
     for fit_idx, held_idx in cv.split(X, y, groups):
         if len(set(y[fit_idx].tolist())) < 2:
             continue
-        scores[held_idx] = _score(fit_model(est, params, X[fit_idx], y[fit_idx]), X[held_idx])
-    return scores
+        fitted = fit_model(est, params, X[fit_idx], y[fit_idx])
+        scores[held_idx] = _score(fitted, X[held_idx])
+        if steps is not None:
+            rows = np.flatnonzero(np.isin(step_groups, list(set(groups[held_idx].tolist()))))
+            if len(rows):
+                step_scores[rows] = _score(fitted, Xs[rows])
+    return scores, step_scores
 
 
 def _tune_boundary(score: np.ndarray, y: np.ndarray, weight_keep: float,
@@ -819,20 +833,30 @@ def _direction_accuracy(model: IntentModel, test: pl.DataFrame) -> float | None:
 def detector_alarms(score: np.ndarray, seg: np.ndarray, threshold: float, hold: int,
                     release: int) -> np.ndarray:
     """The online detector over consecutive steps (grouped by `seg`): see `_Steps.alarms`."""
-    n = len(score)
+    return _release(_hold(score > threshold, seg, hold), seg, release)
+
+
+def _hold(above: np.ndarray, seg: np.ndarray, hold: int) -> np.ndarray:
+    """Steps that end a run of at least `hold` consecutive `above` steps of one segment."""
+    n = len(above)
+    if hold <= 1 or not n:
+        return above
     idx = np.arange(n)
-    same_prev = np.concatenate([[False], seg[1:] == seg[:-1]]) if n else np.zeros(0, bool)
-    above = score > threshold
-    if hold > 1:
-        start = above & ~(same_prev & np.roll(above, 1))
-        since = idx - np.maximum.accumulate(np.where(start, idx, 0))
-        above &= since >= hold - 1
-    if release > 0 and n:
-        last = np.maximum.accumulate(np.where(above, idx, -1))
-        ok = last >= 0
-        lastc = np.maximum(last, 0)
-        above = ok & (seg[lastc] == seg) & (idx - lastc <= release)
-    return above
+    same_prev = np.concatenate([[False], seg[1:] == seg[:-1]])
+    start = above & ~(same_prev & np.roll(above, 1))
+    since = idx - np.maximum.accumulate(np.where(start, idx, 0))
+    return above & (since >= hold - 1)
+
+
+def _release(on: np.ndarray, seg: np.ndarray, release: int) -> np.ndarray:
+    """`on`, kept on for `release` steps after each on step, within its segment."""
+    n = len(on)
+    if release <= 0 or not n:
+        return on
+    idx = np.arange(n)
+    last = np.maximum.accumulate(np.where(on, idx, -1))
+    lastc = np.maximum(last, 0)
+    return (last >= 0) & (seg[lastc] == seg) & (idx - lastc <= release)
 
 
 class _Steps:
@@ -888,6 +912,12 @@ class _Steps:
         self.lo = row_of(lo.select("seg", "k"))
         self.hi = row_of(eps.select("seg", k=pl.col("k_end")))
         self.cross = row_of(eps.select("seg", k=pl.col("k_cross")))
+        # the arrays `evaluate` reads at every one of the tuning's few hundred candidates
+        ok = ~(np.isnan(self.lo.astype(float)) | np.isnan(self.hi.astype(float)))
+        self._lo, self._hi, self._cross = (a[ok].astype(np.int64)
+                                           for a in (self.lo, self.hi, self.cross))
+        self.keep = self.state == "lane_keep"
+        self.n_keep = int(self.keep.sum())
 
     @staticmethod
     def empty() -> dict:
@@ -908,13 +938,11 @@ class _Steps:
         """Per signalled change with a crossing: its crossing row, whether an alarm came in
         `[onset - early_tolerance, completion]`, and the lead time (-inf when none did)."""
         n = self.n
-        idx = np.arange(n)
-        next_alarm = np.minimum.accumulate(np.where(alarm, idx, n)[::-1])[::-1]
-        ok = ~(np.isnan(self.lo.astype(float)) | np.isnan(self.hi.astype(float)))
-        lo = self.lo[ok].astype(np.int64)
-        hi = self.hi[ok].astype(np.int64)
-        cross = self.cross[ok].astype(np.int64)
-        first = next_alarm[lo] if len(lo) else np.zeros(0, dtype=np.int64)
+        lo, hi, cross = self._lo, self._hi, self._cross
+        on = np.flatnonzero(alarm)
+        at = np.searchsorted(on, lo)            # the first alarm at or after each `lo`
+        first = np.where(at < len(on), on[np.minimum(at, max(len(on) - 1, 0))], n) \
+            if len(on) else np.full(len(lo), n, dtype=np.int64)
         hit = first <= hi
         leads = np.where(hit, self.t[cross] - self.t[np.minimum(first, n - 1)], -math.inf)
         return cross, hit, leads
@@ -961,7 +989,6 @@ class _Steps:
                 "detection_recall_lane_keep": rec_lk, "detection_recall_lane_change": rec_lc}
 
     def evaluate(self, alarm: np.ndarray) -> dict:
-        n = self.n
         run_start = alarm & ~(self.same_prev & np.roll(alarm, 1))
         false = int((run_start & self.may_start_false).sum())
         cross, hit, leads = self._first_alarms(alarm)
@@ -972,13 +999,13 @@ class _Steps:
             v = float(np.percentile(leads, q, method="inverted_cdf"))
             return round(v, 6) if math.isfinite(v) else None
 
-        keep = self.state == "lane_keep"
         return {
             "lane_changes": len(leads), "detected": int(hit.sum()),
             "lead_time_median": pct(50), "lead_time_p10": pct(10), "lead_time_p90": pct(90),
             "false_alarms": false, "lane_keep_minutes": self.keep_minutes,
             "false_alarms_per_minute": false / self.keep_minutes if self.keep_minutes else None,
-            "lane_keep_alarm_fraction": float(alarm[keep].mean()) if keep.any() else None,
+            "lane_keep_alarm_fraction": np.count_nonzero(alarm & self.keep) / self.n_keep
+            if self.n_keep else None,
         }
 
 
@@ -1011,14 +1038,30 @@ HOLDS = (1, 2, 3, 5, 8, 12)
 RELEASES = (0, 5, 10, 20, 30, 50)
 
 
-def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float
+def _detector_key(res: dict, min_lead: float, budget: float) -> tuple:
+    """How good a detector setting is, as a sort key (larger is better): a median lead of at
+    least `min_lead` first; then false alarms within `budget` (per minute); within it, the
+    smaller share of lane-keeping steps with the alarm on (an alarm held long after a change
+    spoils lane-keeping windows; docs/intent.md, "Detection accuracy"), beyond it fewer false
+    alarms. Without the lead, the longer lead."""
+    fa = res.get("false_alarms_per_minute") or 0.0
+    lead = res.get("lead_time_median")
+    lead = -math.inf if lead is None else lead
+    frac = res.get("lane_keep_alarm_fraction") or 0.0
+    if lead < min_lead:
+        return (False, False, lead, -fa)
+    within = fa <= budget
+    return (True, within, -frac if within else -fa, -fa)
+
+
+def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float, budget: float = 0.0
                    ) -> tuple[float, int, int, dict[str, Any]]:
-    """Threshold and hold with the fewest false alarms whose median lead is at least `min_lead`.
+    """Threshold, hold and release of the best `_detector_key` over out-of-fold scores.
 
     Candidates: thresholds at high quantiles of the lane-keeping scores (and 0, the
     classifier's own boundary), holds `HOLDS`, releases `RELEASES`. When no candidate
     reaches `min_lead` the one with the longest median lead wins (fewest false alarms among
-    equals).
+    equals); ties go to the shorter release.
     """
     keep = score[steps.state == "lane_keep"]
     if not len(keep) or steps.keep_minutes == 0:
@@ -1026,15 +1069,16 @@ def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float
     qs = (0.9, 0.95, 0.98, 0.99, 0.995, 0.998, 0.999, 0.9995, 0.9998, 0.9999)
     thresholds = sorted({0.0, *(float(np.quantile(keep, q)) for q in qs)})
     best = None
-    for th, hold, release in itertools.product(thresholds, HOLDS, RELEASES):
-        res = steps.evaluate(steps.alarms(score, th, hold, release))
-        fa = res["false_alarms_per_minute"] or 0.0
-        lead = res["lead_time_median"]
-        lead = -math.inf if lead is None else lead
-        key = (lead >= min_lead, -fa if lead >= min_lead else lead, -fa, -release)
-        if best is None or key > best[0]:
-            best = (key, th, hold, release, res)
+    for th, hold in itertools.product(thresholds, HOLDS):
+        held = _hold(score > th, steps.seg, hold)       # shared by every release
+        for release in RELEASES:
+            res = steps.evaluate(_release(held, steps.seg, release))
+            key = (*_detector_key(res, min_lead, budget), -release)
+            if best is None or key > best[0]:
+                best = (key, th, hold, release, res)
     _, th, hold, release, res = best
-    info = {"min_lead_time": min_lead, "false_alarms_per_minute": res[
-        "false_alarms_per_minute"], "lead_time_median": res["lead_time_median"]}
+    info = {"min_lead_time": min_lead, "false_alarm_budget": budget,
+            "false_alarms_per_minute": res["false_alarms_per_minute"],
+            "lead_time_median": res["lead_time_median"],
+            "lane_keep_alarm_fraction": res["lane_keep_alarm_fraction"]}
     return round(th, 6), hold, release, info

@@ -18,6 +18,7 @@ from pipelines.errors import InputError, UsageError
 from pipelines.intent import (
     FORMAT_VERSION,
     IntentModel,
+    _detector_key,
     _Steps,
     _step_sample,
     _tune_boundary,
@@ -369,3 +370,21 @@ def test_motion_toward_a_lane_starts_with_the_lateral_move():
     assert (toward[after] < 0).all()
     first = t[np.argmax(toward > 0.2)]
     assert 11.5 < first < ep["t_cross"]
+
+
+def test_detector_settings_rank_lead_then_budget_then_alarm_time():
+    short = {"lead_time_median": 1.3, "false_alarms_per_minute": 0.04,
+             "lane_keep_alarm_fraction": 0.05}
+    rare_but_long = {"lead_time_median": 1.3, "false_alarms_per_minute": 0.01,
+                     "lane_keep_alarm_fraction": 0.20}
+    late = {"lead_time_median": 1.0, "false_alarms_per_minute": 0.0,
+            "lane_keep_alarm_fraction": 0.0}
+    missed = {"lead_time_median": None, "false_alarms_per_minute": 0.0}
+    key = _detector_key
+    # within the budget the shorter alarms win; with no budget, the fewer false alarms
+    assert key(short, 1.2, 0.05) > key(rare_but_long, 1.2, 0.05)
+    assert key(rare_but_long, 1.2, 0.0) > key(short, 1.2, 0.0)
+    assert key(rare_but_long, 1.2, 0.02) > key(short, 1.2, 0.02)   # only one within it
+    # the lead comes first, and a longer lead is better when none reaches it
+    assert min(key(short, 1.2, 0.05), key(rare_but_long, 1.2, 0.05)) > key(late, 1.2, 0.05)
+    assert key(late, 1.2, 0.05) > key(missed, 1.2, 0.05)
