@@ -150,6 +150,7 @@ _RANGES: dict[str, tuple] = {
                      "traffic_logs", "traffic_vehicles"],
                     _AT_LEAST_1),
     "cv_folds": (2, False, None, False),
+    "detector_refractory": (0.0, False, None, False),
     "rate_hz": (1.0, False, 100.0, False),
     "traffic_lanes": (2, False, 3, False),
 }

@@ -99,6 +99,7 @@ class IntentModel:
     def __init__(self, *, classifier: str, params: dict[str, Any], features: list[str],
                  pooled: Any, drivers: dict[str, Any] | None = None, dt: float = 0.1,
                  alarm_threshold: float = 0.0, alarm_hold: int = 1, alarm_release: int = 0,
+                 alarm_refractory: int = 0,
                  decision_threshold: float = 0.0, detector: Any = None,
                  direction: Any = None, fitted_on: dict[str, Any] | None = None):
         self.classifier = classifier
@@ -110,6 +111,8 @@ class IntentModel:
         self.alarm_threshold = alarm_threshold
         self.alarm_hold = alarm_hold
         self.alarm_release = alarm_release
+        #: steps after a lane crossing in which no alarm is on (0: none; models before it)
+        self.alarm_refractory = alarm_refractory
         #: a window is `lane_change` when its score exceeds this (tuned out-of-fold on train)
         self.decision_threshold = decision_threshold
         #: the step classifier of the online detector (None: the window classifier)
@@ -187,8 +190,11 @@ class IntentModel:
         """
         if score is None:
             score = self.step_scores(steps)
+        lane = steps["lane"].fill_null(-1).to_numpy() \
+            if self.alarm_refractory and "lane" in steps.columns else None
         return detector_alarms(score, steps["seg"].to_numpy(), self.alarm_threshold,
-                               self.alarm_hold, self.alarm_release)
+                               self.alarm_hold, self.alarm_release, lane=lane,
+                               refractory=self.alarm_refractory)
 
     def step_scores(self, steps: pl.DataFrame) -> np.ndarray:
         """The detector's score of each time step: its step classifier when it has one."""
@@ -223,7 +229,8 @@ class IntentModel:
             contracts.write_bytes_atomic(sio.dumps(est), out / name)
             driver_files[driver] = name
         detector = {"threshold": self.alarm_threshold, "hold_steps": self.alarm_hold,
-                    "release_steps": self.alarm_release}
+                    "release_steps": self.alarm_release,
+                    "refractory_steps": self.alarm_refractory}
         if self.detector is not None:
             detector["estimator"] = "detector.skops"
             contracts.write_bytes_atomic(sio.dumps(self.detector), out / "detector.skops")
@@ -328,12 +335,14 @@ def load_model(model_dir: str | Path) -> IntentModel:
         dt = float(field("dt", (int, float), 0.1))
         threshold = float(detector.get("threshold", 0.0))
         hold, release = int(detector.get("hold_steps", 1)), int(detector.get("release_steps", 0))
+        refractory = int(detector.get("refractory_steps", 0))
         decision_threshold = float(doc.get("decision_threshold", 0.0))
     except (TypeError, ValueError):
         raise InputError("model.json field 'detector' holds a value that is not a number",
                          file=meta_path, column="detector") from None
     for key, fine in (("dt", 0 < dt <= 1e3), ("detector", math.isfinite(threshold)
-                                               and hold >= 1 and release >= 0),
+                                               and hold >= 1 and release >= 0
+                                               and refractory >= 0),
                       ("decision_threshold", math.isfinite(decision_threshold))):
         if not fine:
             raise InputError(f"model.json field {key!r} holds an impossible {key} value",
@@ -345,6 +354,7 @@ def load_model(model_dir: str | Path) -> IntentModel:
                         features=features, pooled=one(doc["pooled"]),
                         drivers={str(d): one(n) for d, n in drivers.items()}, dt=dt,
                         alarm_threshold=threshold, alarm_hold=hold, alarm_release=release,
+                        alarm_refractory=refractory,
                         decision_threshold=decision_threshold,
                         detector=one(detector["estimator"]) if detector.get("estimator")
                         else None,
@@ -538,6 +548,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         # way and not only the scene at its start
         det_family = conf["detector_classifier"]
         budget = float(conf["detector_false_alarm_budget"])
+        model.alarm_refractory = refractory = max(0, round(float(
+            conf["detector_refractory"]) / model.dt))
         if det_family == "same":
             det_est, det_params = families[chosen][0], params
         elif det_family in CLASSIFIERS:
@@ -548,8 +560,8 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                              f"{', '.join(CLASSIFIERS)}, same; got {det_family!r}")
         candidates = {}
         if mode in ("auto", "window"):
-            candidates["window"] = (None, _tune_detector(oof_window_steps, steps_train,
-                                                         detector_min_lead, budget))
+            candidates["window"] = (None, _tune_detector(
+                oof_window_steps, steps_train, detector_min_lead, budget, refractory))
         sample, ys = _step_sample(steps_train, int(conf["detector_max_samples"]), seed,
                                   detector_motion_lead)
         if mode in ("auto", "steps") and 0 < ys.sum() < len(ys):
@@ -559,10 +571,11 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
             oof = _out_of_fold_scores(det_est, det_params, features, Xs, ys, gs,
                                       steps_train, cv_folds, seed)
             candidates["steps"] = ((det_est, det_params, Xs, ys),
-                                   _tune_detector(oof, steps_train, detector_min_lead, budget))
+                                   _tune_detector(oof, steps_train, detector_min_lead, budget,
+                                                  refractory))
         if not candidates:      # steps asked for, but the train steps lack one class
-            candidates["window"] = (None, _tune_detector(oof_window_steps, steps_train,
-                                                         detector_min_lead, budget))
+            candidates["window"] = (None, _tune_detector(
+                oof_window_steps, steps_train, detector_min_lead, budget, refractory))
 
         def rank(item):
             return (*_detector_key(item[1][1][3], detector_min_lead, budget),
@@ -831,9 +844,32 @@ def _direction_accuracy(model: IntentModel, test: pl.DataFrame) -> float | None:
 
 
 def detector_alarms(score: np.ndarray, seg: np.ndarray, threshold: float, hold: int,
-                    release: int) -> np.ndarray:
-    """The online detector over consecutive steps (grouped by `seg`): see `_Steps.alarms`."""
-    return _release(_hold(score > threshold, seg, hold), seg, release)
+                    release: int, lane: np.ndarray | None = None, refractory: int = 0
+                    ) -> np.ndarray:
+    """The online detector over consecutive steps (grouped by `seg`): see `_Steps.alarms`.
+    With `lane` and `refractory`, no alarm is on from a lane crossing for `refractory` steps."""
+    quiet = _after_crossing(lane, seg, refractory)
+    above = score > threshold
+    if quiet is None:
+        return _release(_hold(above, seg, hold), seg, release)
+    return _release(_hold(above & ~quiet, seg, hold), seg, release) & ~quiet
+
+
+def _after_crossing(lane: np.ndarray | None, seg: np.ndarray, refractory: int
+                    ) -> np.ndarray | None:
+    """Steps from a change of the lane index (within a segment) to `refractory` steps after
+    it: the change an alarm announced has happened, so the alarm falls and stays down while
+    the vehicle settles (its wander there is no new intent). Causal: the lane of each step
+    is known at that step. None when there is nothing to apply."""
+    if lane is None or refractory <= 0 or not len(seg):
+        return None
+    n = len(seg)
+    idx = np.arange(n)
+    same_prev = np.concatenate([[False], seg[1:] == seg[:-1]])
+    crossed = same_prev & np.concatenate([[False], lane[1:] != lane[:-1]])
+    last = np.maximum.accumulate(np.where(crossed, idx, -1))
+    lastc = np.maximum(last, 0)
+    return (last >= 0) & (seg[lastc] == seg) & (idx - lastc < refractory)
 
 
 def _hold(above: np.ndarray, seg: np.ndarray, hold: int) -> np.ndarray:
@@ -865,7 +901,7 @@ class _Steps:
     def __init__(self, tl, split_of: pl.DataFrame, split: str, early_tolerance: float,
                  max_steps: int | None = None, seed: int = 0):
         egos = split_of.filter(pl.col("split") == split).select("log_id", "agent_id")
-        keep = ["log_id", "agent_id", "driver_id", "seg", "k", "t", "state",
+        keep = ["log_id", "agent_id", "driver_id", "seg", "k", "t", "state", "lane",
                 *contracts.feature_columns(tl.rows)]
         self.rows = tl.rows.select(keep).join(egos, on=["log_id", "agent_id"], how="semi") \
             .sort("seg", "k")
@@ -883,6 +919,7 @@ class _Steps:
         self.t = rows["t"].to_numpy()
         k = rows["k"].to_numpy()
         self.state = rows["state"].to_numpy()
+        self.lane = rows["lane"].fill_null(-1).to_numpy()
         self.same_prev = np.concatenate([[False], self.seg[1:] == self.seg[:-1]])
         self.k = k
         early = round(early_tolerance / tl.dt)
@@ -927,12 +964,13 @@ class _Steps:
                 "raw_false_alarms_per_minute", *DETECTION_KEYS)
         return dict.fromkeys(keys)
 
-    def alarms(self, score: np.ndarray, threshold: float, hold: int, release: int = 0
-               ) -> np.ndarray:
+    def alarms(self, score: np.ndarray, threshold: float, hold: int, release: int = 0,
+               refractory: int = 0) -> np.ndarray:
         """Causal alarms: on once the score has been above `threshold` for `hold` consecutive
         steps, and kept on for `release` steps after that stops (so one flickering episode is
-        one alarm)."""
-        return detector_alarms(score, self.seg, threshold, hold, release)
+        one alarm); off for `refractory` steps from a lane crossing."""
+        return detector_alarms(score, self.seg, threshold, hold, release, lane=self.lane,
+                               refractory=refractory)
 
     def _first_alarms(self, alarm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per signalled change with a crossing: its crossing row, whether an alarm came in
@@ -1054,8 +1092,8 @@ def _detector_key(res: dict, min_lead: float, budget: float) -> tuple:
     return (True, within, -frac if within else -fa, -fa)
 
 
-def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float, budget: float = 0.0
-                   ) -> tuple[float, int, int, dict[str, Any]]:
+def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float, budget: float = 0.0,
+                   refractory: int = 0) -> tuple[float, int, int, dict[str, Any]]:
     """Threshold, hold and release of the best `_detector_key` over out-of-fold scores.
 
     Candidates: thresholds at high quantiles of the lane-keeping scores (and 0, the
@@ -1069,10 +1107,12 @@ def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float, budget: fl
     qs = (0.9, 0.95, 0.98, 0.99, 0.995, 0.998, 0.999, 0.9995, 0.9998, 0.9999)
     thresholds = sorted({0.0, *(float(np.quantile(keep, q)) for q in qs)})
     best = None
+    quiet = _after_crossing(steps.lane, steps.seg, refractory)
+    loud = np.ones(steps.n, dtype=bool) if quiet is None else ~quiet
     for th, hold in itertools.product(thresholds, HOLDS):
-        held = _hold(score > th, steps.seg, hold)       # shared by every release
+        held = _hold((score > th) & loud, steps.seg, hold)      # shared by every release
         for release in RELEASES:
-            res = steps.evaluate(_release(held, steps.seg, release))
+            res = steps.evaluate(_release(held, steps.seg, release) & loud)
             key = (*_detector_key(res, min_lead, budget), -release)
             if best is None or key > best[0]:
                 best = (key, th, hold, release, res)

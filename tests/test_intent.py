@@ -279,6 +279,23 @@ def test_detector_hold_and_release():
     assert kept == [0, 0, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0]   # never across a segment boundary
 
 
+def test_the_alarm_falls_at_a_crossing_and_stays_down():
+    # on from step 2; the lane changes at step 5; the score stays high throughout
+    score = np.array([0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1], dtype=float)
+    seg = np.zeros(12, dtype=int)
+    lane = np.array([0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1])
+    plain = detector_alarms(score, seg, 0.5, 1, 3)
+    assert plain[2:].all()
+    quiet = detector_alarms(score, seg, 0.5, 1, 3, lane=lane, refractory=4).astype(int)
+    # down from the crossing (step 5) for 4 steps, then the hold starts afresh
+    assert quiet.tolist() == [0, 0, 1, 1, 1, 0, 0, 0, 0, 1, 1, 1]
+    held = detector_alarms(score, seg, 0.5, 2, 0, lane=lane, refractory=4).astype(int)
+    assert held.tolist() == [0, 0, 0, 1, 1, 0, 0, 0, 0, 0, 1, 1]
+    # a lane index that differs between segments is no crossing
+    seg2 = np.array([0] * 5 + [1] * 7)
+    assert detector_alarms(score, seg2, 0.5, 1, 0, lane=lane, refractory=4)[5:].all()
+
+
 # ---------------------------------------------------------------------------------------------
 # CLI
 
