@@ -852,7 +852,15 @@ def detector_alarms(score: np.ndarray, seg: np.ndarray, threshold: float, hold: 
     above = score > threshold
     if quiet is None:
         return _release(_hold(above, seg, hold), seg, release)
-    return _release(_hold(above & ~quiet, seg, hold), seg, release) & ~quiet
+    runs = _runs(seg, lane)         # a release never carries an alarm over a crossing
+    return _release(_hold(above & ~quiet, runs, hold), runs, release) & ~quiet
+
+
+def _runs(seg: np.ndarray, lane: np.ndarray) -> np.ndarray:
+    """A number per step that changes at every segment start and every lane crossing."""
+    same_prev = np.concatenate([[False], seg[1:] == seg[:-1]])
+    crossed = same_prev & np.concatenate([[False], lane[1:] != lane[:-1]])
+    return np.cumsum(~same_prev | crossed)
 
 
 def _after_crossing(lane: np.ndarray | None, seg: np.ndarray, refractory: int
@@ -1109,10 +1117,11 @@ def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float, budget: fl
     best = None
     quiet = _after_crossing(steps.lane, steps.seg, refractory)
     loud = np.ones(steps.n, dtype=bool) if quiet is None else ~quiet
+    runs = steps.seg if quiet is None else _runs(steps.seg, steps.lane)
     for th, hold in itertools.product(thresholds, HOLDS):
-        held = _hold((score > th) & loud, steps.seg, hold)      # shared by every release
+        held = _hold((score > th) & loud, runs, hold)      # shared by every release
         for release in RELEASES:
-            res = steps.evaluate(_release(held, steps.seg, release) & loud)
+            res = steps.evaluate(_release(held, runs, release) & loud)
             key = (*_detector_key(res, min_lead, budget), -release)
             if best is None or key > best[0]:
                 best = (key, th, hold, release, res)

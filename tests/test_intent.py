@@ -291,6 +291,10 @@ def test_the_alarm_falls_at_a_crossing_and_stays_down():
     assert quiet.tolist() == [0, 0, 1, 1, 1, 0, 0, 0, 0, 1, 1, 1]
     held = detector_alarms(score, seg, 0.5, 2, 0, lane=lane, refractory=4).astype(int)
     assert held.tolist() == [0, 0, 0, 1, 1, 0, 0, 0, 0, 0, 1, 1]
+    # a release running when the lane changes ends there: it never outlasts the refractory
+    short = np.array([0, 0, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0], dtype=float)
+    cut = detector_alarms(short, seg, 0.5, 1, 10, lane=lane, refractory=2).astype(int)
+    assert cut.tolist() == [0, 0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0]
     # a lane index that differs between segments is no crossing
     seg2 = np.array([0] * 5 + [1] * 7)
     assert detector_alarms(score, seg2, 0.5, 1, 0, lane=lane, refractory=4)[5:].all()
