@@ -66,7 +66,10 @@ def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver,
             seed=s["seed"], per_driver=per_driver, max_train_samples=s["max_train_samples"],
             early_tolerance=s["early_tolerance"], detector_min_lead=s["detector_min_lead"],
             max_tuning_steps=s["max_tuning_steps"],
-            segment_settings=segment_options(**seg))
+            segment_settings=segment_options(**seg),
+            **{k: s[k] for k in ("boundary", "detector", "detector_classifier",
+                                 "detector_motion_lead", "detector_false_alarm_budget",
+                                 "detector_max_samples", "detector_refractory") if k in s})
         model.save(target, metrics=metrics, summary=summary)
         path = Path(output) / "model.json"
         row = metrics.row(0, named=True)

@@ -405,7 +405,10 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
                  segment_settings: dict[str, Any] | None = None,
                  boundary: str | None = None, detector: str | None = None,
                  detector_classifier: str | None = None,
-                 detector_motion_lead: float | None = None
+                 detector_motion_lead: float | None = None,
+                 detector_false_alarm_budget: float | None = None,
+                 detector_max_samples: int | None = None,
+                 detector_refractory: float | None = None
                  ) -> tuple[IntentModel, pl.DataFrame, dict[str, Any]]:
     """Fit theta on the train split, score it on the test split; see the module docstring.
 
@@ -425,15 +428,22 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | None = None,
                       max_tuning_steps=max_tuning_steps, segment_settings=segment_settings,
                       boundary=boundary, detector=detector,
                       detector_classifier=detector_classifier,
-                      detector_motion_lead=detector_motion_lead)
+                      detector_motion_lead=detector_motion_lead,
+                      detector_false_alarm_budget=detector_false_alarm_budget,
+                      detector_max_samples=detector_max_samples,
+                      detector_refractory=detector_refractory)
 
 
 def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
            early_tolerance, detector_min_lead, max_tuning_steps, segment_settings, boundary,
-           detector, detector_classifier, detector_motion_lead):
+           detector, detector_classifier, detector_motion_lead, detector_false_alarm_budget,
+           detector_max_samples, detector_refractory):
     conf = {**defaults()["train"], **{k: v for k, v in dict(
         boundary=boundary, detector=detector, detector_classifier=detector_classifier,
-        detector_motion_lead=detector_motion_lead).items() if v is not None}}
+        detector_motion_lead=detector_motion_lead,
+        detector_false_alarm_budget=detector_false_alarm_budget,
+        detector_max_samples=detector_max_samples,
+        detector_refractory=detector_refractory).items() if v is not None}}
     detector_motion_lead = conf["detector_motion_lead"]
 
     started = time.perf_counter()

@@ -409,3 +409,26 @@ def test_detector_settings_rank_lead_then_budget_then_alarm_time():
     # the lead comes first, and a longer lead is better when none reaches it
     assert min(key(short, 1.2, 0.05), key(rare_but_long, 1.2, 0.05)) > key(late, 1.2, 0.05)
     assert key(late, 1.2, 0.05) > key(missed, 1.2, 0.05)
+
+
+def test_every_train_setting_reaches_train_intent():
+    # `ers run` passes the whole [train] section as keywords
+    import inspect
+
+    from pipelines.config import defaults
+
+    params = set(inspect.signature(train_intent).parameters)
+    assert set(defaults()["train"]) <= params
+
+
+def test_cli_train_reads_detector_settings_from_config(ers, tmp_path, data):
+    df, _ = data
+    df.write_parquet(tmp_path / "frames.parquet")
+    ers("segment", tmp_path / "frames.parquet", "-o", tmp_path / "w", "-q")
+    (tmp_path / "c.toml").write_text('[train]\ndetector = "window"\ndetector_refractory = 1.0\n')
+    proc = ers("train", tmp_path / "w", "-o", tmp_path / "m", "--frames",
+               tmp_path / "frames.parquet", "--classifier", "logreg", "--cv-folds", "3",
+               "--config", tmp_path / "c.toml", "--json")
+    assert json.loads(proc.stdout)["detector_tuning"]["source"] == "window"
+    doc = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert doc["detector"]["refractory_steps"] == 10 and "estimator" not in doc["detector"]
