@@ -54,7 +54,13 @@ METRICS_SCHEMA = {
     "raw_false_alarms_per_minute": pl.Float64(), "alarm_threshold": pl.Float64(),
     "alarm_hold_s": pl.Float64(), "alarm_release_s": pl.Float64(),
     "direction_accuracy": pl.Float64(),
+    "recall_lane_keep": pl.Float64(), "recall_lane_change": pl.Float64(),
+    "detection_accuracy": pl.Float64(), "detection_balanced_accuracy": pl.Float64(),
+    "detection_recall_lane_keep": pl.Float64(), "detection_recall_lane_change": pl.Float64(),
 }
+#: the detector's per-window figures (docs/intent.md, "Detection accuracy")
+DETECTION_KEYS = ("detection_accuracy", "detection_balanced_accuracy",
+                  "detection_recall_lane_keep", "detection_recall_lane_change")
 
 
 def _families(seed: int) -> dict[str, tuple[Any, list[dict[str, list]]]]:
@@ -93,6 +99,7 @@ class IntentModel:
     def __init__(self, *, classifier: str, params: dict[str, Any], features: list[str],
                  pooled: Any, drivers: dict[str, Any] | None = None, dt: float = 0.1,
                  alarm_threshold: float = 0.0, alarm_hold: int = 1, alarm_release: int = 0,
+                 alarm_refractory: int = 0,
                  decision_threshold: float = 0.0, detector: Any = None,
                  direction: Any = None, fitted_on: dict[str, Any] | None = None):
         self.classifier = classifier
@@ -104,6 +111,8 @@ class IntentModel:
         self.alarm_threshold = alarm_threshold
         self.alarm_hold = alarm_hold
         self.alarm_release = alarm_release
+        #: steps after a lane crossing in which no alarm is on (0: none; models before it)
+        self.alarm_refractory = alarm_refractory
         #: a window is `lane_change` when its score exceeds this (tuned out-of-fold on train)
         self.decision_threshold = decision_threshold
         #: the step classifier of the online detector (None: the window classifier)
@@ -181,8 +190,11 @@ class IntentModel:
         """
         if score is None:
             score = self.step_scores(steps)
+        lane = steps["lane"].fill_null(-1).to_numpy() \
+            if self.alarm_refractory and "lane" in steps.columns else None
         return detector_alarms(score, steps["seg"].to_numpy(), self.alarm_threshold,
-                               self.alarm_hold, self.alarm_release)
+                               self.alarm_hold, self.alarm_release, lane=lane,
+                               refractory=self.alarm_refractory)
 
     def step_scores(self, steps: pl.DataFrame) -> np.ndarray:
         """The detector's score of each time step: its step classifier when it has one."""
@@ -217,7 +229,8 @@ class IntentModel:
             contracts.write_bytes_atomic(sio.dumps(est), out / name)
             driver_files[driver] = name
         detector = {"threshold": self.alarm_threshold, "hold_steps": self.alarm_hold,
-                    "release_steps": self.alarm_release}
+                    "release_steps": self.alarm_release,
+                    "refractory_steps": self.alarm_refractory}
         if self.detector is not None:
             detector["estimator"] = "detector.skops"
             contracts.write_bytes_atomic(sio.dumps(self.detector), out / "detector.skops")
@@ -331,12 +344,14 @@ def load_model(model_dir: str | Path, *, read: Any = None) -> IntentModel:
         dt = float(field("dt", (int, float), 0.1))
         threshold = float(detector.get("threshold", 0.0))
         hold, release = int(detector.get("hold_steps", 1)), int(detector.get("release_steps", 0))
+        refractory = int(detector.get("refractory_steps", 0))
         decision_threshold = float(doc.get("decision_threshold", 0.0))
     except (TypeError, ValueError):
         raise InputError("model.json field 'detector' holds a value that is not a number",
                          file=meta_path, column="detector") from None
     for key, fine in (("dt", 0 < dt <= 1e3), ("detector", math.isfinite(threshold)
-                                               and hold >= 1 and release >= 0),
+                                               and hold >= 1 and release >= 0
+                                               and refractory >= 0),
                       ("decision_threshold", math.isfinite(decision_threshold))):
         if not fine:
             raise InputError(f"model.json field {key!r} holds an impossible {key} value",
@@ -348,6 +363,7 @@ def load_model(model_dir: str | Path, *, read: Any = None) -> IntentModel:
                         features=features, pooled=one(doc["pooled"]),
                         drivers={str(d): one(n) for d, n in drivers.items()}, dt=dt,
                         alarm_threshold=threshold, alarm_hold=hold, alarm_release=release,
+                        alarm_refractory=refractory,
                         decision_threshold=decision_threshold,
                         detector=one(detector["estimator"]) if detector.get("estimator")
                         else None,
@@ -399,6 +415,9 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | N
                  boundary: str | None = None, detector: str | None = None,
                  detector_classifier: str | None = None,
                  detector_motion_lead: float | None = None,
+                 detector_false_alarm_budget: float | None = None,
+                 detector_max_samples: int | None = None,
+                 detector_refractory: float | None = None,
                  fitted_on: dict[str, Any] | None = None
                  ) -> tuple[IntentModel, pl.DataFrame, dict[str, Any]]:
     """Fit theta on the train split, score it on the test split; see the module docstring.
@@ -421,7 +440,10 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | N
                       max_tuning_steps=max_tuning_steps, segment_settings=segment_settings,
                       boundary=boundary, detector=detector,
                       detector_classifier=detector_classifier,
-                      detector_motion_lead=detector_motion_lead, fitted_on=fitted_on)
+                      detector_motion_lead=detector_motion_lead,
+                      detector_false_alarm_budget=detector_false_alarm_budget,
+                      detector_max_samples=detector_max_samples,
+                      detector_refractory=detector_refractory, fitted_on=fitted_on)
 
 
 #: window columns `train_intent` reads beside the features (and `window_id`, x, y for the
@@ -461,10 +483,14 @@ def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | Non
 
 def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
            early_tolerance, detector_min_lead, max_tuning_steps, segment_settings, boundary,
-           detector, detector_classifier, detector_motion_lead, fitted_on=None):
+           detector, detector_classifier, detector_motion_lead, detector_false_alarm_budget,
+           detector_max_samples, detector_refractory, fitted_on=None):
     conf = {**defaults()["train"], **{k: v for k, v in dict(
         boundary=boundary, detector=detector, detector_classifier=detector_classifier,
-        detector_motion_lead=detector_motion_lead).items() if v is not None}}
+        detector_motion_lead=detector_motion_lead,
+        detector_false_alarm_budget=detector_false_alarm_budget,
+        detector_max_samples=detector_max_samples,
+        detector_refractory=detector_refractory).items() if v is not None}}
     detector_motion_lead = conf["detector_motion_lead"]
 
     started = time.perf_counter()
@@ -551,8 +577,12 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     boundary = conf["boundary"]
     if boundary not in ("accuracy", "balanced"):
         raise UsageError(f"[train] boundary must be accuracy or balanced, got {boundary!r}")
-    oof_w = _out_of_fold_windows(families[chosen][0], params, X_train[fit_rows],
-                                 y_train[fit_rows], groups[fit_rows], cv_folds, seed)
+    mode = conf["detector"]
+    if mode not in ("auto", "window", "steps"):
+        raise UsageError(f"[train] detector must be auto, window or steps; got {mode!r}")
+    oof_w, oof_window_steps = _out_of_fold_windows(
+        families[chosen][0], params, X_train[fit_rows], y_train[fit_rows], groups[fit_rows],
+        cv_folds, seed, steps=steps[0] if steps is not None else None, features=features)
     threshold, window_tuning = _tune_boundary(
         oof_w, y_train[fit_rows], weight_keep=(y_train == 0).sum()
         / max(1, (y_train[fit_rows] == 0).sum()),
@@ -570,10 +600,10 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         # the detector's own classifier, fitted on time steps (a change from shortly before
         # its crossing to its end vs lane keeping), so it reads the motion of a change under
         # way and not only the scene at its start
-        mode = conf["detector"]
-        if mode not in ("auto", "window", "steps"):
-            raise UsageError(f"[train] detector must be auto, window or steps; got {mode!r}")
         det_family = conf["detector_classifier"]
+        budget = float(conf["detector_false_alarm_budget"])
+        model.alarm_refractory = refractory = max(0, round(float(
+            conf["detector_refractory"]) / model.dt))
         if det_family == "same":
             det_est, det_params = families[chosen][0], params
         elif det_family in CLASSIFIERS:
@@ -584,11 +614,10 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                              f"{', '.join(CLASSIFIERS)}, same; got {det_family!r}")
         candidates = {}
         if mode in ("auto", "window"):
-            oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
-                                      y_train[fit_rows], groups[fit_rows], steps_train,
-                                      cv_folds, seed)
-            candidates["window"] = (None, _tune_detector(oof, steps_train, detector_min_lead))
-        sample, ys = _step_sample(steps_train, max_train_samples, seed, detector_motion_lead)
+            candidates["window"] = (None, _tune_detector(
+                oof_window_steps, steps_train, detector_min_lead, budget, refractory))
+        sample, ys = _step_sample(steps_train, int(conf["detector_max_samples"]), seed,
+                                  detector_motion_lead)
         if mode in ("auto", "steps") and 0 < ys.sum() < len(ys):
             Xs = steps_train.rows[sample].select(features).to_numpy()
             gs = np.asarray(split_groups(steps_train.rows[sample], "driver").to_list(),
@@ -596,20 +625,15 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
             oof = _out_of_fold_scores(det_est, det_params, features, Xs, ys, gs,
                                       steps_train, cv_folds, seed)
             candidates["steps"] = ((det_est, det_params, Xs, ys),
-                                   _tune_detector(oof, steps_train, detector_min_lead))
+                                   _tune_detector(oof, steps_train, detector_min_lead, budget,
+                                                  refractory))
         if not candidates:      # steps asked for, but the train steps lack one class
-            oof = _out_of_fold_scores(families[chosen][0], params, features, X_train[fit_rows],
-                                      y_train[fit_rows], groups[fit_rows], steps_train,
-                                      cv_folds, seed)
-            candidates["window"] = (None, _tune_detector(oof, steps_train, detector_min_lead))
+            candidates["window"] = (None, _tune_detector(
+                oof_window_steps, steps_train, detector_min_lead, budget, refractory))
 
         def rank(item):
-            info = item[1][1][3]
-            lead = info.get("lead_time_median")
-            lead = -math.inf if lead is None else lead
-            fa = info.get("false_alarms_per_minute") or 0.0
-            ok = lead >= detector_min_lead
-            return (ok, -fa if ok else lead, -fa, item[0] == "window")
+            return (*_detector_key(item[1][1][3], detector_min_lead, budget),
+                    item[0] == "window")
 
         source, (fit_args, tuned) = max(candidates.items(), key=rank)
         if fit_args is not None:
@@ -634,7 +658,10 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         else:
             score = (model.step_scores(steps_test.rows) if model.detector is not None
                      else model.decision(steps_test.rows, per_driver=use_drivers))
-            row.update(steps_test.evaluate(model.alarms(steps_test.rows, score)))
+            alarm = model.alarms(steps_test.rows, score)
+            row.update(steps_test.evaluate(alarm))
+            horizon = int(test["x"].list.len().max()) - 1 if test.height else 0
+            row.update(steps_test.window_detection(alarm, test, horizon))
             raw = steps_test.evaluate(score > 0)
             row.update({"raw_" + k: raw[k] for k in ("lead_time_median",
                                                      "false_alarms_per_minute")})
@@ -717,20 +744,40 @@ def _step_sample(steps: "_Steps", cap: int, seed: int, motion_lead: float) -> tu
     return rows, pos[rows].astype(int)
 
 
-def _out_of_fold_windows(est, params, X, y, groups, folds, seed) -> np.ndarray:
-    """Decision scores of the train windows, each from a model that never saw its driver."""
+def _out_of_fold_windows(est, params, X, y, groups, folds, seed, steps: "_Steps | None" = None,
+                         features: list[str] | None = None
+                         ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Decision scores of the train windows, each from a model that never saw its driver.
+
+    With `steps`, the same fold models also score the train steps of the drivers they held
+    out (the window detector's out-of-fold step scores, `_out_of_fold_scores` with the same
+    folds), so no fold model is fitted twice."""
     from sklearn.model_selection import StratifiedGroupKFold
 
     scores = np.zeros(len(y))
+    step_scores, Xs, step_groups = None, None, None
+    if steps is not None:
+        step_groups = np.asarray(split_groups(steps.rows, "driver").to_list(), dtype=object)
+        Xs = steps.rows.select(features).to_numpy()
+        step_scores = np.zeros(steps.n)
     if len(set(groups.tolist())) < 2:
-        return _score(fit_model(est, params, X, y), X)
+        fitted = fit_model(est, params, X, y)
+        if steps is not None:
+            log.warning("intent: one train driver; the detector is tuned in-sample")
+            step_scores = _score(fitted, Xs)
+        return _score(fitted, X), step_scores
     cv = StratifiedGroupKFold(n_splits=max(2, min(folds, len(set(groups.tolist())))),
                               shuffle=True, random_state=seed)
     for fit_idx, held_idx in cv.split(X, y, groups):
         if len(set(y[fit_idx].tolist())) < 2:
             continue
-        scores[held_idx] = _score(fit_model(est, params, X[fit_idx], y[fit_idx]), X[held_idx])
-    return scores
+        fitted = fit_model(est, params, X[fit_idx], y[fit_idx])
+        scores[held_idx] = _score(fitted, X[held_idx])
+        if steps is not None:
+            rows = np.flatnonzero(np.isin(step_groups, list(set(groups[held_idx].tolist()))))
+            if len(rows):
+                step_scores[rows] = _score(fitted, Xs[rows])
+    return scores, step_scores
 
 
 def _tune_boundary(score: np.ndarray, y: np.ndarray, weight_keep: float,
@@ -816,7 +863,8 @@ def _window_metrics(model: IntentModel, test: pl.DataFrame, per_driver: bool) ->
         roc_auc_score,
     )
 
-    keys = ("accuracy", "balanced_accuracy", "f1", "roc_auc", "direction_accuracy")
+    keys = ("accuracy", "balanced_accuracy", "f1", "roc_auc", "direction_accuracy",
+            "recall_lane_keep", "recall_lane_change")
     if test.height == 0:
         return {**{k: None for k in keys}, "tn": None, "fp": None, "fn": None, "tp": None}
     y = (test["mode"] == "lane_change").to_numpy().astype(int)
@@ -830,6 +878,8 @@ def _window_metrics(model: IntentModel, test: pl.DataFrame, per_driver: bool) ->
         "roc_auc": float(roc_auc_score(y, model.decision(test, per_driver=per_driver)))
         if both else None,
         "tn": tn, "fp": fp, "fn": fn, "tp": tp,
+        "recall_lane_keep": tn / (tn + fp) if tn + fp else None,
+        "recall_lane_change": tp / (tp + fn) if tp + fn else None,
         "direction_accuracy": _direction_accuracy(model, test),
     }
 
@@ -848,22 +898,63 @@ def _direction_accuracy(model: IntentModel, test: pl.DataFrame) -> float | None:
 
 
 def detector_alarms(score: np.ndarray, seg: np.ndarray, threshold: float, hold: int,
-                    release: int) -> np.ndarray:
-    """The online detector over consecutive steps (grouped by `seg`): see `_Steps.alarms`."""
-    n = len(score)
-    idx = np.arange(n)
-    same_prev = np.concatenate([[False], seg[1:] == seg[:-1]]) if n else np.zeros(0, bool)
+                    release: int, lane: np.ndarray | None = None, refractory: int = 0
+                    ) -> np.ndarray:
+    """The online detector over consecutive steps (grouped by `seg`): see `_Steps.alarms`.
+    With `lane` and `refractory`, no alarm is on from a lane crossing for `refractory` steps."""
+    quiet = _after_crossing(lane, seg, refractory)
     above = score > threshold
-    if hold > 1:
-        start = above & ~(same_prev & np.roll(above, 1))
-        since = idx - np.maximum.accumulate(np.where(start, idx, 0))
-        above &= since >= hold - 1
-    if release > 0 and n:
-        last = np.maximum.accumulate(np.where(above, idx, -1))
-        ok = last >= 0
-        lastc = np.maximum(last, 0)
-        above = ok & (seg[lastc] == seg) & (idx - lastc <= release)
-    return above
+    if quiet is None:
+        return _release(_hold(above, seg, hold), seg, release)
+    runs = _runs(seg, lane)         # a release never carries an alarm over a crossing
+    return _release(_hold(above & ~quiet, runs, hold), runs, release) & ~quiet
+
+
+def _runs(seg: np.ndarray, lane: np.ndarray) -> np.ndarray:
+    """A number per step that changes at every segment start and every lane crossing."""
+    same_prev = np.concatenate([[False], seg[1:] == seg[:-1]])
+    crossed = same_prev & np.concatenate([[False], lane[1:] != lane[:-1]])
+    return np.cumsum(~same_prev | crossed)
+
+
+def _after_crossing(lane: np.ndarray | None, seg: np.ndarray, refractory: int
+                    ) -> np.ndarray | None:
+    """Steps from a change of the lane index (within a segment) to `refractory` steps after
+    it: the change an alarm announced has happened, so the alarm falls and stays down while
+    the vehicle settles (its wander there is no new intent). Causal: the lane of each step
+    is known at that step. None when there is nothing to apply."""
+    if lane is None or refractory <= 0 or not len(seg):
+        return None
+    n = len(seg)
+    idx = np.arange(n)
+    same_prev = np.concatenate([[False], seg[1:] == seg[:-1]])
+    crossed = same_prev & np.concatenate([[False], lane[1:] != lane[:-1]])
+    last = np.maximum.accumulate(np.where(crossed, idx, -1))
+    lastc = np.maximum(last, 0)
+    return (last >= 0) & (seg[lastc] == seg) & (idx - lastc < refractory)
+
+
+def _hold(above: np.ndarray, seg: np.ndarray, hold: int) -> np.ndarray:
+    """Steps that end a run of at least `hold` consecutive `above` steps of one segment."""
+    n = len(above)
+    if hold <= 1 or not n:
+        return above
+    idx = np.arange(n)
+    same_prev = np.concatenate([[False], seg[1:] == seg[:-1]])
+    start = above & ~(same_prev & np.roll(above, 1))
+    since = idx - np.maximum.accumulate(np.where(start, idx, 0))
+    return above & (since >= hold - 1)
+
+
+def _release(on: np.ndarray, seg: np.ndarray, release: int) -> np.ndarray:
+    """`on`, kept on for `release` steps after each on step, within its segment."""
+    n = len(on)
+    if release <= 0 or not n:
+        return on
+    idx = np.arange(n)
+    last = np.maximum.accumulate(np.where(on, idx, -1))
+    lastc = np.maximum(last, 0)
+    return (last >= 0) & (seg[lastc] == seg) & (idx - lastc <= release)
 
 
 def _sampled_segments(sizes: pl.DataFrame, max_steps: int, seed: int) -> np.ndarray:
@@ -924,7 +1015,7 @@ class _Steps:
     """The per-step truth of some ego agents, and the lead-time / false-alarm rules on it."""
 
     #: the timeline columns it uses, beside the features
-    COLUMNS = ("log_id", "agent_id", "driver_id", "seg", "k", "t", "state")
+    COLUMNS = ("log_id", "agent_id", "driver_id", "seg", "k", "t", "state", "lane")
 
     def __init__(self, tl, split_of: pl.DataFrame, split: str, early_tolerance: float,
                  max_steps: int | None = None, seed: int = 0):
@@ -944,7 +1035,9 @@ class _Steps:
         self.t = rows["t"].to_numpy()
         k = rows["k"].to_numpy()
         self.state = rows["state"].to_numpy()
+        self.lane = rows["lane"].fill_null(-1).to_numpy()
         self.same_prev = np.concatenate([[False], self.seg[1:] == self.seg[:-1]])
+        self.k = k
         early = round(early_tolerance / tl.dt)
         idx = np.arange(n)
         changing = self.state == "lane_change"
@@ -972,35 +1065,87 @@ class _Steps:
         self.lo = row_of(lo.select("seg", "k"))
         self.hi = row_of(eps.select("seg", k=pl.col("k_end")))
         self.cross = row_of(eps.select("seg", k=pl.col("k_cross")))
+        # the arrays `evaluate` reads at every one of the tuning's few hundred candidates
+        ok = ~(np.isnan(self.lo.astype(float)) | np.isnan(self.hi.astype(float)))
+        self._lo, self._hi, self._cross = (a[ok].astype(np.int64)
+                                           for a in (self.lo, self.hi, self.cross))
+        self.keep = self.state == "lane_keep"
+        self.n_keep = int(self.keep.sum())
 
     @staticmethod
     def empty() -> dict:
         keys = ("lane_changes", "detected", "lead_time_median", "lead_time_p10",
                 "lead_time_p90", "false_alarms", "lane_keep_minutes", "false_alarms_per_minute",
                 "lane_keep_alarm_fraction", "raw_lead_time_median",
-                "raw_false_alarms_per_minute")
+                "raw_false_alarms_per_minute", *DETECTION_KEYS)
         return dict.fromkeys(keys)
 
-    def alarms(self, score: np.ndarray, threshold: float, hold: int, release: int = 0
-               ) -> np.ndarray:
+    def alarms(self, score: np.ndarray, threshold: float, hold: int, release: int = 0,
+               refractory: int = 0) -> np.ndarray:
         """Causal alarms: on once the score has been above `threshold` for `hold` consecutive
         steps, and kept on for `release` steps after that stops (so one flickering episode is
-        one alarm)."""
-        return detector_alarms(score, self.seg, threshold, hold, release)
+        one alarm); off for `refractory` steps from a lane crossing."""
+        return detector_alarms(score, self.seg, threshold, hold, release, lane=self.lane,
+                               refractory=refractory)
 
-    def evaluate(self, alarm: np.ndarray) -> dict:
+    def _first_alarms(self, alarm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per signalled change with a crossing: its crossing row, whether an alarm came in
+        `[onset - early_tolerance, completion]`, and the lead time (-inf when none did)."""
         n = self.n
-        run_start = alarm & ~(self.same_prev & np.roll(alarm, 1))
-        false = int((run_start & self.may_start_false).sum())
-        idx = np.arange(n)
-        next_alarm = np.minimum.accumulate(np.where(alarm, idx, n)[::-1])[::-1]
-        ok = ~(np.isnan(self.lo.astype(float)) | np.isnan(self.hi.astype(float)))
-        lo = self.lo[ok].astype(np.int64)
-        hi = self.hi[ok].astype(np.int64)
-        cross = self.cross[ok].astype(np.int64)
-        first = next_alarm[lo] if len(lo) else np.zeros(0, dtype=np.int64)
+        lo, hi, cross = self._lo, self._hi, self._cross
+        on = np.flatnonzero(alarm)
+        at = np.searchsorted(on, lo)            # the first alarm at or after each `lo`
+        first = np.where(at < len(on), on[np.minimum(at, max(len(on) - 1, 0))], n) \
+            if len(on) else np.full(len(lo), n, dtype=np.int64)
         hit = first <= hi
         leads = np.where(hit, self.t[cross] - self.t[np.minimum(first, n - 1)], -math.inf)
+        return cross, hit, leads
+
+    def window_detection(self, alarm: np.ndarray, windows: pl.DataFrame, horizon: int) -> dict:
+        """The detector's verdict on each window of these agents (docs/intent.md, "Detection
+        accuracy"): a `lane_change` window is called right when a change crossing inside it
+        [t0, t0 + horizon] was alarmed at or before its crossing (lead >= 0; a window holding
+        no crossing: when any alarm is on in it); a `lane_keep` window when no step of it
+        carries an alarm that counts as false (a `lane_keep` step not within `early_tolerance`
+        before a change, the false-alarm rule applied to every alarm step, not only onsets)."""
+        if not windows.height or not self.n:
+            return dict.fromkeys(DETECTION_KEYS)
+        key = self.rows.select("log_id", "agent_id", "k").with_row_index("_r")
+        starts = windows.select(
+            "log_id", "agent_id", k=(pl.col("t0") / self.dt).round().cast(pl.Int64),
+            _lc=pl.col("mode") == "lane_change").join(
+            key, on=["log_id", "agent_id", "k"], how="left", maintain_order="left")
+        starts = starts.filter(pl.col("_r").is_not_null())
+        r0 = starts["_r"].to_numpy().astype(np.int64)
+        is_lc = starts["_lc"].to_numpy()
+        idx = np.arange(self.n)
+        seg_end = np.minimum.accumulate(np.where(np.r_[self.seg[1:] != self.seg[:-1], True],
+                                                 idx, self.n)[::-1])[::-1]
+        r1 = np.minimum(r0 + horizon, seg_end[r0])
+
+        def count(mask: np.ndarray) -> np.ndarray:
+            c = np.concatenate([[0], np.cumsum(mask.astype(np.int64))])
+            return c[r1 + 1] - c[r0]
+
+        cross, hit, leads = self._first_alarms(alarm)
+        crossing = np.zeros(self.n, dtype=bool)
+        in_time = np.zeros(self.n, dtype=bool)
+        crossing[cross] = True
+        in_time[cross[hit & (leads >= 0)]] = True
+        lc_right = np.where(count(crossing) > 0, count(in_time) > 0, count(alarm) > 0)
+        lk_right = count(alarm & self.may_start_false) == 0
+        right = np.where(is_lc, lc_right, lk_right)
+        rec_lc = float(right[is_lc].mean()) if is_lc.any() else None
+        rec_lk = float(right[~is_lc].mean()) if (~is_lc).any() else None
+        return {"detection_accuracy": float(right.mean()),
+                "detection_balanced_accuracy": 0.5 * (rec_lc + rec_lk)
+                if rec_lc is not None and rec_lk is not None else None,
+                "detection_recall_lane_keep": rec_lk, "detection_recall_lane_change": rec_lc}
+
+    def evaluate(self, alarm: np.ndarray) -> dict:
+        run_start = alarm & ~(self.same_prev & np.roll(alarm, 1))
+        false = int((run_start & self.may_start_false).sum())
+        cross, hit, leads = self._first_alarms(alarm)
 
         def pct(q: float) -> float | None:
             if not len(leads):
@@ -1008,13 +1153,13 @@ class _Steps:
             v = float(np.percentile(leads, q, method="inverted_cdf"))
             return round(v, 6) if math.isfinite(v) else None
 
-        keep = self.state == "lane_keep"
         return {
             "lane_changes": len(leads), "detected": int(hit.sum()),
             "lead_time_median": pct(50), "lead_time_p10": pct(10), "lead_time_p90": pct(90),
             "false_alarms": false, "lane_keep_minutes": self.keep_minutes,
             "false_alarms_per_minute": false / self.keep_minutes if self.keep_minutes else None,
-            "lane_keep_alarm_fraction": float(alarm[keep].mean()) if keep.any() else None,
+            "lane_keep_alarm_fraction": np.count_nonzero(alarm & self.keep) / self.n_keep
+            if self.n_keep else None,
         }
 
 
@@ -1047,14 +1192,30 @@ HOLDS = (1, 2, 3, 5, 8, 12)
 RELEASES = (0, 5, 10, 20, 30, 50)
 
 
-def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float
-                   ) -> tuple[float, int, int, dict[str, Any]]:
-    """Threshold and hold with the fewest false alarms whose median lead is at least `min_lead`.
+def _detector_key(res: dict, min_lead: float, budget: float) -> tuple:
+    """How good a detector setting is, as a sort key (larger is better): a median lead of at
+    least `min_lead` first; then false alarms within `budget` (per minute); within it, the
+    smaller share of lane-keeping steps with the alarm on (an alarm held long after a change
+    spoils lane-keeping windows; docs/intent.md, "Detection accuracy"), beyond it fewer false
+    alarms. Without the lead, the longer lead."""
+    fa = res.get("false_alarms_per_minute") or 0.0
+    lead = res.get("lead_time_median")
+    lead = -math.inf if lead is None else lead
+    frac = res.get("lane_keep_alarm_fraction") or 0.0
+    if lead < min_lead:
+        return (False, False, lead, -fa)
+    within = fa <= budget
+    return (True, within, -frac if within else -fa, -fa)
+
+
+def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float, budget: float = 0.0,
+                   refractory: int = 0) -> tuple[float, int, int, dict[str, Any]]:
+    """Threshold, hold and release of the best `_detector_key` over out-of-fold scores.
 
     Candidates: thresholds at high quantiles of the lane-keeping scores (and 0, the
     classifier's own boundary), holds `HOLDS`, releases `RELEASES`. When no candidate
     reaches `min_lead` the one with the longest median lead wins (fewest false alarms among
-    equals).
+    equals); ties go to the shorter release.
     """
     keep = score[steps.state == "lane_keep"]
     if not len(keep) or steps.keep_minutes == 0:
@@ -1062,15 +1223,19 @@ def _tune_detector(score: np.ndarray, steps: _Steps, min_lead: float
     qs = (0.9, 0.95, 0.98, 0.99, 0.995, 0.998, 0.999, 0.9995, 0.9998, 0.9999)
     thresholds = sorted({0.0, *(float(np.quantile(keep, q)) for q in qs)})
     best = None
-    for th, hold, release in itertools.product(thresholds, HOLDS, RELEASES):
-        res = steps.evaluate(steps.alarms(score, th, hold, release))
-        fa = res["false_alarms_per_minute"] or 0.0
-        lead = res["lead_time_median"]
-        lead = -math.inf if lead is None else lead
-        key = (lead >= min_lead, -fa if lead >= min_lead else lead, -fa, -release)
-        if best is None or key > best[0]:
-            best = (key, th, hold, release, res)
+    quiet = _after_crossing(steps.lane, steps.seg, refractory)
+    loud = np.ones(steps.n, dtype=bool) if quiet is None else ~quiet
+    runs = steps.seg if quiet is None else _runs(steps.seg, steps.lane)
+    for th, hold in itertools.product(thresholds, HOLDS):
+        held = _hold((score > th) & loud, runs, hold)      # shared by every release
+        for release in RELEASES:
+            res = steps.evaluate(_release(held, runs, release) & loud)
+            key = (*_detector_key(res, min_lead, budget), -release)
+            if best is None or key > best[0]:
+                best = (key, th, hold, release, res)
     _, th, hold, release, res = best
-    info = {"min_lead_time": min_lead, "false_alarms_per_minute": res[
-        "false_alarms_per_minute"], "lead_time_median": res["lead_time_median"]}
+    info = {"min_lead_time": min_lead, "false_alarm_budget": budget,
+            "false_alarms_per_minute": res["false_alarms_per_minute"],
+            "lead_time_median": res["lead_time_median"],
+            "lane_keep_alarm_fraction": res["lane_keep_alarm_fraction"]}
     return round(th, 6), hold, release, info

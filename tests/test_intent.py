@@ -18,6 +18,7 @@ from pipelines.errors import InputError, UsageError
 from pipelines.intent import (
     FORMAT_VERSION,
     IntentModel,
+    _detector_key,
     _Steps,
     _step_sample,
     _tune_boundary,
@@ -281,6 +282,27 @@ def test_detector_hold_and_release():
     assert kept == [0, 0, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0]   # never across a segment boundary
 
 
+def test_the_alarm_falls_at_a_crossing_and_stays_down():
+    # on from step 2; the lane changes at step 5; the score stays high throughout
+    score = np.array([0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1], dtype=float)
+    seg = np.zeros(12, dtype=int)
+    lane = np.array([0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1])
+    plain = detector_alarms(score, seg, 0.5, 1, 3)
+    assert plain[2:].all()
+    quiet = detector_alarms(score, seg, 0.5, 1, 3, lane=lane, refractory=4).astype(int)
+    # down from the crossing (step 5) for 4 steps, then the hold starts afresh
+    assert quiet.tolist() == [0, 0, 1, 1, 1, 0, 0, 0, 0, 1, 1, 1]
+    held = detector_alarms(score, seg, 0.5, 2, 0, lane=lane, refractory=4).astype(int)
+    assert held.tolist() == [0, 0, 0, 1, 1, 0, 0, 0, 0, 0, 1, 1]
+    # a release running when the lane changes ends there: it never outlasts the refractory
+    short = np.array([0, 0, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0], dtype=float)
+    cut = detector_alarms(short, seg, 0.5, 1, 10, lane=lane, refractory=2).astype(int)
+    assert cut.tolist() == [0, 0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0]
+    # a lane index that differs between segments is no crossing
+    seg2 = np.array([0] * 5 + [1] * 7)
+    assert detector_alarms(score, seg2, 0.5, 1, 0, lane=lane, refractory=4)[5:].all()
+
+
 # ---------------------------------------------------------------------------------------------
 # CLI
 
@@ -319,3 +341,97 @@ def test_the_detector_learns_the_motion_of_a_change():
     assert early.any() and not np.isin(np.flatnonzero(early), rows).any()
     capped, yc = _step_sample(steps, cap=5, seed=0, motion_lead=1.5)
     assert yc.sum() == 5 and (yc == 0).sum() == 5
+
+
+def _scene_windows(tl) -> tuple[_Steps, pl.DataFrame]:
+    df = frames(Scene(duration=40, changes=[Change(10, 1)]))
+    w = segment(df, **ARGS, seed=0).with_columns(split=pl.lit("test"))
+    split_of = pl.DataFrame({"log_id": ["log-a"], "agent_id": ["ego"], "split": ["test"]})
+    return _Steps(tl, split_of, "test", early_tolerance=2.0), contracts.modelled(w)
+
+
+def test_detection_accuracy_counts_windows_by_the_detector_verdict():
+    _, tl = _steps()
+    steps, w = _scene_windows(tl)
+    horizon = int(w["x"].list.len().max()) - 1
+    modes = w["mode"].value_counts().sort("mode")
+    assert modes["mode"].to_list() == ["lane_change", "lane_keep"]
+    on = steps.window_detection(np.ones(steps.n, bool), w, horizon)
+    off = steps.window_detection(np.zeros(steps.n, bool), w, horizon)
+    # always on: every change in time, no lane keeping window clean; silent: the reverse
+    assert on["detection_recall_lane_change"] == 1.0 and on["detection_recall_lane_keep"] == 0.0
+    assert off["detection_recall_lane_change"] == 0.0 and off["detection_recall_lane_keep"] == 1.0
+    assert on["detection_balanced_accuracy"] == off["detection_balanced_accuracy"] == 0.5
+    share_keep = float((w["mode"] == "lane_keep").mean())
+    assert off["detection_accuracy"] == pytest.approx(share_keep)
+    # an alarm of 0.5 s up to the crossing: every window right; one step after it: late
+    ep = tl.episodes.row(0, named=True)
+    cross = int(np.flatnonzero(steps.k == ep["k_cross"])[0])
+    brief = np.zeros(steps.n, bool)
+    brief[cross - 5: cross + 1] = True
+    res = steps.window_detection(brief, w, horizon)
+    assert res["detection_accuracy"] == 1.0
+    late = np.zeros(steps.n, bool)
+    late[cross + 1: cross + 6] = True
+    assert steps.window_detection(late, w, horizon)["detection_recall_lane_change"] == 0.0
+
+
+def test_motion_toward_a_lane_starts_with_the_lateral_move():
+    # two lanes, the ego in the right one; blinker at 10 s, the move from 11.5 s for 4 s
+    _, tl = _steps()
+    rows = tl.rows.filter(pl.col("agent_id") == "ego").sort("t")
+    t = rows["t"].to_numpy()
+    toward = rows["f_lateral_velocity_toward_lane"].to_numpy()
+    shift = rows["f_lateral_shift_toward_lane"].to_numpy()
+    assert np.abs(toward[t < 11.4]).max() < 0.05 and np.abs(shift[t < 11.4]).max() < 0.05
+    # moving left toward the only lane beside: positive, and large before the crossing
+    ep = tl.episodes.row(0, named=True)
+    moving = (t > 12.0) & (t < ep["t_cross"])
+    assert (toward[moving] > 0.1).all() and (shift[moving] > 0.05).all()
+    # in the left lane afterwards the lane beside is on the right: the same motion reads
+    # negative there (away from it), and a drift toward the road edge never reads positive
+    after = (t > ep["t_cross"] + 0.5) & (t < ep["t_cross"] + 1.5)
+    assert (toward[after] < 0).all()
+    first = t[np.argmax(toward > 0.2)]
+    assert 11.5 < first < ep["t_cross"]
+
+
+def test_detector_settings_rank_lead_then_budget_then_alarm_time():
+    short = {"lead_time_median": 1.3, "false_alarms_per_minute": 0.04,
+             "lane_keep_alarm_fraction": 0.05}
+    rare_but_long = {"lead_time_median": 1.3, "false_alarms_per_minute": 0.01,
+                     "lane_keep_alarm_fraction": 0.20}
+    late = {"lead_time_median": 1.0, "false_alarms_per_minute": 0.0,
+            "lane_keep_alarm_fraction": 0.0}
+    missed = {"lead_time_median": None, "false_alarms_per_minute": 0.0}
+    key = _detector_key
+    # within the budget the shorter alarms win; with no budget, the fewer false alarms
+    assert key(short, 1.2, 0.05) > key(rare_but_long, 1.2, 0.05)
+    assert key(rare_but_long, 1.2, 0.0) > key(short, 1.2, 0.0)
+    assert key(rare_but_long, 1.2, 0.02) > key(short, 1.2, 0.02)   # only one within it
+    # the lead comes first, and a longer lead is better when none reaches it
+    assert min(key(short, 1.2, 0.05), key(rare_but_long, 1.2, 0.05)) > key(late, 1.2, 0.05)
+    assert key(late, 1.2, 0.05) > key(missed, 1.2, 0.05)
+
+
+def test_every_train_setting_reaches_train_intent():
+    # `ers run` passes the whole [train] section as keywords
+    import inspect
+
+    from pipelines.config import defaults
+
+    params = set(inspect.signature(train_intent).parameters)
+    assert set(defaults()["train"]) <= params
+
+
+def test_cli_train_reads_detector_settings_from_config(ers, tmp_path, data):
+    df, _ = data
+    df.write_parquet(tmp_path / "frames.parquet")
+    ers("segment", tmp_path / "frames.parquet", "-o", tmp_path / "w", "-q")
+    (tmp_path / "c.toml").write_text('[train]\ndetector = "window"\ndetector_refractory = 1.0\n')
+    proc = ers("train", tmp_path / "w", "-o", tmp_path / "m", "--frames",
+               tmp_path / "frames.parquet", "--classifier", "logreg", "--cv-folds", "3",
+               "--config", tmp_path / "c.toml", "--json")
+    assert json.loads(proc.stdout)["detector_tuning"]["source"] == "window"
+    doc = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert doc["detector"]["refractory_steps"] == 10 and "estimator" not in doc["detector"]
