@@ -7,16 +7,17 @@ Run it from two checkouts (before and after a change) and compare:
 
 On a shared machine the load moves between two runs more than the change does; `--interleaved`
 times, in one process and alternating round by round, this checkout's write + read of a bare
-file against the same `write_table` (checks, sort, fsync) with polars' own writer and a plain
-polars read + `validate` (what `contracts` did before page checksums), and prints the best of
-each and their ratio.
+file and of a stage folder (manifest, digests) against what `contracts` did before page
+checksums and value checks (62f4f22, copied below: the type, null and allowed-value checks,
+the sort, polars' writer into a temporary file, fsync, rename; polars' reader and the same
+checks), and prints the best of each, their ratios and the file sizes.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
+import os
 import sys
 import tempfile
 import time
@@ -88,38 +89,62 @@ def time_round_trip(df: pl.DataFrame, contract, repeats: int) -> dict[str, float
     return res
 
 
-@contextlib.contextmanager
-def _polars_writer():
-    """`contracts.write_table` as before page checksums: the same checks, sort, temporary file
-    and fsync, written by polars."""
-    ours = contracts.write_parquet
-    contracts.write_parquet = lambda df, sink, metadata=None: df.write_parquet(
-        sink, metadata=metadata)
-    try:
-        yield
-    finally:
-        contracts.write_parquet = ours
+def _before(contract):
+    """The checks of `validate` before issue 19: columns, types, nulls, allowed values."""
+    return contracts.Contract(contract.name, contract.columns, contract.nullable,
+                              contract.allowed, contract.prefixed)
+
+
+def write_before(df: pl.DataFrame, path: Path, contract) -> None:
+    """`contracts.write_table` of a bare file as of 62f4f22 (before page checksums)."""
+    df = contracts.validate(df, _before(contract), "<output>")
+    if contract.sort_by:
+        df = df.sort(list(contract.sort_by), maintain_order=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, 0o644)
+    with os.fdopen(fd, "wb") as fh:
+        df.write_parquet(fh, metadata=None)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def read_before(path: Path, contract) -> pl.DataFrame:
+    """`contracts.read_table` of a bare file as of 62f4f22."""
+    return contracts.validate(pl.read_parquet(path), _before(contract), str(path))
 
 
 def interleaved(df: pl.DataFrame, contract, rounds: int) -> dict[str, float]:
-    """Best write + read of a bare file: ours (checksums, value checks) against plain polars
-    (validated as before), alternating so that both see the same load."""
-    best = {"plain": float("inf"), "ours": float("inf")}
+    """Best write + read, alternating so that all three see the same load: before issue 19
+    (a bare file), ours (a bare file: page checksums, value checks), ours into a stage folder
+    (also the manifest with each file's SHA-256, and its check when read)."""
+    best = {"before": float("inf"), "ours": float("inf"), "folder": float("inf")}
+    size = {}
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / f"{contract.name}.parquet"
+        base = Path(tmp) / f"before-{contract.name}.parquet"
+        bare = Path(tmp) / f"{contract.name}.parquet"
+        folder = Path(tmp) / "folder"
         for _ in range(rounds):
-            for kind in ("plain", "ours"):
+            for kind in best:
                 t = time.perf_counter()
-                if kind == "plain":
-                    with _polars_writer():
-                        contracts.write_table(df, path, contract)
-                    contracts.validate(pl.read_parquet(path), contract, str(path))
+                if kind == "before":
+                    write_before(df, base, contract)
+                    read_before(base, contract)
+                elif kind == "ours":
+                    contracts.write_table(df, bare, contract)
+                    contracts.read_table(bare, contract)
                 else:
-                    contracts.write_table(df, path, contract)
-                    contracts.read_table(path, contract)
+                    _write_folder(df, folder, contract)
+                    contracts.read_table(folder, contract)
                 best[kind] = min(best[kind], time.perf_counter() - t)
-    return {"plain_s": round(best["plain"], 3), "ours_s": round(best["ours"], 3),
-            "ratio": round(best["ours"] / best["plain"], 2)}
+                if kind == "folder":  # a new process would check the manifest again
+                    sys.modules["pipelines.outputs"]._VERIFIED.clear()
+        size = {"before_mb": round(base.stat().st_size / 1e6, 2),
+                "ours_mb": round(bare.stat().st_size / 1e6, 2)}
+    return {"before_s": round(best["before"], 3), "ours_s": round(best["ours"], 3),
+            "folder_s": round(best["folder"], 3),
+            "ratio": round(best["ours"] / best["before"], 3),
+            "folder_ratio": round(best["folder"] / best["before"], 3), **size}
 
 
 def main() -> None:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import glob as _glob
-import hashlib
 import io
 import math
 import os
@@ -336,31 +335,25 @@ def validate(df: pl.DataFrame, contract: Contract, source: str | Path = "<memory
 
 def _check_values(df: pl.DataFrame, contract: Contract, source, ids: bool = True) -> None:
     """Finite values in plausible ranges, unique ids: damage (flipped bits, a unit error)
-    stops here with the row named instead of reaching the solver as 4.8e296."""
-    import numpy as np
-    import pyarrow.compute as pc
+    stops here with the row named instead of reaching the solver as 4.8e296.
 
-    for name, limit in contract.bounds.items():
-        if name not in df.columns or not df.height:
-            continue
-        col = df.get_column(name)
-        if isinstance(col.dtype, pl.List):
-            arr = col.to_arrow()
-            values = pc.list_flatten(arr).to_numpy(zero_copy_only=False)
-            rows = pc.list_parent_indices(arr).to_numpy(zero_copy_only=False)
-        else:
-            values, rows = col.to_numpy(), None
-        with np.errstate(invalid="ignore"):
-            bad = ~(np.abs(values) < limit)  # NaN and inf fail too
-        if name in contract.nullable:
-            bad &= ~np.isnan(values)
-        if bad.any():
-            at = int(np.argmax(bad))
-            row = at if rows is None else int(rows[at])
-            raise InputError(f"implausible value {float(values[at])!r} (expected finite, with "
-                             f"|value| < {limit:g})", file=source, row=row, column=name)
-    for name, (low, high) in contract.ranges.items():
-        if name not in df.columns or not df.height:
+    One query screens every checked column at once (`_screen`: a min, a max and a sum, list
+    lengths' extremes, the values that start a run of equal neighbours); only a column it does
+    not clear is searched row by row, for the message. A screen clears a column only when the
+    search would find nothing there."""
+    if not df.height:
+        return
+    have = set(df.columns)
+    bounds = {n: v for n, v in contract.bounds.items() if n in have}
+    ranges = {n: v for n, v in contract.ranges.items() if n in have}
+    groups = [g for g in ([c for c in group if c in have] for group in contract.same_length) if g]
+    id_columns = [n for n in contract.ids if n in have] if ids else []
+    clear = _screen(df, bounds, ranges, groups, id_columns)
+    for name, limit in bounds.items():
+        if not clear[f"bound {name}"]:
+            _check_bound(df.get_column(name), limit, name in contract.nullable, source)
+    for name, (low, high) in ranges.items():
+        if clear[f"range {name}"]:
             continue
         col = df.get_column(name).cast(pl.Float64)
         outside = (col < low) | (col > high)
@@ -368,9 +361,9 @@ def _check_values(df: pl.DataFrame, contract: Contract, source, ids: bool = True
             row = int(outside.fill_null(False).arg_true()[0])
             raise InputError(f"value {col[row]!r} outside [{low:g}, {high:g}]", file=source,
                              row=row, column=name)
-    for group in contract.same_length:
-        present = [c for c in group if c in df.columns]
-        if not present or not df.height:
+    for present in groups:
+        extremes = {clear[f"{end} {c}"] for c in present for end in ("shortest", "longest")}
+        if len(extremes) == 1 and None not in extremes:
             continue
         lengths = df.select(pl.col(c).list.len() for c in present)
         want = lengths.row(0)[0]
@@ -383,28 +376,99 @@ def _check_values(df: pl.DataFrame, contract: Contract, source, ids: bool = True
                 raise InputError(f"{named}{lengths.get_column(c)[row]} points where row 0's "
                                  f"{present[0]} has {want}: every {', '.join(present)} list of "
                                  f"a table is one length", file=source, row=row, column=c)
-    for name in contract.ids if ids else ():
-        if name not in df.columns or not df.height:
-            continue
-        col = df.get_column(name)
-        distinct = col.drop_nulls().unique()  # an id repeats on every row of its agent
-        bad = distinct.filter(distinct.str.contains(r"[\x00-\x1f\x7f]")
-                              | (distinct.str.len_chars() > MAX_ID_CHARS))
-        if bad.len():
-            row = int(col.is_in(bad.implode()).arg_true()[0])
-            value = col[row]
-            shown = repr(value[:60]).encode("ascii", "backslashreplace").decode("ascii")
-            what = (f"is {len(value)} characters, more than {MAX_ID_CHARS}"
-                    if len(value) > MAX_ID_CHARS else "holds a control character")
-            raise InputError(f"{name} {shown} {what}: not an id (a damaged file?)",
-                             file=source, row=row, column=name)
+    for name in id_columns:
+        if not clear[f"id {name}"]:
+            _check_ids(df.get_column(name), source)
     for name in contract.unique:
-        if name in df.columns:
-            again = ~df.get_column(name).is_first_distinct()
-            if again.any():
-                row = int(again.arg_true()[0])  # the first row repeating an earlier id
-                raise InputError(f"duplicate {name} {str(df.get_column(name)[row])[:80]!r}",
-                                 file=source, row=row, column=name)
+        if name in have:
+            _check_unique(df.get_column(name), source)
+
+
+_CONTROL = r"[\x00-\x1f\x7f]"
+
+
+def _screen(df: pl.DataFrame, bounds, ranges, groups, id_columns) -> dict[str, object]:
+    """The cheap passes of `_check_values`, as one polars query (its columns in parallel):
+    True where a column is clear, and the list lengths' extremes for `groups`."""
+    exprs = []
+    for name, limit in bounds.items():
+        is_list = isinstance(df.schema[name], pl.List)
+        flat = (pl.col(name).explode() if is_list else pl.col(name)).cast(pl.Float64)
+        # min and max skip NaN, the sum does not; a null element of a list goes to the search
+        ok = (flat.min() > -limit) & (flat.max() < limit) & flat.sum().is_finite()
+        exprs.append((ok & (flat.null_count() == 0) if is_list else ok).alias(f"bound {name}"))
+    for name, (low, high) in ranges.items():  # (the search, too, passes NaN and null)
+        exprs.append(((pl.col(name).min() >= low) & (pl.col(name).max() <= high))
+                     .alias(f"range {name}"))
+    for c in {c for group in groups for c in group}:
+        exprs += [pl.col(c).list.len().min().alias(f"shortest {c}"),
+                  pl.col(c).list.len().max().alias(f"longest {c}")]
+    for name in id_columns:
+        # every distinct value starts a run of equal neighbours: in a sorted table (frames by
+        # log and agent) a few hundred values to look at instead of millions, and no hashing
+        col = pl.col(name)
+        exprs.append(col.filter(col.ne_missing(col.shift(1))).implode().alias(f"id {name}"))
+    if not exprs:
+        return {}
+    got = df.select(exprs)
+    clear = {}
+    for key in got.columns:
+        if key.startswith("id "):
+            starts = got.get_column(key).explode()
+            bad = starts.str.contains(_CONTROL) | (starts.str.len_bytes() > MAX_ID_CHARS)
+            clear[key] = not bad.any()
+        else:
+            value = got.get_column(key)[0]
+            clear[key] = value if key.startswith(("shortest", "longest")) else value is True
+    return clear
+
+
+def _check_bound(col: pl.Series, limit: float, nullable: bool, source) -> None:
+    """Every value (every list element) finite and below `limit` in magnitude; NaN and null
+    pass in a nullable column."""
+    import numpy as np
+    import pyarrow.compute as pc
+
+    arr = col.to_arrow() if isinstance(col.dtype, pl.List) else None
+    values = (col.to_numpy() if arr is None
+              else pc.list_flatten(arr).to_numpy(zero_copy_only=False))
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.abs(values) < limit)  # NaN and inf fail too
+    if nullable:
+        bad &= ~np.isnan(values)
+    if bad.any():
+        at = int(np.argmax(bad))
+        row = at if arr is None else int(pc.list_parent_indices(arr)[at].as_py())
+        raise InputError(f"implausible value {float(values[at])!r} (expected finite, with "
+                         f"|value| < {limit:g})", file=source, row=row, column=col.name)
+
+
+def _check_ids(col: pl.Series, source) -> None:
+    """No control characters and at most `MAX_ID_CHARS` characters in an id column."""
+    distinct = col.drop_nulls().unique()
+    bad = distinct.filter(distinct.str.contains(_CONTROL)
+                          | (distinct.str.len_chars() > MAX_ID_CHARS))
+    if not bad.len():
+        return  # (the screen's byte length was longer than the characters)
+    row = int(col.is_in(bad.implode()).arg_true()[0])
+    value = col[row]
+    shown = repr(value[:60]).encode("ascii", "backslashreplace").decode("ascii")
+    what = (f"is {len(value)} characters, more than {MAX_ID_CHARS}"
+            if len(value) > MAX_ID_CHARS else "holds a control character")
+    raise InputError(f"{col.name} {shown} {what}: not an id (a damaged file?)",
+                     file=source, row=row, column=col.name)
+
+
+def _check_unique(col: pl.Series, source) -> None:
+    """No value twice; a sorted column (windows by window_id) by comparing neighbours."""
+    if not col.null_count() and col.is_sorted():
+        if not (col.slice(1) == col.slice(0, col.len() - 1)).any():
+            return
+    again = ~col.is_first_distinct()
+    if again.any():
+        row = int(again.arg_true()[0])  # the first row repeating an earlier id
+        raise InputError(f"duplicate {col.name} {str(col[row])[:80]!r}",
+                         file=source, row=row, column=col.name)
 
 
 def _cast_column(df, name, dtype, contract, source) -> pl.Expr:
@@ -629,22 +693,28 @@ def output_file(dest: str | Path, contract: Contract) -> Path:
 
 def write_parquet(df: pl.DataFrame, sink, metadata: dict[str, str] | None = None) -> None:
     """Parquet with a CRC32 checksum on every page (`_read_one` verifies them), zstd, and
-    `metadata` in the file's key-value metadata. Written by pyarrow: polars cannot store page
-    checksums (the cost is in docs/benchmarks-safety.md)."""
+    `metadata` in the file's key-value metadata, to `sink` (a path or a binary stream).
+    Written by pyarrow: polars cannot store page checksums (the cost is in
+    docs/benchmarks-safety.md)."""
     import pyarrow.parquet as pq
 
-    import pyarrow as pa
-
-    table = df.to_arrow()
+    # string views, as polars holds them: no copy into Arrow's offset strings (in a frames
+    # table a tenth of the write); the file's strings are the same
+    table = df.to_arrow(compat_level=pl.CompatLevel.newest())
     if metadata:
         table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
-    # dictionary pages for text columns only (as polars does): a dictionary over float columns
-    # costs time and, for our tables, no space
-    text = [f.name for f in table.schema if pa.types.is_string(f.type)
+    pq.write_table(table, sink, compression="zstd", write_page_checksum=True,
+                   use_dictionary=_text_columns(table.schema) or False)
+
+
+def _text_columns(schema) -> list[str]:
+    """Dictionary pages for text columns only (as polars does): a dictionary over float
+    columns costs time and, for our tables, no space."""
+    import pyarrow as pa
+
+    return [f.name for f in schema if pa.types.is_string(f.type)
             or pa.types.is_large_string(f.type) or pa.types.is_string_view(f.type)
             or pa.types.is_dictionary(f.type)]
-    pq.write_table(table, sink, compression="zstd", write_page_checksum=True,
-                   use_dictionary=text or False)
 
 
 def _file_mode() -> int:
@@ -657,47 +727,24 @@ def _file_mode() -> int:
 _FILE_MODE = _file_mode()
 
 
-class _Hashing(io.RawIOBase):
-    """A write-only file that hashes what passes through it (the manifest's SHA-256 without
-    reading the file back)."""
-
-    def __init__(self, fh):
-        self._fh = fh
-        self.sha256 = hashlib.sha256()
-
-    def writable(self) -> bool:
-        return True
-
-    def write(self, data) -> int:
-        self.sha256.update(data)
-        return self._fh.write(data)
-
-    def tell(self) -> int:
-        return self._fh.tell()
-
-    def flush(self) -> None:
-        self._fh.flush()
-
-    def close(self) -> None:  # the caller closes the real file after its fsync
-        super().close()
-
-
 @contextlib.contextmanager
-def _atomic(path: str | Path) -> Iterator[_Hashing]:
-    """A file at `path` that appears whole or not at all: written to a temporary file in the
-    same folder, fsynced and renamed, its SHA-256 taken on the way (for the manifest)."""
+def _atomic(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside `path` for the caller to write; the file then appears at `path`
+    whole or not at all (fsync, rename). A file inside a stage folder gets its SHA-256 for the
+    manifest on the way (`outputs.seal`), without a second read."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        os.fchmod(fd, _FILE_MODE)
-        with os.fdopen(fd, "wb") as fh:
-            sink = _Hashing(fh)
-            yield sink
-            fh.flush()
-            outputs.fsync_file(fh)
+        try:
+            os.fchmod(fd, _FILE_MODE)
+            yield Path(tmp)  # written by path: pyarrow's own file, not a Python file object
+            digest = outputs.seal(fd, outputs.staged(path))
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
-        outputs.remember_digest(path, sink.sha256.hexdigest())
+        if digest is not None:
+            outputs.remember_digest(path, digest)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -710,11 +757,10 @@ def write_parts_atomic(parts, path: str | Path, contract: Contract,
     never seen half-written. The parts keep their order (the caller's sort). Only string
     columns are dictionary-encoded (float columns rarely repeat; trying costs a third of the
     write). Returns the rows written; no parts is a `ValueError`."""
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
     rows = 0
-    with _atomic(path) as sink:
+    with _atomic(path) as tmp:
         writer = None
         try:
             for part in parts:
@@ -722,11 +768,9 @@ def write_parts_atomic(parts, path: str | Path, contract: Contract,
                 if writer is None:
                     schema = table.schema.with_metadata({**(table.schema.metadata or {}),
                                                          **(metadata or {})})
-                    strings = [f.name for f in schema if f.type in (pa.string(),
-                                                                     pa.large_string())]
-                    writer = pq.ParquetWriter(sink, schema, compression="zstd",
+                    writer = pq.ParquetWriter(str(tmp), schema, compression="zstd",
                                               write_page_checksum=True,
-                                              use_dictionary=strings)
+                                              use_dictionary=_text_columns(schema) or False)
                 writer.write_table(table.cast(schema))
                 rows += table.num_rows
         finally:
@@ -740,11 +784,12 @@ def write_parts_atomic(parts, path: str | Path, contract: Contract,
 def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
                          metadata: dict[str, str] | None = None) -> None:
     """Write `df` to `path` whole or not at all (`_atomic`)."""
-    with _atomic(path) as sink:
-        write_parquet(df, sink, metadata)
+    with _atomic(path) as tmp:
+        write_parquet(df, str(tmp), metadata)
 
 
 def write_bytes_atomic(data: bytes, path: str | Path) -> None:
     """Atomic write of an arbitrary file (JSON, PNG, HTML) beside Parquet outputs."""
-    with _atomic(path) as sink:
-        sink.write(data)
+    with _atomic(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)

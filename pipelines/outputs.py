@@ -119,6 +119,30 @@ def fsync_file(fh) -> None:
     os.fsync(fh.fileno())
 
 
+def seal(fd: int, digest: bool) -> str | None:
+    """fsync the file just written at `fd` (a fault point) and, when `digest` (a file that a
+    manifest will list), return its SHA-256, taken from the page cache on a second thread
+    while the disk flushes: the hash costs no time of its own and covers the bytes as they
+    are in the file."""
+    _FAULTS.point("fsync")
+    if not digest:
+        os.fsync(fd)
+        return None
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as pool:  # hashlib and fsync both release the GIL
+        sha = pool.submit(_fd_sha256, fd)
+        os.fsync(fd)
+        return sha.result()
+
+
+def _fd_sha256(fd: int) -> str:
+    if not os.fstat(fd).st_size:
+        return hashlib.sha256().hexdigest()
+    with mmap.mmap(fd, 0, access=mmap.ACCESS_READ) as mm:
+        return hashlib.sha256(mm).hexdigest()
+
+
 # ---------------------------------------------------------------------------------------------
 # manifests
 
@@ -135,6 +159,17 @@ def file_digest(path: Path) -> dict[str, Any]:
 #: SHA-256 of the files this process wrote, by identity: hashed as the bytes went out
 #: (`contracts`), so the commit need not read them back.
 _WRITTEN: dict[tuple, dict[str, Any]] = {}
+
+
+#: The staging folders of the `Output.update` blocks now open: a file written inside one is
+#: listed on a manifest, so its writer takes its SHA-256 (`staged`); a bare file is not hashed.
+_STAGES: set[str] = set()
+
+
+def staged(path: str | Path) -> bool:
+    """Whether `path` lies in a staging folder (a manifest will list it)."""
+    path = os.path.abspath(path)
+    return any(path.startswith(stage + os.sep) for stage in _STAGES)
 
 
 def remember_digest(path: str | Path, sha256: str) -> None:
@@ -287,10 +322,12 @@ class Output:
     def update(self) -> Iterator[Path]:
         """A staging folder; when the block succeeds its files become the folder's content."""
         stage = Path(tempfile.mkdtemp(prefix=f".{self.dest.name}.new-", dir=self.dest.parent))
+        _STAGES.add(os.path.abspath(stage))
         try:
             yield stage
             self._commit(stage)
         finally:
+            _STAGES.discard(os.path.abspath(stage))
             shutil.rmtree(stage, ignore_errors=True)
 
     # -- commit -------------------------------------------------------------------------------

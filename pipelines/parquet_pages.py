@@ -3,16 +3,18 @@
 ers writes its Parquet files with a checksum on every page (`contracts.write_parquet`). pyarrow
 can verify them while it reads, but its reader is about twice as slow as polars' on our tables;
 walking the pages ourselves (the footer gives each column chunk's extent, each page header its
-compressed size and CRC) costs one CRC32 pass over the bytes, after which polars reads the file.
+compressed size and CRC) costs one CRC32 pass over the bytes (ISA-L's, at several GB/s), after
+which polars reads the file.
 Pages without a CRC (files of other writers) are not checked, as pyarrow does.
 """
 
 from __future__ import annotations
 
 import mmap
-import zlib
 from pathlib import Path
 from typing import BinaryIO
+
+from isal.isal_zlib import crc32  # zlib's CRC32, about four times as fast
 
 
 class PageChecksumError(ValueError):
@@ -61,7 +63,7 @@ def _walk(buf: memoryview, meta) -> int:
                     if body + size > end:
                         raise ValueError(f"page at byte offset {pos} runs past its column chunk")
                     if crc is not None:
-                        if zlib.crc32(buf[body:body + size]) != crc & 0xFFFFFFFF:
+                        if crc32(buf[body:body + size]) != crc & 0xFFFFFFFF:
                             raise PageChecksumError(pos)
                         checked += 1
                     pos = body + size
