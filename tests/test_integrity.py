@@ -11,6 +11,8 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from test_ers_cli import _windows
 
 from pipelines import contracts
@@ -98,6 +100,78 @@ def test_implausible_frames_name_the_row(tmp_path):
     frames.write_parquet(tmp_path / "f.parquet")
     with pytest.raises(InputError, match=r"row 1, column 'x': implausible value 1e\+308"):
         contracts.read_table(tmp_path / "f.parquet", contracts.FRAMES)
+
+
+# The value checks screen each column with one cheap query and search rows only where it trips
+# (`contracts._screen`); a brute force over the rows must refuse the same row and column.
+
+_CHECKED = contracts.Contract(
+    "checked", {"wid": pl.String(), "x": pl.List(pl.Float64()), "y": pl.List(pl.Float64()),
+                "v": pl.Float64(), "d": pl.Float64()},
+    nullable=frozenset({"d"}), bounds={"x": 10.0, "v": 10.0, "d": 10.0},
+    ranges={"v": (-1.0, 5.0)}, ids=("wid",), unique=("wid",), same_length=(("x", "y"),))
+_GOOD = [0.0, 1.5, -0.9, 4.0, 5.0, -1.0]
+_EDGE = [9.99, -9.99, 5.5, -1.5]  # plausible, outside v's range
+_BAD = [10.0, -10.0, 11.0, 1e300, math.nan, math.inf, -math.inf]
+_IDS = ["a", "b", "c", "\u00e9" * 200]  # 200 characters in 400 bytes: an id
+_BAD_IDS = ["a\x00", "\x7fz", "x" * 257, "\u00e9" * 257]
+
+
+def _first_fault(rows: list[dict]) -> tuple[str, int] | None:
+    """(column, row) of the first check `validate` fails, by looking at every value."""
+    def bad(v, nullable):
+        if v is None or math.isnan(v):
+            return not nullable
+        return not abs(v) < 10
+
+    for name in _CHECKED.bounds:
+        for i, r in enumerate(rows):
+            if any(bad(v, name == "d") for v in (r[name] if name in "xy" else [r[name]])):
+                return name, i
+    for i, r in enumerate(rows):
+        if not math.isnan(r["v"]) and not -1.0 <= r["v"] <= 5.0:
+            return "v", i
+    for name in ("x", "y"):
+        for i, r in enumerate(rows):
+            if len(r[name]) != len(rows[0]["x"]):
+                return name, i
+    for i, r in enumerate(rows):
+        if any(ord(ch) < 0x20 or ord(ch) == 0x7F for ch in r["wid"]) or len(r["wid"]) > 256:
+            return "wid", i
+    seen = set()
+    for i, r in enumerate(rows):
+        if r["wid"] in seen:
+            return "wid", i
+        seen.add(r["wid"])
+    return None
+
+
+def _rare(good: list, bad: list):
+    """Mostly `good`, now and then one of `bad`: so that most tables reach the later checks."""
+    return st.sampled_from(good * 12 + bad)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_the_screened_value_checks_refuse_what_a_brute_force_refuses(data):
+    length = data.draw(st.integers(0, 3))
+    lengths = _rare([length], [0, 1, 2, 3])
+    rows = [{"wid": data.draw(_rare(_IDS, _BAD_IDS)),
+             "v": data.draw(_rare(_GOOD, _EDGE + _BAD)),
+             "d": data.draw(_rare(_GOOD + [None, math.nan], _BAD)),
+             "x": [data.draw(_rare(_GOOD, _BAD + [None])) for _ in range(data.draw(lengths))],
+             "y": [data.draw(_rare(_GOOD, _BAD)) for _ in range(data.draw(lengths))]}
+            for _ in range(data.draw(st.integers(1, 6)))]
+    if data.draw(st.booleans()):  # sorted ids take the screens' other path (neighbours)
+        rows.sort(key=lambda r: r["wid"])
+    df = pl.DataFrame(rows, schema=_CHECKED.columns)
+    want = _first_fault(rows)
+    if want is None:
+        contracts.validate(df, _CHECKED)
+        return
+    with pytest.raises(InputError) as err:
+        contracts.validate(df, _CHECKED)
+    assert (err.value.column, err.value.row) == want
 
 
 # ---------------------------------------------------------------------------------------------
