@@ -21,7 +21,7 @@ import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import BinaryIO
 
 import polars as pl
@@ -286,13 +286,14 @@ _MADE_BY = ((FRAMES, "frames table (written by `ers ingest`)"),
 
 
 def validate(df: pl.DataFrame, contract: Contract, source: str | Path = "<memory>", *,
-             ids: bool = True) -> pl.DataFrame:
+             ids: bool = True, values: bool = True) -> pl.DataFrame:
     """Check and normalise `df` against `contract`; return it with the contract's exact dtypes.
 
     Integer columns may arrive as any integer type and float columns as any numeric type (other
     tools write them so); they are cast losslessly. Anything else is an `InputError` naming
     `source` and the column. `ids=False` skips the id-column check (a hash of every id): for
     tables a stage writes from checked inputs, and files their manifest's SHA-256 vouches for.
+    `values=False` leaves out the value checks (`_check_values`) for a caller that runs them.
     """
     missing = [c for c in contract.columns if c not in df.columns]
     if missing:
@@ -329,7 +330,8 @@ def validate(df: pl.DataFrame, contract: Contract, source: str | Path = "<memory
                 f"unknown value {col[row]!r}; expected one of {', '.join(values)}",
                 file=source, row=row, column=name,
             )
-    _check_values(out, contract, source, ids)
+    if values:
+        _check_values(out, contract, source, ids)
     return out
 
 
@@ -666,13 +668,19 @@ def write_table(df: pl.DataFrame, dest: str | Path | BinaryIO, contract: Contrac
     A folder gets `<contract>.parquet` inside it. The write is atomic: readers see the old file
     or the new one, never a half-written one. Returns the file written (None for a stream).
     """
-    df = validate(df, contract, "<output>", ids=False)
+    typed = validate(df, contract, "<output>", ids=False, values=False)
+    df = typed
     if contract.sort_by:
         keys = list(contract.sort_by)
         if CALIBRATION_COLUMN in df.columns:
             keys.insert(0, CALIBRATION_COLUMN)
         df = df.sort(keys, maintain_order=True)
+
+    def check() -> None:  # on the table as given, so that a message names its row
+        _check_values(typed, contract, "<output>", ids=False)
+
     if hasattr(dest, "write"):
+        check()
         buf = io.BytesIO()
         write_parquet(df, buf, metadata)
         dest.write(buf.getvalue())
@@ -681,7 +689,7 @@ def write_table(df: pl.DataFrame, dest: str | Path | BinaryIO, contract: Contrac
     if str(dest) == STDIO:
         raise ValueError("pass a binary stream, not '-', to write to stdout")
     path = output_file(dest, contract)
-    write_parquet_atomic(df, path, metadata=metadata)
+    write_parquet_atomic(df, path, metadata=metadata, check=check)
     return path
 
 
@@ -696,6 +704,7 @@ def write_parquet(df: pl.DataFrame, sink, metadata: dict[str, str] | None = None
     `metadata` in the file's key-value metadata, to `sink` (a path or a binary stream).
     Written by pyarrow: polars cannot store page checksums (the cost is in
     docs/benchmarks-safety.md)."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     # string views, as polars holds them: no copy into Arrow's offset strings (in a frames
@@ -703,8 +712,12 @@ def write_parquet(df: pl.DataFrame, sink, metadata: dict[str, str] | None = None
     table = df.to_arrow(compat_level=pl.CompatLevel.newest())
     if metadata:
         table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
+    # statistics for the flat columns (what a filter skips row groups by), none for the list
+    # columns (the x, y of every window: nobody filters by them; ~8% of a windows write)
+    flat = [f.name for f in table.schema if not pa.types.is_nested(f.type)]
     pq.write_table(table, sink, compression="zstd", write_page_checksum=True,
-                   use_dictionary=_text_columns(table.schema) or False)
+                   use_dictionary=_text_columns(table.schema) or False,
+                   write_statistics=flat or False)
 
 
 def _text_columns(schema) -> list[str]:
@@ -782,10 +795,21 @@ def write_parts_atomic(parts, path: str | Path, contract: Contract,
 
 
 def write_parquet_atomic(df: pl.DataFrame, path: str | Path,
-                         metadata: dict[str, str] | None = None) -> None:
-    """Write `df` to `path` whole or not at all (`_atomic`)."""
+                         metadata: dict[str, str] | None = None,
+                         check: Callable[[], None] | None = None) -> None:
+    """Write `df` to `path` whole or not at all (`_atomic`). `check` (the value checks) runs
+    while pyarrow writes, which frees the GIL: on the other core, so the checks cost no time
+    of their own; if it raises, the file is never seen."""
     with _atomic(path) as tmp:
-        write_parquet(df, str(tmp), metadata)
+        if check is None:
+            write_parquet(df, str(tmp), metadata)
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(1) as pool:  # (leaving it waits for the writer)
+            writing = pool.submit(write_parquet, df, str(tmp), metadata)
+            check()
+            writing.result()
 
 
 def write_bytes_atomic(data: bytes, path: str | Path) -> None:
