@@ -119,14 +119,14 @@ def interleaved(df: pl.DataFrame, contract, rounds: int) -> dict[str, float]:
     (a bare file), ours (a bare file: page checksums, value checks), ours into a stage folder
     (also the manifest with each file's SHA-256, and its check when read)."""
     best = {"before": float("inf"), "ours": float("inf"), "folder": float("inf")}
-    size = {}
+    cpu = dict(best)  # CPU seconds of all threads: the work, whatever the load
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / f"before-{contract.name}.parquet"
         bare = Path(tmp) / f"{contract.name}.parquet"
         folder = Path(tmp) / "folder"
         for _ in range(rounds):
             for kind in best:
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 if kind == "before":
                     write_before(df, base, contract)
                     read_before(base, contract)
@@ -137,6 +137,7 @@ def interleaved(df: pl.DataFrame, contract, rounds: int) -> dict[str, float]:
                     _write_folder(df, folder, contract)
                     contracts.read_table(folder, contract)
                 best[kind] = min(best[kind], time.perf_counter() - t)
+                cpu[kind] = min(cpu[kind], time.process_time() - c)
                 if kind == "folder":  # a new process would check the manifest again
                     sys.modules["pipelines.outputs"]._VERIFIED.clear()
         size = {"before_mb": round(base.stat().st_size / 1e6, 2),
@@ -144,7 +145,10 @@ def interleaved(df: pl.DataFrame, contract, rounds: int) -> dict[str, float]:
     return {"before_s": round(best["before"], 3), "ours_s": round(best["ours"], 3),
             "folder_s": round(best["folder"], 3),
             "ratio": round(best["ours"] / best["before"], 3),
-            "folder_ratio": round(best["folder"] / best["before"], 3), **size}
+            "folder_ratio": round(best["folder"] / best["before"], 3),
+            "cpu_s": {k: round(v, 3) for k, v in cpu.items()},
+            "cpu_ratio": round(cpu["ours"] / cpu["before"], 3),
+            "folder_cpu_ratio": round(cpu["folder"] / cpu["before"], 3), **size}
 
 
 def main() -> None:

@@ -339,9 +339,9 @@ def _check_values(df: pl.DataFrame, contract: Contract, source, ids: bool = True
     """Finite values in plausible ranges, unique ids: damage (flipped bits, a unit error)
     stops here with the row named instead of reaching the solver as 4.8e296.
 
-    One query screens every checked column at once (`_screen`: a min, a max and a sum, list
-    lengths' extremes, the values that start a run of equal neighbours); only a column it does
-    not clear is searched row by row, for the message. A screen clears a column only when the
+    A screen passes over every checked column (`_screen`: a min and a max, list lengths'
+    extremes, the values that start a run of equal neighbours); only a column it does not
+    clear is searched row by row, for the message. A screen clears a column only when the
     search would find nothing there."""
     if not df.height:
         return
@@ -390,15 +390,11 @@ _CONTROL = r"[\x00-\x1f\x7f]"
 
 
 def _screen(df: pl.DataFrame, bounds, ranges, groups, id_columns) -> dict[str, object]:
-    """The cheap passes of `_check_values`, as one polars query (its columns in parallel):
-    True where a column is clear, and the list lengths' extremes for `groups`."""
+    """The cheap passes of `_check_values`: True where a column is clear, and the list
+    lengths' extremes for `groups`; all but the bounds in one polars query."""
+    clear: dict[str, object] = {f"bound {n}": _within(df.get_column(n), limit)
+                                for n, limit in bounds.items()}
     exprs = []
-    for name, limit in bounds.items():
-        is_list = isinstance(df.schema[name], pl.List)
-        flat = (pl.col(name).explode() if is_list else pl.col(name)).cast(pl.Float64)
-        # min and max skip NaN, the sum does not; a null element of a list goes to the search
-        ok = (flat.min() > -limit) & (flat.max() < limit) & flat.sum().is_finite()
-        exprs.append((ok & (flat.null_count() == 0) if is_list else ok).alias(f"bound {name}"))
     for name, (low, high) in ranges.items():  # (the search, too, passes NaN and null)
         exprs.append(((pl.col(name).min() >= low) & (pl.col(name).max() <= high))
                      .alias(f"range {name}"))
@@ -411,9 +407,8 @@ def _screen(df: pl.DataFrame, bounds, ranges, groups, id_columns) -> dict[str, o
         col = pl.col(name)
         exprs.append(col.filter(col.ne_missing(col.shift(1))).implode().alias(f"id {name}"))
     if not exprs:
-        return {}
+        return clear
     got = df.select(exprs)
-    clear = {}
     for key in got.columns:
         if key.startswith("id "):
             starts = got.get_column(key).explode()
@@ -423,6 +418,21 @@ def _screen(df: pl.DataFrame, bounds, ranges, groups, id_columns) -> dict[str, o
             value = got.get_column(key)[0]
             clear[key] = value if key.startswith(("shortest", "longest")) else value is True
     return clear
+
+
+def _within(col: pl.Series, limit: float) -> bool:
+    """Every value (list element) of `col` finite and of magnitude below `limit`: a min and a
+    max per chunk, with numpy (NaN, and a null as NaN, make them NaN: not cleared)."""
+    for chunk in col.get_chunks():
+        if isinstance(chunk.dtype, pl.List):
+            import pyarrow.compute as pc
+
+            values = pc.list_flatten(chunk.to_arrow()).to_numpy(zero_copy_only=False)
+        else:
+            values = chunk.to_numpy()
+        if values.size and not (-limit < values.min() and values.max() < limit):
+            return False
+    return True
 
 
 def _check_bound(col: pl.Series, limit: float, nullable: bool, source) -> None:
