@@ -156,8 +156,8 @@ def file_digest(path: Path) -> dict[str, Any]:
             return {"size": size, "sha256": hashlib.sha256(mm).hexdigest()}
 
 
-#: SHA-256 of the files this process wrote, by identity: hashed as the bytes went out
-#: (`contracts`), so the commit need not read them back.
+#: SHA-256 of the files this process wrote into stage folders, by identity: hashed during
+#: their fsync (`seal`, from `contracts`), so the commit need not read them back.
 _WRITTEN: dict[tuple, dict[str, Any]] = {}
 
 
