@@ -47,8 +47,9 @@ def train_fingerprint_from_files(files: list, windows: pl.DataFrame, modes: list
     `windows` holds `window_id`, `mode` and `split` of the files' rows in file order (as
     `contracts.read_table` reads them); the positions are read a row group at a time, twice
     per column (lengths, then values), into the same digest. None when a mode's train windows
-    are not in `window_id` order in the files or a window has no positions: the caller then
-    reads x and y and calls `train_fingerprint`.
+    are not in `window_id` order in the files or the windows' positions are missing or of
+    different lengths: the caller then reads the whole table (whose checks name a bad row) and
+    calls `train_fingerprint`.
     """
     import numpy as np
     import pyarrow as pa
@@ -74,11 +75,14 @@ def train_fingerprint_from_files(files: list, windows: pl.DataFrame, modes: list
                 yield at, col
                 at += len(col)
 
+    points = None  # every window's length, x and y alike (a ragged table: read it whole)
     for name in ("x", "y"):
         lengths: dict[str, list] = {mode: [] for mode in masks}
         for at, col in chunks(name):
             n = pc.list_value_length(col).to_numpy(zero_copy_only=False).astype("<i8")
-            if (n <= 0).any():
+            if len(n) and points is None:
+                points = int(n[0])
+            if (n <= 0).any() or (n != points).any():
                 return None
             for mode, mask in masks.items():
                 lengths[mode].append(n[mask[at:at + len(n)]])

@@ -448,7 +448,7 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | N
 
 #: window columns `train_intent` reads beside the features (and `window_id`, x, y for the
 #: training fingerprint)
-TRAIN_COLUMNS = ("log_id", "agent_id", "driver_id", "mode", "split", "dt", "direction",
+TRAIN_COLUMNS = ("log_id", "agent_id", "driver_id", "t0", "mode", "split", "dt", "direction",
                  contracts.EXCLUDED_COLUMN)
 
 
@@ -466,8 +466,11 @@ def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | Non
     if str(source) == contracts.STDIO:
         return contracts.read_table(source, contracts.WINDOWS), None
     files = contracts.resolve_parquet(source, contracts.WINDOWS)
-    schemas = {tuple(pq.read_schema(f).names) for f in files}
-    if len(schemas) > 1:  # files of other layouts: read whole, as `read_table` joins them
+    try:
+        schemas = {tuple(pq.read_schema(f).names) for f in files}
+    except (OSError, ValueError):  # not Parquet, cut short: `read_table` names the damage
+        schemas = set()
+    if len(schemas) != 1:  # files of other layouts: read whole, as `read_table` joins them
         return contracts.read_table(source, contracts.WINDOWS), None
     names = [n for n in schemas.pop()
              if n in (*TRAIN_COLUMNS, "window_id") or n.startswith(contracts.FEATURE_PREFIX)]
@@ -533,6 +536,7 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     if frames is not None and test.height:
         opts = dict(segment_settings or segment_options())
         opts["dt"] = float(windows["dt"][0])
+        horizon = round(float(opts["horizon"]) / opts["dt"])  # steps (windows carry no x, y)
         split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
         steps = _step_tables(frames, opts, split_of, early_tolerance, max_tuning_steps, seed)
     timings["timeline"] = round(time.perf_counter() - tick, 3)
@@ -660,7 +664,6 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                      else model.decision(steps_test.rows, per_driver=use_drivers))
             alarm = model.alarms(steps_test.rows, score)
             row.update(steps_test.evaluate(alarm))
-            horizon = int(test["x"].list.len().max()) - 1 if test.height else 0
             row.update(steps_test.window_detection(alarm, test, horizon))
             raw = steps_test.evaluate(score > 0)
             row.update({"raw_" + k: raw[k] for k in ("lead_time_median",
