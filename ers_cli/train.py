@@ -57,9 +57,10 @@ def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver,
         from pipelines.intent import read_windows, train_intent
         from pipelines.segment import segment_options
 
-        # without the positions (their fingerprint read from the files); the frames are read
-        # one log at a time where the timeline is built
-        win, fitted_on = read_windows(windows)
+        # read by train_intent (`read_windows`: without the positions, their fingerprint read
+        # from the files), which then holds the only reference and frees the table as it
+        # splits it; the frames are read one log at a time where the timeline is built
+        win, fitted_on = read_windows(windows) if windows == "-" else (windows, None)
         seg = _segment_settings(windows, s["_config"])
         frames = None if frames_path is None else (
             contracts.read_table(frames_path, contracts.FRAMES) if frames_path == "-"

@@ -406,7 +406,7 @@ def _jsonable(value: Any) -> Any:
 # training
 
 
-def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | None = None,
+def train_intent(windows: pl.DataFrame | str | Path, *, frames: pl.DataFrame | str | Path | None = None,
                  classifier: str = "auto", cv_folds: int = 5, seed: int = 0,
                  per_driver: bool = False, max_train_samples: int | None = None,
                  early_tolerance: float | None = None, detector_min_lead: float | None = None,
@@ -428,13 +428,18 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | N
     the `[segment]` config with the windows' `dt`). `frames` may be a frames file or folder,
     read one log at a time. `fitted_on`: the windows' training fingerprint when the caller
     took it (`read_windows`, whose windows carry no x, y); else it is taken from `windows`.
+    `windows` may also be a windows file or folder: read here with `read_windows` (and its
+    fingerprint), so that no caller holds the table and it is freed as it is split.
     """
+    import tempfile
+
     from threadpoolctl import threadpool_limits
 
     # One BLAS/OpenMP thread: scikit-learn's OpenMP models (gradient boosting) slow down by an
     # order of magnitude when their threads compete with other processes for a few cores.
-    with threadpool_limits(limits=1):
-        return _train(windows, frames=frames, classifier=classifier, cv_folds=cv_folds,
+    # The spill folder holds the per-log step tables until they are scored (`_step_tables`).
+    with threadpool_limits(limits=1), tempfile.TemporaryDirectory(prefix="ers-steps-") as spill:
+        return _train(windows, spill=Path(spill), frames=frames, classifier=classifier, cv_folds=cv_folds,
                       seed=seed, per_driver=per_driver, max_train_samples=max_train_samples,
                       early_tolerance=early_tolerance, detector_min_lead=detector_min_lead,
                       max_tuning_steps=max_tuning_steps, segment_settings=segment_settings,
@@ -448,8 +453,16 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | N
 
 #: window columns `train_intent` reads beside the features (and `window_id`, x, y for the
 #: training fingerprint)
-TRAIN_COLUMNS = ("log_id", "agent_id", "driver_id", "mode", "split", "dt", "direction",
+TRAIN_COLUMNS = ("log_id", "agent_id", "driver_id", "t0", "mode", "split", "dt", "direction",
                  contracts.EXCLUDED_COLUMN)
+
+#: rows scored at a time (test windows, test steps): one float64 matrix of this many rows and
+#: the pipeline's scaled copy, not of the whole table (the 10 M-row figures,
+#: docs/benchmarks-segment.md). Every model scores a row alone, and the chunks start at
+#: multiples of 64 rows, so each row meets the same BLAS kernel as in one pass over the
+#: table (a linear model's X @ w differs in the last bit when rows are grouped otherwise):
+#: the scores are bit for bit those of the whole table.
+SCORE_CHUNK = 200_000
 
 
 def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | None]:
@@ -481,7 +494,7 @@ def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | Non
     return windows.drop(contracts.EXCLUDED_COLUMN, strict=False), fitted_on
 
 
-def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
+def _train(windows, *, spill, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
            early_tolerance, detector_min_lead, max_tuning_steps, segment_settings, boundary,
            detector, detector_classifier, detector_motion_lead, detector_false_alarm_budget,
            detector_max_samples, detector_refractory, fitted_on=None):
@@ -506,6 +519,9 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                          f"{', '.join(CLASSIFIERS)}, auto")
     if cv_folds < 2:
         raise UsageError(f"cv_folds must be at least 2, got {cv_folds}")
+    if isinstance(windows, (str, Path)):
+        windows, read_on = read_windows(windows)
+        fitted_on = read_on if fitted_on is None else fitted_on
     # as `ers fit` records its sets' windows: over the table as given, excluded rows included
     if fitted_on is None:
         fitted_on = fingerprint.train_fingerprint(windows, sorted(set(
@@ -515,36 +531,49 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     if not features:
         raise InputError("windows carry no f_* feature columns; run `ers segment`",
                          file="<windows>")
-    train = windows.filter(pl.col("split") == "train")
-    test = windows.filter(pl.col("split") == "test")
+    dt = float(windows["dt"][0]) if windows.height else 0.1
+    split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
+    train, test = _split(windows)
+    del windows
+    horizon = int(test["x"].list.len().max()) - 1 if "x" in test.columns and test.height \
+        else None
     y_train = (train["mode"] == "lane_change").to_numpy().astype(int)
     if y_train.sum() == 0 or y_train.sum() == len(y_train):
         raise InputError("the train split needs windows of both modes (lane_keep and "
                          "lane_change)", file="<windows>", column="mode")
+    _check_features(train, features)
     probe = IntentModel(classifier="", params={}, features=features, pooled=None)
-    X_train = probe._matrix(train)
     groups = np.asarray(split_groups(train, "driver").to_list(), dtype=object)
+    fit_rows = _subsample(y_train, max_train_samples, seed)
+    # Only the sampled windows are modelled (every lane_change among them): the rest of the
+    # train split's features are dropped now, unless the per-driver models need them.
+    train_fit = train[fit_rows]
+    X_fit = probe._matrix(train_fit)
+    n_train = train.height
+    if not per_driver:
+        del train
 
-    # The per-step timeline first, before the classifiers fill the heap: its tables are the
-    # largest this stage builds, and only the two step tables are kept.
+    # The per-step timeline next, before the classifiers fill the heap: its tables are the
+    # largest this stage builds, and only the two step tables are kept (the test one spilled).
     timings: dict[str, float] = {}
     steps = None
     tick = time.perf_counter()
     if frames is not None and test.height:
         opts = dict(segment_settings or segment_options())
-        opts["dt"] = float(windows["dt"][0])
-        split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
-        steps = _step_tables(frames, opts, split_of, early_tolerance, max_tuning_steps, seed)
+        opts["dt"] = dt
+        if horizon is None:     # windows read without positions: the steps they were cut to
+            horizon = round(float(opts["horizon"]) / dt)
+        steps = _step_tables(frames, opts, split_of, early_tolerance, max_tuning_steps, seed,
+                             spill=spill, features=features)
+    del split_of
     timings["timeline"] = round(time.perf_counter() - tick, 3)
-
-    fit_rows = _subsample(y_train, max_train_samples, seed)
     families = _families(seed)
     names = list(CLASSIFIERS) if classifier == "auto" else [classifier]
     cv_results, best = [], None
     for name in names:
         tick = time.perf_counter()
         est, grid = families[name]
-        score, params, table = _grid_search(est, grid, X_train[fit_rows],
+        score, params, table = _grid_search(est, grid, X_fit,
                                             y_train[fit_rows], groups[fit_rows], cv_folds, seed)
         cv_results.extend({"classifier": name, **row} for row in table)
         timings[f"cv_{name}"] = round(time.perf_counter() - tick, 3)
@@ -553,7 +582,7 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         if best is None or score > best[0] + 1e-12:
             best = (score, name, params)
     cv_score, chosen, params = best
-    pooled = fit_model(families[chosen][0], params, X_train[fit_rows], y_train[fit_rows])
+    pooled = fit_model(families[chosen][0], params, X_fit, y_train[fit_rows])
 
     drivers = {}
     if per_driver:
@@ -565,11 +594,13 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                 log.info("intent: driver %s has too few windows of one mode (%d/%d); uses the "
                          "pooled model", driver, counts[0], counts[1])
                 continue
-            drivers[driver] = fit_model(families[chosen][0], params, X_train[rows],
-                                        y_train[rows])
+            drivers[driver] = fit_model(families[chosen][0], params,
+                                        probe._matrix(train[rows]), y_train[rows])
+        del train
+    # every lane_change window is in `fit_rows` (`_subsample`): the direction model's rows
     model = IntentModel(classifier=chosen, params=params, features=features, pooled=pooled,
-                        drivers=drivers, dt=float(windows["dt"][0]),
-                        direction=_direction_model(train, X_train, seed), fitted_on=fitted_on)
+                        drivers=drivers, dt=dt,
+                        direction=_direction_model(train_fit, X_fit, seed), fitted_on=fitted_on)
 
     # the window boundary: the threshold with the best out-of-fold accuracy on the train
     # split at its own class prior (the subsampled lane_keep windows weigh for all of them)
@@ -581,7 +612,7 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     if mode not in ("auto", "window", "steps"):
         raise UsageError(f"[train] detector must be auto, window or steps; got {mode!r}")
     oof_w, oof_window_steps = _out_of_fold_windows(
-        families[chosen][0], params, X_train[fit_rows], y_train[fit_rows], groups[fit_rows],
+        families[chosen][0], params, X_fit, y_train[fit_rows], groups[fit_rows],
         cv_folds, seed, steps=steps[0] if steps is not None else None, features=features)
     threshold, window_tuning = _tune_boundary(
         oof_w, y_train[fit_rows], weight_keep=(y_train == 0).sum()
@@ -592,6 +623,13 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     timings["boundary_tuning"] = round(time.perf_counter() - tick, 3)
     log.info("intent: window boundary %.3f (train out-of-fold: %s)", model.decision_threshold,
              window_tuning)
+    # the window metrics now, so that the detector phase holds only what the test windows'
+    # detection verdict reads of them
+    predictors = [("pooled", False)] + ([("per_driver", True)] if per_driver else [])
+    window_rows = {label: _window_metrics(model, test, use_drivers)
+                   for label, use_drivers in predictors}
+    n_test = test.height
+    test = test.select("log_id", "agent_id", "t0", "mode")
 
     steps_test = None
     tick = time.perf_counter()
@@ -648,19 +686,19 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     else:
         tuning = None
     rows = []
-    predictors = [("pooled", False)] + ([("per_driver", True)] if per_driver else [])
     for label, use_drivers in predictors:
-        row = {"predictor": label, "classifier": chosen, "n_train": train.height,
-               "n_test": test.height, "cv_balanced_accuracy": cv_score}
-        row.update(_window_metrics(model, test, use_drivers))
+        row = {"predictor": label, "classifier": chosen, "n_train": n_train,
+               "n_test": n_test, "cv_balanced_accuracy": cv_score}
+        row.update(window_rows[label])
         if steps_test is None:
             row.update(_Steps.empty())
         else:
-            score = (model.step_scores(steps_test.rows) if model.detector is not None
-                     else model.decision(steps_test.rows, per_driver=use_drivers))
+            score = steps_test.scores(
+                model.step_scores if model.detector is not None
+                else lambda part, d=use_drivers: model.decision(part, per_driver=d),
+                chunk=_chunk(model, use_drivers and model.detector is None))
             alarm = model.alarms(steps_test.rows, score)
             row.update(steps_test.evaluate(alarm))
-            horizon = int(test["x"].list.len().max()) - 1 if test.height else 0
             row.update(steps_test.window_detection(alarm, test, horizon))
             raw = steps_test.evaluate(score > 0)
             row.update({"raw_" + k: raw[k] for k in ("lead_time_median",
@@ -681,6 +719,71 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         "seconds": round(time.perf_counter() - started, 3),
     }
     return model, metrics, summary
+
+
+def _chunk(model: IntentModel, per_driver: bool) -> int | None:
+    """`SCORE_CHUNK`, or one pass when per-driver models score: each scores its driver's
+    rows gathered from the whole table, as it did before chunks."""
+    return None if per_driver and model.drivers else SCORE_CHUNK
+
+
+def _split(windows: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """The train and test windows, split a column at a time: each column is dropped from
+    `windows` once copied, so the table and its two halves are never all held (when the
+    caller holds no other reference to `windows`)."""
+    split = windows.get_column("split")
+    masks = [(split == name).fill_null(False) for name in ("train", "test")]
+    del split
+    parts: tuple[list, list] = ([], [])
+    for name in windows.columns:
+        col = windows.get_column(name)
+        for part, mask in zip(parts, masks):
+            part.append(col.filter(mask))
+        del col
+        windows = windows.drop(name)
+    return pl.DataFrame(parts[0]), pl.DataFrame(parts[1])
+
+
+def _check_features(df: pl.DataFrame, features: list[str], source: str = "<windows>") -> None:
+    """The error `IntentModel._matrix` of the whole table raises (its first non-finite value
+    in row-major order), found a column at a time so that no matrix of the table is built."""
+    first = None
+    for j, name in enumerate(features):
+        s = df.get_column(name)
+        bad = np.flatnonzero(~np.isfinite(
+            (s if s.dtype == pl.Float64 else s.cast(pl.Float64)).to_numpy()))
+        if len(bad) and (first is None or bad[0] < first[0]):
+            first = (int(bad[0]), j)
+    if first is not None:
+        raise InputError("feature value is null, NaN or infinite", file=source,
+                         row=first[0], column=features[first[1]])
+
+
+def scores_in_chunks(fn, df: pl.DataFrame, chunk: int | None = SCORE_CHUNK) -> np.ndarray:
+    """`fn(rows)` (a score per row) over `df` a slice of `chunk` rows at a time (None: one
+    pass): the scores of `fn(df)` (`SCORE_CHUNK`) with one chunk's matrices held."""
+    return _chunked_scores(fn, [df], chunk)
+
+
+def _chunked_scores(fn, tables, chunk: int | None) -> np.ndarray:
+    """`scores_in_chunks` over the rows of `tables` (an iterable, one table at a time) taken
+    as one table: chunks of `chunk` rows from its first row, across the tables' bounds."""
+    if chunk is not None and chunk % 64:
+        raise ValueError(f"score chunks must be a multiple of 64 rows, got {chunk}")
+    out, held, n_held = [], [], 0
+    for df in tables:
+        held.append(df)
+        n_held += df.height
+        while chunk is not None and n_held >= chunk:
+            block = pl.concat(held, how="vertical_relaxed") if len(held) > 1 else held[0]
+            out.append(np.asarray(fn(block.slice(0, chunk)), dtype=float))
+            rest = block.slice(chunk)
+            held, n_held = [rest], rest.height
+            del block
+    if held and (n_held or not out):     # the last rows (or an empty table's one call)
+        rest = pl.concat(held, how="vertical_relaxed") if len(held) > 1 else held[0]
+        out.append(np.asarray(fn(rest), dtype=float))
+    return np.concatenate(out) if len(out) > 1 else out[0] if out else np.zeros(0)
 
 
 def _direction_model(train: pl.DataFrame, X: np.ndarray, seed: int) -> Any:
@@ -868,15 +971,17 @@ def _window_metrics(model: IntentModel, test: pl.DataFrame, per_driver: bool) ->
     if test.height == 0:
         return {**{k: None for k in keys}, "tn": None, "fp": None, "fn": None, "tp": None}
     y = (test["mode"] == "lane_change").to_numpy().astype(int)
-    pred = (model.predict(test, per_driver=per_driver) == "lane_change").astype(int)
+    # one decision pass, a chunk of rows at a time (`predict` is this score above the boundary)
+    score = scores_in_chunks(lambda part: model.decision(part, per_driver=per_driver), test,
+                             _chunk(model, per_driver))
+    pred = (score > model.decision_threshold).astype(int)
     tn, fp, fn, tp = confusion_matrix(y, pred, labels=[0, 1]).ravel().tolist()
     both = 0 < y.sum() < len(y)
     return {
         "accuracy": float(accuracy_score(y, pred)),
         "balanced_accuracy": float(balanced_accuracy_score(y, pred)) if both else None,
         "f1": float(f1_score(y, pred, zero_division=0.0)),
-        "roc_auc": float(roc_auc_score(y, model.decision(test, per_driver=per_driver)))
-        if both else None,
+        "roc_auc": float(roc_auc_score(y, score)) if both else None,
         "tn": tn, "fp": fp, "fn": fn, "tp": tp,
         "recall_lane_keep": tn / (tn + fp) if tn + fp else None,
         "recall_lane_change": tp / (tp + fn) if tp + fn else None,
@@ -966,49 +1071,68 @@ def _sampled_segments(sizes: pl.DataFrame, max_steps: int, seed: int) -> np.ndar
 
 
 def _step_tables(frames, opts: dict, split_of: pl.DataFrame, early_tolerance: float,
-                 max_steps: int | None, seed: int) -> tuple["_Steps", "_Steps"]:
+                 max_steps: int | None, seed: int, *, spill: Path | None = None,
+                 features: list[str] | None = None) -> tuple["_Steps", "_Steps"]:
     """The train and test `_Steps`, their timeline built one log at a time (`frames`: a table
-    or frames files): each log's rows of train agents go to a spill file (Arrow IPC, a
-    temporary folder) and only the `max_steps` rows of the segments `_Steps` would draw are
-    read back; the rows of test agents stay. The same tables as from the whole timeline."""
-    import shutil
+    or frames files): each log's rows of train agents go to a spill file (Arrow IPC, in
+    `spill`, else a temporary folder) and only the `max_steps` rows of the segments `_Steps`
+    would draw are read back. With `spill`, of the test agents' rows only the `_Steps.COLUMNS`
+    stay and their `features` (default: every feature column) wait in per-log spill files
+    until `_Steps.scores` reads them back; without, the test rows stay whole. The same tables
+    as from the whole timeline."""
     import tempfile
 
+    if spill is None:
+        with tempfile.TemporaryDirectory(prefix="ers-steps-") as tmp:
+            return _spilled_step_tables(frames, opts, split_of, early_tolerance, max_steps,
+                                        seed, Path(tmp), features, spill_test=False)
+    return _spilled_step_tables(frames, opts, split_of, early_tolerance, max_steps, seed,
+                                spill, features, spill_test=True)
+
+
+def _spilled_step_tables(frames, opts, split_of, early_tolerance, max_steps, seed, spill,
+                         features, spill_test: bool):
     from pipelines.segment import Timeline, timelines_by_log
 
     egos = {sp: split_of.filter(pl.col("split") == sp).select("log_id", "agent_id")
             for sp in ("train", "test")}
-    spill = Path(tempfile.mkdtemp(prefix="ers-steps-"))
-    try:
-        test_rows, episodes, files, sizes, empty, dt = [], [], [], [], None, None
-        for i, tl in enumerate(timelines_by_log(frames, **opts, keep=list(_Steps.COLUMNS),
-                                                egos=split_of.select("log_id", "agent_id"))):
-            dt, empty = tl.dt, tl.rows.clear() if empty is None else empty
-            episodes.append(tl.episodes)
-            train = tl.rows.join(egos["train"], on=["log_id", "agent_id"], how="semi")
-            if train.height:
-                files.append(spill / f"{i:06d}.arrow")
-                train.write_ipc(files[-1], compression="lz4")
-                sizes.append(train.group_by("seg").len())
-            test_rows.append(tl.rows.join(egos["test"], on=["log_id", "agent_id"],
-                                          how="semi"))
-            del tl, train
-        eps = pl.concat(episodes, how="vertical_relaxed")
-        sizes = pl.concat(sizes).sort("seg") if sizes else None
-        chosen = None
-        if max_steps is not None and sizes is not None and sizes["len"].sum() > max_steps:
-            chosen = _sampled_segments(sizes, max_steps, seed).tolist()
-        train = pl.concat([pl.read_ipc(f) if chosen is None else
-                           pl.read_ipc(f).filter(pl.col("seg").is_in(chosen))
-                           for f in files] or [empty], how="vertical_relaxed")
-    finally:
-        shutil.rmtree(spill, ignore_errors=True)
+    test_rows, test_files, episodes, files, sizes, empty, dt = [], [], [], [], [], None, None
+    for i, tl in enumerate(timelines_by_log(frames, **opts, keep=list(_Steps.COLUMNS),
+                                            egos=split_of.select("log_id", "agent_id"))):
+        dt, empty = tl.dt, tl.rows.clear() if empty is None else empty
+        episodes.append(tl.episodes)
+        train = tl.rows.join(egos["train"], on=["log_id", "agent_id"], how="semi")
+        if train.height:
+            files.append(spill / f"train-{i:06d}.arrow")
+            train.write_ipc(files[-1], compression="lz4")
+            sizes.append(train.group_by("seg").len())
+        del train
+        test = tl.rows.join(egos["test"], on=["log_id", "agent_id"], how="semi")
+        del tl
+        if spill_test and test.height:
+            test_files.append(spill / f"test-{i:06d}.arrow")
+            test.select(*_Steps.SCORE_KEYS, *(features or contracts.feature_columns(test))) \
+                .write_ipc(test_files[-1], compression="lz4")
+        test_rows.append(test.select(*_Steps.COLUMNS) if spill_test else test)
+        del test
+    eps = pl.concat(episodes, how="vertical_relaxed")
+    sizes = pl.concat(sizes).sort("seg") if sizes else None
+    chosen = None
+    if max_steps is not None and sizes is not None and sizes["len"].sum() > max_steps:
+        chosen = _sampled_segments(sizes, max_steps, seed).tolist()
+    train = pl.concat([pl.read_ipc(f) if chosen is None else
+                       pl.read_ipc(f).filter(pl.col("seg").is_in(chosen))
+                       for f in files] or [empty], how="vertical_relaxed")
+    for f in files:
+        f.unlink()
     steps_train = _Steps(Timeline(train, eps, dt), split_of, "train", early_tolerance,
                          max_steps=max_steps, seed=seed)
     del train
     test = Timeline(pl.concat(test_rows, how="vertical_relaxed"), eps, dt)
     del test_rows
-    return steps_train, _Steps(test, split_of, "test", early_tolerance)
+    steps_test = _Steps(test, split_of, "test", early_tolerance)
+    steps_test.spilled = test_files if spill_test else None
+    return steps_train, steps_test
 
 
 class _Steps:
@@ -1016,6 +1140,11 @@ class _Steps:
 
     #: the timeline columns it uses, beside the features
     COLUMNS = ("log_id", "agent_id", "driver_id", "seg", "k", "t", "state", "lane")
+    #: what a spilled feature row carries beside the features: its step and (for the
+    #: per-driver models) its driver
+    SCORE_KEYS = ("seg", "k", "driver_id")
+    #: files holding these steps' features when `rows` does not (`_step_tables`)
+    spilled: list[Path] | None = None
 
     def __init__(self, tl, split_of: pl.DataFrame, split: str, early_tolerance: float,
                  max_steps: int | None = None, seed: int = 0):
@@ -1071,6 +1200,32 @@ class _Steps:
                                            for a in (self.lo, self.hi, self.cross))
         self.keep = self.state == "lane_keep"
         self.n_keep = int(self.keep.sum())
+
+    def scores(self, fn, chunk: int | None = SCORE_CHUNK) -> np.ndarray:
+        """`fn(rows)` (a score per row of a table with the features and `SCORE_KEYS`) for every
+        step, in `rows` order: over `rows` a chunk at a time, or over the spilled feature rows
+        read back a file at a time (in `rows` order: the logs' steps by `seg`), scored in
+        chunks across the files' bounds as one table would be; None: one pass."""
+        if self.spilled is None:
+            return scores_in_chunks(fn, self.rows, chunk)
+        keys = []
+
+        def parts():
+            for f in self.spilled:
+                part = pl.read_ipc(f)
+                keys.append(part.select("seg", "k"))
+                yield part
+                del part
+
+        score = _chunked_scores(fn, parts(), chunk)
+        got = pl.concat(keys).with_columns(_score=pl.Series(score, dtype=pl.Float64)) \
+            if keys else pl.DataFrame({"seg": [], "k": [], "_score": []},
+                                      schema={"seg": pl.Int64, "k": pl.Int64,
+                                              "_score": pl.Float64})
+        # the files hold the steps in `rows` order; joined by step all the same
+        got = self.rows.select("seg", "k").join(got, on=["seg", "k"], how="left",
+                                                maintain_order="left")
+        return got["_score"].to_numpy()
 
     @staticmethod
     def empty() -> dict:

@@ -21,9 +21,12 @@ from pipelines.intent import (
     _detector_key,
     _Steps,
     _step_sample,
+    _split,
+    _step_tables,
     _tune_boundary,
     detector_alarms,
     load_model,
+    scores_in_chunks,
     train_intent,
 )
 from pipelines.segment import segment, segment_options, timeline
@@ -119,6 +122,32 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
     assert (loaded.detector is None) == (model.detector is None)
     assert set(model.predict(w)) <= {"lane_keep", "lane_change"}
     np.testing.assert_array_equal(loaded.predict_intent(w), model.predict_intent(w))
+
+
+def test_scores_in_chunks_and_from_spilled_steps_are_the_whole_table_scores(tmp_path, data,
+                                                                          trained):
+    """Scoring a chunk of rows at a time, and the test steps from their spill files (joined
+    back by step), gives exactly the scores of one pass over the whole table."""
+    df, w = data
+    model = trained[0]
+    whole = model.decision(w)
+    for chunk in (64, 128, None):
+        np.testing.assert_array_equal(scores_in_chunks(model.decision, w, chunk), whole)
+    with pytest.raises(ValueError, match="multiple of 64"):
+        scores_in_chunks(model.decision, w, 100)
+    train, test = _split(w)
+    assert train.equals(w.filter(pl.col("split") == "train"))
+    assert test.equals(w.filter(pl.col("split") == "test"))
+    split_of = w.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
+    kept = _step_tables(df, OPTS, split_of, 2.0, None, 0)[1]
+    spilled = _step_tables(df, OPTS, split_of, 2.0, None, 0, spill=tmp_path)[1]
+    assert kept.spilled is None and len(spilled.spilled) > 1     # one file per test log
+    assert spilled.rows.equals(kept.rows.select(_Steps.COLUMNS))
+    for fn in (model.step_scores, lambda rows: model.decision(rows, per_driver=False)):
+        want = fn(kept.rows)
+        assert len(want) > 2 * 64
+        np.testing.assert_array_equal(kept.scores(fn, chunk=64), want)
+        np.testing.assert_array_equal(spilled.scores(fn, chunk=64), want)
 
 
 def test_intent_adds_the_direction_of_a_predicted_change(data, trained):
