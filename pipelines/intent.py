@@ -490,8 +490,13 @@ def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | Non
     if fitted_on is None:
         del windows
         return contracts.read_table(source, contracts.WINDOWS), None
-    windows = contracts.modelled(windows.drop("window_id"))
-    return windows.drop(contracts.EXCLUDED_COLUMN, strict=False), fitted_on
+    windows = windows.drop("window_id")
+    if contracts.EXCLUDED_COLUMN in windows.columns:    # `contracts.modelled`, without a copy
+        keep = ~windows.get_column(contracts.EXCLUDED_COLUMN).fill_null(False)
+        box = [windows.drop(contracts.EXCLUDED_COLUMN)]
+        del windows
+        windows = _take(box, [keep])[0]
+    return windows, fitted_on
 
 
 def _train(windows, *, spill, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
@@ -533,8 +538,9 @@ def _train(windows, *, spill, frames, classifier, cv_folds, seed, per_driver, ma
                          file="<windows>")
     dt = float(windows["dt"][0]) if windows.height else 0.1
     split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
-    train, test = _split(windows)
+    box = [windows]
     del windows
+    train, test = _split(box)
     horizon = int(test["x"].list.len().max()) - 1 if "x" in test.columns and test.height \
         else None
     y_train = (train["mode"] == "lane_change").to_numpy().astype(int)
@@ -727,21 +733,29 @@ def _chunk(model: IntentModel, per_driver: bool) -> int | None:
     return None if per_driver and model.drivers else SCORE_CHUNK
 
 
-def _split(windows: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """The train and test windows, split a column at a time: each column is dropped from
-    `windows` once copied, so the table and its two halves are never all held (when the
-    caller holds no other reference to `windows`)."""
-    split = windows.get_column("split")
+def _split(box: list[pl.DataFrame]) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """The train and test windows of the table in `box` (taken out of it: see `_take`)."""
+    split = box[0].get_column("split")
     masks = [(split == name).fill_null(False) for name in ("train", "test")]
     del split
-    parts: tuple[list, list] = ([], [])
+    train, test = _take(box, masks)
+    return train, test
+
+
+def _take(box: list[pl.DataFrame], masks: list[pl.Series]) -> list[pl.DataFrame]:
+    """The rows of the table in `box` under each mask, filtered a column at a time: each
+    column is dropped from the table once copied, so the table and its filtered copies are
+    never all held. The caller hands the table over in a one-item list (and keeps no other
+    reference), so that this frame holds the last one."""
+    windows = box.pop()
+    parts: list[list[pl.Series]] = [[] for _ in masks]
     for name in windows.columns:
         col = windows.get_column(name)
         for part, mask in zip(parts, masks):
             part.append(col.filter(mask))
         del col
         windows = windows.drop(name)
-    return pl.DataFrame(parts[0]), pl.DataFrame(parts[1])
+    return [pl.DataFrame(part) for part in parts]
 
 
 def _check_features(df: pl.DataFrame, features: list[str], source: str = "<windows>") -> None:
@@ -1130,9 +1144,27 @@ def _spilled_step_tables(frames, opts, split_of, early_tolerance, max_steps, see
     del train
     test = Timeline(pl.concat(test_rows, how="vertical_relaxed"), eps, dt)
     del test_rows
-    steps_test = _Steps(test, split_of, "test", early_tolerance)
+    del eps
+    steps_test = _Steps(test, split_of, "test", early_tolerance, of_split=True)
+    del test
     steps_test.spilled = test_files if spill_test else None
     return steps_train, steps_test
+
+
+def _sorted_steps(rows: pl.DataFrame) -> bool:
+    """Whether `rows` are in (`seg`, `k`) order, each step once."""
+    seg, k = rows["seg"].to_numpy(), rows["k"].to_numpy()
+    return bool(np.all((seg[1:] > seg[:-1]) | ((seg[1:] == seg[:-1]) & (k[1:] > k[:-1]))))
+
+
+def _strings(col: pl.Series) -> np.ndarray:
+    """`col.to_numpy()` of a string column with few distinct values (the step states): the
+    same object array, whose items share one Python string per value."""
+    if col.null_count():
+        return col.to_numpy()
+    values = col.unique().sort()
+    codes = col.replace_strict(values, pl.Series(range(len(values)), dtype=pl.UInt32))
+    return np.asarray(values.to_list(), dtype=object)[codes.to_numpy()]
 
 
 class _Steps:
@@ -1147,11 +1179,15 @@ class _Steps:
     spilled: list[Path] | None = None
 
     def __init__(self, tl, split_of: pl.DataFrame, split: str, early_tolerance: float,
-                 max_steps: int | None = None, seed: int = 0):
-        egos = split_of.filter(pl.col("split") == split).select("log_id", "agent_id")
+                 max_steps: int | None = None, seed: int = 0, of_split: bool = False):
         keep = [*self.COLUMNS, *contracts.feature_columns(tl.rows)]
-        self.rows = tl.rows.select(keep).join(egos, on=["log_id", "agent_id"], how="semi") \
-            .sort("seg", "k")
+        rows = tl.rows.select(keep)
+        if not of_split:    # `of_split`: the rows are those of the split's agents already
+            egos = split_of.filter(pl.col("split") == split).select("log_id", "agent_id")
+            rows = rows.join(egos, on=["log_id", "agent_id"], how="semi")
+        # sorted once (the logs' timelines come sorted: no copy then); (seg, k) is unique
+        self.rows = rows if _sorted_steps(rows) else rows.sort("seg", "k")
+        del rows
         if max_steps is not None and self.rows.height > max_steps:
             # whole segments, drawn by seed, so runs and lane changes stay intact
             chosen = _sampled_segments(self.rows.group_by("seg").len().sort("seg"),
@@ -1163,7 +1199,7 @@ class _Steps:
         self.seg = rows["seg"].to_numpy()
         self.t = rows["t"].to_numpy()
         k = rows["k"].to_numpy()
-        self.state = rows["state"].to_numpy()
+        self.state = _strings(rows["state"])
         self.lane = rows["lane"].fill_null(-1).to_numpy()
         self.same_prev = np.concatenate([[False], self.seg[1:] == self.seg[:-1]])
         self.k = k
