@@ -1254,13 +1254,15 @@ class _Steps:
                 del part
 
         score = _chunked_scores(fn, parts(), chunk)
-        got = pl.concat(keys).with_columns(_score=pl.Series(score, dtype=pl.Float64)) \
-            if keys else pl.DataFrame({"seg": [], "k": [], "_score": []},
-                                      schema={"seg": pl.Int64, "k": pl.Int64,
-                                              "_score": pl.Float64})
-        # the files hold the steps in `rows` order; joined by step all the same
-        got = self.rows.select("seg", "k").join(got, on=["seg", "k"], how="left",
-                                                maintain_order="left")
+        if not keys:
+            return np.zeros(self.n)
+        got = pl.concat(keys)
+        if np.array_equal(got["seg"].to_numpy(), self.seg) \
+                and np.array_equal(got["k"].to_numpy(), self.k):
+            return score        # the files hold the steps in `rows` order (they do)
+        got = self.rows.select("seg", "k").join(
+            got.with_columns(_score=pl.Series(score, dtype=pl.Float64)), on=["seg", "k"],
+            how="left", maintain_order="left")
         return got["_score"].to_numpy()
 
     @staticmethod
@@ -1301,14 +1303,7 @@ class _Steps:
         before a change, the false-alarm rule applied to every alarm step, not only onsets)."""
         if not windows.height or not self.n:
             return dict.fromkeys(DETECTION_KEYS)
-        key = self.rows.select("log_id", "agent_id", "k").with_row_index("_r")
-        starts = windows.select(
-            "log_id", "agent_id", k=(pl.col("t0") / self.dt).round().cast(pl.Int64),
-            _lc=pl.col("mode") == "lane_change").join(
-            key, on=["log_id", "agent_id", "k"], how="left", maintain_order="left")
-        starts = starts.filter(pl.col("_r").is_not_null())
-        r0 = starts["_r"].to_numpy().astype(np.int64)
-        is_lc = starts["_lc"].to_numpy()
+        r0, is_lc = self._window_starts(windows)
         idx = np.arange(self.n)
         seg_end = np.minimum.accumulate(np.where(np.r_[self.seg[1:] != self.seg[:-1], True],
                                                  idx, self.n)[::-1])[::-1]
@@ -1332,6 +1327,41 @@ class _Steps:
                 "detection_balanced_accuracy": 0.5 * (rec_lc + rec_lk)
                 if rec_lc is not None and rec_lk is not None else None,
                 "detection_recall_lane_keep": rec_lk, "detection_recall_lane_change": rec_lc}
+
+    def _window_starts(self, windows: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+        """The row of each window's start step (its log, agent and the step of its t0) and
+        whether it is a lane_change window, in window order, for the windows that start at a
+        step here. Each agent's steps are one run of rows in `k` order (the timeline's), so a
+        window is found by a search within its agent's run; the join on (log, agent, step)
+        otherwise (it held ~350 MB more at 10 M rows, docs/benchmarks-segment.md)."""
+        starts = windows.select(
+            "log_id", "agent_id", k=(pl.col("t0") / self.dt).round().cast(pl.Int64),
+            _lc=pl.col("mode") == "lane_change")
+        ids = self.rows.select("log_id", "agent_id")
+        first = ids.select(pl.col("log_id").ne_missing(pl.col("log_id").shift())
+                           | pl.col("agent_id").ne_missing(pl.col("agent_id").shift())
+                           ).to_series().to_numpy().copy()
+        first[0] = True
+        run = np.cumsum(first) - 1
+        agents = ids.filter(pl.Series(first)).with_columns(_b=pl.int_range(pl.len()))
+        k = self.k.astype(np.int64)
+        k_lo, span = int(k.min()), int(k.max() - k.min()) + 1
+        key = run * span + (k - k_lo)
+        if agents.select("log_id", "agent_id").is_duplicated().any() \
+                or not np.all(key[1:] > key[:-1]):
+            rows = self.rows.select("log_id", "agent_id", "k").with_row_index("_r")
+            got = starts.join(rows, on=["log_id", "agent_id", "k"], how="left",
+                              maintain_order="left").filter(pl.col("_r").is_not_null())
+            return got["_r"].to_numpy().astype(np.int64), got["_lc"].to_numpy()
+        got = starts.join(agents, on=["log_id", "agent_id"], how="left",
+                          maintain_order="left")
+        b = got["_b"].fill_null(-1).to_numpy()
+        wk = got["k"].fill_null(k_lo - 1).to_numpy().astype(np.int64)
+        ok = (b >= 0) & (wk >= k_lo) & (wk < k_lo + span)
+        want = np.where(ok, b * span + (wk - k_lo), -1)
+        pos = np.minimum(np.searchsorted(key, want), len(key) - 1)
+        ok &= key[pos] == want
+        return pos[ok].astype(np.int64), got["_lc"].to_numpy()[ok]
 
     def evaluate(self, alarm: np.ndarray) -> dict:
         run_start = alarm & ~(self.same_prev & np.roll(alarm, 1))

@@ -148,6 +148,22 @@ def test_scores_in_chunks_and_from_spilled_steps_are_the_whole_table_scores(tmp_
         assert len(want) > 2 * 64
         np.testing.assert_array_equal(kept.scores(fn, chunk=64), want)
         np.testing.assert_array_equal(spilled.scores(fn, chunk=64), want)
+    # each test window's start step, as the join on (log, agent, step) finds it
+    rows = kept.rows.select("log_id", "agent_id", "k").with_row_index("_r")
+    starts = test.select("log_id", "agent_id", k=(pl.col("t0") / kept.dt).round()
+                         .cast(pl.Int64), _lc=pl.col("mode") == "lane_change") \
+        .join(rows, on=["log_id", "agent_id", "k"], how="left", maintain_order="left") \
+        .filter(pl.col("_r").is_not_null())
+    r0, is_lc = kept._window_starts(test)
+    assert len(r0) > 0 and r0.tolist() == starts["_r"].to_list()
+    assert is_lc.tolist() == starts["_lc"].to_list()
+    # files read in another order: the scores still go to their steps
+    spilled.spilled.reverse()
+
+    def step_id(rows):
+        return (rows["seg"] * 10_000 + rows["k"]).cast(pl.Float64).to_numpy()
+
+    np.testing.assert_array_equal(spilled.scores(step_id, chunk=64), step_id(kept.rows))
 
 
 def test_intent_adds_the_direction_of_a_predicted_change(data, trained):
