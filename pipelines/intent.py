@@ -469,9 +469,10 @@ def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | Non
     """The windows `train_intent` models, and their training fingerprint read from the files.
 
     The fingerprint is taken over every window (`excluded` ones too) with the positions read
-    a row group at a time; the table returned holds only `TRAIN_COLUMNS` and the features of
-    the modelled windows (`contracts.modelled`, its `excluded` column dropped), so training
-    holds no positions (two thirds of the bytes) and no second copy. For stdin, files of
+    a row group at a time; the table returned holds only `TRAIN_COLUMNS` and the features,
+    so training holds no positions (two thirds of the bytes), and its `excluded` rows stay
+    (`train_intent` leaves them out as it splits the table, with no second copy of it:
+    `contracts.modelled` would make one). For stdin, files of
     different columns, or files whose train windows are not in id order: the whole table and
     None (`train_intent` then takes the fingerprint from the table)."""
     import pyarrow.parquet as pq
@@ -490,13 +491,7 @@ def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | Non
     if fitted_on is None:
         del windows
         return contracts.read_table(source, contracts.WINDOWS), None
-    windows = windows.drop("window_id")
-    if contracts.EXCLUDED_COLUMN in windows.columns:    # `contracts.modelled`, without a copy
-        keep = ~windows.get_column(contracts.EXCLUDED_COLUMN).fill_null(False)
-        box = [windows.drop(contracts.EXCLUDED_COLUMN)]
-        del windows
-        windows = _take(box, [keep])[0]
-    return windows, fitted_on
+    return windows.drop("window_id"), fitted_on
 
 
 def _train(windows, *, spill, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
@@ -531,29 +526,45 @@ def _train(windows, *, spill, frames, classifier, cv_folds, seed, per_driver, ma
     if fitted_on is None:
         fitted_on = fingerprint.train_fingerprint(windows, sorted(set(
             windows.filter(pl.col("split") == "train")["mode"].to_list())))
-    windows = contracts.modelled(windows)
     features = contracts.feature_columns(windows)
     if not features:
         raise InputError("windows carry no f_* feature columns; run `ers segment`",
                          file="<windows>")
-    dt = float(windows["dt"][0]) if windows.height else 0.1
-    split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
-    box = [windows]
-    del windows
-    train, test = _split(box)
+    # `contracts.modelled` (the excluded rows left out) as the table is split, not as a copy
+    modelled = ~windows.get_column(contracts.EXCLUDED_COLUMN).fill_null(False) \
+        if contracts.EXCLUDED_COLUMN in windows.columns else None
+    dt = float(windows["dt"][0] if modelled is None else windows["dt"].filter(modelled)[0]) \
+        if (windows.height if modelled is None else modelled.any()) else 0.1
+    split_of = windows.select("log_id", "agent_id", "split")
+    split_of = (split_of if modelled is None else split_of.filter(modelled)).unique(
+        ["log_id", "agent_id"])
+    # Of the train split only the sampled windows' features are modelled (every lane_change
+    # among them, `_subsample`): its other columns are copied, its features only when the
+    # per-driver models need them. Copies of the whole table and its halves would hold twice
+    # its memory (the allocator keeps freed pages for seconds).
+    split = windows.get_column("split")
+    in_train, in_test = ((split == name).fill_null(False) for name in ("train", "test"))
+    del split
+    if modelled is not None:
+        in_train, in_test = in_train & modelled, in_test & modelled
+    columns = [c for c in windows.columns if c != contracts.EXCLUDED_COLUMN]
+    train = windows.select(columns if per_driver else
+                           [c for c in columns if c not in features]).filter(in_train)
+    test = windows.select(columns).filter(in_test)
+    train_index = np.flatnonzero(in_train.to_numpy())
+    del in_train, in_test
     horizon = int(test["x"].list.len().max()) - 1 if "x" in test.columns and test.height \
         else None
     y_train = (train["mode"] == "lane_change").to_numpy().astype(int)
     if y_train.sum() == 0 or y_train.sum() == len(y_train):
         raise InputError("the train split needs windows of both modes (lane_keep and "
                          "lane_change)", file="<windows>", column="mode")
-    _check_features(train, features)
+    _check_features(windows, features, rows=train_index)
     probe = IntentModel(classifier="", params={}, features=features, pooled=None)
     groups = np.asarray(split_groups(train, "driver").to_list(), dtype=object)
     fit_rows = _subsample(y_train, max_train_samples, seed)
-    # Only the sampled windows are modelled (every lane_change among them): the rest of the
-    # train split's features are dropped now, unless the per-driver models need them.
-    train_fit = train[fit_rows]
+    train_fit = windows.select(columns)[train_index[fit_rows]]
+    del windows, train_index
     X_fit = probe._matrix(train_fit)
     n_train = train.height
     if not per_driver:
@@ -733,39 +744,17 @@ def _chunk(model: IntentModel, per_driver: bool) -> int | None:
     return None if per_driver and model.drivers else SCORE_CHUNK
 
 
-def _split(box: list[pl.DataFrame]) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """The train and test windows of the table in `box` (taken out of it: see `_take`)."""
-    split = box[0].get_column("split")
-    masks = [(split == name).fill_null(False) for name in ("train", "test")]
-    del split
-    train, test = _take(box, masks)
-    return train, test
-
-
-def _take(box: list[pl.DataFrame], masks: list[pl.Series]) -> list[pl.DataFrame]:
-    """The rows of the table in `box` under each mask, filtered a column at a time: each
-    column is dropped from the table once copied, so the table and its filtered copies are
-    never all held. The caller hands the table over in a one-item list (and keeps no other
-    reference), so that this frame holds the last one."""
-    windows = box.pop()
-    parts: list[list[pl.Series]] = [[] for _ in masks]
-    for name in windows.columns:
-        col = windows.get_column(name)
-        for part, mask in zip(parts, masks):
-            part.append(col.filter(mask))
-        del col
-        windows = windows.drop(name)
-    return [pl.DataFrame(part) for part in parts]
-
-
-def _check_features(df: pl.DataFrame, features: list[str], source: str = "<windows>") -> None:
-    """The error `IntentModel._matrix` of the whole table raises (its first non-finite value
-    in row-major order), found a column at a time so that no matrix of the table is built."""
+def _check_features(df: pl.DataFrame, features: list[str], source: str = "<windows>",
+                    rows: np.ndarray | None = None) -> None:
+    """The error `IntentModel._matrix` of the table (of its `rows`: the row numbers then count
+    those) raises at its first non-finite value in row-major order, found a column at a time
+    so that no matrix of the table is built."""
     first = None
     for j, name in enumerate(features):
         s = df.get_column(name)
-        bad = np.flatnonzero(~np.isfinite(
-            (s if s.dtype == pl.Float64 else s.cast(pl.Float64)).to_numpy()))
+        values = (s if s.dtype == pl.Float64 else s.cast(pl.Float64)).to_numpy()
+        bad = np.flatnonzero(~np.isfinite(values if rows is None else values[rows]))
+        del values
         if len(bad) and (first is None or bad[0] < first[0]):
             first = (int(bad[0]), j)
     if first is not None:

@@ -21,7 +21,6 @@ from pipelines.intent import (
     _detector_key,
     _Steps,
     _step_sample,
-    _split,
     _step_tables,
     _tune_boundary,
     detector_alarms,
@@ -135,9 +134,7 @@ def test_scores_in_chunks_and_from_spilled_steps_are_the_whole_table_scores(tmp_
         np.testing.assert_array_equal(scores_in_chunks(model.decision, w, chunk), whole)
     with pytest.raises(ValueError, match="multiple of 64"):
         scores_in_chunks(model.decision, w, 100)
-    train, test = _split([w.clone()])
-    assert train.equals(w.filter(pl.col("split") == "train"))
-    assert test.equals(w.filter(pl.col("split") == "test"))
+    test = w.filter(pl.col("split") == "test")
     split_of = w.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
     kept = _step_tables(df, OPTS, split_of, 2.0, None, 0)[1]
     spilled = _step_tables(df, OPTS, split_of, 2.0, None, 0, spill=tmp_path)[1]
