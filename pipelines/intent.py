@@ -406,7 +406,7 @@ def _jsonable(value: Any) -> Any:
 # training
 
 
-def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | None = None,
+def train_intent(windows: pl.DataFrame | str | Path, *, frames: pl.DataFrame | str | Path | None = None,
                  classifier: str = "auto", cv_folds: int = 5, seed: int = 0,
                  per_driver: bool = False, max_train_samples: int | None = None,
                  early_tolerance: float | None = None, detector_min_lead: float | None = None,
@@ -428,13 +428,18 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | N
     the `[segment]` config with the windows' `dt`). `frames` may be a frames file or folder,
     read one log at a time. `fitted_on`: the windows' training fingerprint when the caller
     took it (`read_windows`, whose windows carry no x, y); else it is taken from `windows`.
+    `windows` may also be a windows file or folder: read here with `read_windows` (and its
+    fingerprint), so that no caller holds the table and it is freed as it is split.
     """
+    import tempfile
+
     from threadpoolctl import threadpool_limits
 
     # One BLAS/OpenMP thread: scikit-learn's OpenMP models (gradient boosting) slow down by an
     # order of magnitude when their threads compete with other processes for a few cores.
-    with threadpool_limits(limits=1):
-        return _train(windows, frames=frames, classifier=classifier, cv_folds=cv_folds,
+    # The spill folder holds the per-log step tables until they are scored (`_step_tables`).
+    with threadpool_limits(limits=1), tempfile.TemporaryDirectory(prefix="ers-steps-") as spill:
+        return _train(windows, spill=Path(spill), frames=frames, classifier=classifier, cv_folds=cv_folds,
                       seed=seed, per_driver=per_driver, max_train_samples=max_train_samples,
                       early_tolerance=early_tolerance, detector_min_lead=detector_min_lead,
                       max_tuning_steps=max_tuning_steps, segment_settings=segment_settings,
@@ -451,14 +456,23 @@ def train_intent(windows: pl.DataFrame, *, frames: pl.DataFrame | str | Path | N
 TRAIN_COLUMNS = ("log_id", "agent_id", "driver_id", "t0", "mode", "split", "dt", "direction",
                  contracts.EXCLUDED_COLUMN)
 
+#: rows scored at a time (test windows, test steps): one float64 matrix of this many rows and
+#: the pipeline's scaled copy, not of the whole table (the 10 M-row figures,
+#: docs/benchmarks-segment.md). Every model scores a row alone, and the chunks start at
+#: multiples of 64 rows, so each row meets the same BLAS kernel as in one pass over the
+#: table (a linear model's X @ w differs in the last bit when rows are grouped otherwise):
+#: the scores are bit for bit those of the whole table.
+SCORE_CHUNK = 200_000
+
 
 def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | None]:
     """The windows `train_intent` models, and their training fingerprint read from the files.
 
     The fingerprint is taken over every window (`excluded` ones too) with the positions read
-    a row group at a time; the table returned holds only `TRAIN_COLUMNS` and the features of
-    the modelled windows (`contracts.modelled`, its `excluded` column dropped), so training
-    holds no positions (two thirds of the bytes) and no second copy. For stdin, files of
+    a row group at a time; the table returned holds only `TRAIN_COLUMNS` and the features,
+    so training holds no positions (two thirds of the bytes), and its `excluded` rows stay
+    (`train_intent` leaves them out as it splits the table, with no second copy of it:
+    `contracts.modelled` would make one). For stdin, files of
     different columns, or files whose train windows are not in id order: the whole table and
     None (`train_intent` then takes the fingerprint from the table)."""
     import pyarrow.parquet as pq
@@ -480,11 +494,10 @@ def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | Non
     if fitted_on is None:
         del windows
         return contracts.read_table(source, contracts.WINDOWS), None
-    windows = contracts.modelled(windows.drop("window_id"))
-    return windows.drop(contracts.EXCLUDED_COLUMN, strict=False), fitted_on
+    return windows.drop("window_id"), fitted_on
 
 
-def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
+def _train(windows, *, spill, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
            early_tolerance, detector_min_lead, max_tuning_steps, segment_settings, boundary,
            detector, detector_classifier, detector_motion_lead, detector_false_alarm_budget,
            detector_max_samples, detector_refractory, fitted_on=None):
@@ -509,46 +522,78 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                          f"{', '.join(CLASSIFIERS)}, auto")
     if cv_folds < 2:
         raise UsageError(f"cv_folds must be at least 2, got {cv_folds}")
+    if isinstance(windows, (str, Path)):
+        windows, read_on = read_windows(windows)
+        fitted_on = read_on if fitted_on is None else fitted_on
     # as `ers fit` records its sets' windows: over the table as given, excluded rows included
     if fitted_on is None:
         fitted_on = fingerprint.train_fingerprint(windows, sorted(set(
             windows.filter(pl.col("split") == "train")["mode"].to_list())))
-    windows = contracts.modelled(windows)
     features = contracts.feature_columns(windows)
     if not features:
         raise InputError("windows carry no f_* feature columns; run `ers segment`",
                          file="<windows>")
-    train = windows.filter(pl.col("split") == "train")
-    test = windows.filter(pl.col("split") == "test")
+    # `contracts.modelled` (the excluded rows left out) as the table is split, not as a copy
+    modelled = ~windows.get_column(contracts.EXCLUDED_COLUMN).fill_null(False) \
+        if contracts.EXCLUDED_COLUMN in windows.columns else None
+    dt = float(windows["dt"][0] if modelled is None else windows["dt"].filter(modelled)[0]) \
+        if (windows.height if modelled is None else modelled.any()) else 0.1
+    split_of = windows.select("log_id", "agent_id", "split")
+    split_of = (split_of if modelled is None else split_of.filter(modelled)).unique(
+        ["log_id", "agent_id"])
+    # Of the train split only the sampled windows' features are modelled (every lane_change
+    # among them, `_subsample`): its other columns are copied, its features only when the
+    # per-driver models need them. Copies of the whole table and its halves would hold twice
+    # its memory (the allocator keeps freed pages for seconds).
+    split = windows.get_column("split")
+    in_train, in_test = ((split == name).fill_null(False) for name in ("train", "test"))
+    del split
+    if modelled is not None:
+        in_train, in_test = in_train & modelled, in_test & modelled
+    columns = [c for c in windows.columns if c != contracts.EXCLUDED_COLUMN]
+    train = windows.select(columns if per_driver else
+                           [c for c in columns if c not in features]).filter(in_train)
+    test = windows.select(columns).filter(in_test)
+    train_index = np.flatnonzero(in_train.to_numpy())
+    del in_train, in_test
+    horizon = int(test["x"].list.len().max()) - 1 if "x" in test.columns and test.height \
+        else None
     y_train = (train["mode"] == "lane_change").to_numpy().astype(int)
     if y_train.sum() == 0 or y_train.sum() == len(y_train):
         raise InputError("the train split needs windows of both modes (lane_keep and "
                          "lane_change)", file="<windows>", column="mode")
+    _check_features(windows, features, rows=train_index)
     probe = IntentModel(classifier="", params={}, features=features, pooled=None)
-    X_train = probe._matrix(train)
     groups = np.asarray(split_groups(train, "driver").to_list(), dtype=object)
+    fit_rows = _subsample(y_train, max_train_samples, seed)
+    train_fit = windows.select(columns)[train_index[fit_rows]]
+    del windows, train_index
+    X_fit = probe._matrix(train_fit)
+    n_train = train.height
+    if not per_driver:
+        del train
 
-    # The per-step timeline first, before the classifiers fill the heap: its tables are the
-    # largest this stage builds, and only the two step tables are kept.
+    # The per-step timeline next, before the classifiers fill the heap: its tables are the
+    # largest this stage builds, and only the two step tables are kept (the test one spilled).
     timings: dict[str, float] = {}
     steps = None
     tick = time.perf_counter()
     if frames is not None and test.height:
         opts = dict(segment_settings or segment_options())
-        opts["dt"] = float(windows["dt"][0])
-        horizon = round(float(opts["horizon"]) / opts["dt"])  # steps (windows carry no x, y)
-        split_of = windows.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
-        steps = _step_tables(frames, opts, split_of, early_tolerance, max_tuning_steps, seed)
+        opts["dt"] = dt
+        if horizon is None:     # windows read without positions: the steps they were cut to
+            horizon = round(float(opts["horizon"]) / dt)
+        steps = _step_tables(frames, opts, split_of, early_tolerance, max_tuning_steps, seed,
+                             spill=spill, features=features)
+    del split_of
     timings["timeline"] = round(time.perf_counter() - tick, 3)
-
-    fit_rows = _subsample(y_train, max_train_samples, seed)
     families = _families(seed)
     names = list(CLASSIFIERS) if classifier == "auto" else [classifier]
     cv_results, best = [], None
     for name in names:
         tick = time.perf_counter()
         est, grid = families[name]
-        score, params, table = _grid_search(est, grid, X_train[fit_rows],
+        score, params, table = _grid_search(est, grid, X_fit,
                                             y_train[fit_rows], groups[fit_rows], cv_folds, seed)
         cv_results.extend({"classifier": name, **row} for row in table)
         timings[f"cv_{name}"] = round(time.perf_counter() - tick, 3)
@@ -557,7 +602,7 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         if best is None or score > best[0] + 1e-12:
             best = (score, name, params)
     cv_score, chosen, params = best
-    pooled = fit_model(families[chosen][0], params, X_train[fit_rows], y_train[fit_rows])
+    pooled = fit_model(families[chosen][0], params, X_fit, y_train[fit_rows])
 
     drivers = {}
     if per_driver:
@@ -569,11 +614,13 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
                 log.info("intent: driver %s has too few windows of one mode (%d/%d); uses the "
                          "pooled model", driver, counts[0], counts[1])
                 continue
-            drivers[driver] = fit_model(families[chosen][0], params, X_train[rows],
-                                        y_train[rows])
+            drivers[driver] = fit_model(families[chosen][0], params,
+                                        probe._matrix(train[rows]), y_train[rows])
+        del train
+    # every lane_change window is in `fit_rows` (`_subsample`): the direction model's rows
     model = IntentModel(classifier=chosen, params=params, features=features, pooled=pooled,
-                        drivers=drivers, dt=float(windows["dt"][0]),
-                        direction=_direction_model(train, X_train, seed), fitted_on=fitted_on)
+                        drivers=drivers, dt=dt,
+                        direction=_direction_model(train_fit, X_fit, seed), fitted_on=fitted_on)
 
     # the window boundary: the threshold with the best out-of-fold accuracy on the train
     # split at its own class prior (the subsampled lane_keep windows weigh for all of them)
@@ -585,7 +632,7 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     if mode not in ("auto", "window", "steps"):
         raise UsageError(f"[train] detector must be auto, window or steps; got {mode!r}")
     oof_w, oof_window_steps = _out_of_fold_windows(
-        families[chosen][0], params, X_train[fit_rows], y_train[fit_rows], groups[fit_rows],
+        families[chosen][0], params, X_fit, y_train[fit_rows], groups[fit_rows],
         cv_folds, seed, steps=steps[0] if steps is not None else None, features=features)
     threshold, window_tuning = _tune_boundary(
         oof_w, y_train[fit_rows], weight_keep=(y_train == 0).sum()
@@ -596,6 +643,13 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     timings["boundary_tuning"] = round(time.perf_counter() - tick, 3)
     log.info("intent: window boundary %.3f (train out-of-fold: %s)", model.decision_threshold,
              window_tuning)
+    # the window metrics now, so that the detector phase holds only what the test windows'
+    # detection verdict reads of them
+    predictors = [("pooled", False)] + ([("per_driver", True)] if per_driver else [])
+    window_rows = {label: _window_metrics(model, test, use_drivers)
+                   for label, use_drivers in predictors}
+    n_test = test.height
+    test = test.select("log_id", "agent_id", "t0", "mode")
 
     steps_test = None
     tick = time.perf_counter()
@@ -652,16 +706,17 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
     else:
         tuning = None
     rows = []
-    predictors = [("pooled", False)] + ([("per_driver", True)] if per_driver else [])
     for label, use_drivers in predictors:
-        row = {"predictor": label, "classifier": chosen, "n_train": train.height,
-               "n_test": test.height, "cv_balanced_accuracy": cv_score}
-        row.update(_window_metrics(model, test, use_drivers))
+        row = {"predictor": label, "classifier": chosen, "n_train": n_train,
+               "n_test": n_test, "cv_balanced_accuracy": cv_score}
+        row.update(window_rows[label])
         if steps_test is None:
             row.update(_Steps.empty())
         else:
-            score = (model.step_scores(steps_test.rows) if model.detector is not None
-                     else model.decision(steps_test.rows, per_driver=use_drivers))
+            score = steps_test.scores(
+                model.step_scores if model.detector is not None
+                else lambda part, d=use_drivers: model.decision(part, per_driver=d),
+                chunk=_chunk(model, use_drivers and model.detector is None))
             alarm = model.alarms(steps_test.rows, score)
             row.update(steps_test.evaluate(alarm))
             row.update(steps_test.window_detection(alarm, test, horizon))
@@ -684,6 +739,57 @@ def _train(windows, *, frames, classifier, cv_folds, seed, per_driver, max_train
         "seconds": round(time.perf_counter() - started, 3),
     }
     return model, metrics, summary
+
+
+def _chunk(model: IntentModel, per_driver: bool) -> int | None:
+    """`SCORE_CHUNK`, or one pass when per-driver models score: each scores its driver's
+    rows gathered from the whole table, as it did before chunks."""
+    return None if per_driver and model.drivers else SCORE_CHUNK
+
+
+def _check_features(df: pl.DataFrame, features: list[str], source: str = "<windows>",
+                    rows: np.ndarray | None = None) -> None:
+    """The error `IntentModel._matrix` of the table (of its `rows`: the row numbers then count
+    those) raises at its first non-finite value in row-major order, found a column at a time
+    so that no matrix of the table is built."""
+    first = None
+    for j, name in enumerate(features):
+        s = df.get_column(name)
+        values = (s if s.dtype == pl.Float64 else s.cast(pl.Float64)).to_numpy()
+        bad = np.flatnonzero(~np.isfinite(values if rows is None else values[rows]))
+        del values
+        if len(bad) and (first is None or bad[0] < first[0]):
+            first = (int(bad[0]), j)
+    if first is not None:
+        raise InputError("feature value is null, NaN or infinite", file=source,
+                         row=first[0], column=features[first[1]])
+
+
+def scores_in_chunks(fn, df: pl.DataFrame, chunk: int | None = SCORE_CHUNK) -> np.ndarray:
+    """`fn(rows)` (a score per row) over `df` a slice of `chunk` rows at a time (None: one
+    pass): the scores of `fn(df)` (`SCORE_CHUNK`) with one chunk's matrices held."""
+    return _chunked_scores(fn, [df], chunk)
+
+
+def _chunked_scores(fn, tables, chunk: int | None) -> np.ndarray:
+    """`scores_in_chunks` over the rows of `tables` (an iterable, one table at a time) taken
+    as one table: chunks of `chunk` rows from its first row, across the tables' bounds."""
+    if chunk is not None and chunk % 64:
+        raise ValueError(f"score chunks must be a multiple of 64 rows, got {chunk}")
+    out, held, n_held = [], [], 0
+    for df in tables:
+        held.append(df)
+        n_held += df.height
+        while chunk is not None and n_held >= chunk:
+            block = pl.concat(held, how="vertical_relaxed") if len(held) > 1 else held[0]
+            out.append(np.asarray(fn(block.slice(0, chunk)), dtype=float))
+            rest = block.slice(chunk)
+            held, n_held = [rest], rest.height
+            del block
+    if held and (n_held or not out):     # the last rows (or an empty table's one call)
+        rest = pl.concat(held, how="vertical_relaxed") if len(held) > 1 else held[0]
+        out.append(np.asarray(fn(rest), dtype=float))
+    return np.concatenate(out) if len(out) > 1 else out[0] if out else np.zeros(0)
 
 
 def _direction_model(train: pl.DataFrame, X: np.ndarray, seed: int) -> Any:
@@ -871,15 +977,17 @@ def _window_metrics(model: IntentModel, test: pl.DataFrame, per_driver: bool) ->
     if test.height == 0:
         return {**{k: None for k in keys}, "tn": None, "fp": None, "fn": None, "tp": None}
     y = (test["mode"] == "lane_change").to_numpy().astype(int)
-    pred = (model.predict(test, per_driver=per_driver) == "lane_change").astype(int)
+    # one decision pass, a chunk of rows at a time (`predict` is this score above the boundary)
+    score = scores_in_chunks(lambda part: model.decision(part, per_driver=per_driver), test,
+                             _chunk(model, per_driver))
+    pred = (score > model.decision_threshold).astype(int)
     tn, fp, fn, tp = confusion_matrix(y, pred, labels=[0, 1]).ravel().tolist()
     both = 0 < y.sum() < len(y)
     return {
         "accuracy": float(accuracy_score(y, pred)),
         "balanced_accuracy": float(balanced_accuracy_score(y, pred)) if both else None,
         "f1": float(f1_score(y, pred, zero_division=0.0)),
-        "roc_auc": float(roc_auc_score(y, model.decision(test, per_driver=per_driver)))
-        if both else None,
+        "roc_auc": float(roc_auc_score(y, score)) if both else None,
         "tn": tn, "fp": fp, "fn": fn, "tp": tp,
         "recall_lane_keep": tn / (tn + fp) if tn + fp else None,
         "recall_lane_change": tp / (tp + fn) if tp + fn else None,
@@ -969,49 +1077,86 @@ def _sampled_segments(sizes: pl.DataFrame, max_steps: int, seed: int) -> np.ndar
 
 
 def _step_tables(frames, opts: dict, split_of: pl.DataFrame, early_tolerance: float,
-                 max_steps: int | None, seed: int) -> tuple["_Steps", "_Steps"]:
+                 max_steps: int | None, seed: int, *, spill: Path | None = None,
+                 features: list[str] | None = None) -> tuple["_Steps", "_Steps"]:
     """The train and test `_Steps`, their timeline built one log at a time (`frames`: a table
-    or frames files): each log's rows of train agents go to a spill file (Arrow IPC, a
-    temporary folder) and only the `max_steps` rows of the segments `_Steps` would draw are
-    read back; the rows of test agents stay. The same tables as from the whole timeline."""
-    import shutil
+    or frames files): each log's rows of train agents go to a spill file (Arrow IPC, in
+    `spill`, else a temporary folder) and only the `max_steps` rows of the segments `_Steps`
+    would draw are read back. With `spill`, of the test agents' rows only the `_Steps.COLUMNS`
+    stay and their `features` (default: every feature column) wait in per-log spill files
+    until `_Steps.scores` reads them back; without, the test rows stay whole. The same tables
+    as from the whole timeline."""
     import tempfile
 
+    if spill is None:
+        with tempfile.TemporaryDirectory(prefix="ers-steps-") as tmp:
+            return _spilled_step_tables(frames, opts, split_of, early_tolerance, max_steps,
+                                        seed, Path(tmp), features, spill_test=False)
+    return _spilled_step_tables(frames, opts, split_of, early_tolerance, max_steps, seed,
+                                spill, features, spill_test=True)
+
+
+def _spilled_step_tables(frames, opts, split_of, early_tolerance, max_steps, seed, spill,
+                         features, spill_test: bool):
     from pipelines.segment import Timeline, timelines_by_log
 
     egos = {sp: split_of.filter(pl.col("split") == sp).select("log_id", "agent_id")
             for sp in ("train", "test")}
-    spill = Path(tempfile.mkdtemp(prefix="ers-steps-"))
-    try:
-        test_rows, episodes, files, sizes, empty, dt = [], [], [], [], None, None
-        for i, tl in enumerate(timelines_by_log(frames, **opts, keep=list(_Steps.COLUMNS),
-                                                egos=split_of.select("log_id", "agent_id"))):
-            dt, empty = tl.dt, tl.rows.clear() if empty is None else empty
-            episodes.append(tl.episodes)
-            train = tl.rows.join(egos["train"], on=["log_id", "agent_id"], how="semi")
-            if train.height:
-                files.append(spill / f"{i:06d}.arrow")
-                train.write_ipc(files[-1], compression="lz4")
-                sizes.append(train.group_by("seg").len())
-            test_rows.append(tl.rows.join(egos["test"], on=["log_id", "agent_id"],
-                                          how="semi"))
-            del tl, train
-        eps = pl.concat(episodes, how="vertical_relaxed")
-        sizes = pl.concat(sizes).sort("seg") if sizes else None
-        chosen = None
-        if max_steps is not None and sizes is not None and sizes["len"].sum() > max_steps:
-            chosen = _sampled_segments(sizes, max_steps, seed).tolist()
-        train = pl.concat([pl.read_ipc(f) if chosen is None else
-                           pl.read_ipc(f).filter(pl.col("seg").is_in(chosen))
-                           for f in files] or [empty], how="vertical_relaxed")
-    finally:
-        shutil.rmtree(spill, ignore_errors=True)
+    test_rows, test_files, episodes, files, sizes, empty, dt = [], [], [], [], [], None, None
+    for i, tl in enumerate(timelines_by_log(frames, **opts, keep=list(_Steps.COLUMNS),
+                                            egos=split_of.select("log_id", "agent_id"))):
+        dt, empty = tl.dt, tl.rows.clear() if empty is None else empty
+        episodes.append(tl.episodes)
+        train = tl.rows.join(egos["train"], on=["log_id", "agent_id"], how="semi")
+        if train.height:
+            files.append(spill / f"train-{i:06d}.arrow")
+            train.write_ipc(files[-1], compression="lz4")
+            sizes.append(train.group_by("seg").len())
+        del train
+        test = tl.rows.join(egos["test"], on=["log_id", "agent_id"], how="semi")
+        del tl
+        if spill_test and test.height:
+            test_files.append(spill / f"test-{i:06d}.arrow")
+            test.select(*_Steps.SCORE_KEYS, *(features or contracts.feature_columns(test))) \
+                .write_ipc(test_files[-1], compression="lz4")
+        test_rows.append(test.select(*_Steps.COLUMNS) if spill_test else test)
+        del test
+    eps = pl.concat(episodes, how="vertical_relaxed")
+    sizes = pl.concat(sizes).sort("seg") if sizes else None
+    chosen = None
+    if max_steps is not None and sizes is not None and sizes["len"].sum() > max_steps:
+        chosen = _sampled_segments(sizes, max_steps, seed).tolist()
+    train = pl.concat([pl.read_ipc(f) if chosen is None else
+                       pl.read_ipc(f).filter(pl.col("seg").is_in(chosen))
+                       for f in files] or [empty], how="vertical_relaxed")
+    for f in files:
+        f.unlink()
     steps_train = _Steps(Timeline(train, eps, dt), split_of, "train", early_tolerance,
                          max_steps=max_steps, seed=seed)
     del train
     test = Timeline(pl.concat(test_rows, how="vertical_relaxed"), eps, dt)
     del test_rows
-    return steps_train, _Steps(test, split_of, "test", early_tolerance)
+    del eps
+    steps_test = _Steps(test, split_of, "test", early_tolerance, of_split=True)
+    del test
+    steps_test.spilled = test_files if spill_test else None
+    return steps_train, steps_test
+
+
+def _sorted_steps(rows: pl.DataFrame) -> bool:
+    """Whether `rows` are in (`seg`, `k`) order, each step once."""
+    seg, k = rows["seg"].to_numpy(), rows["k"].to_numpy()
+    return bool(np.all((seg[1:] > seg[:-1]) | ((seg[1:] == seg[:-1]) & (k[1:] > k[:-1]))))
+
+
+def _strings(col: pl.Series) -> np.ndarray:
+    """`col.to_numpy()` of a string column with few distinct values (the step states): the
+    same object array, whose items share one Python string per value."""
+    if col.null_count():
+        return col.to_numpy()
+    values = col.unique().sort()
+    codes = col.replace_strict(values, pl.Series(range(len(values)), dtype=pl.UInt32))
+    return np.asarray(values.to_list(), dtype=object)[codes.to_numpy()]
 
 
 class _Steps:
@@ -1019,13 +1164,22 @@ class _Steps:
 
     #: the timeline columns it uses, beside the features
     COLUMNS = ("log_id", "agent_id", "driver_id", "seg", "k", "t", "state", "lane")
+    #: what a spilled feature row carries beside the features: its step and (for the
+    #: per-driver models) its driver
+    SCORE_KEYS = ("seg", "k", "driver_id")
+    #: files holding these steps' features when `rows` does not (`_step_tables`)
+    spilled: list[Path] | None = None
 
     def __init__(self, tl, split_of: pl.DataFrame, split: str, early_tolerance: float,
-                 max_steps: int | None = None, seed: int = 0):
-        egos = split_of.filter(pl.col("split") == split).select("log_id", "agent_id")
+                 max_steps: int | None = None, seed: int = 0, of_split: bool = False):
         keep = [*self.COLUMNS, *contracts.feature_columns(tl.rows)]
-        self.rows = tl.rows.select(keep).join(egos, on=["log_id", "agent_id"], how="semi") \
-            .sort("seg", "k")
+        rows = tl.rows.select(keep)
+        if not of_split:    # `of_split`: the rows are those of the split's agents already
+            egos = split_of.filter(pl.col("split") == split).select("log_id", "agent_id")
+            rows = rows.join(egos, on=["log_id", "agent_id"], how="semi")
+        # sorted once (the logs' timelines come sorted: no copy then); (seg, k) is unique
+        self.rows = rows if _sorted_steps(rows) else rows.sort("seg", "k")
+        del rows
         if max_steps is not None and self.rows.height > max_steps:
             # whole segments, drawn by seed, so runs and lane changes stay intact
             chosen = _sampled_segments(self.rows.group_by("seg").len().sort("seg"),
@@ -1037,7 +1191,7 @@ class _Steps:
         self.seg = rows["seg"].to_numpy()
         self.t = rows["t"].to_numpy()
         k = rows["k"].to_numpy()
-        self.state = rows["state"].to_numpy()
+        self.state = _strings(rows["state"])
         self.lane = rows["lane"].fill_null(-1).to_numpy()
         self.same_prev = np.concatenate([[False], self.seg[1:] == self.seg[:-1]])
         self.k = k
@@ -1074,6 +1228,34 @@ class _Steps:
                                            for a in (self.lo, self.hi, self.cross))
         self.keep = self.state == "lane_keep"
         self.n_keep = int(self.keep.sum())
+
+    def scores(self, fn, chunk: int | None = SCORE_CHUNK) -> np.ndarray:
+        """`fn(rows)` (a score per row of a table with the features and `SCORE_KEYS`) for every
+        step, in `rows` order: over `rows` a chunk at a time, or over the spilled feature rows
+        read back a file at a time (in `rows` order: the logs' steps by `seg`), scored in
+        chunks across the files' bounds as one table would be; None: one pass."""
+        if self.spilled is None:
+            return scores_in_chunks(fn, self.rows, chunk)
+        keys = []
+
+        def parts():
+            for f in self.spilled:
+                part = pl.read_ipc(f)
+                keys.append(part.select("seg", "k"))
+                yield part
+                del part
+
+        score = _chunked_scores(fn, parts(), chunk)
+        if not keys:
+            return np.zeros(self.n)
+        got = pl.concat(keys)
+        if np.array_equal(got["seg"].to_numpy(), self.seg) \
+                and np.array_equal(got["k"].to_numpy(), self.k):
+            return score        # the files hold the steps in `rows` order (they do)
+        got = self.rows.select("seg", "k").join(
+            got.with_columns(_score=pl.Series(score, dtype=pl.Float64)), on=["seg", "k"],
+            how="left", maintain_order="left")
+        return got["_score"].to_numpy()
 
     @staticmethod
     def empty() -> dict:
@@ -1113,14 +1295,7 @@ class _Steps:
         before a change, the false-alarm rule applied to every alarm step, not only onsets)."""
         if not windows.height or not self.n:
             return dict.fromkeys(DETECTION_KEYS)
-        key = self.rows.select("log_id", "agent_id", "k").with_row_index("_r")
-        starts = windows.select(
-            "log_id", "agent_id", k=(pl.col("t0") / self.dt).round().cast(pl.Int64),
-            _lc=pl.col("mode") == "lane_change").join(
-            key, on=["log_id", "agent_id", "k"], how="left", maintain_order="left")
-        starts = starts.filter(pl.col("_r").is_not_null())
-        r0 = starts["_r"].to_numpy().astype(np.int64)
-        is_lc = starts["_lc"].to_numpy()
+        r0, is_lc = self._window_starts(windows)
         idx = np.arange(self.n)
         seg_end = np.minimum.accumulate(np.where(np.r_[self.seg[1:] != self.seg[:-1], True],
                                                  idx, self.n)[::-1])[::-1]
@@ -1144,6 +1319,41 @@ class _Steps:
                 "detection_balanced_accuracy": 0.5 * (rec_lc + rec_lk)
                 if rec_lc is not None and rec_lk is not None else None,
                 "detection_recall_lane_keep": rec_lk, "detection_recall_lane_change": rec_lc}
+
+    def _window_starts(self, windows: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+        """The row of each window's start step (its log, agent and the step of its t0) and
+        whether it is a lane_change window, in window order, for the windows that start at a
+        step here. Each agent's steps are one run of rows in `k` order (the timeline's), so a
+        window is found by a search within its agent's run; the join on (log, agent, step)
+        otherwise (it held ~350 MB more at 10 M rows, docs/benchmarks-segment.md)."""
+        starts = windows.select(
+            "log_id", "agent_id", k=(pl.col("t0") / self.dt).round().cast(pl.Int64),
+            _lc=pl.col("mode") == "lane_change")
+        ids = self.rows.select("log_id", "agent_id")
+        first = ids.select(pl.col("log_id").ne_missing(pl.col("log_id").shift())
+                           | pl.col("agent_id").ne_missing(pl.col("agent_id").shift())
+                           ).to_series().to_numpy().copy()
+        first[0] = True
+        run = np.cumsum(first) - 1
+        agents = ids.filter(pl.Series(first)).with_columns(_b=pl.int_range(pl.len()))
+        k = self.k.astype(np.int64)
+        k_lo, span = int(k.min()), int(k.max() - k.min()) + 1
+        key = run * span + (k - k_lo)
+        if agents.select("log_id", "agent_id").is_duplicated().any() \
+                or not np.all(key[1:] > key[:-1]):
+            rows = self.rows.select("log_id", "agent_id", "k").with_row_index("_r")
+            got = starts.join(rows, on=["log_id", "agent_id", "k"], how="left",
+                              maintain_order="left").filter(pl.col("_r").is_not_null())
+            return got["_r"].to_numpy().astype(np.int64), got["_lc"].to_numpy()
+        got = starts.join(agents, on=["log_id", "agent_id"], how="left",
+                          maintain_order="left")
+        b = got["_b"].fill_null(-1).to_numpy()
+        wk = got["k"].fill_null(k_lo - 1).to_numpy().astype(np.int64)
+        ok = (b >= 0) & (wk >= k_lo) & (wk < k_lo + span)
+        want = np.where(ok, b * span + (wk - k_lo), -1)
+        pos = np.minimum(np.searchsorted(key, want), len(key) - 1)
+        ok &= key[pos] == want
+        return pos[ok].astype(np.int64), got["_lc"].to_numpy()[ok]
 
     def evaluate(self, alarm: np.ndarray) -> dict:
         run_start = alarm & ~(self.same_prev & np.roll(alarm, 1))

@@ -21,9 +21,11 @@ from pipelines.intent import (
     _detector_key,
     _Steps,
     _step_sample,
+    _step_tables,
     _tune_boundary,
     detector_alarms,
     load_model,
+    scores_in_chunks,
     train_intent,
 )
 from pipelines.segment import segment, segment_options, timeline
@@ -119,6 +121,46 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
     assert (loaded.detector is None) == (model.detector is None)
     assert set(model.predict(w)) <= {"lane_keep", "lane_change"}
     np.testing.assert_array_equal(loaded.predict_intent(w), model.predict_intent(w))
+
+
+def test_scores_in_chunks_and_from_spilled_steps_are_the_whole_table_scores(tmp_path, data,
+                                                                          trained):
+    """Scoring a chunk of rows at a time, and the test steps from their spill files (joined
+    back by step), gives exactly the scores of one pass over the whole table."""
+    df, w = data
+    model = trained[0]
+    whole = model.decision(w)
+    for chunk in (64, 128, None):
+        np.testing.assert_array_equal(scores_in_chunks(model.decision, w, chunk), whole)
+    with pytest.raises(ValueError, match="multiple of 64"):
+        scores_in_chunks(model.decision, w, 100)
+    test = w.filter(pl.col("split") == "test")
+    split_of = w.select("log_id", "agent_id", "split").unique(["log_id", "agent_id"])
+    kept = _step_tables(df, OPTS, split_of, 2.0, None, 0)[1]
+    spilled = _step_tables(df, OPTS, split_of, 2.0, None, 0, spill=tmp_path)[1]
+    assert kept.spilled is None and len(spilled.spilled) > 1     # one file per test log
+    assert spilled.rows.equals(kept.rows.select(_Steps.COLUMNS))
+    for fn in (model.step_scores, lambda rows: model.decision(rows, per_driver=False)):
+        want = fn(kept.rows)
+        assert len(want) > 2 * 64
+        np.testing.assert_array_equal(kept.scores(fn, chunk=64), want)
+        np.testing.assert_array_equal(spilled.scores(fn, chunk=64), want)
+    # each test window's start step, as the join on (log, agent, step) finds it
+    rows = kept.rows.select("log_id", "agent_id", "k").with_row_index("_r")
+    starts = test.select("log_id", "agent_id", k=(pl.col("t0") / kept.dt).round()
+                         .cast(pl.Int64), _lc=pl.col("mode") == "lane_change") \
+        .join(rows, on=["log_id", "agent_id", "k"], how="left", maintain_order="left") \
+        .filter(pl.col("_r").is_not_null())
+    r0, is_lc = kept._window_starts(test)
+    assert len(r0) > 0 and r0.tolist() == starts["_r"].to_list()
+    assert is_lc.tolist() == starts["_lc"].to_list()
+    # files read in another order: the scores still go to their steps
+    spilled.spilled.reverse()
+
+    def step_id(rows):
+        return (rows["seg"] * 10_000 + rows["k"]).cast(pl.Float64).to_numpy()
+
+    np.testing.assert_array_equal(spilled.scores(step_id, chunk=64), step_id(kept.rows))
 
 
 def test_intent_adds_the_direction_of_a_predicted_change(data, trained):
