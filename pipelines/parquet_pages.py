@@ -49,6 +49,8 @@ def _walk(buf: memoryview, meta) -> int:
     try:
         for rg in range(meta.num_row_groups):
             group = meta.row_group(rg)
+            if group.num_rows == 0:  # a table of no rows: its chunks point at no pages
+                continue
             for c in range(group.num_columns):
                 col = group.column(c)
                 start = col.data_page_offset

@@ -98,3 +98,13 @@ def test_a_truncated_file_is_refused():
     written = _written()
     with pytest.raises((ValueError, pa.ArrowException)):
         parquet_pages.verify(written[: len(written) // 2])
+
+
+def test_a_table_of_no_rows_reads_back_through_the_contract(tmp_path):
+    """pyarrow writes one row group of 0 rows whose chunks point at no page: nothing to check,
+    and no page header to read there (it was refused as damaged)."""
+    windows = pl.DataFrame(schema=contracts.WINDOWS.columns)
+    path = contracts.write_table(windows, tmp_path / "windows.parquet", contracts.WINDOWS)
+    assert parquet_pages.verify(path) == 0
+    back = contracts.read_table(path, contracts.WINDOWS)
+    assert back.height == 0 and back.columns == windows.columns
