@@ -406,7 +406,8 @@ def _jsonable(value: Any) -> Any:
 # training
 
 
-def train_intent(windows: pl.DataFrame | str | Path, *, frames: pl.DataFrame | str | Path | None = None,
+def train_intent(windows: pl.DataFrame | str | Path, *,
+                 frames: pl.DataFrame | str | Path | None = None,
                  classifier: str = "auto", cv_folds: int = 5, seed: int = 0,
                  per_driver: bool = False, max_train_samples: int | None = None,
                  early_tolerance: float | None = None, detector_min_lead: float | None = None,
@@ -439,8 +440,8 @@ def train_intent(windows: pl.DataFrame | str | Path, *, frames: pl.DataFrame | s
     # order of magnitude when their threads compete with other processes for a few cores.
     # The spill folder holds the per-log step tables until they are scored (`_step_tables`).
     with threadpool_limits(limits=1), tempfile.TemporaryDirectory(prefix="ers-steps-") as spill:
-        return _train(windows, spill=Path(spill), frames=frames, classifier=classifier, cv_folds=cv_folds,
-                      seed=seed, per_driver=per_driver, max_train_samples=max_train_samples,
+        return _train(windows, spill=Path(spill), frames=frames, classifier=classifier,
+                      cv_folds=cv_folds, seed=seed, per_driver=per_driver, max_train_samples=max_train_samples,
                       early_tolerance=early_tolerance, detector_min_lead=detector_min_lead,
                       max_tuning_steps=max_tuning_steps, segment_settings=segment_settings,
                       boundary=boundary, detector=detector,

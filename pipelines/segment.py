@@ -379,8 +379,8 @@ def segment(frames: pl.DataFrame | str | Path, *, horizon: float, dt: float, str
     of them. Unset settings (`settle_offset`, `settle_lateral_speed`, `blinker_lookback`,
     `ttc_cap`, `headway_cap`, `lane_width`, `frame`, `aborted`, `lane_change_tail`,
     `smooth`) come from `configs/default.toml`. Rows come sorted by `window_id`, so the table
-    does not depend on how the logs were split into tasks or files. `segment_to_file` writes the same table
-    without holding it.
+    does not depend on how the logs were split into tasks or files. `segment_to_file` writes
+    the same table without holding it.
     """
     ex, rule, cut, parts = _plan(frames, horizon=horizon, dt=dt, stride=stride,
                                  test_fraction=test_fraction, split_by=split_by,
