@@ -441,7 +441,8 @@ def train_intent(windows: pl.DataFrame | str | Path, *,
     # The spill folder holds the per-log step tables until they are scored (`_step_tables`).
     with threadpool_limits(limits=1), tempfile.TemporaryDirectory(prefix="ers-steps-") as spill:
         return _train(windows, spill=Path(spill), frames=frames, classifier=classifier,
-                      cv_folds=cv_folds, seed=seed, per_driver=per_driver, max_train_samples=max_train_samples,
+                      cv_folds=cv_folds, seed=seed, per_driver=per_driver,
+                      max_train_samples=max_train_samples,
                       early_tolerance=early_tolerance, detector_min_lead=detector_min_lead,
                       max_tuning_steps=max_tuning_steps, segment_settings=segment_settings,
                       boundary=boundary, detector=detector,
