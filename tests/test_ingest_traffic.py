@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import polars as pl
 import pytest
@@ -58,8 +59,15 @@ def _ingest(ers, src, out, *args, expect=0):
 def test_ngsim_and_highd_presets_give_every_vehicle_its_own_driver(tmp_path, ers):
     write_csv(tmp_path / "ngsim" / "us101.csv", ngsim_rows(), NGSIM_HEADER)
     write_csv(tmp_path / "highd" / "01_tracks.csv", highd_rows(), HIGHD_HEADER)
+    # a highD folder also holds each recording's metadata tables: not logs, left out
+    (tmp_path / "highd" / "01_tracksMeta.csv").write_text("id,width,height,class\n1,4.5,1.8,Car\n")
+    (tmp_path / "highd" / "01_recordingMeta.csv").write_text("id,frameRate\n1,25\n")
     _ingest(ers, tmp_path / "ngsim", tmp_path / "f1", "--mapping", "ngsim")
-    _ingest(ers, tmp_path / "highd", tmp_path / "f2", "--mapping", "highd")
+    summary = _ingest(ers, tmp_path / "highd", tmp_path / "f2", "--mapping", "highd")
+    assert [log["log_id"] for log in summary["logs"]] == ["01_tracks"]
+    assert sorted((Path(i["source"]).name, i["reason"]) for i in summary["ignored"]) == [
+        ("01_recordingMeta.csv", "highD recording metadata, not a log"),
+        ("01_tracksMeta.csv", "highD per-vehicle metadata, not a log")]
     for out, log in ((tmp_path / "f1", "us101"), (tmp_path / "f2", "01_tracks")):
         df = read_frames(out)
         pairs = df.select("agent_id", "driver_id").unique().sort("agent_id")

@@ -161,11 +161,23 @@ def _format_of(path: Path, fmt: str) -> str | None:
         raise InputError(f"cannot read ({exc.strerror})", file=path) from None
 
 
-def _scan_folder(folder: Path, fmt: str) -> list[Path]:
+#: files a folder of a public dataset holds beside its logs: (name suffix, what it is)
+COMPANIONS = (("_tracksMeta.csv", "highD per-vehicle metadata"),
+              ("_recordingMeta.csv", "highD recording metadata"))
+
+
+def _scan_folder(folder: Path, fmt: str, companions: list[dict] | None = None) -> list[Path]:
+    """The log files under `folder`; dataset metadata tables (`COMPANIONS`) go to
+    `companions` as ignored entries instead of being read as logs."""
     found = []
     for p in folder.rglob("*"):
         rel = p.relative_to(folder).parts
         if any(part.startswith(".") for part in rel) or not p.is_file():
+            continue
+        what = next((w for suffix, w in COMPANIONS if p.name.endswith(suffix)), None)
+        if what is not None:
+            if companions is not None:
+                companions.append({"source": str(p), "reason": f"{what}, not a log"})
             continue
         kind = next((k for s, k in SUFFIXES.items() if p.name.lower().endswith(s)), None)
         if kind is not None and fmt in ("auto", kind):
@@ -187,6 +199,7 @@ def resolve_inputs(inputs: list[str], fmt: str = "auto", prefer: str = "csv"
     if not inputs:
         raise UsageError("no input given")
     found: list[tuple[Path, str]] = []  # (file, the input it came from)
+    companions: list[dict] = []
     sources: list[Source] = []
     for item in inputs:
         item = str(item)
@@ -197,7 +210,7 @@ def resolve_inputs(inputs: list[str], fmt: str = "auto", prefer: str = "csv"
             continue
         p = Path(item)
         if p.is_dir():
-            got = _scan_folder(p, fmt)
+            got = _scan_folder(p, fmt, companions)
             if not got:
                 raise InputError("folder holds no .csv, .csv.gz or .mcap files", file=p)
             found.extend((f, str(p.resolve())) for f in got)
@@ -208,7 +221,7 @@ def resolve_inputs(inputs: list[str], fmt: str = "auto", prefer: str = "csv"
             files = [m for m in matches if m.is_file()]
             for m in matches:
                 if m.is_dir():
-                    files.extend(_scan_folder(m, fmt))
+                    files.extend(_scan_folder(m, fmt, companions))
             if not files:
                 raise InputError("no such file or folder, and no glob match", file=item)
             found.extend((f, "glob:" + item) for f in files)
@@ -228,16 +241,22 @@ def resolve_inputs(inputs: list[str], fmt: str = "auto", prefer: str = "csv"
                            for s in group if s.fmt != prefer)
             group = keep
         sources.extend(group)
-    return sources, ignored
+    return sources, ignored + companions
 
 
 def describe_ignored(ignored: list[dict], prefer: str) -> str | None:
-    """One log line for the logs found in both formats (each is listed in the summary)."""
-    if not ignored:
-        return None
-    other = "mcap" if prefer == "csv" else "csv"
-    return (f"{len(ignored)} log(s) are here as both CSV and MCAP: reading the "
-            f"{prefer.upper()} copies ([ingest] prefer; --prefer {other} reads the others)")
+    """One log line for what a folder held beside its logs: logs found in both formats, and
+    dataset metadata tables (each file is listed in the summary)."""
+    twins = [i for i in ignored if i["reason"].startswith("same log as")]
+    said = []
+    if twins:
+        other = "mcap" if prefer == "csv" else "csv"
+        said.append(f"{len(twins)} log(s) are here as both CSV and MCAP: reading the "
+                    f"{prefer.upper()} copies ([ingest] prefer; --prefer {other} reads the "
+                    f"others)")
+    if len(ignored) > len(twins):
+        said.append(f"{len(ignored) - len(twins)} dataset metadata table(s) left out, not logs")
+    return "; ".join(said) or None
 
 
 def _stdin_source(fmt: str) -> Source:
