@@ -44,14 +44,14 @@ def command(ctx, run_dir, output, compare, accept_mismatch, force, config_path, 
     """
     if output == "-":
         raise click.BadParameter("the report is a folder; give a path", param_hint="-o")
-    settings(ctx, "report", seed=seed, jobs=jobs)
+    conf = settings(ctx, "report", seed=seed, jobs=jobs)
     with console(quiet, as_json) as con:
         from pipelines import contracts
         from pipelines.evaluate import beats_baseline
         from pipelines.report import build_report
 
         index = build_report(run_dir, output, force=force, compare=compare,
-                             accept_mismatch=accept_mismatch)
+                             accept_mismatch=accept_mismatch, settings=conf["_config"])
         figures = sorted(p.name for p in (Path(output) / "figures").glob("*.png"))
         metrics = contracts.read_table(Path(run_dir) / "metrics" / "metrics.parquet",
                                        contracts.METRICS)

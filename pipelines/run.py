@@ -46,7 +46,7 @@ READS = {"ingest": (), "segment": ("frames",), "train": ("windows", "frames"),
 #: the seed.
 SECTIONS = {"ingest": ("ingest",), "segment": ("segment",), "train": ("train", "segment"),
             "fit": ("fit",), "evaluate": ("evaluate",), "paper": ("fit", "evaluate"),
-            "report": ()}
+            "report": ("report", "run")}
 SEEDED = ("segment", "train", "fit", "evaluate", "paper")
 
 
@@ -306,5 +306,6 @@ class _Run:
 
         compare = self.out / "paper" / "metrics.parquet"
         index = build_report(self.out, self.out / "report", force=self.force,
-                             compare=compare if self.conf["run"]["paper_table"] else None)
+                             compare=compare if self.conf["run"]["paper_table"] else None,
+                             settings=self.conf)
         self.summary["stages"]["report"] = {"index": str(index)}

@@ -147,6 +147,24 @@ def test_report_without_optional_inputs_skips_those_sections(ers, run_dir, tmp_p
     assert (out / "figures" / "tubes_lane_keep.png").is_file()  # tubes alone, no trajectories
 
 
+def test_report_takes_its_section_of_the_config_and_the_metrics_tolerance(ers, run_dir,
+                                                                          tmp_path):
+    """`[report]` of `--config` shapes the figures (it was once read from the bundled defaults
+    only), and the exits drawn use the tolerance the metrics were scored with."""
+    from matplotlib.image import imread
+
+    from pipelines.report._inputs import load_run
+
+    config = tmp_path / "report.toml"
+    config.write_text("[report]\ntube_alphas = [1.0]\n")
+    ers("report", run_dir, "-o", tmp_path / "one", "--config", config, "-q")
+    ers("report", run_dir, "-o", tmp_path / "four", "-q")
+    one, four = (imread(tmp_path / d / "figures" / "tubes_lane_keep.png").shape[1]
+                 for d in ("one", "four"))
+    assert one < four / 2  # one panel per alpha drawn: 1 against the default 4
+    assert load_run(run_dir).tolerance == 1e-6
+
+
 def test_report_refuses_to_replace_a_folder_that_is_not_a_report(ers, run_dir, tmp_path):
     precious = tmp_path / "data"
     precious.mkdir()

@@ -40,20 +40,26 @@ class _Section:
 
 
 def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = False,
-                 compare: str | Path | None = None, accept_mismatch: bool = False) -> Path:
+                 compare: str | Path | None = None, accept_mismatch: bool = False,
+                 settings: dict | None = None) -> Path:
     """Write the report of `run_dir` into `out_dir` (our files replaced as one, `outputs`);
     return `index.html`. `force` writes beside foreign files, `accept_mismatch` reports stage
     folders that do not come from one chain of stages. `compare`, a second evaluate output
-    (e.g. of the paper's none/pooled sets), puts its table of each mode beside the run's."""
-    conf = config.defaults().get("report", {})
+    (e.g. of the paper's none/pooled sets), puts its table of each mode beside the run's.
+    `settings` is a loaded config (`config.load_config`) whose `[report]` section applies;
+    the bundled defaults without it."""
+    settings = config.defaults() if settings is None else settings
+    conf = settings.get("report", {})
     tube_alphas = [float(a) for a in conf.get("tube_alphas", [1.0, 0.8, 0.5, 0.2])]
     max_traj = int(conf.get("max_trajectories", 300))
     static_traj = int(conf.get("static_trajectories", 100))
     start_alpha = float(conf.get("start_alpha", 0.8))
-    tolerance = float(config.defaults().get("evaluate", {}).get("tolerance", 1e-6))
     out = Path(out_dir)
     with outputs.claim(out, "report", force=force) as target:
         run = load_run(run_dir, accept_mismatch=accept_mismatch)
+        # the exits drawn must be the ones the metrics counted: their tolerance, when recorded
+        tolerance = run.tolerance if run.tolerance is not None else float(
+            settings.get("evaluate", {}).get("tolerance", 1e-6))
         if compare is not None:
             run.compare = load_compare(compare)
         with target.update() as staging:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,7 @@ class RunInputs:
     missing: dict[str, str] = field(default_factory=dict)  # piece -> why it is absent
     conditioning: Conditioning = field(default_factory=Conditioning)  # how the sets hold windows
     compare: tuple[str, pl.DataFrame] | None = None  # (its label, metrics) shown beside ours
+    tolerance: float | None = None  # the containment tolerance the metrics were scored with
 
 
 #: The stage folders of a run that the report reads (checked to come from one run).
@@ -59,8 +61,10 @@ def load_run(run_dir: str | Path, *, accept_mismatch: bool = False) -> RunInputs
         if not need.is_file():
             raise InputError(f"run folder lacks {need.relative_to(run)} (run `ers fit` and "
                              "`ers evaluate` into it first)", file=run)
+    metrics, meta = contracts.read_table_and_metadata(metrics_dir / "metrics.parquet",
+                                                      contracts.METRICS)
     out = RunInputs(run, contracts.read_table(sets_dir / "sets.parquet", contracts.SETS),
-                    contracts.read_table(metrics_dir / "metrics.parquet", contracts.METRICS))
+                    metrics, tolerance=_number(meta.get("ers.tolerance")))
     for name, table in (("sets/sets.parquet", out.sets), ("metrics/metrics.parquet",
                                                            out.metrics)):
         if table.height == 0:
@@ -130,6 +134,14 @@ def _split_calibrated(out: RunInputs) -> None:
         table = getattr(out, name)
         if table is not None and col in table.columns:
             setattr(out, name, table.filter(plain))
+
+
+def _number(text: str | None) -> float | None:
+    try:
+        value = float(text) if text is not None else None
+    except ValueError:
+        return None
+    return value if value is not None and math.isfinite(value) and value >= 0 else None
 
 
 def _optional(out: RunInputs, label: str, path: Path, contract) -> pl.DataFrame | None:
