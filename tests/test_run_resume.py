@@ -167,3 +167,17 @@ def test_no_point_of_a_rerun_leaves_an_unmarked_mix(clean, tmp_path):
     assert top["complete"] is True and top["kept"] == list(STAGES[:3])
     assert set(pl.read_parquet(out / "sets/sets.parquet")["alpha"]) == {1.0, 0.8}
     outputs.check_run(out, parts)
+
+
+def test_a_change_of_the_report_section_redoes_the_report_alone(clean, tmp_path):
+    """The report's settings are part of what it was made from: a rerun with other `[report]`
+    values keeps every stage before it and rebuilds the report with them."""
+    conf, reference = clean
+    out = tmp_path / "out"
+    shutil.copytree(reference, out, symlinks=True)
+    changed = tmp_path / "run.toml"
+    changed.write_text(conf.read_text().replace("static_trajectories = 20",
+                                                "static_trajectories = 10"))
+    summary = json.loads(run_ers("run", changed, "-o", out, "--json", timeout=600).stdout)
+    assert [s for s in STAGES if summary["stages"][s].get("kept")] == list(STAGES[:-1])
+    assert outputs.verify(out / "report")["run"] != outputs.verify(reference / "report")["run"]
