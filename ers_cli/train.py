@@ -74,7 +74,8 @@ def command(ctx, windows, output, frames_path, classifier, cv_folds, per_driver,
             segment_settings=segment_options(**seg),
             **{k: s[k] for k in ("boundary", "detector", "detector_classifier",
                                  "detector_motion_lead", "detector_false_alarm_budget",
-                                 "detector_max_samples", "detector_refractory") if k in s})
+                                 "detector_max_samples", "detector_refractory",
+                                 "mode_set_miss") if k in s})
         model.save(target, metrics=metrics, summary=summary)
         path = Path(output) / "model.json"
         row = metrics.row(0, named=True)

@@ -152,6 +152,7 @@ _RANGES: dict[str, tuple] = {
     "cv_folds": (2, False, None, False),
     "detector_refractory": (0.0, False, None, False),
     "rate_hz": (1.0, False, 100.0, False),
+    "mode_set_miss": (0.0, True, 0.5, True),
     "traffic_lanes": (2, False, 3, False),
 }
 #: string settings with a fixed set of values (a list setting: each element)

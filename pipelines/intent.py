@@ -35,6 +35,8 @@ FORMAT_VERSION = 1
 MODEL_FILE = "model.json"
 CLASSIFIERS = ("svm", "logreg", "gbm")
 CLASSES = ("lane_keep", "lane_change")
+#: the columns of a directed mode set (`IntentModel.predict_mode_set`)
+MODE_SET_INTENTS = ("lane_keep", "lane_change_left", "lane_change_right")
 #: the only non-default types a model file may hold (skops refuses everything else)
 TRUSTED_TYPES = ["sklearn.tree._tree.Tree"]
 #: a per-driver model needs at least this many train windows of each mode
@@ -101,7 +103,8 @@ class IntentModel:
                  alarm_threshold: float = 0.0, alarm_hold: int = 1, alarm_release: int = 0,
                  alarm_refractory: int = 0,
                  decision_threshold: float = 0.0, detector: Any = None,
-                 direction: Any = None, fitted_on: dict[str, Any] | None = None):
+                 direction: Any = None, fitted_on: dict[str, Any] | None = None,
+                 mode_set: dict[str, Any] | None = None):
         self.classifier = classifier
         self.params = params
         self.features = list(features)
@@ -123,6 +126,10 @@ class IntentModel:
         #: the training windows' fingerprint (`pipelines.fingerprint`, as the sets record
         #: theirs), so that sets and a model of different windows are told apart
         self.fitted_on = fitted_on
+        #: the conformal mode-set thresholds (`conformal_mode_set`): `{"miss", "lane_keep_max",
+        #: "lane_change_min"}`, a bound None where the mode is always in; None: no mode sets
+        #: (models before them)
+        self.mode_set = mode_set
 
     def _matrix(self, df: pl.DataFrame, source: str = "<windows>") -> np.ndarray:
         have = set(df.columns)
@@ -158,16 +165,47 @@ class IntentModel:
         row: the mode, and for a change its direction (pipelines/conditioning.py)."""
         mode = self.predict(windows, per_driver=per_driver).astype(object)
         change = mode == "lane_change"
-        if not change.any():
-            return mode.astype(str)
+        if change.any():
+            mode[change] = self._sides(windows, change)
+        return mode.astype(str)
+
+    def _sides(self, windows: pl.DataFrame, rows: np.ndarray) -> np.ndarray:
+        """`lane_change_left` / `lane_change_right` for the `rows` (a mask) of `windows`, by
+        the direction model."""
         if self.direction is None:
             raise UsageError("this intent model predicts no lane-change direction (its "
                              "windows had none, or it predates directions): retrain it with "
                              "`ers train` on windows from `ers segment`")
         side = np.asarray(self.direction.predict(self._matrix(windows.filter(
-            pl.Series(change)))), dtype=object)
-        mode[change] = np.where(side == "left", "lane_change_left", "lane_change_right")
-        return mode.astype(str)
+            pl.Series(rows)))), dtype=object)
+        return np.where(side == "left", "lane_change_left", "lane_change_right")
+
+    def predict_mode_set(self, windows: pl.DataFrame, *, per_driver: bool = True,
+                         directed: bool = False) -> tuple[tuple[str, ...], np.ndarray]:
+        """Each row's conformal mode set (docs/intent.md, "The mode set"): `(modes, member)`
+        with `member[i, j]` true when `modes[j]` is in row i's set.
+
+        `lane_change` is in when the score reaches `mode_set["lane_change_min"]`, `lane_keep`
+        when it is at most `mode_set["lane_keep_max"]`, and the boundary's mode (`predict`)
+        always (`mode_set_members`). Each bound misses at most a share `miss` of its mode's windows
+        (class-conditional split conformal over the train split's out-of-fold scores).
+        `directed`: modes are `MODE_SET_INTENTS`, the change column on the side the direction
+        model gives (as `predict_intent`; the promise covers the mode, not the side); else
+        `CLASSES`."""
+        if self.mode_set is None:
+            raise UsageError("this intent model has no mode sets (trained before them): "
+                             "retrain it with `ers train`")
+        score = self.decision(windows, per_driver=per_driver)
+        member = mode_set_members(score, self.decision_threshold, self.mode_set)
+        if not directed:
+            return CLASSES, member
+        out = np.zeros((len(score), len(MODE_SET_INTENTS)), dtype=bool)
+        out[:, 0] = member[:, 0]
+        change = member[:, 1]
+        if change.any():
+            left = self._sides(windows, change) == "lane_change_left"
+            out[np.flatnonzero(change), np.where(left, 1, 2)] = True
+        return MODE_SET_INTENTS, out
 
     def _apply(self, fn, df: pl.DataFrame, per_driver: bool) -> np.ndarray:
         """`fn(estimator, X)` by the pooled model, then by each known driver's own model."""
@@ -258,6 +296,7 @@ class IntentModel:
             "drivers": driver_files,
             "direction": files.get("direction"),
             "trusted_types": TRUSTED_TYPES,
+            **({"mode_set": self.mode_set} if self.mode_set is not None else {}),
             **({fingerprint.METADATA_KEY: self.fitted_on} if self.fitted_on else {}),
         }
         contracts.write_bytes_atomic((json.dumps(doc, indent=2, default=_jsonable) + "\n")
@@ -356,6 +395,7 @@ def load_model(model_dir: str | Path, *, read: Any = None) -> IntentModel:
         if not fine:
             raise InputError(f"model.json field {key!r} holds an impossible {key} value",
                              file=meta_path, column=key)
+    mode_set = _mode_set_field(doc.get("mode_set"), meta_path)
     if field("classifier", str) not in CLASSIFIERS:
         raise InputError(f"model.json field 'classifier' is {doc['classifier'][:40]!r}, not "
                          f"one of {', '.join(CLASSIFIERS)}", file=meta_path, column="classifier")
@@ -369,7 +409,8 @@ def load_model(model_dir: str | Path, *, read: Any = None) -> IntentModel:
                         else None,
                         direction=one(doc["direction"]) if doc.get("direction") else None,
                         fitted_on=doc.get(fingerprint.METADATA_KEY)
-                        if isinstance(doc.get(fingerprint.METADATA_KEY), dict) else None)
+                        if isinstance(doc.get(fingerprint.METADATA_KEY), dict) else None,
+                        mode_set=mode_set)
     if model.direction is not None and not (
             hasattr(model.direction, "predict")
             and set(getattr(model.direction, "classes_", ())) <= {"left", "right"}
@@ -386,10 +427,68 @@ def load_model(model_dir: str | Path, *, read: Any = None) -> IntentModel:
     return model
 
 
+def _mode_set_field(value: Any, meta_path: Path) -> dict[str, Any] | None:
+    """model.json's `mode_set` checked: absent (models before mode sets) or a miss rate in
+    (0, 0.5) and two bounds, each a finite number or null."""
+    if value is None:
+        return None
+    ok = isinstance(value, dict) and isinstance(value.get("miss"), (int, float)) \
+        and not isinstance(value.get("miss"), bool) and 0 < value["miss"] < 0.5
+    for key in ("lane_keep_max", "lane_change_min"):
+        b = value.get(key) if isinstance(value, dict) else None
+        ok = ok and key in value and (b is None or isinstance(b, (int, float))
+                                      and not isinstance(b, bool) and math.isfinite(b))
+    if not ok:
+        raise InputError("model.json field 'mode_set' must hold 'miss' in (0, 0.5) and "
+                         "'lane_keep_max', 'lane_change_min' (numbers or null)",
+                         file=meta_path, column="mode_set")
+    return dict(value)
+
+
 def _score(est: Any, X: np.ndarray) -> np.ndarray:
     if hasattr(est, "decision_function"):
         return np.asarray(est.decision_function(X), dtype=float)
     return np.asarray(est.predict_proba(X)[:, 1], dtype=float) - 0.5
+
+
+def conformal_mode_set(score: np.ndarray, y: np.ndarray, miss: float) -> dict[str, Any]:
+    """Class-conditional split-conformal thresholds over out-of-fold scores `score` of windows
+    labelled `y` (1: lane_change), so that a new window of either mode misses its mode's set
+    with probability at most `miss` (exchangeable with these windows).
+
+    With n windows of a mode and k = floor(miss (n + 1)): `lane_change_min` is the k-th
+    smallest lane_change score, `lane_keep_max` the k-th largest lane_keep score; None (the
+    mode always in) when k = 0. Every window of a mode weighs the same (the lane_keep windows
+    are a uniform subsample, whose one weight leaves a quantile within the mode unchanged).
+    """
+    if not 0.0 < miss < 0.5:
+        raise UsageError(f"[train] mode_set_miss must lie in (0, 0.5), got {miss}")
+    y = np.asarray(y) == 1
+    score = np.asarray(score, dtype=float)
+
+    def kth(values: np.ndarray) -> float | None:
+        k = math.floor(miss * (len(values) + 1) + 1e-9)
+        return float(np.sort(values)[k - 1]) if k >= 1 else None
+
+    change_min = kth(score[y])
+    keep_max = kth(-score[~y])
+    return {"miss": float(miss), "lane_keep_max": None if keep_max is None else -keep_max,
+            "lane_change_min": change_min,
+            "n_lane_keep": int((~y).sum()), "n_lane_change": int(y.sum())}
+
+
+def mode_set_members(score: np.ndarray, threshold: float, mode_set: dict[str, Any]
+                     ) -> np.ndarray:
+    """(n, 2) membership of `CLASSES` in each score's mode set: the modes within
+    `conformal_mode_set`'s bounds, and always the boundary's mode (`score > threshold`), so
+    that a score in neither bound gets that one mode and a set never scores worse than the
+    boundary's single mode (its hull holds that mode's tube)."""
+    score = np.asarray(score, dtype=float)
+    keep_max, change_min = mode_set.get("lane_keep_max"), mode_set.get("lane_change_min")
+    point = score > threshold
+    keep = np.ones(score.shape, bool) if keep_max is None else ~point | (score <= keep_max)
+    change = np.ones(score.shape, bool) if change_min is None else point | (score >= change_min)
+    return np.stack([keep, change], axis=1)
 
 
 def _jsonable(value: Any) -> Any:
@@ -419,6 +518,7 @@ def train_intent(windows: pl.DataFrame | str | Path, *,
                  detector_false_alarm_budget: float | None = None,
                  detector_max_samples: int | None = None,
                  detector_refractory: float | None = None,
+                 mode_set_miss: float | None = None,
                  fitted_on: dict[str, Any] | None = None
                  ) -> tuple[IntentModel, pl.DataFrame, dict[str, Any]]:
     """Fit theta on the train split, score it on the test split; see the module docstring.
@@ -450,7 +550,8 @@ def train_intent(windows: pl.DataFrame | str | Path, *,
                       detector_motion_lead=detector_motion_lead,
                       detector_false_alarm_budget=detector_false_alarm_budget,
                       detector_max_samples=detector_max_samples,
-                      detector_refractory=detector_refractory, fitted_on=fitted_on)
+                      detector_refractory=detector_refractory, mode_set_miss=mode_set_miss,
+                      fitted_on=fitted_on)
 
 
 #: window columns `train_intent` reads beside the features (and `window_id`, x, y for the
@@ -502,13 +603,14 @@ def read_windows(source: str | Path) -> tuple[pl.DataFrame, dict[str, Any] | Non
 def _train(windows, *, spill, frames, classifier, cv_folds, seed, per_driver, max_train_samples,
            early_tolerance, detector_min_lead, max_tuning_steps, segment_settings, boundary,
            detector, detector_classifier, detector_motion_lead, detector_false_alarm_budget,
-           detector_max_samples, detector_refractory, fitted_on=None):
+           detector_max_samples, detector_refractory, mode_set_miss=None, fitted_on=None):
     conf = {**defaults()["train"], **{k: v for k, v in dict(
         boundary=boundary, detector=detector, detector_classifier=detector_classifier,
         detector_motion_lead=detector_motion_lead,
         detector_false_alarm_budget=detector_false_alarm_budget,
         detector_max_samples=detector_max_samples,
-        detector_refractory=detector_refractory).items() if v is not None}}
+        detector_refractory=detector_refractory,
+        mode_set_miss=mode_set_miss).items() if v is not None}}
     detector_motion_lead = conf["detector_motion_lead"]
 
     started = time.perf_counter()
@@ -642,6 +744,9 @@ def _train(windows, *, spill, frames, classifier, cv_folds, seed, per_driver, ma
         fixed=0.0 if boundary == "balanced" else None)
     model.decision_threshold = threshold
     window_tuning["boundary"] = boundary
+    # the conformal mode sets over the same out-of-fold scores (every subsampled lane_keep
+    # window weighs alike, so the boundary's weight leaves their quantile as it is)
+    model.mode_set = conformal_mode_set(oof_w, y_train[fit_rows], float(conf["mode_set_miss"]))
     timings["boundary_tuning"] = round(time.perf_counter() - tick, 3)
     log.info("intent: window boundary %.3f (train out-of-fold: %s)", model.decision_threshold,
              window_tuning)
@@ -734,7 +839,7 @@ def _train(windows, *, spill, frames, classifier, cv_folds, seed, per_driver, ma
         "classifier": chosen, "params": params, "features": features,
         "per_driver_models": sorted(drivers), "cv_folds": cv_folds,
         "cv_samples": len(fit_rows), "cv": cv_results, "window_boundary": window_tuning,
-        "detector_tuning": tuning,
+        "detector_tuning": tuning, "mode_set": model.mode_set,
         "metrics": {r["predictor"]: {k: v for k, v in r.items() if k != "predictor"}
                     for r in rows},
         "timings": timings,

@@ -23,8 +23,10 @@ from pipelines.intent import (
     _step_sample,
     _step_tables,
     _tune_boundary,
+    conformal_mode_set,
     detector_alarms,
     load_model,
+    mode_set_members,
     scores_in_chunks,
     train_intent,
 )
@@ -121,6 +123,11 @@ def test_round_trip_without_pickle(tmp_path, data, trained):
     assert (loaded.detector is None) == (model.detector is None)
     assert set(model.predict(w)) <= {"lane_keep", "lane_change"}
     np.testing.assert_array_equal(loaded.predict_intent(w), model.predict_intent(w))
+    assert loaded.mode_set == model.mode_set == doc["mode_set"]
+    for directed in (False, True):
+        got, want = (m.predict_mode_set(w, directed=directed) for m in (loaded, model))
+        assert got[0] == want[0]
+        np.testing.assert_array_equal(got[1], want[1])
 
 
 def test_scores_in_chunks_and_from_spilled_steps_are_the_whole_table_scores(tmp_path, data,
@@ -477,3 +484,92 @@ def test_cli_train_reads_detector_settings_from_config(ers, tmp_path, data):
     assert json.loads(proc.stdout)["detector_tuning"]["source"] == "window"
     doc = json.loads((tmp_path / "m" / "model.json").read_text())
     assert doc["detector"]["refractory_steps"] == 10 and "estimator" not in doc["detector"]
+
+
+# ---------------------------------------------------------------------------------------------
+# conformal mode sets
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(-6, 6), st.booleans()), min_size=2, max_size=60),
+       st.sampled_from(["0.02", "0.05", "0.1", "0.25", "0.45"]))
+def test_mode_set_bounds_are_the_conformal_p_value_rule(rows, miss):
+    """A mode is in the set of a score exactly when its conformal p-value over the mode's
+    calibration scores exceeds the miss rate: (1 + #{s_i <= s}) / (n + 1) for lane_change,
+    (1 + #{s_i >= s}) / (n + 1) for lane_keep (integer scores: ties on purpose)."""
+    from fractions import Fraction
+
+    score = np.array([r[0] for r in rows], dtype=float) / 2
+    y = np.array([int(r[1]) for r in rows])
+    eps = Fraction(miss)
+    got = conformal_mode_set(score, y, float(eps))
+    grid = np.arange(-8.0, 8.01, 0.25)
+    for cls, bound, count in (
+            (1, got["lane_change_min"], lambda s, c: (c <= s).sum()),
+            (0, got["lane_keep_max"], lambda s, c: (c >= s).sum())):
+        cal = score[y == cls]
+        brute = [Fraction(1 + int(count(s, cal)), len(cal) + 1) > eps for s in grid]
+        inside = np.ones(grid.size, bool) if bound is None else (
+            grid >= bound if cls == 1 else grid <= bound)
+        assert inside.tolist() == brute, (cls, bound)
+        # on its own calibration scores a bound misses at most a share eps
+        if bound is not None:
+            missed = (cal < bound) if cls == 1 else (cal > bound)
+            assert missed.sum() <= eps * len(cal)
+    assert got["miss"] == float(eps)
+
+
+def test_mode_set_always_holds_the_boundary_mode_and_the_confident_ones():
+    score = np.array([-3.0, -1.0, 0.0, 0.5, 1.0, 3.0])
+    sets = mode_set_members(score, 0.2, {"lane_keep_max": 0.6, "lane_change_min": -1.0})
+    # keep: score <= 0.6, or the boundary says keep (score <= 0.2); change: score >= -1, or > 0.2
+    assert sets[:, 0].tolist() == [True, True, True, True, False, False]
+    assert sets[:, 1].tolist() == [False, True, True, True, True, True]
+    # both bounds out (confident in neither): the boundary's one mode
+    narrow = mode_set_members(score, 0.2, {"lane_keep_max": -5.0, "lane_change_min": 5.0})
+    assert (narrow[:, 1] == (score > 0.2)).all() and (narrow.sum(axis=1) == 1).all()
+    every = mode_set_members(score, 0.2, {"lane_keep_max": None, "lane_change_min": None})
+    assert every.all()
+    with pytest.raises(UsageError, match="mode_set_miss"):
+        conformal_mode_set(score, np.array([0, 1] * 3), 0.5)
+
+
+def test_training_stores_mode_sets_of_the_configured_miss(data, trained):
+    """The directed set puts the change on `predict_intent`'s side; a bad `mode_set` field is
+    refused naming it; a model without the field (before mode sets) loads without them."""
+    _, w = data
+    model = trained[0]
+    assert model.mode_set["miss"] == pytest.approx(0.05)
+    modes, member = model.predict_mode_set(w)
+    assert modes == ("lane_keep", "lane_change")
+    assert (member[np.arange(w.height), (model.predict(w) == "lane_change").astype(int)]).all()
+    modes, directed = model.predict_mode_set(w, directed=True)
+    assert modes == ("lane_keep", "lane_change_left", "lane_change_right")
+    np.testing.assert_array_equal(directed[:, 0], member[:, 0])
+    np.testing.assert_array_equal(directed[:, 1:].sum(axis=1), member[:, 1])
+    intent = model.predict_intent(w)
+    change = intent != "lane_keep"
+    col = np.where(intent[change] == "lane_change_left", 1, 2)
+    assert directed[np.flatnonzero(change), col].all()
+    tighter, _, _ = train_intent(w, classifier="logreg", cv_folds=3, seed=0, mode_set_miss=0.2)
+    assert tighter.mode_set["miss"] == pytest.approx(0.2)
+    # the same out-of-fold scores at a larger miss: every set within the one at 0.05
+    assert (tighter.predict_mode_set(w)[1] <= member).all()
+    assert tighter.mode_set["n_lane_change"] == model.mode_set["n_lane_change"] > 0
+
+
+def test_mode_set_field_is_checked_and_optional(tmp_path, trained):
+    model = copy.copy(trained[0])
+    model.mode_set = None
+    model.save(tmp_path / "old")
+    assert "mode_set" not in json.loads((tmp_path / "old" / "model.json").read_text())
+    old = load_model(tmp_path / "old")
+    assert old.mode_set is None
+    with pytest.raises(UsageError, match="no mode sets"):
+        old.predict_mode_set(pl.DataFrame())
+    bad = copy.copy(trained[0])
+    bad.mode_set = {"miss": 0.7, "lane_keep_max": 1.0, "lane_change_min": None}
+    bad.save(tmp_path / "bad")
+    with pytest.raises(InputError) as exc:
+        load_model(tmp_path / "bad")
+    assert exc.value.column == "mode_set"
