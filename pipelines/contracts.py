@@ -36,7 +36,8 @@ SPLITS = ("train", "test")
 BLINKERS = ("none", "left", "right")
 # work_limit: added with the solver's work budget (docs/solver.md)
 STATUSES = ("optimal", "time_limit", "work_limit", "heuristic")
-MODE_SOURCES = ("oracle", "predicted")
+#: predicted_set: added with the conformal mode sets (issue 16, docs/metrics.md)
+MODE_SOURCES = ("oracle", "predicted", "predicted_set")
 FEATURE_PREFIX = "f_"
 
 

@@ -31,7 +31,9 @@ from pipelines.executor import Executor, tasks
 
 log = logging.getLogger("ers")
 
-SOURCES = contracts.MODE_SOURCES  # ("oracle", "predicted")
+SOURCES = contracts.MODE_SOURCES  # ("oracle", "predicted", "predicted_set")
+#: joins the scored modes of a hull's name (`used_mode` of a `predicted_set` window)
+HULL_JOIN = "+"
 _CHUNK = 4096  # windows per block: keeps the (chunk, T+1, 2) temporaries in cache
 TASK_ROWS = 50_000  # windows per executor task: enough work to outweigh shipping them
 # The baseline curve is also evaluated on a dense alpha grid, so that an ERS can be compared
@@ -224,7 +226,8 @@ def evaluate(windows: pl.DataFrame, sets: pl.DataFrame, **kw: Any
     if col not in sets.columns:
         return evaluate_sets(windows, sets, **kw)
     groups = sorted(sets[col].unique().to_list(), key=lambda c: (c != "none", c))
-    outs = [evaluate_sets(windows, sets.filter(pl.col(col) == g), **kw) for g in groups]
+    outs = [evaluate_sets(windows, sets.filter(pl.col(col) == g), **kw,
+                          warn_no_mode_sets=i == 0) for i, g in enumerate(groups)]
     metrics = pl.concat([m.with_columns(pl.lit(g).alias(col)) for g, (m, _, _) in
                          zip(groups, outs)], how="diagonal_relaxed")
     if "coverage_guarantee" in sets.columns:  # each calibrated set's promise beside its accuracy
@@ -245,13 +248,17 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
              lateral_acceleration: float | None = None, baseline_draws: int | None = None,
              seed: int = 0, tolerance: float | None = None, baseline_windows: int | None = None,
              windows_source: str = "<windows>", sets_source: str = "<sets>", jobs: int = 1,
-             executor: str = "local", scheduler: str | None = None
+             executor: str = "local", scheduler: str | None = None,
+             warn_no_mode_sets: bool = True
              ) -> tuple[pl.DataFrame, pl.DataFrame, dict[str, Any]]:
     """Score the sets on the `split` windows: metrics per (mode, alpha, mode_source).
 
     `oracle` rows score each window with the set of its labelled mode; `predicted` rows (only
-    with a `model`) with the set of the mode `model.predict` gives at the window start. Both are
-    grouped by the labelled mode, as in the paper's per-mode table. Options left as None take
+    with a `model`) with the set of the mode `model.predict` gives at the window start, and
+    `predicted_set` rows (a model with mode sets, `IntentModel.predict_mode_set`) with the hull
+    of the sets of every mode in the window's conformal mode set. All are grouped by the
+    labelled mode, as in the paper's per-mode table; `warn_no_mode_sets`: say when the model
+    has no mode sets. Options left as None take
     their values from `[evaluate]` in configs/default.toml. `windows_source` / `sets_source`
     name the inputs in error messages. Containment is checked in chunks of windows by the
     executor (`jobs` local workers or Dask) when there are enough windows to be worth it.
@@ -304,6 +311,7 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
         log.warning("no set for mode %s: its %s windows are not scored", mode, split)
 
     assigned = {"oracle": true_code}
+    member = None       # (n, len(names)): the scored modes in each window's predicted set
     if model is not None:
         pred = np.asarray(model.predict_intent(test) if cond.directed
                           else model.predict(test)).astype(str)
@@ -315,6 +323,23 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
         if unknown:
             raise UsageError(f"intent model predicts unknown mode(s) {unknown}")
         assigned["predicted"] = _codes(pl.Series(pred), names)
+        if getattr(model, "mode_set", None) is not None:
+            member = _mode_sets(model, test, names, cond.directed)
+        elif warn_no_mode_sets:
+            log.warning("the intent model has no mode sets (trained before them): no "
+                        "predicted_set rows; retrain it with `ers train` for them")
+    hull_names: list[str] = []
+    if member is not None:
+        set_code, hull_names = _set_codes(member, names)
+        assigned["predicted_set"] = set_code
+        tubes_all = {**tubes, **_hull_tubes(tubes, hull_names, sets_source)}
+    else:
+        tubes_all = dict(tubes)
+    names_all = names + hull_names  # codes of every source index this list
+    # does each source's set hold the window's labelled (scored) mode
+    agrees = {src: codes == true_code for src, codes in assigned.items()}
+    if member is not None:
+        agrees["predicted_set"] = member[np.arange(test.height), true_code]
     n_fitted: dict[tuple[str, float], int] = collections.Counter()  # windows behind a row
     for r in sets.iter_rows(named=True):
         n_fitted[(conditioning.base_mode(r["mode"]), float(r["alpha"]))] += \
@@ -326,14 +351,16 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
 
     # Every (window, mode) pair some source needs, scored against all of the mode's alphas.
     results: dict[tuple[str, float], tuple[np.ndarray, ...]] = {}
-    for mode in set_modes:
-        code = names.index(mode)
+    for mode in set_modes + hull_names:
+        code = names_all.index(mode)
         need = np.zeros(test.height, dtype=bool)
         for src in assigned.values():
             need |= src == code
-        keys = [k for k in tubes if k[0] == mode]
-        lo = np.stack([tubes[k].lower for k in keys])
-        hi = np.stack([tubes[k].upper for k in keys])
+        keys = [k for k in tubes_all if k[0] == mode]
+        if not need.any() or not keys:
+            continue
+        lo = np.stack([tubes_all[k].lower for k in keys])
+        hi = np.stack([tubes_all[k].upper for k in keys])
         rows = np.flatnonzero(need)
         ins, first, cum = _containment(np.ascontiguousarray(X[rows, :, 0]),
                                        np.ascontiguousarray(X[rows, :, 1]), lo, hi, tol, ex)
@@ -341,9 +368,9 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
             full = (np.zeros(test.height, dtype=bool), np.full(test.height, -1, dtype=np.int64),
                     np.zeros(test.height))
             full[0][rows], full[1][rows], full[2][rows] = ins[i], first[i], cum[i]
-            rs = r_size[tubes[key].weights]
+            rs = r_size[tubes_all[key].weights]
             with np.errstate(divide="ignore", invalid="ignore"):
-                prec = np.where(rs > 0, 1.0 - tubes[key].size / rs, np.nan)
+                prec = np.where(rs > 0, 1.0 - tubes_all[key].size / rs, np.nan)
             results[key] = (*full, prec)
 
     parts: dict[str, list[np.ndarray]] = {k: [] for k in (
@@ -356,10 +383,10 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
                 continue
             used = src[rows]
             for alpha in sorted({a for m, a in tubes if conditioning.base_mode(m) == group}):
-                missing = sorted({names[c] for c in np.unique(used) if (names[c], alpha)
-                                  not in tubes})
+                missing = sorted({names_all[c] for c in np.unique(used)
+                                  if (names_all[c], alpha) not in tubes_all})
                 if missing:
-                    count = int((used == names.index(missing[0])).sum())
+                    count = int((used == names_all.index(missing[0])).sum())
                     raise InputError(
                         f"sets hold no tube for mode {missing[0]} at alpha {alpha:g}, which the "
                         f"intent model predicts for {count} {group} windows",
@@ -368,10 +395,10 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
                 size = np.empty(rows.size)
                 for c in np.unique(used):
                     sel = used == c
-                    r = results[(names[c], alpha)]
+                    r = results[(names_all[c], alpha)]
                     for out, res in zip(cols, r):
                         out[sel] = res[rows[sel]]
-                    size[sel] = tubes[(names[c], alpha)].size
+                    size[sel] = tubes_all[(names_all[c], alpha)].size
                 ins, first, cum, prec = cols
                 for k, v in (("rows", rows), ("inside", ins), ("first", first), ("cum", cum),
                              ("prec", prec), ("used", used)):
@@ -387,7 +414,7 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
                     "cumulative_error": float(cum.mean()),
                     "n_train": n_fitted[(group, alpha)],
                     "set_size": float(size.mean()),
-                    "mode_agreement": float((used == true_code[rows]).mean()),
+                    "mode_agreement": float(agrees[source][rows].mean()),
                     **cond.columns(),
                 })
 
@@ -395,11 +422,13 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
         raise InputError(f"no {split} window has a mode the sets cover ({', '.join(set_groups)})",
                          file=windows_source, column="mode")
     metrics = pl.DataFrame(metric_rows, schema_overrides={"precision": pl.Float64})
-    base = _baseline(windows, X, assigned, group_code, tubes, r_size, names, cond, draws, seed,
+    # the uniform baseline of single-mode rows (a set's rows have none: docs/metrics.md)
+    single = {k: v for k, v in assigned.items() if k != "predicted_set"}
+    base = _baseline(windows, X, single, group_code, tubes, r_size, names, cond, draws, seed,
                      tol, cap, windows_source)
     metrics = _attach_baseline(metrics, base)
     metrics = contracts.validate(metrics, contracts.METRICS).sort(list(contracts.METRICS.sort_by))
-    window_metrics = _window_frame(test["window_id"], parts, list(assigned), groups, names)
+    window_metrics = _window_frame(test["window_id"], parts, list(assigned), groups, names_all)
     summary = _summary(metrics, split, draws, a_lat, tol, time.perf_counter() - started)
     summary.update(baseline_windows=cap, seed=seed, baseline_curve=_curve(base))
     return metrics, window_metrics, summary
@@ -421,6 +450,70 @@ def _containment(Xx, Xy, lo, hi, tol, ex: Executor) -> tuple[np.ndarray, np.ndar
 
 def _codes(series: pl.Series, names: list[str]) -> np.ndarray:
     return series.cast(pl.Enum(names)).to_physical().to_numpy().astype(np.int64)
+
+
+def _mode_sets(model: Any, test: pl.DataFrame, names: list[str], directed: bool
+               ) -> np.ndarray:
+    """(n, len(names)) membership of the scored modes in each test window's mode set (pooled
+    sets: `lane_keep`, `lane_change`; directed: the change on its predicted side)."""
+    modes, got = model.predict_mode_set(test, directed=directed)
+    got = np.asarray(got, dtype=bool)
+    if got.shape != (test.height, len(modes)):
+        raise UsageError(f"intent model returned mode sets of shape {got.shape} for "
+                         f"{test.height} windows")
+    unknown = sorted(set(modes) - set(names))
+    if unknown:
+        raise UsageError(f"intent model's mode sets hold unknown mode(s) {unknown}")
+    member = np.zeros((test.height, len(names)), dtype=bool)
+    for j, m in enumerate(modes):
+        member[:, names.index(m)] = got[:, j]
+    if not member.any(axis=1).all():
+        raise UsageError("intent model returned an empty mode set")
+    return member
+
+
+def _set_codes(member: np.ndarray, names: list[str]) -> tuple[np.ndarray, list[str]]:
+    """Each window's set as a code into `names` + the hulls' names: a one-mode set is its
+    mode's code, a larger one a hull named by its modes in `names` order, joined by
+    `HULL_JOIN` (`lane_keep+lane_change_left`)."""
+    bits = member.astype(np.int64) @ (1 << np.arange(member.shape[1], dtype=np.int64))
+    code = np.empty(member.shape[0], dtype=np.int64)
+    hulls: list[str] = []
+    for b in np.unique(bits):
+        modes = [j for j in range(member.shape[1]) if b >> j & 1]
+        if len(modes) == 1:
+            code[bits == b] = modes[0]
+        else:
+            hulls.append(HULL_JOIN.join(names[j] for j in modes))
+            code[bits == b] = len(names) + len(hulls) - 1
+    return code, hulls
+
+
+def hull(parts: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """The hull of tubes (each with `lower`, `upper` (T+1, 2) in one tube coordinate
+    system): per step and coordinate the least lower and the greatest upper bound. It holds
+    every trajectory any of them holds, and is itself a tube."""
+    return (np.minimum.reduce([p.lower for p in parts]),
+            np.maximum.reduce([p.upper for p in parts]))
+
+
+def _hull_tubes(tubes: dict[tuple[str, float], _Tube], hull_names: list[str],
+                source: str = "<sets>") -> dict[tuple[str, float], _Tube]:
+    """The hull tube of each hull name at every alpha all its modes have a tube at."""
+    out = {}
+    for name in hull_names:
+        modes = name.split(HULL_JOIN)
+        alphas = set.intersection(*({a for m, a in tubes if m == mode} for mode in modes))
+        for alpha in sorted(alphas, reverse=True):
+            parts = [tubes[(m, alpha)] for m in modes]
+            if len({p.weights for p in parts}) != 1:
+                raise InputError(f"sets weigh modes {', '.join(modes)} differently at alpha "
+                                 f"{alpha:g}: their hull has no one size", file=source,
+                                 column="weights_x")
+            lower, upper = hull(parts)
+            out[(name, alpha)] = _Tube(name, alpha, lower, upper, parts[0].weights,
+                                       parts[0].dt, sum(p.n_train for p in parts))
+    return out
 
 
 def _window_frame(ids: pl.Series, parts: dict[str, list[np.ndarray]], sources: list[str],

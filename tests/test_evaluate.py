@@ -4,6 +4,7 @@ uniform baseline against a plain re-implementation, and `ers evaluate` end to en
 from __future__ import annotations
 
 import json
+import logging
 import math
 
 import numpy as np
@@ -311,7 +312,11 @@ def test_baseline_is_reproducible_for_a_seed_and_varies_with_it():
 
 
 def test_predicted_rows_use_the_classifier_mode_and_group_by_the_true_mode():
+    """`predicted` rows score the boundary's one mode; `predicted_set` rows the hull of every
+    mode of the window's conformal mode set (a noisy feature: many sets hold both modes),
+    never less accurate than the one mode, with no uniform baseline."""
     from pipelines import intent
+    from pipelines.evaluate import HULL_JOIN
 
     keep = driving(60, steps=10, seed=7)
     change = driving(60, steps=10, seed=8, lateral=3.5)
@@ -322,20 +327,78 @@ def test_predicted_rows_use_the_classifier_mode_and_group_by_the_true_mode():
     rng = np.random.default_rng(0)
     w = w.with_columns(
         f_gap=pl.Series(np.where(np.array(modes) == "lane_change", 1.0, 0.0)
-                        + rng.normal(0, 0.05, 120)),
+                        + rng.normal(0, 0.6, 120)),
         driver_id=pl.Series([f"d{i % 4}" for i in range(120)]))
     model, _, _ = intent.train_intent(w, classifier="logreg", cv_folds=2, seed=0)
     sets = sets_frame({**nested_tubes(keep[:40], "lane_keep", [1.0, 0.5]),
                        **nested_tubes(change[:40], "lane_change", [1.0, 0.5])})
     metrics, per_window, summary = evaluate(w, sets, model=model, baseline_draws=5)
-    assert set(metrics["mode_source"]) == {"oracle", "predicted"}
-    pred = model.predict(w.filter(pl.col("split") == "test").sort("window_id"))
+    assert set(metrics["mode_source"]) == {"oracle", "predicted", "predicted_set"}
+    test = w.filter(pl.col("split") == "test").sort("window_id")
+    pred = model.predict(test)
     used = per_window.filter(pl.col("mode_source") == "predicted", pl.col("alpha") == 1.0) \
         .sort("window_id")["used_mode"].to_numpy()
     assert (used == pred).all()
     both = metrics.filter(pl.col("alpha") == 1.0).sort("mode", "mode_source")
     assert both.group_by("mode").agg(pl.col("n_test").n_unique())["n_test"].to_list() == [1, 1]
     assert "predicted" in summary["beats_baseline"]["lane_keep"]
+
+    # the set rows: used_mode names the set; a two-mode set is scored with the direct hull
+    _, member = model.predict_mode_set(test)
+    names = np.where(member.all(axis=1), f"lane_keep{HULL_JOIN}lane_change",
+                     np.where(member[:, 0], "lane_keep", "lane_change"))
+    assert 0 < member.all(axis=1).sum() < test.height
+    tube = {(r["mode"], r["alpha"]): (np.stack([r["lower_x"], r["lower_y"]], 1),
+                                      np.stack([r["upper_x"], r["upper_y"]], 1))
+            for r in sets.iter_rows(named=True)}
+    Xt = np.stack([np.array(test["x"].to_list()), np.array(test["y"].to_list())], axis=2)
+    for alpha in (1.0, 0.5):
+        got = per_window.filter(pl.col("mode_source") == "predicted_set",
+                                pl.col("alpha") == alpha).sort("window_id")
+        assert (got["used_mode"].to_numpy() == names).all()
+        (lk, uk), (lc, uc) = tube[("lane_keep", alpha)], tube[("lane_change", alpha)]
+        lo = np.where(member.all(axis=1)[:, None, None], np.minimum(lk, lc),
+                      np.where(member[:, :1, None], lk, lc))
+        hi = np.where(member.all(axis=1)[:, None, None], np.maximum(uk, uc),
+                      np.where(member[:, :1, None], uk, uc))
+        direct = ((Xt >= lo - 1e-6) & (Xt <= hi + 1e-6)).all(axis=(1, 2))
+        assert (got["inside"].to_numpy() == direct).all()
+        single = per_window.filter(pl.col("mode_source") == "predicted",
+                                   pl.col("alpha") == alpha).sort("window_id")
+        assert (got["inside"].to_numpy() >= single["inside"].to_numpy()).all()
+    by = metrics.pivot(on="mode_source", index=["mode", "alpha"], values="accuracy")
+    assert (by["predicted_set"] >= by["predicted"]).all()
+    rows = metrics.filter(pl.col("mode_source") == "predicted_set").sort("mode", "alpha")
+    assert rows["baseline_accuracy"].is_null().all()
+    truth = (test["mode"] == "lane_change").to_numpy().astype(int)
+    for r in rows.iter_rows(named=True):
+        sel = (test["mode"] == r["mode"]).to_numpy()
+        assert r["mode_agreement"] == pytest.approx(member[sel, truth[sel]].mean())
+    assert summary["beats_baseline"]["lane_keep"]["predicted_set"]["accuracy"] is None
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 6))
+def test_hull_holds_what_either_tube_holds_and_is_the_pointwise_min_max(seed, steps):
+    from pipelines.evaluate import _Tube, hull
+
+    rng = np.random.default_rng(seed)
+    parts = []
+    for _ in range(2):
+        a, b = rng.normal(0, 2, (2, steps, 2))
+        parts.append(_Tube("m", 1.0, np.minimum(a, b), np.maximum(a, b), (1.0, 1.0), DT, 1))
+    lo, hi = hull(parts)
+    np.testing.assert_array_equal(lo, np.minimum(parts[0].lower, parts[1].lower))
+    np.testing.assert_array_equal(hi, np.maximum(parts[0].upper, parts[1].upper))
+    X = rng.normal(0, 2, (200, steps, 2))
+    X[:20] = parts[0].lower + rng.uniform(0, 1, (20, steps, 2)) * (parts[0].upper -
+                                                                    parts[0].lower)
+    X[20:40] = parts[1].lower + rng.uniform(0, 1, (20, steps, 2)) * (parts[1].upper -
+                                                                      parts[1].lower)
+    either = containment(X, parts[0].lower, parts[0].upper, 0.0)[0] | \
+        containment(X, parts[1].lower, parts[1].upper, 0.0)[0]
+    assert either[:40].all()
+    assert containment(X, lo, hi, 0.0)[0][either].all()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -413,7 +476,7 @@ def test_cli_bad_sets_exit_2_with_one_line_and_no_output(ers, evaluation_inputs)
     assert not (d / "out").exists()
 
 
-def test_cli_with_a_saved_intent_model_adds_predicted_rows(ers, evaluation_inputs):
+def test_cli_with_a_saved_intent_model_adds_predicted_rows(ers, evaluation_inputs, caplog):
     from pipelines import intent
 
     d = evaluation_inputs
@@ -427,8 +490,21 @@ def test_cli_with_a_saved_intent_model_adds_predicted_rows(ers, evaluation_input
     proc = ers("evaluate", d / "windows", "--sets", d / "sets", "--model", d / "model",
                "-o", d / "metrics", "--json", "--baseline-draws", "5")
     out = json.loads(proc.stdout)
-    assert out["sources"] == ["oracle", "predicted"]
+    assert out["sources"] == ["oracle", "predicted", "predicted_set"]
     assert "baseline_curve" not in out
     m = contracts.read_table(d / "metrics", contracts.METRICS)
     assert m.filter(pl.col("mode_source") == "predicted").height == 6
+    assert m.filter(pl.col("mode_source") == "predicted_set").height == 6
     assert (d / "metrics" / "baseline.parquet").is_file()
+    # a model from before mode sets (no `mode_set` in model.json): no set rows, said once,
+    # also for sets of two calibration groups (scored one after the other)
+    model.mode_set = None
+    model.save(d / "old")
+    assert "mode_set" not in json.loads((d / "old" / "model.json").read_text())
+    sets = contracts.read_table(d / "sets", contracts.SETS)
+    sets = pl.concat([sets.with_columns(calibration=pl.lit(c)) for c in ("none", "conformal")])
+    with caplog.at_level(logging.WARNING, logger="ers"):
+        old, _, _ = evaluate(w, sets, model=intent.load_model(d / "old"), baseline_draws=0)
+    assert set(old["mode_source"]) == {"oracle", "predicted"}
+    warned = [r for r in caplog.records if "mode sets" in r.getMessage()]
+    assert len(warned) == 1 and "retrain" in warned[0].getMessage()
