@@ -2,14 +2,15 @@
 
 For each windows table given (a segmented dataset; its train/test split by driver), fits the
 sets of every option of `pipelines.conditioning` with the same solver budget, scores them with
-`evaluate` (oracle and, with --model, predicted mode rows) and prints, as Markdown for
+`evaluate` (oracle and, with --model, predicted mode rows and, for a model with mode sets,
+predicted_set rows) and prints, as Markdown for
 docs/benchmarks-conditioning.md:
 
 1. per option and mode, held-out accuracy / precision at alpha = 1.0, 0.9, ..., 0.5 beside the
    paper's table (issue 16's targets: both at least the paper's at every one of those alphas);
 2. per option, whether the trade-off curve beats the uniform baseline at every alpha < 1
    (accuracy above the baseline's at equal precision) and the largest gap between predicted
-   and oracle accuracy;
+   (and predicted_set) and oracle accuracy, with the predicted_set cells;
 3. with --variants, conditionings ers does not ship, measured the same way to see whether
    they would win: `bands3` (`speed` tubes per tercile of the training start speeds; each
    test window scored in its band's tube) and `scale` (x - v0 t divided by v0 / v_ref, the
@@ -82,12 +83,13 @@ def _summary(condition, directions, metrics_parts, sets_parts, seconds) -> dict:
                            and cells["oracle"][mode][a][1] >= pp
                            for a, (pa, pp) in zip(ALPHAS, paper))
                  for mode, paper in PAPER.items()}
-    gap = None
-    if "predicted" in cells:
-        gap = max(abs(cells["predicted"][k][a][0] - cells["oracle"][k][a][0])
-                  for k in cells["oracle"] for a in cells["oracle"][k])
+    gaps = {src: max(abs(cells[src][k][a][0] - cells["oracle"][k][a][0])
+                     for k in cells["oracle"] for a in cells["oracle"][k])
+            for src in ("predicted", "predicted_set") if src in cells}
     return {"condition": condition, "directions": directions, "cells": cells,
-            "dominates_paper": dominated, "beats_baseline": {}, "predicted_gap": gap,
+            "dominates_paper": dominated, "beats_baseline": {},
+            "predicted_gap": gaps.get("predicted"),
+            "predicted_set_gap": gaps.get("predicted_set"),
             "max_gap": float(max(s["gap"].max() for s in sets_parts)),
             "fit_seconds": round(seconds, 1)}
 
@@ -164,6 +166,18 @@ def markdown(name: str, n: dict, results: list[dict]) -> str:
     if any(r["predicted_gap"] is not None for r in results):
         lines += ["", "Largest |predicted - oracle| accuracy over modes and alphas: " + ", ".join(
             f"{r['condition']}/{r['directions']} {r['predicted_gap']:.3f}" for r in results)]
+    if any(r.get("predicted_set_gap") is not None for r in results):
+        lines += ["", "Largest |predicted_set - oracle| accuracy (mode sets): " + ", ".join(
+            f"{r['condition']}/{r['directions']} {r['predicted_set_gap']:.3f}"
+            for r in results if r.get("predicted_set_gap") is not None)]
+        lines += ["", "predicted_set accuracy / precision per alpha:", "",
+                  f"| option | mode | {head} |", "|---|---|" + "---|" * len(ALPHAS)]
+        for r in results:
+            for mode in PAPER:
+                ours = r["cells"].get("predicted_set", {}).get(mode, {})
+                cells = " | ".join(f"{ours[a][0]:.2f} / {ours[a][1]:.2f}" if a in ours
+                                   else "—" for a in ALPHAS)
+                lines.append(f"| {r['condition']} / {r['directions']} | {mode} | {cells} |")
     return "\n".join(lines)
 
 

@@ -24,7 +24,8 @@ from pipelines import contracts, outputs
 @click.argument("windows")
 @click.option("--sets", "sets_path", required=True, help="Sets folder (or sets.parquet) of `ers fit`.")
 @click.option("--model", "model_dir", default=None,
-              help="Intent model folder of `ers train`; adds the `predicted` rows.")
+              help="Intent model folder of `ers train`; adds the `predicted` (and, with mode "
+                   "sets, `predicted_set`) rows.")
 @output_option(help="Metrics folder: metrics.parquet + windows.parquet ('-': metrics on stdout).")
 @click.option("--split", type=click.Choice(contracts.SPLITS), default=default("evaluate", "split"),
               show_default=True, help="Windows to score.")
@@ -51,7 +52,8 @@ def command(ctx, windows, sets_path, model_dir, output, split, lateral_accelerat
     """Score each mode's sets on held-out windows against the uniform baseline.
 
     Rows per mode, alpha and mode source: `oracle` uses the labelled mode's set, `predicted`
-    (with --model) the set of the mode the intent classifier predicts at the window start.
+    (with --model) the set of the mode the intent classifier predicts at the window start,
+    `predicted_set` the hull of the sets of every mode in its conformal mode set.
 
     \b
     Example:

@@ -167,11 +167,20 @@ def test_cli_fits_mirrored_speed_sets_and_scores_them_with_the_side_classifier(e
         tmp_path / "model", "-o", tmp_path / "metrics", "--baseline-draws", "5", "-q")
     m = contracts.read_table(tmp_path / "metrics", contracts.METRICS)
     assert set(m["mode"]) == {"lane_keep", "lane_change"}
-    assert set(m["directions"]) == {"mirror"} and set(m["mode_source"]) == {"oracle",
-                                                                           "predicted"}
+    assert set(m["directions"]) == {"mirror"} and set(m["mode_source"]) == {
+        "oracle", "predicted", "predicted_set"}
     per = pl.read_parquet(tmp_path / "metrics" / "windows.parquet")
     used = per.filter((pl.col("mode") == "lane_change") & (pl.col("mode_source") == "oracle"))
     assert set(used["used_mode"]) == {"lane_change_left", "lane_change_right"}
+    # mode sets: a change on its predicted side, hulls in the same (shifted, mirrored) tube
+    # coordinates, so a set never holds fewer windows than its boundary mode alone
+    key = ["mode", "alpha", "window_id"]
+    one, hull = (per.filter(pl.col("mode_source") == s).sort(key)
+                 for s in ("predicted", "predicted_set"))
+    assert set(hull["used_mode"]) <= {"lane_keep", "lane_change_left", "lane_change_right",
+                                      "lane_keep+lane_change_left",
+                                      "lane_keep+lane_change_right"}
+    assert (hull["inside"].to_numpy() >= one["inside"].to_numpy()).all()
 
 
 def test_auto_mirrors_where_every_change_has_a_side_and_pools_otherwise():

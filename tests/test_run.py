@@ -49,7 +49,7 @@ def test_every_output_keeps_its_contract(run_dir):
         ("conformal", 20), ("none", 20)]
     assert (sets["n_kept"] >= (sets["alpha"] * sets["n_train"] - 1e-9).ceil()).all()
     assert membership.height == int(sets["n_train"].sum())
-    assert set(metrics["mode_source"]) == {"oracle", "predicted"}
+    assert set(metrics["mode_source"]) == {"oracle", "predicted", "predicted_set"}
     assert set(metrics["calibration"]) == {"none", "conformal"}
 
 

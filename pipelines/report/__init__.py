@@ -121,7 +121,8 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
     res = _Section("Results per mode")
     res.text.append("Rows per alpha, as in the paper's table. `predicted` rows use the set of "
                     "the mode the intent classifier predicts at the window start, grouped by the "
-                    "labelled mode.")
+                    "labelled mode; `predicted_set` rows the hull of the sets of every mode in "
+                    "its conformal mode set (docs/metrics.md).")
     ours = choices_label(metrics, run.conditioning)
     modes_evaluated = sorted(metrics["mode"].unique().to_list())
     if run.compare is not None:

@@ -60,7 +60,8 @@ def results(metrics: pl.DataFrame, mode: str, label: str = "") -> Table:
     """The paper's table for one mode: alpha | accuracy | precision | cumulative error.
     `label` (the sets' condition and directions) heads the caption."""
     part = metrics.filter(pl.col("mode") == mode)
-    sources = [s for s in ("oracle", "predicted") if s in set(part["mode_source"])]
+    sources = [s for s in ("oracle", "predicted", "predicted_set")
+               if s in set(part["mode_source"])]
     header = ["alpha"]
     for s in sources:
         header += [f"accuracy ({s})", f"precision ({s})", f"cum. error m ({s})"]
