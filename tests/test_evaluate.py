@@ -329,7 +329,9 @@ def test_predicted_rows_use_the_classifier_mode_and_group_by_the_true_mode():
         f_gap=pl.Series(np.where(np.array(modes) == "lane_change", 1.0, 0.0)
                         + rng.normal(0, 0.6, 120)),
         driver_id=pl.Series([f"d{i % 4}" for i in range(120)]))
-    model, _, _ = intent.train_intent(w, classifier="logreg", cv_folds=2, seed=0)
+    # a miss rate that 40 calibration windows per mode can resolve (k = floor(0.1 * 41) = 4)
+    model, _, _ = intent.train_intent(w, classifier="logreg", cv_folds=2, seed=0,
+                                      mode_set_miss=0.1)
     sets = sets_frame({**nested_tubes(keep[:40], "lane_keep", [1.0, 0.5]),
                        **nested_tubes(change[:40], "lane_change", [1.0, 0.5])})
     metrics, per_window, summary = evaluate(w, sets, model=model, baseline_draws=5)

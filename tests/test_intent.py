@@ -539,7 +539,9 @@ def test_training_stores_mode_sets_of_the_configured_miss(data, trained):
     refused naming it; a model without the field (before mode sets) loads without them."""
     _, w = data
     model = trained[0]
-    assert model.mode_set["miss"] == pytest.approx(0.05)
+    from pipelines.config import defaults
+
+    assert model.mode_set["miss"] == pytest.approx(defaults()["train"]["mode_set_miss"])
     modes, member = model.predict_mode_set(w)
     assert modes == ("lane_keep", "lane_change")
     assert (member[np.arange(w.height), (model.predict(w) == "lane_change").astype(int)]).all()
@@ -553,7 +555,7 @@ def test_training_stores_mode_sets_of_the_configured_miss(data, trained):
     assert directed[np.flatnonzero(change), col].all()
     tighter, _, _ = train_intent(w, classifier="logreg", cv_folds=3, seed=0, mode_set_miss=0.2)
     assert tighter.mode_set["miss"] == pytest.approx(0.2)
-    # the same out-of-fold scores at a larger miss: every set within the one at 0.05
+    # the same out-of-fold scores at a larger miss: every set within the default's
     assert (tighter.predict_mode_set(w)[1] <= member).all()
     assert tighter.mode_set["n_lane_change"] == model.mode_set["n_lane_change"] > 0
 
