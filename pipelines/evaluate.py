@@ -422,10 +422,11 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
         raise InputError(f"no {split} window has a mode the sets cover ({', '.join(set_groups)})",
                          file=windows_source, column="mode")
     metrics = pl.DataFrame(metric_rows, schema_overrides={"precision": pl.Float64})
-    # the uniform baseline of single-mode rows (a set's rows have none: docs/metrics.md)
-    single = {k: v for k, v in assigned.items() if k != "predicted_set"}
-    base = _baseline(windows, X, single, group_code, tubes, r_size, names, cond, draws, seed,
-                     tol, cap, windows_source)
+    # a set's hull: the hull of its modes' random tubes of each draw
+    hull_members = {len(names) + i: [names.index(m) for m in h.split(HULL_JOIN)]
+                    for i, h in enumerate(hull_names)}
+    base = _baseline(windows, X, assigned, group_code, tubes, r_size, names, cond, draws, seed,
+                     tol, cap, windows_source, hulls=hull_members)
     metrics = _attach_baseline(metrics, base)
     metrics = contracts.validate(metrics, contracts.METRICS).sort(list(contracts.METRICS.sort_by))
     window_metrics = _window_frame(test["window_id"], parts, list(assigned), groups, names_all)
@@ -643,7 +644,7 @@ def _n_keep(alpha: np.ndarray, n: int) -> np.ndarray:
 
 
 def _baseline(windows, X, assigned, group_code, tubes, r_size, names, cond, draws, seed, tol,
-              cap, source):
+              cap, source, hulls: dict[int, list[int]] | None = None):
     """Mean and std over `draws` of the metrics of tubes over uniformly random training subsets.
 
     Per mode and draw, one random permutation of the mode's training trajectories; the subset
@@ -658,6 +659,10 @@ def _baseline(windows, X, assigned, group_code, tubes, r_size, names, cond, draw
     The training subsets are drawn from the windows each tube was fitted on, in its
     coordinates (`conditioning`: a mirrored tube's left and right tubes share one draw).
     Rows are grouped by labelled mode (`group_code`, codes into contracts.MODES).
+
+    `hulls` maps a source's code past `names` to the codes of the modes whose hull it is (a
+    `predicted_set` window's set, `_hull_baseline`): such a window is scored in the hull of
+    each member mode's random tube of the draw (the same permutations as the modes' own).
 
     Returns {(source, group): (grid, acc_mean, acc_std, prec_mean, prec_std)}; {} without draws.
     """
@@ -742,6 +747,10 @@ def _baseline(windows, X, assigned, group_code, tubes, r_size, names, cond, draw
                 counts = np.bincount(need_rank[pos], minlength=n + 1).cumsum()
                 acc[key][d] += counts[kgrid]
                 psum[key][d] += sizes[kgrid] * inv_r
+    for h, member_codes in (hulls or {}).items():
+        _hull_baseline(h, member_codes, assigned, group_code, in_base, train, tubes, names, cond,
+                       X.shape[1], flat_test, grid, r_size, draws, seed, tol, source, acc, psum,
+                       usable)
     out = {}
     ddof = 1 if draws > 1 else 0
     for key, inside_counts in acc.items():
@@ -756,6 +765,82 @@ def _baseline(windows, X, assigned, group_code, tubes, r_size, names, cond, draw
         out[(key[0], group_names[key[1]])] = (grid, a.mean(0), a.std(0, ddof=ddof), p.mean(0),
                                         p.std(0, ddof=ddof))
     return out
+
+
+def _hull_baseline(h, member_codes, assigned, group_code, in_base, train, tubes, names, cond,
+                   steps, flat_test, grid, r_size, draws, seed, tol, source, acc, psum, usable):
+    """The uniform baseline of the `predicted_set` windows whose set is the hull `h` of the
+    modes `member_codes`, added into `acc` / `psum` (see `_baseline`).
+
+    Per draw, each member mode's permutation (its own seeded sequence, so the draws are those
+    of its single-mode rows) gives, per coordinate and side, the earliest rank of a member on
+    that side; with k(alpha) that mode's prefix length, the side holds from the first grid
+    alpha whose k exceeds that rank. The hull's side holds once either mode's does, the window
+    once every side of every coordinate holds: one grid index per window and draw."""
+    src = assigned.get("predicted_set")
+    need = (src == h) & in_base
+    if src is None or not need.any():
+        return
+    idx_need = np.flatnonzero(need)
+    keys = [k for k in acc if k[0] == "predicted_set" and (group_code[idx_need] == k[1]).any()]
+    V = np.ascontiguousarray(flat_test[idx_need].T)  # (C, J)
+    preps = []
+    for code in member_codes:
+        mode = names[code]
+        rows_tr = train.filter(pl.col("mode") == cond.fitted_mode(mode))
+        if rows_tr.height == 0:  # said once by the single-mode pass
+            for key in keys:
+                usable[key] = False
+            return
+        mode_tubes = [t for (m, _), t in tubes.items() if m == mode]
+        Xtr = _trajectories(rows_tr, steps, mode_tubes[0].dt, source)
+        if cond.reflected(mode):
+            Xtr[:, :, 1] *= -1.0
+        Xtr = Xtr.reshape(rows_tr.height, -1)
+        n, C = Xtr.shape
+        order_t = np.ascontiguousarray(np.argsort(Xtr, axis=0, kind="stable").T)  # (C, n)
+        sorted_vals = np.take_along_axis(Xtr, order_t.T, axis=0)
+        a = np.stack([np.searchsorted(sorted_vals[:, c], V[c] + tol, side="right")
+                      for c in range(C)])
+        b = np.stack([np.searchsorted(sorted_vals[:, c], V[c] - tol, side="left")
+                      for c in range(C)])
+        kgrid = _n_keep(grid, n) - 1
+        first_g = np.searchsorted(kgrid, np.arange(n + 1), side="left")  # rank -> grid index
+        rng = np.random.default_rng(np.random.SeedSequence(
+            [seed, cond.fitted_modes.index(cond.fitted_mode(mode))]))
+        preps.append((Xtr, order_t, a, b, kgrid, first_g, rng, n))
+    weights, dt = next(t.weights for (m, _), t in tubes.items() if m == names[member_codes[0]]), \
+        next(t.dt for (m, _), t in tubes.items() if m == names[member_codes[0]])
+    wvec = np.tile(np.asarray(weights, dtype=np.float64), steps) * dt
+    members = {}
+    for key in keys:
+        pos = np.flatnonzero(group_code[idx_need] == key[1])
+        rs = r_size[weights][idx_need[pos]]
+        members[key] = (pos, float((1.0 / rs[rs > 0]).sum()))
+    G = grid.size
+    for d in range(draws):
+        g_low, g_high, tops, bottoms = [], [], [], []
+        for Xtr, order_t, a, b, kgrid, first_g, rng, n in preps:
+            perm = rng.permutation(n)
+            rank = np.empty(n, dtype=np.int64)
+            rank[perm] = np.arange(n)
+            rs_sorted = rank[order_t]
+            low = np.empty((C, n + 1), dtype=np.int64)
+            low[:, 0] = n
+            np.minimum.accumulate(rs_sorted, axis=1, out=low[:, 1:])
+            high = np.empty((C, n + 1), dtype=np.int64)
+            high[:, n] = n
+            high[:, :n] = np.minimum.accumulate(rs_sorted[:, ::-1], axis=1)[:, ::-1]
+            g_low.append(first_g[np.take_along_axis(low, a, axis=1)])
+            g_high.append(first_g[np.take_along_axis(high, b, axis=1)])
+            Xp = Xtr[perm]
+            tops.append(np.maximum.accumulate(Xp, axis=0)[kgrid])
+            bottoms.append(np.minimum.accumulate(Xp, axis=0)[kgrid])
+        need_g = np.maximum(np.minimum.reduce(g_low), np.minimum.reduce(g_high)).max(axis=0)
+        sizes = (np.maximum.reduce(tops) - np.minimum.reduce(bottoms)) @ wvec  # (G,)
+        for key, (pos, inv_r) in members.items():
+            acc[key][d] += np.bincount(need_g[pos], minlength=G + 1).cumsum()[:G]
+            psum[key][d] += sizes * inv_r
 
 
 @dataclass(frozen=True)

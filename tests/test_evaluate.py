@@ -371,12 +371,38 @@ def test_predicted_rows_use_the_classifier_mode_and_group_by_the_true_mode():
     by = metrics.pivot(on="mode_source", index=["mode", "alpha"], values="accuracy")
     assert (by["predicted_set"] >= by["predicted"]).all()
     rows = metrics.filter(pl.col("mode_source") == "predicted_set").sort("mode", "alpha")
-    assert rows["baseline_accuracy"].is_null().all()
     truth = (test["mode"] == "lane_change").to_numpy().astype(int)
     for r in rows.iter_rows(named=True):
         sel = (test["mode"] == r["mode"]).to_numpy()
         assert r["mode_agreement"] == pytest.approx(member[sel, truth[sel]].mean())
-    assert summary["beats_baseline"]["lane_keep"]["predicted_set"]["accuracy"] is None
+    # the baseline of the set rows, the slow way: each draw's random tube of every mode of a
+    # window's set (the modes' own permutations), their hull, explicit containment
+    train = {m: X[:40] if m == "lane_keep" else X[60:100] for m in contracts.MODES}
+    rngs = {m: np.random.default_rng(np.random.SeedSequence([0, contracts.MODES.index(m)]))
+            for m in contracts.MODES}
+    r_size = reachable_size(test["v0"].to_numpy(), Xt.shape[1], DT, 4.0)
+    acc = {key: [] for key in rows.select("mode", "alpha").iter_rows()}
+    prec = {key: [] for key in acc}
+    for _ in range(5):
+        perm = {m: rngs[m].permutation(40) for m in contracts.MODES}
+        for mode, alpha in acc:
+            k = max(1, math.ceil(alpha * 40 - 1e-9))
+            box = {m: (train[m][perm[m][:k]].min(axis=0), train[m][perm[m][:k]].max(axis=0))
+                   for m in contracts.MODES}
+            sel = np.flatnonzero((test["mode"] == mode).to_numpy())
+            inside, p = [], []
+            for i in sel:
+                held = [box[m] for m, j in zip(contracts.MODES, member[i]) if j]
+                lo = np.minimum.reduce([b[0] for b in held])
+                hi = np.maximum.reduce([b[1] for b in held])
+                inside.append(containment(Xt[i:i + 1], lo, hi, 1e-6)[0][0])
+                p.append(1 - DT * (hi - lo).sum() / r_size[i])
+            acc[(mode, alpha)].append(np.mean(inside))
+            prec[(mode, alpha)].append(np.mean(p))
+    for r in rows.iter_rows(named=True):
+        assert r["baseline_accuracy"] == pytest.approx(np.mean(acc[(r["mode"], r["alpha"])]))
+        assert r["baseline_precision"] == pytest.approx(np.mean(prec[(r["mode"], r["alpha"])]))
+    assert "predicted_set" in summary["beats_baseline"]["lane_keep"]
 
 
 @settings(max_examples=40, deadline=None)
