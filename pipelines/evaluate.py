@@ -258,8 +258,8 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
     `predicted_set` rows (a model with mode sets, `IntentModel.predict_mode_set`) with the hull
     of the sets of every mode in the window's conformal mode set. All are grouped by the
     labelled mode, as in the paper's per-mode table; `warn_no_mode_sets`: say when the model
-    has no mode sets. Options left as None take
-    their values from `[evaluate]` in configs/default.toml. `windows_source` / `sets_source`
+    has no mode sets. Options left as None take their values from `[evaluate]` in
+    configs/default.toml. `windows_source` / `sets_source`
     name the inputs in error messages. Containment is checked in chunks of windows by the
     executor (`jobs` local workers or Dask) when there are enough windows to be worth it.
 
