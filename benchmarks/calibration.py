@@ -70,6 +70,39 @@ def _scales(Xf: np.ndarray, gf: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> d
     }
 
 
+def fitting_tube(train: pl.DataFrame, membership: pl.DataFrame, mode: str
+                 ) -> tuple[pl.DataFrame, pl.DataFrame, np.ndarray, np.ndarray]:
+    """(fitting windows, calibration windows, lower, upper) of one conformal set, rebuilt.
+
+    `train` holds the training windows in tube coordinates (`of_sets(sets).fitting`) and
+    `membership` the set's rows of membership.parquet: its fitting windows, `kept` marking
+    those its tube is the hull of. The other training windows of the mode calibrated it.
+    """
+    t_mode = train.filter(pl.col("mode") == mode)
+    ids = membership["window_id"].implode()
+    fitting = t_mode.filter(pl.col("window_id").is_in(ids))
+    held = t_mode.filter(~pl.col("window_id").is_in(ids))
+    kept = fitting.filter(pl.col("window_id").is_in(
+        membership.filter(pl.col("kept"))["window_id"].implode()))
+    Xk = mode_trajectories(kept, mode)[0]
+    return fitting, held, Xk.min(axis=0), Xk.max(axis=0)
+
+
+def both_units(Xc: np.ndarray, g_cal: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               alpha: float, stored: dict) -> tuple[cal.Calibration, cal.Calibration]:
+    """The tube calibrated with the window and with the driver as the unit; the one of the
+    stored conformal set's `calibration_unit` must reproduce its bounds, or the rebuilt
+    fitting tube is not the one `ers fit` calibrated."""
+    by_window = cal.calibrate(Xc, lo, hi, alpha, cap=True)
+    by_driver = cal.calibrate(Xc, lo, hi, alpha, cap=True, groups=g_cal)
+    check = by_driver if stored.get("calibration_unit") == "driver" else by_window
+    lo_s, hi_s = _tube(stored)
+    if not (np.allclose(check.lower, lo_s) and np.allclose(check.upper, hi_s)):
+        raise SystemExit(f"{stored['mode']} alpha {alpha}: the fitting tube rebuilt from "
+                         f"membership does not reproduce the stored conformal set")
+    return by_window, by_driver
+
+
 MAX_ASSIGNMENTS = 200  # beyond this many ways of dealing the drivers, a seeded sample of them
 
 
@@ -113,23 +146,11 @@ def study(run: str, tolerance: float, scales: bool = False) -> None:
             plain = sets.filter(sel & (pl.col("calibration") == "none")).row(0, named=True)
             conf = sets.filter(sel & (pl.col("calibration") == "conformal")).row(0, named=True)
             m = mem.filter(sel & (pl.col("calibration") == "conformal"))
-            t_train = train.filter(pl.col("mode") == mode)
-            fitting = t_train.filter(pl.col("window_id").is_in(m["window_id"].implode()))
-            held = t_train.filter(~pl.col("window_id").is_in(m["window_id"].implode()))
-            kept = fitting.filter(pl.col("window_id").is_in(
-                m.filter(pl.col("kept"))["window_id"].implode()))
-            Xk = mode_trajectories(kept, mode)[0]
+            fitting, held, lo, hi = fitting_tube(train, m, mode)
             Xc = mode_trajectories(held, mode)[0]
-            lo, hi = Xk.min(axis=0), Xk.max(axis=0)
             g_cal = _groups(held)
-            by_window = cal.calibrate(Xc, lo, hi, alpha, cap=True)
-            by_driver = cal.calibrate(Xc, lo, hi, alpha, cap=True, groups=g_cal)
-            check = by_driver if conf.get("calibration_unit") == "driver" else by_window
+            by_window, by_driver = both_units(Xc, g_cal, lo, hi, alpha, conf)
             stored = (by_window.lower, by_window.upper)  # window unit, whichever was fitted
-            fitted = _tube(conf)
-            if not (np.allclose(check.lower, fitted[0]) and np.allclose(check.upper, fitted[1])):
-                raise SystemExit(f"{mode} alpha {alpha}: the fitting tube rebuilt from "
-                                 f"membership does not reproduce the stored conformal set")
 
             def acc(lo_, hi_, X=Xt):
                 return float(containment(X, lo_, hi_, tolerance)[0].mean())
