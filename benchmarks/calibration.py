@@ -18,6 +18,8 @@ and `directions`, per fitted mode) and prints, as Markdown for docs/calibration.
    as valid as the default) through the same rotations: mean accuracy and mean tube size.
 
     /work/venv/bin/python benchmarks/calibration.py RUN_DIR [--tolerance 1e-6] [--scales]
+
+Every seed a whole experiment (drivers dealt afresh, sets refitted): calibration_seeds.py.
 """
 
 from __future__ import annotations
