@@ -61,8 +61,17 @@ def score_scale(lower: np.ndarray, upper: np.ndarray, floor: float = SCALE_FLOOR
 
 def conformity_scores(X: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                       scale: np.ndarray) -> np.ndarray:
-    """For each trajectory, the smallest q with lower - q*scale <= x <= upper + q*scale."""
-    excess = np.maximum(lower[None] - X, X - upper[None]) / scale[None]
+    """For each trajectory, the smallest q with lower - q*scale <= x <= upper + q*scale at
+    every step after the start.
+
+    Every window starts at its own origin (docs/segmentation.md), where the tube is the one
+    point they all hold: scored there, every trajectory would score at least 0, and a tube that
+    holds more than alpha of the calibration windows could never shrink to alpha. The start box
+    is kept as fitted instead (`calibrate`).
+    """
+    first = 1 if X.shape[1] > 1 else 0
+    excess = np.maximum(lower[None, first:] - X[:, first:],
+                        X[:, first:] - upper[None, first:]) / scale[None, first:]
     return excess.reshape(len(X), -1).max(axis=1)
 
 
@@ -113,7 +122,9 @@ def calibrate(X_cal: np.ndarray, lower: np.ndarray, upper: np.ndarray, alpha: fl
     window of a new driver (see the module docstring). When no finite inflation promises alpha
     the tube becomes the whole plane, or, with `cap`, grows to the largest score and promises
     only what that score can (recorded in `coverage`). A shrink is capped at the tube's centre
-    line so that boxes never invert.
+    line, step by step, so that boxes never invert; the start box stays as fitted (the
+    windows' common origin, see `conformity_scores`). A trajectory scoring at most q is inside
+    either way, so the promise holds for shrunk tubes too.
     """
     scale = score_scale(lower, upper, floor)
     scores = conformity_scores(np.asarray(X_cal, dtype=np.float64), lower, upper, scale)
@@ -121,9 +132,11 @@ def calibrate(X_cal: np.ndarray, lower: np.ndarray, upper: np.ndarray, alpha: fl
     if math.isinf(q):
         return Calibration(np.full_like(lower, -np.inf), np.full_like(upper, np.inf), math.inf,
                            len(scores), alpha)
-    q_eff = max(q, -float((0.5 * (upper - lower) / scale).min()))
-    return Calibration(lower - q_eff * scale, upper + q_eff * scale, q, len(scores),
-                       min(alpha, promise))
+    centre = 0.5 * (lower + upper)
+    lo, hi = np.minimum(lower - q * scale, centre), np.maximum(upper + q * scale, centre)
+    if len(lo) > 1:
+        lo[0], hi[0] = lower[0], upper[0]
+    return Calibration(lo, hi, q, len(scores), min(alpha, promise))
 
 
 def support_count(X_kept: np.ndarray, lower: np.ndarray, upper: np.ndarray,

@@ -72,6 +72,26 @@ def test_shrinking_never_inverts_a_box():
     assert c.quantile < 0 and (c.upper >= c.lower).all()
 
 
+def test_a_tube_holding_too_much_shrinks_to_alpha_from_a_common_origin():
+    """Windows all start at their origin, where the tube is one point: the score leaves that
+    step out, so a tube that holds nearly every window (the hull of the fitting ones) shrinks
+    to alpha instead of being kept as fitted; its start box stays the origin."""
+    rng = np.random.default_rng(3)
+    alpha, coverages = 0.5, []
+    for _ in range(200):
+        fit, calib, test = _walks(rng, 60), _walks(rng, 40), _walks(rng, 400)
+        lower, upper = fit.min(axis=0), fit.max(axis=0)
+        c = cal.calibrate(calib, lower, upper, alpha)
+        assert c.quantile < 0 and (c.upper >= c.lower).all()
+        assert (c.lower[0] == 0).all() and (c.upper[0] == 0).all()
+        scores = cal.conformity_scores(calib, lower, upper, cal.score_scale(lower, upper))
+        assert _inside(calib[scores <= c.quantile], c.lower, c.upper).all()
+        coverages.append(_inside(test, c.lower, c.upper).mean())
+    coverages = np.array(coverages)
+    se = coverages.std(ddof=1) / math.sqrt(len(coverages))
+    assert alpha - 3 * se <= coverages.mean() <= alpha + 0.1
+
+
 def test_support_count_counts_trajectories_touching_a_bound():
     X = np.zeros((4, 2, 2))
     X[:, 1, 0] = [0.0, 1.0, 2.0, 3.0]
