@@ -455,6 +455,20 @@ def test_the_time_limit_caps_a_work_limit():
     assert t.seconds <= 1.5
 
 
+def test_a_step_the_cap_refuses_is_skipped_and_the_work_budget_goes_on():
+    """Under a work limit, a step foreseen to end past the wall-clock cap is refused, but the
+    solve keeps its work clock (and its other steps) and is marked as shaped by the load."""
+    from pipelines.ers._budget import Budget
+
+    b = Budget(60.0, work_limit=100.0)
+    assert b.fits(50.0, seconds=1.0, work=10.0) and not b.capped
+    assert not b.fits(50.0, seconds=120.0, work=10.0)  # would pass the 60 s cap
+    assert b.capped and b.stopped_by is None
+    b.charge(20.0)
+    assert b.now() == 20.0  # still the work clock: later steps run
+    assert b.fits(50.0, seconds=1.0, work=10.0)
+
+
 def test_a_stop_request_ends_a_solve_at_its_next_check():
     import threading
 

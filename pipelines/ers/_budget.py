@@ -4,9 +4,10 @@ Every step of the solver asks `now()` where it used to ask the wall clock, and c
 with deadlines it computed as `now() + share`. In time mode `now()` is `time.perf_counter()`.
 Under a work limit it is the work charged so far (`charge`), in units that depend only on the
 data and the steps taken, so the same limit takes the same steps and gives the same sets
-under any load; the wall-clock limit stays a cap. Once the cap is reached, a step would end
-past it, or a stop is requested (`request_stop`), `now()` is +inf: every deadline has passed,
-every loop ends at its next check, and `stopped_by` says why.
+under any load; the wall-clock limit stays a cap. Once the cap is reached or a stop is
+requested (`request_stop`), `now()` is +inf: every deadline has passed, every loop ends at its
+next check, and `stopped_by` says why. A step foreseen to end past the cap is skipped
+(`capped`), and the solve's status is then time_limit too.
 
 A work unit is 10^6 array elements touched by NumPy, or ~3,300 graph elements of a min cut:
 about 1-3 ms of CPU here (0.25 ms where min cuts dominate), a figure to size a budget by, not
@@ -53,6 +54,9 @@ class Budget:
         self.work_limit = None if work_limit is None else float(work_limit)
         self.work = 0.0
         self.stopped_by: str | None = None  # time_limit | work_limit | interrupted
+        # the wall-clock cap refused a step under a work limit: the step was skipped and the
+        # solve went on, so what it did depended on the load (its status says time_limit)
+        self.capped = False
         self.label = label
         self.progress = progress  # callable(dict) or None: the library's callback
         self.every = every
@@ -93,10 +97,14 @@ class Budget:
     def fits(self, deadline: float, seconds: float, work: float) -> bool:
         """Whether a step of about `seconds` (wall, guessed) and `work` units ends before
         `deadline`, and, under a work limit, before the wall-clock cap. A step the cap refuses
-        ends the solve: the work budget would otherwise go on and decide on the load."""
+        is skipped and the solve goes on under its work budget (and the cap), `capped`: the
+        load then decided what ran, and the solve's status says so (time_limit). Ending the
+        solve there instead, as until session 7, left lane keeping at alpha 0.2 with its
+        separable bound (gap 55% against 23%) when one min cut, foreseen at 4 s under load,
+        did not fit in the 13 s left of a 30 s cap."""
         if self.by_work:
             if time.perf_counter() + seconds > self.wall_end:
-                self.stopped_by = "time_limit"
+                self.capped = True
                 return False
             return self.now() + work <= deadline
         return self.now() + seconds <= deadline

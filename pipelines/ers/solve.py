@@ -95,6 +95,8 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
                                                      hints=hints)
     if status == "time_limit":
         status = "work_limit" if budget.stopped_by == "work_limit" else "time_limit"
+    if budget.capped and status in ("work_limit", "heuristic"):
+        status = "time_limit"  # the cap skipped a step: the load shaped this set
     return kept, bound, status, nodes
 
 
