@@ -37,8 +37,9 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
               show_default=True, help="Solver.")
 @click.option("--time-limit", type=click.FloatRange(min=0, min_open=True),
               default=default("fit", "time_limit"), show_default=True,
-              help="Wall-clock seconds per solve, preparation included; then the best set "
-                   "found, its certified gap and status time_limit.")
+              help="Wall-clock seconds per solve, preparation included (with a work limit: "
+                   "its cap, reached only under heavy load); then the best set found, its "
+                   "certified gap and status time_limit.")
 @click.option("--work-limit", type=click.FloatRange(min=0),
               default=default("fit", "work_limit"), show_default=True,
               help="Work units per solve (each about 1-3 ms of CPU; 0: none): "
