@@ -38,6 +38,17 @@ COARSE = 2  # blocks of steps per component the search branches on
 FINE = 10  # finer blocks of steps per component for the separable part of a cell's bound
 PROBE_EVERY = 500  # pops between probes for kept sets, after the 1st, 2nd, 4th, ... pop
 CUT_RATIO = 1.5  # cells with at most this many times K trajectories left are cut on them
+# ... and this many on many trajectories at small alpha, where the search otherwise stalls
+# on a plateau of uncut cells just above 1.5 K (4,227 lane-keeping windows of the default
+# dataset, 4000 work units, alpha 0.3 / 0.2 / 0.1: 1.48 / 13.2 / 31.7% against 3.38 / 23.1 /
+# 33.6%; lane_keeping(4000, 50): 5.3 / 13.8 / 25.5% against 7.6 / 16.6 / 27.6%). At alpha
+# 0.5 it did worse on both (0.99 / 1.54% against 0.80 / 0.75%), and on lane_keeping(1000,
+# 50) at every alpha (0.3 / 0.2: 5.0 / 10.1% against 0.50 / 3.5%), and on lane_keeping(20000,
+# 50) at alpha 0.1 (38.1% against 35.9%; 0.3 / 0.2 alike), hence the bounds below.
+WIDE_CUT_RATIO = 2.0
+WIDE_CUT_MIN_N = 3500  # trajectories, at least
+WIDE_CUT_MAX_N = 10_000  # trajectories, at most
+WIDE_CUT_UP_TO = 0.35  # kept fraction K / N, at most
 CUT_BLOCKS = 10  # blocks of steps per component for the cells' min cuts
 SOLVE_WITHIN = 0.01  # a cut cell this close below the best set is solved on its trajectories
 SOLVE_BLOCKS = 25  # blocks of steps per component for those solves (then coordinates)
@@ -331,6 +342,9 @@ class BoxSearch:
         # on the bundled sample's 3672 windows a cell's cut ran 0.28 s past the deadline
         cells_until = deadline - _budget.span(CELL_MARGIN)
         budget = _budget.current()
+        wide = WIDE_CUT_MIN_N <= self.C.n <= WIDE_CUT_MAX_N \
+            and self.K <= WIDE_CUT_UP_TO * self.C.n
+        ratio = WIDE_CUT_RATIO if wide else CUT_RATIO
         while heap:
             bound = heap[0][0]
             if bound >= best - tol * abs(best):
@@ -342,7 +356,7 @@ class BoxSearch:
             _, _, lv, cell, stage = heapq.heappop(heap)
             self.pops += 1
             late = now > cells_until
-            if stage == 0 and len(cell[0]) <= CUT_RATIO * self.K and not late \
+            if stage == 0 and len(cell[0]) <= ratio * self.K and not late \
                     and self._graph_fits(len(cell[0]), CUT_BLOCKS):
                 # cut only cells that reach the top: those left below the bound never need it
                 value, closed = self._cut_cell(cell[0], bound, best, cells_until)
