@@ -44,7 +44,9 @@ CUT_RATIO = 1.5  # cells with at most this many times K trajectories left are cu
 # 33.6%; lane_keeping(4000, 50): 5.3 / 13.8 / 25.5% against 7.6 / 16.6 / 27.6%). At alpha
 # 0.5 it did worse on both (0.99 / 1.54% against 0.80 / 0.75%), and on lane_keeping(1000,
 # 50) at every alpha (0.3 / 0.2: 5.0 / 10.1% against 0.50 / 3.5%), and on lane_keeping(20000,
-# 50) at alpha 0.1 (38.1% against 35.9%; 0.3 / 0.2 alike), hence the bounds below.
+# 50) at alpha 0.1 (38.1% against 35.9%; 0.3 / 0.2 alike), hence the bounds below; inside
+# them it lost on the bundled sample's 3,623 windows (alpha 0.3 / 0.2: 4.27 / 2.09% against
+# 3.49 / 2.01%): which cells pay for an early cut depends on the data, not on N alone.
 WIDE_CUT_RATIO = 2.0
 WIDE_CUT_MIN_N = 3500  # trajectories, at least
 WIDE_CUT_MAX_N = 10_000  # trajectories, at most

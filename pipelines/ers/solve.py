@@ -34,9 +34,9 @@ LNS_SHARE = 0.25  # of the time limit, at most, for it
 BLOCK_DUAL_FROM = 0.45  # kept fractions from which large instances get the block-sum dual
 # ... from this many trajectories: below, the box search did better in short solves (2,500
 # windows, alpha 0.7, 3 s: 8.1% against 7-11%, one cut of 1.2 s on a 92k-element graph);
-# above, its cut sets are the better incumbents (3,623 windows, alpha 0.7 / 0.6 / 0.5, 5 s:
-# 0.44 / 0.33 / 0.68% against 1.6 / 2.1 / 4.4%; 4,227 at alpha 0.8 / 0.7 / 0.6 under 4000
-# work units: 0.10 / 1.8 / 0.95% against 0.34 / 3.0 / 2.3%; was 8,000, docs/solver.md)
+# above, its cut sets are the better incumbents (under 4000 work units: 3,623 windows at
+# alpha 0.5 0.30% against 1.93%, 0.9-0.6 alike; 4,227 at alpha 0.8 / 0.7 / 0.6 0.10 / 1.8 /
+# 0.95% against 0.34 / 3.0 / 2.3%; was 8,000, docs/solver.md)
 BLOCK_DUAL_MIN_N = 3500
 SETS_SHARE = 0.1  # of the time limit, at most, to turn its cut sets into kept sets
 NESTED_BOUND_SHARE = 0.25  # of the time limit, for the unrestricted bound of a nested set
