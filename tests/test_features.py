@@ -130,15 +130,19 @@ def test_neighbour_slots_match_a_brute_force_search(cars, start_lane):
     for row in got.iter_rows(named=True):
         at_k = others.filter(pl.col("k") == row["k"])
         for slot, rel, ahead in SLOTS:
-            best = None
+            best, alongside = None, False
             for o in at_k.iter_rows(named=True):
                 ds = o["s"] - row["s"]
+                # exactly alongside, ahead and behind differ by rounding: either slot is right
+                alongside |= o["lane"] - row["lane"] == rel and abs(ds) < 1e-6
                 side = (ds > 0 if rel == 0 else ds >= 0) if ahead else ds < 0
                 if o["lane"] - row["lane"] != rel or not side:
                     continue
                 cand = (abs(ds), o["agent_id"], o)
                 if best is None or cand[:2] < best[:2]:
                     best = cand
+            if alongside:
+                continue
             near = best is not None and (best[2]["x"] - row["x"]) ** 2 + \
                 (best[2]["y"] - row["y"]) ** 2 <= RADIUS ** 2
             assert row[f"f_{slot}_present"] == (1.0 if near else 0.0), (slot, row["k"])
