@@ -704,14 +704,10 @@ def _baseline(windows, X, assigned, group_code, tubes, r_size, names, cond, draw
         if rows_tr.height != mode_tubes[0].n_train:
             log.warning("mode %s: the windows hold %d training windows, the sets say n_train=%d",
                         mode, rows_tr.height, mode_tubes[0].n_train)
-        Xtr = _trajectories(rows_tr, X.shape[1], dt, source)
-        if cond.reflected(mode):
-            Xtr[:, :, 1] *= -1.0
-        Xtr = Xtr.reshape(rows_tr.height, -1)
+        Xtr, order_t, rng = _draw_source(rows_tr, mode, cond, X.shape[1], dt, seed, source)
         n, C = Xtr.shape
         kgrid = _n_keep(grid, n) - 1  # prefix of length k -> index k - 1
         idx_need = np.flatnonzero(need)
-        order_t = np.ascontiguousarray(np.argsort(Xtr, axis=0, kind="stable").T)  # (C, n)
         look = _side_lookup(np.take_along_axis(Xtr, order_t.T, axis=0),
                             np.ascontiguousarray(flat_test[idx_need].T), tol)
         wvec = np.tile(np.asarray(weights, dtype=np.float64), X.shape[1]) * dt
@@ -721,9 +717,6 @@ def _baseline(windows, X, assigned, group_code, tubes, r_size, names, cond, draw
             if sel.any():
                 rs = r_size[weights][idx_need[sel]]
                 members[key] = (np.flatnonzero(sel), float((1.0 / rs[rs > 0]).sum()))
-        # one draw sequence per fitted mode: a mirrored pair shares its subsets
-        rng = np.random.default_rng(np.random.SeedSequence(
-            [seed, cond.fitted_modes.index(cond.fitted_mode(mode))]))
         low = np.empty((C, n + 1), dtype=np.int32)
         high = np.empty((C, n + 1), dtype=np.int32)
         low[:, 0] = n
@@ -767,6 +760,21 @@ def _baseline(windows, X, assigned, group_code, tubes, r_size, names, cond, draw
     return out
 
 
+def _draw_source(rows_tr: pl.DataFrame, mode: str, cond: Any, steps: int, dt: float,
+                 seed: int, source: str) -> tuple[np.ndarray, np.ndarray, np.random.Generator]:
+    """A mode's training trajectories in its tube's coordinates, flat (n, C), their per-
+    coordinate sort order (C, n), and the mode's draw sequence: one per fitted mode, so a
+    mirrored pair, and a hull through either, shares its random subsets."""
+    Xtr = _trajectories(rows_tr, steps, dt, source)
+    if cond.reflected(mode):
+        Xtr[:, :, 1] *= -1.0
+    Xtr = Xtr.reshape(rows_tr.height, -1)
+    order_t = np.ascontiguousarray(np.argsort(Xtr, axis=0, kind="stable").T)
+    rng = np.random.default_rng(np.random.SeedSequence(
+        [seed, cond.fitted_modes.index(cond.fitted_mode(mode))]))
+    return Xtr, order_t, rng
+
+
 def _hull_baseline(h, member_codes, assigned, group_code, in_base, train, tubes, names, cond,
                    steps, flat_test, grid, r_size, draws, seed, tol, source, acc, psum, usable):
     """The uniform baseline of the `predicted_set` windows whose set is the hull `h` of the
@@ -784,6 +792,8 @@ def _hull_baseline(h, member_codes, assigned, group_code, in_base, train, tubes,
     idx_need = np.flatnonzero(need)
     keys = [k for k in acc if k[0] == "predicted_set" and (group_code[idx_need] == k[1]).any()]
     V = np.ascontiguousarray(flat_test[idx_need].T)  # (C, J)
+    first = next(t for (m, _), t in tubes.items() if m == names[member_codes[0]])
+    weights, dt = first.weights, first.dt  # one for all members (`_hull_tubes` checks)
     preps = []
     for code in member_codes:
         mode = names[code]
@@ -792,13 +802,8 @@ def _hull_baseline(h, member_codes, assigned, group_code, in_base, train, tubes,
             for key in keys:
                 usable[key] = False
             return
-        mode_tubes = [t for (m, _), t in tubes.items() if m == mode]
-        Xtr = _trajectories(rows_tr, steps, mode_tubes[0].dt, source)
-        if cond.reflected(mode):
-            Xtr[:, :, 1] *= -1.0
-        Xtr = Xtr.reshape(rows_tr.height, -1)
+        Xtr, order_t, rng = _draw_source(rows_tr, mode, cond, steps, dt, seed, source)
         n, C = Xtr.shape
-        order_t = np.ascontiguousarray(np.argsort(Xtr, axis=0, kind="stable").T)  # (C, n)
         sorted_vals = np.take_along_axis(Xtr, order_t.T, axis=0)
         a = np.stack([np.searchsorted(sorted_vals[:, c], V[c] + tol, side="right")
                       for c in range(C)])
@@ -806,11 +811,7 @@ def _hull_baseline(h, member_codes, assigned, group_code, in_base, train, tubes,
                       for c in range(C)])
         kgrid = _n_keep(grid, n) - 1
         first_g = np.searchsorted(kgrid, np.arange(n + 1), side="left")  # rank -> grid index
-        rng = np.random.default_rng(np.random.SeedSequence(
-            [seed, cond.fitted_modes.index(cond.fitted_mode(mode))]))
         preps.append((Xtr, order_t, a, b, kgrid, first_g, rng, n))
-    weights, dt = next(t.weights for (m, _), t in tubes.items() if m == names[member_codes[0]]), \
-        next(t.dt for (m, _), t in tubes.items() if m == names[member_codes[0]])
     wvec = np.tile(np.asarray(weights, dtype=np.float64), steps) * dt
     members = {}
     for key in keys:
