@@ -12,10 +12,15 @@ source to the oracle (issue 16's target: within 0.05).
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import polars as pl
 
-SOURCES = ("oracle", "predicted", "predicted_set")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pipelines.contracts import MODE_SOURCES as SOURCES  # noqa: E402
+from pipelines.evaluate import HULL_JOIN  # noqa: E402
 
 
 def table(name: str, folder: str) -> str:
@@ -26,7 +31,7 @@ def table(name: str, folder: str) -> str:
                                                               "used_mode"])
     hulls = (w.filter(pl.col("mode_source") == "predicted_set")
              .group_by("mode", "alpha")
-             .agg(pl.col("used_mode").str.contains("+", literal=True).mean().alias("both")))
+             .agg(pl.col("used_mode").str.contains(HULL_JOIN, literal=True).mean().alias("both")))
     lines = [f"### {name}", "",
              "| mode | alpha | n test | oracle acc / prec | predicted acc / prec | "
              "predicted_set acc / prec | sets with both modes |", "|---|---|---|---|---|---|---|"]
