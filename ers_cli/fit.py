@@ -18,7 +18,7 @@ from ers_cli.options import (
     settings,
 )
 from pipelines import contracts, outputs
-from pipelines.conditioning import CONDITIONS, DIRECTIONS_CHOICES, LEFT, RIGHT
+from pipelines.conditioning import CONDITION_CHOICES, DIRECTIONS_CHOICES, LEFT, RIGHT
 from pipelines.errors import UsageError
 from pipelines.ers.sets import CALIBRATION_UNITS, CALIBRATIONS
 from pipelines.fingerprint import sets_metadata
@@ -53,10 +53,12 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
                    + ",".join(f"{w:g}" for w in default("fit", "weights")) + "]")
 @click.option("--mode", type=click.Choice((*contracts.MODES, LEFT, RIGHT)), default=None,
               help="Fit only this mode (per direction with --directions split).")
-@click.option("--condition", type=click.Choice(CONDITIONS),
+@click.option("--condition", type=click.Choice(CONDITION_CHOICES),
               default=default("fit", "condition"), show_default=True,
-              help="speed: tubes of x - v0 t, the motion beyond the start speed; none: of x "
-                   "as driven (the paper).")
+              help="speed: tubes of x - v0 t, the motion beyond the start speed; scene: also "
+                   "less what the start scene (speed, acceleration, lead vehicle) predicts; "
+                   "none: of x as driven (the paper); auto: scene where the windows carry "
+                   "its features, else speed.")
 @click.option("--directions", type=click.Choice(DIRECTIONS_CHOICES),
               default=default("fit", "directions"), show_default=True,
               help="split: a lane-change tube per direction; mirror: right changes reflected "

@@ -7,8 +7,13 @@ apart, so a set carries two choices (docs/conditioning.md):
 * `condition`: `none` holds x as the window has it (the paper); `speed` holds x - v0 t, the
   displacement from the constant-speed path of the window start, so the tube says what the
   driver did beyond keeping the start speed. A window's predicted set is then v0 t plus the
-  tube. The shift is a translation per window, so containment, cumulative error and the tube's
-  size (and with it precision against R(v0) in the window frame) keep their definitions.
+  tube. `scene` also subtracts what the scene at the window start predicts of that
+  displacement (a ridge fit, per step, on the ego's speed and acceleration and its lead
+  vehicle: `Nominal`), so the tube holds only what the scene does not explain: a driver
+  closing on a slower lead brakes, and the tube need not be wide enough for every window to
+  brake. Each shift is a translation per window, so containment, cumulative error and the
+  tube's size (and with it precision against R(v0) in the window frame) keep their
+  definitions.
 * `directions`: `pooled` fits one `lane_change` tube (the paper); `split` one per direction,
   `lane_change_left` and `lane_change_right`; `mirror` reflects right changes (y -> -y) onto
   left ones, fits one tube from both and reflects it back for right changes.
@@ -19,7 +24,8 @@ its tube the same way everywhere. Left is +y (the window frame's y points to the
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import polars as pl
@@ -27,11 +33,13 @@ import polars as pl
 from pipelines import contracts
 from pipelines.errors import InputError, UsageError
 
-CONDITIONS = ("none", "speed")
+CONDITIONS = ("none", "speed", "scene")
 DIRECTIONS = ("pooled", "split", "mirror")
-#: `auto` (the default of `ers fit`): `mirror` where every lane change has a direction
+#: `auto` (the default of `ers fit`): `mirror` where every lane change has a direction, and
+#: `scene` where the windows carry the scene features (else `speed`)
 AUTO = "auto"
 DIRECTIONS_CHOICES = (AUTO, *DIRECTIONS)
+CONDITION_CHOICES = (AUTO, *CONDITIONS)
 LANE_KEEP, LANE_CHANGE = contracts.MODES
 LEFT, RIGHT = "lane_change_left", "lane_change_right"
 #: what a driver does, as the sets of every `directions` choice can score it
@@ -40,12 +48,109 @@ INTENTS = (LANE_KEEP, LEFT, RIGHT)
 CONDITION_COLUMN = "condition"
 DIRECTIONS_COLUMN = "directions"
 DIRECTION_COLUMN = "direction"  # windows: `left` / `right` on lane_change windows
+#: sets columns of a `scene` nominal (the same on every row): its feature names, and its
+#: coefficients flattened step-major, (steps, 1 + features) with the intercept first
+SCENE_FEATURES_COLUMN = "scene_features"
+SCENE_COEF_COLUMN = "scene_coef"
+#: what the `scene` nominal reads at the window start (all causal, pipelines/features.py). The
+#: lead vehicle explains most of the longitudinal spread; more features (the lanes' speeds,
+#: the desired-speed proxy) shrank no tube further and cost held-out accuracy on the sample
+#: (docs/benchmarks-conditioning.md, "The scene condition").
+SCENE_FEATURES = ("f_speed", "f_accel", "f_lead_present", "f_lead_gap", "f_lead_rel_speed",
+                  "f_lead_ttc")
+#: ridge penalty of the nominal, on standardized features (thousands of windows make it a
+#: guard against collinear columns rather than a prior)
+SCENE_RIDGE = 1.0
+
+
+@dataclass(frozen=True)
+class Nominal:
+    """The x displacement beyond v0 t that the scene at a window's start predicts, per step:
+    `coef` (steps, 1 + features) on the raw feature values, the intercept first. One nominal
+    serves every mode, so a window has one place in every tube and hulls of several modes'
+    tubes stay boxes in tube coordinates."""
+
+    features: tuple[str, ...]
+    coef: np.ndarray = field(compare=False, repr=False)
+
+    @property
+    def steps(self) -> int:
+        return int(self.coef.shape[0])
+
+    def predict(self, scene: pl.DataFrame, steps: int, source: str = "<windows>"
+                ) -> np.ndarray:
+        """(n, steps) predicted displacement of each row of `scene` (which carries the
+        features)."""
+        if steps != self.steps:
+            raise InputError(f"the scene nominal has {self.steps} steps, the windows "
+                             f"{steps}: sets and windows were cut with different horizons",
+                             file=source, column="x")
+        F = _features(scene, self.features, source)
+        return self.coef[:, 0][None, :] + F @ self.coef[:, 1:].T
+
+    def columns(self) -> dict[str, list]:
+        return {SCENE_FEATURES_COLUMN: list(self.features),
+                SCENE_COEF_COLUMN: self.coef.ravel().tolist()}
+
+
+def fit_nominal(windows: pl.DataFrame, source: str = "<windows>",
+                features: tuple[str, ...] = SCENE_FEATURES) -> Nominal:
+    """The ridge nominal of `windows` (every mode together): per step, x - v0 t on the
+    standardized features, mapped back to coefficients of the raw values."""
+    if windows.height == 0:
+        raise InputError("no training windows to fit the scene nominal on", file=source)
+    X = _points(windows, source)
+    steps = X.shape[1]
+    dt = float(windows["dt"][0])
+    R = X - windows["v0"].to_numpy()[:, None] * (np.arange(steps) * dt)[None, :]
+    F = _features(windows, features, source)
+    mu, sd = F.mean(axis=0), F.std(axis=0)
+    sd = np.where(sd > 0, sd, 1.0)
+    A = np.c_[np.ones(len(F)), (F - mu) / sd]
+    penalty = SCENE_RIDGE * np.eye(A.shape[1])
+    penalty[0, 0] = 0.0
+    beta = np.linalg.solve(A.T @ A + penalty, A.T @ R)  # (1 + k, steps)
+    slopes = beta[1:] / sd[:, None]
+    intercept = beta[0] - mu @ slopes
+    return Nominal(tuple(features), np.c_[intercept, slopes.T])
+
+
+def _features(scene: pl.DataFrame, features: tuple[str, ...], source: str) -> np.ndarray:
+    missing = [f for f in features if f not in scene.columns]
+    if missing:
+        raise InputError(f"condition \"scene\" needs the feature column(s) "
+                         f"{', '.join(missing)} (written by `ers segment`); condition "
+                         f"\"speed\" does not", file=source, column=missing[0])
+    F = scene.select([pl.col(f).cast(pl.Float64) for f in features]).to_numpy()
+    bad = ~np.isfinite(F)
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise InputError(f"feature {features[col]} is not finite", file=source, row=int(row),
+                         column=features[col])
+    return F
+
+
+def _points(windows: pl.DataFrame, source: str) -> np.ndarray:
+    """(n, steps) x of every window (list or array column) on one horizon."""
+    x = windows["x"]
+    if isinstance(x.dtype, pl.List):
+        lengths = x.list.len()
+        steps = int(lengths[0])
+        if (lengths != steps).any():
+            row = int(np.flatnonzero((lengths != steps).to_numpy())[0])
+            raise InputError(f"window has {int(lengths[row])} points, the first {steps}: "
+                             f"the scene nominal needs one horizon", file=source, row=row,
+                             column="x")
+        x = x.list.to_array(steps)
+    return x.to_numpy().astype(np.float64).reshape(windows.height, -1)
 
 
 @dataclass(frozen=True)
 class Conditioning:
     condition: str = "none"
     directions: str = "pooled"
+    #: the `scene` condition's fitted nominal (fit_sets fits it; `of_sets` reads it back)
+    nominal: Nominal | None = None
 
     def __post_init__(self) -> None:
         if self.condition not in CONDITIONS:
@@ -89,23 +194,45 @@ class Conditioning:
         return self.directions == "mirror" and scored == RIGHT
 
     def columns(self) -> dict[str, str]:
-        """The set columns that record these choices."""
+        """The set (and metrics) columns that record these choices."""
         return {CONDITION_COLUMN: self.condition, DIRECTIONS_COLUMN: self.directions}
+
+    def set_columns(self) -> dict[str, Any]:
+        """`columns`, and a sets table's nominal."""
+        return {**self.columns(), **(self.nominal.columns() if self.nominal else {})}
+
+    def with_nominal(self, windows: pl.DataFrame, source: str = "<windows>") -> Conditioning:
+        """These choices with the `scene` nominal fitted on `windows` (others: unchanged)."""
+        if self.condition != "scene":
+            return self
+        return replace(self, nominal=fit_nominal(windows, source))
 
     # -- coordinates -----------------------------------------------------------------------
 
-    def offset(self, v0: np.ndarray, steps: int, dt: float) -> np.ndarray:
-        """(n, steps) x-offset of each window's tube from its window frame: v0 t or 0."""
+    def offset(self, v0: np.ndarray, steps: int, dt: float, scene: pl.DataFrame | None = None,
+               source: str = "<windows>") -> np.ndarray:
+        """(n, steps) x-offset of each window's tube from its window frame: 0, v0 t, or v0 t
+        plus the nominal of the window's `scene` (rows aligned with `v0`, carrying the
+        nominal's features)."""
         v0 = np.asarray(v0, dtype=np.float64)
         if self.condition == "none":
             return np.zeros((v0.shape[0], steps))
-        return v0[:, None] * (np.arange(steps) * dt)[None, :]
+        out = v0[:, None] * (np.arange(steps) * dt)[None, :]
+        if self.condition == "scene":
+            if self.nominal is None:
+                raise InputError("sets of condition \"scene\" carry no scene nominal "
+                                 f"({SCENE_COEF_COLUMN})", file=source, column=SCENE_COEF_COLUMN)
+            if scene is None:
+                raise ValueError("condition scene places windows by their scene")
+            out = out + self.nominal.predict(scene, steps, source)
+        return out
 
-    def to_tube(self, X: np.ndarray, v0: np.ndarray, dt: float) -> np.ndarray:
+    def to_tube(self, X: np.ndarray, v0: np.ndarray, dt: float,
+                scene: pl.DataFrame | None = None, source: str = "<windows>") -> np.ndarray:
         """Window-frame trajectories (n, T+1, 2) in the scored tubes' coordinates (a copy)."""
         out = np.array(X, dtype=np.float64, copy=True)
         if self.condition != "none":
-            out[:, :, 0] -= self.offset(v0, X.shape[1], dt)
+            out[:, :, 0] -= self.offset(v0, X.shape[1], dt, scene, source)
         return out
 
     def fitting(self, windows: pl.DataFrame, source: str = "<windows>") -> pl.DataFrame:
@@ -122,7 +249,12 @@ class Conditioning:
         if not (shift or mirrored.any()):
             return out
         exprs = []
-        if shift:  # x[i] - v0 * i * dt, element-wise over each window's list
+        if self.condition == "scene":  # one horizon, placed by each window's scene
+            X = _points(windows, source)
+            off = self.offset(windows["v0"].to_numpy(), X.shape[1], float(windows["dt"][0]),
+                              windows, source)
+            exprs.append(pl.Series("x", X - off).cast(pl.List(pl.Float64)))
+        elif shift:  # x[i] - v0 * i * dt, element-wise over each window's list
             t = pl.int_ranges(0, pl.col("x").list.len()).cast(pl.List(pl.Float64))
             exprs.append((pl.col("x") - pl.col("v0") * pl.col("dt") * t).alias("x"))
         if mirrored.any():
@@ -145,12 +277,24 @@ class Conditioning:
         return pl.concat([sets.filter(pl.col("mode") != LANE_CHANGE), left, right],
                          how="vertical_relaxed")
 
-    def place(self, lower_x: np.ndarray, upper_x: np.ndarray, v0: np.ndarray, dt: float
+    def place(self, lower_x: np.ndarray, upper_x: np.ndarray, v0: np.ndarray, dt: float,
+              scene: pl.DataFrame | None = None, source: str = "<windows>"
               ) -> tuple[np.ndarray, np.ndarray]:
-        """The x bounds (T+1,) of a scored tube in the frames of windows starting at `v0`:
-        (n, T+1) each. y bounds need no placing."""
-        off = self.offset(v0, np.asarray(lower_x).shape[0], dt)
+        """The x bounds (T+1,) of a scored tube in the frames of windows starting at `v0` (in
+        the `scene` rows, for condition scene): (n, T+1) each. y bounds need no placing."""
+        off = self.offset(v0, np.asarray(lower_x).shape[0], dt, scene, source)
         return np.asarray(lower_x)[None, :] + off, np.asarray(upper_x)[None, :] + off
+
+
+def resolve_condition(condition: str, windows: pl.DataFrame) -> tuple[str, str | None]:
+    """(condition, why) for a requested choice: `auto` is `scene` when the windows carry every
+    scene feature, else `speed` with the reason (hand-made windows still fit)."""
+    if condition != AUTO:
+        return condition, None
+    missing = [f for f in SCENE_FEATURES if f not in windows.columns]
+    if missing:
+        return "speed", f"the windows have no {', '.join(missing)}"
+    return "scene", None
 
 
 def resolve_directions(directions: str, windows: pl.DataFrame) -> tuple[str, str | None]:
@@ -218,6 +362,31 @@ def of_sets(sets: pl.DataFrame, source: str = "<sets>") -> Conditioning:
                              f"table", file=source, column=column)
         values.append(found[0])
     try:
-        return Conditioning(*values)
+        cond = Conditioning(*values)
     except UsageError as e:
         raise InputError(str(e), file=source, column=CONDITION_COLUMN) from None
+    if cond.condition != "scene" or SCENE_COEF_COLUMN not in sets.columns:
+        return cond  # a metrics table names the choices without the nominal
+    return replace(cond, nominal=_nominal_of(sets, source))
+
+
+def _nominal_of(sets: pl.DataFrame, source: str) -> Nominal:
+    """The one nominal every row of a `scene` sets table carries."""
+    if SCENE_FEATURES_COLUMN not in sets.columns:
+        raise InputError(f"sets carry {SCENE_COEF_COLUMN} without {SCENE_FEATURES_COLUMN}",
+                         file=source, column=SCENE_FEATURES_COLUMN)
+    pairs = sets.select(SCENE_FEATURES_COLUMN, SCENE_COEF_COLUMN).unique(maintain_order=True)
+    if pairs.height != 1:
+        raise InputError("sets rows carry different scene nominals; fit one per sets table",
+                         file=source, column=SCENE_COEF_COLUMN)
+    features, coef = pairs.row(0)
+    if not features or coef is None or any(f is None for f in features):
+        raise InputError("the scene nominal names no features", file=source,
+                         column=SCENE_FEATURES_COLUMN)
+    coef = np.asarray([np.nan if c is None else c for c in coef], dtype=np.float64)
+    width = len(features) + 1
+    if coef.size == 0 or coef.size % width or not np.isfinite(coef).all():
+        raise InputError(f"the scene nominal's {coef.size} coefficients are not finite "
+                         f"multiples of 1 + {len(features)} features", file=source,
+                         column=SCENE_COEF_COLUMN)
+    return Nominal(tuple(features), coef.reshape(-1, width))

@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pipelines.conditioning import CONDITIONS, DIRECTIONS_CHOICES
+from pipelines.conditioning import CONDITION_CHOICES, DIRECTIONS_CHOICES
 from pipelines.errors import UsageError
 
 #: The source checkout (or, once installed, site-packages): only for git provenance and tests.
@@ -157,7 +157,7 @@ _RANGES: dict[str, tuple] = {
 }
 #: string settings with a fixed set of values (a list setting: each element)
 _CHOICES: dict[str, tuple[str, ...]] = {
-    "condition": CONDITIONS,
+    "condition": CONDITION_CHOICES,
     "directions": DIRECTIONS_CHOICES,
     "executor": ("local", "dask"),
     "formats": ("csv", "mcap"),

@@ -299,7 +299,8 @@ def evaluate_sets(windows: pl.DataFrame, sets: pl.DataFrame, *, model: Any = Non
                          f"(splits present: {sorted(windows['split'].unique().to_list())})",
                          file=windows_source, column="split")
     v0 = test["v0"].to_numpy()
-    X = cond.to_tube(_trajectories(test, steps, dt, windows_source), v0, dt)
+    X = cond.to_tube(_trajectories(test, steps, dt, windows_source), v0, dt, test,
+                     windows_source)
     names = list(cond.scored_modes)  # tube codes index this list
     groups = list(contracts.MODES)  # rows of the paper's table: the labelled mode
     group_code = _codes(test["mode"], groups)

@@ -205,3 +205,119 @@ def test_auto_mirrors_where_every_change_has_a_side_and_pools_otherwise():
     assert sum("lane changes pooled into one tube" in m for m in heard) == 2
     with pytest.raises(InputError, match="no direction column"):
         fit_sets(w.drop("direction"), directions="mirror", **FIT)
+
+
+# -- the scene condition ------------------------------------------------------------------------
+
+SCENE = ("f_speed", "f_accel", "f_lead_present", "f_lead_gap", "f_lead_rel_speed", "f_lead_ttc")
+
+
+def closing(seed: int = 0, n: int = 120) -> pl.DataFrame:
+    """Lane keeping behind leads: each driver brakes in proportion to the speed it closes on
+    its lead at (known at the window start), so x - v0 t is mostly the scene's, plus a little
+    of the driver's own."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(STEPS + 1) * DT
+    v0 = rng.uniform(12, 30, n)
+    rel = np.where(rng.random(n) < 0.6, rng.uniform(-8, 0, n), 0.0)
+    present = (rel < 0).astype(float)
+    gap = np.where(present > 0, rng.uniform(10, 50, n), 50.0)
+    x = v0[:, None] * t + 0.4 * rel[:, None] * t ** 2 + rng.normal(0, 0.05, (n, 1)) * t ** 2
+    y = rng.normal(0, 0.3, (n, 1)) * (t / t[-1])
+    w = windows_frame(np.stack([x, y], axis=2), ["lane_keep"] * n,
+                      np.where(np.arange(n) % 4 == 0, "test", "train"), v0=v0)
+    return w.with_columns(
+        f_speed=pl.Series(v0), f_accel=pl.Series(rng.normal(0, 0.2, n)),
+        f_lead_present=pl.Series(present), f_lead_gap=pl.Series(gap),
+        f_lead_rel_speed=pl.Series(rel),
+        f_lead_ttc=pl.Series(np.minimum(gap / np.maximum(-rel, 1e-3), 10.0)),
+        driver_id=pl.Series([f"d{i % 6}" for i in range(n)]))
+
+
+def test_the_scene_nominal_recovers_how_drivers_brake_for_a_closing_lead():
+    from pipelines.conditioning import fit_nominal
+    w = closing()
+    nominal = fit_nominal(w.filter(pl.col("split") == "train"))
+    assert nominal.features == SCENE and nominal.coef.shape == (STEPS + 1, 1 + len(SCENE))
+    t = np.arange(STEPS + 1) * DT
+    # the planted slope on the closing speed, 0.4 t^2, within the drivers' own spread
+    np.testing.assert_allclose(nominal.coef[:, 1 + SCENE.index("f_lead_rel_speed")],
+                               0.4 * t ** 2, atol=0.05 * t[-1] ** 2)
+    np.testing.assert_allclose(nominal.coef[0], 0.0, atol=1e-9)  # t = 0: nothing to predict
+    speed, _ = fit_sets(w, condition="speed", **FIT)
+    scene, _ = fit_sets(w, condition="scene", **FIT)
+    along = {n: (np.array(s.filter(pl.col("alpha") == 1.0)["upper_x"][0])
+                 - np.array(s.filter(pl.col("alpha") == 1.0)["lower_x"][0])).sum()
+             for n, s in (("speed", speed), ("scene", scene))}
+    assert along["scene"] < 0.3 * along["speed"]
+
+
+@pytest.mark.parametrize("directions", ["pooled", "mirror"])
+def test_scene_sets_place_each_window_by_its_own_scene(tmp_path, directions):
+    """Held-out figures equal plain containment of each window less v0 t and the nominal
+    written in the sets, and the nominal survives a Parquet round trip."""
+    w = closing()
+    if directions == "mirror":  # changes to both sides join the closing lane keepers
+        t = traffic().with_columns(
+            [pl.lit(v).alias(c) for c, v in zip(SCENE, (15.0, 0.0, 0.0, 50.0, 0.0, 10.0))])
+        w = pl.concat([w.with_columns(pl.lit(None, dtype=pl.String).alias("direction")),
+                       t.filter(pl.col("mode") == "lane_change")
+                       .with_columns(pl.format("c{}", "window_id").alias("window_id"))],
+                      how="diagonal_relaxed")
+    sets, _ = fit_sets(w, condition="scene", directions=directions, **FIT)
+    sets.write_parquet(tmp_path / "sets.parquet")
+    cond = of_sets(pl.read_parquet(tmp_path / "sets.parquet"))
+    assert cond.condition == "scene" and cond.nominal is not None
+    coef = np.array(sets["scene_coef"][0]).reshape(STEPS + 1, -1)
+    np.testing.assert_allclose(cond.nominal.coef, coef)
+    metrics, per_window, _ = evaluate(w, sets, baseline_draws=10)
+    assert set(metrics["condition"]) == {"scene"}
+    test = w.filter(pl.col("split") == "test").sort("window_id")
+    t = np.arange(STEPS + 1) * DT
+    F = test.select(SCENE).to_numpy()
+    x = np.array(test["x"].to_list()) - test["v0"].to_numpy()[:, None] * t \
+        - (coef[:, 0][None, :] + F @ coef[:, 1:].T)
+    y = np.array(test["y"].to_list())
+    intent = cond.scored_mode(intents(test, directed=cond.directed))
+    scored = cond.scoring_sets(sets)
+    got = per_window.filter((pl.col("alpha") == 1.0) & (pl.col("mode_source") == "oracle")) \
+        .sort("window_id")
+    for mode in set(intent):
+        row = scored.filter((pl.col("mode") == mode) & (pl.col("alpha") == 1.0)).row(
+            0, named=True)
+        lo = np.stack([row["lower_x"], row["lower_y"]], axis=1)
+        hi = np.stack([row["upper_x"], row["upper_y"]], axis=1)
+        sel = intent == mode
+        inside, _, _ = containment(np.stack([x, y], axis=2)[sel], lo, hi, 1e-6)
+        np.testing.assert_array_equal(got["inside"].to_numpy()[sel], inside)
+
+
+def test_the_scene_nominal_never_sees_the_calibration_drivers():
+    w = closing()
+    sets, members = fit_sets(w, condition="scene", calibrate="conformal", **FIT)
+    fitting = set(members["window_id"])
+    held = w.filter((pl.col("split") == "train") & ~pl.col("window_id").is_in(list(fitting)))
+    assert held.height > 0
+    bent = w.with_columns(pl.when(pl.col("window_id").is_in(held["window_id"].to_list()))
+                          .then(pl.col("x").list.eval(pl.element() * 1.5))
+                          .otherwise(pl.col("x")).alias("x"))
+    again, _ = fit_sets(bent, condition="scene", calibrate="conformal", **FIT)
+    assert again["scene_coef"][0].to_list() == sets["scene_coef"][0].to_list()
+
+
+def test_scene_needs_the_features_and_a_whole_nominal(tmp_path):
+    w = closing()
+    with pytest.raises(InputError, match="needs the feature column.*f_lead_ttc") as e:
+        fit_sets(w.drop("f_lead_ttc"), condition="scene", source="w.parquet", **FIT)
+    assert e.value.column == "f_lead_ttc"
+    sets, _ = fit_sets(w, condition="scene", **FIT)
+    cut = sets.with_columns(pl.col("scene_coef").list.head(5))
+    with pytest.raises(InputError, match="coefficients"):
+        of_sets(cut, "sets.parquet")
+    mixed = sets.with_columns(pl.when(pl.col("alpha") == 1.0)
+                              .then(pl.col("scene_coef").list.eval(pl.element() + 1))
+                              .otherwise(pl.col("scene_coef")).alias("scene_coef"))
+    with pytest.raises(InputError, match="different scene nominals"):
+        of_sets(mixed, "sets.parquet")
+    with pytest.raises(InputError, match="no scene nominal"):
+        evaluate(w, sets.drop("scene_coef", "scene_features"))

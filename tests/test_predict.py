@@ -18,6 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipelines import contracts, fingerprint, window_frame
+from pipelines.conditioning import SCENE_FEATURES
 from pipelines.predict import Predictor, by_step, corners, latest_steps, predict_frames
 from pipelines.predict.foxglove import expected_entities
 
@@ -78,27 +79,36 @@ def variants(work, predictor):
 
     sets = contracts.read_table(work / "sets", contracts.SETS)
     model = load_model(work / "intent")
-    return {(c, d): Predictor(sets.with_columns(condition=pl.lit(c), directions=pl.lit(d)),
+    steps = len(sets["lower_x"][0])
+    planted = np.zeros((steps, 1 + len(SCENE_FEATURES)))  # nominal = 0.01 i + 0.02 i f_speed
+    planted[:, 0] = 0.01 * np.arange(steps)
+    planted[:, 1 + SCENE_FEATURES.index("f_speed")] = 0.02 * np.arange(steps)
+    scene = {"scene_features": pl.lit(list(SCENE_FEATURES)),
+             "scene_coef": pl.lit(planted.ravel().tolist())}
+    return {(c, d): Predictor(sets.with_columns(condition=pl.lit(c), directions=pl.lit(d),
+                                                **(scene if c == "scene" else {})),
                               model, settings=predictor.settings, frame="road")
-            for c in ("none", "speed") for d in ("pooled", "mirror")}
+            for c in ("none", "speed", "scene") for d in ("pooled", "mirror")}
 
 
 @settings(max_examples=40, deadline=None)
 @given(x=st.floats(-1e4, 1e4), y=st.floats(-1e4, 1e4), heading=st.floats(-3.14, 3.14),
        speed=st.floats(0.0, 40.0), frame=st.sampled_from(["road", "heading"]),
-       condition=st.sampled_from(["none", "speed"]),
+       condition=st.sampled_from(["none", "speed", "scene"]),
        directions=st.sampled_from(["pooled", "mirror"]), lateral=st.floats(-1.0, 1.0))
 def test_predict_is_the_tube_in_the_pose_frame(variants, x, y, heading, speed, frame,
                                                condition, directions, lateral):
     """Any pose: box centres rotated back from the pose give the tube centres, plus v0 t under
-    `speed`; half extents are the tube's half widths; a mirrored right change gets the left
+    `speed` and also the planted nominal of the pose's scene under `scene`; half extents are the tube's half widths; a mirrored right change gets the left
     tube reflected."""
     import copy
 
     p = copy.copy(variants[(condition, directions)])
     p.frame = frame
     lane_dir = heading + 0.1
-    feats = {f: [lateral if "lateral" in f else 0.0] for f in p.model.features}
+    feats = {f: [lateral if "lateral" in f else 0.0]
+             for f in (*p.model.features, *SCENE_FEATURES)}
+    feats["f_speed"] = [speed]
     states = pl.DataFrame({"x": [x], "y": [y], "heading": [heading], "speed": [speed],
                            "lane_dir": [lane_dir], **feats})
     tubes = p.predict(states)
@@ -106,7 +116,10 @@ def test_predict_is_the_tube_in_the_pose_frame(variants, x, y, heading, speed, f
     theta = lane_dir if frame == "road" else heading
     assert np.isclose(tubes.yaw[0], theta)
     u, v = window_frame.to_window(tubes.x[0], tubes.y[0], x, y, theta)
-    shift = speed * 0.1 * np.arange(1, 51) if condition == "speed" else 0.0
+    step = np.arange(1, 51)
+    shift = speed * 0.1 * step if condition != "none" else 0.0
+    if condition == "scene":
+        shift = shift + 0.01 * step + 0.02 * step * speed
     assert np.allclose(u, 0.5 * (p.lower_x[m, :, 1:] + p.upper_x[m, :, 1:]) + shift, atol=1e-6)
     assert np.allclose(v, 0.5 * (p.lower_y[m, :, 1:] + p.upper_y[m, :, 1:]), atol=1e-6)
     assert np.allclose(tubes.half_width[0], 0.5 * (p.upper_y[m, :, 1:] - p.lower_y[m, :, 1:]))

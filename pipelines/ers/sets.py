@@ -11,7 +11,7 @@ import polars as pl
 from pipelines import contracts
 from pipelines.calibration import calibrate as conformal
 from pipelines.calibration import support_count, violation_bound
-from pipelines.conditioning import Conditioning, resolve_directions
+from pipelines.conditioning import Conditioning, resolve_condition, resolve_directions
 from pipelines.errors import InputError, UsageError
 from pipelines.ers.problem import ORIGIN_TOLERANCE, Tube
 from pipelines.ers.solve import fit_grid
@@ -110,7 +110,8 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     (docs/calibration.md).
 
     `condition` and `directions` choose what a tube holds (pipelines/conditioning.py): `speed`
-    fits x - v0 t, `split` one lane-change tube per direction, `mirror` one tube of left changes
+    fits x - v0 t, `scene` x less v0 t and the nominal its start scene predicts (`auto`:
+    scene where the windows carry its features, else speed), `split` one lane-change tube per direction, `mirror` one tube of left changes
     and reflected right ones (`auto`: mirror where every change has a direction, else pooled).
     `mode` then names a fitted mode (e.g. `lane_change_left`).
 
@@ -139,11 +140,18 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     directions, why = resolve_directions(directions, train)
     if why:
         log.warning("directions auto: lane changes pooled into one tube (%s)", why)
+    condition, why = resolve_condition(condition, train)
+    if why:
+        log.warning("condition auto: tubes of x - v0 t, without the scene nominal (%s)", why)
     cond = Conditioning(condition, directions)
     if mode is not None and mode not in cond.fitted_modes:
         raise UsageError(f"unknown mode {mode!r}; directions = {directions!r} fits "
                          f"{', '.join(cond.fitted_modes)}")
     ex = Executor.of(executor, jobs, scheduler)
+    if cond.condition == "scene":  # fitted where the tubes are, never on calibration drivers
+        on = train if calibrate == "none" else \
+            _calibration_split(train, calibration_fraction, seed, source)[0]
+        cond = cond.with_nominal(on, source)
     train = cond.fitting(train, source)
     if mode is not None:
         train = train.filter(pl.col("mode") == mode)
@@ -176,7 +184,7 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     for part, tubes in zip(parts, grids):
         for a, tube in zip(alphas, tubes):
             set_rows.append({**_set_row(part, a, tube, method, weights, beta),
-                             **cond.columns()})
+                             **cond.set_columns()})
             mem_rows.append(pl.DataFrame({
                 "mode": [part.mode] * len(part.ids), "alpha": [a] * len(part.ids),
                 "window_id": part.ids, "kept": tube.kept.tolist(),

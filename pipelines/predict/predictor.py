@@ -253,7 +253,7 @@ class Predictor:
                 continue
             for a in range(A):
                 lo, hi = self.conditioning.place(self.lower_x[m, a], self.upper_x[m, a],
-                                                 v0[sel], self.dt)
+                                                 v0[sel], self.dt, rows[sel], source)
                 u = 0.5 * (lo + hi)[:, 1:]
                 v = np.broadcast_to(0.5 * (self.lower_y[m, a] + self.upper_y[m, a])[1:],
                                     u.shape)
@@ -279,7 +279,7 @@ class Predictor:
         if points >= 3 and whole.any():
             u[whole], v[whole] = window_frame.smooth(u[whole], v[whole], points)
         X = np.stack([u, v], axis=-1)
-        X = self.conditioning.to_tube(X, rows["speed"].to_numpy(), self.dt)
+        X = self.conditioning.to_tube(X, rows["speed"].to_numpy(), self.dt, rows)
         return X[:, 1:, 0], X[:, 1:, 1]
 
     def describe(self) -> dict[str, Any]:

@@ -191,7 +191,12 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
     cond = run.conditioning
     where = ("Each tube is drawn in the coordinates it holds: x - v0 t, the displacement from the "
              "constant-speed path of the window start (a window's predicted set is its own "
-             "v0 t plus the tube), and y. " if cond.condition == "speed" else "")
+             "v0 t plus the tube), and y. " if cond.condition == "speed" else
+             "Each tube is drawn in the coordinates it holds: x less v0 t and less the "
+             "displacement the scene at the window start predicts (ego speed and acceleration, "
+             "the lead vehicle's gap, closing speed and time to collision; a window's predicted "
+             "set is its own v0 t and nominal plus the tube), and y. "
+             if cond.condition == "scene" else "")
     if cond.directions != "pooled":
         where += ("Lane changes to the left and to the right have a tube each"
                   + (" (one tube fitted on both, right changes reflected onto the left)"
@@ -218,7 +223,9 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
         onmap.text.append("A few held-out vehicles: the set predicted at the window start (its "
                           "labelled mode's tube at the alpha nearest "
                           f"{start_alpha:g}, placed in the window's frame"
-                          + (" with its own v0 t" if cond.condition == "speed" else "")
+                          + {"speed": " with its own v0 t",
+                             "scene": " with its own v0 t and scene nominal"}.get(
+                                 cond.condition, "")
                           + ") drawn in world coordinates over the path the vehicle drove.")
         add(onmap, "world", figures.world(shown))
         out.append(onmap)

@@ -79,6 +79,8 @@ def x_label(cond: Conditioning, windows: pl.DataFrame | None) -> str:
     label = window_frame.x_label(windows)
     if cond.condition == "speed":
         return label.replace("x (m", "x - v0 t (m", 1)
+    if cond.condition == "scene":
+        return label.replace("x (m", "x - v0 t - scene nominal (m", 1)
     return label
 
 
@@ -125,7 +127,7 @@ def _in_tube(cond: Conditioning, df: pl.DataFrame, steps: int, dt: float) -> pl.
         return df
     X = np.stack([np.array(df["x"].to_list(), dtype=float),
                   np.array(df["y"].to_list(), dtype=float)], axis=2)
-    T = cond.to_tube(X, df["v0"].to_numpy(), dt)
+    T = cond.to_tube(X, df["v0"].to_numpy(), dt, df)
     return df.with_columns(pl.Series("x", T[:, :, 0].tolist(), dtype=pl.List(pl.Float64)))
 
 

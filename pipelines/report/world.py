@@ -56,7 +56,9 @@ def place(window: dict, bounds: tuple[np.ndarray, ...], cond: Conditioning,
     """(path (T+1, 2), box corners (T+1, 4, 2)) of one window (a windows row, x and y in the
     window frame) and its tube's bounds (tube coordinates) in world coordinates."""
     lx, ux, ly, uy = bounds
-    plx, pux = cond.place(lx, ux, np.array([window["v0"]]), float(window["dt"]))
+    scene = pl.DataFrame({f: [window.get(f)] for f in cond.nominal.features}) \
+        if cond.nominal is not None else None
+    plx, pux = cond.place(lx, ux, np.array([window["v0"]]), float(window["dt"]), scene)
     plx, pux = plx[0], pux[0]
     x0, y0, heading = pose
     theta = heading - float(window.get(window_frame.HEADING_COLUMN) or 0.0)
