@@ -99,8 +99,8 @@ def variants(work, predictor):
 def test_predict_is_the_tube_in_the_pose_frame(variants, x, y, heading, speed, frame,
                                                condition, directions, lateral):
     """Any pose: box centres rotated back from the pose give the tube centres, plus v0 t under
-    `speed` and also the planted nominal of the pose's scene under `scene`; half extents are the tube's half widths; a mirrored right change gets the left
-    tube reflected."""
+    `speed` and also the planted nominal of the pose's scene under `scene`; half extents are
+    the tube's half widths; a mirrored right change gets the left tube reflected."""
     import copy
 
     p = copy.copy(variants[(condition, directions)])
