@@ -113,7 +113,8 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     fits x - v0 t, `scene` x less v0 t and the nominal its start scene predicts (`auto`:
     scene where the windows carry its features, else speed), `split` one lane-change tube per
     direction, `mirror` one tube of left changes and reflected right ones (`auto`: mirror
-    where every change has a direction, else pooled). `mode` then names a fitted mode (e.g. `lane_change_left`).
+    where every change has a direction, else pooled). `mode` then names a fitted mode (e.g.
+    `lane_change_left`).
 
     `work_limit` (work units per solve; 0 or None: none) makes the sets repeatable on any
     machine and load, `time_limit` staying the wall-clock cap (docs/solver.md).
