@@ -95,7 +95,8 @@ def cases(views, windows: pl.DataFrame, frames_files, cond: Conditioning, alpha:
         return []
     ids = [v.test["window_id"][j] for v, _, order in picks for j in order]
     cols = ["window_id", "log_id", "agent_id", "t0", "dt", "v0", "x", "y"] + [
-        c for c in (window_frame.HEADING_COLUMN,) if c in windows.columns]
+        c for c in (window_frame.HEADING_COLUMN,) if c in windows.columns] + list(
+        cond.nominal.features if cond.nominal is not None else ())
     raw = windows.filter(pl.col("window_id").is_in(ids)).select(cols)
     frames = frames_of(frames_files, raw)
     rows = {r["window_id"]: r for r in raw.iter_rows(named=True)}
