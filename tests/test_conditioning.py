@@ -321,3 +321,23 @@ def test_scene_needs_the_features_and_a_whole_nominal(tmp_path):
         of_sets(mixed, "sets.parquet")
     with pytest.raises(InputError, match="no scene nominal"):
         evaluate(w, sets.drop("scene_coef", "scene_features"))
+
+
+def test_auto_is_scene_where_windows_carry_its_features_and_speed_otherwise():
+    w = closing()
+    sets, _ = fit_sets(w, condition="auto", **FIT)
+    assert set(sets["condition"]) == {"scene"}
+    heard: list[str] = []
+    said = logging.Handler()
+    said.emit = lambda record: heard.append(record.getMessage())
+    ers_log = logging.getLogger("ers")
+    level = ers_log.level
+    ers_log.addHandler(said)
+    ers_log.setLevel(logging.WARNING)
+    try:
+        sets, _ = fit_sets(w.drop("f_lead_gap"), condition="auto", **FIT)
+    finally:
+        ers_log.removeHandler(said)
+        ers_log.setLevel(level)
+    assert set(sets["condition"]) == {"speed"} and "scene_coef" not in sets.columns
+    assert any("without the scene nominal" in m and "f_lead_gap" in m for m in heard)
