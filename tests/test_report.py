@@ -200,3 +200,29 @@ def test_exits_computed_from_windows_agree_with_the_evaluation(run_dir):
         assert stored[0] == computed[0]
         assert any(f >= 0 for row in stored[0] for f in row)  # some window leaves
         np.testing.assert_allclose(stored[1], computed[1], rtol=1e-9, atol=1e-9)
+
+
+def test_tradeoff_draws_every_mode_source_the_metrics_hold():
+    """The predicted mode set's rows get their own curve beside oracle and predicted, in the
+    static figure and the interactive one."""
+    from bokeh.embed import json_item
+
+    from pipelines.report import figures, interactive
+
+    rows = [{"mode": mode, "alpha": a, "mode_source": src, "accuracy": a - d,
+             "precision": 0.5 + 0.4 * (1 - a) - d, "baseline_accuracy": a - 0.2,
+             "baseline_precision": 0.4, "n_test": 40, "cumulative_error": 0.1}
+            for mode in ("lane_keep", "lane_change") for a in (1.0, 0.8, 0.5)
+            for src, d in (("oracle", 0.0), ("predicted", 0.05), ("predicted_set", 0.02))]
+    metrics = pl.DataFrame(rows)
+    fig = figures.tradeoff(metrics)
+    labels = [t.get_text() for ax in fig.axes if ax.get_legend()
+              for t in ax.get_legend().get_texts()]
+    labels += [line.get_label() for ax in fig.axes for line in ax.get_lines()]
+    assert {"ERS, oracle mode", "ERS, predicted mode",
+            "ERS, predicted mode set (hull)"} <= set(labels)
+    page = json.dumps(json_item(interactive.tradeoff(metrics).model))
+    assert "ERS, predicted mode set (hull)" in page
+    without = figures.tradeoff(metrics.filter(pl.col("mode_source") != "predicted_set"))
+    assert "ERS, predicted mode set (hull)" not in [
+        line.get_label() for ax in without.axes for line in ax.get_lines()]

@@ -21,6 +21,10 @@ from matplotlib.ticker import FuncFormatter, NullFormatter
 
 ORACLE = "#1f77b4"
 PREDICTED = "#ff7f0e"
+PREDICTED_SET = "#8c564b"
+#: the rows of the trade-off figures: each mode source, its colour and its legend
+SOURCES = (("oracle", ORACLE, "ERS, oracle mode"), ("predicted", PREDICTED, "ERS, predicted mode"),
+           ("predicted_set", PREDICTED_SET, "ERS, predicted mode set (hull)"))
 BASELINE = "#555555"
 KEPT = "#7f7f7f"
 REJECTED = "#d62728"
@@ -83,7 +87,8 @@ def _share_panel(ax, mode: str, xlabel: str, ylabel: str, fontsize: int = 7) -> 
 
 
 def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure | None:
-    """Accuracy against precision per mode: ERS (oracle, predicted) and the uniform baseline.
+    """Accuracy against precision per mode: ERS (oracle, predicted mode, predicted mode set)
+    and the uniform baseline.
 
     With `curve` (the baseline on a dense alpha grid) the dashed line spans every subset size,
     which is what the ERS is compared with at equal precision; the set alphas keep their error
@@ -96,12 +101,11 @@ def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None) -> Figure
     axes = fig.subplots(1, len(modes), squeeze=False)[0]
     for ax, mode in zip(axes, modes):
         part = metrics.filter(pl.col("mode") == mode).sort("alpha", descending=True)
-        for source, colour in (("oracle", ORACLE), ("predicted", PREDICTED)):
+        for source, colour, label in SOURCES:
             sub = part.filter(pl.col("mode_source") == source)
             if sub.height == 0:
                 continue
-            ax.plot(sub["precision"], sub["accuracy"], "-o", color=colour, ms=4,
-                    label=f"ERS, {source} mode")
+            ax.plot(sub["precision"], sub["accuracy"], "-o", color=colour, ms=4, label=label)
             if source == "oracle":
                 for a, p, acc in sub.select("alpha", "precision", "accuracy").iter_rows():
                     if p is not None:

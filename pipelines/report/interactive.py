@@ -30,7 +30,7 @@ from bokeh.plotting import figure
 from bokeh.resources import Resources
 
 from pipelines.report.figures import (BASELINE, EXIT, KEPT, ORACLE, PREDICTED, REJECTED,
-                                      TEST_INSIDE, TEST_LEFT, TUBE, mode_label)
+                                      SOURCES, TEST_INSIDE, TEST_LEFT, TUBE, mode_label)
 from pipelines.report.tubeview import TubeView
 
 PICKED = "#ff7f0e"
@@ -342,14 +342,14 @@ def tradeoff(metrics: pl.DataFrame, curve: pl.DataFrame | None = None):
                    tools="pan,wheel_zoom,box_zoom,reset,save", name=f"tradeoff_{mode}",
                    **_PANEL)
         items, hover = [], []
-        for source, colour in (("oracle", ORACLE), ("predicted", PREDICTED)):
+        for source, colour, label in SOURCES:
             sub = part.filter(pl.col("mode_source") == source).drop_nulls("precision")
             if sub.height == 0:
                 continue
-            src = _points(sub, f"ERS, {source} mode")
+            src = _points(sub, label)
             ln = _line(f, src, "precision", "accuracy", line_color=colour, line_width=2)
             pt = _dots(f, src, "precision", "accuracy", colour=colour, size=7)
-            items.append((f"ERS, {source} mode", [ln, pt]))
+            items.append((label, [ln, pt]))
             hover.append(pt)
         base = part.filter(pl.col("mode_source") == "oracle").drop_nulls("baseline_accuracy")
         dense = None if curve is None else curve.filter(
