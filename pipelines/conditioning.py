@@ -35,8 +35,8 @@ from pipelines.errors import InputError, UsageError
 
 CONDITIONS = ("none", "speed", "scene")
 DIRECTIONS = ("pooled", "split", "mirror")
-#: `auto` (the default of `ers fit`): `mirror` where every lane change has a direction, and
-#: `scene` where the windows carry the scene features (else `speed`)
+#: `auto`: `mirror` where every lane change has a direction (the default of `ers fit`), and
+#: `scene` where the windows carry the scene features (else `speed`; not the default)
 AUTO = "auto"
 DIRECTIONS_CHOICES = (AUTO, *DIRECTIONS)
 CONDITION_CHOICES = (AUTO, *CONDITIONS)
