@@ -212,14 +212,39 @@ def _inside_box(p: np.ndarray, box: np.ndarray, theta: float, tol: float = 1e-6)
     return bool(-tol <= d @ along <= width + tol and -tol <= d @ across <= height + tol)
 
 
-def test_world_placement_follows_the_frames_and_boxes_hold_the_path(speed_split_run):
+@pytest.fixture(scope="module")
+def scene_run(tmp_path_factory):
+    """A run folder of scene/mirror sets: the windows carry the nominal's features, each
+    window's lead closing at its own speed."""
+    from pipelines.conditioning import SCENE_FEATURES
+
+    root = tmp_path_factory.mktemp("scene")
+    w = _windows()
+    rng = np.random.default_rng(8)
+    n = w.height
+    values = {"f_speed": w["v0"].to_numpy(), "f_accel": rng.normal(0, 0.3, n),
+              "f_lead_present": np.ones(n), "f_lead_gap": rng.uniform(10, 50, n),
+              "f_lead_rel_speed": rng.uniform(-5, 0, n), "f_lead_ttc": rng.uniform(2, 10, n)}
+    w = w.with_columns([pl.Series(f, values[f]) for f in SCENE_FEATURES])
+    contracts.write_table(_frames(w), root / "frames", contracts.FRAMES)
+    contracts.write_table(w, root / "windows", contracts.WINDOWS)
+    sets, mem = fit_sets(w, alphas=ALPHAS, condition="scene", directions="mirror")
+    contracts.write_table(sets, root / "sets", contracts.SETS)
+    contracts.write_table(mem, root / "sets" / "membership.parquet", contracts.MEMBERSHIP)
+    metrics, per_window, summary = evaluate(w, sets, baseline_draws=5)
+    write_evaluation(root / "metrics", metrics, per_window, summary)
+    return root
+
+
+@pytest.mark.parametrize("fixture", ["speed_split_run", "scene_run"])
+def test_world_placement_follows_the_frames_and_boxes_hold_the_path(fixture, request):
     """On the map, a window's path is its vehicle's frames, and each step's predicted box
-    (its tube placed with v0 t, turned with theta = heading - heading0) holds the path
-    wherever evaluate says the window is inside."""
+    (its tube placed with v0 t, and the window's own nominal under scene, turned with theta =
+    heading - heading0) holds the path wherever evaluate says the window is inside."""
     from pipelines.report import world
     from pipelines.report._inputs import load_run
 
-    run = load_run(speed_split_run)
+    run = load_run(request.getfixturevalue(fixture))
     frames = pl.read_parquet(run.frames_files)
     views = tubeview.views(run.sets, run.conditioning, run.windows, run.membership,
                            run.window_metrics, 300, 1e-6)
