@@ -42,6 +42,12 @@ def inputs(tmp_path_factory):
     run_ers("train", root / "windows", "-o", root / "intent", *TRAIN)
     run_ers("evaluate", root / "windows", "--sets", root / "sets", "-o", root / "metrics",
             *EVAL)
+    # what the report stage's tests report on: the two folders a report needs, copied whole
+    # (manifests too). Without frames, windows and intent it skips those sections and draws
+    # half the figures, and its output folder is written as any report's (tests/test_report.py
+    # and tests/test_run.py check a report of every section)
+    for part in ("sets", "metrics"):
+        shutil.copytree(root / part, root / "lean" / part)
     return root
 
 
@@ -74,7 +80,7 @@ def _stage_args(stage: str, inputs: Path, out: Path) -> list:
         "train": ["train", inputs / "windows", "-o", out, *TRAIN],
         "ingest": ["ingest", SAMPLES[0], "-o", out, "-q"],
         "segment": ["segment", inputs / "frames", "-o", out, "--stride", "4", "-q"],
-        "report": ["report", inputs, "-o", out, "-q"],
+        "report": ["report", inputs / "lean", "-o", out, "-q"],
     }[stage]
 
 
@@ -108,10 +114,10 @@ def test_report_keeps_a_foreign_file_beside_an_index_html(inputs, tmp_path):
     (site / "cv.pdf").write_text("pdf")
     (site / "blog").mkdir()
     (site / "blog" / "post.html").write_text("post")
-    proc = run_ers("report", inputs, "-o", site, expect=2)
+    proc = run_ers("report", inputs / "lean", "-o", site, expect=2)
     assert "--force" in _one_line(proc)
     assert (site / "index.html").read_text() == "<p>my homepage</p>"
-    run_ers("report", inputs, "-o", site, "--force", "-q")
+    run_ers("report", inputs / "lean", "-o", site, "--force", "-q")
     assert (site / "cv.pdf").read_text() == "pdf"
     assert (site / "blog" / "post.html").read_text() == "post"
     assert "ers report" in (site / "index.html").read_text()
