@@ -109,6 +109,12 @@ def test_sets_beat_the_uniform_baseline_on_precision(run_dir):
 STAGED_CONFIG = """
 [run]
 inputs = ["logs"]
+[segment]
+stride = 2.0
+[report]
+tube_alphas = [1.0]
+max_trajectories = 40
+static_trajectories = 20
 [train]
 classifier = "logreg"
 cv_folds = 2
@@ -124,6 +130,8 @@ def _table(path) -> pl.DataFrame:
     return pl.read_parquet(path)
 
 
+# not the demo's run: a group of its own, so that the other worker can take it
+@pytest.mark.xdist_group("staged")
 def test_run_and_the_staged_commands_write_the_same_tables(tmp_path):
     """Same inputs and config, same tables (bar `seconds`). The sets are fitted greedily: an
     exact solve that reaches its time limit returns whatever bound the clock allowed, which
