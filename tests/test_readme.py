@@ -23,10 +23,13 @@ def test_ci_runs_exactly_the_readme_test_command():
     assert test_command in ci_lines
 
 
-#: the README recipe's commands made small: fewer drivers and lane changes, two alphas
+#: the README recipe's commands made small: fewer drivers and lane changes, lane keeping
+#: every 2 s, two CV folds, two alphas, a small baseline
 SHORTER = {"simulate": ["--subjects", "3", "--lane-changes", "40"],
-           "train": ["--classifier", "logreg"],
-           "fit": ["--alpha", "0.9,0.5", "--time-limit", "2"]}
+           "segment": ["--stride", "2"],
+           "train": ["--classifier", "logreg", "--cv-folds", "2"],
+           "fit": ["--alpha", "0.9,0.5", "--time-limit", "2"],
+           "evaluate": ["--baseline-draws", "20"]}
 
 
 def _recipe() -> list[list[str]]:
