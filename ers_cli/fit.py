@@ -20,7 +20,6 @@ from ers_cli.options import (
 from pipelines import contracts, outputs
 from pipelines.conditioning import CONDITION_CHOICES, DIRECTIONS_CHOICES, LEFT, RIGHT
 from pipelines.errors import UsageError
-from pipelines.ers.sets import CALIBRATION_UNITS, CALIBRATIONS
 from pipelines.fingerprint import sets_metadata
 
 _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
@@ -64,14 +63,14 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
               help="split: a lane-change tube per direction; mirror: right changes reflected "
                    "onto left ones, one tube; pooled: one tube (the paper); auto: mirror "
                    "where every change has a direction, else pooled.")
-@click.option("--calibrate", type=click.Choice((*CALIBRATIONS, "both")),
+@click.option("--calibrate", type=click.Choice((*contracts.CALIBRATIONS, "both")),
               default=default("fit", "calibrate"), show_default=True,
               help="conformal: grow sets to hold new trajectories w.p. alpha; both: plain and "
                    "conformal sets side by side.")
 @click.option("--calibration-fraction", type=click.FloatRange(0, 1, min_open=True, max_open=True),
               default=default("fit", "calibration_fraction"), show_default=True,
               help="Share of training drivers that calibrate conformal sets.")
-@click.option("--calibration-unit", type=click.Choice(CALIBRATION_UNITS),
+@click.option("--calibration-unit", type=click.Choice(contracts.CALIBRATION_UNITS),
               default=default("fit", "calibration_unit"), show_default=True,
               help="driver: promise alpha for a random window of a new driver, not a new window.")
 @click.option("--beta", type=click.FloatRange(0, 1, min_open=True, max_open=True),

@@ -12,6 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from pipelines import contracts
 from pipelines.conditioning import CONDITION_CHOICES, DIRECTIONS_CHOICES
 from pipelines.errors import UsageError
 
@@ -167,9 +168,9 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "split_by": ("driver", "log"),
     "classifier": ("svm", "logreg", "gbm", "auto"),
     "method": ("exact", "nested", "greedy", "paper-milp", "leave-k-out"),
-    "calibrate": ("none", "conformal", "both"),
-    "calibration": ("none", "conformal"),
-    "calibration_unit": ("window", "driver"),
+    "calibrate": (*contracts.CALIBRATIONS, "both"),
+    "calibration": contracts.CALIBRATIONS,
+    "calibration_unit": contracts.CALIBRATION_UNITS,
     "split": ("train", "test"),
     "scenario": ("ego", "traffic"),
     "traffic_formats": ("sim-csv", "ngsim", "highd"),

@@ -190,6 +190,9 @@ MEMBERSHIP = Contract(
 #: Sets and metrics may carry plain and conformally calibrated rows side by side
 #: (`ers fit --calibrate both`); this column tells them apart, `none` for plain sets.
 CALIBRATION_COLUMN = "calibration"
+CALIBRATIONS = ("none", "conformal")
+#: what a conformal promise treats as exchangeable (sets column `calibration_unit`)
+CALIBRATION_UNITS = ("window", "driver")
 
 METRICS = Contract(
     "metrics",

@@ -19,8 +19,7 @@ from pipelines.executor import Executor, tasks
 
 log = logging.getLogger("ers")
 DT_TOLERANCE = 1e-9
-CALIBRATIONS = ("none", "conformal")
-CALIBRATION_UNITS = ("window", "driver")
+CALIBRATIONS, CALIBRATION_UNITS = contracts.CALIBRATIONS, contracts.CALIBRATION_UNITS
 
 
 def mode_trajectories(windows: pl.DataFrame, mode: str, source: str = "<windows>"
