@@ -80,19 +80,23 @@ def _fit(w: pl.DataFrame, cond: Conditioning) -> tuple[pl.DataFrame, pl.DataFram
     return sets, pl.DataFrame(mem)
 
 
-@pytest.fixture(scope="module")
-def speed_split_run(tmp_path_factory):
-    """A run folder of speed/split sets through the real fit and evaluate."""
-    root = tmp_path_factory.mktemp("speed_split")
-    w = _windows()
+def _run_folder(root, w: pl.DataFrame, condition: str, directions: str):
+    """A run folder (frames, windows, sets, metrics) of `w` through the real fit and
+    evaluate."""
     contracts.write_table(_frames(w), root / "frames", contracts.FRAMES)
     contracts.write_table(w, root / "windows", contracts.WINDOWS)
-    sets, mem = fit_sets(w, alphas=ALPHAS, condition="speed", directions="split")
+    sets, mem = fit_sets(w, alphas=ALPHAS, condition=condition, directions=directions)
     contracts.write_table(sets, root / "sets", contracts.SETS)
     contracts.write_table(mem, root / "sets" / "membership.parquet", contracts.MEMBERSHIP)
     metrics, per_window, summary = evaluate(w, sets, baseline_draws=5)
     write_evaluation(root / "metrics", metrics, per_window, summary)
     return root
+
+
+@pytest.fixture(scope="module")
+def speed_split_run(tmp_path_factory):
+    """A run folder of speed/split sets."""
+    return _run_folder(tmp_path_factory.mktemp("speed_split"), _windows(), "speed", "split")
 
 
 def _first_exits(raw: pl.DataFrame, cond: Conditioning, row: dict) -> np.ndarray:
@@ -218,7 +222,6 @@ def scene_run(tmp_path_factory):
     window's lead closing at its own speed."""
     from pipelines.conditioning import SCENE_FEATURES
 
-    root = tmp_path_factory.mktemp("scene")
     w = _windows()
     rng = np.random.default_rng(8)
     n = w.height
@@ -226,14 +229,7 @@ def scene_run(tmp_path_factory):
               "f_lead_present": np.ones(n), "f_lead_gap": rng.uniform(10, 50, n),
               "f_lead_rel_speed": rng.uniform(-5, 0, n), "f_lead_ttc": rng.uniform(2, 10, n)}
     w = w.with_columns([pl.Series(f, values[f]) for f in SCENE_FEATURES])
-    contracts.write_table(_frames(w), root / "frames", contracts.FRAMES)
-    contracts.write_table(w, root / "windows", contracts.WINDOWS)
-    sets, mem = fit_sets(w, alphas=ALPHAS, condition="scene", directions="mirror")
-    contracts.write_table(sets, root / "sets", contracts.SETS)
-    contracts.write_table(mem, root / "sets" / "membership.parquet", contracts.MEMBERSHIP)
-    metrics, per_window, summary = evaluate(w, sets, baseline_draws=5)
-    write_evaluation(root / "metrics", metrics, per_window, summary)
-    return root
+    return _run_folder(tmp_path_factory.mktemp("scene"), w, "scene", "mirror")
 
 
 @pytest.mark.parametrize("fixture", ["speed_split_run", "scene_run"])
