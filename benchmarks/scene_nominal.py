@@ -27,9 +27,9 @@ import polars as pl
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipelines import contracts  # noqa: E402
-from pipelines.conditioning import SCENE_FEATURES, fit_nominal  # noqa: E402
+from pipelines.conditioning import SCENE_FEATURES as LEAD  # noqa: E402
+from pipelines.conditioning import Conditioning, fit_nominal  # noqa: E402
 
-LEAD = SCENE_FEATURES
 CANDIDATES = {
     "speed (no nominal)": (),
     "acceleration only": ("f_accel",),
@@ -48,9 +48,9 @@ def _windows(path: str) -> pl.DataFrame:
 
 
 def _x(df: pl.DataFrame) -> np.ndarray:
-    steps = len(df["x"][0])
-    t = np.arange(steps) * float(df["dt"][0])
-    return np.array(df["x"].to_list()) - df["v0"].to_numpy()[:, None] * t
+    """x - v0 t of every window, as the `speed` condition holds it."""
+    x = np.array(df["x"].to_list())
+    return x - Conditioning("speed").offset(df["v0"].to_numpy(), x.shape[1], float(df["dt"][0]))
 
 
 def rows(name: str, w: pl.DataFrame) -> list[str]:

@@ -19,7 +19,6 @@ from pipelines.executor import Executor, tasks
 
 log = logging.getLogger("ers")
 DT_TOLERANCE = 1e-9
-CALIBRATIONS, CALIBRATION_UNITS = contracts.CALIBRATIONS, contracts.CALIBRATION_UNITS
 
 
 def mode_trajectories(windows: pl.DataFrame, mode: str, source: str = "<windows>"
@@ -122,9 +121,9 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     Dask): the grid is solved from the largest alpha down, each solve starting from the
     previous set, so the results do not depend on where or how widely the tasks ran.
     """
-    if calibrate not in (*CALIBRATIONS, "both"):
+    if calibrate not in (*contracts.CALIBRATIONS, "both"):
         raise UsageError(f"unknown calibration {calibrate!r}; expected one of "
-                         f"{', '.join(CALIBRATIONS)}, both")
+                         f"{', '.join(contracts.CALIBRATIONS)}, both")
     alphas = [float(a) for a in alphas]
     if not alphas:
         raise UsageError("no alpha given")
@@ -133,9 +132,9 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
             raise UsageError(f"alpha must be in (0, 1], got {a}")
     if len(set(alphas)) != len(alphas):
         raise UsageError(f"alpha values repeat: {alphas}")
-    if calibration_unit not in CALIBRATION_UNITS:
+    if calibration_unit not in contracts.CALIBRATION_UNITS:
         raise UsageError(f"unknown calibration unit {calibration_unit!r}; expected one of "
-                         f"{', '.join(CALIBRATION_UNITS)}")
+                         f"{', '.join(contracts.CALIBRATION_UNITS)}")
     train = contracts.modelled(windows).filter(pl.col("split") == "train")
     directions, why = resolve_directions(directions, train)
     if why:
@@ -160,7 +159,7 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
         what = f"mode {mode}" if mode else "any mode"
         raise InputError(f"no training windows of {what}", file=source, column="split")
     parts: list[_Part] = []
-    for c in (CALIBRATIONS if calibrate == "both" else (calibrate,)):
+    for c in (contracts.CALIBRATIONS if calibrate == "both" else (calibrate,)):
         fitting, held = train, None
         if c == "conformal":
             fitting, held = _calibration_split(train, calibration_fraction, seed, source)
