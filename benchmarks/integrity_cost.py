@@ -1,12 +1,13 @@
 """What the integrity checks of issue 19 cost the stages users run, not only their Parquet I/O.
 
-Each stage command runs three times per round, in alternating order, as a user runs it (a
-fresh `ers` process): as shipped; with the checks taken out in the child before the CLI
-starts (page checksums neither written nor walked, no value checks: finite values,
-plausible ranges, unique ids); and the same with polars' writer, as before issue 19. What stays on both
-sides: the type, null and allowed-value checks that came before issue 19, and the stage
-folders' manifests (they record what a stage wrote, so that it never removes what it did
-not). `benchmarks/parquet_io.py` measures the I/O alone.
+Each stage command runs four times per round, in alternating order, as a user runs it (a
+fresh `ers` process): as shipped, twice (their ratio is the noise floor); with the checks
+taken out in the child before the CLI starts (page checksums neither written nor walked, no
+value checks: finite values, plausible ranges, unique ids); and the same with polars'
+writer, as before issue 19. What stays on every side: the type, null and allowed-value
+checks that came before issue 19, and the stage folders' manifests (they record what a stage
+wrote, so that it never removes what it did not). `benchmarks/parquet_io.py` measures the
+Parquet I/O alone.
 
     python benchmarks/integrity_cost.py --logs LOGS --rounds 5 --work /tmp/ic [--json]
 
@@ -59,13 +60,13 @@ def checks_off(writer: str) -> None:
     contracts._check_values = lambda *args, **kw: None
 
 
-SIDES = {"on": "as shipped", "off": "no checks, same writer",
-         "before": "no checks, polars' writer (before issue 19)"}
+SIDES = {"on": "as shipped", "again": "as shipped, a second time (the noise floor)",
+         "off": "no checks, same writer", "before": "no checks, polars' writer (before issue 19)"}
 
 
 def _child(side: str, argv: list[str]) -> None:
     sys.path.insert(0, str(ROOT))
-    if side != "on":
+    if side in ("off", "before"):
         checks_off("pyarrow" if side == "off" else "polars")
     from ers_cli.main import cli
 
@@ -135,11 +136,11 @@ def main() -> None:
     print(f"best of {a.rounds} alternating rounds, {out['utc']} UTC, load {out['load']}")
     print("wall / CPU seconds (best of the rounds) and ratios; "
           + "; ".join(f"{s}: {what}" for s, what in SIDES.items()))
-    print("| stage | on | off | before | on / off | on / before |")
-    print("|---|---|---|---|---|---|")
+    print("| stage | on | again | off | before | on / again | on / off | on / before |")
+    print("|---|---|---|---|---|---|---|---|")
     for st, v in rows.items():
         cells = [" / ".join(map(str, v[k])) for k in
-                 ("on_s", "off_s", "before_s", "on/off", "on/before")]
+                 ("on_s", "again_s", "off_s", "before_s", "on/again", "on/off", "on/before")]
         print(f"| {st} | " + " | ".join(cells) + " |")
 
 
