@@ -485,3 +485,28 @@ def test_a_stop_request_ends_a_solve_at_its_next_check():
     assert t.seconds <= 2.5
     assert t.status == "time_limit"
     _check_tube(X, t, n_keep(0.3, 2500), 0.1, (1.0, 1.0))
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(larger_instances(), st.sampled_from([1, 2, 10]), st.sampled_from([1e-3, 0.05, None]))
+def test_branch_and_bound_on_block_sums_keeps_bounds_valid_and_sets_real(inst, blocks, work):
+    """Where the coordinates' graph is too large (forced here for every K >= 0.6 N) the
+    branch and bound runs on block sums: its bound still never passes the optimum, and the
+    sets reported are measured on the coordinates."""
+    from pipelines.ers import solve
+
+    X, weights = inst
+    saved = solve.MAX_ELEMENTS, solve.BNB_BLOCKS
+    solve.MAX_ELEMENTS, solve.BNB_BLOCKS = 0, blocks
+    try:
+        n = X.shape[0]
+        alphas = [a for a in (1.0, 0.9, 0.8, 0.7, 0.6) if n_keep(a, n) >= 0.6 * n]
+        tubes = fit_grid(X, alphas, weights=weights, work_limit=work, time_limit=5.0)
+    finally:
+        solve.MAX_ELEMENTS, solve.BNB_BLOCKS = saved
+    for a, t in zip(alphas, tubes):
+        K = n_keep(a, n)
+        _check_tube(X, t, K, 0.1, weights)
+        best = brute_force(X, K, 0.1, weights)
+        assert t.bound <= best + TOL * max(1.0, best)
+        assert t.objective >= best - TOL * max(1.0, best)

@@ -47,7 +47,7 @@ def _grow(C: Coords, kept: np.ndarray, K: int, allowed: np.ndarray,
 def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: float,
                      mip_gap: float, forbidden: np.ndarray | None = None, floor: float = -np.inf,
                      give_up_weak: bool = True, max_nodes: int = 1_000_000,
-                     cutoff: float = np.inf):
+                     cutoff: float = np.inf, reports: bool | None = None):
     """(kept, bound, nodes, outcome): best-first search; `floor` is a bound known already.
 
     outcome is `optimal`, `time_limit`, or `weak_bound` when, a quarter of the time limit in
@@ -64,6 +64,7 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     t0 = _budget.now()
     deadline = t0 + time_limit
     report = _budget.current().report
+    reports = give_up_weak if reports is None else reports
     n = C.n
     allowed0 = np.ones(n, bool) if forbidden is None else ~forbidden
     if not engine_fits(C, K, deadline):
@@ -120,7 +121,7 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
             finished = False
             break
         nodes += 1
-        if give_up_weak:  # the top search, not a cell's or a neighbourhood's
+        if reports:  # the top search, not a cell's or a neighbourhood's
             report(bound=max(parent_bound, floor), incumbent=ub)
         try:
             bound, lam, s_lo, s_hi = dual(engine, forced, forb, lam_hint=lam_hint,

@@ -16,7 +16,7 @@ from pipelines.errors import UsageError
 from pipelines.ers import _budget
 from pipelines.ers._bnb import branch_and_bound, neighbourhood_search
 from pipelines.ers._boxes import BoxSearch
-from pipelines.ers._coords import SORT_COST, Coords, make_coords
+from pipelines.ers._coords import SORT_COST, SORT_SECONDS, Coords, make_coords
 from pipelines.ers._lagrange import MAX_ELEMENTS, graph_elements
 from pipelines.ers.bounds import block_lagrangian, lagrangian_bound, separable_bound
 from pipelines.ers.exact import solve_rank_milp
@@ -27,6 +27,13 @@ METHODS = ("exact", "greedy", "nested", "paper-milp", "leave-k-out")
 WARM_UP_SHARE = 0.25  # of the time limit, at most, for multi-start incumbents before the search
 MULTI_START_BELOW = 0.6  # below this kept fraction peeling alone gives poor incumbents
 BNB_FROM = 0.6  # kept fractions from which the branch and bound runs (below: the box search)
+BNB_BLOCKS = 10  # blocks of steps per component it runs on where the coordinates' graph
+# is too large, after the box search had BOX_FIRST_SHARE of the time left without closing
+# BOX_KEEPS of the gap (then it keeps the rest): on the default dataset's 4,227 stride-2
+# lane-keeping windows the box search closed 0.8 to 0.10% and the search on block sums to
+# 0.26%, at 0.7 / 0.6 1.18 / 0.81% against the box search's 1.78 / 0.95% (flat bound)
+BOX_FIRST_SHARE = 0.25
+BOX_KEEPS = 0.25
 PROBE_SHARE = 0.25
 PREV_FIRST_FROM = 4000  # from this many trajectories a grid's warm-up peels the last set first
 LNS_BELOW = 0.5  # kept fractions up to this get a neighbourhood search after the warm-up
@@ -209,51 +216,105 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         # solves its small cells with this search, gets all the time: at alpha 0.5 on
         # lane_keeping(1000, 50) this search alone ended at 1.7% in 10 s, half and half at
         # 0.67%, the box alone at 0.07%. `nested` has no box search (its sets are restricted)
-        kept_m, bound_m, nodes, outcome = branch_and_bound(
-            C, K, kept, time_limit=left, mip_gap=mip_gap, forbidden=forbidden,
-            floor=bound if allowed is None else separable_bound(C, K, allowed))
-        if allowed is None:
-            bound = max(bound, bound_m)
+        on = C
+        if allowed is None and graph_elements(n, K, C.d) > MAX_ELEMENTS:
+            # too large for the coordinates: the box search first, for a share of what is
+            # left; if it does not move the bound, the search on block sums gets the rest
+            box = _ProbedBox(C, K, kept, obj, deadline)
+            floor = bound
+            b, closed = box.run(now() + BOX_FIRST_SHARE * (deadline - now()))
+            bound = max(bound, b)
+            kept, obj = box.found
+            if not closed and bound - floor < BOX_KEEPS * (obj - floor):
+                on = _bnb_blocks(C, K, deadline)
+        if on is C and box is not None:
+            kept_m = kept
+        else:
+            kept_m, bound_m, nodes, outcome = branch_and_bound(
+                on, K, kept, time_limit=deadline - now(), mip_gap=mip_gap,
+                forbidden=forbidden,
+                floor=bound if allowed is None else separable_bound(C, K, allowed),
+                cutoff=obj if on is not C else np.inf, give_up_weak=on is C, reports=True)
+            if allowed is None:
+                bound = max(bound, bound_m)
+        if on is not C:
+            # solved (or bounded) on block sums: its sets are measured on the coordinates,
+            # and only the box search or the bound can prove one optimal there
+            outcome = "time_limit"
+            if C.size(kept_m) > obj:
+                kept_m = kept
     status = {"optimal": "optimal", "time_limit": "time_limit"}.get(outcome, "heuristic")
     obj = C.size(kept_m)
     if allowed is None and status != "optimal" and relative_gap(obj, bound) > mip_gap \
             and now() < deadline:
         # below BNB_FROM, or the search gave up or could not start a min cut in time:
         # bound the box with what remains (a box search can be interrupted)
-        box = BoxSearch(C, K)
-        found = [kept_m, obj]
-
-        spent = [0.0, now()]  # clock units in probes, start of the box search
-
-        def probe(idx, final):
-            # probes may take PROBE_SHARE of the box search's time: on thousands of
-            # trajectories one peel and swap costs seconds, and the bound needs the cells;
-            # a fixed tube is always peeled (its set closes the gap)
-            at = now()
-            little = _budget.span(0.05)
-            if not final and spent[0] > PROBE_SHARE * (at - spent[1]) + little:
-                return found[1]
-            stop = min(deadline, at + max(PROBE_SHARE * (deadline - at), little))
-            inside = np.zeros(n, dtype=bool)
-            inside[idx] = True
-            cand = swap_search(C, peel(C, K, inside, deadline=stop), deadline=stop)
-            val = C.size(cand)
-            if val < found[1] - 1e-12:
-                found[:] = [cand, val]
-            spent[0] += now() - at
-            return found[1]
-
-        b, closed = box.run(obj, deadline, probe=probe)
-        if box.kept is not None and box.kept_size < found[1] - 1e-12:
-            found[:] = [box.kept, box.kept_size]  # a set from the cells' own solves
-        kept_m, obj = found
+        if box is None:
+            box = _ProbedBox(C, K, kept_m, obj, deadline)
+        else:
+            box.offer(kept_m, obj)
+        b, closed = box.run(deadline)
+        kept_m, obj = box.found
         bound = max(bound, b)
         status = "heuristic" if closed else "time_limit"
     if box is not None:
-        nodes += box.cells
+        nodes += box.search.cells
     if within is not None and C.size(kept_m) > C.size(within):
         kept_m = within  # (every step above only improves its incumbent: a safeguard)
     return kept_m, bound, status, nodes
+
+
+class _ProbedBox:
+    """The box search with probes that turn its best cells into kept sets; resumable."""
+
+    def __init__(self, C: Coords, K: int, kept: np.ndarray, obj: float, deadline: float):
+        self.C, self.K, self.deadline = C, K, deadline
+        self.search = BoxSearch(C, K)
+        self.found = [kept, obj]
+        self.spent = [0.0, _budget.now()]  # clock units in probes, start of the box search
+
+    def offer(self, kept: np.ndarray, obj: float) -> None:
+        if obj < self.found[1] - 1e-12:
+            self.found = [kept, obj]
+
+    def probe(self, idx, final):
+        # probes may take PROBE_SHARE of the box search's time: on thousands of
+        # trajectories one peel and swap costs seconds, and the bound needs the cells;
+        # a fixed tube is always peeled (its set closes the gap)
+        C, K, spent, deadline = self.C, self.K, self.spent, self.deadline
+        at = _budget.now()
+        little = _budget.span(0.05)
+        if not final and spent[0] > PROBE_SHARE * (at - spent[1]) + little:
+            return self.found[1]
+        stop = min(deadline, at + max(PROBE_SHARE * (deadline - at), little))
+        inside = np.zeros(C.n, dtype=bool)
+        inside[idx] = True
+        cand = swap_search(C, peel(C, K, inside, deadline=stop), deadline=stop)
+        self.offer(cand, C.size(cand))
+        spent[0] += _budget.now() - at
+        return self.found[1]
+
+    def run(self, until: float) -> tuple[float, bool]:
+        """(bound, closed) of the search resumed until `until` (at most the deadline)."""
+        b, closed = self.search.run(self.found[1], min(until, self.deadline),
+                                    probe=self.probe)
+        if self.search.kept is not None:
+            self.offer(self.search.kept, self.search.kept_size)  # from the cells' solves
+        return b, closed
+
+
+def _bnb_blocks(C: Coords, K: int, deadline: float) -> Coords:
+    """The block sums the branch and bound runs on when the coordinates' graph is too large
+    (C itself when sorting them would overrun: the search then returns at once, as it does
+    when their graph is too large as well). A block sum's range never exceeds its
+    coordinates' ranges, so its bound holds for C."""
+    from pipelines.ers._boxes import _block_coords
+
+    if not _budget.current().fits(deadline, SORT_SECONDS * C.n * (C.d + 2 * BNB_BLOCKS),
+                                  SORT_COST * C.n * 2 * BNB_BLOCKS / _budget.ELEMENTS_PER_UNIT):
+        return C
+    _budget.charge_elements(2 * C.n * C.d)
+    return _block_coords(C, BNB_BLOCKS)
 
 
 def _unrestricted_bound(C: Coords, K: int, objective: float, mip_gap: float,
