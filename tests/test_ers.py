@@ -488,7 +488,8 @@ def test_a_stop_request_ends_a_solve_at_its_next_check():
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(larger_instances(), st.sampled_from([1, 2, 10]), st.sampled_from([1e-3, 0.05, None]))
+@given(larger_instances(), st.sampled_from([(1,), (2, 1), (3, 2, 1)]),
+       st.sampled_from([1e-3, 0.05, None]))
 def test_branch_and_bound_on_block_sums_keeps_bounds_valid_and_sets_real(inst, blocks, work):
     """Where the coordinates' graph is too large (forced here for every K >= 0.6 N) the
     branch and bound runs on block sums: its bound still never passes the optimum, and the

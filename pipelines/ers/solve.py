@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from pipelines.errors import UsageError
-from pipelines.ers import _budget
+from pipelines.ers import _budget, _lagrange
 from pipelines.ers._bnb import branch_and_bound, neighbourhood_search
 from pipelines.ers._boxes import BoxSearch
 from pipelines.ers._coords import SORT_COST, SORT_SECONDS, Coords, make_coords
@@ -27,13 +27,12 @@ METHODS = ("exact", "greedy", "nested", "paper-milp", "leave-k-out")
 WARM_UP_SHARE = 0.25  # of the time limit, at most, for multi-start incumbents before the search
 MULTI_START_BELOW = 0.6  # below this kept fraction peeling alone gives poor incumbents
 BNB_FROM = 0.6  # kept fractions from which the branch and bound runs (below: the box search)
-BNB_BLOCKS = 10  # blocks of steps per component it runs on where the coordinates' graph
-# is too large, after the box search had BOX_FIRST_SHARE of the time left without closing
-# BOX_KEEPS of the gap (then it keeps the rest): on the default dataset's 4,227 stride-2
-# lane-keeping windows the box search closed 0.8 to 0.10% and the search on block sums to
-# 0.26%, at 0.7 / 0.6 1.18 / 0.81% against the box search's 1.78 / 0.95% (flat bound)
-BOX_FIRST_SHARE = 0.25
-BOX_KEEPS = 0.25
+# Blocks of steps per component, finest first, for the branch and bound where the graph on
+# the coordinates is too large (K >= BNB_FROM N on thousands of trajectories): the finest
+# whose graph fits. On the default dataset's 4,227 stride-2 lane-keeping windows the box
+# search's bound was flat at the block dual's at alpha 0.7 / 0.6 (1.78 / 0.95%) and rose at
+# 0.8 only through its cells' solves on 25 block sums
+BNB_BLOCKS = (40, 25, 20, 15, 10, 5)
 PROBE_SHARE = 0.25
 PREV_FIRST_FROM = 4000  # from this many trajectories a grid's warm-up peels the last set first
 LNS_BELOW = 0.5  # kept fractions up to this get a neighbourhood search after the warm-up
@@ -218,25 +217,13 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         # 0.67%, the box alone at 0.07%. `nested` has no box search (its sets are restricted)
         on = C
         if allowed is None and graph_elements(n, K, C.d) > MAX_ELEMENTS:
-            # too large for the coordinates: the box search first, for a share of what is
-            # left; if it does not move the bound, the search on block sums gets the rest
-            box = _ProbedBox(C, K, kept, obj, deadline)
-            floor = bound
-            b, closed = box.run(now() + BOX_FIRST_SHARE * (deadline - now()))
-            bound = max(bound, b)
-            kept, obj = box.found
-            if not closed and bound - floor < BOX_KEEPS * (obj - floor):
-                on = _bnb_blocks(C, K, deadline)
-        if on is C and box is not None:
-            kept_m = kept
-        else:
-            kept_m, bound_m, nodes, outcome = branch_and_bound(
-                on, K, kept, time_limit=deadline - now(), mip_gap=mip_gap,
-                forbidden=forbidden,
-                floor=bound if allowed is None else separable_bound(C, K, allowed),
-                cutoff=obj if on is not C else np.inf, give_up_weak=on is C, reports=True)
-            if allowed is None:
-                bound = max(bound, bound_m)
+            on = _bnb_blocks(C, K, deadline)  # too large for the coordinates: block sums
+        kept_m, bound_m, nodes, outcome = branch_and_bound(
+            on, K, kept, time_limit=deadline - now(), mip_gap=mip_gap, forbidden=forbidden,
+            floor=bound if allowed is None else separable_bound(C, K, allowed),
+            cutoff=obj if on is not C else np.inf, give_up_weak=on is C, reports=True)
+        if allowed is None:
+            bound = max(bound, bound_m)
         if on is not C:
             # solved (or bounded) on block sums: its sets are measured on the coordinates,
             # and only the box search or the bound can prove one optimal there
@@ -304,17 +291,20 @@ class _ProbedBox:
 
 
 def _bnb_blocks(C: Coords, K: int, deadline: float) -> Coords:
-    """The block sums the branch and bound runs on when the coordinates' graph is too large
-    (C itself when sorting them would overrun: the search then returns at once, as it does
-    when their graph is too large as well). A block sum's range never exceeds its
-    coordinates' ranges, so its bound holds for C."""
+    """The finest block sums (BNB_BLOCKS per component) whose graph the engine builds, for
+    the branch and bound where the coordinates' graph is too large; C itself when none fits
+    or sorting them would overrun (the search then returns at once). A block sum's range
+    never exceeds its coordinates' ranges, so a bound on them holds for C."""
     from pipelines.ers._boxes import _block_coords
 
-    if not _budget.current().fits(deadline, SORT_SECONDS * C.n * (C.d + 2 * BNB_BLOCKS),
-                                  SORT_COST * C.n * 2 * BNB_BLOCKS / _budget.ELEMENTS_PER_UNIT):
+    fits = [p for p in BNB_BLOCKS if 2 * p < C.d
+            and graph_elements(C.n, K, 2 * p) <= _lagrange.MAX_ELEMENTS]
+    if not fits or not _budget.current().fits(
+            deadline, SORT_SECONDS * C.n * (C.d + 2 * fits[0]),
+            SORT_COST * C.n * 2 * fits[0] / _budget.ELEMENTS_PER_UNIT):
         return C
     _budget.charge_elements(2 * C.n * C.d)
-    return _block_coords(C, BNB_BLOCKS)
+    return _block_coords(C, fits[0])
 
 
 def _unrestricted_bound(C: Coords, K: int, objective: float, mip_gap: float,
