@@ -226,68 +226,51 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
             bound = max(bound, bound_m)
         if on is not C:
             # solved (or bounded) on block sums: its sets are measured on the coordinates,
-            # and only the box search or the bound can prove one optimal there
-            outcome = "time_limit"
+            # and one is optimal only when the bound reaches it
             if C.size(kept_m) > obj:
                 kept_m = kept
+            closed = relative_gap(C.size(kept_m), bound) <= mip_gap
+            outcome = "optimal" if closed else "time_limit"
     status = {"optimal": "optimal", "time_limit": "time_limit"}.get(outcome, "heuristic")
     obj = C.size(kept_m)
     if allowed is None and status != "optimal" and relative_gap(obj, bound) > mip_gap \
             and now() < deadline:
         # below BNB_FROM, or the search gave up or could not start a min cut in time:
         # bound the box with what remains (a box search can be interrupted)
-        if box is None:
-            box = _ProbedBox(C, K, kept_m, obj, deadline)
-        else:
-            box.offer(kept_m, obj)
-        b, closed = box.run(deadline)
-        kept_m, obj = box.found
+        box = BoxSearch(C, K)
+        found = [kept_m, obj]
+
+        spent = [0.0, now()]  # clock units in probes, start of the box search
+
+        def probe(idx, final):
+            # probes may take PROBE_SHARE of the box search's time: on thousands of
+            # trajectories one peel and swap costs seconds, and the bound needs the cells;
+            # a fixed tube is always peeled (its set closes the gap)
+            at = now()
+            little = _budget.span(0.05)
+            if not final and spent[0] > PROBE_SHARE * (at - spent[1]) + little:
+                return found[1]
+            stop = min(deadline, at + max(PROBE_SHARE * (deadline - at), little))
+            inside = np.zeros(n, dtype=bool)
+            inside[idx] = True
+            cand = swap_search(C, peel(C, K, inside, deadline=stop), deadline=stop)
+            val = C.size(cand)
+            if val < found[1] - 1e-12:
+                found[:] = [cand, val]
+            spent[0] += now() - at
+            return found[1]
+
+        b, closed = box.run(obj, deadline, probe=probe)
+        if box.kept is not None and box.kept_size < found[1] - 1e-12:
+            found[:] = [box.kept, box.kept_size]  # a set from the cells' own solves
+        kept_m, obj = found
         bound = max(bound, b)
         status = "heuristic" if closed else "time_limit"
     if box is not None:
-        nodes += box.search.cells
+        nodes += box.cells
     if within is not None and C.size(kept_m) > C.size(within):
         kept_m = within  # (every step above only improves its incumbent: a safeguard)
     return kept_m, bound, status, nodes
-
-
-class _ProbedBox:
-    """The box search with probes that turn its best cells into kept sets; resumable."""
-
-    def __init__(self, C: Coords, K: int, kept: np.ndarray, obj: float, deadline: float):
-        self.C, self.K, self.deadline = C, K, deadline
-        self.search = BoxSearch(C, K)
-        self.found = [kept, obj]
-        self.spent = [0.0, _budget.now()]  # clock units in probes, start of the box search
-
-    def offer(self, kept: np.ndarray, obj: float) -> None:
-        if obj < self.found[1] - 1e-12:
-            self.found = [kept, obj]
-
-    def probe(self, idx, final):
-        # probes may take PROBE_SHARE of the box search's time: on thousands of
-        # trajectories one peel and swap costs seconds, and the bound needs the cells;
-        # a fixed tube is always peeled (its set closes the gap)
-        C, K, spent, deadline = self.C, self.K, self.spent, self.deadline
-        at = _budget.now()
-        little = _budget.span(0.05)
-        if not final and spent[0] > PROBE_SHARE * (at - spent[1]) + little:
-            return self.found[1]
-        stop = min(deadline, at + max(PROBE_SHARE * (deadline - at), little))
-        inside = np.zeros(C.n, dtype=bool)
-        inside[idx] = True
-        cand = swap_search(C, peel(C, K, inside, deadline=stop), deadline=stop)
-        self.offer(cand, C.size(cand))
-        spent[0] += _budget.now() - at
-        return self.found[1]
-
-    def run(self, until: float) -> tuple[float, bool]:
-        """(bound, closed) of the search resumed until `until` (at most the deadline)."""
-        b, closed = self.search.run(self.found[1], min(until, self.deadline),
-                                    probe=self.probe)
-        if self.search.kept is not None:
-            self.offer(self.search.kept, self.search.kept_size)  # from the cells' solves
-        return b, closed
 
 
 def _bnb_blocks(C: Coords, K: int, deadline: float) -> Coords:
