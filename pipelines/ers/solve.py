@@ -215,11 +215,15 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         # solves its small cells with this search, gets all the time: at alpha 0.5 on
         # lane_keeping(1000, 50) this search alone ended at 1.7% in 10 s, half and half at
         # 0.67%, the box alone at 0.07%. `nested` has no box search (its sets are restricted)
-        on = C
+        on, stop = C, deadline
         if allowed is None and graph_elements(n, K, C.d) > MAX_ELEMENTS:
             on = _bnb_blocks(C, K, deadline)  # too large for the coordinates: block sums
+            if on is not C and not budget.by_work:
+                # its cuts are foreseen from the last ones, and on graphs this large one ran
+                # a 5 s solve 0.96 s past its limit (bundled sample, alpha 0.6, load 5)
+                stop -= 2.0 * _lagrange.first_cut_seconds(graph_elements(on.n, K, on.d))
         kept_m, bound_m, nodes, outcome = branch_and_bound(
-            on, K, kept, time_limit=deadline - now(), mip_gap=mip_gap, forbidden=forbidden,
+            on, K, kept, time_limit=stop - now(), mip_gap=mip_gap, forbidden=forbidden,
             floor=bound if allowed is None else separable_bound(C, K, allowed),
             cutoff=obj if on is not C else np.inf, give_up_weak=on is C, reports=True)
         if allowed is None:
