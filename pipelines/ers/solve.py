@@ -13,10 +13,10 @@ import time
 import numpy as np
 
 from pipelines.errors import UsageError
-from pipelines.ers import _budget
+from pipelines.ers import _budget, _lagrange
 from pipelines.ers._bnb import branch_and_bound, neighbourhood_search
 from pipelines.ers._boxes import BoxSearch
-from pipelines.ers._coords import SORT_COST, Coords, make_coords
+from pipelines.ers._coords import SORT_COST, SORT_SECONDS, Coords, make_coords
 from pipelines.ers._lagrange import MAX_ELEMENTS, graph_elements
 from pipelines.ers.bounds import block_lagrangian, lagrangian_bound, separable_bound
 from pipelines.ers.exact import solve_rank_milp
@@ -27,6 +27,12 @@ METHODS = ("exact", "greedy", "nested", "paper-milp", "leave-k-out")
 WARM_UP_SHARE = 0.25  # of the time limit, at most, for multi-start incumbents before the search
 MULTI_START_BELOW = 0.6  # below this kept fraction peeling alone gives poor incumbents
 BNB_FROM = 0.6  # kept fractions from which the branch and bound runs (below: the box search)
+# Blocks of steps per component, finest first, for the branch and bound where the graph on
+# the coordinates is too large (K >= BNB_FROM N on thousands of trajectories): the finest
+# whose graph fits. On the default dataset's 4,227 stride-2 lane-keeping windows the box
+# search's bound was flat at the block dual's at alpha 0.7 / 0.6 (1.78 / 0.95%) and rose at
+# 0.8 only through its cells' solves on 25 block sums
+BNB_BLOCKS = (40, 25, 20, 15, 10, 5)
 PROBE_SHARE = 0.25
 PREV_FIRST_FROM = 4000  # from this many trajectories a grid's warm-up peels the last set first
 LNS_BELOW = 0.5  # kept fractions up to this get a neighbourhood search after the warm-up
@@ -209,11 +215,26 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         # solves its small cells with this search, gets all the time: at alpha 0.5 on
         # lane_keeping(1000, 50) this search alone ended at 1.7% in 10 s, half and half at
         # 0.67%, the box alone at 0.07%. `nested` has no box search (its sets are restricted)
+        on, stop = C, deadline
+        if allowed is None and graph_elements(n, K, C.d) > MAX_ELEMENTS:
+            on = _bnb_blocks(C, K, deadline)  # too large for the coordinates: block sums
+            if on is not C and not budget.by_work:
+                # its cuts are foreseen from the last ones, and on graphs this large one ran
+                # a 5 s solve 0.96 s past its limit (bundled sample, alpha 0.6, load 5)
+                stop -= 2.0 * _lagrange.first_cut_seconds(graph_elements(on.n, K, on.d))
         kept_m, bound_m, nodes, outcome = branch_and_bound(
-            C, K, kept, time_limit=left, mip_gap=mip_gap, forbidden=forbidden,
-            floor=bound if allowed is None else separable_bound(C, K, allowed))
+            on, K, kept, time_limit=stop - now(), mip_gap=mip_gap, forbidden=forbidden,
+            floor=bound if allowed is None else separable_bound(C, K, allowed),
+            cutoff=obj if on is not C else np.inf, give_up_weak=on is C, reports=True)
         if allowed is None:
             bound = max(bound, bound_m)
+        if on is not C:
+            # solved (or bounded) on block sums: its sets are measured on the coordinates,
+            # and one is optimal only when the bound reaches it
+            if C.size(kept_m) > obj:
+                kept_m = kept
+            closed = relative_gap(C.size(kept_m), bound) <= mip_gap
+            outcome = "optimal" if closed else "time_limit"
     status = {"optimal": "optimal", "time_limit": "time_limit"}.get(outcome, "heuristic")
     obj = C.size(kept_m)
     if allowed is None and status != "optimal" and relative_gap(obj, bound) > mip_gap \
@@ -254,6 +275,23 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
     if within is not None and C.size(kept_m) > C.size(within):
         kept_m = within  # (every step above only improves its incumbent: a safeguard)
     return kept_m, bound, status, nodes
+
+
+def _bnb_blocks(C: Coords, K: int, deadline: float) -> Coords:
+    """The finest block sums (BNB_BLOCKS per component) whose graph the engine builds, for
+    the branch and bound where the coordinates' graph is too large; C itself when none fits
+    or sorting them would overrun (the search then returns at once). A block sum's range
+    never exceeds its coordinates' ranges, so a bound on them holds for C."""
+    from pipelines.ers._boxes import _block_coords
+
+    fits = [p for p in BNB_BLOCKS if 2 * p < C.d
+            and graph_elements(C.n, K, 2 * p) <= _lagrange.MAX_ELEMENTS]
+    if not fits or not _budget.current().fits(
+            deadline, SORT_SECONDS * C.n * (C.d + 2 * fits[0]),
+            SORT_COST * C.n * 2 * fits[0] / _budget.ELEMENTS_PER_UNIT):
+        return C
+    _budget.charge_elements(2 * C.n * C.d)
+    return _block_coords(C, fits[0])
 
 
 def _unrestricted_bound(C: Coords, K: int, objective: float, mip_gap: float,
