@@ -66,11 +66,27 @@ def smooth(u: np.ndarray, v: np.ndarray, points: int) -> tuple[np.ndarray, np.nd
     """
     if points < 3:
         return u, v
-    from scipy.signal import savgol_filter
-
-    su, sv = (savgol_filter(np.asarray(a, dtype=np.float64), points, 2, axis=-1, mode="interp")
-              for a in (u, v))
+    su, sv = (_savgol_quadratic(np.asarray(a, dtype=np.float64), points) for a in (u, v))
     return su - su[..., :1], sv - sv[..., :1]
+
+
+def _savgol_quadratic(a: np.ndarray, points: int) -> np.ndarray:
+    """scipy's `savgol_filter(a, points, 2, axis=-1, mode="interp")` in numpy (equal to 1e-14
+    of the values): importing scipy.signal cost ers segment and ers predict 1.5 s of CPU, more
+    than smoothing a fleet's windows. Row i of the hat matrix H of a quadratic least-squares
+    fit over `points` samples gives the fitted value at sample i: the middle row slides over
+    the interior, the first and last half-windows take their rows of the end windows' fits."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    t = np.arange(points, dtype=np.float64) - points // 2
+    basis = np.stack([np.ones_like(t), t, t * t], axis=1)
+    hat = basis @ np.linalg.solve(basis.T @ basis, basis.T)
+    h, n = points // 2, a.shape[-1]
+    out = np.empty_like(a)
+    out[..., h:n - h] = sliding_window_view(a, points, axis=-1) @ hat[h]
+    out[..., :h] = a[..., :points] @ hat[:h].T
+    out[..., n - h:] = a[..., n - points:] @ hat[h + 1:].T
+    return out
 
 
 def angle_in_window(angle: np.ndarray, theta: np.ndarray) -> np.ndarray:

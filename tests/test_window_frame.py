@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -136,3 +137,14 @@ def test_smoothing_removes_most_of_white_position_noise():
     raw_err = np.abs(noisy - truth).max(axis=1)
     err = np.abs(su - truth).max(axis=1)
     assert np.median(err) < 0.5 * np.median(raw_err)
+
+
+@pytest.mark.parametrize("n,points", [(51, 15), (51, 51), (10, 3), (50, 49)])
+def test_smoothing_is_scipys_savitzky_golay_filter(n, points):
+    """The numpy filter gives scipy's `savgol_filter(..., mode="interp")`, ends included."""
+    from scipy.signal import savgol_filter
+
+    a = np.random.default_rng(n + points).normal(size=(40, n)).cumsum(axis=1) * 3.0
+    su, _ = smooth(a, a, points)
+    ref = savgol_filter(a, points, 2, axis=-1, mode="interp")
+    np.testing.assert_allclose(su, ref - ref[:, :1], rtol=0, atol=1e-11)
