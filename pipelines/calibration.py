@@ -30,8 +30,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import brentq
-from scipy.special import gammaln, logsumexp
 
 from pipelines.errors import UsageError
 
@@ -161,17 +159,44 @@ def violation_bound(n: int, complexity: int, beta: float = 1e-3) -> float:
     if k >= n:
         return 1.0
     m = np.arange(k, n)
-    log_c_mk = gammaln(m + 1) - gammaln(k + 1) - gammaln(m - k + 1)
-    log_c_nk = gammaln(n + 1) - gammaln(k + 1) - gammaln(n - k + 1)
+    log_c_mk = _log_binomial(m, k)
+    log_c_nk = _log_binomial(np.array([n]), k)[0]
     log_lead = math.log(beta / n)
 
     def f(log_t: float) -> float:
-        return log_lead + logsumexp(log_c_mk + (m - k) * log_t) - (log_c_nk + (n - k) * log_t)
+        a = log_c_mk + (m - k) * log_t
+        top = a.max()
+        return log_lead + top + math.log(np.exp(a - top).sum()) - (log_c_nk + (n - k) * log_t)
 
     # f -> +inf as t -> 0 and f(1) = log(beta (n-k) / (n (k+1))) < 0: one root in between.
     hi = 0.0
     lo = -1.0
     while f(lo) < 0:
         lo *= 2.0
-    log_t = brentq(f, lo, hi, xtol=1e-14, rtol=1e-12)
+    log_t = _bisect(f, lo, hi, xtol=1e-14, rtol=1e-12)
     return float(-math.expm1(log_t))
+
+
+# numpy and the standard library rather than scipy.special and scipy.optimize: importing
+# scipy.optimize was half of `ers fit`'s start-up (0.6-1 s of CPU) for one root per set
+
+
+def _log_binomial(m: np.ndarray, k: int) -> np.ndarray:
+    """log C(m, k) for each m >= k (scipy.special.gammaln's values, to an ulp or two)."""
+    lgamma = math.lgamma
+    return np.fromiter((lgamma(x + 1) - lgamma(k + 1) - lgamma(x - k + 1) for x in m.tolist()),
+                       dtype=np.float64, count=len(m))
+
+
+def _bisect(f, lo: float, hi: float, xtol: float, rtol: float) -> float:
+    """The root of `f` in [lo, hi] (f(lo) >= 0 > f(hi)) within xtol + rtol |root|, as
+    scipy.optimize.brentq promises: a bisection, some fifty evaluations of f."""
+    while hi - lo > xtol + rtol * min(abs(lo), abs(hi)):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if f(mid) >= 0:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)

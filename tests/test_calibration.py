@@ -111,6 +111,28 @@ def test_violation_bound_is_a_probability_and_grows_with_complexity(n, k, beta):
     assert cal.violation_bound(n, k, beta * 0.5) >= eps - 1e-12
 
 
+@pytest.mark.parametrize("n,k,beta", [(2, 0, 0.05), (40, 3, 1e-3), (400, 30, 1e-6),
+                                        (5000, 120, 1e-3), (300, 299, 0.05)])
+def test_violation_bound_is_the_root_scipy_finds(n, k, beta):
+    """The numpy/stdlib root (no scipy at fit time) is the one of scipy's gammaln, logsumexp
+    and brentq, within brentq's tolerance."""
+    from scipy.optimize import brentq
+    from scipy.special import gammaln, logsumexp
+
+    m = np.arange(k, n)
+    c_mk = gammaln(m + 1) - gammaln(k + 1) - gammaln(m - k + 1)
+    c_nk = gammaln(n + 1) - gammaln(k + 1) - gammaln(n - k + 1)
+
+    def f(log_t):
+        return math.log(beta / n) + logsumexp(c_mk + (m - k) * log_t) - (c_nk + (n - k) * log_t)
+
+    lo = -1.0
+    while f(lo) < 0:
+        lo *= 2.0
+    ref = -math.expm1(brentq(f, lo, 0.0, xtol=1e-14, rtol=1e-12))
+    assert cal.violation_bound(n, k, beta) == pytest.approx(ref, rel=1e-11, abs=1e-13)
+
+
 def test_violation_bound_holds_against_monte_carlo():
     """Uniform points in the unit square, boxes of the kept points, true violation known."""
     rng = np.random.default_rng(3)
