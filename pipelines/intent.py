@@ -313,14 +313,15 @@ def load_model(model_dir: str | Path, *, read: Any = None) -> IntentModel:
     """
     import zipfile
 
-    untrusted: tuple = ()
+    untrusted: list[type] = []
     if read is None:
-        import skops.io as sio
-        from skops.io.exceptions import UntrustedTypesFoundException
-
-        untrusted = (UntrustedTypesFoundException,)
-
         def read(file: Path) -> Any:
+            # imported at the first estimator file, after model.json passed its checks: skops
+            # brings every scikit-learn estimator (2-3 s of CPU) that a bad model.json never needs
+            import skops.io as sio
+            from skops.io.exceptions import UntrustedTypesFoundException
+
+            untrusted[:] = [UntrustedTypesFoundException]
             return sio.load(file, trusted=TRUSTED_TYPES)
 
     path = Path(model_dir)
