@@ -150,18 +150,27 @@ def test_report_without_optional_inputs_skips_those_sections(ers, run_dir, tmp_p
 def test_report_takes_its_section_of_the_config_and_the_metrics_tolerance(ers, run_dir,
                                                                           tmp_path):
     """`[report]` of `--config` shapes the figures (it was once read from the bundled defaults
-    only), and the exits drawn use the tolerance the metrics were scored with."""
+    only), `svg = false` leaves the SVGs out (files, links, manifest), and the exits drawn use
+    the tolerance the metrics were scored with."""
     from matplotlib.image import imread
 
+    from pipelines import outputs
     from pipelines.report._inputs import load_run
 
     config = tmp_path / "report.toml"
-    config.write_text("[report]\ntube_alphas = [1.0]\n")
+    config.write_text("[report]\ntube_alphas = [1.0]\nsvg = false\n")
     ers("report", run_dir, "-o", tmp_path / "one", "--config", config, "-q")
     ers("report", run_dir, "-o", tmp_path / "four", "-q")
     one, four = (imread(tmp_path / d / "figures" / "tubes_lane_keep.png").shape[1]
                  for d in ("one", "four"))
     assert one < four / 2  # one panel per alpha drawn: 1 against the default 4
+    pngs = {p.stem for p in (tmp_path / "four" / "figures").glob("*.png")}
+    assert {p.stem for p in (tmp_path / "four" / "figures").glob("*.svg")} == pngs
+    assert {p.stem for p in (tmp_path / "one" / "figures").glob("*.png")} == pngs
+    assert not list((tmp_path / "one" / "figures").glob("*.svg"))
+    assert not [f for f in outputs.verify(tmp_path / "one")["files"] if f.endswith(".svg")]
+    page = (tmp_path / "one" / "index.html").read_text()
+    assert "figures/tubes_lane_keep.png'>PNG</a>" in page and ".svg'>SVG" not in page
     assert load_run(run_dir).tolerance == 1e-6
 
 

@@ -4,7 +4,8 @@
 `index.html` (self-contained: figures embedded as data URIs), `report.md` (linking the PNGs) and
 `figures/*.png|svg`, and returns the path of `index.html`. The trade-off, coverage and tube
 figures are interactive in the page (bokeh, its JavaScript inlined: the page works offline and
-from a file); their PNG and SVG stay beside it for papers. Sets and metrics are required; every
+from a file); their PNG and SVG stay beside it for papers (`[report] svg = false`: PNG only, a
+third less drawing). Sets and metrics are required; every
 other section is skipped, with a note, when its input is missing. The report folder is built
 beside the target and swapped in at the end (`pipelines.outputs`), so a rerun replaces the
 report's own files as one, keeps any other file, and a failure leaves the previous report.
@@ -54,6 +55,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = Fals
     max_traj = int(conf.get("max_trajectories", 300))
     static_traj = int(conf.get("static_trajectories", 100))
     start_alpha = float(conf.get("start_alpha", 0.8))
+    svg = bool(conf.get("svg", True))
     out = Path(out_dir)
     with outputs.claim(out, "report", force=force) as target:
         run = load_run(run_dir, accept_mismatch=accept_mismatch)
@@ -63,19 +65,22 @@ def build_report(run_dir: str | Path, out_dir: str | Path, *, force: bool = Fals
         if compare is not None:
             run.compare = load_compare(compare)
         with target.update() as staging:
-            _write(run, staging, tube_alphas, (max_traj, static_traj), start_alpha, tolerance)
+            _write(run, staging, tube_alphas, (max_traj, static_traj), start_alpha, tolerance,
+                   svg)
     return out / "index.html"
 
 
 def _write(run: RunInputs, staging: Path, tube_alphas, max_traj, start_alpha: float,
-           tolerance: float) -> None:
-    rendered: dict[str, tuple[bytes, bytes]] = {}
+           tolerance: float, svg: bool) -> None:
+    rendered: dict[str, tuple[bytes, bytes | None]] = {}
     live: dict[str, object] = {}
-    sections = _sections(run, rendered, live, tube_alphas, max_traj, start_alpha, tolerance)
+    sections = _sections(run, rendered, live, tube_alphas, max_traj, start_alpha, tolerance,
+                         svg)
     embedded = interactive.embed(live)
-    for name, (png, svg) in rendered.items():
+    for name, (png, svg_bytes) in rendered.items():
         contracts.write_bytes_atomic(png, staging / "figures" / f"{name}.png")
-        contracts.write_bytes_atomic(svg, staging / "figures" / f"{name}.svg")
+        if svg_bytes is not None:
+            contracts.write_bytes_atomic(svg_bytes, staging / "figures" / f"{name}.svg")
     title = f"ers report: {run.run_dir.resolve().name}"
     contracts.write_bytes_atomic(_html(title, sections, rendered, embedded).encode(),
                                  staging / "index.html")
@@ -86,13 +91,13 @@ def _write(run: RunInputs, staging: Path, tube_alphas, max_traj, start_alpha: fl
 # content
 
 
-def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes]],
+def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes | None]],
               live: dict[str, object], tube_alphas, max_traj, start_alpha: float,
-              tolerance: float) -> list[_Section]:
+              tolerance: float, svg: bool) -> list[_Section]:
     def add(sec: _Section, name: str, fig, model=None) -> None:
         if fig is None:
             return
-        rendered[name] = figures.render(fig)
+        rendered[name] = figures.render(fig, svg=svg)
         sec.figures.append(name)
         if model is not None:
             live[name] = model
@@ -325,7 +330,7 @@ code{background:#f3f3f3;padding:0 .2em;border-radius:3px}
 _text = tables.inline
 
 
-def _html(title: str, sections: list[_Section], rendered: dict[str, tuple[bytes, bytes]],
+def _html(title: str, sections: list[_Section], rendered: dict[str, tuple[bytes, bytes | None]],
           embedded: interactive.Embedded | None) -> str:
     head = "" if embedded is None else embedded.resources
     parts = [(f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
@@ -338,8 +343,9 @@ def _html(title: str, sections: list[_Section], rendered: dict[str, tuple[bytes,
                   for group in sec.side]
         parts += [t.html() for t in sec.tables]
         for name in sec.figures:
-            links = (f"<a href='figures/{name}.png'>PNG</a> · "
-                     f"<a href='figures/{name}.svg'>SVG</a>")
+            links = f"<a href='figures/{name}.png'>PNG</a>" + (
+                f" · <a href='figures/{name}.svg'>SVG</a>" if rendered[name][1] is not None
+                else "")
             live = sec.interactive.get(name)
             if embedded is not None and live in embedded.divs:
                 parts.append(f"<figure class='ers-live' data-figure='{html.escape(name)}'>"

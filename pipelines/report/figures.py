@@ -54,18 +54,22 @@ def _margins(fig: Figure, left: float, right: float, top: float, bottom: float,
                         wspace=wspace, hspace=hspace)
 
 
-def render(fig: Figure) -> tuple[bytes, bytes]:
-    """PNG and SVG bytes of `fig`, free of timestamps so reruns give identical files."""
-    png, svg = io.BytesIO(), io.BytesIO()
+def render(fig: Figure, svg: bool = True) -> tuple[bytes, bytes | None]:
+    """PNG and SVG bytes of `fig` (no SVG with `svg` false: it is a third of the drawing),
+    free of timestamps so reruns give identical files."""
+    png = io.BytesIO()
     # zlib level 3: 40% less encoding CPU than the default 6 for 3% more bytes
     fig.savefig(png, format="png", metadata={"Software": None},
                 pil_kwargs={"compress_level": 3})
+    if not svg:
+        return png.getvalue(), None
     fig.set_layout_engine("none")  # keep the laid-out positions; layout is most of the cost
     import matplotlib
 
+    vector = io.BytesIO()
     with matplotlib.rc_context({"svg.hashsalt": "ers-report"}):
-        fig.savefig(svg, format="svg", metadata={"Date": None, "Creator": None})
-    return png.getvalue(), svg.getvalue()
+        fig.savefig(vector, format="svg", metadata={"Date": None, "Creator": None})
+    return png.getvalue(), vector.getvalue()
 
 
 def mode_label(mode: str) -> str:
