@@ -7,7 +7,8 @@ there would leave it. Every copy must be the old folder or the new one, byte for
 back through its contract. A real kill (ERS_FAULT) of ingest, segment and evaluate checks that a
 killed process leaves what the copy at that point shows (litter of killed stages is removed by
 their next run: tests/test_outputs_cli.py). Inputs are tiny: two sample logs, a long stride,
-greedy sets at one alpha, a report of sets and metrics only.
+greedy sets at one alpha, a report of sets and metrics only (PNG figures: each file is
+written the same way, the SVGs only add points).
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ def done(tmp_path_factory):
     for run in ("run-a", "run-b"):  # two run folders: two reports with other titles
         for part in ("sets", "metrics"):
             shutil.copytree(root / part, root / run / part)
-    run_ers("report", root / "run-a", "-o", root / "report", "-q")
+    (root / "png.toml").write_text("[report]\nsvg = false\n")  # the SVGs: tests/test_report.py
+    run_ers("report", root / "run-a", "-o", root / "report", "-q", "--config", root / "png.toml")
     return root
 
 
@@ -54,7 +56,7 @@ def _rewrite(stage: str, root: Path, out: Path) -> list:
         "segment": ["segment", root / "frames", "-o", out, "--stride", "5", "-q"],
         "evaluate": ["evaluate", root / "windows", "--sets", root / "sets", "-o", out,
                      "--baseline-draws", "3", "-q"],
-        "report": ["report", root / "run-b", "-o", out, "-q"],
+        "report": ["report", root / "run-b", "-o", out, "-q", "--config", root / "png.toml"],
     }[stage]
 
 

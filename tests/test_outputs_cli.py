@@ -48,6 +48,9 @@ def inputs(tmp_path_factory):
     # and tests/test_run.py check a report of every section)
     for part in ("sets", "metrics"):
         shutil.copytree(root / part, root / "lean" / part)
+    # the report's tests here are about its output folder, not its figures: PNGs only (the SVGs
+    # are a third of a report's drawing; tests/test_report.py checks them)
+    (root / "png.toml").write_text("[report]\nsvg = false\n")
     return root
 
 
@@ -80,7 +83,7 @@ def _stage_args(stage: str, inputs: Path, out: Path) -> list:
         "train": ["train", inputs / "windows", "-o", out, *TRAIN],
         "ingest": ["ingest", SAMPLES[0], "-o", out, "-q"],
         "segment": ["segment", inputs / "frames", "-o", out, "--stride", "4", "-q"],
-        "report": ["report", inputs / "lean", "-o", out, "-q"],
+        "report": ["report", inputs / "lean", "-o", out, "-q", "--config", inputs / "png.toml"],
     }[stage]
 
 
@@ -114,10 +117,11 @@ def test_report_keeps_a_foreign_file_beside_an_index_html(inputs, tmp_path):
     (site / "cv.pdf").write_text("pdf")
     (site / "blog").mkdir()
     (site / "blog" / "post.html").write_text("post")
-    proc = run_ers("report", inputs / "lean", "-o", site, expect=2)
+    args = ("report", inputs / "lean", "-o", site, "--config", inputs / "png.toml")
+    proc = run_ers(*args, expect=2)
     assert "--force" in _one_line(proc)
     assert (site / "index.html").read_text() == "<p>my homepage</p>"
-    run_ers("report", inputs / "lean", "-o", site, "--force", "-q")
+    run_ers(*args, "--force", "-q")
     assert (site / "cv.pdf").read_text() == "pdf"
     assert (site / "blog" / "post.html").read_text() == "post"
     assert "ers report" in (site / "index.html").read_text()
@@ -295,7 +299,7 @@ def run_config(tmp_path_factory):
         "jobs = 1\n[segment]\nstride = 4.0\n[fit]\nalphas = [1.0, 0.5]\nmethod = \"greedy\"\n"
         "[train]\nclassifier = \"logreg\"\ncv_folds = 2\ndetector = \"window\"\n"
         "[evaluate]\nbaseline_draws = 10\n[report]\nmax_trajectories = 40\n"
-        "static_trajectories = 20\n"
+        "static_trajectories = 20\nsvg = false\n"
         "[run]\ninputs = [" + ", ".join(f'"{p}"' for p in SAMPLES) + "]\n")
     return conf
 
@@ -333,7 +337,7 @@ def test_run_keeps_foreign_files_and_an_interrupted_run_is_visible_and_refused(
 
     run_ers("run", run_config, "-o", out, "-q", "--seed", "1", timeout=600)
     assert outputs.read_manifest(out)["complete"] is True
-    run_ers("report", out, "-o", tmp_path / "r", "-q")
+    run_ers("report", out, "-o", tmp_path / "r", "-q", "--config", run_config)
     for sub in ("frames", "windows", "intent", "sets", "metrics", "report"):
         assert _planted_intact(out / sub), sub
     assert _planted_intact(out)

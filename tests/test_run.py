@@ -115,6 +115,7 @@ stride = 2.0
 tube_alphas = [1.0]
 max_trajectories = 40
 static_trajectories = 20
+svg = false
 [train]
 classifier = "logreg"
 cv_folds = 2

@@ -3,7 +3,7 @@ is not up to date, and no kill leaves stage folders of two runs that the manifes
 
 Real runs through the CLI on three sample logs with the cheapest settings (a long stride,
 greedy fits, a logistic intent model whose scores also serve as the detector, a small
-baseline, few trajectories drawn); ERS_FAULT kills the process like
+baseline, few trajectories drawn, PNG figures only); ERS_FAULT kills the process like
 kill -9 at the chosen point (pipelines/outputs.py).
 """
 
@@ -49,6 +49,7 @@ baseline_draws = 10
 [report]
 max_trajectories = 40
 static_trajectories = 20
+svg = false
 [run]
 inputs = [{inputs}]
 """
