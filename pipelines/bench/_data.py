@@ -7,20 +7,29 @@ length of the interval [lower_y, upper_y], and the x coordinate, constant, adds 
 
 from __future__ import annotations
 
-import numpy as np
-from scipy import stats
+import functools
 
-#: name -> (sampler, frozen scipy distribution for the density); standard parameters
-DISTRIBUTIONS = {
-    "uniform": stats.uniform(loc=0.0, scale=1.0),
-    "normal": stats.norm(loc=0.0, scale=1.0),
-    "gumbel": stats.gumbel_r(loc=0.0, scale=1.0),
-    "lognormal": stats.lognorm(s=1.0),
-}
+import numpy as np
+
+#: the distributions drawn, each with its standard parameters (`frozen`)
+DISTRIBUTIONS = ("uniform", "normal", "gumbel", "lognormal")
+
+
+@functools.cache
+def frozen(name: str):
+    """The frozen scipy distribution `name` (sampler and density). scipy.stats is imported
+    here, not with the module: it costs 1.5 s of CPU that `ers bench --help`, a refused
+    request and the sub-benchmarks without these distributions never need."""
+    from scipy import stats
+
+    return {"uniform": lambda: stats.uniform(loc=0.0, scale=1.0),
+            "normal": lambda: stats.norm(loc=0.0, scale=1.0),
+            "gumbel": lambda: stats.gumbel_r(loc=0.0, scale=1.0),
+            "lognormal": lambda: stats.lognorm(s=1.0)}[name]()
 
 
 def draw(name: str, n: int, rng: np.random.Generator) -> np.ndarray:
-    return np.asarray(DISTRIBUTIONS[name].rvs(size=n, random_state=rng), dtype=np.float64)
+    return np.asarray(frozen(name).rvs(size=n, random_state=rng), dtype=np.float64)
 
 
 def as_trajectories(values: np.ndarray) -> np.ndarray:

@@ -13,7 +13,8 @@ from collections import Counter
 import numpy as np
 import polars as pl
 
-from pipelines.bench._data import DISTRIBUTIONS, as_trajectories, draw, shortest_window
+from pipelines.bench._data import (DISTRIBUTIONS, as_trajectories, draw, frozen,
+                                   shortest_window)
 from pipelines.bench._output import Section
 from pipelines.bench._settings import BenchSettings
 from pipelines.bench._solvers import fit_alpha_grid
@@ -97,7 +98,8 @@ def _figures(section: Section, df: pl.DataFrame) -> None:
     fig, axes = plt.subplots(1, len(DISTRIBUTIONS), figsize=(4 * len(DISTRIBUTIONS), 3.4))
     cmap = plt.get_cmap("viridis")
     first = df.filter(pl.col("repeat") == 0)
-    for ax, (name, dist) in zip(axes, DISTRIBUTIONS.items()):
+    for ax, name in zip(axes, DISTRIBUTIONS):
+        dist = frozen(name)
         sub = first.filter(pl.col("distribution") == name).sort("alpha", descending=True)
         lo, hi = dist.ppf(0.001), dist.ppf(0.995)
         lo, hi = min(lo, sub["lower"].min()), max(hi, min(sub["upper"].max(), dist.ppf(0.9999)))

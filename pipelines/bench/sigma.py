@@ -18,10 +18,10 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from statistics import NormalDist
 
 import numpy as np
 import polars as pl
-from scipy import stats
 
 from pipelines.bench._convergence import rates, summarise
 from pipelines.bench._data import as_trajectories, shortest_window
@@ -47,7 +47,7 @@ def draws_per_size(s: BenchSettings) -> list[tuple[int, int]]:
 def run(section: Section, s: BenchSettings, seed: int, progress=None) -> pl.DataFrame:
     plan = draws_per_size(s)
     alphas = [a for a, _ in LEVELS]
-    limits = {a: float(stats.norm.ppf((1 + a) / 2)) for a in alphas}
+    limits = {a: NormalDist().inv_cdf((1 + a) / 2) for a in alphas}
     rows = []
     total, done = sum(d for _, d in plan), 0
     for n, draws in plan:
@@ -108,7 +108,7 @@ def _report(section: Section, df: pl.DataFrame, summary: pl.DataFrame,
         f"samples): largest relative difference of its width {solver:.1e}; statuses: "
         f"{statuses}. So what follows is the estimator's sampling error, not the solver's.")
     section.text(_verdict(summary))
-    z68, z95 = (float(stats.norm.ppf((1 + a) / 2)) for a, _ in LEVELS)
+    z68, z95 = (NormalDist().inv_cdf((1 + a) / 2) for a, _ in LEVELS)
     section.text(
         f"Reference and limit differ: +/-1 sigma holds 68.27% of the law, so the 0.68 set "
         f"converges to +/-{z68:.4f} ({z68 - 1:+.2%} of 1 sigma), and the 0.95 set to "
