@@ -148,6 +148,7 @@ def test_a_symlinked_output_folder_is_followed(inputs, tmp_path, stage):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "real"]
 
 
+@pytest.mark.xdist_group("outputs_bench")  # no `inputs`: the other worker may take it
 def test_bench_keeps_foreign_files_and_its_own_earlier_sections(tmp_path):
     out = tmp_path / "bench"
     _plant(out)
@@ -304,6 +305,7 @@ def run_config(tmp_path_factory):
     return conf
 
 
+@pytest.mark.xdist_group("outputs_run")  # no `inputs`: the other worker may take it
 def test_run_keeps_foreign_files_and_an_interrupted_run_is_visible_and_refused(
         run_config, tmp_path):
     out = tmp_path / "ers-out"
@@ -388,6 +390,7 @@ def _kill_parent_and_check_workers(cmd: list[str]) -> None:
     assert [w for w in workers if _alive(w)] == []
 
 
+@pytest.mark.xdist_group("outputs_kill")  # no `inputs`: the other worker may take it
 def test_fit_workers_die_with_their_parent_under_kill_9(tmp_path):
     from test_ers_cli import _windows
 
@@ -399,12 +402,14 @@ def test_fit_workers_die_with_their_parent_under_kill_9(tmp_path):
          "--jobs", "2", "--alpha", "0.5", "--time-limit", "120", "-q"])
 
 
+@pytest.mark.xdist_group("outputs_kill")
 def test_run_workers_die_with_their_parent_under_kill_9(run_config, tmp_path):
     _kill_parent_and_check_workers(
         [sys.executable, "-m", "ers_cli", "run", str(run_config), "-o", str(tmp_path / "out"),
          "--jobs", "2", "-q"])
 
 
+@pytest.mark.xdist_group("outputs_kill")
 def test_dask_workers_die_with_their_parent_under_kill_9(tmp_path):
     """The LocalCluster's worker processes (and multiprocessing's resource tracker) too."""
     pytest.importorskip("distributed")
