@@ -5,10 +5,10 @@
 `figures/*.png|svg`, and returns the path of `index.html`. The trade-off, coverage and tube
 figures are interactive in the page (bokeh, its JavaScript inlined: the page works offline and
 from a file); their PNG and SVG stay beside it for papers (`[report] svg = false`: PNG only, a
-third less drawing). Sets and metrics are required; every
-other section is skipped, with a note, when its input is missing. The report folder is built
-beside the target and swapped in at the end (`pipelines.outputs`), so a rerun replaces the
-report's own files as one, keeps any other file, and a failure leaves the previous report.
+third less drawing). Sets and metrics are required; every other section is skipped, with a note,
+when its input is missing. The report folder is built beside the target and swapped in at the
+end (`pipelines.outputs`), so a rerun replaces the report's own files as one, keeps any other
+file, and a failure leaves the previous report.
 """
 
 from __future__ import annotations
