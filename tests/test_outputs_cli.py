@@ -48,6 +48,9 @@ def inputs(tmp_path_factory):
     # and tests/test_run.py check a report of every section)
     for part in ("sets", "metrics"):
         shutil.copytree(root / part, root / "lean" / part)
+    # the report's tests here are about its output folder, not its figures: PNGs only (the SVGs
+    # are a third of a report's drawing; tests/test_report.py checks them)
+    (root / "png.toml").write_text("[report]\nsvg = false\n")
     return root
 
 
@@ -80,7 +83,7 @@ def _stage_args(stage: str, inputs: Path, out: Path) -> list:
         "train": ["train", inputs / "windows", "-o", out, *TRAIN],
         "ingest": ["ingest", SAMPLES[0], "-o", out, "-q"],
         "segment": ["segment", inputs / "frames", "-o", out, "--stride", "4", "-q"],
-        "report": ["report", inputs / "lean", "-o", out, "-q"],
+        "report": ["report", inputs / "lean", "-o", out, "-q", "--config", inputs / "png.toml"],
     }[stage]
 
 
@@ -114,10 +117,11 @@ def test_report_keeps_a_foreign_file_beside_an_index_html(inputs, tmp_path):
     (site / "cv.pdf").write_text("pdf")
     (site / "blog").mkdir()
     (site / "blog" / "post.html").write_text("post")
-    proc = run_ers("report", inputs / "lean", "-o", site, expect=2)
+    args = ("report", inputs / "lean", "-o", site, "--config", inputs / "png.toml")
+    proc = run_ers(*args, expect=2)
     assert "--force" in _one_line(proc)
     assert (site / "index.html").read_text() == "<p>my homepage</p>"
-    run_ers("report", inputs / "lean", "-o", site, "--force", "-q")
+    run_ers(*args, "--force", "-q")
     assert (site / "cv.pdf").read_text() == "pdf"
     assert (site / "blog" / "post.html").read_text() == "post"
     assert "ers report" in (site / "index.html").read_text()
@@ -144,6 +148,7 @@ def test_a_symlinked_output_folder_is_followed(inputs, tmp_path, stage):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "real"]
 
 
+@pytest.mark.xdist_group("outputs_bench")  # no `inputs`: the other worker may take it
 def test_bench_keeps_foreign_files_and_its_own_earlier_sections(tmp_path):
     out = tmp_path / "bench"
     _plant(out)
@@ -295,11 +300,12 @@ def run_config(tmp_path_factory):
         "jobs = 1\n[segment]\nstride = 4.0\n[fit]\nalphas = [1.0, 0.5]\nmethod = \"greedy\"\n"
         "[train]\nclassifier = \"logreg\"\ncv_folds = 2\ndetector = \"window\"\n"
         "[evaluate]\nbaseline_draws = 10\n[report]\nmax_trajectories = 40\n"
-        "static_trajectories = 20\n"
+        "static_trajectories = 20\nsvg = false\n"
         "[run]\ninputs = [" + ", ".join(f'"{p}"' for p in SAMPLES) + "]\n")
     return conf
 
 
+@pytest.mark.xdist_group("outputs_run")  # no `inputs`: the other worker may take it
 def test_run_keeps_foreign_files_and_an_interrupted_run_is_visible_and_refused(
         run_config, tmp_path):
     out = tmp_path / "ers-out"
@@ -333,7 +339,7 @@ def test_run_keeps_foreign_files_and_an_interrupted_run_is_visible_and_refused(
 
     run_ers("run", run_config, "-o", out, "-q", "--seed", "1", timeout=600)
     assert outputs.read_manifest(out)["complete"] is True
-    run_ers("report", out, "-o", tmp_path / "r", "-q")
+    run_ers("report", out, "-o", tmp_path / "r", "-q", "--config", run_config)
     for sub in ("frames", "windows", "intent", "sets", "metrics", "report"):
         assert _planted_intact(out / sub), sub
     assert _planted_intact(out)
@@ -384,6 +390,7 @@ def _kill_parent_and_check_workers(cmd: list[str]) -> None:
     assert [w for w in workers if _alive(w)] == []
 
 
+@pytest.mark.xdist_group("outputs_kill")  # no `inputs`: the other worker may take it
 def test_fit_workers_die_with_their_parent_under_kill_9(tmp_path):
     from test_ers_cli import _windows
 
@@ -395,12 +402,14 @@ def test_fit_workers_die_with_their_parent_under_kill_9(tmp_path):
          "--jobs", "2", "--alpha", "0.5", "--time-limit", "120", "-q"])
 
 
+@pytest.mark.xdist_group("outputs_kill")
 def test_run_workers_die_with_their_parent_under_kill_9(run_config, tmp_path):
     _kill_parent_and_check_workers(
         [sys.executable, "-m", "ers_cli", "run", str(run_config), "-o", str(tmp_path / "out"),
          "--jobs", "2", "-q"])
 
 
+@pytest.mark.xdist_group("outputs_kill")
 def test_dask_workers_die_with_their_parent_under_kill_9(tmp_path):
     """The LocalCluster's worker processes (and multiprocessing's resource tracker) too."""
     pytest.importorskip("distributed")
