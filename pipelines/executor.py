@@ -144,10 +144,16 @@ def _process_pool(workers: int):
 
 
 def _stop_workers(others: set) -> None:
-    """Terminate (then kill) every child process not in `others`, twice over: the pool may
-    still be starting a worker while the first ones are stopped."""
-    for _ in range(2):
+    """Terminate (then kill) every child process not in `others`, until a pass finds none
+    (a few at most): the pool's manager thread may still be starting a worker while the
+    first ones are stopped (under load one was started after two back-to-back passes)."""
+    for attempt in range(10):
         workers = [w for w in multiprocessing.active_children() if w not in others]
+        if not workers:
+            if attempt:
+                return
+            time.sleep(0.05)  # a worker being spawned right now shows up in a moment
+            continue
         for worker in workers:
             worker.terminate()
         for worker in workers:
