@@ -91,6 +91,8 @@ def main() -> None:
     ap.add_argument("--logs", type=Path)
     ap.add_argument("--work", type=Path, default=Path("/tmp/integrity-cost"))
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--stages", default="ingest,segment,evaluate",
+                    help="Comma-separated stages to time (ingest is always run once first).")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--child", choices=tuple(SIDES), help=argparse.SUPPRESS)
     ap.add_argument("argv", nargs="*", help=argparse.SUPPRESS)
@@ -111,6 +113,12 @@ def main() -> None:
         "evaluate": lambda s: ["evaluate", str(w / "windows-on"), "--sets", str(w / "sets"),
                                "-o", str(w / f"metrics-{s}"), *q],
     }
+    timed = [st for st in stages if st in a.stages.split(",")]
+    if "ingest" not in timed:
+        _run("on", stages["ingest"]("on"))
+    if "evaluate" in timed and "segment" not in timed:
+        _run("on", stages["segment"]("on"))
+    stages = {st: stages[st] for st in timed}
     best = {st: {s: [float("inf"), float("inf")] for s in SIDES} for st in stages}
     started = time.strftime("%H:%M", time.gmtime())
     load = [os.getloadavg()[0]]
