@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
+import time
 import traceback
 import uuid
 from collections.abc import Callable, Iterator, Sequence

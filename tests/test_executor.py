@@ -22,7 +22,7 @@ import pytest
 from pipelines import contracts
 from pipelines.config import PROJECT_ROOT as ROOT
 from pipelines.errors import ErsError, UsageError
-from pipelines.executor import Executor, tasks
+from pipelines.executor import Executor, _process_pool, tasks
 
 distributed = pytest.importorskip("distributed")
 
@@ -224,3 +224,13 @@ def _cmdline(pid: str) -> str:
             return f.read().decode(errors="replace")
     except OSError:
         return ""
+
+
+def test_a_pool_left_before_any_worker_started_raises_the_callers_error():
+    # the stop has nothing to stop (no task was submitted): it looks again briefly and then
+    # lets the caller's exception through unchanged
+    others = set(multiprocessing.active_children())
+    with pytest.raises(KeyboardInterrupt):
+        with _process_pool(2):
+            raise KeyboardInterrupt
+    assert set(multiprocessing.active_children()) <= others
