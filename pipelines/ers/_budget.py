@@ -94,6 +94,11 @@ class Budget:
     def charge(self, units: float) -> None:
         self.work += units
 
+    def out_of_time(self) -> bool:
+        """Whether the wall-clock cap has passed or a stop was requested: a step that can be
+        abandoned midway (a min cut in a child process) is then abandoned."""
+        return bool(self.now() == np.inf or time.perf_counter() > self.wall_end)
+
     def fits(self, deadline: float, seconds: float, work: float) -> bool:
         """Whether a step of about `seconds` (wall, guessed) and `work` units ends before
         `deadline`, and, under a work limit, before the wall-clock cap. A step the cap refuses

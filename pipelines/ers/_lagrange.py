@@ -14,14 +14,18 @@ than a fresh cut.
 
 from __future__ import annotations
 
+import logging
 import time
 
 import maxflow
 import numpy as np
 
-from pipelines.ers import _budget
+from pipelines.ers import _budget, _cutchild
 from pipelines.ers._coords import Coords
+from pipelines.ers._cutchild import CutStopped
 from pipelines.ers._rank_milp import RankModel, build
+
+log = logging.getLogger("ers.solver")
 
 # Seconds per graph element (node or arc) of a first, fresh min cut at the root multiplier,
 # measured (on a loaded machine) on generated and bundled-sample lane-keeping windows:
@@ -36,6 +40,12 @@ BUILD_RATE = 3e-7  # seconds per graph element to build the rank model and its g
 # N <= 1000 and on the bundled sample's windows at alpha 0.9 (224k), with cuts of <= 1.3 s
 MAX_ELEMENTS = 250_000
 CUT_OVERHEAD = 0.02  # work units a cut is charged besides its graph (updates, checks)
+# Graphs of at least this many elements are cut in a child process that is killed when the
+# solve's wall-clock cap passes or a stop is requested. A cut's time cannot be foreseen: on a
+# cell of 5,797 of 20,000 trajectories (221k elements) one took 13.6 s on a fresh graph (5.4 s
+# with reused trees) where its engine's cuts had taken 0.1 s, and the solve ended 7.9 s past
+# its 12 s limit. A child costs about 2.5 ms (fork and reap) and 0.1-0.3 ms per cut.
+ISOLATE_FROM = 50_000
 
 
 _RECENT: list[float] = []  # seconds per element of the last cuts of this process
@@ -111,7 +121,12 @@ class CutEngine:
         self.last_units = _budget.cut_units(self.elements)
         self._slowest = 0.0
         self._nodes = np.arange(m.n_col, dtype=np.int32)
+        self.spent = False
         self._reset()
+        self._child = None
+        if self.elements >= ISOLATE_FROM and _cutchild.available():
+            self._child = _cutchild.CutChild(self)
+            self.g = None  # the child has it; this process never cuts on it
         if model is None and self.elements >= 10_000:
             # the build is foreseen from the slowest recent one too (at load 23 the bundled
             # sample's alpha 0.9 solve ran 1.3 s past 5 s on a table rate)
@@ -134,14 +149,47 @@ class CutEngine:
 
     def cut(self, lam: float, forced: np.ndarray, forbidden: np.ndarray
             ) -> tuple[float, np.ndarray]:
-        """(min over closed sets of offset + cost - lam |S|, the minimal minimiser's kept mask)."""
+        """(min over closed sets of offset + cost - lam |S|, the minimal minimiser's kept mask).
+
+        Raises `CutStopped` when the solve's wall-clock cap passes or a stop is requested
+        while the cut runs in its child process (then and after, the engine is spent)."""
         started = time.perf_counter()
-        if not self.reuse and not self.fresh:
-            self._reset()
         n = self.n
         want = np.full(n, float(lam))
         want[forced | self.always] = self.big
         want[forbidden] = 0.0
+        if self.spent:
+            raise CutStopped
+        if self._child is not None:
+            try:
+                sel, attempts = self._child.segments(want, forbidden, self.reuse)
+            except CutStopped:
+                self._child, self.spent = None, True
+                raise
+            except ChildProcessError as died:  # a cut in this process is still a cut
+                log.warning("%s; cutting in this process", died)
+                self._child = None
+                self._reset()
+                sel, attempts = self._segments(want, forbidden, False)
+        else:
+            sel, attempts = self._segments(want, forbidden, self.reuse)
+        _budget.current().charge(attempts * (_budget.cut_units(self.elements) + CUT_OVERHEAD))
+        self.cuts += attempts
+        self.rebuilds += attempts - 1
+        kept = sel[:n].copy()
+        value = self.model.offset + float(self.cost[sel].sum()) - lam * float(kept.sum())
+        took = time.perf_counter() - started
+        _observed(took, self.elements)
+        self._slowest = max(self._slowest, took)
+        self.last_seconds = max(self._slowest, 2.0 * took)
+        return value, kept
+
+    def _segments(self, want: np.ndarray, forbidden: np.ndarray, reuse_trees: bool
+                  ) -> tuple[np.ndarray, int]:
+        """(source side of the min cut under the trajectory capacities `want`, max flows run)."""
+        if not reuse_trees and not self.fresh:
+            self._reset()
+        n = self.n
         for attempt in range(2):
             reuse = not self.fresh
             delta = want - self.net
@@ -156,9 +204,7 @@ class CutEngine:
                     self.g.mark_grid_nodes(ch)
                 self.net = want
             flow = self.g.maxflow(reuse_trees=reuse)
-            _budget.current().charge(_budget.cut_units(self.elements) + CUT_OVERHEAD)
             self.fresh = False
-            self.cuts += 1
             sel = ~self.g.get_grid_segments(self._nodes)
             # nodes in neither search tree are reported on the source side; a forbidden
             # trajectory among them has no profit and is dropped (the cut stays minimal)
@@ -170,15 +216,8 @@ class CutEngine:
                    + float(self.cost[n:][sel[n:]].sum()))
             if not reuse or abs(cut - flow) <= 1e-9 * max(1.0, abs(flow)):
                 break
-            self.rebuilds += 1
             self._reset()
-        kept = kept.copy()
-        value = self.model.offset + float(self.cost[sel].sum()) - lam * float(kept.sum())
-        took = time.perf_counter() - started
-        _observed(took, self.elements)
-        self._slowest = max(self._slowest, took)
-        self.last_seconds = max(self._slowest, 2.0 * took)
-        return value, kept
+        return sel, attempt + 1
 
 
 def _toward(K: int, p, q, low: float, high: float) -> float:
@@ -236,11 +275,15 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
     def at(lam, narrow=False):
         if reuse_within is not None:
             engine.reuse = narrow
-        # a cut is not interruptible: do not start one that the slowest cut says would overrun
+        # do not start a cut that the slowest one says would overrun: only cuts on large
+        # graphs run where they can be stopped (ISOLATE_FROM)
         if deadline is not None and not _budget.current().fits(
                 deadline, engine.last_seconds, engine.last_units):
             raise DeadlineReached(seen[0])
-        v, s = engine.cut(lam, forced, forbidden)
+        try:
+            v, s = engine.cut(lam, forced, forbidden)
+        except CutStopped:
+            raise DeadlineReached(seen[0]) from None
         ns = int(s.sum())
         seen[0] = max(seen[0], v + lam * K)
         return v, s, ns, v + lam * ns  # value, set, size, f(S) (model value of S)

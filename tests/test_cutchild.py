@@ -1,0 +1,191 @@
+"""Min cuts in a child process: the same cuts as in the solve's process, abandoned at the
+wall-clock cap or on a stop request, and never outliving the solve."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipelines.ers import _budget, _cutchild, _lagrange
+from pipelines.ers._coords import make_coords
+from pipelines.ers._lagrange import CutEngine, DeadlineReached, dual
+from pipelines.ers.instances import heavy_tailed, lane_keeping
+
+pytestmark = pytest.mark.skipif(not _cutchild.available(), reason="min-cut children need fork")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _engines(monkeypatch, n=160, K=100, seed=5):
+    C = make_coords(lane_keeping(n, 20, seed=seed), 0.1, (1.0, 1.0))
+    here = CutEngine(C, K)
+    monkeypatch.setattr(_lagrange, "ISOLATE_FROM", 0)
+    there = CutEngine(C, K)
+    assert here._child is None and there._child is not None
+    return C, here, there
+
+
+def _gone(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return True
+    return state in ("Z", "X")
+
+
+def test_cuts_in_a_child_are_the_cuts_of_this_process(monkeypatch):
+    """Same graph, same multipliers and fixings, trees reused or not: the same cut sets and
+    values, bit for bit, and the same max flows run."""
+    C, here, there = _engines(monkeypatch)
+    rng = np.random.default_rng(0)
+    none = np.zeros(C.n, bool)
+    with _budget.active(_budget.Budget(60.0)):
+        for step in range(12):
+            lam = float(rng.uniform(0.01, 3.0))
+            forced, forbidden = none.copy(), none.copy()
+            if step % 3 == 1:
+                forced[rng.choice(C.n, 5, replace=False)] = True
+            if step % 3 == 2:
+                forbidden[rng.choice(C.n, 5, replace=False)] = True
+                forbidden &= ~forced
+            reuse = step % 4 != 3
+            here.reuse = there.reuse = reuse
+            v1, s1 = here.cut(lam, forced, forbidden)
+            v2, s2 = there.cut(lam, forced, forbidden)
+            assert v1 == v2
+            assert np.array_equal(s1, s2)
+        assert here.cuts == there.cuts
+        b1 = dual(here, none, none)[0]
+        b2 = dual(there, none, none)[0]
+    assert b1 == b2
+
+
+def test_a_cut_that_runs_past_the_cap_is_abandoned(monkeypatch):
+    """A child that never answers (stopped here with SIGSTOP, as a cut that runs for minutes
+    would be): the cut ends at the solve's wall-clock cap, the dual's bound stays valid
+    (DeadlineReached), the child is killed and reaped, and the engine cuts no more."""
+    C, here, there = _engines(monkeypatch)
+    none = np.zeros(C.n, bool)
+    pid = there._child.pid
+    with _budget.active(_budget.Budget(0.3)):
+        lam = 0.5
+        v, _ = there.cut(lam, none, none)
+        os.kill(pid, signal.SIGSTOP)
+        started = time.perf_counter()
+        with pytest.raises(DeadlineReached) as stop:
+            dual(there, none, none, lam_hint=2.0)
+        took = time.perf_counter() - started
+    assert took < 0.3 + 0.5
+    assert stop.value.bound == -np.inf or stop.value.bound <= dual(here, none, none)[0] + 1e-9
+    assert _gone(pid)
+    assert there.spent
+    with _budget.active(_budget.Budget(60.0)), pytest.raises(_cutchild.CutStopped):
+        there.cut(lam, none, none)
+
+
+def test_a_stop_request_abandons_a_running_cut(monkeypatch):
+    """Ctrl-C / SIGTERM (request_stop) acts within a wait slice, not when max flow ends."""
+    C, _, there = _engines(monkeypatch)
+    none = np.zeros(C.n, bool)
+    pid = there._child.pid
+    os.kill(pid, signal.SIGSTOP)
+    timer = threading.Timer(0.2, _budget.request_stop)
+    try:
+        with _budget.active(_budget.Budget(60.0)):
+            timer.start()
+            started = time.perf_counter()
+            with pytest.raises(_cutchild.CutStopped):
+                there.cut(1.0, none, none)
+            took = time.perf_counter() - started
+    finally:
+        timer.cancel()
+        _budget.clear_stop()
+    assert 0.15 < took < 1.0
+    assert _gone(pid)
+
+
+def test_a_child_that_dies_leaves_the_cut_to_this_process(monkeypatch):
+    """Killed from outside (the OOM killer, a user): the engine cuts in this process from
+    then on, with the same results."""
+    C, here, there = _engines(monkeypatch)
+    none = np.zeros(C.n, bool)
+    os.kill(there._child.pid, signal.SIGKILL)
+    with _budget.active(_budget.Budget(60.0)):
+        for lam in (0.3, 1.1, 2.5):
+            v1, s1 = here.cut(lam, none, none)
+            v2, s2 = there.cut(lam, none, none)
+            assert v1 == pytest.approx(v2, rel=1e-12, abs=1e-12)
+            assert np.array_equal(s1, s2)
+    assert there._child is None and not there.spent
+
+
+def test_a_child_does_not_outlive_a_killed_solve(tmp_path):
+    """kill -9 of the solving process: its min-cut child goes with it (parent-death signal),
+    also while it is busy (here in an endless loop that stands for a long max flow)."""
+    script = textwrap.dedent(f"""
+        import sys
+        import numpy as np
+        sys.path.insert(0, {str(ROOT)!r})
+        from pipelines.ers import _lagrange
+        from pipelines.ers._coords import make_coords
+        from pipelines.ers.instances import lane_keeping
+
+        def busy(self, *args):
+            while True:
+                pass
+
+        _lagrange.ISOLATE_FROM = 0
+        _lagrange.CutEngine._segments = busy
+        engine = _lagrange.CutEngine(make_coords(lane_keeping(60, 10), 0.1, (1.0, 1.0)), 40)
+        print(engine._child.pid, flush=True)
+        engine.cut(1.0, np.zeros(60, bool), np.zeros(60, bool))  # never answered
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(proc.stdout.readline())
+        assert not _gone(child)
+        proc.kill()
+        proc.wait(10)
+        deadline = time.monotonic() + 5.0
+        while not _gone(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(child)
+    finally:
+        proc.kill()
+        proc.wait(10)
+
+
+def test_large_graphs_are_cut_in_a_child_and_solve_the_same():
+    """The default threshold, on a grid whose branch and bound graphs pass it (800
+    trajectories at alpha 0.8: 97k elements): children are used, and the sets are those of
+    cutting in this process (a work limit: the same steps)."""
+    from pipelines.ers import fit_grid
+
+    X = heavy_tailed(800, 50, seed=2)
+    children = []
+    real = _cutchild.CutChild.__init__
+
+    def counting(self, engine):
+        real(self, engine)
+        children.append(self.pid)
+
+    mp = pytest.MonkeyPatch()
+    try:
+        mp.setattr(_cutchild.CutChild, "__init__", counting)
+        there = fit_grid(X, [0.8, 0.5], work_limit=150, time_limit=120)
+        mp.setattr(_lagrange, "ISOLATE_FROM", 10**12)
+        here = fit_grid(X, [0.8, 0.5], work_limit=150, time_limit=120)
+    finally:
+        mp.undo()
+    assert children and all(_gone(pid) for pid in children)
+    for a, b in zip(there, here):
+        assert np.array_equal(a.kept, b.kept) and a.bound == b.bound and a.status == b.status
