@@ -1,4 +1,4 @@
-"""Min cuts in a child process: the same cuts as in the solve's process, abandoned at the
+"""Min cuts in a cut server: the same cuts as in the solve's process, abandoned at the
 wall-clock cap or on a stop request, and never outliving the solve."""
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pipelines.ers._coords import make_coords
 from pipelines.ers._lagrange import CutEngine, DeadlineReached, dual
 from pipelines.ers.instances import heavy_tailed, lane_keeping
 
-pytestmark = pytest.mark.skipif(not _cutchild.available(), reason="min-cut children need fork")
+pytestmark = pytest.mark.skipif(not _cutchild.available(), reason="the cut server needs fork")
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,8 +29,9 @@ def _engines(monkeypatch, n=160, K=100, seed=5):
     C = make_coords(lane_keeping(n, 20, seed=seed), 0.1, (1.0, 1.0))
     here = CutEngine(C, K)
     monkeypatch.setattr(_lagrange, "ISOLATE_FROM", 0)
+    _cutchild._local.server = None  # a server of its own: the tests below kill it
     there = CutEngine(C, K)
-    assert here._child is None and there._child is not None
+    assert here._remote is None and there._remote is not None
     return C, here, there
 
 
@@ -70,12 +71,13 @@ def test_cuts_in_a_child_are_the_cuts_of_this_process(monkeypatch):
 
 
 def test_a_cut_that_runs_past_the_cap_is_abandoned(monkeypatch):
-    """A child that never answers (stopped here with SIGSTOP, as a cut that runs for minutes
+    """A server that never answers (stopped here with SIGSTOP, as a cut that runs for minutes
     would be): the cut ends at the solve's wall-clock cap, the dual's bound stays valid
-    (DeadlineReached), the child is killed and reaped, and the engine cuts no more."""
+    (DeadlineReached), the server is killed and reaped, and the engine cuts no more; the
+    next engine gets a new server."""
     C, here, there = _engines(monkeypatch)
     none = np.zeros(C.n, bool)
-    pid = there._child.pid
+    pid = there._remote.server.pid
     with _budget.active(_budget.Budget(0.3)):
         lam = 0.5
         v, _ = there.cut(lam, none, none)
@@ -88,15 +90,19 @@ def test_a_cut_that_runs_past_the_cap_is_abandoned(monkeypatch):
     assert stop.value.bound == -np.inf or stop.value.bound <= dual(here, none, none)[0] + 1e-9
     assert _gone(pid)
     assert there.spent
-    with _budget.active(_budget.Budget(60.0)), pytest.raises(_cutchild.CutStopped):
-        there.cut(lam, none, none)
+    with _budget.active(_budget.Budget(60.0)):
+        with pytest.raises(_cutchild.CutStopped):
+            there.cut(lam, none, none)
+        again = CutEngine(C, there.K)
+        assert again._remote.server.pid != pid
+        assert again.cut(lam, none, none)[0] == here.cut(lam, none, none)[0] == v
 
 
 def test_a_stop_request_abandons_a_running_cut(monkeypatch):
     """Ctrl-C / SIGTERM (request_stop) acts within a wait slice, not when max flow ends."""
     C, _, there = _engines(monkeypatch)
     none = np.zeros(C.n, bool)
-    pid = there._child.pid
+    pid = there._remote.server.pid
     os.kill(pid, signal.SIGSTOP)
     timer = threading.Timer(0.2, _budget.request_stop)
     try:
@@ -114,28 +120,28 @@ def test_a_stop_request_abandons_a_running_cut(monkeypatch):
 
 
 def test_a_child_that_dies_leaves_the_cut_to_this_process(monkeypatch):
-    """Killed from outside (the OOM killer, a user): the engine cuts in this process from
-    then on, with the same results."""
+    """Server killed from outside (the OOM killer, a user): the engine cuts in this process
+    from then on, with the same results."""
     C, here, there = _engines(monkeypatch)
     none = np.zeros(C.n, bool)
-    os.kill(there._child.pid, signal.SIGKILL)
+    os.kill(there._remote.server.pid, signal.SIGKILL)
     with _budget.active(_budget.Budget(60.0)):
         for lam in (0.3, 1.1, 2.5):
             v1, s1 = here.cut(lam, none, none)
             v2, s2 = there.cut(lam, none, none)
             assert v1 == pytest.approx(v2, rel=1e-12, abs=1e-12)
             assert np.array_equal(s1, s2)
-    assert there._child is None and not there.spent
+    assert there._remote is None and not there.spent
 
 
 def test_a_child_does_not_outlive_a_killed_solve(tmp_path):
-    """kill -9 of the solving process: its min-cut child goes with it (parent-death signal),
+    """kill -9 of the solving process: its cut server goes with it (parent-death signal),
     also while it is busy (here in an endless loop that stands for a long max flow)."""
     script = textwrap.dedent(f"""
         import sys
         import numpy as np
         sys.path.insert(0, {str(ROOT)!r})
-        from pipelines.ers import _lagrange
+        from pipelines.ers import _cutgraph, _lagrange
         from pipelines.ers._coords import make_coords
         from pipelines.ers.instances import lane_keeping
 
@@ -144,9 +150,9 @@ def test_a_child_does_not_outlive_a_killed_solve(tmp_path):
                 pass
 
         _lagrange.ISOLATE_FROM = 0
-        _lagrange.CutEngine._segments = busy
+        _cutgraph.Graph.cut = busy
         engine = _lagrange.CutEngine(make_coords(lane_keeping(60, 10), 0.1, (1.0, 1.0)), 40)
-        print(engine._child.pid, flush=True)
+        print(engine._remote.server.pid, flush=True)
         engine.cut(1.0, np.zeros(60, bool), np.zeros(60, bool))  # never answered
     """)
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
@@ -166,26 +172,26 @@ def test_a_child_does_not_outlive_a_killed_solve(tmp_path):
 
 def test_large_graphs_are_cut_in_a_child_and_solve_the_same():
     """The default threshold, on a grid whose branch and bound graphs pass it (800
-    trajectories at alpha 0.8: 97k elements): children are used, and the sets are those of
-    cutting in this process (a work limit: the same steps)."""
+    trajectories at alpha 0.8: 97k elements): the server cuts them, and the sets are those
+    of cutting in this process (a work limit: the same steps)."""
     from pipelines.ers import fit_grid
 
     X = heavy_tailed(800, 50, seed=2)
-    children = []
-    real = _cutchild.CutChild.__init__
+    remote = []
+    real = _cutchild.RemoteGraph.__init__
 
-    def counting(self, engine):
-        real(self, engine)
-        children.append(self.pid)
+    def counting(self, *args):
+        real(self, *args)
+        remote.append(self.server.pid)
 
     mp = pytest.MonkeyPatch()
     try:
-        mp.setattr(_cutchild.CutChild, "__init__", counting)
+        mp.setattr(_cutchild.RemoteGraph, "__init__", counting)
         there = fit_grid(X, [0.8, 0.5], work_limit=150, time_limit=120)
         mp.setattr(_lagrange, "ISOLATE_FROM", 10**12)
         here = fit_grid(X, [0.8, 0.5], work_limit=150, time_limit=120)
     finally:
         mp.undo()
-    assert children and all(_gone(pid) for pid in children)
+    assert remote and len(set(remote)) == 1  # one server for every graph of the grid
     for a, b in zip(there, here):
         assert np.array_equal(a.kept, b.kept) and a.bound == b.bound and a.status == b.status

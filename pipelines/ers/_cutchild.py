@@ -1,12 +1,15 @@
-"""A min-cut graph kept in a forked child process, so that a cut can be abandoned.
+"""Min-cut graphs kept in a forked cut server, so that a cut can be abandoned.
 
 Boykov-Kolmogorov max flow cannot be interrupted, and its time on these graphs cannot be
 foreseen (docs/solver.md, "Budgets"): a cut is fast for hundreds of calls and then takes a
-hundred times longer. The child inherits the engine's graph at the fork and keeps it, with
-its search trees, for every later cut; the parent sends the trajectory capacities, waits
-for the source side while watching the solve's wall-clock cap and stop requests, and kills
-the child when either comes. Linux only (fork, and a parent-death signal so that a killed
-solve leaves no child behind); elsewhere every cut runs in the solve's own process.
+hundred times longer. Each solving thread forks one server when it first needs one; the
+server builds the graphs it is sent and keeps them, with their search trees, for every
+later cut. The solve sends the trajectory capacities, waits for the answer while watching
+its wall-clock cap and stop requests, and kills the server when either comes (every graph
+on it is then spent: the solve is ending). One server per thread rather than a child per
+graph, so that the fork, whose page-table copy grows with the solving process (1 GB at
+100k windows), is paid once. Linux only (fork, and a parent-death signal so that a killed
+solve leaves no server behind); elsewhere every cut runs in the solve's process.
 """
 
 from __future__ import annotations
@@ -15,16 +18,23 @@ import ctypes
 import os
 import select
 import signal
+import struct
 import sys
+import threading
 import warnings
 import weakref
 
 import numpy as np
 
 from pipelines.ers import _budget
+from pipelines.ers._cutgraph import Graph
 
 WAIT_SLICE = 0.02  # seconds between looks at the cap and the stop flag while a cut runs
 _PR_SET_PDEATHSIG = 1
+_HEAD = struct.Struct("<cI")  # operation, graph id
+_BUILD = struct.Struct("<IIId")  # trajectories, columns, arcs, arc capacity
+_ANSWER = struct.Struct("<Bd")  # max flows run, cost of the source side
+_local = threading.local()
 
 
 class CutStopped(Exception):
@@ -35,66 +45,105 @@ def available() -> bool:
     return sys.platform.startswith("linux") and hasattr(os, "fork")
 
 
-class CutChild:
-    """The child process holding `engine`'s graph; `segments` runs one cut there."""
+class RemoteGraph:
+    """A `Graph` held by this thread's cut server."""
 
-    def __init__(self, engine):
-        self.n, self.n_col = engine.n, len(engine._nodes)
-        down_r, down_w = os.pipe()  # requests to the child
+    def __init__(self, n: int, a: np.ndarray, b: np.ndarray, cost: np.ndarray, big: float):
+        self.server = _server()
+        self.n = n
+        self.id = self.server.new_id()
+        msg = (_HEAD.pack(b"B", self.id) + _BUILD.pack(n, len(cost), len(a), big)
+               + a.astype("<i4").tobytes() + b.astype("<i4").tobytes()
+               + cost.astype("<f8").tobytes())
+        self.server.ask(msg, 1)
+        weakref.finalize(self, self.server.drop, self.id)
+
+    def cut(self, want: np.ndarray, forbidden: np.ndarray, reuse: bool
+            ) -> tuple[float, np.ndarray, int]:
+        msg = (_HEAD.pack(b"C", self.id) + bytes([1 if reuse else 0])
+               + want.astype("<f8").tobytes() + forbidden.astype(np.bool_).tobytes())
+        answer = self.server.ask(msg, _ANSWER.size + self.n)
+        attempts, cost = _ANSWER.unpack_from(answer)
+        kept = np.frombuffer(answer, dtype=np.bool_, offset=_ANSWER.size).copy()
+        return cost, kept, attempts
+
+
+def _server() -> "_Server":
+    server = getattr(_local, "server", None)
+    if server is None or not server.alive or server.owner != os.getpid():
+        server = _local.server = _Server()
+    return server
+
+
+class _Server:
+    """A forked process serving one thread's graphs, strictly one request at a time."""
+
+    def __init__(self):
+        down_r, down_w = os.pipe()  # requests to the server
         up_r, up_w = os.pipe()  # answers from it
         parent = os.getpid()
-        with warnings.catch_warnings():  # only max flow and NumPy run in the child
+        with warnings.catch_warnings():  # only max flow and NumPy run in the server
             warnings.simplefilter("ignore", DeprecationWarning)
             pid = os.fork()
-        if pid == 0:  # pragma: no cover - the child's coverage is not collected
+        if pid == 0:  # pragma: no cover - the server's coverage is not collected
             code = 0
             try:
                 os.close(down_w)
                 os.close(up_r)
                 _child_setup(parent)
-                _serve(engine, down_r, up_w)
+                _serve(down_r, up_w)
             except BaseException:
                 code = 1
             finally:
                 os._exit(code)
         os.close(down_r)
         os.close(up_w)
-        self.pid, self.tx, self.rx = pid, down_w, up_r
+        self.pid, self.tx, self.rx, self.owner = pid, down_w, up_r, parent
+        self.alive = True
+        self._ids = 0
+        self._drops: list[int] = []
         self._end = weakref.finalize(self, _end, pid, down_w, up_r)
 
-    def segments(self, want: np.ndarray, forbidden: np.ndarray, reuse: bool
-                 ) -> tuple[np.ndarray, int]:
-        """(source side of the cut, max flows run) for the capacities `want`."""
-        msg = bytes([1 if reuse else 0]) + want.astype(np.float64).tobytes() \
-            + forbidden.astype(np.bool_).tobytes()
+    def new_id(self) -> int:
+        self._ids += 1
+        return self._ids
+
+    def drop(self, gid: int) -> None:
+        # a finalizer may run in the middle of a request: the drop goes with the next one
+        self._drops.append(gid)
+
+    def ask(self, msg: bytes, size: int) -> bytes:
+        """The server's answer of `size` bytes to `msg`; CutStopped at the cap or a stop."""
+        if not self.alive:
+            raise CutStopped
+        drops, self._drops = self._drops, []
+        msg = b"".join(_HEAD.pack(b"D", gid) for gid in drops) + msg
         try:
             _write_all(self.tx, msg)
         except OSError as exc:
             self.close()
-            raise ChildProcessError(f"the min-cut child process {self.pid} is gone "
-                                    f"({exc})") from None
-        need = 1 + self.n_col
+            raise ChildProcessError(f"the min-cut server {self.pid} is gone ({exc})") from None
         buf = bytearray()
         budget = _budget.current()
-        while len(buf) < need:
+        while len(buf) < size:
             ready, _, _ = select.select([self.rx], [], [], WAIT_SLICE)
             if ready:
-                chunk = os.read(self.rx, need - len(buf))
+                chunk = os.read(self.rx, size - len(buf))
                 if not chunk:
                     status = self.close()
                     if budget.out_of_time():
                         raise CutStopped
-                    raise ChildProcessError(f"the min-cut child process {self.pid} ended "
+                    raise ChildProcessError(f"the min-cut server {self.pid} ended "
                                             f"(status {status})")
                 buf += chunk
             elif budget.out_of_time():
                 self.close()
                 raise CutStopped
-        sel = np.frombuffer(bytes(buf[1:]), dtype=np.bool_).copy()
-        return sel, int(buf[0])
+        return bytes(buf)
 
     def close(self):
-        """Kill and reap the child; its wait status."""
+        """Kill and reap the server; its wait status."""
+        self.alive = False
         return self._end()
 
 
@@ -114,13 +163,13 @@ def _end(pid: int, tx: int, rx: int):
         return None
 
 
-def _child_setup(parent: int) -> None:  # pragma: no cover - runs in the child
+def _child_setup(parent: int) -> None:  # pragma: no cover - runs in the server
     try:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides, and kills
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the solve decides, and kills
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
     except ValueError:
         pass
-    try:  # die with the parent, even by kill -9
+    try:  # die with the solving thread, even by kill -9
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
     except (OSError, AttributeError):
         pass
@@ -128,20 +177,34 @@ def _child_setup(parent: int) -> None:  # pragma: no cover - runs in the child
         os._exit(0)
 
 
-def _serve(engine, rx: int, tx: int) -> None:  # pragma: no cover - runs in the child
-    n = engine.n
-    size = 1 + 8 * n + n
+def _serve(rx: int, tx: int) -> None:  # pragma: no cover - runs in the server
+    graphs: dict[int, Graph] = {}
     while True:
-        msg = _read_exact(rx, size)
-        if msg is None:
+        head = _read_exact(rx, _HEAD.size)
+        if head is None:
             return
-        want = np.frombuffer(msg[1 : 1 + 8 * n], dtype=np.float64).copy()
-        forbidden = np.frombuffer(msg[1 + 8 * n :], dtype=np.bool_)
-        sel, attempts = engine._segments(want, forbidden, bool(msg[0]))
-        _write_all(tx, bytes([attempts]) + sel.astype(np.bool_).tobytes())
+        op, gid = _HEAD.unpack(head)
+        if op == b"D":
+            graphs.pop(gid, None)
+        elif op == b"B":
+            n, cols, arcs, big = _BUILD.unpack(_read_exact(rx, _BUILD.size))
+            a = np.frombuffer(_read_exact(rx, 4 * arcs), dtype="<i4")
+            b = np.frombuffer(_read_exact(rx, 4 * arcs), dtype="<i4")
+            cost = np.frombuffer(_read_exact(rx, 8 * cols), dtype="<f8")
+            graphs[gid] = Graph(n, a, b, cost, big)
+            _write_all(tx, b"k")
+        elif op == b"C":
+            g = graphs[gid]
+            reuse = _read_exact(rx, 1)[0]
+            want = np.frombuffer(_read_exact(rx, 8 * g.n), dtype="<f8").copy()
+            forbidden = np.frombuffer(_read_exact(rx, g.n), dtype=np.bool_)
+            cost, kept, attempts = g.cut(want, forbidden, bool(reuse))
+            _write_all(tx, _ANSWER.pack(attempts, cost) + kept.tobytes())
+        else:
+            return
 
 
-def _read_exact(fd: int, size: int) -> bytes | None:  # pragma: no cover - runs in the child
+def _read_exact(fd: int, size: int) -> bytes | None:  # pragma: no cover - runs in the server
     buf = bytearray()
     while len(buf) < size:
         chunk = os.read(fd, size - len(buf))

@@ -17,12 +17,12 @@ from __future__ import annotations
 import logging
 import time
 
-import maxflow
 import numpy as np
 
 from pipelines.ers import _budget, _cutchild
 from pipelines.ers._coords import Coords
 from pipelines.ers._cutchild import CutStopped
+from pipelines.ers._cutgraph import Graph
 from pipelines.ers._rank_milp import RankModel, build
 
 log = logging.getLogger("ers.solver")
@@ -40,11 +40,12 @@ BUILD_RATE = 3e-7  # seconds per graph element to build the rank model and its g
 # N <= 1000 and on the bundled sample's windows at alpha 0.9 (224k), with cuts of <= 1.3 s
 MAX_ELEMENTS = 250_000
 CUT_OVERHEAD = 0.02  # work units a cut is charged besides its graph (updates, checks)
-# Graphs of at least this many elements are cut in a child process that is killed when the
+# Graphs of at least this many elements are cut in a server process that is killed when the
 # solve's wall-clock cap passes or a stop is requested. A cut's time cannot be foreseen: on a
 # cell of 5,797 of 20,000 trajectories (221k elements) one took 13.6 s on a fresh graph (5.4 s
 # with reused trees) where its engine's cuts had taken 0.1 s, and the solve ended 7.9 s past
-# its 12 s limit. A child costs about 2.5 ms (fork and reap) and 0.1-0.3 ms per cut.
+# its 12 s limit. The server costs one fork per solving thread, the graph's arrays sent once
+# (a build) and about 1 ms per cut on 200k elements (16.4 against 15.5 ms).
 ISOLATE_FROM = 50_000
 
 
@@ -120,39 +121,29 @@ class CutEngine:
         self.last_seconds = first_cut_seconds(self.elements)
         self.last_units = _budget.cut_units(self.elements)
         self._slowest = 0.0
-        self._nodes = np.arange(m.n_col, dtype=np.int32)
         self.spent = False
-        self._reset()
-        self._child = None
+        self._graph = self._remote = None
         if self.elements >= ISOLATE_FROM and _cutchild.available():
-            self._child = _cutchild.CutChild(self)
-            self.g = None  # the child has it; this process never cuts on it
+            try:
+                self._remote = _cutchild.RemoteGraph(n, a, b, self.cost, self.big)
+            except CutStopped:
+                self.spent = True
+            except ChildProcessError as died:
+                log.warning("%s; cutting in this process", died)
+        if self._remote is None and not self.spent:
+            self._graph = Graph(n, a, b, self.cost, self.big)
         if model is None and self.elements >= 10_000:
             # the build is foreseen from the slowest recent one too (at load 23 the bundled
             # sample's alpha 0.9 solve ran 1.3 s past 5 s on a table rate)
             _BUILDS.append((time.perf_counter() - started) / self.elements)
             del _BUILDS[:-RECENT_CUTS]
 
-    def _reset(self) -> None:
-        m, n = self.model, self.n
-        a, b = self._edges
-        g = maxflow.Graph[float](m.n_col, len(a))
-        g.add_nodes(m.n_col)
-        g.add_edges(a, b, np.full(len(a), self.big), np.zeros(len(a)))
-        chain = self._nodes[n:]
-        g.add_grid_tedges(chain, np.zeros(len(chain)), self.cost[n:])
-        self.g = g
-        self.net = np.zeros(n)  # source minus sink capacity of each trajectory node
-        self.tot_s = np.zeros(n)  # capacities added so far, source and sink side
-        self.tot_t = np.zeros(n)
-        self.fresh = True
-
     def cut(self, lam: float, forced: np.ndarray, forbidden: np.ndarray
             ) -> tuple[float, np.ndarray]:
         """(min over closed sets of offset + cost - lam |S|, the minimal minimiser's kept mask).
 
         Raises `CutStopped` when the solve's wall-clock cap passes or a stop is requested
-        while the cut runs in its child process (then and after, the engine is spent)."""
+        while the cut runs in the cut server (then and after, the engine is spent)."""
         started = time.perf_counter()
         n = self.n
         want = np.full(n, float(lam))
@@ -160,64 +151,29 @@ class CutEngine:
         want[forbidden] = 0.0
         if self.spent:
             raise CutStopped
-        if self._child is not None:
+        if self._remote is not None:
             try:
-                sel, attempts = self._child.segments(want, forbidden, self.reuse)
+                cost, kept, attempts = self._remote.cut(want, forbidden, self.reuse)
             except CutStopped:
-                self._child, self.spent = None, True
+                self._remote, self.spent = None, True
                 raise
             except ChildProcessError as died:  # a cut in this process is still a cut
                 log.warning("%s; cutting in this process", died)
-                self._child = None
-                self._reset()
-                sel, attempts = self._segments(want, forbidden, False)
+                self._remote = None
+                a, b = self._edges
+                self._graph = Graph(n, a, b, self.cost, self.big)
+                cost, kept, attempts = self._graph.cut(want, forbidden, False)
         else:
-            sel, attempts = self._segments(want, forbidden, self.reuse)
+            cost, kept, attempts = self._graph.cut(want, forbidden, self.reuse)
         _budget.current().charge(attempts * (_budget.cut_units(self.elements) + CUT_OVERHEAD))
         self.cuts += attempts
         self.rebuilds += attempts - 1
-        kept = sel[:n].copy()
-        value = self.model.offset + float(self.cost[sel].sum()) - lam * float(kept.sum())
+        value = self.model.offset + cost - lam * float(kept.sum())
         took = time.perf_counter() - started
         _observed(took, self.elements)
         self._slowest = max(self._slowest, took)
         self.last_seconds = max(self._slowest, 2.0 * took)
         return value, kept
-
-    def _segments(self, want: np.ndarray, forbidden: np.ndarray, reuse_trees: bool
-                  ) -> tuple[np.ndarray, int]:
-        """(source side of the min cut under the trajectory capacities `want`, max flows run)."""
-        if not reuse_trees and not self.fresh:
-            self._reset()
-        n = self.n
-        for attempt in range(2):
-            reuse = not self.fresh
-            delta = want - self.net
-            ch = np.flatnonzero(delta != 0.0).astype(np.int32)
-            if len(ch):
-                d = delta[ch]
-                ds, dt = np.maximum(d, 0.0), np.maximum(-d, 0.0)
-                self.g.add_grid_tedges(ch, ds, dt)
-                self.tot_s[ch] += ds
-                self.tot_t[ch] += dt
-                if reuse:
-                    self.g.mark_grid_nodes(ch)
-                self.net = want
-            flow = self.g.maxflow(reuse_trees=reuse)
-            self.fresh = False
-            sel = ~self.g.get_grid_segments(self._nodes)
-            # nodes in neither search tree are reported on the source side; a forbidden
-            # trajectory among them has no profit and is dropped (the cut stays minimal)
-            sel[:n] &= ~forbidden
-            kept = sel[:n]
-            # max flow = min cut certifies the cut; tree reuse after capacity changes can
-            # leave a stale segmentation, and then a fresh graph decides
-            cut = (float(self.tot_s[~kept].sum()) + float(self.tot_t[kept].sum())
-                   + float(self.cost[n:][sel[n:]].sum()))
-            if not reuse or abs(cut - flow) <= 1e-9 * max(1.0, abs(flow)):
-                break
-            self._reset()
-        return sel, attempt + 1
 
 
 def _toward(K: int, p, q, low: float, high: float) -> float:
