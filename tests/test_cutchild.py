@@ -119,6 +119,32 @@ def test_a_stop_request_abandons_a_running_cut(monkeypatch):
     assert _gone(pid)
 
 
+def test_an_exception_from_a_signal_handler_ends_the_server(monkeypatch):
+    """Ctrl-C in a library user's process raises KeyboardInterrupt inside the wait: the
+    server, whose answer may still come, is killed, so a later cut cannot read a stale one."""
+    C, here, there = _engines(monkeypatch)
+    none = np.zeros(C.n, bool)
+    pid = there._remote.server.pid
+    os.kill(pid, signal.SIGSTOP)
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGALRM, interrupt)
+    try:
+        signal.setitimer(signal.ITIMER_REAL, 0.2)
+        with _budget.active(_budget.Budget(60.0)), pytest.raises(KeyboardInterrupt):
+            there.cut(1.0, none, none)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    assert _gone(pid)
+    with _budget.active(_budget.Budget(60.0)):
+        with pytest.raises(_cutchild.CutStopped):
+            there.cut(1.0, none, none)
+        assert CutEngine(C, there.K).cut(1.0, none, none)[0] == here.cut(1.0, none, none)[0]
+
+
 def test_a_child_that_dies_leaves_the_cut_to_this_process(monkeypatch):
     """Server killed from outside (the OOM killer, a user): the engine cuts in this process
     from then on, with the same results."""

@@ -123,6 +123,15 @@ class _Server:
         except OSError as exc:
             self.close()
             raise ChildProcessError(f"the min-cut server {self.pid} is gone ({exc})") from None
+        try:
+            return self._answer(size)
+        except BaseException:
+            # stopped (the cap, a stop), dead, or interrupted by a signal handler's exception
+            # (Ctrl-C): an answer may still be on its way, so this server serves no more
+            self.close()
+            raise
+
+    def _answer(self, size: int) -> bytes:
         buf = bytearray()
         budget = _budget.current()
         while len(buf) < size:
@@ -137,7 +146,6 @@ class _Server:
                                             f"(status {status})")
                 buf += chunk
             elif budget.out_of_time():
-                self.close()
                 raise CutStopped
         return bytes(buf)
 
