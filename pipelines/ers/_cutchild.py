@@ -102,7 +102,7 @@ class _Server:
         self.alive = True
         self._ids = 0
         self._drops: list[int] = []
-        self._end = weakref.finalize(self, _end, pid, down_w, up_r)
+        self._end = weakref.finalize(self, _end, pid, down_w, up_r, parent)
 
     def new_id(self) -> int:
         self._ids += 1
@@ -155,7 +155,9 @@ class _Server:
         return self._end()
 
 
-def _end(pid: int, tx: int, rx: int):
+def _end(pid: int, tx: int, rx: int, owner: int):
+    if os.getpid() != owner:  # a fork of the solving process: the server is not its own
+        return None
     for fd in (tx, rx):
         try:
             os.close(fd)
