@@ -192,16 +192,25 @@ class _Level:
             return np.inf, None
         parts = np.empty(self.m)
         for j in range(self.m):
+            # the kept minimum at sorted position st in [s_lo, s_hi), the maximum at
+            # e = max(st + K - 1, e_lo) < e_hi: e grows with st, so st < e_hi - K + 1
             col = fr[:, j]
-            v = S[j, col]
-            s_lo, s_hi = np.searchsorted(col, [a0[j], a1[j] + 1])
-            e_lo, e_hi = np.searchsorted(col, [b0[j], b1[j] + 1])
-            st = np.arange(s_lo, s_hi)
-            e = np.maximum(st + K - 1, e_lo)
-            good = e < e_hi
-            if not good.any():
+            s_lo, s_hi = col.searchsorted((a0[j], a1[j] + 1))
+            e_lo, e_hi = col.searchsorted((b0[j], b1[j] + 1))
+            s_end = min(s_hi, e_hi - K + 1)
+            if s_lo >= s_end or e_lo >= e_hi:
                 return np.inf, None
-            parts[j] = float((v[e[good]] - v[st[good]]).min())
+            v = S[j, col[s_lo : s_end + K - 1]]  # positions s_lo .. s_end + K - 2
+            # below s_mid the maximum is pinned at e_lo (v rises with position: the largest
+            # such st is best); from s_mid on it is st + K - 1, a sliding window
+            s_mid = min(max(e_lo - K + 1, s_lo), s_end)
+            best_j = np.inf
+            if s_mid > s_lo:
+                best_j = float(S[j, col[e_lo]] - v[s_mid - 1 - s_lo])
+            if s_end > s_mid:
+                w = v[s_mid - s_lo + K - 1 : s_end - s_lo + K - 1] - v[s_mid - s_lo : s_end - s_lo]
+                best_j = min(best_j, float(w.min()))
+            parts[j] = best_j
         total = float(parts.sum())
         if total < best:
             if sep is None:
@@ -212,7 +221,7 @@ class _Level:
     def _middle(self, j: int, lo: int, hi: int) -> int:
         """The last rank of block j at or below the middle value of ranks lo..hi (lo < hi)."""
         S = self.S
-        mid = int(np.searchsorted(S[j], 0.5 * (S[j, lo] + S[j, hi]), side="right")) - 1
+        mid = int(S[j].searchsorted(0.5 * (S[j, lo] + S[j, hi]), side="right")) - 1
         return min(max(mid, lo), hi - 1)  # a wide interval spans two ranks
 
     def split(self, cell):
