@@ -188,6 +188,54 @@ def larger_instances(draw):
     return X, weights
 
 
+def _cell_part(S_j, col, K, a0, a1, b0, b1):
+    """A cell's bound on one block, the plain way: every position of the kept minimum in
+    [a0, a1], its maximum the K-th from it or at least b0, and at most b1 (ranks)."""
+    v = S_j[col]
+    best = np.inf
+    for st_ in range(len(col)):
+        if not a0 <= col[st_] <= a1:
+            continue
+        for e in range(st_ + K - 1, len(col)):
+            if b0 <= col[e] <= b1:
+                best = min(best, v[e] - v[st_])
+                break
+    return best
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 12), st.integers(0, 2**31 - 1), st.booleans())
+def test_cell_bound_per_block_is_the_plain_minimum(K, seed, ties):
+    """`_Level.evaluate` finds each block's narrowest window of K trajectories whose ends
+    lie in the cell's rank intervals by slices; a double loop over the positions agrees."""
+    from pipelines.ers._boxes import _Level
+    from pipelines.ers._coords import make_coords
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(K, 30))
+    X = np.zeros((n, 3, 2))
+    X[:, 1:, :] = rng.normal(size=(n, 2, 2))
+    if ties:
+        X = np.round(X)
+    C = make_coords(X, 0.1, (1.0, 1.0))
+    if C.d == 0:
+        return
+    level = _Level(C, K, 1, 1)
+    idx = np.sort(rng.choice(n, int(rng.integers(K, n + 1)), replace=False))
+    ends = np.sort(rng.integers(0, n, (level.m, 4)), axis=1)
+    a0, a1, b0, b1 = (ends[:, i].copy() for i in range(4))
+    bound, cell = level.evaluate(idx, a0.copy(), a1.copy(), b0.copy(), b1.copy(), None, -np.inf)
+    r = level.rank[idx]
+    ok = ((r >= a0) & (r <= b1)).all(axis=1)
+    fr = np.sort(r[ok], axis=0)
+    parts = [_cell_part(level.S[j], fr[:, j], K, a0[j], a1[j], b0[j], b1[j]) if len(fr) >= K
+             else np.inf for j in range(level.m)]
+    if not np.isfinite(sum(parts)):
+        assert bound == np.inf
+        return
+    assert bound == sum(parts) or bound == pytest.approx(sum(parts), rel=1e-12, abs=1e-12)
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(larger_instances(), st.sampled_from([((1, 1),), ((2, 3),), ((1, 2), (3, 10), (9, 9))]))
 def test_box_bound_never_exceeds_the_optimum(inst, levels):
