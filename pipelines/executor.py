@@ -140,14 +140,19 @@ def _process_pool(workers: int):
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         _stop_workers(others)
+        # the pool's manager thread ends once it sees its workers gone (and has reaped them)
+        manager = getattr(pool, "_executor_manager_thread", None)
+        if manager is not None:
+            manager.join(5.0)
         raise
     pool.shutdown(wait=True)
 
 
 def _stop_workers(others: set) -> None:
     """Terminate (then kill) every child process not in `others`, until a pass finds none
-    (a few at most): the pool's manager thread may still be starting a worker while the
-    first ones are stopped (under load one was started after two back-to-back passes)."""
+    (a few at most), and wait for each one's exit code. Session 9 took a worker left alive
+    for a late start; in session 10 it was the pool's manager thread reaping a terminated
+    worker before this thread could: the exit code came a moment later."""
     for attempt in range(10):
         workers = [w for w in multiprocessing.active_children() if w not in others]
         if not workers:
@@ -162,6 +167,12 @@ def _stop_workers(others: set) -> None:
             if worker.is_alive():
                 worker.kill()
                 worker.join(1.0)
+        for worker in workers:
+            # the pool's manager thread may reap a worker first: until it stores the exit
+            # code, `is_alive()` here says True for a process that is gone (seen 1 in ~10)
+            waited = time.monotonic()
+            while worker.exitcode is None and time.monotonic() - waited < 2.0:
+                time.sleep(0.01)
 
 
 def _pool(fn, args, ex: Executor) -> Iterator[Outcome]:
