@@ -140,10 +140,6 @@ def _process_pool(workers: int):
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         _stop_workers(others)
-        # the pool's manager thread ends once it sees its workers gone (and has reaped them)
-        manager = getattr(pool, "_executor_manager_thread", None)
-        if manager is not None:
-            manager.join(5.0)
         raise
     pool.shutdown(wait=True)
 
@@ -167,12 +163,11 @@ def _stop_workers(others: set) -> None:
             if worker.is_alive():
                 worker.kill()
                 worker.join(1.0)
-        for worker in workers:
-            # the pool's manager thread may reap a worker first: until it stores the exit
-            # code, `is_alive()` here says True for a process that is gone (seen 1 in ~10)
-            waited = time.monotonic()
-            while worker.exitcode is None and time.monotonic() - waited < 2.0:
-                time.sleep(0.01)
+        # the pool's manager thread may reap a worker first: until it stores the exit code,
+        # `is_alive()` here says True for a process that is gone (seen in 1 of ~10 runs)
+        until = time.monotonic() + 1.0
+        while any(w.exitcode is None for w in workers) and time.monotonic() < until:
+            time.sleep(0.01)
 
 
 def _pool(fn, args, ex: Executor) -> Iterator[Outcome]:

@@ -96,7 +96,7 @@ class Budget:
 
     def out_of_time(self) -> bool:
         """Whether the wall-clock cap has passed or a stop was requested: a step that can be
-        abandoned midway (a min cut in a child process) is then abandoned."""
+        abandoned midway (a min cut in the cut server) is then abandoned."""
         return bool(self.now() == np.inf or time.perf_counter() > self.wall_end)
 
     def fits(self, deadline: float, seconds: float, work: float) -> bool:
