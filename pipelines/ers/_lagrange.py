@@ -45,7 +45,7 @@ CUT_OVERHEAD = 0.02  # work units a cut is charged besides its graph (updates, c
 # cell of 5,797 of 20,000 trajectories (221k elements) one took 13.6 s on a fresh graph (5.4 s
 # with reused trees) where its engine's cuts had taken 0.1 s, and the solve ended 7.9 s past
 # its 12 s limit. The server costs one fork per solving thread, the graph's arrays sent once
-# (a build) and 0.2-0.4 ms per cut (median 0.39 ms over a lane-keeping grid's cuts).
+# (a build) and 0.2-0.4 ms per cut (median 0.39 ms over 96 cuts of lane keeping).
 ISOLATE_FROM = 50_000
 
 
