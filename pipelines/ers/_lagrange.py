@@ -144,13 +144,13 @@ class CutEngine:
 
         Raises `CutStopped` when the solve's wall-clock cap passes or a stop is requested
         while the cut runs in the cut server (then and after, the engine is spent)."""
+        if self.spent:
+            raise CutStopped
         started = time.perf_counter()
         n = self.n
         want = np.full(n, float(lam))
         want[forced | self.always] = self.big
         want[forbidden] = 0.0
-        if self.spent:
-            raise CutStopped
         if self._remote is not None:
             try:
                 cost, kept, attempts = self._remote.cut(want, forbidden, self.reuse)

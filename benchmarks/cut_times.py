@@ -1,0 +1,115 @@
+"""Every min cut of a time-limited grid, timed: how long cuts take against their foresight,
+and what the cut server adds to each (docs/solver.md, "Budgets"; docs/benchmarks-solver.md,
+"Cuts that run long are abandoned").
+
+    python benchmarks/cut_times.py --kind heavy_tailed --n 20000 --time-limit 12
+    python benchmarks/cut_times.py --kind lane_keeping --n 4000 --alphas 0.2,0.1 --round-trip
+
+Prints each solve's overrun, then the cuts on 150k-300k elements by tree reuse (microseconds
+per element) and by how far the cut set moved, and with `--round-trip` the time a remote cut
+took in the solve beyond the server's own max flow. Run two at once to see them under load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pipelines.ers import _cutchild, _cutgraph, _lagrange, fit_grid  # noqa: E402
+from pipelines.ers.instances import heavy_tailed, lane_keeping  # noqa: E402
+
+GRID = (1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1)
+
+
+def _record(server_log: Path) -> tuple[list[dict], list[float]]:
+    """Wrap the engine's and the server's cuts: the solve's rows, and its remote cuts' times
+    (the server appends its own to `server_log`)."""
+    rows: list[dict] = []
+    remote_times: list[float] = []
+    engine_cut, remote_cut, graph_cut = (_lagrange.CutEngine.cut, _cutchild.RemoteGraph.cut,
+                                         _cutgraph.Graph.cut)
+
+    def cut(self, lam, forced, forbidden):
+        before, foreseen = getattr(self, "_last_size", None), self.last_seconds
+        t = time.perf_counter()
+        value, kept = engine_cut(self, lam, forced, forbidden)
+        self._last_size = int(kept.sum())
+        rows.append(dict(elements=self.elements, n=self.n, foreseen=foreseen,
+                         took=time.perf_counter() - t, reuse=self.reuse and self.cuts > 1,
+                         moved=None if before is None else abs(self._last_size - before) / self.n))
+        return value, kept
+
+    def remote(self, *args):
+        t = time.perf_counter()
+        out = remote_cut(self, *args)
+        remote_times.append(time.perf_counter() - t)
+        return out
+
+    def graph(self, *args):  # in the server (forked after this is set): its own time
+        t = time.perf_counter()
+        out = graph_cut(self, *args)
+        if os.getpid() != parent:
+            with open(server_log, "a") as f:
+                f.write(f"{time.perf_counter() - t}\n")
+        return out
+
+    parent = os.getpid()
+    _lagrange.CutEngine.cut, _cutchild.RemoteGraph.cut, _cutgraph.Graph.cut = cut, remote, graph
+    return rows, remote_times
+
+
+def _pct(a, q):
+    return float(np.percentile(a, q)) if len(a) else float("nan")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--kind", choices=("lane_keeping", "heavy_tailed"), default="heavy_tailed")
+    p.add_argument("--n", type=int, default=20000)
+    p.add_argument("--seed", type=int, default=21)
+    p.add_argument("--time-limit", type=float, default=12.0)
+    p.add_argument("--alphas", default=",".join(map(str, GRID)))
+    p.add_argument("--round-trip", action="store_true",
+                   help="also the time each remote cut spent outside the server's max flow")
+    a = p.parse_args(argv)
+    alphas = [float(x) for x in a.alphas.split(",")]
+    server_log = Path(tempfile.mkstemp(prefix="ers-cuts-")[1])
+    rows, remote_times = _record(server_log)
+    X = (lane_keeping if a.kind == "lane_keeping" else heavy_tailed)(a.n, 50, seed=a.seed)
+    tubes = fit_grid(X, alphas, time_limit=a.time_limit)
+    for alpha, t in zip(alphas, tubes):
+        print(f"alpha {alpha:g}: gap {100 * t.gap:.2f}%, overrun {t.seconds - a.time_limit:+.2f} s")
+    big = [r for r in rows if 150_000 <= r["elements"] < 300_000 and r["moved"] is not None]
+    print("\ncuts on 150k-300k elements | count | us per element: median / p90 / p99 / max | s")
+    for reuse in (True, False):
+        rate = np.array([1e6 * r["took"] / r["elements"] for r in big if r["reuse"] == reuse])
+        took = sum(r["took"] for r in big if r["reuse"] == reuse)
+        print(f"{'reused trees' if reuse else 'fresh graph'} | {len(rate)} | "
+              + " / ".join(f"{_pct(rate, q):.2f}" for q in (50, 90, 99, 100)) + f" | {took:.1f}")
+    print("\nreused cuts by set move (share of the cell) | count | us per element: median / max")
+    for lo, hi in ((0, 0.03), (0.03, 0.1), (0.1, 1.01)):
+        rate = [1e6 * r["took"] / r["elements"] for r in big
+                if r["reuse"] and lo <= r["moved"] < hi]
+        print(f"{lo:g}-{hi:g} | {len(rate)} | {_pct(rate, 50):.2f} / {_pct(rate, 100):.2f}")
+    worst = max(rows, key=lambda r: r["took"] / max(r["foreseen"], 1e-9), default=None)
+    if worst is not None:
+        print(f"\nworst against its foresight: {worst['took']:.2f} s where "
+              f"{worst['foreseen']:.2f} s was foreseen ({worst['elements']} elements)")
+    if a.round_trip:
+        server = [float(x) for x in server_log.read_text().split()]
+        extra = np.array(remote_times[: len(server)]) - np.array(server[: len(remote_times)])
+        print(f"\nremote cuts: {len(extra)}, round trip beyond max flow: median "
+              f"{1e3 * _pct(extra, 50):.2f} ms, max {1e3 * _pct(extra, 100):.2f} ms")
+    server_log.unlink()
+
+
+if __name__ == "__main__":
+    main()
