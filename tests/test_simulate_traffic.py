@@ -11,6 +11,7 @@ import polars as pl
 import pytest
 
 from pipelines.simulate import traffic_writers as tw
+from pipelines.simulate.drivers import idm
 from pipelines.simulate.traffic import TrafficSpec, simulate_traffic
 from pipelines.simulate.traffic_logs import simulate_traffic_logs
 
@@ -80,6 +81,40 @@ def test_vehicles_never_overlap_in_a_lane(scene):
             worst = min(worst, gap.min())
     assert worst > 0.0
     assert scene.interventions == 0
+
+
+def test_a_slow_zone_is_met_by_comfortable_braking_on_a_free_road():
+    """When the slow zone comes into force, drivers already near it with no vehicle ahead
+    slow at most at their comfortable deceleration (the plain IDM asked for -9 m/s^2)."""
+    spec = TrafficSpec(duration_s=30.0, vehicles=30, length_m=800.0, warmup_s=20.0)
+    log = simulate_traffic("t", spec, np.random.default_rng(1))
+    onset = int(round(0.2 * spec.duration_s * spec.rate_hz))
+    after = slice(onset, onset + 30)
+    free = []
+    for i in np.flatnonzero(log.present[onset]):
+        if not 400.0 <= log.x[onset, i] <= 0.78 * spec.length_m:
+            continue
+        ahead = (log.lane[after] == log.lane[onset, i]) & (log.x[after] > log.x[after, i][:, None])
+        if np.where(ahead, log.x[after] - log.x[after, i][:, None], np.inf).min() > 200.0:
+            free.append(i)
+    assert free
+    for i in free:
+        assert np.nanmin(log.ax[after, i]) >= -log.vehicles["b"][i] - 0.01
+
+
+def test_idm_above_the_desired_speed():
+    v0, a, b = 10.0, 1.5, 2.0
+    plain = idm(20.0, v0, np.inf, 20.0, 1.2, a, b, 2.0)
+    gentle = idm(20.0, v0, np.inf, 20.0, 1.2, a, b, 2.0, comfortable_above=True)
+    assert plain < -20.0 and -b < gentle < 0.0
+    below = idm(8.0, v0, 50.0, 7.0, 1.2, a, b, 2.0)
+    assert idm(8.0, v0, 50.0, 7.0, 1.2, a, b, 2.0, comfortable_above=True) == below
+    eps = 1e-4                      # the same slope on both sides of v0
+    slopes = [(idm(v0 + eps, v0, np.inf, v0, 1.2, a, b, 2.0, comfortable_above=True)
+               - idm(v0, v0, np.inf, v0, 1.2, a, b, 2.0)) / eps,
+              (idm(v0, v0, np.inf, v0, 1.2, a, b, 2.0)
+               - idm(v0 - eps, v0, np.inf, v0, 1.2, a, b, 2.0)) / eps]
+    assert slopes[0] == pytest.approx(slopes[1], rel=1e-3)
 
 
 def test_trucks_keep_right_and_are_slow_and_long(bed):

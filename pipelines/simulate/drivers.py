@@ -74,14 +74,22 @@ def draw_subject(rng: np.random.Generator, driver_id: str) -> Subject:
     )
 
 
-def idm(v, v0, gap, v_lead, headway, a_max, b_comf, s0):
+def idm(v, v0, gap, v_lead, headway, a_max, b_comf, s0, *, comfortable_above=False):
     """IDM acceleration; `gap` is bumper to bumper and may be `inf` (free road).
 
     Gaps are floored at 0.1 m so that an overlap found during a lane-change check yields a very
-    strong braking demand rather than a sign flip.
+    strong braking demand rather than a sign flip. With `comfortable_above`, a driver faster
+    than the desired speed (a lower limit has just come into force) slows at most at `b_comf`:
+    the free-road term of Treiber and Kesting's improved IDM, -b (1 - (v0/v)^(a delta / b)),
+    which meets the plain term with the same slope at v = v0. The plain term, -a (v/v0)^4,
+    asks 16 a at v = 2 v0: an emergency stop on an empty road.
     """
     s_star = s0 + np.maximum(0.0, v * headway + v * (v - v_lead) / (2.0 * np.sqrt(a_max * b_comf)))
-    free = 1.0 - (v / np.maximum(v0, 0.1)) ** IDM_DELTA
+    v0 = np.maximum(v0, 0.1)
+    free = 1.0 - (v / v0) ** IDM_DELTA
+    if comfortable_above:
+        above = -(b_comf / a_max) * (1.0 - (v0 / np.maximum(v, v0)) ** (IDM_DELTA * a_max / b_comf))
+        free = np.where(v > v0, above, free)
     interaction = (s_star / np.maximum(gap, 0.1)) ** 2
     return a_max * (free - interaction)
 

@@ -224,7 +224,7 @@ def simulate_traffic(log_id: str, spec: TrafficSpec, rng: np.random.Generator) -
             has = li >= 0
             gap = np.where(has, xa[li] - xa - 0.5 * (la[li] + la), np.inf)
             return idm(va, v0, gap, np.where(has, va[li], va), pars["T"], pars["a_max"],
-                       pars["b"], pars["s0"]), gap
+                       pars["b"], pars["s0"], comfortable_above=True), gap
 
         own = np.arange(act.size)
         a_cur, _ = accel(lead[lna, own])
@@ -249,15 +249,15 @@ def simulate_traffic(log_id: str, spec: TrafficSpec, rng: np.random.Generator) -
             gap_r = np.where(has_f, xa - xa[fi] - 0.5 * (la + la[fi]), np.inf)
             vf = va[fi]
             a_f_after = np.where(has_f, idm(vf, v0[fi], gap_r, va, pars["T"][fi],
-                                            pars["a_max"][fi], pars["b"][fi], pars["s0"][fi]),
-                                 0.0)
+                                            pars["a_max"][fi], pars["b"][fi], pars["s0"][fi],
+                                            comfortable_above=True), 0.0)
             f_gap_before = np.where(has_f & (nl >= 0),
                                     xa[np.maximum(nl, 0)] - xa[fi]
                                     - 0.5 * (la[np.maximum(nl, 0)] + la[fi]), np.inf)
             vfl = np.where(nl >= 0, va[np.maximum(nl, 0)], vf)
             a_f_before = np.where(has_f, idm(vf, v0[fi], f_gap_before, vfl, pars["T"][fi],
                                              pars["a_max"][fi], pars["b"][fi],
-                                             pars["s0"][fi]), 0.0)
+                                             pars["s0"][fi], comfortable_above=True), 0.0)
             gain = a_new - a_cur + p["politeness"][act] * (a_f_after - a_f_before)
             bar = p["threshold"][act] + (p["bias"][act] if d > 0 else -p["bias"][act])
             clear = (gap_f > 0) & (gap_r > 0)
