@@ -50,7 +50,7 @@ def _precision(lo, hi, dt, rs) -> float:
 
 
 def _groups(df: pl.DataFrame) -> np.ndarray:
-    return df.select(pl.coalesce("driver_id", "log_id")).to_series().cast(pl.String).to_numpy()
+    return np.asarray(contracts.driver_units(df), dtype=object)
 
 
 def _scales(Xf: np.ndarray, gf: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> dict:

@@ -28,14 +28,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipelines import contracts  # noqa: E402
 from pipelines.conditioning import SCENE_FEATURES as LEAD  # noqa: E402
-from pipelines.conditioning import Conditioning, fit_nominal  # noqa: E402
+from pipelines.conditioning import AUTO, Conditioning, fit_nominal, resolve_condition  # noqa: E402
 
 CANDIDATES = {
     "speed (no nominal)": (),
     "acceleration only": ("f_accel",),
-    "lead vehicle, no ttc/speed": ("f_accel", "f_lead_present", "f_lead_gap",
-                                   "f_lead_rel_speed"),
-    "SCENE_FEATURES (shipped)": LEAD,
+    "SCENE_FEATURES (shipped: acceleration, lead)": LEAD,
+    "+ time to collision": LEAD + ("f_lead_ttc",),
+    "+ ego speed, time to collision (session 8's)": ("f_speed",) + LEAD + ("f_lead_ttc",),
     "+ headway": LEAD + ("f_lead_headway",),
     "+ desired speed, lane speed": LEAD + ("f_speed_deficit", "f_lane_speed_rel"),
 }
@@ -87,10 +87,17 @@ def main() -> None:
     print("| dataset | nominal | pooled: lane keeping x-extent (m s) / held-out x-accuracy | "
           "pooled: lane changing | per-mode: lane keeping | per-mode: lane changing |")
     print("|---|---|---|---|---|---|")
+    tables = {}
     for spec in args.datasets:
         name, _, path = spec.partition("=")
-        for line in rows(name, _windows(path)):
+        tables[name] = _windows(path)
+        for line in rows(name, tables[name]):
             print(line)
+    print("\n| dataset | training windows | `auto` | why |\n|---|---|---|---|")
+    for name, w in tables.items():
+        train = w.filter(pl.col("split") == "train")
+        choice = resolve_condition(AUTO, train)
+        print(f"| {name} | {train.height} | {choice.condition} | {choice.why} |")
 
 
 if __name__ == "__main__":

@@ -55,9 +55,10 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
 @click.option("--condition", type=click.Choice(CONDITION_CHOICES),
               default=default("fit", "condition"), show_default=True,
               help="speed: tubes of x - v0 t, the motion beyond the start speed; scene: also "
-                   "less what the start scene (speed, acceleration, lead vehicle) predicts; "
-                   "none: of x as driven (the paper); auto: scene where the windows carry "
-                   "its features, else speed.")
+                   "less what the start scene (acceleration, lead vehicle) predicts; none: "
+                   "of x as driven (the paper); auto: scene where the windows carry its "
+                   "features and its nominal narrows held-out training drivers' spread by "
+                   "at least 5%, else speed.")
 @click.option("--directions", type=click.Choice(DIRECTIONS_CHOICES),
               default=default("fit", "directions"), show_default=True,
               help="split: a lane-change tube per direction; mirror: right changes reflected "

@@ -8,8 +8,8 @@ apart, so a set carries two choices (docs/conditioning.md):
   displacement from the constant-speed path of the window start, so the tube says what the
   driver did beyond keeping the start speed. A window's predicted set is then v0 t plus the
   tube. `scene` also subtracts what the scene at the window start predicts of that
-  displacement (a ridge fit, per step, on the ego's speed and acceleration and its lead
-  vehicle: `Nominal`), so the tube holds only what the scene does not explain: a driver
+  displacement (a ridge fit, per step, on the ego's acceleration and its lead vehicle:
+  `Nominal`), so the tube holds only what the scene does not explain: a driver
   closing on a slower lead brakes, and the tube need not be wide enough for every window to
   brake. Each shift is a translation per window, so containment, cumulative error and the
   tube's size (and with it precision against R(v0) in the window frame) keep their
@@ -35,8 +35,8 @@ from pipelines.errors import InputError, UsageError
 
 CONDITIONS = ("none", "speed", "scene")
 DIRECTIONS = ("pooled", "split", "mirror")
-#: `auto`: `mirror` where every lane change has a direction (the default of `ers fit`), and
-#: `scene` where the windows carry the scene features (else `speed`; not the default)
+#: `auto` (the defaults of `ers fit`): `mirror` where every lane change has a direction, and
+#: `scene` where the windows carry the scene features (else `speed`)
 AUTO = "auto"
 DIRECTIONS_CHOICES = (AUTO, *DIRECTIONS)
 CONDITION_CHOICES = (AUTO, *CONDITIONS)
@@ -52,15 +52,27 @@ DIRECTION_COLUMN = "direction"  # windows: `left` / `right` on lane_change windo
 #: coefficients flattened step-major, (steps, 1 + features) with the intercept first
 SCENE_FEATURES_COLUMN = "scene_features"
 SCENE_COEF_COLUMN = "scene_coef"
-#: what the `scene` nominal reads at the window start (all causal, pipelines/features.py). The
-#: lead vehicle explains most of the longitudinal spread; more features (the lanes' speeds,
-#: the desired-speed proxy) shrank no tube further and cost held-out accuracy on the sample
-#: (docs/benchmarks-conditioning.md, "The scene condition").
-SCENE_FEATURES = ("f_speed", "f_accel", "f_lead_present", "f_lead_gap", "f_lead_rel_speed",
-                  "f_lead_ttc")
+#: what the `scene` nominal reads at the window start (all causal, pipelines/features.py): the
+#: ego's acceleration and its lead vehicle, which is what any driver answers. The ego's own
+#: speed shrank the subjects' tubes further, but its slope encodes the fitted drivers' desired
+#: speeds, and other vehicles' futures then fell outside (`ers predict --check` on the default
+#: dataset's background traffic); the time to collision added nothing, nor did the lanes'
+#: speeds (docs/benchmarks-conditioning.md, "The scene condition" and "Session 11").
+SCENE_FEATURES = ("f_accel", "f_lead_present", "f_lead_gap", "f_lead_rel_speed")
 #: ridge penalty of the nominal, on standardized features (thousands of windows make it a
 #: guard against collinear columns rather than a prior)
 SCENE_RIDGE = 1.0
+#: `auto` takes `scene` only where the nominal, fitted without some training drivers, narrows
+#: those drivers' spread by at least this share (`scene_spread_ratio`): a nominal is a model,
+#: and must earn its place. On the simulator's subjects it narrows by 22-26%; on the traffic
+#: bed it widens the spread by 2-5% (docs/benchmarks-conditioning.md, "Session 11").
+SCENE_MIN_GAIN = 0.05
+#: the central shares of a mode's windows whose per-step ranges `scene_spread_ratio` compares:
+#: the tubes that alphas of the default grid keep, read without a solver
+SCENE_CHECK_LEVELS = (0.5, 0.7, 0.9, 1.0)
+SCENE_CHECK_FOLDS = 5
+#: a mode with fewer training windows says too little to weigh in the check
+SCENE_CHECK_MIN_WINDOWS = 20
 
 
 @dataclass(frozen=True)
@@ -286,15 +298,77 @@ class Conditioning:
         return np.asarray(lower_x)[None, :] + off, np.asarray(upper_x)[None, :] + off
 
 
-def resolve_condition(condition: str, windows: pl.DataFrame) -> tuple[str, str | None]:
-    """(condition, why) for a requested choice: `auto` is `scene` when the windows carry every
-    scene feature, else `speed` with the reason (hand-made windows still fit)."""
+@dataclass(frozen=True)
+class ConditionChoice:
+    """What `condition` a fit uses, and, for `auto`, why (`warn`: a fallback the user should
+    hear of, not a measured choice)."""
+
+    condition: str
+    why: str | None = None
+    warn: bool = False
+
+
+def resolve_condition(condition: str, windows: pl.DataFrame, source: str = "<windows>"
+                      ) -> ConditionChoice:
+    """The condition of a requested choice on these training windows; `auto` is `scene` where
+    they carry every scene feature and the nominal narrows held-out drivers' spread by at
+    least `SCENE_MIN_GAIN`, else `speed` (hand-made windows still fit)."""
     if condition != AUTO:
-        return condition, None
+        return ConditionChoice(condition)
     missing = [f for f in SCENE_FEATURES if f not in windows.columns]
     if missing:
-        return "speed", f"the windows have no {', '.join(missing)}"
-    return "scene", None
+        return ConditionChoice("speed", f"the windows have no {', '.join(missing)}", warn=True)
+    ratio = scene_spread_ratio(windows, contracts.driver_units(windows), source)
+    if ratio is None:
+        return ConditionChoice("speed", "the scene nominal cannot be checked on drivers it "
+                                        "was not fitted on: fewer than two training drivers",
+                               warn=True)
+    if ratio <= 1.0 - SCENE_MIN_GAIN:
+        return ConditionChoice("scene", f"its nominal narrows held-out drivers' spread by "
+                                        f"{1.0 - ratio:.0%}")
+    said = (f"widens held-out drivers' spread by {ratio - 1.0:.0%}" if ratio > 1.0 else
+            f"narrows held-out drivers' spread by {1.0 - ratio:.0%}, less than "
+            f"{SCENE_MIN_GAIN:.0%}")
+    return ConditionChoice("speed", f"the scene nominal {said}")
+
+
+def scene_spread_ratio(windows: pl.DataFrame, groups: np.ndarray, source: str = "<windows>"
+                       ) -> float | None:
+    """How much the scene nominal narrows what a tube must hold, on drivers it did not see.
+
+    The training drivers are dealt into up to `SCENE_CHECK_FOLDS` folds; each fold's x - v0 t
+    is taken less the nominal fitted on the other folds. Per labelled mode and central share q
+    of `SCENE_CHECK_LEVELS`, the per-step range of the central q of those residuals, summed
+    over steps, is set against the same range of x - v0 t: the tube of a share q, read without
+    a solver. The answer is the geometric mean of these ratios (< 1: scene tubes are
+    smaller), or None with fewer than two drivers."""
+    names, code = np.unique(np.asarray(groups).astype(str), return_inverse=True)
+    if len(names) < 2:
+        return None
+    fold = np.random.default_rng(0).permutation(len(names))[code] % min(SCENE_CHECK_FOLDS,
+                                                                         len(names))
+    X = _points(windows, source)
+    dt = float(windows["dt"][0])
+    speed = X - windows["v0"].to_numpy()[:, None] * (np.arange(X.shape[1]) * dt)[None, :]
+    scene = np.empty_like(speed)
+    for f in np.unique(fold):
+        out = fold == f
+        nominal = fit_nominal(windows.filter(pl.Series(~out)), source)
+        scene[out] = speed[out] - nominal.predict(windows.filter(pl.Series(out)), X.shape[1],
+                                                  source)
+    mode = windows.get_column("mode").to_numpy()
+    logs = []
+    for m in contracts.MODES:
+        rows = np.flatnonzero(np.where(mode == LANE_KEEP, LANE_KEEP, LANE_CHANGE) == m)
+        if rows.size < SCENE_CHECK_MIN_WINDOWS:
+            continue
+        for q in SCENE_CHECK_LEVELS:
+            lo, hi = (1.0 - q) / 2.0, (1.0 + q) / 2.0
+            width = [float(np.sum(np.quantile(r[rows], hi, axis=0)
+                                  - np.quantile(r[rows], lo, axis=0))) for r in (scene, speed)]
+            if width[1] > 0.0:
+                logs.append(np.log(max(width[0], 1e-12) / width[1]))
+    return float(np.exp(np.mean(logs))) if logs else None
 
 
 def resolve_directions(directions: str, windows: pl.DataFrame) -> tuple[str, str | None]:

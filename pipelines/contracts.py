@@ -152,6 +152,17 @@ def modelled(windows: pl.DataFrame) -> pl.DataFrame:
     return windows.filter(~pl.col(EXCLUDED_COLUMN).fill_null(False))
 
 
+#: the exchangeable unit of a window: its driver, or its log where the driver is unknown.
+#: Calibration splits and held-out checks deal whole units, so that what is scored comes
+#: from drivers the fit never saw.
+DRIVER_UNIT = pl.coalesce(pl.col("driver_id"), pl.col("log_id"))
+
+
+def driver_units(windows: pl.DataFrame) -> list[str]:
+    """Each window's `DRIVER_UNIT`, as text."""
+    return windows.select(DRIVER_UNIT.cast(pl.String)).to_series().to_list()
+
+
 #: sets.parquet also carries the key-value metadata `ers_train_fingerprint` (which training
 #: windows it was fitted on; pipelines/fingerprint.py), checked by `ers evaluate`.
 SETS = Contract(

@@ -209,7 +209,7 @@ def test_auto_mirrors_where_every_change_has_a_side_and_pools_otherwise():
 
 # -- the scene condition ------------------------------------------------------------------------
 
-SCENE = ("f_speed", "f_accel", "f_lead_present", "f_lead_gap", "f_lead_rel_speed", "f_lead_ttc")
+SCENE = ("f_accel", "f_lead_present", "f_lead_gap", "f_lead_rel_speed")
 
 
 def closing(seed: int = 0, n: int = 120) -> pl.DataFrame:
@@ -307,11 +307,11 @@ def test_the_scene_nominal_never_sees_the_calibration_drivers():
 
 def test_scene_needs_the_features_and_a_whole_nominal(tmp_path):
     w = closing()
-    with pytest.raises(InputError, match="needs the feature column.*f_lead_ttc") as e:
-        fit_sets(w.drop("f_lead_ttc"), condition="scene", source="w.parquet", **FIT)
-    assert e.value.column == "f_lead_ttc"
+    with pytest.raises(InputError, match="needs the feature column.*f_lead_gap") as e:
+        fit_sets(w.drop("f_lead_gap"), condition="scene", source="w.parquet", **FIT)
+    assert e.value.column == "f_lead_gap"
     sets, _ = fit_sets(w, condition="scene", **FIT)
-    cut = sets.with_columns(pl.col("scene_coef").list.head(5))
+    cut = sets.with_columns(pl.col("scene_coef").list.head(7))  # not (steps, 1 + features)
     with pytest.raises(InputError, match="coefficients"):
         of_sets(cut, "sets.parquet")
     mixed = sets.with_columns(pl.when(pl.col("alpha") == 1.0)
@@ -323,21 +323,44 @@ def test_scene_needs_the_features_and_a_whole_nominal(tmp_path):
         evaluate(w, sets.drop("scene_coef", "scene_features"))
 
 
-def test_auto_is_scene_where_windows_carry_its_features_and_speed_otherwise():
-    w = closing()
-    sets, _ = fit_sets(w, condition="auto", **FIT)
-    assert set(sets["condition"]) == {"scene"}
+def _fit_heard(w: pl.DataFrame, level: int = logging.INFO, **kw) -> tuple[pl.DataFrame, list]:
+    """fit_sets, and what it logged at `level` and above (the CLI's own handlers may keep
+    `ers` from the root logger; an in-process `-q` run may have raised its level)."""
     heard: list[str] = []
     said = logging.Handler()
     said.emit = lambda record: heard.append(record.getMessage())
     ers_log = logging.getLogger("ers")
-    level = ers_log.level
+    old = ers_log.level
     ers_log.addHandler(said)
-    ers_log.setLevel(logging.WARNING)
+    ers_log.setLevel(level)
     try:
-        sets, _ = fit_sets(w.drop("f_lead_gap"), condition="auto", **FIT)
+        return fit_sets(w, **{**FIT, **kw})[0], heard
     finally:
         ers_log.removeHandler(said)
-        ers_log.setLevel(level)
+        ers_log.setLevel(old)
+
+
+def test_auto_is_scene_where_its_nominal_earns_its_place_and_speed_otherwise():
+    """`auto` checks the nominal on training drivers it was not fitted on: scene where the
+    lead explains the braking, speed where the features say nothing of it (shuffled across
+    windows) or are missing, each choice said once."""
+    from pipelines.conditioning import SCENE_MIN_GAIN, scene_spread_ratio
+    w = closing()
+    train = w.filter(pl.col("split") == "train")
+    assert scene_spread_ratio(train, train["driver_id"].to_numpy()) < 0.5
+    assert scene_spread_ratio(train, np.full(train.height, "one")) is None
+    sets, heard = _fit_heard(w, condition="auto")
+    assert set(sets["condition"]) == {"scene"}
+    assert [m for m in heard if "condition auto: scene (its nominal narrows" in m]
+    rng = np.random.default_rng(3)
+    noise = w.with_columns(pl.col(f).shuffle(seed=int(rng.integers(1 << 30)))
+                           for f in SCENE)
+    ratio = scene_spread_ratio(noise.filter(pl.col("split") == "train"),
+                               train["driver_id"].to_numpy())
+    assert ratio > 1.0 - SCENE_MIN_GAIN
+    sets, heard = _fit_heard(noise, condition="auto")
+    assert set(sets["condition"]) == {"speed"} and "scene_coef" not in sets.columns
+    assert len([m for m in heard if "condition auto: speed (the scene nominal" in m]) == 1
+    sets, heard = _fit_heard(w.drop("f_lead_gap"), logging.WARNING, condition="auto")
     assert set(sets["condition"]) == {"speed"} and "scene_coef" not in sets.columns
     assert any("without the scene nominal" in m and "f_lead_gap" in m for m in heard)

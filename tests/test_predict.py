@@ -80,9 +80,9 @@ def variants(work, predictor):
     sets = contracts.read_table(work / "sets", contracts.SETS)
     model = load_model(work / "intent")
     steps = len(sets["lower_x"][0])
-    planted = np.zeros((steps, 1 + len(SCENE_FEATURES)))  # nominal = 0.01 i + 0.02 i f_speed
+    planted = np.zeros((steps, 1 + len(SCENE_FEATURES)))  # 0.01 i + 0.02 i f_lead_rel_speed
     planted[:, 0] = 0.01 * np.arange(steps)
-    planted[:, 1 + SCENE_FEATURES.index("f_speed")] = 0.02 * np.arange(steps)
+    planted[:, 1 + SCENE_FEATURES.index("f_lead_rel_speed")] = 0.02 * np.arange(steps)
     scene = {"scene_features": pl.lit(list(SCENE_FEATURES)),
              "scene_coef": pl.lit(planted.ravel().tolist())}
     return {(c, d): Predictor(sets.with_columns(condition=pl.lit(c), directions=pl.lit(d),
@@ -108,7 +108,7 @@ def test_predict_is_the_tube_in_the_pose_frame(variants, x, y, heading, speed, f
     lane_dir = heading + 0.1
     feats = {f: [lateral if "lateral" in f else 0.0]
              for f in (*p.model.features, *SCENE_FEATURES)}
-    feats["f_speed"] = [speed]
+    feats["f_speed"] = feats["f_lead_rel_speed"] = [speed]
     states = pl.DataFrame({"x": [x], "y": [y], "heading": [heading], "speed": [speed],
                            "lane_dir": [lane_dir], **feats})
     tubes = p.predict(states)

@@ -178,9 +178,10 @@ def test_the_demo_sets_the_papers_tube_beside_its_own(run_dir):
     paper = contracts.read_table(out / "paper", contracts.SETS)
     own = contracts.read_table(out / "sets", contracts.SETS)
     assert set(paper["condition"]) == {"none"} and set(paper["directions"]) == {"pooled"}
-    assert set(own["condition"]) == {"speed"} and set(own["directions"]) == {"mirror"}
+    # `auto` (the default): the sample's lead explains its braking, so the demo's tubes are scene
+    assert set(own["condition"]) == {"scene"} and set(own["directions"]) == {"mirror"}
     metrics = contracts.read_table(out / "paper" / "metrics.parquet", contracts.METRICS)
     assert set(metrics["mode"]) == {"lane_keep", "lane_change"}
     assert summary["stages"]["paper"]["sets"] == paper.height
     md = (out / "report" / "report.md").read_text()
-    assert "condition none, directions pooled" in md and "condition speed, directions mirror" in md
+    assert "condition none, directions pooled" in md and "condition scene, directions mirror" in md

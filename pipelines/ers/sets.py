@@ -139,17 +139,21 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
     directions, why = resolve_directions(directions, train)
     if why:
         log.warning("directions auto: lane changes pooled into one tube (%s)", why)
-    condition, why = resolve_condition(condition, train)
-    if why:
-        log.warning("condition auto: tubes of x - v0 t, without the scene nominal (%s)", why)
-    cond = Conditioning(condition, directions)
+    # the nominal is chosen and fitted where the tubes are, never on calibration drivers
+    on = train if calibrate == "none" else \
+        _calibration_split(train, calibration_fraction, seed, source)[0]
+    choice = resolve_condition(condition, on, source)
+    if choice.warn:
+        log.warning("condition auto: tubes of x - v0 t, without the scene nominal (%s)",
+                    choice.why)
+    elif choice.why:
+        log.info("condition auto: %s (%s)", choice.condition, choice.why)
+    cond = Conditioning(choice.condition, directions)
     if mode is not None and mode not in cond.fitted_modes:
         raise UsageError(f"unknown mode {mode!r}; directions = {directions!r} fits "
                          f"{', '.join(cond.fitted_modes)}")
     ex = Executor.of(executor, jobs, scheduler)
-    if cond.condition == "scene":  # fitted where the tubes are, never on calibration drivers
-        on = train if calibrate == "none" else \
-            _calibration_split(train, calibration_fraction, seed, source)[0]
+    if cond.condition == "scene":
         cond = cond.with_nominal(on, source)
     train = cond.fitting(train, source)
     if mode is not None:
@@ -163,7 +167,7 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
         fitting, held = train, None
         if c == "conformal":
             fitting, held = _calibration_split(train, calibration_fraction, seed, source)
-            k = held.select(_GROUP.n_unique()).item()
+            k = held.select(contracts.DRIVER_UNIT.n_unique()).item()
             if k < FEW_CALIBRATION_DRIVERS:
                 log.warning("conformal calibration rests on %d driver(s): its promises are "
                             "about windows like theirs, and may not hold for other drivers "
@@ -257,12 +261,8 @@ def _set_row(part: _Part, alpha: float, tube: Tube, method: str, weights, beta: 
 #: at alpha 0.5-0.9 on the simulator's drivers, docs/calibration.md) swamps the promise.
 FEW_CALIBRATION_DRIVERS = 5
 
-_GROUP = pl.coalesce(pl.col("driver_id"), pl.col("log_id"))
-
-
 def _groups(windows: pl.DataFrame) -> np.ndarray:
-    """The exchangeable unit of each window: its driver, or its log when the driver is unknown."""
-    return windows.select(_GROUP).to_series().cast(pl.String).to_numpy()
+    return np.asarray(contracts.driver_units(windows), dtype=object)
 
 
 def _calibration_split(train: pl.DataFrame, fraction: float, seed: int, source: str
@@ -276,7 +276,7 @@ def _calibration_split(train: pl.DataFrame, fraction: float, seed: int, source: 
     """
     if not 0.0 < fraction < 1.0:
         raise UsageError(f"calibration fraction must be in (0, 1), got {fraction}")
-    group = _GROUP
+    group = contracts.DRIVER_UNIT
     groups = sorted(train.select(group.unique()).to_series().to_list())
     if len(groups) < 2:
         raise InputError("conformal calibration needs training windows of at least two "
