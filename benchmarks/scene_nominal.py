@@ -12,7 +12,8 @@ at every alpha.
     /work/venv/bin/python benchmarks/scene_nominal.py NAME=WINDOWS [NAME=WINDOWS ...]
 
 `pooled` fits one nominal on every mode's training windows (what ers ships); `per-mode` one per
-mode, to see what the pooled nominal gives up.
+mode, to see what the pooled nominal gives up. Under the table, what `condition = "auto"`
+chooses on each table's training windows, and why (`pipelines.conditioning.resolve_condition`).
 """
 
 from __future__ import annotations

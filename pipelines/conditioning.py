@@ -36,7 +36,8 @@ from pipelines.errors import InputError, UsageError
 CONDITIONS = ("none", "speed", "scene")
 DIRECTIONS = ("pooled", "split", "mirror")
 #: `auto` (the defaults of `ers fit`): `mirror` where every lane change has a direction, and
-#: `scene` where the windows carry the scene features (else `speed`)
+#: `scene` where the windows carry the scene features and its nominal earns its place
+#: (`resolve_condition`; else `speed`)
 AUTO = "auto"
 DIRECTIONS_CHOICES = (AUTO, *DIRECTIONS)
 CONDITION_CHOICES = (AUTO, *CONDITIONS)
@@ -321,14 +322,15 @@ def resolve_condition(condition: str, windows: pl.DataFrame, source: str = "<win
     ratio = scene_spread_ratio(windows, contracts.driver_units(windows), source)
     if ratio is None:
         return ConditionChoice("speed", "the scene nominal cannot be checked on drivers it "
-                                        "was not fitted on: fewer than two training drivers",
-                               warn=True)
+                                        "was not fitted on: fewer than two training drivers, "
+                                        f"or fewer than {SCENE_CHECK_MIN_WINDOWS} windows "
+                                        "of each mode", warn=True)
     if ratio <= 1.0 - SCENE_MIN_GAIN:
-        return ConditionChoice("scene", f"its nominal narrows held-out drivers' spread by "
-                                        f"{1.0 - ratio:.0%}")
-    said = (f"widens held-out drivers' spread by {ratio - 1.0:.0%}" if ratio > 1.0 else
-            f"narrows held-out drivers' spread by {1.0 - ratio:.0%}, less than "
-            f"{SCENE_MIN_GAIN:.0%}")
+        return ConditionChoice("scene", f"its nominal narrows held-out drivers' spread along "
+                                        f"x by {1.0 - ratio:.0%}")
+    said = (f"widens held-out drivers' spread along x by {ratio - 1.0:.0%}" if ratio > 1.0
+            else f"narrows held-out drivers' spread along x by {1.0 - ratio:.0%}, less than "
+                 f"{SCENE_MIN_GAIN:.0%}")
     return ConditionChoice("speed", f"the scene nominal {said}")
 
 
@@ -341,7 +343,8 @@ def scene_spread_ratio(windows: pl.DataFrame, groups: np.ndarray, source: str = 
     of `SCENE_CHECK_LEVELS`, the per-step range of the central q of those residuals, summed
     over steps, is set against the same range of x - v0 t: the tube of a share q, read without
     a solver. The answer is the geometric mean of these ratios (< 1: scene tubes are
-    smaller), or None with fewer than two drivers."""
+    smaller), or None with fewer than two drivers or `SCENE_CHECK_MIN_WINDOWS` windows of
+    every mode."""
     names, code = np.unique(np.asarray(groups).astype(str), return_inverse=True)
     if len(names) < 2:
         return None
