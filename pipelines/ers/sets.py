@@ -261,6 +261,7 @@ def _set_row(part: _Part, alpha: float, tube: Tube, method: str, weights, beta: 
 #: at alpha 0.5-0.9 on the simulator's drivers, docs/calibration.md) swamps the promise.
 FEW_CALIBRATION_DRIVERS = 5
 
+
 def _groups(windows: pl.DataFrame) -> np.ndarray:
     return np.asarray(contracts.driver_units(windows), dtype=object)
 

@@ -81,8 +81,8 @@ def idm(v, v0, gap, v_lead, headway, a_max, b_comf, s0, *, comfortable_above=Fal
     strong braking demand rather than a sign flip. With `comfortable_above`, a driver faster
     than the desired speed (a lower limit has just come into force) slows at most at `b_comf`:
     the free-road term of Treiber and Kesting's improved IDM, -b (1 - (v0/v)^(a delta / b)),
-    which meets the plain term with the same slope at v = v0. The plain term, -a (v/v0)^4,
-    asks 16 a at v = 2 v0: an emergency stop on an empty road.
+    which meets the plain term with the same slope at v = v0. The plain term, a (1 - (v/v0)^4),
+    asks -15 a at v = 2 v0: an emergency stop on an empty road.
     """
     s_star = s0 + np.maximum(0.0, v * headway + v * (v - v_lead) / (2.0 * np.sqrt(a_max * b_comf)))
     v0 = np.maximum(v0, 0.1)
