@@ -46,7 +46,8 @@ def test_fit_writes_sets_and_membership(ers, tmp_path):
         kept_ids = mem.filter((pl.col("mode") == row["mode"]) & (pl.col("alpha") == row["alpha"])
                               & pl.col("kept")).get_column("window_id")
         assert kept_ids.len() == row["n_kept"]
-        # the tube holds the windows as fitted: x - v0 t by default (docs/conditioning.md)
+        # the tube holds the windows as fitted: x - v0 t (`auto` is speed on these windows;
+        # docs/conditioning.md)
         assert (row["condition"], row["directions"]) == ("speed", "pooled")
         kept = of_sets(sets).fitting(train.filter(pl.col("window_id").is_in(kept_ids.implode())))
         xs = np.array(kept.get_column("x").to_list())
