@@ -49,10 +49,6 @@ def _precision(lo, hi, dt, rs) -> float:
     return float(np.mean(1.0 - size / rs[valid]))
 
 
-def _groups(df: pl.DataFrame) -> np.ndarray:
-    return np.asarray(contracts.driver_units(df), dtype=object)
-
-
 def _scales(Xf: np.ndarray, gf: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> dict:
     """Candidate (lower, upper) score units per step and coordinate, from fitting data only."""
     f = cal.SCALE_FLOOR
@@ -142,7 +138,7 @@ def study(run: str, tolerance: float, scales: bool = False) -> None:
             continue
         Xt, dt, _ = mode_trajectories(t_mode, mode)
         rs = reachable_size(t_mode["v0"].to_numpy(), Xt.shape[1], dt, a_lat)
-        g_test = _groups(t_mode)
+        g_test = contracts.driver_units(t_mode)
         for alpha in sorted(sets.filter(pl.col("mode") == mode)["alpha"].unique().to_list()):
             sel = (pl.col("mode") == mode) & (pl.col("alpha") == alpha)
             plain = sets.filter(sel & (pl.col("calibration") == "none")).row(0, named=True)
@@ -150,7 +146,7 @@ def study(run: str, tolerance: float, scales: bool = False) -> None:
             m = mem.filter(sel & (pl.col("calibration") == "conformal"))
             fitting, held, lo, hi = fitting_tube(train, m, mode)
             Xc = mode_trajectories(held, mode)[0]
-            g_cal = _groups(held)
+            g_cal = contracts.driver_units(held)
             by_window, by_driver = both_units(Xc, g_cal, lo, hi, alpha, conf)
             stored = (by_window.lower, by_window.upper)  # window unit, whichever was fitted
 
@@ -187,7 +183,7 @@ def study(run: str, tolerance: float, scales: bool = False) -> None:
                             "std3": float(per.std(ddof=1) / math.sqrt(n_test))})
             if scales and alpha >= 0.5:
                 Xf = mode_trajectories(fitting, mode)[0]
-                for name, (sl, su) in _scales(Xf, _groups(fitting), lo, hi).items():
+                for name, (sl, su) in _scales(Xf, contracts.driver_units(fitting), lo, hi).items():
                     sc = np.maximum((lo[None] - X_all) / sl[None], (X_all - hi[None]) / su[None])
                     sc = sc.reshape(len(X_all), -1).max(axis=1)
                     lim = -float(((hi - lo) / (sl + su)).min())

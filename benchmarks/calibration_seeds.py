@@ -37,7 +37,7 @@ import polars as pl
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
 
-from calibration import _groups, both_units, fitting_tube  # noqa: E402  (benchmarks/)
+from calibration import both_units, fitting_tube  # noqa: E402  (benchmarks/)
 
 from pipelines import config, contracts  # noqa: E402
 from pipelines.conditioning import base_mode, of_sets  # noqa: E402
@@ -69,14 +69,14 @@ def one_seed(windows: pl.DataFrame, seed: int, opts: dict) -> dict:
     parts = {"fitting": train.filter(pl.col("window_id").is_in(fit_ids)),
              "calibration": train.filter(~pl.col("window_id").is_in(fit_ids)),
              "test": modelled.filter(pl.col("split") == "test")}
-    drivers = {k: sorted(set(_groups(v))) for k, v in parts.items()}
+    drivers = {k: sorted(set(contracts.driver_units(v))) for k, v in parts.items()}
     variants: dict[str, list[dict]] = {u: [] for u in UNITS}
     info = {}
     for row in sets.iter_rows(named=True):
         mode, alpha = row["mode"], row["alpha"]
         m = mem.filter((pl.col("mode") == mode) & (pl.col("alpha") == alpha))
         _, held, lo, hi = fitting_tube(train, m, mode)
-        g_cal = _groups(held)
+        g_cal = contracts.driver_units(held)
         by_window, by_driver = both_units(mode_trajectories(held, mode)[0], g_cal, lo, hi,
                                           alpha, row)
         got = info.setdefault((base_mode(mode), alpha), {"n_cal": 0, "cal_drivers": set()})

@@ -24,6 +24,7 @@ from pathlib import Path
 from collections.abc import Callable, Iterator
 from typing import BinaryIO
 
+import numpy as np
 import polars as pl
 
 from pipelines import outputs
@@ -158,9 +159,10 @@ def modelled(windows: pl.DataFrame) -> pl.DataFrame:
 DRIVER_UNIT = pl.coalesce(pl.col("driver_id"), pl.col("log_id"))
 
 
-def driver_units(windows: pl.DataFrame) -> list[str]:
-    """Each window's `DRIVER_UNIT`, as text."""
-    return windows.select(DRIVER_UNIT.cast(pl.String)).to_series().to_list()
+def driver_units(windows: pl.DataFrame) -> np.ndarray:
+    """Each window's `DRIVER_UNIT`, as text (an object array, one per row)."""
+    return np.asarray(windows.select(DRIVER_UNIT.cast(pl.String)).to_series().to_list(),
+                      dtype=object)
 
 
 #: sets.parquet also carries the key-value metadata `ers_train_fingerprint` (which training

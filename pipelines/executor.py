@@ -146,9 +146,8 @@ def _process_pool(workers: int):
 
 def _stop_workers(others: set) -> None:
     """Terminate (then kill) every child process not in `others`, until a pass finds none
-    (a few at most), and wait for each one's exit code. Session 9 took a worker left alive
-    for a late start; in session 10 it was the pool's manager thread reaping a terminated
-    worker before this thread could: the exit code came a moment later."""
+    (a few at most: the pool's manager thread may still be starting one), and wait for each
+    one's exit code, which comes a moment late when that thread reaped the worker first."""
     for attempt in range(10):
         workers = [w for w in multiprocessing.active_children() if w not in others]
         if not workers:

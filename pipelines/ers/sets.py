@@ -177,7 +177,8 @@ def fit_sets(windows: pl.DataFrame, *, alphas, method: str = "exact", weights=(1
             cal = groups = unit = None
             if held is not None:
                 cal = mode_trajectories(held, m, source)[0]
-                groups, unit = _groups(held.filter(pl.col("mode") == m)), calibration_unit
+                groups = contracts.driver_units(held.filter(pl.col("mode") == m))
+                unit = calibration_unit
             parts.append(_Part(c, m, X, dt, ids, cal, groups, unit))
     kw = {"weights": tuple(weights), "method": method, "time_limit": time_limit,
           "mip_gap": mip_gap, "seed": seed, "work_limit": work_limit or None,
@@ -260,10 +261,6 @@ def _set_row(part: _Part, alpha: float, tube: Tube, method: str, weights, beta: 
 #: Below this many calibration drivers, the driver-to-driver spread of coverage (0.04-0.09
 #: at alpha 0.5-0.9 on the simulator's drivers, docs/calibration.md) swamps the promise.
 FEW_CALIBRATION_DRIVERS = 5
-
-
-def _groups(windows: pl.DataFrame) -> np.ndarray:
-    return np.asarray(contracts.driver_units(windows), dtype=object)
 
 
 def _calibration_split(train: pl.DataFrame, fraction: float, seed: int, source: str
