@@ -183,25 +183,33 @@ def test_cli_fits_mirrored_speed_sets_and_scores_them_with_the_side_classifier(e
     assert (hull["inside"].to_numpy() >= one["inside"].to_numpy()).all()
 
 
+def _fit_heard(w: pl.DataFrame, level: int = logging.INFO, **kw) -> tuple[pl.DataFrame, list]:
+    """fit_sets, and what it logged at `level` and above (the CLI's own handlers may keep
+    `ers` from the root logger; an in-process `-q` run may have raised its level)."""
+    heard: list[str] = []
+    said = logging.Handler()
+    said.emit = lambda record: heard.append(record.getMessage())
+    ers_log = logging.getLogger("ers")
+    old = ers_log.level
+    ers_log.addHandler(said)
+    ers_log.setLevel(level)
+    try:
+        return fit_sets(w, **{**FIT, **kw})[0], heard
+    finally:
+        ers_log.removeHandler(said)
+        ers_log.setLevel(old)
+
+
 def test_auto_mirrors_where_every_change_has_a_side_and_pools_otherwise():
     w = traffic()
     sets, _ = fit_sets(w, directions="auto", **FIT)
     assert set(sets["directions"]) == {"mirror"}
-    said = logging.Handler()  # the CLI's own handlers may keep `ers` from the root logger
-    said.emit = lambda record: heard.append(record.getMessage())
-    heard: list[str] = []
-    ers_log = logging.getLogger("ers")
-    level = ers_log.level  # an in-process `-q` run before this one may have raised it
-    ers_log.addHandler(said)
-    ers_log.setLevel(logging.WARNING)
-    try:
-        for old in (w.drop("direction"),
-                    w.with_columns(pl.lit(None, dtype=pl.String).alias("direction"))):
-            sets, _ = fit_sets(old, directions="auto", **FIT)
-            assert set(sets["directions"]) == {"pooled"}
-    finally:
-        ers_log.removeHandler(said)
-        ers_log.setLevel(level)
+    heard = []
+    for old in (w.drop("direction"),
+                w.with_columns(pl.lit(None, dtype=pl.String).alias("direction"))):
+        sets, said = _fit_heard(old, logging.WARNING, directions="auto")
+        assert set(sets["directions"]) == {"pooled"}
+        heard += said
     assert sum("lane changes pooled into one tube" in m for m in heard) == 2
     with pytest.raises(InputError, match="no direction column"):
         fit_sets(w.drop("direction"), directions="mirror", **FIT)
@@ -321,23 +329,6 @@ def test_scene_needs_the_features_and_a_whole_nominal(tmp_path):
         of_sets(mixed, "sets.parquet")
     with pytest.raises(InputError, match="no scene nominal"):
         evaluate(w, sets.drop("scene_coef", "scene_features"))
-
-
-def _fit_heard(w: pl.DataFrame, level: int = logging.INFO, **kw) -> tuple[pl.DataFrame, list]:
-    """fit_sets, and what it logged at `level` and above (the CLI's own handlers may keep
-    `ers` from the root logger; an in-process `-q` run may have raised its level)."""
-    heard: list[str] = []
-    said = logging.Handler()
-    said.emit = lambda record: heard.append(record.getMessage())
-    ers_log = logging.getLogger("ers")
-    old = ers_log.level
-    ers_log.addHandler(said)
-    ers_log.setLevel(level)
-    try:
-        return fit_sets(w, **{**FIT, **kw})[0], heard
-    finally:
-        ers_log.removeHandler(said)
-        ers_log.setLevel(old)
 
 
 def test_auto_is_scene_where_its_nominal_earns_its_place_and_speed_otherwise():
