@@ -25,10 +25,13 @@ pytestmark = pytest.mark.skipif(not _cutchild.available(), reason="the cut serve
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _engines(monkeypatch, n=160, K=100, seed=5):
+def _engines(monkeypatch, n=160, K=100, seed=5, switch=1e9):
+    """An engine cutting in this process and one cutting in a server of its own, which gives
+    a cut up for push-relabel after `switch` seconds (never, unless said)."""
     C = make_coords(lane_keeping(n, 20, seed=seed), 0.1, (1.0, 1.0))
     here = CutEngine(C, K)
     monkeypatch.setattr(_lagrange, "ISOLATE_FROM", 0)
+    monkeypatch.setattr(_cutchild, "SWITCH_MIN_SECONDS", switch)
     _cutchild._local.server = None  # a server of its own: the tests below kill it
     there = CutEngine(C, K)
     assert here._remote is None and there._remote is not None
@@ -121,7 +124,8 @@ def test_a_stop_request_abandons_a_running_cut(monkeypatch):
 
 def test_an_exception_from_a_signal_handler_ends_the_server(monkeypatch):
     """Ctrl-C in a library user's process raises KeyboardInterrupt inside the wait: the
-    server, whose answer may still come, is killed, so a later cut cannot read a stale one."""
+    server, whose answer may still come, is killed, so a later cut cannot read a stale one
+    (it is made on a new server)."""
     C, here, there = _engines(monkeypatch)
     none = np.zeros(C.n, bool)
     pid = there._remote.server.pid
@@ -140,8 +144,9 @@ def test_an_exception_from_a_signal_handler_ends_the_server(monkeypatch):
         signal.signal(signal.SIGALRM, old)
     assert _gone(pid)
     with _budget.active(_budget.Budget(60.0)):
-        with pytest.raises(_cutchild.CutStopped):
-            there.cut(1.0, none, none)
+        # the graph is sent to a new server, which answers this cut, not the stale one
+        assert there.cut(1.0, none, none)[0] == here.cut(1.0, none, none)[0]
+        assert there._remote.server.pid != pid
         assert CutEngine(C, there.K).cut(1.0, none, none)[0] == here.cut(1.0, none, none)[0]
 
 

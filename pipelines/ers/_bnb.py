@@ -145,7 +145,8 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
         if s_lo is not s_hi:
             try_primal(s_lo, allowed)
         if int(s_hi.sum()) == K and not np.isinf(bound):
-            bound = max(bound, C.size(s_hi))  # the cut set is optimal for this node
+            # the cut set is optimal for this node, up to the cuts' integer capacities
+            bound = max(bound, C.size(s_hi) - engine.slack)
         if prune(bound):
             continue
         frac = np.flatnonzero(s_hi & ~s_lo & ~forced)

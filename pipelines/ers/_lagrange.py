@@ -22,7 +22,7 @@ import numpy as np
 from pipelines.ers import _budget, _cutchild
 from pipelines.ers._coords import Coords
 from pipelines.ers._cutchild import CutStopped
-from pipelines.ers._cutgraph import Graph
+from pipelines.ers._cutgraph import Graph, Scale
 from pipelines.ers._rank_milp import RankModel, build
 
 log = logging.getLogger("ers.solver")
@@ -117,6 +117,9 @@ class CutEngine:
         # (cut times vary several-fold with the multiplier and grow as it rises: 0.06, 0.4,
         # 0.8, 1.3 s on 3672 trajectories); before any cut, a pessimistic guess from the size
         self.elements = m.n_col + len(a)
+        # what integer capacities may cost a bound (`_cutgraph.Scale`); every bound of `dual`
+        # is lowered by it, so it stays valid
+        self.slack = Scale(n, self.cost).slack
         _budget.current().charge(_budget.cut_units(self.elements))  # the build
         self.last_seconds = first_cut_seconds(self.elements)
         self.last_units = _budget.cut_units(self.elements)
@@ -165,7 +168,9 @@ class CutEngine:
                 cost, kept, attempts = self._graph.cut(want, forbidden, False)
         else:
             cost, kept, attempts = self._graph.cut(want, forbidden, self.reuse)
-        _budget.current().charge(attempts * (_budget.cut_units(self.elements) + CUT_OVERHEAD))
+        # one price per cut, whichever max flow answered and however often: its answer is the
+        # same, so the units and every later step are too
+        _budget.current().charge(_budget.cut_units(self.elements) + CUT_OVERHEAD)
         self.cuts += attempts
         self.rebuilds += attempts - 1
         value = self.model.offset + cost - lam * float(kept.sum())
@@ -220,7 +225,22 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
     trees took 0.05-0.3 s on 100k trajectories against 1-3 s fresh), and cuts on a fresh
     graph before (where the set jumps by thousands, a reused cut took up to 174 s);
     None leaves the engine as it is.
+
+    Every bound it gives, returned or carried, is lowered by the engine's `slack`, what the
+    integer capacities of its max flows may cost (`_cutgraph.Scale`).
     """
+    try:
+        bound, lam, s_lo, s_hi = _dual(engine, forced, forbidden, lam_hint=lam_hint,
+                                       enough=enough + engine.slack, max_iter=max_iter, deadline=deadline,
+                                       hint_step=hint_step, reuse_within=reuse_within)
+    except DeadlineReached as stop:
+        raise DeadlineReached(stop.bound - engine.slack) from None
+    return bound - engine.slack, lam, s_lo, s_hi
+
+
+def _dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
+          lam_hint: float | None, enough: float, max_iter: int, deadline: float | None,
+          hint_step: float, reuse_within: float | None):
     K = engine.K
     seen = [-np.inf]
     n_allowed = int((~forbidden).sum())
