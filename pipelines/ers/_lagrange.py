@@ -231,8 +231,9 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
     """
     try:
         bound, lam, s_lo, s_hi = _dual(engine, forced, forbidden, lam_hint=lam_hint,
-                                       enough=enough + engine.slack, max_iter=max_iter, deadline=deadline,
-                                       hint_step=hint_step, reuse_within=reuse_within)
+                                       enough=enough + engine.slack, max_iter=max_iter,
+                                       deadline=deadline, hint_step=hint_step,
+                                       reuse_within=reuse_within)
     except DeadlineReached as stop:
         raise DeadlineReached(stop.bound - engine.slack) from None
     return bound - engine.slack, lam, s_lo, s_hi
