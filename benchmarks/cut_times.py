@@ -4,10 +4,14 @@ and what the cut server adds to each (docs/solver.md, "Budgets"; docs/benchmarks
 
     python benchmarks/cut_times.py --kind heavy_tailed --n 20000 --time-limit 12
     python benchmarks/cut_times.py --kind lane_keeping --n 4000 --alphas 0.2,0.1 --round-trip
+    python benchmarks/cut_times.py --windows W --mode lane_keep --work-limit 4000 --time-limit 120
 
-Prints each solve's overrun, then the cuts on 150k-300k elements by tree reuse (microseconds
-per element) and by how far the cut set moved, and with `--round-trip` the time a remote cut
-took in the solve beyond the server's own max flow. Run two at once to see them under load.
+Prints each solve's overrun (or, under `--work-limit`, its time and status), then the cuts on
+150k-300k elements by tree reuse (microseconds per element) and by how far the cut set moved,
+the slowest cuts, how many graphs went over to push-relabel, and with `--round-trip` the time a
+remote cut took in the solve beyond the server's own max flow. `--windows` fits one mode of an
+`ers segment` table's training windows as `ers fit` places them (`--condition`, default the
+one `auto` picks), instead of a generated instance. Run two at once to see them under load.
 """
 
 from __future__ import annotations
@@ -66,6 +70,23 @@ def _record(server_log: Path) -> tuple[list[dict], list[float]]:
     return rows, remote_times
 
 
+def _windows(path: str, mode: str, condition: str) -> tuple[np.ndarray, float]:
+    """One mode's training trajectories of a windows table, placed as `ers fit` places them."""
+    import polars as pl
+
+    from pipelines import conditioning, contracts
+    from pipelines.ers.sets import mode_trajectories
+
+    windows = contracts.modelled(pl.read_parquet(Path(path) / "windows.parquet"))
+    train = windows.filter(pl.col("split") == "train")
+    chosen = conditioning.resolve_condition(condition, train).condition
+    directions = conditioning.resolve_directions(conditioning.AUTO, train)[0]
+    cond = conditioning.Conditioning(chosen, directions).with_nominal(train)
+    print(f"condition {chosen}, directions {directions}")
+    X, dt, _ = mode_trajectories(cond.fitting(train), mode)
+    return X, dt
+
+
 def _pct(a, q):
     return float(np.percentile(a, q)) if len(a) else float("nan")
 
@@ -79,14 +100,33 @@ def main(argv=None) -> None:
     p.add_argument("--alphas", default=",".join(map(str, GRID)))
     p.add_argument("--round-trip", action="store_true",
                    help="also the time each remote cut spent outside the server's max flow")
+    p.add_argument("--windows", help="an ers segment windows table instead of --kind")
+    p.add_argument("--mode", default="lane_keep")
+    p.add_argument("--condition", default="auto")
+    p.add_argument("--work-limit", type=float, default=None)
     a = p.parse_args(argv)
     alphas = [float(x) for x in a.alphas.split(",")]
     server_log = Path(tempfile.mkstemp(prefix="ers-cuts-")[1])
     rows, remote_times = _record(server_log)
-    X = (lane_keeping if a.kind == "lane_keeping" else heavy_tailed)(a.n, 50, seed=a.seed)
-    tubes = fit_grid(X, alphas, time_limit=a.time_limit)
+    switched = []
+    build = _cutchild.RemoteGraph._build
+
+    def counting(self):
+        switched.append(self.push_relabel)
+        build(self)
+
+    _cutchild.RemoteGraph._build = counting
+    dt = 0.1
+    if a.windows:
+        X, dt = _windows(a.windows, a.mode, a.condition)
+    else:
+        X = (lane_keeping if a.kind == "lane_keeping" else heavy_tailed)(a.n, 50, seed=a.seed)
+    started = time.perf_counter()
+    tubes = fit_grid(X, alphas, dt=dt, time_limit=a.time_limit, work_limit=a.work_limit)
+    print(f"{len(X)} trajectories, grid {time.perf_counter() - started:.1f} s")
     for alpha, t in zip(alphas, tubes):
-        print(f"alpha {alpha:g}: gap {100 * t.gap:.2f}%, overrun {t.seconds - a.time_limit:+.2f} s")
+        print(f"alpha {alpha:g}: gap {100 * t.gap:.2f}%, {t.status}, {t.seconds:.1f} s, "
+              f"overrun {t.seconds - a.time_limit:+.2f} s")
     big = [r for r in rows if 150_000 <= r["elements"] < 300_000 and r["moved"] is not None]
     print("\ncuts on 150k-300k elements | count | us per element: median / p90 / p99 / max | s")
     for reuse in (True, False):
@@ -99,6 +139,11 @@ def main(argv=None) -> None:
         rate = [1e6 * r["took"] / r["elements"] for r in big
                 if r["reuse"] and lo <= r["moved"] < hi]
         print(f"{lo:g}-{hi:g} | {len(rate)} | {_pct(rate, 50):.2f} / {_pct(rate, 100):.2f}")
+    print("\nslowest cuts: elements / trajectories / reused / seconds")
+    for r in sorted(rows, key=lambda r: -r["took"])[:5]:
+        print(f"{r['elements']} / {r['n']} / {r['reuse']} / {r['took']:.2f}")
+    print(f"\ngraphs sent to a server: {len(switched)}, of them for push-relabel after a slow "
+          f"cut: {sum(switched)}")
     worst = max(rows, key=lambda r: r["took"] / max(r["foreseen"], 1e-9), default=None)
     if worst is not None:
         print(f"\nworst against its foresight: {worst['took']:.2f} s where "
