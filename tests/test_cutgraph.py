@@ -25,7 +25,7 @@ needs_fork = pytest.mark.skipif(not _cutchild.available(), reason="the cut serve
 def _graphs(C, K):
     engine = CutEngine(C, K)
     a, b = engine._edges
-    args = (C.n, a, b, engine.cost, engine.big)
+    args = (C.n, a, b, engine.cost)
     return engine, Graph(*args), PushRelabel(*args)
 
 

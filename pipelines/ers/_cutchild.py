@@ -42,7 +42,7 @@ SWITCH_SECONDS_PER_ELEMENT = 8e-6
 SWITCH_MIN_SECONDS = 0.5
 _PR_SET_PDEATHSIG = 1
 _HEAD = struct.Struct("<cI")  # operation, graph id
-_BUILD = struct.Struct("<IIId")  # trajectories, columns, arcs, arc capacity
+_BUILD = struct.Struct("<III")  # trajectories, columns, arcs
 _ANSWER = struct.Struct("<Bd")  # max flows run, cost of the source side
 _local = threading.local()
 
@@ -70,19 +70,19 @@ class RemoteGraph:
     the new one when next cut, with fresh search trees (which changes their times, not their
     cuts)."""
 
-    def __init__(self, n: int, a: np.ndarray, b: np.ndarray, cost: np.ndarray, big: float):
+    def __init__(self, n: int, a: np.ndarray, b: np.ndarray, cost: np.ndarray):
         self.n = n
-        self._arrays = (a, b, cost, big)
+        self._arrays = (a, b, cost)
         self.elements = len(cost) + len(a)
         self.push_relabel = False
         self._build()
 
     def _build(self) -> None:
-        a, b, cost, big = self._arrays
+        a, b, cost = self._arrays
         self.server = _server()
         self.id = self.server.new_id()
         kind = b"P" if self.push_relabel else b"B"
-        msg = (_HEAD.pack(kind, self.id) + _BUILD.pack(self.n, len(cost), len(a), big)
+        msg = (_HEAD.pack(kind, self.id) + _BUILD.pack(self.n, len(cost), len(a))
                + a.astype("<i4").tobytes() + b.astype("<i4").tobytes()
                + cost.astype("<f8").tobytes())
         self.server.ask(msg, 1)
@@ -243,11 +243,11 @@ def _serve(rx: int, tx: int) -> None:  # pragma: no cover - runs in the server
         if op == b"D":
             graphs.pop(gid, None)
         elif op in (b"B", b"P"):
-            n, cols, arcs, big = _BUILD.unpack(_read_exact(rx, _BUILD.size))
+            n, cols, arcs = _BUILD.unpack(_read_exact(rx, _BUILD.size))
             a = np.frombuffer(_read_exact(rx, 4 * arcs), dtype="<i4")
             b = np.frombuffer(_read_exact(rx, 4 * arcs), dtype="<i4")
             cost = np.frombuffer(_read_exact(rx, 8 * cols), dtype="<f8")
-            graphs[gid] = (Graph if op == b"B" else PushRelabel)(n, a, b, cost, big)
+            graphs[gid] = (Graph if op == b"B" else PushRelabel)(n, a, b, cost)
             _write_all(tx, b"k")
         elif op == b"C":
             g = graphs[gid]

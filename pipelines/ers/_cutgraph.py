@@ -26,8 +26,9 @@ FLOW_COUNT_LIMIT = 2 ** 61
 
 
 class Scale:
-    """A graph's integer capacities. An infinite capacity need only exceed every finite cut,
-    so it is the chains' total plus one; the scale fills `ROOM` with n of them."""
+    """A graph's integer capacities. An infinite capacity need only exceed the minimum cut,
+    which is at most the chains' total (keep every trajectory), so it is that total plus one;
+    the scale fills `ROOM` with n + 1 of them."""
 
     def __init__(self, n: int, cost: np.ndarray):
         self.inf = float(cost[n:].sum()) + 1.0
@@ -54,8 +55,8 @@ def _answer(sink_side: np.ndarray, n: int, cost: np.ndarray, forbidden: np.ndarr
 class Graph:
     """Boykov-Kolmogorov max flow on a kept graph, its search trees reused between cuts."""
 
-    def __init__(self, n: int, a: np.ndarray, b: np.ndarray, cost: np.ndarray, big: float):
-        self.n, self.a, self.b, self.cost, self.big = n, a, b, cost, big
+    def __init__(self, n: int, a: np.ndarray, b: np.ndarray, cost: np.ndarray):
+        self.n, self.a, self.b, self.cost = n, a, b, cost
         self.caps = Scale(n, cost)
         self.nodes = np.arange(len(cost), dtype=np.int32)
         self.reset()
@@ -110,10 +111,10 @@ class Graph:
 class PushRelabel:
     """The same graph cut by OR-Tools' push-relabel max flow: nothing reused between cuts
     (0.1-0.7 s on 200k-320k elements where reused Boykov-Kolmogorov cuts take 0.01-0.2 s),
-    but no long tail either (the same cuts took Boykov-Kolmogorov 5-50 s;
+    but no long tail either (the same cuts took Boykov-Kolmogorov 4-50 s;
     docs/benchmarks-solver.md, "Two max flows, one answer")."""
 
-    def __init__(self, n: int, a: np.ndarray, b: np.ndarray, cost: np.ndarray, big: float):
+    def __init__(self, n: int, a: np.ndarray, b: np.ndarray, cost: np.ndarray):
         from ortools.graph.python import max_flow
 
         self.n, self.cost = n, cost

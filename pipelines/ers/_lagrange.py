@@ -128,13 +128,13 @@ class CutEngine:
         self._graph = self._remote = None
         if self.elements >= ISOLATE_FROM and _cutchild.available():
             try:
-                self._remote = _cutchild.RemoteGraph(n, a, b, self.cost, self.big)
+                self._remote = _cutchild.RemoteGraph(n, a, b, self.cost)
             except CutStopped:
                 self.spent = True
             except ChildProcessError as died:
                 log.warning("%s; cutting in this process", died)
         if self._remote is None and not self.spent:
-            self._graph = Graph(n, a, b, self.cost, self.big)
+            self._graph = Graph(n, a, b, self.cost)
         if model is None and self.elements >= 10_000:
             # the build is foreseen from the slowest recent one too (at load 23 the bundled
             # sample's alpha 0.9 solve ran 1.3 s past 5 s on a table rate)
@@ -164,7 +164,7 @@ class CutEngine:
                 log.warning("%s; cutting in this process", died)
                 self._remote = None
                 a, b = self._edges
-                self._graph = Graph(n, a, b, self.cost, self.big)
+                self._graph = Graph(n, a, b, self.cost)
                 cost, kept, attempts = self._graph.cut(want, forbidden, False)
         else:
             cost, kept, attempts = self._graph.cut(want, forbidden, self.reuse)
