@@ -25,13 +25,14 @@ pytestmark = pytest.mark.skipif(not _cutchild.available(), reason="the cut serve
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _engines(monkeypatch, n=160, K=100, seed=5, switch=1e9):
-    """An engine cutting in this process and one cutting in a server of its own, which gives
-    a cut up for push-relabel after `switch` seconds (never, unless said)."""
+def _engines(monkeypatch, n=160, K=100, seed=5):
+    """An engine cutting in this process and one cutting in a server of its own that never
+    gives a cut up for push-relabel (tests/test_cutgraph.py tests that), so that a stopped
+    server stands for a long cut."""
     C = make_coords(lane_keeping(n, 20, seed=seed), 0.1, (1.0, 1.0))
     here = CutEngine(C, K)
     monkeypatch.setattr(_lagrange, "ISOLATE_FROM", 0)
-    monkeypatch.setattr(_cutchild, "SWITCH_MIN_SECONDS", switch)
+    monkeypatch.setattr(_cutchild, "SWITCH_MIN_SECONDS", 1e9)
     _cutchild._local.server = None  # a server of its own: the tests below kill it
     there = CutEngine(C, K)
     assert here._remote is None and there._remote is not None
