@@ -61,19 +61,34 @@ def test_both_max_flows_give_the_same_cut(n, alpha, seed, kind):
         assert np.array_equal(k1, k2) and c1 == c2
 
 
-def test_the_slack_keeps_bounds_below_the_optimum():
-    """The dual's bound, lowered by what integer capacities may cost, stays at or below the
-    exact optimum (found by brute force over all K-subsets of a small instance)."""
+def test_the_slack_keeps_bounds_below_the_optimum(monkeypatch):
+    """With capacities rounded to a coarse grid (4096 units of room, where the shipped room is
+    2^62), the dual's bound still stays at or below the exact optimum, found by brute force
+    over all K-subsets, because it is lowered by the rounding slack; without the slack it
+    would pass the optimum in most cases. At the shipped room the slack is negligible."""
     from itertools import combinations
 
-    X = lane_keeping(11, 6, seed=3)
-    C = make_coords(X, 0.1, (1.0, 1.0))
-    for K in (4, 7, 9):
-        none = np.zeros(C.n, bool)
-        best = min(C.size(np.isin(np.arange(C.n), s)) for s in combinations(range(C.n), K))
-        engine = CutEngine(C, K)
-        assert 0 < engine.slack < 1e-9 * best
-        assert dual(engine, none, none)[0] <= best + 1e-12
+    from pipelines.ers import _cutgraph
+
+    def check() -> int:
+        over = 0
+        for seed in range(4):
+            C = make_coords(lane_keeping(11, 6, seed=seed), 0.1, (1.0, 1.0))
+            none = np.zeros(C.n, bool)
+            for K in (4, 6, 8, 9):
+                best = min(C.size(np.isin(np.arange(C.n), s))
+                           for s in combinations(range(C.n), K))
+                engine = CutEngine(C, K)
+                bound = dual(engine, none, none)[0]
+                assert bound <= best + 1e-12
+                over += bound + engine.slack > best + 1e-12
+                if _cutgraph.ROOM == 2.0 ** 62:
+                    assert 0 < engine.slack < 1e-9 * best
+        return over
+
+    assert check() == 0
+    monkeypatch.setattr(_cutgraph, "ROOM", 4096.0)
+    assert check() > 0
 
 
 @needs_fork

@@ -10,7 +10,7 @@ the set every cut reports, the maximal source side (the nodes that cannot reach 
 the residual network). That set is the same whichever algorithm found the flow, so a cut that
 Boykov-Kolmogorov takes far too long over can be cut again by push-relabel (`PushRelabel`)
 with the same answer: which of them ran depends on the machine, what the solve does next does
-not. Rounding the capacities down costs each bound at most `Scale.slack`.
+not. Rounding the capacities down costs each bound at most `rounding_slack`.
 """
 
 from __future__ import annotations
@@ -25,19 +25,28 @@ ROOM = 2.0 ** 62
 FLOW_COUNT_LIMIT = 2 ** 61
 
 
+def _scale(n: int, cost: np.ndarray) -> tuple[float, float]:
+    """(infinite capacity, units per capacity unit). An infinite capacity need only exceed the
+    minimum cut, which is at most the chains' total (keep every trajectory), so it is that
+    total plus one; the scale fills `ROOM` with n + 1 of them."""
+    inf = float(cost[n:].sum()) + 1.0
+    return inf, ROOM / ((n + 1) * inf)
+
+
+def rounding_slack(n: int, cost: np.ndarray) -> float:
+    """What rounding the capacities down may cost a cut: each finite arc (n trajectories and
+    the chains' nodes) loses less than one unit, so a cut's true value exceeds the minimum by
+    less than their number of units."""
+    return len(cost) / _scale(n, cost)[1]
+
+
 class Scale:
-    """A graph's integer capacities. An infinite capacity need only exceed the minimum cut,
-    which is at most the chains' total (keep every trajectory), so it is that total plus one;
-    the scale fills `ROOM` with n + 1 of them."""
+    """A graph's integer capacities (`_scale`)."""
 
     def __init__(self, n: int, cost: np.ndarray):
-        self.inf = float(cost[n:].sum()) + 1.0
-        self.scale = ROOM / ((n + 1) * self.inf)
+        self.inf, self.scale = _scale(n, cost)
         self.chain = np.floor(cost[n:] * self.scale).astype(np.int64)
         self.inf_int = np.int64(np.floor(self.inf * self.scale))
-        # each finite arc loses less than one unit: a cut's true value exceeds the minimum by
-        # less than the number of finite arcs, n trajectories and the chains' nodes
-        self.slack = len(cost) / self.scale
 
     def terminal(self, want: np.ndarray) -> np.ndarray:
         return np.floor(np.minimum(want, self.inf) * self.scale).astype(np.int64)
@@ -110,7 +119,7 @@ class Graph:
 
 class PushRelabel:
     """The same graph cut by OR-Tools' push-relabel max flow: nothing reused between cuts
-    (0.1-0.7 s on 200k-320k elements where reused Boykov-Kolmogorov cuts take 0.01-0.2 s),
+    (0.1-0.7 s on 200k-320k elements where Boykov-Kolmogorov's cuts take 0.01-0.2 s),
     but no long tail either (the same cuts took Boykov-Kolmogorov 4-50 s;
     docs/benchmarks-solver.md, "Two max flows, one answer")."""
 

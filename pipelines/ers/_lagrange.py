@@ -22,7 +22,7 @@ import numpy as np
 from pipelines.ers import _budget, _cutchild
 from pipelines.ers._coords import Coords
 from pipelines.ers._cutchild import CutStopped
-from pipelines.ers._cutgraph import Graph, Scale
+from pipelines.ers._cutgraph import Graph, rounding_slack
 from pipelines.ers._rank_milp import RankModel, build
 
 log = logging.getLogger("ers.solver")
@@ -117,9 +117,9 @@ class CutEngine:
         # (cut times vary several-fold with the multiplier and grow as it rises: 0.06, 0.4,
         # 0.8, 1.3 s on 3672 trajectories); before any cut, a pessimistic guess from the size
         self.elements = m.n_col + len(a)
-        # what integer capacities may cost a bound (`_cutgraph.Scale`); every bound of `dual`
-        # is lowered by it, so it stays valid
-        self.slack = Scale(n, self.cost).slack
+        # what integer capacities may cost a bound; every bound of `dual` is lowered by it, so
+        # it stays valid
+        self.slack = rounding_slack(n, self.cost)
         _budget.current().charge(_budget.cut_units(self.elements))  # the build
         self.last_seconds = first_cut_seconds(self.elements)
         self.last_units = _budget.cut_units(self.elements)
@@ -227,7 +227,7 @@ def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
     None leaves the engine as it is.
 
     Every bound it gives, returned or carried, is lowered by the engine's `slack`, what the
-    integer capacities of its max flows may cost (`_cutgraph.Scale`).
+    integer capacities of its max flows may cost (`_cutgraph.rounding_slack`).
     """
     try:
         bound, lam, s_lo, s_hi = _dual(engine, forced, forbidden, lam_hint=lam_hint,
