@@ -5,13 +5,19 @@ and what the cut server adds to each (docs/solver.md, "Budgets"; docs/benchmarks
     python benchmarks/cut_times.py --kind heavy_tailed --n 20000 --time-limit 12
     python benchmarks/cut_times.py --kind lane_keeping --n 4000 --alphas 0.2,0.1 --round-trip
     python benchmarks/cut_times.py --windows W --mode lane_keep --work-limit 4000 --time-limit 120
+    python benchmarks/cut_times.py --windows W ... --no-switch --dump SLOW   # then:
+    python benchmarks/cut_times.py --recut SLOW
 
 Prints each solve's overrun (or, under `--work-limit`, its time and status), then the cuts on
 150k-300k elements by tree reuse (microseconds per element) and by how far the cut set moved,
 the slowest cuts, how many graphs went over to push-relabel, and with `--round-trip` the time a
 remote cut took in the solve beyond the server's own max flow. `--windows` fits one mode of an
 `ers segment` table's training windows as `ers fit` places them (`--condition`, default the
-one `auto` picks), instead of a generated instance. Run two at once to see them under load.
+one `auto` picks), instead of a generated instance. `--no-switch` leaves every cut to
+Boykov-Kolmogorov (the code before push-relabel; the same sets), `--dump DIR` saves the graph and
+capacities of every cut slower than `--dump-over` seconds, and `--recut DIR` cuts each saved
+graph afresh by both max flows and compares their answers. `--max-elements` lets min-cut graphs
+grow past `_lagrange.MAX_ELEMENTS`. Run two at once to see them under load.
 """
 
 from __future__ import annotations
@@ -33,9 +39,11 @@ from pipelines.ers.instances import heavy_tailed, lane_keeping  # noqa: E402
 GRID = (1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1)
 
 
-def _record(server_log: Path) -> tuple[list[dict], list[float]]:
+def _record(server_log: Path, dump: Path | None = None, dump_over: float = 3.0
+            ) -> tuple[list[dict], list[float]]:
     """Wrap the engine's and the server's cuts: the solve's rows, and its remote cuts' times
-    (the server appends its own to `server_log`)."""
+    (the server appends its own to `server_log`); cuts slower than `dump_over` seconds are
+    saved in `dump`."""
     rows: list[dict] = []
     remote_times: list[float] = []
     engine_cut, remote_cut, graph_cut = (_lagrange.CutEngine.cut, _cutchild.RemoteGraph.cut,
@@ -46,6 +54,11 @@ def _record(server_log: Path) -> tuple[list[dict], list[float]]:
         t = time.perf_counter()
         value, kept = engine_cut(self, lam, forced, forbidden)
         self._last_size = int(kept.sum())
+        if dump is not None and time.perf_counter() - t > dump_over:
+            a, b = self._edges
+            np.savez(dump / f"cut{len(rows):05d}.npz", a=a, b=b, cost=self.cost, n=self.n,
+                     lam=lam, big=self.big, forced=forced | self.always, forbidden=forbidden,
+                     took=time.perf_counter() - t)
         rows.append(dict(elements=self.elements, n=self.n, foreseen=foreseen,
                          took=time.perf_counter() - t, reuse=self.reuse and self.cuts > 1,
                          moved=None if before is None else abs(self._last_size - before) / self.n))
@@ -87,6 +100,34 @@ def _windows(path: str, mode: str, condition: str) -> tuple[np.ndarray, float]:
     return X, dt
 
 
+def _recut(folder: Path) -> None:
+    """Each saved cut again, on a fresh graph, by both max flows."""
+    print("cut | trajectories | elements | in the solve s | Boykov-Kolmogorov s | "
+          "push-relabel s | same set and cost")
+    for path in sorted(folder.glob("cut*.npz")):
+        f = np.load(path)
+        n, a, b, cost = int(f["n"]), f["a"], f["b"], f["cost"]
+        want = np.full(n, float(f["lam"]))
+        want[f["forced"]] = float(f["big"])
+        want[f["forbidden"]] = 0.0
+        answers, seconds = [], []
+        for kind in (_cutgraph.Graph, _cutgraph.PushRelabel):
+            t = time.perf_counter()
+            answers.append(kind(n, a, b, cost).cut(want, f["forbidden"], False))
+            seconds.append(time.perf_counter() - t)
+        same = answers[0][0] == answers[1][0] and np.array_equal(answers[0][1], answers[1][1])
+        print(f"{path.stem} | {n} | {len(cost) + len(a)} | {float(f['took']):.2f} | "
+              f"{seconds[0]:.2f} | {seconds[1]:.2f} | {same}")
+
+
+def _max_elements(limit: int) -> None:
+    """Min-cut graphs up to `limit` elements, in every module that holds the solver's cap."""
+    from pipelines.ers import _bnb, solve
+
+    _lagrange.MAX_ELEMENTS = _bnb.MAX_ELEMENTS = solve.MAX_ELEMENTS = limit
+    _lagrange.engine_fits.__defaults__ = (limit,)
+
+
 def _pct(a, q):
     return float(np.percentile(a, q)) if len(a) else float("nan")
 
@@ -104,10 +145,25 @@ def main(argv=None) -> None:
     p.add_argument("--mode", default="lane_keep")
     p.add_argument("--condition", default="auto")
     p.add_argument("--work-limit", type=float, default=None)
+    p.add_argument("--no-switch", action="store_true",
+                   help="never give a cut up for push-relabel")
+    p.add_argument("--dump", type=Path, help="save the cuts slower than --dump-over here")
+    p.add_argument("--dump-over", type=float, default=3.0)
+    p.add_argument("--recut", type=Path, help="cut the saved cuts again, and do nothing else")
+    p.add_argument("--max-elements", type=int, default=None)
     a = p.parse_args(argv)
+    if a.recut:
+        _recut(a.recut)
+        return
+    if a.no_switch:
+        _cutchild.SWITCH_MIN_SECONDS = np.inf
+    if a.max_elements:
+        _max_elements(a.max_elements)
+    if a.dump:
+        a.dump.mkdir(parents=True, exist_ok=True)
     alphas = [float(x) for x in a.alphas.split(",")]
     server_log = Path(tempfile.mkstemp(prefix="ers-cuts-")[1])
-    rows, remote_times = _record(server_log)
+    rows, remote_times = _record(server_log, a.dump, a.dump_over)
     switched = []
     build = _cutchild.RemoteGraph._build
 
@@ -127,6 +183,9 @@ def main(argv=None) -> None:
     for alpha, t in zip(alphas, tubes):
         print(f"alpha {alpha:g}: gap {100 * t.gap:.2f}%, {t.status}, {t.seconds:.1f} s, "
               f"overrun {t.seconds - a.time_limit:+.2f} s")
+    slow = [r["took"] for r in rows if r["took"] > 1.0]
+    print(f"\n{len(rows)} cuts, {sum(r['took'] for r in rows):.1f} s; over 1 s: {len(slow)}, "
+          f"{sum(slow):.1f} s")
     big = [r for r in rows if 150_000 <= r["elements"] < 300_000 and r["moved"] is not None]
     print("\ncuts on 150k-300k elements | count | us per element: median / p90 / p99 / max | s")
     for reuse in (True, False):
