@@ -47,7 +47,8 @@ def _grow(C: Coords, kept: np.ndarray, K: int, allowed: np.ndarray,
 def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: float,
                      mip_gap: float, forbidden: np.ndarray | None = None, floor: float = -np.inf,
                      give_up_weak: bool = True, max_nodes: int = 1_000_000,
-                     cutoff: float = np.inf, reports: bool | None = None):
+                     cutoff: float = np.inf, reports: bool | None = None,
+                     max_elements: int = MAX_ELEMENTS):
     """(kept, bound, nodes, outcome): best-first search; `floor` is a bound known already.
 
     outcome is `optimal`, `time_limit`, or `weak_bound` when, a quarter of the time limit in
@@ -59,7 +60,8 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     The bound returned is the smallest bound of any node left open or pruned only by the gap
     tolerance, so it is a proven lower bound on the optimum of the allowed region. Nodes whose
     bound reaches `cutoff` (a size known elsewhere, as when the box search asks about one
-    cell's trajectories) are pruned too, so the bound is then capped at `cutoff`.
+    cell's trajectories) are pruned too, so the bound is then capped at `cutoff`. No graph
+    above `max_elements` is built.
     """
     t0 = _budget.now()
     deadline = t0 + time_limit
@@ -67,7 +69,7 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     reports = give_up_weak if reports is None else reports
     n = C.n
     allowed0 = np.ones(n, bool) if forbidden is None else ~forbidden
-    if not engine_fits(C, K, deadline):
+    if not engine_fits(C, K, deadline, limit=max_elements):
         # a min cut cannot be interrupted: do not build a graph whose first cut would overrun
         return incumbent.copy(), floor, 0, "time_limit"
     engine = CutEngine(C, K)  # (builds the rank model, timed)

@@ -39,6 +39,13 @@ BUILD_RATE = 3e-7  # seconds per graph element to build the rank model and its g
 # neither interrupted nor foreseen well. 250k elements keep every graph the solver built on
 # N <= 1000 and on the bundled sample's windows at alpha 0.9 (224k), with cuts of <= 1.3 s
 MAX_ELEMENTS = 250_000
+# ... except in the branch and bound at K >= BNB_FROM N, where the bound rises with the
+# fineness of the block sums that fit and every cut runs in the cut server (killed at the
+# wall-clock cap; push-relabel takes over a slow one). On the default dataset's 16,864
+# lane-keeping windows under 4000 units it took alpha 0.9 / 0.8 / 0.6 from 0.47 / 0.82 / 6.4%
+# to 0.03 / 0.29 / 1.9%. The box search's cells keep MAX_ELEMENTS: with 600k there, more cells
+# are cut, each dearer, and alpha 0.3-0.1 widened (docs/benchmarks-solver.md, session 13)
+BNB_MAX_ELEMENTS = 1_000_000
 CUT_OVERHEAD = 0.02  # work units a cut is charged besides its graph (updates, checks)
 # Graphs of at least this many elements are cut in a server process that is killed when the
 # solve's wall-clock cap passes or a stop is requested. A cut's time cannot be foreseen: on a

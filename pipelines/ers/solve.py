@@ -17,7 +17,7 @@ from pipelines.ers import _budget, _lagrange
 from pipelines.ers._bnb import branch_and_bound, neighbourhood_search
 from pipelines.ers._boxes import BoxSearch
 from pipelines.ers._coords import SORT_COST, SORT_SECONDS, Coords, make_coords
-from pipelines.ers._lagrange import MAX_ELEMENTS, graph_elements
+from pipelines.ers._lagrange import BNB_MAX_ELEMENTS, MAX_ELEMENTS, graph_elements
 from pipelines.ers.bounds import block_lagrangian, lagrangian_bound, separable_bound
 from pipelines.ers.exact import solve_rank_milp
 from pipelines.ers.heuristics import grow, multi_start, peel, swap_search
@@ -216,8 +216,9 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         # lane_keeping(1000, 50) this search alone ended at 1.7% in 10 s, half and half at
         # 0.67%, the box alone at 0.07%. `nested` has no box search (its sets are restricted)
         on, stop = C, deadline
-        if allowed is None and graph_elements(n, K, C.d) > MAX_ELEMENTS:
-            on = _bnb_blocks(C, K, deadline)  # too large for the coordinates: block sums
+        limit = MAX_ELEMENTS if allowed is not None else BNB_MAX_ELEMENTS
+        if allowed is None and graph_elements(n, K, C.d) > limit:
+            on = _bnb_blocks(C, K, deadline, limit)  # too large for the coordinates: block sums
             if on is not C and not budget.by_work:
                 # its cuts are foreseen from the last ones, and on graphs this large one ran
                 # a 5 s solve 0.96 s past its limit (bundled sample, alpha 0.6, load 5)
@@ -225,7 +226,8 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         kept_m, bound_m, nodes, outcome = branch_and_bound(
             on, K, kept, time_limit=stop - now(), mip_gap=mip_gap, forbidden=forbidden,
             floor=bound if allowed is None else separable_bound(C, K, allowed),
-            cutoff=obj if on is not C else np.inf, give_up_weak=on is C, reports=True)
+            cutoff=obj if on is not C else np.inf, give_up_weak=on is C, reports=True,
+            max_elements=limit)
         if allowed is None:
             bound = max(bound, bound_m)
         if on is not C:
@@ -277,7 +279,7 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
     return kept_m, bound, status, nodes
 
 
-def _bnb_blocks(C: Coords, K: int, deadline: float) -> Coords:
+def _bnb_blocks(C: Coords, K: int, deadline: float, limit: int) -> Coords:
     """The finest block sums (BNB_BLOCKS per component) whose graph the engine builds, for
     the branch and bound where the coordinates' graph is too large; C itself when none fits
     or sorting them would overrun (the search then returns at once). A block sum's range
@@ -285,7 +287,7 @@ def _bnb_blocks(C: Coords, K: int, deadline: float) -> Coords:
     from pipelines.ers._boxes import _block_coords
 
     fits = [p for p in BNB_BLOCKS if 2 * p < C.d
-            and graph_elements(C.n, K, 2 * p) <= _lagrange.MAX_ELEMENTS]
+            and graph_elements(C.n, K, 2 * p) <= limit]
     if not fits or not _budget.current().fits(
             deadline, SORT_SECONDS * C.n * (C.d + 2 * fits[0]),
             SORT_COST * C.n * 2 * fits[0] / _budget.ELEMENTS_PER_UNIT):
