@@ -14,6 +14,11 @@ at every alpha.
 `pooled` fits one nominal on every mode's training windows (what ers ships); `per-mode` one per
 mode, to see what the pooled nominal gives up. Under the table, what `condition = "auto"`
 chooses on each table's training windows, and why (`pipelines.conditioning.resolve_condition`).
+
+`--floor` adds what no linear nominal on a candidate's features can beat: per mode and step,
+the coefficients that make the training windows' hull along x narrowest (a Chebyshev fit, one
+LP per step by HiGHS), its x-extent on those windows, and held out, the x-extent of the test
+windows' residuals and their share inside the training hull.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+from scipy.optimize import linprog
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -39,6 +45,8 @@ CANDIDATES = {
     "+ ego speed, time to collision (session 8's)": ("f_speed",) + LEAD + ("f_lead_ttc",),
     "+ headway": LEAD + ("f_lead_headway",),
     "+ desired speed, lane speed": LEAD + ("f_speed_deficit", "f_lane_speed_rel"),
+    "+ desired speed, lane speed, speed change over 1 s":
+        LEAD + ("f_speed_deficit", "f_lane_speed_rel", "f_speed_change_1s"),
 }
 
 
@@ -81,9 +89,49 @@ def rows(name: str, w: pl.DataFrame) -> list[str]:
     return out
 
 
+def narrowest(r: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(steps, 1 + features): per step, the linear nominal whose residuals span the least,
+    min u - l subject to l <= r_i - F_i b <= u, centred (the intercept is (l + u) / 2)."""
+    n, k = F.shape
+    A = np.block([[-F, np.zeros((n, 1)), -np.ones((n, 1))],
+                  [F, np.ones((n, 1)), np.zeros((n, 1))]])
+    cost = np.r_[np.zeros(k), -1.0, 1.0]
+    coef = np.zeros((r.shape[1], k + 1))
+    for t in range(1, r.shape[1]):  # (every window starts at 0)
+        fit = linprog(cost, A_ub=A, b_ub=np.r_[-r[:, t], r[:, t]],
+                      bounds=[(None, None)] * (k + 2), method="highs")
+        coef[t] = np.r_[(fit.x[k] + fit.x[k + 1]) / 2.0, fit.x[:k]]
+    return coef
+
+
+def floor_rows(name: str, w: pl.DataFrame) -> list[str]:
+    train, test = w.filter(pl.col("split") == "train"), w.filter(pl.col("split") == "test")
+    dt = float(w["dt"][0])
+    out = []
+    for label, features in CANDIDATES.items():
+        if not features or any(f not in w.columns for f in features):
+            continue
+        for mode in contracts.MODES:
+            tr_m = train.filter(pl.col("mode") == mode)
+            te_m = test.filter(pl.col("mode") == mode)
+            if tr_m.height == 0 or te_m.height == 0:
+                continue
+            Ft, Fe = (d.select(features).to_numpy().astype(np.float64) for d in (tr_m, te_m))
+            coef = narrowest(_x(tr_m), Ft)
+            rt = _x(tr_m) - coef[:, 0] - Ft @ coef[:, 1:].T
+            re = _x(te_m) - coef[:, 0] - Fe @ coef[:, 1:].T
+            lo, hi = rt.min(axis=0), rt.max(axis=0)
+            inside = ((re >= lo - 1e-9) & (re <= hi + 1e-9)).all(axis=1).mean()
+            out.append(f"| {name} | {label} | {mode} | {dt * (hi - lo).sum():.1f} | "
+                       f"{dt * (re.max(axis=0) - re.min(axis=0)).sum():.1f} | {inside:.3f} |")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("datasets", nargs="+", help="NAME=WINDOWS (a windows folder or file)")
+    ap.add_argument("--floor", action="store_true",
+                    help="also the narrowest hull a linear nominal on each candidate can give")
     args = ap.parse_args()
     print("| dataset | nominal | pooled: lane keeping x-extent (m s) / held-out x-accuracy | "
           "pooled: lane changing | per-mode: lane keeping | per-mode: lane changing |")
@@ -99,6 +147,12 @@ def main() -> None:
         train = w.filter(pl.col("split") == "train")
         choice = resolve_condition(AUTO, train)
         print(f"| {name} | {train.height} | {choice.condition} | {choice.why} |")
+    if args.floor:
+        print("\n| dataset | nominal | mode | narrowest training hull along x (m s) | "
+              "test windows' hull | held-out x-accuracy |\n|---|---|---|---|---|---|")
+        for name, w in tables.items():
+            for line in floor_rows(name, w):
+                print(line)
 
 
 if __name__ == "__main__":
