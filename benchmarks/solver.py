@@ -1,4 +1,5 @@
-"""Run the ERS methods side by side on generated instances; write docs/benchmarks-solver.md.
+"""Run the ERS methods side by side on generated instances; write their table at the head of
+docs/benchmarks-solver.md (the `## ` sections below it, written by hand, are kept).
 
     python benchmarks/solver.py [speedup n500 n200 grid lanechange timelimit scale ...]
         [--time-limit S] [--grid-time-limit S] [--paper-time-limit S] [--limit-time-limit S]
@@ -281,6 +282,15 @@ def _fmt(v, key):
     return str(v)
 
 
+def _kept_sections(path: Path) -> str:
+    """The hand-written part of the doc: everything from its first `## ` heading."""
+    if not path.exists():
+        return ""
+    text = path.read_text()
+    at = text.find("\n## ")
+    return "" if at < 0 else text[at:]
+
+
 def write_doc(path: Path, argv: list[str]) -> None:
     cols = ["scenario", "instance", "N", "alpha", "k", "method", "objective", "bound", "gap",
             "status", "seconds", "nodes", "speedup", "agrees", "limit", "overrun"]
@@ -310,7 +320,10 @@ def write_doc(path: Path, argv: list[str]) -> None:
     for r in ROWS:
         lines.append("| " + " | ".join(_fmt(r.get(c), c) for c in cols) + " |")
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+    kept = _kept_sections(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n" + kept)
+    tmp.replace(path)
 
 
 def _highs_version() -> str:
