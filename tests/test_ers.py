@@ -401,6 +401,30 @@ def test_branch_and_bound_cutoff_caps_a_valid_bound(inst, share):
             assert bound == pytest.approx(best, rel=1e-6, abs=1e-9)
 
 
+def test_branch_and_bound_builds_no_graph_above_its_cap():
+    """The solve hands the branch and bound of a large kept fraction a larger cap
+    (BNB_MAX_ELEMENTS) than the box search's cells: below its graph's size it builds nothing and
+    returns the incumbent and floor at once; at that size it solves."""
+    from pipelines.ers._bnb import branch_and_bound
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers._lagrange import BNB_MAX_ELEMENTS, MAX_ELEMENTS, graph_elements
+    from pipelines.ers.heuristics import peel
+
+    assert BNB_MAX_ELEMENTS > MAX_ELEMENTS
+    C = make_coords(lane_keeping(120, 10, seed=2), 0.1, (1.0, 1.0))
+    K = n_keep(0.9, C.n)
+    start = peel(C, K)
+    elements = graph_elements(C.n, K, C.d)
+    kept, bound, nodes, outcome = branch_and_bound(
+        C, K, start, time_limit=10.0, mip_gap=1e-9, floor=1.0, max_elements=elements - 1)
+    assert (nodes, outcome, bound) == (0, "time_limit", 1.0)
+    assert np.array_equal(kept, start)
+    kept, bound, nodes, outcome = branch_and_bound(
+        C, K, start, time_limit=10.0, mip_gap=1e-9, floor=1.0, max_elements=elements)
+    assert outcome == "optimal" and nodes >= 1
+    assert bound == pytest.approx(C.size(kept), rel=1e-6) and C.size(kept) <= C.size(start)
+
+
 @settings(max_examples=25, deadline=None)
 @given(larger_instances())
 def test_neighbourhood_search_keeps_k_and_never_gets_worse(inst):
