@@ -425,6 +425,21 @@ def test_branch_and_bound_builds_no_graph_above_its_cap():
     assert bound == pytest.approx(C.size(kept), rel=1e-6) and C.size(kept) <= C.size(start)
 
 
+def test_progress_never_reports_a_set_smaller_than_one_found(monkeypatch):
+    """Where the branch and bound runs on block sums (its graph on the coordinates over the
+    cap), its sets' sizes on those sums undercount: progress reports its bound, never them."""
+    from pipelines.ers import solve
+
+    monkeypatch.setattr(solve, "BNB_MAX_ELEMENTS", 20_000)  # 400 x 50 steps at 0.9: 24,400
+    X = lane_keeping(400, 50, seed=4)
+    said = []
+    tube = fit_grid(X, [0.9], work_limit=300.0, time_limit=60.0, on_bound=said.append,
+                    progress_seconds=0.0)[0]
+    assert said and np.isfinite(said[-1]["bound"])
+    assert min(info["incumbent"] for info in said) >= tube.objective - 1e-9
+    assert max(info["bound"] for info in said) <= tube.objective + 1e-9
+
+
 @settings(max_examples=25, deadline=None)
 @given(larger_instances())
 def test_neighbourhood_search_keeps_k_and_never_gets_worse(inst):

@@ -48,7 +48,7 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
                      mip_gap: float, forbidden: np.ndarray | None = None, floor: float = -np.inf,
                      give_up_weak: bool = True, max_nodes: int = 1_000_000,
                      cutoff: float = np.inf, reports: bool | None = None,
-                     max_elements: int = MAX_ELEMENTS):
+                     max_elements: int = MAX_ELEMENTS, report_sets: bool = True):
     """(kept, bound, nodes, outcome): best-first search; `floor` is a bound known already.
 
     outcome is `optimal`, `time_limit`, or `weak_bound` when, a quarter of the time limit in
@@ -61,7 +61,8 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     tolerance, so it is a proven lower bound on the optimum of the allowed region. Nodes whose
     bound reaches `cutoff` (a size known elsewhere, as when the box search asks about one
     cell's trajectories) are pruned too, so the bound is then capped at `cutoff`. No graph
-    above `max_elements` is built.
+    above `max_elements` is built. `reports` says the search's bound as it rises, and with
+    `report_sets` its best set's size (not when `C` is block sums, whose sizes undercount).
     """
     t0 = _budget.now()
     deadline = t0 + time_limit
@@ -124,7 +125,7 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
             break
         nodes += 1
         if reports:  # the top search, not a cell's or a neighbourhood's
-            report(bound=max(parent_bound, floor), incumbent=ub)
+            report(bound=max(parent_bound, floor), incumbent=ub if report_sets else None)
         try:
             bound, lam, s_lo, s_hi = dual(engine, forced, forb, lam_hint=lam_hint,
                                           enough=min(ub - tol(), cutoff), deadline=deadline)

@@ -227,7 +227,7 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
             on, K, kept, time_limit=stop - now(), mip_gap=mip_gap, forbidden=forbidden,
             floor=bound if allowed is None else separable_bound(C, K, allowed),
             cutoff=obj if on is not C else np.inf, give_up_weak=on is C, reports=True,
-            max_elements=limit)
+            max_elements=limit, report_sets=on is C)
         if allowed is None:
             bound = max(bound, bound_m)
         if on is not C:
