@@ -535,6 +535,17 @@ def test_a_work_limit_repeats_the_same_sets():
                                                              b.nodes)
 
 
+def test_under_a_work_limit_the_units_not_the_clock_name_the_status():
+    """Far from the wall-clock cap every status is optimal or work_limit: here the alpha 0.9
+    solve spent 29.7 of its 30 units, its next step did not fit, and its gap was 2.7e-12,
+    so it is optimal (it said time_limit, the status of a load-shaped set, until session 13)."""
+    X = heavy_tailed(500, 10, seed=5)
+    tubes = fit_grid(X, [1.0, 0.9, 0.8, 0.6, 0.4, 0.2], work_limit=30.0, time_limit=60.0)
+    assert {t.status for t in tubes} <= {"optimal", "work_limit"}
+    assert all(t.status == "optimal" for t in tubes if t.gap <= 1e-6)
+    assert any(t.status == "work_limit" for t in tubes)
+
+
 def test_the_time_limit_caps_a_work_limit():
     X = lane_keeping(2500, 50, seed=4)
     t = fit_tube(X, 0.3, work_limit=1e9, time_limit=1.0)

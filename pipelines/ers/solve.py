@@ -70,7 +70,7 @@ def _tube(X, dt, weights, kept, bound, status, seconds, nodes, method, mip_gap) 
     objective = tube_size(lower, upper, dt, weights)
     bound = float(min(max(bound, 0.0), objective))
     gap = relative_gap(objective, bound)
-    if status not in LIMIT_STATUSES and gap <= mip_gap:
+    if gap <= mip_gap:  # whichever step closed it, and whatever stopped the search after
         status = "optimal"
     return Tube(lower, upper, kept.copy(), objective, bound, gap, status, seconds, nodes, method)
 
@@ -99,8 +99,11 @@ def _solve_one(C: Coords, K: int, starts: list, *, method: str, time_limit: floa
                                                      mip_gap=mip_gap, seed=seed,
                                                      allowed=allowed, engine=engine,
                                                      hints=hints)
-    if status == "time_limit":
-        status = "work_limit" if budget.stopped_by == "work_limit" else "time_limit"
+    if status == "time_limit" and budget.by_work and budget.stopped_by in (None, "work_limit"):
+        # the units ran out, or a step did not fit those left (the seeded lane changes of
+        # the default dataset, alpha 0.9: 795 of 800 units, then the next cut's did not fit):
+        # either way the units decided, not the clock
+        status = "work_limit"
     if budget.capped and status in ("work_limit", "heuristic"):
         status = "time_limit"  # the cap skipped a step: the load shaped this set
     return kept, bound, status, nodes
