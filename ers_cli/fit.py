@@ -41,7 +41,7 @@ _METHODS = ("exact", "nested", "greedy", "paper-milp", "leave-k-out")
                    "certified gap and status time_limit.")
 @click.option("--work-limit", type=click.FloatRange(min=0),
               default=default("fit", "work_limit"), show_default=True,
-              help="Work units per solve (each about 1-3 ms of CPU; 0: none): "
+              help="Work units per solve (each about 1-4 ms of CPU; 0: none): "
                    "the same sets on any machine and load, status work_limit when it stops a "
                    "solve. The time limit stays a cap.")
 @click.option("--mip-gap", type=click.FloatRange(min=0),

@@ -10,8 +10,8 @@ next check, and `stopped_by` says why. A step foreseen to end past the cap is sk
 (`capped`), and the solve's status is then time_limit too.
 
 A work unit is 10^6 array elements touched by NumPy, or ~3,300 graph elements of a min cut:
-about 1-3 ms of CPU here (0.25 ms where min cuts dominate), a figure to size a budget by, not
-a promise about time.
+about 1-4 ms of CPU here (0.25 ms where small min cuts dominate, 3-4 ms with cuts on 1M
+elements), a figure to size a budget by, not a promise about time.
 """
 
 from __future__ import annotations
