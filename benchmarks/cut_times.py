@@ -16,8 +16,10 @@ remote cut took in the solve beyond the server's own max flow. `--windows` fits 
 one `auto` picks), instead of a generated instance. `--no-switch` leaves every cut to
 Boykov-Kolmogorov (the code before push-relabel; the same sets), `--dump DIR` saves the graph and
 capacities of every cut slower than `--dump-over` seconds, and `--recut DIR` cuts each saved
-graph afresh by both max flows and compares their answers. `--max-elements` lets min-cut graphs
-grow past `_lagrange.MAX_ELEMENTS`. Run two at once to see them under load.
+graph afresh by both max flows and compares their answers. `--max-elements` sets
+`_lagrange.MAX_ELEMENTS`, `--bnb-max-elements` the large-alpha branch and bound's
+`BNB_MAX_ELEMENTS`, `--bnb-from` its `BNB_FROM`, and `--bnb-share` stops it on block sums at
+that share of its budget. Run two at once to see them under load.
 """
 
 from __future__ import annotations
@@ -121,7 +123,9 @@ def _recut(folder: Path) -> None:
 
 
 def _max_elements(limit: int) -> None:
-    """Min-cut graphs up to `limit` elements, in every module that holds the solver's cap."""
+    """Min-cut graphs up to `limit` elements wherever `_lagrange.MAX_ELEMENTS` caps them (the
+    box search's cells, the neighbourhood search, `nested`); `--bnb-max-elements` sets the
+    large-alpha branch and bound's own cap."""
     from pipelines.ers import _bnb, solve
 
     _lagrange.MAX_ELEMENTS = _bnb.MAX_ELEMENTS = solve.MAX_ELEMENTS = limit
@@ -151,6 +155,13 @@ def main(argv=None) -> None:
     p.add_argument("--dump-over", type=float, default=3.0)
     p.add_argument("--recut", type=Path, help="cut the saved cuts again, and do nothing else")
     p.add_argument("--max-elements", type=int, default=None)
+    p.add_argument("--bnb-max-elements", type=int, default=None,
+                   help="the cap of the branch and bound at K >= BNB_FROM N")
+    p.add_argument("--bnb-from", type=float, default=None,
+                   help="the kept fraction from which the branch and bound runs")
+    p.add_argument("--bnb-share", type=float, default=None,
+                   help="stop the branch and bound on block sums at this share of its budget, "
+                        "the box search getting the rest (tried in session 13, not kept)")
     a = p.parse_args(argv)
     if a.recut:
         _recut(a.recut)
@@ -159,6 +170,21 @@ def main(argv=None) -> None:
         _cutchild.SWITCH_MIN_SECONDS = np.inf
     if a.max_elements:
         _max_elements(a.max_elements)
+    from pipelines.ers import solve
+
+    if a.bnb_max_elements:
+        solve.BNB_MAX_ELEMENTS = a.bnb_max_elements
+    if a.bnb_from is not None:
+        solve.BNB_FROM = a.bnb_from
+    if a.bnb_share is not None:
+        whole = solve.branch_and_bound
+
+        def shared(on, K, kept, *, time_limit, **kw):
+            on_blocks = kw.get("cutoff", np.inf) < np.inf  # (its cutoff is the real incumbent)
+            return whole(on, K, kept, time_limit=a.bnb_share * time_limit if on_blocks
+                         else time_limit, **kw)
+
+        solve.branch_and_bound = shared
     if a.dump:
         a.dump.mkdir(parents=True, exist_ok=True)
     alphas = [float(x) for x in a.alphas.split(",")]
