@@ -328,8 +328,9 @@ def test_block_dual_never_exceeds_the_optimum_and_gives_real_sets(inst, levels):
             for deadline, incumbent, carried in ((time.perf_counter() + 5.0, None, None),
                                                  (time.perf_counter() + 5.0, best * 1.3, hints),
                                                  (time.perf_counter() - 1.0, best, hints)):
-                bound, sets = block_lagrangian(C, K, deadline, incumbent=incumbent,
-                                               levels=levels, hints=carried)
+                bound, sets, lam = block_lagrangian(C, K, deadline, incumbent=incumbent,
+                                                    levels=levels, hints=carried)
+                assert lam is None or lam > 0
                 assert bound <= best + slack
                 for s in sets:
                     assert s.shape == (C.n,) and s.dtype == bool
@@ -609,3 +610,30 @@ def test_branch_and_bound_on_block_sums_keeps_bounds_valid_and_sets_real(inst, b
         best = brute_force(X, K, 0.1, weights)
         assert t.bound <= best + TOL * max(1.0, best)
         assert t.objective >= best - TOL * max(1.0, best)
+
+
+def test_the_root_started_near_its_multiplier_spends_fewer_units_for_the_same_bound():
+    """The branch and bound's root dual starts at `root_lam` (the block dual's multiplier in a
+    solve) by small steps: it reaches the bound the dual reaches from the average saving, in
+    fewer cuts (a work unit is charged per cut)."""
+    from pipelines.ers import _budget
+    from pipelines.ers._bnb import branch_and_bound
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers._lagrange import CutEngine, dual
+    from pipelines.ers.heuristics import peel
+
+    C = make_coords(lane_keeping(600, 20, seed=3), 0.1, (1.0, 1.0))
+    K = n_keep(0.7, C.n)
+    none = np.zeros(C.n, bool)
+    exact, lam, _, _ = dual(CutEngine(C, K), none, none)
+    start = peel(C, K)
+    spent, bounds = [], []
+    for hint in (None, lam):
+        with _budget.active(_budget.Budget(60.0)):
+            _, bound, nodes, _ = branch_and_bound(C, K, start, time_limit=60.0, mip_gap=1e-9,
+                                                  max_nodes=1, root_lam=hint)
+            spent.append(_budget.current().work)
+        assert nodes == 1
+        bounds.append(bound)
+    assert min(bounds) >= exact - 1e-9 * exact
+    assert spent[1] < spent[0]

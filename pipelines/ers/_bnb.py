@@ -22,6 +22,7 @@ from pipelines.ers.heuristics import peel, swap_search
 WEAK_MIN_N = 40  # below this many trajectories the search finishes even on weak bounds
 WEAK_FRACTION = 0.25  # share of the time limit after which a search still at its floor stops
 WEAK_SECONDS = 5.0  # ... but never before this many seconds (or the time limit)
+ROOT_STEP = 1.1  # first step of the root's dual from a close multiplier (`root_lam`)
 WEAK_ROOT = 1.0  # a root bound below this share of the known bound stops the search at once
 # (was 0.5: on the lane-change windows at alpha 0.3 the root was 13.8 against a separable 22.3,
 # and the search spent its share for nothing; at 0.4, 35.7 against 30.3, it proves the optimum)
@@ -48,7 +49,8 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
                      mip_gap: float, forbidden: np.ndarray | None = None, floor: float = -np.inf,
                      give_up_weak: bool = True, max_nodes: int = 1_000_000,
                      cutoff: float = np.inf, reports: bool | None = None,
-                     max_elements: int = MAX_ELEMENTS, report_sets: bool = True):
+                     max_elements: int = MAX_ELEMENTS, report_sets: bool = True,
+                     root_lam: float | None = None):
     """(kept, bound, nodes, outcome): best-first search; `floor` is a bound known already.
 
     outcome is `optimal`, `time_limit`, or `weak_bound` when, a quarter of the time limit in
@@ -63,6 +65,8 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     cell's trajectories) are pruned too, so the bound is then capped at `cutoff`. No graph
     above `max_elements` is built. `reports` says the search's bound as it rises, and with
     `report_sets` its best set's size (not when `C` is block sums, whose sizes undercount).
+    `root_lam`: a multiplier known to be close to the root's (the block dual's, on coarser
+    block sums), where the root's dual starts by small steps.
     """
     t0 = _budget.now()
     deadline = t0 + time_limit
@@ -79,6 +83,13 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     counter = itertools.count()
     # root multiplier guess: what each rejection saves on average (the dual's natural scale)
     lam0 = max((C.size(allowed0) - ub) / max(int(allowed0.sum()) - K, 1), 1e-9)
+    hinted = root_lam is not None and root_lam > 0
+    if hinted:
+        # from the average saving the root spent most of its cuts finding the multiplier
+        # (default dataset, 16,864 lane-keeping windows, alpha 0.7: 0.0133, 0.0066, 0.0017,
+        # then 0.0004, and its units ran out at 10.441 where the dual on 15 blocks reads
+        # 10.655); far cuts are the slow ones too (3-9 s of 927k elements, near ones 0.1 s)
+        lam0 = root_lam
     heap = [(floor, next(counter), np.zeros(n, bool), ~allowed0, lam0)]
     nodes = 0
     finished = True
@@ -128,7 +139,8 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
             report(bound=max(parent_bound, floor), incumbent=ub if report_sets else None)
         try:
             bound, lam, s_lo, s_hi = dual(engine, forced, forb, lam_hint=lam_hint,
-                                          enough=min(ub - tol(), cutoff), deadline=deadline)
+                                          enough=min(ub - tol(), cutoff), deadline=deadline,
+                                          hint_step=ROOT_STEP if nodes == 1 and hinted else 2.0)
         except DeadlineReached as stop:
             heapq.heappush(heap, (max(parent_bound, stop.bound), next(counter), forced, forb,
                                   lam_hint))

@@ -72,8 +72,9 @@ LEVEL_GROWTH = 2.0  # a level's dual is foreseen at this times the last one's, p
 def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | None = None,
                      levels=BLOCK_DUAL_LEVELS, max_elements: int = BLOCK_DUAL_MAX_ELEMENTS,
                      hints: dict | None = None):
-    """(bound, sets): the Lagrangian (LP) bound of the rank formulation on block sums of
-    steps, for many trajectories, where the graph on every coordinate is far too large.
+    """(bound, sets, lam): the Lagrangian (LP) bound of the rank formulation on block sums of
+    steps, for many trajectories, where the graph on every coordinate is far too large, and
+    the multiplier of the finest level that finished (None if none did).
 
     A block sum's range never exceeds the sum of its coordinates' ranges, so every set is no
     larger on block sums and a bound there bounds the original (`_boxes._block_coords`). The
@@ -95,9 +96,9 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
     from pipelines.ers._lagrange import (BUILD_RATE, CutEngine, DeadlineReached, dual,
                                          engine_fits, first_cut_seconds, graph_elements)
 
-    best, sets, lam = -np.inf, [], None
+    best, sets, lam, found = -np.inf, [], None, None
     if K >= C.n or C.d == 0 or K <= 1:
-        return best, sets
+        return best, sets, found
     if incumbent is not None and np.isfinite(incumbent):
         # what each rejection saves on average: the dual's natural scale (as at the branch
         # and bound's root); from lam = 0 the first level spent 4 cuts climbing
@@ -164,5 +165,6 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
         if np.isfinite(b):
             best = max(best, float(b))
             sets = [s_hi, s_lo]
+            found = float(lam) if lam > 0 else None
         budget.report(bound=best)
-    return best, sets
+    return best, sets, found

@@ -183,9 +183,10 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
         return kept, bound, "optimal", 0
     if method == "greedy":
         return kept, bound, "heuristic", 0
+    root_lam = None  # the block dual's multiplier, where the branch and bound's root starts
     if block_dual:
         # at N=20,000, alpha 0.5-0.9, its bound beat the box search's 2-6 times over
-        b, sets = block_lagrangian(C, K, deadline, incumbent=obj, hints=hints)
+        b, sets, root_lam = block_lagrangian(C, K, deadline, incumbent=obj, hints=hints)
         bound = max(bound, b)
         # the cut sets hold about K trajectories: peeled or grown to K and polished, within
         # a share of the limit (on 100k trajectories a swap search takes what it is given)
@@ -230,7 +231,7 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
             on, K, kept, time_limit=stop - now(), mip_gap=mip_gap, forbidden=forbidden,
             floor=bound if allowed is None else separable_bound(C, K, allowed),
             cutoff=obj if on is not C else np.inf, give_up_weak=on is C, reports=True,
-            max_elements=limit, report_sets=on is C)
+            max_elements=limit, report_sets=on is C, root_lam=root_lam)
         if allowed is None:
             bound = max(bound, bound_m)
         if on is not C:
