@@ -637,3 +637,26 @@ def test_the_root_started_near_its_multiplier_spends_fewer_units_for_the_same_bo
         bounds.append(bound)
     assert min(bounds) >= exact - 1e-9 * exact
     assert spent[1] < spent[0]
+
+
+def test_block_dual_levels_foreseen_per_element_reach_finer_projections_in_the_same_units():
+    """`level_units` foresees a level's units from the last one's per graph element (cut units
+    are linear in the graph), not as its seconds (power 1.5, twice over): under the same work
+    budget the dual goes on to finer levels, and its bound is never lower."""
+    from pipelines.ers import _budget
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers.bounds import block_lagrangian
+
+    C = make_coords(lane_keeping(800, 20, seed=5), 0.1, (1.0, 1.0))
+    K = n_keep(0.5, C.n)
+    higher = 0
+    for units in (40, 80, 160, 320):
+        found = []
+        for level_units in (None, 1.0):
+            with _budget.active(_budget.Budget(60.0, work_limit=units)):
+                bound, _, _ = block_lagrangian(C, K, float(units), levels=(1, 2, 3, 5),
+                                               level_units=level_units)
+            found.append(bound)
+        assert found[1] >= found[0]
+        higher += found[1] > found[0]
+    assert higher >= 1

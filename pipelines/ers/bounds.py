@@ -71,7 +71,7 @@ LEVEL_GROWTH = 2.0  # a level's dual is foreseen at this times the last one's, p
 
 def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | None = None,
                      levels=BLOCK_DUAL_LEVELS, max_elements: int = BLOCK_DUAL_MAX_ELEMENTS,
-                     hints: dict | None = None):
+                     hints: dict | None = None, level_units: float | None = None):
     """(bound, sets, lam): the Lagrangian (LP) bound of the rank formulation on block sums of
     steps, for many trajectories, where the graph on every coordinate is far too large, and
     the multiplier of the finest level that finished (None if none did).
@@ -87,8 +87,9 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
     cut sets either side of the last finished dual's multiplier (kept masks of about K
     trajectories, good starts for peeling). `hints` maps a level to a multiplier found at a
     neighbouring K (the last alpha of a grid): the level starts there, by small steps, and
-    records its own. At N=20,000 (lane keeping, alpha 0.5-0.9) its bound left gaps of
-    0.9-2.5% where the box search had left 0.6-15%.
+    records its own. `level_units`: a level's units are foreseen at this times the last
+    one's per graph element, instead of as its seconds. At N=20,000 (lane keeping, alpha
+    0.5-0.9) its bound left gaps of 0.9-2.5% where the box search had left 0.6-15%.
     """
     from pipelines.ers import _budget
     from pipelines.ers._boxes import _block_coords
@@ -145,7 +146,9 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
             # then 10 s for one cut), and under load a level ran a solve 23 s past its limit
             spent, spent_units, was = last
             grow = LEVEL_GROWTH * (elements / was) ** 1.5
-            if not budget.fits(deadline, grow * spent, grow * spent_units):
+            units = grow * spent_units if level_units is None else \
+                level_units * (elements / was) * spent_units
+            if not budget.fits(deadline, grow * spent, units):
                 break
         t_level, u_level = time.perf_counter(), budget.work
         close = last is not None

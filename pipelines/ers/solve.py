@@ -44,6 +44,13 @@ BLOCK_DUAL_FROM = 0.45  # kept fractions from which large instances get the bloc
 # alpha 0.5 0.30% against 1.93%, 0.9-0.6 alike; 4,227 at alpha 0.8 / 0.7 / 0.6 0.10 / 1.8 /
 # 0.95% against 0.34 / 3.0 / 2.3%; was 8,000, docs/solver.md)
 BLOCK_DUAL_MIN_N = 3500
+# Below BNB_FROM its bound is the one the box search starts from, so its next level starts
+# when the last level's units, per element, fit: cut units are linear in the graph, and the
+# foresight for seconds (twice over, to the power 1.5) left the traffic bed's 35,848
+# lane-keeping windows at alpha 0.5 on one block per component (gap 24% under 4000 units,
+# 14% with this). Above it the branch and bound's units pay more (alpha 0.7: 4.3% against
+# 7.2% where every level gets this)
+LEVEL_UNITS = 1.0
 SETS_SHARE = 0.1  # of the time limit, at most, to turn its cut sets into kept sets
 NESTED_BOUND_SHARE = 0.25  # of the time limit, for the unrestricted bound of a nested set
 
@@ -186,7 +193,9 @@ def _solve_budgeted(C: Coords, K: int, starts: list, *, method: str, mip_gap: fl
     root_lam = None  # the block dual's multiplier, where the branch and bound's root starts
     if block_dual:
         # at N=20,000, alpha 0.5-0.9, its bound beat the box search's 2-6 times over
-        b, sets, root_lam = block_lagrangian(C, K, deadline, incumbent=obj, hints=hints)
+        b, sets, root_lam = block_lagrangian(
+            C, K, deadline, incumbent=obj, hints=hints,
+            level_units=None if K >= BNB_FROM * n else LEVEL_UNITS)
         bound = max(bound, b)
         # the cut sets hold about K trajectories: peeled or grown to K and polished, within
         # a share of the limit (on 100k trajectories a swap search takes what it is given)
