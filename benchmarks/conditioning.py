@@ -13,13 +13,14 @@ docs/benchmarks-conditioning.md:
    (and predicted_set) and oracle accuracy, with the predicted_set cells;
 3. with --variants, conditionings ers does not ship, measured the same way to see whether
    they would win: `bands3` (`speed` tubes per tercile of the training start speeds; each
-   test window scored in its band's tube) and `scale` (x - v0 t divided by v0 / v_ref, the
-   median training v0: deviations that grow with speed; its precision is taken in each
-   window's own frame, where the tube is v0 / v_ref times wider along x).
+   test window scored in its band's tube; `--bands` for other numbers of quantile bands)
+   and `scale` (x - v0 t divided by v0 / v_ref, the median training v0: deviations that
+   grow with speed; its precision is taken in each window's own frame, where the tube is
+   v0 / v_ref times wider along x).
 
     /work/venv/bin/python benchmarks/conditioning.py NAME=WINDOWS [NAME=WINDOWS ...]
         [--model NAME=INTENT ...] [--work-limit 800] [--time-limit 30] [--draws 50]
-        [--options speed/mirror,...] [--variants] [--json F]
+        [--options speed/mirror,...] [--variants [--bands 3,5,8]] [--json F]
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ def _summary(condition, directions, metrics_parts, sets_parts, seconds) -> dict:
 
 
 def run_bands(windows, model, directions, work_limit, time_limit, draws, k: int = 3) -> dict:
-    """`speed` tubes per band of start speed: terciles of the training windows' v0."""
+    """`speed` tubes per band of start speed: k quantile bands of the training windows' v0."""
     train_v0 = windows.filter(pl.col("split") == "train")["v0"].to_numpy()
     edges = np.quantile(train_v0, np.linspace(0, 1, k + 1)[1:-1])
     band = np.digitize(windows["v0"].to_numpy(), edges)
@@ -192,6 +193,8 @@ def main() -> None:
                     help="comma-separated condition/directions (default: all six)")
     ap.add_argument("--variants", action="store_true",
                     help="also the conditionings ers does not ship (bands3, scale)")
+    ap.add_argument("--bands", default="3",
+                    help="with --variants: comma-separated numbers of speed bands")
     ap.add_argument("--variant-directions", default="mirror",
                     help="directions of the variants")
     ap.add_argument("--calibrate", choices=("none", "conformal"), default="none",
@@ -217,8 +220,9 @@ def main() -> None:
         budget = (args.work_limit, args.time_limit, args.draws)
         results = [run_option(windows, model, c, d, *budget) for c, d in options]
         if args.variants:
-            results += [run(windows, model, args.variant_directions, *budget)
-                        for run in (run_bands, run_scale)]
+            results += [run_bands(windows, model, args.variant_directions, *budget, k=int(k))
+                        for k in args.bands.split(",")]
+            results.append(run_scale(windows, model, args.variant_directions, *budget))
         print(markdown(name, n, results), "\n", flush=True)
         out[name] = {"n": n, "results": results}
     if args.json:
