@@ -660,3 +660,24 @@ def test_block_dual_levels_foreseen_per_element_reach_finer_projections_in_the_s
         assert found[1] >= found[0]
         higher += found[1] > found[0]
     assert higher >= 1
+
+
+def test_block_dual_levels_after_the_first_start_at_the_last_levels_multiplier():
+    """A grid's hints start the first level only: later levels start where the last one
+    ended, at this K, whatever multiplier the grid carried for them (a far one costs cuts)."""
+    from pipelines.ers import _budget
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers.bounds import block_lagrangian
+
+    C = make_coords(lane_keeping(800, 20, seed=6), 0.1, (1.0, 1.0))
+    K = n_keep(0.6, C.n)
+    # 100 units: 12 cuts of the 3-block graph exceed the first level's share (0.4 of the
+    # units), so the search starts on one block per component and then goes to three
+    found = []
+    for carried in ({}, {3: 1e-6}, {3: 1e3}):
+        with _budget.active(_budget.Budget(60.0, work_limit=100.0)):
+            bound, _, lam = block_lagrangian(C, K, 100.0, levels=(1, 3), hints=carried,
+                                             level_units=1.0)
+            found.append((bound, lam, _budget.current().work))
+    assert set(carried) == {1, 3}  # both levels ran and recorded their multipliers
+    assert found[0] == found[1] == found[2]

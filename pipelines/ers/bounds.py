@@ -86,10 +86,11 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
     one's (reused search trees made one cut 174 s where fresh ones took 1 s). `sets` are the
     cut sets either side of the last finished dual's multiplier (kept masks of about K
     trajectories, good starts for peeling). `hints` maps a level to a multiplier found at a
-    neighbouring K (the last alpha of a grid): the level starts there, by small steps, and
-    records its own. `level_units`: a level's units are foreseen at this times the last
-    one's per graph element, instead of as its seconds. At N=20,000 (lane keeping, alpha
-    0.5-0.9) its bound left gaps of 0.9-2.5% where the box search had left 0.6-15%.
+    neighbouring K (the last alpha of a grid): the first level starts there, by small steps,
+    and every level records its own. `level_units`: a level's units are foreseen at this
+    times the last one's per graph element, instead of as its seconds. At N=20,000 (lane
+    keeping, alpha 0.5-0.9) its bound left gaps of 0.9-2.5% where the box search had left
+    0.6-15%.
     """
     from pipelines.ers import _budget
     from pipelines.ers._boxes import _block_coords
@@ -152,7 +153,10 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
                 break
         t_level, u_level = time.perf_counter(), budget.work
         close = last is not None
-        if hints is not None and hints.get(per_comp):
+        if hints is not None and hints.get(per_comp) and last is None:
+            # (after the first level, the last level's multiplier at this K is the closer:
+            # default dataset alpha 0.8, 0.00202 against the next level's 0.00205, where the
+            # previous alpha's at that level was 0.0059)
             lam, close = hints[per_comp], True
         try:
             b, lam, s_lo, s_hi = dual(CutEngine(B, K, reuse=False), none, none, lam_hint=lam,
