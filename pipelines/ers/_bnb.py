@@ -15,14 +15,13 @@ import numpy as np
 
 from pipelines.ers import _budget
 from pipelines.ers._coords import Coords, subset
-from pipelines.ers._lagrange import (MAX_ELEMENTS, CutEngine, DeadlineReached, dual, engine_fits,
-                                     graph_elements)
+from pipelines.ers._lagrange import (CLOSE_STEP, FAR_STEP, MAX_ELEMENTS, CutEngine,
+                                     DeadlineReached, dual, engine_fits, graph_elements)
 from pipelines.ers.heuristics import peel, swap_search
 
 WEAK_MIN_N = 40  # below this many trajectories the search finishes even on weak bounds
 WEAK_FRACTION = 0.25  # share of the time limit after which a search still at its floor stops
 WEAK_SECONDS = 5.0  # ... but never before this many seconds (or the time limit)
-ROOT_STEP = 1.1  # first step of the root's dual from a close multiplier (`root_lam`)
 WEAK_ROOT = 1.0  # a root bound below this share of the known bound stops the search at once
 # (was 0.5: on the lane-change windows at alpha 0.3 the root was 13.8 against a separable 22.3,
 # and the search spent its share for nothing; at 0.4, 35.7 against 30.3, it proves the optimum)
@@ -81,15 +80,14 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
     best = incumbent.copy()
     ub = C.size(best)
     counter = itertools.count()
-    # root multiplier guess: what each rejection saves on average (the dual's natural scale)
-    lam0 = max((C.size(allowed0) - ub) / max(int(allowed0.sum()) - K, 1), 1e-9)
+    # root multiplier: `root_lam`, else what each rejection saves on average (the dual's
+    # natural scale). From the average saving the root spent most of its cuts finding the
+    # multiplier (default dataset, 16,864 lane-keeping windows, alpha 0.7: 0.0133, 0.0066,
+    # 0.0017, then 0.0004, and its units ran out at 10.441 where the dual on 15 blocks reads
+    # 10.655); far cuts are the slow ones too (3.3 and 8.7 s on 927k elements, near ones 0.1 s)
     hinted = root_lam is not None and root_lam > 0
-    if hinted:
-        # from the average saving the root spent most of its cuts finding the multiplier
-        # (default dataset, 16,864 lane-keeping windows, alpha 0.7: 0.0133, 0.0066, 0.0017,
-        # then 0.0004, and its units ran out at 10.441 where the dual on 15 blocks reads
-        # 10.655); far cuts are the slow ones too (3-9 s of 927k elements, near ones 0.1 s)
-        lam0 = root_lam
+    lam0 = root_lam if hinted else \
+        max((C.size(allowed0) - ub) / max(int(allowed0.sum()) - K, 1), 1e-9)
     heap = [(floor, next(counter), np.zeros(n, bool), ~allowed0, lam0)]
     nodes = 0
     finished = True
@@ -140,7 +138,7 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
         try:
             bound, lam, s_lo, s_hi = dual(engine, forced, forb, lam_hint=lam_hint,
                                           enough=min(ub - tol(), cutoff), deadline=deadline,
-                                          hint_step=ROOT_STEP if nodes == 1 and hinted else 2.0)
+                                          hint_step=CLOSE_STEP if nodes == 1 and hinted else FAR_STEP)
         except DeadlineReached as stop:
             heapq.heappush(heap, (max(parent_bound, stop.bound), next(counter), forced, forb,
                                   lam_hint))

@@ -46,6 +46,11 @@ MAX_ELEMENTS = 250_000
 # to 0.03 / 0.29 / 1.9%. The box search's cells keep MAX_ELEMENTS: with 600k there, more cells
 # are cut, each dearer, and alpha 0.3-0.1 widened (docs/benchmarks-solver.md, session 13)
 BNB_MAX_ELEMENTS = 1_000_000
+# First step of a dual from a multiplier hint: by a factor of FAR_STEP from one that may be far
+# (a parent node's), of CLOSE_STEP from one known to be close (the last block-dual level's,
+# or the block dual's for the branch and bound's root)
+FAR_STEP = 2.0
+CLOSE_STEP = 1.1
 CUT_OVERHEAD = 0.02  # work units a cut is charged besides its graph (updates, checks)
 # Graphs of at least this many elements are cut in a server process that is killed when the
 # solve's wall-clock cap passes or a stop is requested. A cut's time cannot be foreseen: on a
@@ -214,7 +219,7 @@ class DeadlineReached(Exception):
 
 def dual(engine: CutEngine, forced: np.ndarray, forbidden: np.ndarray, *,
          lam_hint: float | None = None, enough: float = np.inf, max_iter: int = 60,
-         deadline: float | None = None, hint_step: float = 2.0,
+         deadline: float | None = None, hint_step: float = FAR_STEP,
          reuse_within: float | None = None):
     """Maximise L over lam under the fixings.
 

@@ -63,7 +63,6 @@ BLOCK_DUAL_START_ELEMENTS = 400_000
 BLOCK_DUAL_MAX_ELEMENTS = 1_000_000
 FRESH_CUT_MARGIN = 3.0  # times the foreseen first cut of a level that must fit before it
 REUSE_WITHIN = 0.01  # search trees are reused once the dual's bracket is this narrow
-HINT_STEP = 1.1  # first step from the last level's multiplier (close: a small one)
 DUAL_CUTS = 12  # cuts a dual is foreseen to take (8-15 measured) when choosing the first level
 START_SHARE = 0.4  # of the time left, at most, for the first level's foreseen dual
 LEVEL_GROWTH = 2.0  # a level's dual is foreseen at this times the last one's, per 1.5 power
@@ -95,8 +94,9 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
     from pipelines.ers import _budget
     from pipelines.ers._boxes import _block_coords
     from pipelines.ers._coords import SORT_COST, SORT_SECONDS
-    from pipelines.ers._lagrange import (BUILD_RATE, CutEngine, DeadlineReached, dual,
-                                         engine_fits, first_cut_seconds, graph_elements)
+    from pipelines.ers._lagrange import (BUILD_RATE, CLOSE_STEP, FAR_STEP, CutEngine,
+                                         DeadlineReached, dual, engine_fits,
+                                         first_cut_seconds, graph_elements)
 
     best, sets, lam, found = -np.inf, [], None, None
     if K >= C.n or C.d == 0 or K <= 1:
@@ -161,7 +161,7 @@ def block_lagrangian(C: Coords, K: int, deadline: float, *, incumbent: float | N
         try:
             b, lam, s_lo, s_hi = dual(CutEngine(B, K, reuse=False), none, none, lam_hint=lam,
                                       deadline=deadline,
-                                      hint_step=HINT_STEP if close else 2.0,
+                                      hint_step=CLOSE_STEP if close else FAR_STEP,
                                       reuse_within=REUSE_WITHIN)
         except DeadlineReached as stop:
             best = max(best, float(stop.bound))
