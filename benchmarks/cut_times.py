@@ -19,7 +19,11 @@ capacities of every cut slower than `--dump-over` seconds, and `--recut DIR` cut
 graph afresh by both max flows and compares their answers. `--max-elements` sets
 `_lagrange.MAX_ELEMENTS`, `--bnb-max-elements` the large-alpha branch and bound's
 `BNB_MAX_ELEMENTS`, `--bnb-from` its `BNB_FROM`, and `--bnb-share` stops it on block sums at
-that share of its budget. Run two at once to see them under load.
+that share of its budget. Session 14's screens: `--child-step` (a node's first dual step
+from its parent's multiplier), `--level-units-everywhere` (the block dual's per-element unit
+foresight above BNB_FROM too), `--block-dual-levels 1,2,3,5,7,10`, and `--log-cuts` (every
+cut of the solves: graph elements, multiplier, cut set size, dual value, seconds). Run two at
+once to see them under load.
 """
 
 from __future__ import annotations
@@ -122,6 +126,37 @@ def _recut(folder: Path) -> None:
               f"{seconds[0]:.2f} | {seconds[1]:.2f} | {same}")
 
 
+def _session14(a) -> None:
+    """The screens of session 14 (docs/benchmarks-solver.md), set on the modules."""
+    from pipelines.ers import _bnb, bounds, solve
+
+    if a.child_step is not None:
+        _bnb.FAR_STEP = a.child_step  # (the root keeps its CLOSE_STEP when hinted)
+    if a.level_units_everywhere or a.block_dual_levels:
+        whole = solve.block_lagrangian
+        levels = (tuple(int(v) for v in a.block_dual_levels.split(","))
+                  if a.block_dual_levels else bounds.BLOCK_DUAL_LEVELS)
+
+        def block_dual(*args, **kw):
+            if a.level_units_everywhere:
+                kw["level_units"] = solve.LEVEL_UNITS
+            return whole(*args, levels=levels, **kw)
+
+        solve.block_lagrangian = block_dual
+    if a.log_cuts:
+        cut = _lagrange.CutEngine.cut
+
+        def logged(self, lam, forced, forbidden):
+            t = time.perf_counter()
+            value, kept = cut(self, lam, forced, forbidden)
+            print(f"  cut: {self.elements} elements, multiplier {lam:.4g}, |S| "
+                  f"{int(kept.sum())} (K {self.K}), L {value + lam * self.K:.4f}, "
+                  f"{time.perf_counter() - t:.2f} s", flush=True)
+            return value, kept
+
+        _lagrange.CutEngine.cut = logged
+
+
 def _max_elements(limit: int) -> None:
     """Min-cut graphs up to `limit` elements wherever `_lagrange.MAX_ELEMENTS` caps them (the
     box search's cells, the neighbourhood search, `nested`); `--bnb-max-elements` sets the
@@ -162,6 +197,13 @@ def main(argv=None) -> None:
     p.add_argument("--bnb-share", type=float, default=None,
                    help="stop the branch and bound on block sums at this share of its budget, "
                         "the box search getting the rest (tried in session 13, not kept)")
+    p.add_argument("--child-step", type=float, default=None,
+                   help="first dual step of a node from its parent's multiplier (FAR_STEP)")
+    p.add_argument("--level-units-everywhere", action="store_true",
+                   help="the block dual's per-element unit foresight at every kept fraction")
+    p.add_argument("--block-dual-levels", default=None,
+                   help="comma-separated blocks per component of the block dual's levels")
+    p.add_argument("--log-cuts", action="store_true", help="print every cut of the solves")
     a = p.parse_args(argv)
     if a.recut:
         _recut(a.recut)
@@ -185,6 +227,7 @@ def main(argv=None) -> None:
                          else time_limit, **kw)
 
         solve.branch_and_bound = shared
+    _session14(a)
     if a.dump:
         a.dump.mkdir(parents=True, exist_ok=True)
     alphas = [float(x) for x in a.alphas.split(",")]
