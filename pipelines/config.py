@@ -156,6 +156,8 @@ _RANGES: dict[str, tuple] = {
     "mode_set_miss": (0.0, True, 0.5, True),
     "traffic_lanes": (2, False, 3, False),
 }
+#: `[train] boundary`: how `ers train` places the window threshold (docs/intent.md)
+BOUNDARIES = ("balanced", "equal_error", "accuracy")
 #: string settings with a fixed set of values (a list setting: each element)
 _CHOICES: dict[str, tuple[str, ...]] = {
     "condition": CONDITION_CHOICES,
@@ -176,7 +178,7 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "traffic_formats": ("sim-csv", "ngsim", "highd"),
     "aborted": ("exclude", "lane_change"),
     "frame": ("auto", "road", "heading"),
-    "boundary": ("balanced", "accuracy"),
+    "boundary": BOUNDARIES,
     "detector": ("window", "steps", "auto"),
     "detector_classifier": ("svm", "logreg", "gbm", "same"),
 }

@@ -25,7 +25,7 @@ import numpy as np
 import polars as pl
 
 from pipelines import __version__, contracts, fingerprint, outputs
-from pipelines.config import defaults
+from pipelines.config import BOUNDARIES, defaults
 from pipelines.errors import InputError, UsageError
 from pipelines.segment import segment_options, split_groups
 
@@ -731,8 +731,9 @@ def _train(windows, *, spill, frames, classifier, cv_folds, seed, per_driver, ma
     # split at its own class prior (the subsampled lane_keep windows weigh for all of them)
     tick = time.perf_counter()
     boundary = conf["boundary"]
-    if boundary not in ("accuracy", "balanced"):
-        raise UsageError(f"[train] boundary must be accuracy or balanced, got {boundary!r}")
+    if boundary not in BOUNDARIES:
+        raise UsageError(f"[train] boundary must be one of {', '.join(BOUNDARIES)}; got "
+                         f"{boundary!r}")
     mode = conf["detector"]
     if mode not in ("auto", "window", "steps"):
         raise UsageError(f"[train] detector must be auto, window or steps; got {mode!r}")
@@ -742,7 +743,7 @@ def _train(windows, *, spill, frames, classifier, cv_folds, seed, per_driver, ma
     threshold, window_tuning = _tune_boundary(
         oof_w, y_train[fit_rows], weight_keep=(y_train == 0).sum()
         / max(1, (y_train[fit_rows] == 0).sum()),
-        fixed=0.0 if boundary == "balanced" else None)
+        fixed=0.0 if boundary == "balanced" else None, rule=boundary)
     model.decision_threshold = threshold
     window_tuning["boundary"] = boundary
     # the conformal mode sets over the same out-of-fold scores (every subsampled lane_keep
@@ -998,15 +999,19 @@ def _out_of_fold_windows(est, params, X, y, groups, folds, seed, steps: "_Steps 
 
 
 def _tune_boundary(score: np.ndarray, y: np.ndarray, weight_keep: float,
-                   fixed: float | None = None) -> tuple[float, dict[str, Any]]:
-    """The threshold of best weighted accuracy over out-of-fold scores (lane_keep rows weigh
-    `weight_keep`, undoing their subsampling), by an exact sweep over every cut between
-    distinct scores; ties go to the threshold nearest 0. With `fixed`, that threshold and its
-    out-of-fold accuracy."""
+                   fixed: float | None = None, rule: str = "accuracy"
+                   ) -> tuple[float, dict[str, Any]]:
+    """The threshold a `rule` picks over out-of-fold scores, by an exact sweep over every cut
+    between distinct scores, ties to the threshold nearest 0: `accuracy`, the best weighted
+    accuracy (lane_keep rows weigh `weight_keep`, undoing their subsampling); `equal_error`,
+    the smallest larger of the two classes' error rates, where they meet on the ROC curve.
+    With `fixed`, that threshold and its out-of-fold figures."""
     y = np.asarray(y) == 1
     w = np.where(y, 1.0, float(weight_keep))
     cuts = np.unique(score)                      # `score > cut` is one candidate rule each
     cuts = np.concatenate([[cuts[0] - 1.0], cuts]) if len(cuts) else np.array([0.0])
+    if fixed is not None:
+        cuts = np.array([fixed], dtype=np.float64)
     order = np.argsort(score, kind="stable")
     s_sorted = score[order]
     # weight of positives / negatives at or below each cut
@@ -1014,21 +1019,18 @@ def _tune_boundary(score: np.ndarray, y: np.ndarray, weight_keep: float,
     cum_pos = np.concatenate([[0.0], np.cumsum(np.where(y[order], w[order], 0.0))])
     cum_neg = np.concatenate([[0.0], np.cumsum(np.where(y[order], 0.0, w[order]))])
     pos, neg = cum_pos[-1], cum_neg[-1]
-    correct = (pos - cum_pos[below]) + cum_neg[below]
-    acc = correct / w.sum()
-    if fixed is not None:
-        cuts = np.concatenate([cuts, [fixed]])
-        below = np.concatenate([below, [np.searchsorted(s_sorted, fixed, side="right")]])
-        correct = (pos - cum_pos[below]) + cum_neg[below]
-        acc = correct / w.sum()
-        i = len(cuts) - 1
-    else:
-        best = np.flatnonzero(acc >= acc.max() - 1e-12)
-        i = int(best[np.argmin(np.abs(cuts[best]))])
-    tpr = (pos - cum_pos[below[i]]) / pos if pos else 0.0
-    tnr = cum_neg[below[i]] / neg if neg else 0.0
+    acc = ((pos - cum_pos[below]) + cum_neg[below]) / w.sum()
+    tpr = (pos - cum_pos[below]) / pos if pos else np.zeros(len(cuts))
+    tnr = cum_neg[below] / neg if neg else np.zeros(len(cuts))
+    # a class the scores lack has no error rate to weigh
+    merit = acc if rule == "accuracy" else -np.maximum(1.0 - tpr if pos else 0.0,
+                                                       1.0 - tnr if neg else 0.0)
+    best = np.flatnonzero(merit >= merit.max() - 1e-12)
+    i = int(best[np.argmin(np.abs(cuts[best]))])
     return float(cuts[i]), {"accuracy": round(float(acc[i]), 4),
-                            "balanced_accuracy": round(float(0.5 * (tpr + tnr)), 4)}
+                            "balanced_accuracy": round(float(0.5 * (tpr[i] + tnr[i])), 4),
+                            "recall_lane_keep": round(float(tnr[i]), 4),
+                            "recall_lane_change": round(float(tpr[i]), 4)}
 
 
 def _weights(est, y: np.ndarray) -> dict[str, np.ndarray]:

@@ -224,6 +224,27 @@ def test_boundary_has_the_best_weighted_accuracy(rows, weight):
     assert info["accuracy"] == pytest.approx(acc(th), abs=1e-4)
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.floats(-5, 5), st.booleans()), min_size=2, max_size=40),
+       st.floats(0.5, 20.0))
+def test_equal_error_boundary_has_the_smallest_worse_class_error(rows, weight):
+    score = np.array([r[0] for r in rows])
+    y = np.array([int(r[1]) for r in rows])
+    th, info = _tune_boundary(score, y, weight, rule="equal_error")
+
+    def worse(t):   # the larger of the two classes' error rates (weights cancel per class)
+        called = score > t
+        misses = [1.0 - called[y == 1].mean() if (y == 1).any() else 0.0,
+                  called[y == 0].mean() if (y == 0).any() else 0.0]
+        return max(misses)
+
+    cuts = np.concatenate([[score.min() - 1], np.sort(score)])
+    assert worse(th) == pytest.approx(min(worse(t) for t in cuts), abs=1e-9)
+    if len(set(y)) == 2:
+        assert max(1 - info["recall_lane_change"],
+                   1 - info["recall_lane_keep"]) == pytest.approx(worse(th), abs=1e-4)
+
+
 def test_gradient_boosting_round_trip(tmp_path, data):
     _, w = data
     model, _, summary = train_intent(w, classifier="gbm", cv_folds=3, seed=0)
