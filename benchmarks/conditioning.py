@@ -159,7 +159,9 @@ def markdown(name: str, n: dict, results: list[dict]) -> str:
             ours = r["cells"]["oracle"].get(mode, {})
             cells = " | ".join(f"{ours[a][0]:.2f} / {ours[a][1]:.2f}" if a in ours else "—"
                                for a in ALPHAS)
-            beat = r["beats_baseline"].get(mode, {}).get("oracle", {}).get("tradeoff")
+            calibrated = CALIBRATION["calibrate"]
+            source = "oracle" if calibrated == "none" else f"oracle, {calibrated}"
+            beat = r["beats_baseline"].get(mode, {}).get(source, {}).get("tradeoff")
             lines.append(f"| {r['condition']} / {r['directions']} | {mode} | {cells} | "
                          f"{'yes' if r['dominates_paper'][mode] else 'no'} | "
                          f"{'yes' if beat else 'no' if beat is not None else '—'} | "

@@ -922,31 +922,43 @@ def _attach_baseline(metrics: pl.DataFrame, base: dict) -> pl.DataFrame:
 # the headline
 
 
-def beats_baseline(metrics: pl.DataFrame) -> dict[str, dict[str, dict[str, bool | None]]]:
+def beats_baseline(metrics: pl.DataFrame) -> dict[str, dict[str, dict[str, Any]]]:
     """Per mode and source, over every alpha < 1: does the ERS beat the uniform baseline?
 
     `accuracy` / `precision` compare at equal alpha; `tradeoff` compares accuracy at equal
     precision (the baseline curve interpolated at the ERS's precision), the paper's reading of
-    its accuracy/precision figure. None when there is no baseline or no alpha < 1.
+    its accuracy/precision figure. None when there is no baseline or no alpha < 1. `misses`
+    gives, per comparison, the alphas where the ERS is not ahead (a tie counts: a tube that
+    holds no held-out window does not beat a baseline that holds none). Calibrated sets get
+    their own entry, named `"<source>, <calibration>"`: a verdict over plain and calibrated
+    rows at once would say neither.
     """
-    out: dict[str, dict[str, dict[str, bool | None]]] = {}
+    out: dict[str, dict[str, dict[str, Any]]] = {}
     sub = metrics.filter(pl.col("alpha") < 1.0 - 1e-12)
-    for (mode, source), part in sub.group_by(["mode", "mode_source"], maintain_order=True):
-        out.setdefault(mode, {})[source] = {
-            "accuracy": _all_greater(part, "accuracy", "baseline_accuracy"),
-            "precision": _all_greater(part, "precision", "baseline_precision"),
-            "tradeoff": _all_greater(part, "accuracy", "baseline_accuracy_at_precision"),
-        }
+    keys = ["mode", "mode_source"] + (["calibration"] if "calibration" in sub.columns else [])
+    for key, part in sub.group_by(keys, maintain_order=True):
+        mode, source = key[0], key[1]
+        calibration = key[2] if len(key) > 2 else None
+        name = source if calibration in (None, "none") else f"{source}, {calibration}"
+        verdict: dict[str, Any] = {"misses": {}}
+        for what, ers_col, base_col in (("accuracy", "accuracy", "baseline_accuracy"),
+                                        ("precision", "precision", "baseline_precision"),
+                                        ("tradeoff", "accuracy",
+                                         "baseline_accuracy_at_precision")):
+            verdict[what], verdict["misses"][what] = _all_greater(part, ers_col, base_col)
+        out.setdefault(mode, {})[name] = verdict
     return out
 
 
-def _all_greater(part: pl.DataFrame, a: str, b: str) -> bool | None:
+def _all_greater(part: pl.DataFrame, a: str, b: str) -> tuple[bool | None, list[float]]:
+    """Whether `a` > `b` on every row, and the alphas where it is not."""
     if b not in part.columns:
-        return None
-    pair = part.select(a, b).drop_nulls()
+        return None, []
+    pair = part.select("alpha", a, b).drop_nulls()
     if pair.height == 0 or pair.height < part.height:
-        return None
-    return bool((pair[a] > pair[b]).all())
+        return None, []
+    behind = pair.filter(pl.col(a) <= pl.col(b)).sort("alpha", descending=True)
+    return behind.height == 0, behind["alpha"].to_list()
 
 
 def _summary(metrics, split, draws, a_lat, tol, seconds) -> dict[str, Any]:

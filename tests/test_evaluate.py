@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from pipelines import contracts
 from pipelines.errors import InputError
 from pipelines.evaluate import (
+    beats_baseline,
     containment,
     evaluate,
     reachable_box,
@@ -536,3 +537,23 @@ def test_cli_with_a_saved_intent_model_adds_predicted_rows(ers, evaluation_input
     assert set(old["mode_source"]) == {"oracle", "predicted"}
     warned = [r for r in caplog.records if "mode sets" in r.getMessage()]
     assert len(warned) == 1 and "retrain" in warned[0].getMessage()
+
+
+def test_beats_baseline_judges_calibrated_sets_apart_and_names_the_alphas_behind():
+    rows = []
+    for cal, acc in (("none", [0.0, 0.30, 0.60]), ("conformal", [0.20, 0.40, 0.70])):
+        for alpha, a in zip((0.1, 0.5, 0.9), acc):
+            rows.append(dict(mode="lane_keep", mode_source="oracle", calibration=cal,
+                             alpha=alpha, accuracy=a, precision=0.9, baseline_accuracy=0.8,
+                             baseline_precision=0.5, baseline_accuracy_at_precision=0.0 if
+                             alpha == 0.1 else a - 0.1))
+    rows.append(dict(rows[0], alpha=1.0, accuracy=0.5, baseline_accuracy_at_precision=0.9))
+    verdict = beats_baseline(pl.DataFrame(rows))["lane_keep"]
+    assert set(verdict) == {"oracle", "oracle, conformal"}
+    # plain: a tie at 0 (no held-out window in either tube) is not ahead; alpha = 1 is not judged
+    assert verdict["oracle"]["tradeoff"] is False
+    assert verdict["oracle"]["misses"]["tradeoff"] == [0.1]
+    assert verdict["oracle, conformal"]["tradeoff"] is True
+    assert verdict["oracle, conformal"]["misses"]["tradeoff"] == []
+    assert verdict["oracle"]["misses"]["accuracy"] == [0.9, 0.5, 0.1]
+    assert verdict["oracle"]["precision"] is True

@@ -110,7 +110,8 @@ def test_report_through_the_cli_has_every_figure_and_no_missing_file(ers, run_di
     assert set(summary["beats_baseline"]) == {"lane_keep", "lane_change"}
     for mode in ("lane keeping", "lane changing"):
         for source in ("oracle", "predicted"):
-            assert re.search(f"<tr><td>{mode}</td><td>{source}</td>(<td>(yes|no)</td>){{3}}</tr>",
+            assert re.search(f"<tr><td>{mode}</td><td>{source}</td>"
+                             r"(<td>(yes|no|no \(alpha [0-9., a-z]+\))</td>){3}</tr>",
                              page), (mode, source)
     assert "`" not in _html_outside_scripts(page), "raw backticks in the HTML"
     assert "<div class='side'>" not in page  # no --compare: one paper table per mode
@@ -235,3 +236,19 @@ def test_tradeoff_draws_every_mode_source_the_metrics_hold():
     without = figures.tradeoff(metrics.filter(pl.col("mode_source") != "predicted_set"))
     assert "ERS, predicted mode set (hull)" not in [
         line.get_label() for ax in without.axes for line in ax.get_lines()]
+
+
+def test_headline_names_the_alphas_where_the_ers_is_not_ahead():
+    from pipelines.report import tables
+
+    verdict = {"lane_change": {
+        "oracle": {"precision": True, "accuracy": False, "tradeoff": False,
+                   "misses": {"precision": [], "accuracy": [0.9, 0.8, 0.7, 0.5, 0.1],
+                              "tradeoff": [0.1]}},
+        "oracle, conformal": {"precision": None, "accuracy": True, "tradeoff": True,
+                              "misses": {"precision": [], "accuracy": [], "tradeoff": []}}}}
+    table = tables.verdicts(verdict, ["lane_change"])
+    assert table.rows == [
+        ["lane changing", "oracle", "yes", "no (alpha 0.90, 0.80, 0.70 and 2 more)",
+         "no (alpha 0.10)"],
+        ["lane changing", "oracle, conformal", "not evaluated", "yes", "yes"]]

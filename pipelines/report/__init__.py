@@ -110,6 +110,9 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes | None]],
 
     head = _Section("Headline")
     verdict = beats_baseline(metrics)
+    if run.calibrated_metrics is not None:
+        for mode, rows in beats_baseline(run.calibrated_metrics).items():
+            verdict.setdefault(mode, {}).update(rows)
     table = tables.verdicts(verdict, modes)
     if table.rows:
         head.tables.append(table)

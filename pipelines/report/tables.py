@@ -103,17 +103,30 @@ def paper(metrics: pl.DataFrame, mode: str, label: str) -> Table:
 
 
 def verdicts(verdict: dict, modes: list[str]) -> Table:
-    """The headline: per mode and mode source, does the ERS beat the uniform baseline?"""
-    def word(x) -> str:
-        return {True: "yes", False: "no", None: "not evaluated"}[x]
+    """The headline: per mode and mode source, does the ERS beat the uniform baseline? A
+    "no" names the alphas where it does not."""
+    def word(v: dict, what: str) -> str:
+        if v[what] is None:
+            return "not evaluated"
+        if v[what]:
+            return "yes"
+        misses = v.get("misses", {}).get(what, [])
+        return f"no (alpha {_alphas(misses)})" if misses else "no"
 
-    rows = [[mode_label(m), source, word(v["precision"]), word(v["accuracy"]),
-             word(v["tradeoff"])]
+    rows = [[mode_label(m), source, word(v, "precision"), word(v, "accuracy"),
+             word(v, "tradeoff")]
             for m in modes for source, v in sorted(verdict.get(m, {}).items())]
-    return Table(["mode", "mode source", "precision beats the baseline",
+    return Table(["mode", "sets", "precision beats the baseline",
                   "accuracy beats it at equal alpha",
                   "accuracy beats it at equal precision (trade-off)"], rows,
-                 "Does the ERS beat uniform random rejection at every alpha < 1?")
+                 "Does the ERS beat uniform random rejection at every alpha < 1? (sets: the "
+                 "mode source, and the calibration where the sets are calibrated)")
+
+
+def _alphas(values: list[float], cap: int = 3) -> str:
+    """Alphas as the table writes them, the first `cap` named and the rest counted."""
+    shown = ", ".join(f"{a:.2f}" for a in values[:cap])
+    return shown + (f" and {len(values) - cap} more" if len(values) > cap else "")
 
 
 def _names(values: list[str], cap: int = 12) -> str:
