@@ -53,6 +53,17 @@ DIRECTION_COLUMN = "direction"  # windows: `left` / `right` on lane_change windo
 #: coefficients flattened step-major, (steps, 1 + features) with the intercept first
 SCENE_FEATURES_COLUMN = "scene_features"
 SCENE_COEF_COLUMN = "scene_coef"
+#: sets columns of the nominal's lateral part: its feature names, and its slopes flattened
+#: step-major, (steps, features), no intercept (sets written before session 15 have none)
+SCENE_LATERAL_COLUMN = "scene_lateral_features"
+SCENE_COEF_Y_COLUMN = "scene_coef_y"
+#: what the `scene` nominal's lateral part reads: where in its lane a window starts. A driver
+#: keeps to a lane centre or changes to the next one, so the y displacement ends near minus
+#: the start's offset from its lane centre (on the default dataset's training windows, slope
+#: -0.99 for lane changes, -0.88 for lane keeping at 5 s). No intercept, so the part turns
+#: with a mirrored window (offset and y change sign together): one lateral nominal for every
+#: mode, and the tubes stay boxes (docs/benchmarks-conditioning.md, "Session 15").
+SCENE_LATERAL_FEATURES = ("f_lane_offset",)
 #: what the `scene` nominal reads at the window start (all causal, pipelines/features.py): the
 #: ego's acceleration and its lead vehicle, which is what any driver answers. The ego's own
 #: speed shrank the subjects' tubes further, but its slope encodes the fitted drivers' desired
@@ -78,38 +89,65 @@ SCENE_CHECK_MIN_WINDOWS = 20
 
 @dataclass(frozen=True)
 class Nominal:
-    """The x displacement beyond v0 t that the scene at a window's start predicts, per step:
-    `coef` (steps, 1 + features) on the raw feature values, the intercept first. One nominal
-    serves every mode, so a window has one place in every tube and hulls of several modes'
-    tubes stay boxes in tube coordinates."""
+    """The displacement the scene at a window's start predicts, per step: along x beyond v0
+    t, `coef` (steps, 1 + features) on the raw feature values, the intercept first; along y,
+    `coef_y` (steps, lateral features), no intercept. One nominal serves every mode, so a
+    window has one place in every tube and hulls of several modes' tubes stay boxes in tube
+    coordinates."""
 
     features: tuple[str, ...]
     coef: np.ndarray = field(compare=False, repr=False)
+    lateral: tuple[str, ...] = ()
+    coef_y: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     @property
     def steps(self) -> int:
         return int(self.coef.shape[0])
 
-    def predict(self, scene: pl.DataFrame, steps: int, source: str = "<windows>"
-                ) -> np.ndarray:
-        """(n, steps) predicted displacement of each row of `scene` (which carries the
-        features)."""
+    @property
+    def reads(self) -> tuple[str, ...]:
+        """Every feature column the nominal reads."""
+        return tuple(dict.fromkeys(self.features + self.lateral))
+
+    def _check(self, steps: int, source: str) -> None:
         if steps != self.steps:
             raise InputError(f"the scene nominal has {self.steps} steps, the windows "
                              f"{steps}: sets and windows were cut with different horizons",
                              file=source, column="x")
+
+    def predict(self, scene: pl.DataFrame, steps: int, source: str = "<windows>"
+                ) -> np.ndarray:
+        """(n, steps) predicted x displacement beyond v0 t of each row of `scene` (which
+        carries the features)."""
+        self._check(steps, source)
         F = _features(scene, self.features, source)
         return self.coef[:, 0][None, :] + F @ self.coef[:, 1:].T
 
+    def predict_y(self, scene: pl.DataFrame, steps: int, source: str = "<windows>"
+                  ) -> np.ndarray:
+        """(n, steps) predicted y displacement of each row of `scene` (0 without a lateral
+        part)."""
+        self._check(steps, source)
+        if not self.lateral:
+            return np.zeros((scene.height, steps))
+        return _features(scene, self.lateral, source) @ self.coef_y.T
+
     def columns(self) -> dict[str, list]:
-        return {SCENE_FEATURES_COLUMN: list(self.features),
-                SCENE_COEF_COLUMN: self.coef.ravel().tolist()}
+        out = {SCENE_FEATURES_COLUMN: list(self.features),
+               SCENE_COEF_COLUMN: self.coef.ravel().tolist()}
+        if self.lateral:
+            out.update({SCENE_LATERAL_COLUMN: list(self.lateral),
+                        SCENE_COEF_Y_COLUMN: self.coef_y.ravel().tolist()})
+        return out
 
 
 def fit_nominal(windows: pl.DataFrame, source: str = "<windows>",
-                features: tuple[str, ...] = SCENE_FEATURES) -> Nominal:
+                features: tuple[str, ...] = SCENE_FEATURES,
+                lateral: tuple[str, ...] = SCENE_LATERAL_FEATURES) -> Nominal:
     """The ridge nominal of `windows` (every mode together): per step, x - v0 t on the
-    standardized features, mapped back to coefficients of the raw values."""
+    standardized features, mapped back to coefficients of the raw values; and, where the
+    windows carry the `lateral` features, y on them by least squares with an intercept per
+    mode and side (a change's own lane width is not the scene's), the slopes kept."""
     if windows.height == 0:
         raise InputError("no training windows to fit the scene nominal on", file=source)
     X = _points(windows, source)
@@ -125,7 +163,16 @@ def fit_nominal(windows: pl.DataFrame, source: str = "<windows>",
     beta = np.linalg.solve(A.T @ A + penalty, A.T @ R)  # (1 + k, steps)
     slopes = beta[1:] / sd[:, None]
     intercept = beta[0] - mu @ slopes
-    return Nominal(tuple(features), np.c_[intercept, slopes.T])
+    if not lateral or any(f not in windows.columns for f in lateral):
+        return Nominal(tuple(features), np.c_[intercept, slopes.T])
+    side = (pl.col(DIRECTION_COLUMN).fill_null("none") if DIRECTION_COLUMN in windows.columns
+            else pl.lit("none"))
+    group = windows.select(pl.col("mode") + "/" + side).to_series().to_numpy()
+    G = (group[:, None] == np.unique(group)[None, :]).astype(np.float64)
+    L = _features(windows, lateral, source)
+    fit = np.linalg.lstsq(np.c_[G, L], _points(windows, source, "y"), rcond=None)[0]
+    return Nominal(tuple(features), np.c_[intercept, slopes.T], tuple(lateral),
+                   np.ascontiguousarray(fit[G.shape[1]:].T))
 
 
 def _features(scene: pl.DataFrame, features: tuple[str, ...], source: str) -> np.ndarray:
@@ -143,9 +190,9 @@ def _features(scene: pl.DataFrame, features: tuple[str, ...], source: str) -> np
     return F
 
 
-def _points(windows: pl.DataFrame, source: str) -> np.ndarray:
-    """(n, steps) x of every window (list or array column) on one horizon."""
-    x = windows["x"]
+def _points(windows: pl.DataFrame, source: str, axis: str = "x") -> np.ndarray:
+    """(n, steps) x (or y) of every window (list or array column) on one horizon."""
+    x = windows[axis]
     if isinstance(x.dtype, pl.List):
         lengths = x.list.len()
         steps = int(lengths[0])
@@ -153,7 +200,7 @@ def _points(windows: pl.DataFrame, source: str) -> np.ndarray:
             row = int(np.flatnonzero((lengths != steps).to_numpy())[0])
             raise InputError(f"window has {int(lengths[row])} points, the first {steps}: "
                              f"the scene nominal needs one horizon", file=source, row=row,
-                             column="x")
+                             column=axis)
         x = x.list.to_array(steps)
     return x.to_numpy().astype(np.float64).reshape(windows.height, -1)
 
@@ -240,12 +287,23 @@ class Conditioning:
             out = out + self.nominal.predict(scene, steps, source)
         return out
 
+    def offset_y(self, n: int, steps: int, scene: pl.DataFrame | None = None,
+                 source: str = "<windows>") -> np.ndarray:
+        """(n, steps) y-offset of each window's tube from its window frame: the lateral part
+        of the `scene` nominal, else 0."""
+        if self.condition != "scene" or self.nominal is None or not self.nominal.lateral:
+            return np.zeros((n, steps))
+        if scene is None:
+            raise ValueError("condition scene places windows by their scene")
+        return self.nominal.predict_y(scene, steps, source)
+
     def to_tube(self, X: np.ndarray, v0: np.ndarray, dt: float,
                 scene: pl.DataFrame | None = None, source: str = "<windows>") -> np.ndarray:
         """Window-frame trajectories (n, T+1, 2) in the scored tubes' coordinates (a copy)."""
         out = np.array(X, dtype=np.float64, copy=True)
         if self.condition != "none":
             out[:, :, 0] -= self.offset(v0, X.shape[1], dt, scene, source)
+            out[:, :, 1] -= self.offset_y(X.shape[0], X.shape[1], scene, source)
         return out
 
     def fitting(self, windows: pl.DataFrame, source: str = "<windows>") -> pl.DataFrame:
@@ -262,6 +320,8 @@ class Conditioning:
         if not (shift or mirrored.any()):
             return out
         exprs = []
+        lateral = self.condition == "scene" and self.nominal is not None \
+            and bool(self.nominal.lateral)
         if self.condition == "scene":  # one horizon, placed by each window's scene
             X = _points(windows, source)
             off = self.offset(windows["v0"].to_numpy(), X.shape[1], float(windows["dt"][0]),
@@ -270,7 +330,12 @@ class Conditioning:
         elif shift:  # x[i] - v0 * i * dt, element-wise over each window's list
             t = pl.int_ranges(0, pl.col("x").list.len()).cast(pl.List(pl.Float64))
             exprs.append((pl.col("x") - pl.col("v0") * pl.col("dt") * t).alias("x"))
-        if mirrored.any():
+        if lateral:  # y less its nominal, then mirrored: the nominal turns with the window
+            Y = _points(windows, source, "y")
+            Y = Y - self.offset_y(windows.height, Y.shape[1], windows, source)
+            Y[mirrored] *= -1.0
+            exprs.append(pl.Series("y", Y).cast(pl.List(pl.Float64)))
+        elif mirrored.any():
             flip = pl.Series("_mirror", mirrored)
             exprs.append(pl.when(flip).then(pl.col("y").list.eval(0.0 - pl.element()))
                          .otherwise(pl.col("y")).alias("y"))
@@ -294,9 +359,17 @@ class Conditioning:
               scene: pl.DataFrame | None = None, source: str = "<windows>"
               ) -> tuple[np.ndarray, np.ndarray]:
         """The x bounds (T+1,) of a scored tube in the frames of windows starting at `v0` (in
-        the `scene` rows, for condition scene): (n, T+1) each. y bounds need no placing."""
+        the `scene` rows, for condition scene): (n, T+1) each."""
         off = self.offset(v0, np.asarray(lower_x).shape[0], dt, scene, source)
         return np.asarray(lower_x)[None, :] + off, np.asarray(upper_x)[None, :] + off
+
+    def place_y(self, lower_y: np.ndarray, upper_y: np.ndarray, n: int,
+                scene: pl.DataFrame | None = None, source: str = "<windows>"
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """The y bounds (T+1,) of a scored tube in the frames of n windows (of the `scene`
+        rows): (n, T+1) each, moved only by a lateral nominal."""
+        off = self.offset_y(n, np.asarray(lower_y).shape[0], scene, source)
+        return np.asarray(lower_y)[None, :] + off, np.asarray(upper_y)[None, :] + off
 
 
 @dataclass(frozen=True)
@@ -460,10 +533,33 @@ def _nominal_of(sets: pl.DataFrame, source: str) -> Nominal:
     if not features or coef is None or any(f is None for f in features):
         raise InputError("the scene nominal names no features", file=source,
                          column=SCENE_FEATURES_COLUMN)
-    coef = np.asarray([np.nan if c is None else c for c in coef], dtype=np.float64)
-    width = len(features) + 1
+    coef = _coefficients(coef, len(features) + 1, f"1 + {len(features)} features", source,
+                         SCENE_COEF_COLUMN)
+    if SCENE_COEF_Y_COLUMN not in sets.columns:
+        return Nominal(tuple(features), coef)
+    if SCENE_LATERAL_COLUMN not in sets.columns:
+        raise InputError(f"sets carry {SCENE_COEF_Y_COLUMN} without {SCENE_LATERAL_COLUMN}",
+                         file=source, column=SCENE_LATERAL_COLUMN)
+    pairs = sets.select(SCENE_LATERAL_COLUMN, SCENE_COEF_Y_COLUMN).unique(maintain_order=True)
+    if pairs.height != 1:
+        raise InputError("sets rows carry different lateral nominals; fit one per sets table",
+                         file=source, column=SCENE_COEF_Y_COLUMN)
+    lateral, coef_y = pairs.row(0)
+    if not lateral or coef_y is None or any(f is None for f in lateral):
+        return Nominal(tuple(features), coef)
+    coef_y = _coefficients(coef_y, len(lateral), f"{len(lateral)} lateral features", source,
+                           SCENE_COEF_Y_COLUMN)
+    if coef_y.shape[0] != coef.shape[0]:
+        raise InputError(f"the lateral nominal has {coef_y.shape[0]} steps, the nominal "
+                         f"{coef.shape[0]}", file=source, column=SCENE_COEF_Y_COLUMN)
+    return Nominal(tuple(features), coef, tuple(lateral), coef_y)
+
+
+def _coefficients(values: list, width: int, what: str, source: str, column: str
+                  ) -> np.ndarray:
+    """A flattened coefficient list as (steps, width), refusing what does not fit."""
+    coef = np.asarray([np.nan if c is None else c for c in values], dtype=np.float64)
     if coef.size == 0 or coef.size % width or not np.isfinite(coef).all():
         raise InputError(f"the scene nominal's {coef.size} coefficients are not finite "
-                         f"multiples of 1 + {len(features)} features", file=source,
-                         column=SCENE_COEF_COLUMN)
-    return Nominal(tuple(features), coef.reshape(-1, width))
+                         f"multiples of {what}", file=source, column=column)
+    return coef.reshape(-1, width)

@@ -355,3 +355,100 @@ def test_auto_is_scene_where_its_nominal_earns_its_place_and_speed_otherwise():
     sets, heard = _fit_heard(w.drop("f_lead_gap"), logging.WARNING, condition="auto")
     assert set(sets["condition"]) == {"speed"} and "scene_coef" not in sets.columns
     assert any("without the scene nominal" in m and "f_lead_gap" in m for m in heard)
+
+
+def lateral(seed: int = 0) -> pl.DataFrame:
+    """Closing lane keepers that drift back to their lane centre, and changes to both sides
+    that end at the next lane's centre: where lateral motion ends is known from the start's
+    offset from the lane centre."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(STEPS + 1) * DT
+    s = t / t[-1]
+    keep = closing(seed)
+    off_keep = rng.uniform(-0.5, 0.5, keep.height)
+    keep = keep.with_columns(
+        y=pl.Series([(-o * s + rng.normal(0, 0.02) * s).tolist() for o in off_keep]),
+        f_lane_offset=pl.Series(off_keep), direction=pl.lit(None, dtype=pl.String))
+    change = traffic(seed).filter(pl.col("mode") == "lane_change")
+    side = np.where(change["direction"].to_numpy() == "left", 1.0, -1.0)
+    off = rng.uniform(-0.5, 0.5, change.height)
+    shape = 3 * s ** 2 - 2 * s ** 3
+    change = change.with_columns(
+        y=pl.Series([((sd * 3.5 - o) * shape + rng.normal(0, 0.02) * s).tolist()
+                     for sd, o in zip(side, off)]),
+        f_lane_offset=pl.Series(off),
+        window_id=pl.format("c{}", "window_id"),
+        **{c: pl.lit(v) for c, v in zip(SCENE, (0.0, 0.0, 50.0, 0.0))})
+    return pl.concat([keep, change], how="diagonal_relaxed")
+
+
+def test_the_lateral_nominal_ends_motion_at_a_lane_centre():
+    from pipelines.conditioning import fit_nominal
+    w = lateral()
+    nominal = fit_nominal(w.filter(pl.col("split") == "train"))
+    assert nominal.lateral == ("f_lane_offset",)
+    assert nominal.coef_y.shape == (STEPS + 1, 1)
+    # minus the offset at the end, whatever the mode or side (their own intercepts differ)
+    assert nominal.coef_y[-1, 0] == pytest.approx(-1.0, abs=0.05)
+    assert nominal.coef_y[0, 0] == pytest.approx(0.0, abs=1e-9)
+    # windows without the feature: no lateral part, as before session 15
+    assert not fit_nominal(w.filter(pl.col("split") == "train").drop("f_lane_offset")).lateral
+    y_width = {}
+    for name, frame in (("with", w), ("without", w.drop("f_lane_offset"))):
+        sets, _ = fit_sets(frame, condition="scene", directions="mirror", **FIT)
+        row = sets.filter((pl.col("mode") == "lane_change") & (pl.col("alpha") == 1.0))
+        y_width[name] = (np.array(row["upper_y"][0]) - np.array(row["lower_y"][0])).sum()
+    assert y_width["with"] < 0.3 * y_width["without"]
+
+
+@pytest.mark.parametrize("directions", ["pooled", "mirror"])
+def test_the_lateral_nominal_places_each_window_by_its_own_offset(tmp_path, directions):
+    """Held-out figures equal plain containment of each window less both nominals, in the
+    tube of its intent; the lateral part survives a Parquet round trip, and sets without it
+    (written before session 15) leave y as it is."""
+    w = lateral()
+    sets, _ = fit_sets(w, condition="scene", directions=directions, **FIT)
+    sets.write_parquet(tmp_path / "sets.parquet")
+    cond = of_sets(pl.read_parquet(tmp_path / "sets.parquet"))
+    coef_y = np.array(sets["scene_coef_y"][0]).reshape(STEPS + 1, -1)
+    np.testing.assert_allclose(cond.nominal.coef_y, coef_y)
+    # the solver's coordinates: y less the nominal, then mirrored for right changes
+    train = w.filter(pl.col("split") == "train")
+    fitted = np.array(cond.fitting(train)["y"].to_list())
+    own = np.array(train["y"].to_list()) - train["f_lane_offset"].to_numpy()[:, None] \
+        * coef_y[:, 0][None, :]
+    right = (train["direction"] == "right").fill_null(False).to_numpy()
+    np.testing.assert_allclose(fitted, np.where(right[:, None] & (directions == "mirror"),
+                                                -own, own))
+    metrics, per_window, _ = evaluate(w, sets, baseline_draws=10)
+    test = w.filter(pl.col("split") == "test").sort("window_id")
+    t = np.arange(STEPS + 1) * DT
+    coef = cond.nominal.coef
+    x = np.array(test["x"].to_list()) - test["v0"].to_numpy()[:, None] * t \
+        - (coef[:, 0][None, :] + test.select(SCENE).to_numpy() @ coef[:, 1:].T)
+    y = np.array(test["y"].to_list()) - test["f_lane_offset"].to_numpy()[:, None] \
+        * coef_y[:, 0][None, :]
+    intent = cond.scored_mode(intents(test, directed=cond.directed))
+    scored = cond.scoring_sets(sets)
+    got = per_window.filter((pl.col("alpha") == 0.6) & (pl.col("mode_source") == "oracle")) \
+        .sort("window_id")
+    for mode in set(intent):
+        row = scored.filter((pl.col("mode") == mode) & (pl.col("alpha") == 0.6)).row(
+            0, named=True)
+        lo = np.stack([row["lower_x"], row["lower_y"]], axis=1)
+        hi = np.stack([row["upper_x"], row["upper_y"]], axis=1)
+        sel = intent == mode
+        inside, _, _ = containment(np.stack([x, y], axis=2)[sel], lo, hi, 1e-6)
+        np.testing.assert_array_equal(got["inside"].to_numpy()[sel], inside)
+    # a window placed back: its tube's y bounds in its own frame hold it where the tube does
+    ly, uy = cond.place_y(np.array(row["lower_y"]), np.array(row["upper_y"]), int(sel.sum()),
+                          test.filter(pl.Series(sel)))
+    Y = np.array(test["y"].to_list())[sel]
+    np.testing.assert_array_equal((Y >= ly - 1e-6) & (Y <= uy + 1e-6),
+                                  (y[sel] >= np.array(row["lower_y"]) - 1e-6)
+                                  & (y[sel] <= np.array(row["upper_y"]) + 1e-6))
+    old = of_sets(sets.drop("scene_coef_y", "scene_lateral_features"))
+    assert old.nominal is not None and not old.nominal.lateral
+    X = np.stack([np.array(test["x"].to_list()), np.array(test["y"].to_list())], axis=2)
+    np.testing.assert_array_equal(old.to_tube(X, test["v0"].to_numpy(), DT, test)[:, :, 1],
+                                  X[:, :, 1])

@@ -255,8 +255,9 @@ class Predictor:
                 lo, hi = self.conditioning.place(self.lower_x[m, a], self.upper_x[m, a],
                                                  v0[sel], self.dt, rows[sel], source)
                 u = 0.5 * (lo + hi)[:, 1:]
-                v = np.broadcast_to(0.5 * (self.lower_y[m, a] + self.upper_y[m, a])[1:],
-                                    u.shape)
+                ly, uy = self.conditioning.place_y(self.lower_y[m, a], self.upper_y[m, a],
+                                                   len(sel), rows[sel], source)
+                v = 0.5 * (ly + uy)[:, 1:]
                 wx, wy = window_frame.to_world(u, v, x0[sel, None], y0[sel, None],
                                                theta[sel, None])
                 cx[sel, a], cy[sel, a] = wx, wy

@@ -201,8 +201,14 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes | None]],
              "constant-speed path of the window start (a window's predicted set is its own "
              "v0 t plus the tube), and y. " if cond.condition == "speed" else
              "Each tube is drawn in the coordinates it holds: x less v0 t and less the "
-             "displacement the scene at the window start predicts (ego speed and acceleration, "
-             "the lead vehicle's gap, closing speed and time to collision; a window's predicted "
+             "displacement the scene at the window start predicts (the ego's acceleration, "
+             "and its lead vehicle's presence, gap and closing speed), and y less the lateral "
+             "displacement its start offset from the lane centre predicts (a window's "
+             "predicted set is its own v0 t and nominal plus the tube). "
+             if cond.condition == "scene" and cond.nominal is not None and cond.nominal.lateral
+             else "Each tube is drawn in the coordinates it holds: x less v0 t and less the "
+             "displacement the scene at the window start predicts (the ego's acceleration, "
+             "and its lead vehicle's presence, gap and closing speed; a window's predicted "
              "set is its own v0 t and nominal plus the tube), and y. "
              if cond.condition == "scene" else "")
     if cond.directions != "pooled":

@@ -292,8 +292,8 @@ def tubes(view, alphas: list[float], cap: int) -> Figure | None:
         ax_xy.set_xlabel(view.x_label, fontsize=8)
         ax_ty.set_xlabel("time since window start (s)")
         if col == 0:
-            ax_xy.set_ylabel("y (m, to the left)")
-            ax_ty.set_ylabel("y (m, to the left)")
+            ax_xy.set_ylabel(view.y_label)
+            ax_ty.set_ylabel(view.y_label)
         for ax in (ax_xy, ax_ty):
             ax.grid(alpha=0.3)
             ax.tick_params(labelleft=col == 0)

@@ -159,7 +159,7 @@ def tubes(view: TubeView, start_alpha: float):
         f = figure(title=("bird's-eye view" if kind == "xy" else "lateral offset over time"),
                    x_axis_label=(view.x_label if kind == "xy" else
                                  "time since window start (s)"),
-                   y_axis_label="y (m, to the left)", tools="pan,wheel_zoom,box_zoom,reset,save",
+                   y_axis_label=view.y_label, tools="pan,wheel_zoom,box_zoom,reset,save",
                    name=f"tubes_{mode}_{kind}", width=470, height=400)
         xs = "x" if kind == "xy" else "t"
         draw_tube(f, kind)

@@ -33,6 +33,7 @@ class TubeView:
     dt: float
     steps: int
     x_label: str
+    y_label: str = "y (m, to the left)"
     train: pl.DataFrame | None = None  # the drawn windows, x (and y) in tube coordinates
     test: pl.DataFrame | None = None
     n_train: int = 0  # windows of the mode in the run
@@ -84,6 +85,13 @@ def x_label(cond: Conditioning, windows: pl.DataFrame | None) -> str:
     return label
 
 
+def y_label(cond: Conditioning) -> str:
+    """The y axis in the tubes' coordinates."""
+    if cond.condition == "scene" and cond.nominal is not None and cond.nominal.lateral:
+        return "y - lateral nominal (m, to the left)"
+    return "y (m, to the left)"
+
+
 def fitted_mode(cond: Conditioning, mode: str) -> str:
     return LANE_CHANGE if cond.directions == "mirror" and mode in (LEFT, RIGHT) else mode
 
@@ -107,7 +115,7 @@ def views(sets: pl.DataFrame, cond: Conditioning, windows: pl.DataFrame | None,
     for mode in sorted(scoring["mode"].unique().to_list()):
         part = scoring.filter(pl.col("mode") == mode).sort("alpha", descending=True)
         view = TubeView(mode, fitted_mode(cond, mode), base_mode(mode), part,
-                        float(part["dt"][0]), len(part["lower_x"][0]), xl)
+                        float(part["dt"][0]), len(part["lower_x"][0]), xl, y_label(cond))
         if cond.directions == "mirror" and mode in (LEFT, RIGHT):
             view.note = ("One tube for both directions: right changes are reflected onto left "
                          "ones to fit it, and it is reflected back for them, so its edges may "
@@ -121,14 +129,15 @@ def views(sets: pl.DataFrame, cond: Conditioning, windows: pl.DataFrame | None,
 
 
 def _in_tube(cond: Conditioning, df: pl.DataFrame, steps: int, dt: float) -> pl.DataFrame:
-    """`df` with x in the tube's coordinates (y is never shifted; mirrored tubes are reflected
-    back instead)."""
+    """`df` with x and y in the tube's coordinates (mirrored tubes are reflected back, not
+    the windows)."""
     if df.height == 0 or cond.condition == "none":
         return df
     X = np.stack([np.array(df["x"].to_list(), dtype=float),
                   np.array(df["y"].to_list(), dtype=float)], axis=2)
     T = cond.to_tube(X, df["v0"].to_numpy(), dt, df)
-    return df.with_columns(pl.Series("x", T[:, :, 0].tolist(), dtype=pl.List(pl.Float64)))
+    return df.with_columns(pl.Series("x", T[:, :, 0].tolist(), dtype=pl.List(pl.Float64)),
+                           pl.Series("y", T[:, :, 1].tolist(), dtype=pl.List(pl.Float64)))
 
 
 def _fill(view: TubeView, cond: Conditioning, mine: pl.DataFrame,

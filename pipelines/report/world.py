@@ -56,10 +56,11 @@ def place(window: dict, bounds: tuple[np.ndarray, ...], cond: Conditioning,
     """(path (T+1, 2), box corners (T+1, 4, 2)) of one window (a windows row, x and y in the
     window frame) and its tube's bounds (tube coordinates) in world coordinates."""
     lx, ux, ly, uy = bounds
-    scene = pl.DataFrame({f: [window.get(f)] for f in cond.nominal.features}) \
+    scene = pl.DataFrame({f: [window.get(f)] for f in cond.nominal.reads}) \
         if cond.nominal is not None else None
     plx, pux = cond.place(lx, ux, np.array([window["v0"]]), float(window["dt"]), scene)
-    plx, pux = plx[0], pux[0]
+    ply, puy = cond.place_y(ly, uy, 1, scene)
+    plx, pux, ly, uy = plx[0], pux[0], ply[0], puy[0]
     x0, y0, heading = pose
     theta = heading - float(window.get(window_frame.HEADING_COLUMN) or 0.0)
     px, py = window_frame.to_world(np.asarray(window["x"]), np.asarray(window["y"]), x0, y0,
@@ -96,7 +97,7 @@ def cases(views, windows: pl.DataFrame, frames_files, cond: Conditioning, alpha:
     ids = [v.test["window_id"][j] for v, _, order in picks for j in order]
     cols = ["window_id", "log_id", "agent_id", "t0", "dt", "v0", "x", "y"] + [
         c for c in (window_frame.HEADING_COLUMN,) if c in windows.columns] + list(
-        cond.nominal.features if cond.nominal is not None else ())
+        cond.nominal.reads if cond.nominal is not None else ())
     raw = windows.filter(pl.col("window_id").is_in(ids)).select(cols)
     frames = frames_of(frames_files, raw)
     rows = {r["window_id"]: r for r in raw.iter_rows(named=True)}
