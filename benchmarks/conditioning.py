@@ -21,6 +21,7 @@ docs/benchmarks-conditioning.md:
     /work/venv/bin/python benchmarks/conditioning.py NAME=WINDOWS [NAME=WINDOWS ...]
         [--model NAME=INTENT ...] [--work-limit 800] [--time-limit 30] [--draws 50]
         [--options speed/mirror,...] [--variants [--bands 3,5,8]] [--json F]
+        [--against OTHER.json]
 """
 
 from __future__ import annotations
@@ -204,6 +205,11 @@ def main() -> None:
                          "drivers")
     ap.add_argument("--calibration-unit", choices=("window", "driver"), default="driver")
     ap.add_argument("--json", default=None, help="also write the figures here")
+    ap.add_argument("--against", default=None,
+                    help="a --json of another run (other code, same options): print, per "
+                         "dataset, option and mode, this run's oracle accuracy less that "
+                         "run's at equal precision (its curve interpolated at this run's "
+                         "precisions, where they overlap)")
     args = ap.parse_args()
     models = dict(m.split("=", 1) for m in args.model)
     if args.calibrate == "conformal":
@@ -230,6 +236,37 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=1, default=str)
+    if args.against:
+        with open(args.against) as fh:
+            print(against(json.load(fh), out))
+
+
+def against(before: dict, now: dict) -> str:
+    """Per dataset, option and mode: accuracy now less before's at equal precision, per alpha."""
+    lines = ["| dataset | option | mode | accuracy gained at equal precision, alpha 1 .. 0.5 "
+             "(where the precisions overlap) | mean |", "|---|---|---|---|---|"]
+    for name, run in now.items():
+        old = {(r["condition"], r["directions"]): r for r in before.get(name, {}).get(
+            "results", [])}
+        for r in run["results"]:
+            if (r["condition"], r["directions"]) not in old:
+                continue
+            for mode in PAPER:
+                was = old[(r["condition"], r["directions"])]["cells"]["oracle"].get(mode, {})
+                cells = r["cells"]["oracle"].get(mode, {})
+                if not was or not cells:
+                    continue
+                prec = np.array([was[a][1] for a in was])
+                acc = np.array([was[a][0] for a in was])
+                order = np.argsort(prec)
+                gains = [(a, cells[a][0] - np.interp(cells[a][1], prec[order], acc[order]))
+                         for a in sorted(cells, key=float, reverse=True)
+                         if prec.min() <= cells[a][1] <= prec.max()]
+                text = ", ".join(f"{g:+.3f}" for _, g in gains) or "—"
+                mean = f"{np.mean([g for _, g in gains]):+.3f}" if gains else "—"
+                lines.append(f"| {name} | {r['condition']} / {r['directions']} | {mode} | "
+                             f"{text} | {mean} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
