@@ -452,3 +452,14 @@ def test_the_lateral_nominal_places_each_window_by_its_own_offset(tmp_path, dire
     X = np.stack([np.array(test["x"].to_list()), np.array(test["y"].to_list())], axis=2)
     np.testing.assert_array_equal(old.to_tube(X, test["v0"].to_numpy(), DT, test)[:, :, 1],
                                   X[:, :, 1])
+
+
+def test_a_lateral_nominal_that_does_not_fit_the_sets_is_refused():
+    sets, _ = fit_sets(lateral(), condition="scene", **FIT)
+    with pytest.raises(InputError, match="lateral nominal has 7 steps, the nominal 11") as e:
+        of_sets(sets.with_columns(pl.col("scene_coef_y").list.head(7)), "sets.parquet")
+    assert e.value.column == "scene_coef_y"
+    with pytest.raises(InputError, match="without scene_lateral_features"):
+        of_sets(sets.drop("scene_lateral_features"), "sets.parquet")
+    with pytest.raises(InputError, match="needs the feature column.*f_lane_offset"):
+        evaluate(lateral().drop("f_lane_offset"), sets)
