@@ -287,11 +287,17 @@ class Conditioning:
             out = out + self.nominal.predict(scene, steps, source)
         return out
 
+    @property
+    def moves_y(self) -> bool:
+        """Whether tubes hold y less a lateral nominal (`scene` sets since session 15)."""
+        return self.condition == "scene" and self.nominal is not None \
+            and bool(self.nominal.lateral)
+
     def offset_y(self, n: int, steps: int, scene: pl.DataFrame | None = None,
                  source: str = "<windows>") -> np.ndarray:
         """(n, steps) y-offset of each window's tube from its window frame: the lateral part
         of the `scene` nominal, else 0."""
-        if self.condition != "scene" or self.nominal is None or not self.nominal.lateral:
+        if not self.moves_y:
             return np.zeros((n, steps))
         if scene is None:
             raise ValueError("condition scene places windows by their scene")
@@ -320,8 +326,6 @@ class Conditioning:
         if not (shift or mirrored.any()):
             return out
         exprs = []
-        lateral = self.condition == "scene" and self.nominal is not None \
-            and bool(self.nominal.lateral)
         if self.condition == "scene":  # one horizon, placed by each window's scene
             X = _points(windows, source)
             off = self.offset(windows["v0"].to_numpy(), X.shape[1], float(windows["dt"][0]),
@@ -330,7 +334,7 @@ class Conditioning:
         elif shift:  # x[i] - v0 * i * dt, element-wise over each window's list
             t = pl.int_ranges(0, pl.col("x").list.len()).cast(pl.List(pl.Float64))
             exprs.append((pl.col("x") - pl.col("v0") * pl.col("dt") * t).alias("x"))
-        if lateral:  # y less its nominal, then mirrored: the nominal turns with the window
+        if self.moves_y:  # y less its nominal, then mirrored: the nominal turns with it
             Y = _points(windows, source, "y")
             Y = Y - self.offset_y(windows.height, Y.shape[1], windows, source)
             Y[mirrored] *= -1.0

@@ -197,20 +197,16 @@ def _sections(run: RunInputs, rendered: dict[str, tuple[bytes, bytes | None]],
 
     tube = _Section("Tubes over the trajectories")
     cond = run.conditioning
+    scene = ("Each tube is drawn in the coordinates it holds: x less v0 t and less the "
+             "displacement the scene at the window start predicts (the ego's acceleration, "
+             "and its lead vehicle's presence, gap and closing speed), and y"
+             + (" less the lateral displacement its start offset from the lane centre "
+                "predicts" if cond.moves_y else "")
+             + " (a window's predicted set is its own v0 t and nominal plus the tube). ")
     where = ("Each tube is drawn in the coordinates it holds: x - v0 t, the displacement from the "
              "constant-speed path of the window start (a window's predicted set is its own "
              "v0 t plus the tube), and y. " if cond.condition == "speed" else
-             "Each tube is drawn in the coordinates it holds: x less v0 t and less the "
-             "displacement the scene at the window start predicts (the ego's acceleration, "
-             "and its lead vehicle's presence, gap and closing speed), and y less the lateral "
-             "displacement its start offset from the lane centre predicts (a window's "
-             "predicted set is its own v0 t and nominal plus the tube). "
-             if cond.condition == "scene" and cond.nominal is not None and cond.nominal.lateral
-             else "Each tube is drawn in the coordinates it holds: x less v0 t and less the "
-             "displacement the scene at the window start predicts (the ego's acceleration, "
-             "and its lead vehicle's presence, gap and closing speed; a window's predicted "
-             "set is its own v0 t and nominal plus the tube), and y. "
-             if cond.condition == "scene" else "")
+             scene if cond.condition == "scene" else "")
     if cond.directions != "pooled":
         where += ("Lane changes to the left and to the right have a tube each"
                   + (" (one tube fitted on both, right changes reflected onto the left)"

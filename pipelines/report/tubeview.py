@@ -87,7 +87,7 @@ def x_label(cond: Conditioning, windows: pl.DataFrame | None) -> str:
 
 def y_label(cond: Conditioning) -> str:
     """The y axis in the tubes' coordinates."""
-    if cond.condition == "scene" and cond.nominal is not None and cond.nominal.lateral:
+    if cond.moves_y:
         return "y - lateral nominal (m, to the left)"
     return "y (m, to the left)"
 
