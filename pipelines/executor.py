@@ -14,6 +14,8 @@ Dask (`pip install 'ers[dask]'`) runs the same tasks on a `LocalCluster` of `job
 from __future__ import annotations
 
 import contextlib
+import logging
+import logging.handlers
 import multiprocessing
 import os
 import time
@@ -107,11 +109,66 @@ def tasks(fn: Callable[..., Any], args: Sequence[tuple], ex: Executor) -> Iterat
         return
     if ex.kind == "dask":
         yield from _dask(fn, args, ex)
-    elif ex.jobs <= 1 or len(args) == 1:
+    elif not in_local_workers(ex, len(args)):
         for i, a in enumerate(args):
             yield _call(i, fn, a)
     else:
         yield from _pool(fn, args, ex)
+
+
+def in_local_workers(ex: Executor, n_tasks: int) -> bool:
+    """Whether `tasks` runs these tasks in this machine's worker processes."""
+    return ex.kind == "local" and ex.jobs > 1 and n_tasks > 1
+
+
+@contextlib.contextmanager
+def relayed_logs(on: bool):
+    """A queue (None when not `on`) that local workers put log records on, re-emitted here
+    through the logger each names, as if logged in this process: a spawned worker has no
+    handler of its own, so without it a fit's progress lines were lost with `--jobs 2`."""
+    if not on:
+        yield None
+        return
+    from multiprocessing.managers import SyncManager
+
+    manager = SyncManager(ctx=multiprocessing.get_context("spawn"))
+    manager.start(die_with_parent, (os.getpid(),))  # no orphan, even after kill -9
+    with manager:
+        lines = manager.Queue()
+        listener = logging.handlers.QueueListener(lines, _Relay())
+        listener.start()
+        try:
+            yield lines
+        finally:
+            listener.stop()
+
+
+class _Relay(logging.Handler):
+    def emit(self, record: logging.LogRecord) -> None:
+        log = logging.getLogger(record.name)
+        if log.isEnabledFor(record.levelno):  # the levels here decide, as for our own lines
+            log.handle(record)
+
+
+@contextlib.contextmanager
+def logging_to(lines, name: str, level: int = logging.INFO):
+    """In a worker: the `name` logger's records at `level` and above go on `lines` (a queue
+    of `relayed_logs`) and nowhere else, for the block."""
+    if lines is None:
+        yield
+        return
+    log = logging.getLogger(name)
+    handler = logging.handlers.QueueHandler(lines)
+    saved = log.level, log.propagate
+    log.addHandler(handler)
+    log.setLevel(level)
+    log.propagate = False
+    try:
+        yield
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(saved[0])
+        log.propagate = saved[1]
 
 
 def _call(index: int, fn: Callable[..., Any], a: tuple) -> Outcome:

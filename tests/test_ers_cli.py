@@ -189,6 +189,20 @@ def test_fit_reports_progress_inside_a_long_solve_unless_quiet(ers, tmp_path):
     assert ers(*args, "--time-limit", "0.5", "-q").stderr == b""
 
 
+def test_fit_in_worker_processes_reports_their_progress_too(ers, tmp_path):
+    """With --jobs 2 each mode's grid runs in a spawned worker, whose progress lines reach
+    the parent's stderr (they were lost until session 15), and nothing with -q."""
+    win = _windows(tmp_path / "windows", n_keep=600, n_change=60, steps=20)
+    conf = tmp_path / "ers.toml"
+    conf.write_text("[fit]\nprogress_seconds = 0.2\nwork_limit = 0\n")
+    args = ("fit", win, "-o", tmp_path / "s", "--alpha", "0.2", "--jobs", "2",
+            "--config", conf, "--force")
+    err = ers(*args, "--time-limit", "1.2").stderr.decode()
+    lines = [ln for ln in err.splitlines() if "best set" in ln and "bound" in ln]
+    assert len(lines) >= 2, err
+    assert ers(*args, "--time-limit", "0.5", "-q").stderr == b""
+
+
 def test_sigterm_stops_a_long_fit_within_two_seconds(tmp_path):
     import os
     import signal

@@ -176,23 +176,27 @@ def _long_fit_windows(path, n=1500, steps=51):
         path, contracts.WINDOWS)
 
 
-@pytest.mark.parametrize("how", ["sigterm", "ctrl-c"])
-def test_a_stopped_fit_stops_its_workers_and_leaves_no_output(tmp_path, how):
+@pytest.mark.parametrize("how, quiet", [("sigterm", True), ("ctrl-c", True),
+                                        ("sigterm", False)])
+def test_a_stopped_fit_stops_its_workers_and_leaves_no_output(tmp_path, how, quiet):
     # `kill`, `timeout` or a batch scheduler signal only the main process (SIGTERM); a
     # terminal's Ctrl-C signals the whole process group (SIGINT). Either way the workers must
-    # not outlive the run (they would keep solving, unseen, for up to the time limit).
+    # not outlive the run (they would keep solving, unseen, for up to the time limit). Not
+    # quiet, a third process relays the workers' progress lines; it must go too.
     windows = _long_fit_windows(tmp_path / "windows")
     out = tmp_path / "sets"
     cmd = [sys.executable, "-m", "ers_cli", "fit", str(windows), "-o", str(out), "--jobs", "2",
-           "--alpha", "0.2", "--time-limit", "300", "--calibrate", "both", "-q"]
+           "--alpha", "0.2", "--time-limit", "300", "--calibrate", "both"] + (
+               ["-q"] if quiet else [])
+    expected = 2 if quiet else 3
     with open(tmp_path / "stderr", "wb") as err:
         proc = subprocess.Popen(cmd, stderr=err, cwd=ROOT, start_new_session=True)
         deadline = time.monotonic() + 60
         workers: list[str] = []
-        while len(workers) < 2 and time.monotonic() < deadline:  # the two grids started
+        while len(workers) < expected and time.monotonic() < deadline:  # the grids started
             time.sleep(0.5)
             workers = [p for p in _children(proc.pid) if "spawn_main" in _cmdline(p)]
-        assert len(workers) == 2, "the fit never started its workers"
+        assert len(workers) == expected, "the fit never started its workers"
         time.sleep(2.0)
         if how == "sigterm":
             proc.send_signal(signal.SIGTERM)

@@ -13,9 +13,11 @@ from pipelines.calibration import calibrate as conformal
 from pipelines.calibration import support_count, violation_bound
 from pipelines.conditioning import Conditioning, resolve_condition, resolve_directions
 from pipelines.errors import InputError, UsageError
+from pipelines.ers._budget import log as _budget_log
 from pipelines.ers.problem import ORIGIN_TOLERANCE, Tube
 from pipelines.ers.solve import fit_grid
-from pipelines.executor import Executor, tasks
+from pipelines.executor import (Executor, in_local_workers, logging_to, relayed_logs,
+                                 tasks)
 
 log = logging.getLogger("ers")
 DT_TOLERANCE = 1e-9
@@ -66,8 +68,10 @@ def mode_trajectories(windows: pl.DataFrame, mode: str, source: str = "<windows>
     return X, float(dts[0]), ids
 
 
-def _fit_mode(X, dt, alphas, kw):
-    return fit_grid(X, alphas, dt=dt, **kw)
+def _fit_mode(X, dt, alphas, kw, lines=None):
+    """One grid in a worker; its progress lines go on `lines` (`executor.relayed_logs`)."""
+    with logging_to(lines, _budget_log.name):
+        return fit_grid(X, alphas, dt=dt, **kw)
 
 
 @dataclass(frozen=True)
@@ -221,12 +225,14 @@ def _solve(parts: list[_Part], alphas: list[float], kw: dict, ex: Executor, prog
             grids.append(fit_grid(part.X, alphas, dt=part.dt, progress=step, **kw))
         return grids
     grids: list[list[Tube] | None] = [None] * len(parts)
-    work = [(p.X, p.dt, alphas, kw) for p in parts]
-    for finished, outcome in enumerate(tasks(_fit_mode, work, ex), start=1):
-        part = parts[outcome.index]
-        grids[outcome.index] = outcome.unwrap(f"fit {part.mode} ({part.calibration})")
-        if progress:
-            progress(finished * len(alphas), total)
+    relay = in_local_workers(ex, len(parts)) and _budget_log.isEnabledFor(logging.INFO)
+    with relayed_logs(relay) as lines:  # not with -q: the lines would be dropped here
+        work = [(p.X, p.dt, alphas, kw, lines) for p in parts]
+        for finished, outcome in enumerate(tasks(_fit_mode, work, ex), start=1):
+            part = parts[outcome.index]
+            grids[outcome.index] = outcome.unwrap(f"fit {part.mode} ({part.calibration})")
+            if progress:
+                progress(finished * len(alphas), total)
     return grids  # type: ignore[return-value]
 
 
