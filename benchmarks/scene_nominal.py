@@ -15,6 +15,12 @@ at every alpha.
 mode, to see what the pooled nominal gives up. Under the table, what `condition = "auto"`
 chooses on each table's training windows, and why (`pipelines.conditioning.resolve_condition`).
 
+`--lateral` adds the screen behind the nominal's lateral part (session 15): per mode, the
+slope of the final y on the start's lane offset over the training windows (right changes
+mirrored) and the 5-95% spread of that y before and after; then, for lane changes, the spread
+of y at 1.5 / 2.5 / 3.5 / 5 s on the test drivers less a fit on the training drivers, for
+richer feature sets (`LATERAL_CANDIDATES`): whether the scene predicts a change's timing.
+
 `--floor` adds what no linear nominal on a candidate's features can beat: per mode and step,
 the coefficients that make the training windows' hull along x narrowest (a Chebyshev fit, one
 LP per step by HiGHS), its x-extent on those windows, and held out, the x-extent of the test
@@ -47,6 +53,21 @@ CANDIDATES = {
     "+ desired speed, lane speed": LEAD + ("f_speed_deficit", "f_lane_speed_rel"),
     "+ desired speed, lane speed, speed change over 1 s":
         LEAD + ("f_speed_deficit", "f_lane_speed_rel", "f_speed_change_1s"),
+}
+
+
+#: `--lateral`: the signed lateral state (mirrored with a right change), then the scene, then
+#: the target lane's neighbours (left ones for a left change)
+LATERAL_STATE = ("f_lane_offset", "f_lateral_velocity_now", "f_lateral_accel_now",
+                 "f_lateral_velocity_fit")
+LATERAL_CANDIDATES = {
+    "offset": ("f_lane_offset",),
+    "lateral state": LATERAL_STATE,
+    "+ scene": LATERAL_STATE + ("f_speed", "f_accel", "f_lead_present", "f_lead_gap",
+                                "f_lead_rel_speed", "f_speed_deficit"),
+    "+ target lane": LATERAL_STATE + ("f_speed", "f_accel", "f_lead_present", "f_lead_gap",
+                                      "f_lead_rel_speed", "f_speed_deficit", "target_lead_gap",
+                                      "target_rear_gap", "target_lead_rel_speed"),
 }
 
 
@@ -127,12 +148,77 @@ def floor_rows(name: str, w: pl.DataFrame) -> list[str]:
     return out
 
 
+def _spread(v: np.ndarray) -> float:
+    return float(np.ptp(np.quantile(v, [0.05, 0.95])))
+
+
+def _signed(df: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """(y with right changes mirrored, the mirror's sign per window)."""
+    side = df["direction"].to_numpy() if "direction" in df.columns else np.full(df.height, None)
+    sign = np.where(side == "right", -1.0, 1.0)
+    return np.array(df["y"].to_list()) * sign[:, None], sign
+
+
+def lateral_rows(name: str, w: pl.DataFrame) -> list[str]:
+    """Per mode, the final y's slope on the lane offset and its spread before and after."""
+    out = []
+    for mode in ("lane_keep", "lane_change"):
+        train = w.filter((pl.col("split") == "train") & (pl.col("mode") == mode))
+        Y, sign = _signed(train)
+        off = train["f_lane_offset"].to_numpy() * sign
+        A = np.c_[np.ones(len(off)), off]
+        coef = np.linalg.lstsq(A, Y[:, -1], rcond=None)[0]
+        out.append(f"| {name} | {mode} | {coef[1]:.3f} | {_spread(Y[:, -1]):.3f} -> "
+                   f"{_spread(Y[:, -1] - A @ coef):.3f} m |")
+    return out
+
+
+def timing_rows(name: str, w: pl.DataFrame) -> list[str]:
+    """Lane changes: the test drivers' spread of y at four times, less a fit on the training
+    drivers of each candidate feature set."""
+    lc = w.filter(pl.col("mode") == "lane_change")
+    Y, sign = _signed(lc)
+    left = sign > 0
+    cols = {f: lc[f].to_numpy() * (sign if f in LATERAL_STATE else 1.0)
+            for f in LATERAL_CANDIDATES["+ scene"]}
+    for slot, f in (("lead_gap", "gap"), ("rear_gap", "gap"), ("lead_rel_speed", "rel_speed")):
+        kind = slot.split("_")[0]
+        cols[f"target_{slot}"] = np.where(left, lc[f"f_left_{kind}_{f}"].to_numpy(),
+                                          lc[f"f_right_{kind}_{f}"].to_numpy())
+    train = (lc["split"] == "train").to_numpy()
+    steps = [int(round(t / float(lc["dt"][0]))) for t in (1.5, 2.5, 3.5, 5.0)]
+    out = []
+    for label, features in LATERAL_CANDIDATES.items():
+        A = np.c_[np.ones(lc.height), np.stack([cols[f] for f in features], axis=1)]
+        cells = []
+        for k in steps:
+            coef = np.linalg.lstsq(A[train], Y[train, k], rcond=None)[0]
+            cells.append(f"{_spread(Y[~train, k] - Y[train, k].mean()):.2f} -> "
+                         f"{_spread(Y[~train, k] - A[~train] @ coef):.2f}")
+        out.append(f"| {name} | {label} | " + " | ".join(cells) + " |")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("datasets", nargs="+", help="NAME=WINDOWS (a windows folder or file)")
     ap.add_argument("--floor", action="store_true",
                     help="also the narrowest hull a linear nominal on each candidate can give")
+    ap.add_argument("--lateral", action="store_true",
+                    help="only the lateral screens: the final y on the lane offset, and the "
+                         "lane changes' timing on held-out drivers")
     args = ap.parse_args()
+    if args.lateral:
+        tables = {n: _windows(p) for n, _, p in (s.partition("=") for s in args.datasets)}
+        print("| dataset | mode | slope of the final y on the lane offset | 5-95% spread of "
+              "the final y: raw -> less the offset's part |\n|---|---|---|---|")
+        for name, w in tables.items():
+            print("\n".join(lateral_rows(name, w)))
+        print("\n| dataset | lane changes' y fitted on | 5-95% spread on test drivers at 1.5 s "
+              "| 2.5 s | 3.5 s | 5 s |\n|---|---|---|---|---|---|")
+        for name, w in tables.items():
+            print("\n".join(timing_rows(name, w)))
+        return
     print("| dataset | nominal | pooled: lane keeping x-extent (m s) / held-out x-accuracy | "
           "pooled: lane changing | per-mode: lane keeping | per-mode: lane changing |")
     print("|---|---|---|---|---|---|")

@@ -526,14 +526,7 @@ def of_sets(sets: pl.DataFrame, source: str = "<sets>") -> Conditioning:
 
 def _nominal_of(sets: pl.DataFrame, source: str) -> Nominal:
     """The one nominal every row of a `scene` sets table carries."""
-    if SCENE_FEATURES_COLUMN not in sets.columns:
-        raise InputError(f"sets carry {SCENE_COEF_COLUMN} without {SCENE_FEATURES_COLUMN}",
-                         file=source, column=SCENE_FEATURES_COLUMN)
-    pairs = sets.select(SCENE_FEATURES_COLUMN, SCENE_COEF_COLUMN).unique(maintain_order=True)
-    if pairs.height != 1:
-        raise InputError("sets rows carry different scene nominals; fit one per sets table",
-                         file=source, column=SCENE_COEF_COLUMN)
-    features, coef = pairs.row(0)
+    features, coef = _one_row(sets, SCENE_FEATURES_COLUMN, SCENE_COEF_COLUMN, "scene", source)
     if not features or coef is None or any(f is None for f in features):
         raise InputError("the scene nominal names no features", file=source,
                          column=SCENE_FEATURES_COLUMN)
@@ -541,14 +534,8 @@ def _nominal_of(sets: pl.DataFrame, source: str) -> Nominal:
                          SCENE_COEF_COLUMN)
     if SCENE_COEF_Y_COLUMN not in sets.columns:
         return Nominal(tuple(features), coef)
-    if SCENE_LATERAL_COLUMN not in sets.columns:
-        raise InputError(f"sets carry {SCENE_COEF_Y_COLUMN} without {SCENE_LATERAL_COLUMN}",
-                         file=source, column=SCENE_LATERAL_COLUMN)
-    pairs = sets.select(SCENE_LATERAL_COLUMN, SCENE_COEF_Y_COLUMN).unique(maintain_order=True)
-    if pairs.height != 1:
-        raise InputError("sets rows carry different lateral nominals; fit one per sets table",
-                         file=source, column=SCENE_COEF_Y_COLUMN)
-    lateral, coef_y = pairs.row(0)
+    lateral, coef_y = _one_row(sets, SCENE_LATERAL_COLUMN, SCENE_COEF_Y_COLUMN, "lateral",
+                               source)
     if not lateral or coef_y is None or any(f is None for f in lateral):
         return Nominal(tuple(features), coef)
     coef_y = _coefficients(coef_y, len(lateral), f"{len(lateral)} lateral features", source,
@@ -557,6 +544,17 @@ def _nominal_of(sets: pl.DataFrame, source: str) -> Nominal:
         raise InputError(f"the lateral nominal has {coef_y.shape[0]} steps, the nominal "
                          f"{coef.shape[0]}", file=source, column=SCENE_COEF_Y_COLUMN)
     return Nominal(tuple(features), coef, tuple(lateral), coef_y)
+
+
+def _one_row(sets: pl.DataFrame, names: str, coef: str, what: str, source: str) -> tuple:
+    """(feature names, coefficients) of a nominal part, the same on every row of `sets`."""
+    if names not in sets.columns:
+        raise InputError(f"sets carry {coef} without {names}", file=source, column=names)
+    pairs = sets.select(names, coef).unique(maintain_order=True)
+    if pairs.height != 1:
+        raise InputError(f"sets rows carry different {what} nominals; fit one per sets table",
+                         file=source, column=coef)
+    return pairs.row(0)
 
 
 def _coefficients(values: list, width: int, what: str, source: str, column: str

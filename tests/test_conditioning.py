@@ -286,18 +286,26 @@ def test_scene_sets_place_each_window_by_its_own_scene(tmp_path, directions):
     x = np.array(test["x"].to_list()) - test["v0"].to_numpy()[:, None] * t \
         - (coef[:, 0][None, :] + F @ coef[:, 1:].T)
     y = np.array(test["y"].to_list())
+    _inside_as_placed_by_hand(per_window, cond, sets, test, x, y, 1.0)
+
+
+def _inside_as_placed_by_hand(per_window, cond, sets, test, x, y, alpha):
+    """Evaluate's oracle verdict per test window (`test` sorted by window_id) equals plain
+    containment of its hand-placed points `x`, `y` in the tube of its intent; returns the
+    last mode's tube row and windows, for more checks."""
     intent = cond.scored_mode(intents(test, directed=cond.directed))
     scored = cond.scoring_sets(sets)
-    got = per_window.filter((pl.col("alpha") == 1.0) & (pl.col("mode_source") == "oracle")) \
+    got = per_window.filter((pl.col("alpha") == alpha) & (pl.col("mode_source") == "oracle")) \
         .sort("window_id")
     for mode in set(intent):
-        row = scored.filter((pl.col("mode") == mode) & (pl.col("alpha") == 1.0)).row(
+        row = scored.filter((pl.col("mode") == mode) & (pl.col("alpha") == alpha)).row(
             0, named=True)
         lo = np.stack([row["lower_x"], row["lower_y"]], axis=1)
         hi = np.stack([row["upper_x"], row["upper_y"]], axis=1)
         sel = intent == mode
         inside, _, _ = containment(np.stack([x, y], axis=2)[sel], lo, hi, 1e-6)
         np.testing.assert_array_equal(got["inside"].to_numpy()[sel], inside)
+    return row, sel
 
 
 def test_the_scene_nominal_never_sees_the_calibration_drivers():
@@ -428,18 +436,7 @@ def test_the_lateral_nominal_places_each_window_by_its_own_offset(tmp_path, dire
         - (coef[:, 0][None, :] + test.select(SCENE).to_numpy() @ coef[:, 1:].T)
     y = np.array(test["y"].to_list()) - test["f_lane_offset"].to_numpy()[:, None] \
         * coef_y[:, 0][None, :]
-    intent = cond.scored_mode(intents(test, directed=cond.directed))
-    scored = cond.scoring_sets(sets)
-    got = per_window.filter((pl.col("alpha") == 0.6) & (pl.col("mode_source") == "oracle")) \
-        .sort("window_id")
-    for mode in set(intent):
-        row = scored.filter((pl.col("mode") == mode) & (pl.col("alpha") == 0.6)).row(
-            0, named=True)
-        lo = np.stack([row["lower_x"], row["lower_y"]], axis=1)
-        hi = np.stack([row["upper_x"], row["upper_y"]], axis=1)
-        sel = intent == mode
-        inside, _, _ = containment(np.stack([x, y], axis=2)[sel], lo, hi, 1e-6)
-        np.testing.assert_array_equal(got["inside"].to_numpy()[sel], inside)
+    row, sel = _inside_as_placed_by_hand(per_window, cond, sets, test, x, y, 0.6)
     # a window placed back: its tube's y bounds in its own frame hold it where the tube does
     ly, uy = cond.place_y(np.array(row["lower_y"]), np.array(row["upper_y"]), int(sel.sum()),
                           test.filter(pl.Series(sel)))

@@ -206,12 +206,21 @@ def test_predict_uses_the_tuned_boundary(data, trained):
         assert ((model_th.predict(w) == "lane_change") == (score > th)).all()
 
 
-@settings(max_examples=30, deadline=None)
-@given(st.lists(st.tuples(st.floats(-5, 5), st.booleans()), min_size=2, max_size=40),
-       st.floats(0.5, 20.0))
+def scored_rows(test):
+    """A property test over out-of-fold scores with their labels (1: lane_change), and the
+    lane_keep rows' weight."""
+    return settings(max_examples=30, deadline=None)(given(
+        st.lists(st.tuples(st.floats(-5, 5), st.booleans()), min_size=2, max_size=40),
+        st.floats(0.5, 20.0))(test))
+
+
+def _scored(rows) -> tuple[np.ndarray, np.ndarray]:
+    return np.array([r[0] for r in rows]), np.array([int(r[1]) for r in rows])
+
+
+@scored_rows
 def test_boundary_has_the_best_weighted_accuracy(rows, weight):
-    score = np.array([r[0] for r in rows])
-    y = np.array([int(r[1]) for r in rows])
+    score, y = _scored(rows)
     th, info = _tune_boundary(score, y, weight)
     w = np.where(y == 1, 1.0, weight)
 
@@ -224,12 +233,9 @@ def test_boundary_has_the_best_weighted_accuracy(rows, weight):
     assert info["accuracy"] == pytest.approx(acc(th), abs=1e-4)
 
 
-@settings(max_examples=30, deadline=None)
-@given(st.lists(st.tuples(st.floats(-5, 5), st.booleans()), min_size=2, max_size=40),
-       st.floats(0.5, 20.0))
+@scored_rows
 def test_equal_error_boundary_has_the_smallest_worse_class_error(rows, weight):
-    score = np.array([r[0] for r in rows])
-    y = np.array([int(r[1]) for r in rows])
+    score, y = _scored(rows)
     th, info = _tune_boundary(score, y, weight, rule="equal_error")
 
     def worse(t):   # the larger of the two classes' error rates (weights cancel per class)
