@@ -459,6 +459,44 @@ def test_neighbourhood_search_keeps_k_and_never_gets_worse(inst):
         assert best - 1e-9 * max(1.0, best) <= C.size(found) <= C.size(start) + 1e-12
 
 
+@settings(max_examples=40, deadline=None)
+@given(larger_instances(), st.integers(0, 2**31 - 1))
+def test_swap_search_ends_where_no_exchange_pays(inst, seed):
+    from pipelines.ers._coords import make_coords
+    from pipelines.ers.heuristics import swap_search
+
+    X, weights = inst
+    C = make_coords(X, 0.1, weights)
+    rng = np.random.default_rng(seed)
+    for K in range(1, C.n):
+        start = np.zeros(C.n, dtype=bool)
+        start[rng.choice(C.n, K, replace=False)] = True
+        found = swap_search(C, start)
+        assert found.sum() == K
+        size = C.size(found)
+        assert size <= C.size(start) + 1e-12
+        for i, j in itertools.product(np.flatnonzero(found), np.flatnonzero(~found)):
+            swapped = found.copy()
+            swapped[[i, j]] = [False, True]
+            assert C.size(swapped) >= size - 1e-9 * max(1.0, size)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 8), st.integers(0, 2**31 - 1), st.booleans())
+def test_widening_is_the_two_sided_excess_bit_for_bit(n, d, seed, ties):
+    from pipelines.ers.heuristics import widening
+
+    rng = np.random.default_rng(seed)
+    V = rng.normal(size=(n, d))
+    V = np.round(V) if ties else V
+    lo = rng.normal(size=d)
+    hi = lo + np.abs(rng.normal(size=d)) * rng.integers(0, 2, d)  # some boxes of width 0
+    want = np.maximum(V - hi, 0.0) + np.maximum(lo - V, 0.0)
+    assert np.array_equal(widening(V, hi, lo), want)
+    out, spare = np.empty_like(V), np.empty_like(V)
+    assert np.array_equal(widening(V, hi, lo, out, spare), want)
+
+
 def test_box_bound_closes_a_small_alpha_the_lagrangian_cannot():
     """HiGHS needed minutes to prove this one (docs/solver.md); the box proves it at once."""
     X = lane_keeping(120, 20, seed=1)

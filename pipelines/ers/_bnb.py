@@ -17,7 +17,7 @@ from pipelines.ers import _budget
 from pipelines.ers._coords import Coords, subset
 from pipelines.ers._lagrange import (CLOSE_STEP, FAR_STEP, MAX_ELEMENTS, CutEngine,
                                      DeadlineReached, dual, engine_fits, graph_elements)
-from pipelines.ers.heuristics import peel, swap_search
+from pipelines.ers.heuristics import peel, swap_search, widening
 
 WEAK_MIN_N = 40  # below this many trajectories the search finishes even on weak bounds
 WEAK_FRACTION = 0.25  # share of the time limit after which a search still at its floor stops
@@ -36,7 +36,7 @@ def _grow(C: Coords, kept: np.ndarray, K: int, allowed: np.ndarray,
         hi, lo = sub.max(axis=0), sub.min(axis=0)
         cand = np.flatnonzero(allowed & ~kept)
         _budget.charge_elements(6 * len(cand) * C.d)
-        add = (np.maximum(C.V[cand] - hi, 0) + np.maximum(lo - C.V[cand], 0)) @ C.c
+        add = widening(C.V[cand], hi, lo) @ C.c
         if deadline is not None and _budget.now() > deadline:
             kept[cand[np.argsort(add, kind="stable")[: K - int(kept.sum())]]] = True
             break
@@ -174,7 +174,7 @@ def branch_and_bound(C: Coords, K: int, incumbent: np.ndarray, *, time_limit: fl
         # against widest-first and cheapest-first in benchmarks/solver.py instances)
         sub = C.V[s_lo] if s_lo.any() else C.V[s_hi]
         hi, lo = sub.max(axis=0), sub.min(axis=0)
-        add = (np.maximum(C.V[frac] - hi, 0) + np.maximum(lo - C.V[frac], 0)) @ C.c
+        add = widening(C.V[frac], hi, lo) @ C.c
         i = int(frac[np.argsort(add, kind="stable")[len(add) // 2]])
         f_out = forb.copy()
         f_out[i] = True
@@ -210,7 +210,7 @@ def neighbourhood_search(C: Coords, K: int, kept: np.ndarray, *, deadline: float
         _budget.charge_elements(6 * C.n * C.d)
         sub = C.V[best]
         hi, lo = sub.max(axis=0), sub.min(axis=0)
-        widen = (np.maximum(C.V - hi, 0) + np.maximum(lo - C.V, 0)) @ C.c
+        widen = widening(C.V, hi, lo) @ C.c
         widen[best] = -1.0
         idx = np.sort(np.argsort(widen, kind="stable")[:m])
         local = subset(C, idx)
