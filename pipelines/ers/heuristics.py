@@ -63,27 +63,26 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
     # kept flags in each coordinate's sorted order: the pointers below jump over rejected
     # ranks WALK at a time (one at a time, pointer walks were 80% of a peel at N=20k)
     alive = kept[order]
-    col = ar[:, None]
     walk = np.arange(WALK)[None, :]
 
-    def down(p):
+    def down(p, cols=ar):
         """The highest rank <= p of a kept trajectory, per coordinate (0 at the bottom)."""
         while True:
             idx = p[:, None] - walk
-            ok = alive[col, np.maximum(idx, 0)] | (idx <= 0)
+            ok = alive[cols[:, None], np.maximum(idx, 0)] | (idx <= 0)
             first = ok.argmax(axis=1)
-            found = ok[ar, first]
+            found = ok.any(axis=1)
             p = np.where(found, p - first, p - WALK)
             if found.all():
                 return p
 
-    def up(p):
+    def up(p, cols=ar):
         """The lowest rank >= p of a kept trajectory, per coordinate (n - 1 at the top)."""
         while True:
             idx = p[:, None] + walk
-            ok = alive[col, np.minimum(idx, n - 1)] | (idx >= n - 1)
+            ok = alive[cols[:, None], np.minimum(idx, n - 1)] | (idx >= n - 1)
             first = ok.argmax(axis=1)
-            found = ok[ar, first]
+            found = ok.any(axis=1)
             p = np.where(found, p + first, p + WALK)
             if found.all():
                 return p
@@ -125,11 +124,21 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
             cand = np.flatnonzero(gain >= best - 1e-12 * max(best, 1.0))
             i = int(owners[cand[np.argmax(edges[cand])]])
             kept[i] = False
-            alive[ar, C.rank[i]] = False
+            r = C.rank[i]
+            alive[ar, r] = False
             count -= 1
         if record is not None and count in record:
             record[count] = kept.copy()
         if count <= 1:
+            continue
+        if batch == 1:
+            # only the coordinates where i held a pointer move (the others would find their
+            # pointer alive where it is): a fifth of the coordinates or fewer, the same result
+            t = np.flatnonzero((r == hi) | (r == hi2) | (r == lo) | (r == lo2))
+            hi[t] = down(hi[t], t)
+            lo[t] = up(lo[t], t)
+            hi2[t] = down(np.minimum(hi2[t], hi[t] - 1), t)
+            lo2[t] = up(np.maximum(lo2[t], lo[t] + 1), t)
             continue
         hi = down(hi)
         lo = up(lo)
