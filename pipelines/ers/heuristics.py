@@ -132,8 +132,8 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
         if count <= 1:
             continue
         if batch == 1:
-            # only the coordinates where i held a pointer move (the others would find their
-            # pointer alive where it is): a fifth of the coordinates or fewer, the same result
+            # only the coordinates where i held a pointer move: the others would find their
+            # pointer alive where it is, so the result is the same
             t = np.flatnonzero((r == hi) | (r == hi2) | (r == lo) | (r == lo2))
             hi[t] = down(hi[t], t)
             lo[t] = up(lo[t], t)
@@ -152,8 +152,8 @@ def widening(V: np.ndarray, hi: np.ndarray, lo: np.ndarray, out: np.ndarray | No
     """How far each row of V lies outside [lo, hi], per column: max(v - hi, 0) + max(lo - v, 0).
 
     With hi >= lo at most one term is positive, so this computes max(v - hi, lo - v, 0), the
-    same bit for bit, into `out` and `spare` (buffers of V's shape, reusable): swap search's
-    candidates ran 12x slower on fresh temporaries (a few MB each, page-faulted afresh)."""
+    same bit for bit, in three passes into `out` and `spare` (buffers of V's shape, which a
+    caller may reuse) where the sum of two maxima made five fresh temporaries."""
     out = np.subtract(V, hi, out=out)
     np.maximum(out, np.subtract(lo, V, out=spare), out=out)
     return np.maximum(out, 0.0, out=out)
@@ -216,7 +216,8 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
         for tried, i in enumerate(edge[np.argsort(-gain[edge])]):
             if gain[i] <= best[0]:
                 break
-            # one candidate costs |rejected| x D: on 100k trajectories a round holds seconds
+            # charged as pricing it on every column (|rejected| x D), as before the
+            # correction: budgets take the same steps (docs/solver.md, "Incumbents")
             _budget.charge_elements(3 * Vt.size)
             if deadline is not None and tried % 4 == 3 and _budget.now() > deadline:
                 break
