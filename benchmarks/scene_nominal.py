@@ -60,14 +60,14 @@ CANDIDATES = {
 #: the target lane's neighbours (left ones for a left change)
 LATERAL_STATE = ("f_lane_offset", "f_lateral_velocity_now", "f_lateral_accel_now",
                  "f_lateral_velocity_fit")
+LATERAL_SCENE = ("f_speed", "f_accel", "f_lead_present", "f_lead_gap", "f_lead_rel_speed",
+                 "f_speed_deficit")
 LATERAL_CANDIDATES = {
     "offset": ("f_lane_offset",),
     "lateral state": LATERAL_STATE,
-    "+ scene": LATERAL_STATE + ("f_speed", "f_accel", "f_lead_present", "f_lead_gap",
-                                "f_lead_rel_speed", "f_speed_deficit"),
-    "+ target lane": LATERAL_STATE + ("f_speed", "f_accel", "f_lead_present", "f_lead_gap",
-                                      "f_lead_rel_speed", "f_speed_deficit", "target_lead_gap",
-                                      "target_rear_gap", "target_lead_rel_speed"),
+    "+ scene": LATERAL_STATE + LATERAL_SCENE,
+    "+ target lane": LATERAL_STATE + LATERAL_SCENE + ("target_lead_gap", "target_rear_gap",
+                                                      "target_lead_rel_speed"),
 }
 
 
@@ -181,10 +181,11 @@ def timing_rows(name: str, w: pl.DataFrame) -> list[str]:
     left = sign > 0
     cols = {f: lc[f].to_numpy() * (sign if f in LATERAL_STATE else 1.0)
             for f in LATERAL_CANDIDATES["+ scene"]}
-    for slot, f in (("lead_gap", "gap"), ("rear_gap", "gap"), ("lead_rel_speed", "rel_speed")):
+    for slot, what in (("lead_gap", "gap"), ("rear_gap", "gap"),
+                       ("lead_rel_speed", "rel_speed")):
         kind = slot.split("_")[0]
-        cols[f"target_{slot}"] = np.where(left, lc[f"f_left_{kind}_{f}"].to_numpy(),
-                                          lc[f"f_right_{kind}_{f}"].to_numpy())
+        cols[f"target_{slot}"] = np.where(left, lc[f"f_left_{kind}_{what}"].to_numpy(),
+                                          lc[f"f_right_{kind}_{what}"].to_numpy())
     train = (lc["split"] == "train").to_numpy()
     steps = [int(round(t / float(lc["dt"][0]))) for t in (1.5, 2.5, 3.5, 5.0)]
     out = []

@@ -186,9 +186,9 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
 
     `allowed` restricts which trajectories may enter (the nested sweep's search region).
     A round prices every rejected trajectory against the tube once; a candidate then moves
-    only the edges it owns, so its prices are corrected on those columns alone (a round tries
-    60-130 candidates on 4,227 windows). The units charged are those of pricing each
-    candidate on every column, as before, so budgets take the same steps.
+    only the edges it owns, so its prices are corrected on those columns alone. The units
+    charged are those of pricing each candidate on every column, as before, so budgets take
+    the same steps.
     """
     kept = kept.copy()
     if C.d == 0 or kept.all():

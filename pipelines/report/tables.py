@@ -110,7 +110,7 @@ def verdicts(verdict: dict, modes: list[str]) -> Table:
             return "not evaluated"
         if v[what]:
             return "yes"
-        misses = v.get("misses", {}).get(what, [])
+        misses = v["misses"][what]
         return f"no (alpha {_alphas(misses)})" if misses else "no"
 
     rows = [[mode_label(m), source, word(v, "precision"), word(v, "accuracy"),
