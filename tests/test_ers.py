@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from pipelines.errors import InputError, UsageError
@@ -479,6 +479,30 @@ def test_swap_search_ends_where_no_exchange_pays(inst, seed):
             swapped = found.copy()
             swapped[[i, j]] = [False, True]
             assert C.size(swapped) >= size - 1e-9 * max(1.0, size)
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(inst=larger_instances(), by_owners=st.booleans())
+def test_peel_drops_a_trajectory_of_largest_gain_at_every_step(inst, by_owners, monkeypatch):
+    """Its pointers and edge gains are kept up to date step by step; recomputed from the tube
+    itself, every drop must shrink it as much as any other would. Both ways of summing the
+    gains (over all N, and over the edge owners only) are checked."""
+    from pipelines.ers import heuristics
+    from pipelines.ers._coords import make_coords
+
+    monkeypatch.setattr(heuristics, "UNIQUE_FROM", 0 if by_owners else 10**9)
+    X, weights = inst
+    C = make_coords(X, 0.1, weights)
+    assume(C.d > 0)  # (no live coordinate: every set has size 0, and the peel drops at once)
+    record = {m: None for m in range(1, C.n + 1)}
+    heuristics.peel(C, 1, record=record)
+    for m in range(C.n, 1, -1):
+        before, after = record[m], record[m - 1]
+        assert after.sum() == m - 1 and not (after & ~before).any()
+        size = C.size(before)
+        gains = [size - C.size(before & (np.arange(C.n) != j)) for j in np.flatnonzero(before)]
+        assert size - C.size(after) >= max(gains) - 1e-9 * max(1.0, size)
 
 
 @settings(max_examples=100, deadline=None)
