@@ -460,8 +460,10 @@ def test_neighbourhood_search_keeps_k_and_never_gets_worse(inst):
 
 
 @settings(max_examples=40, deadline=None)
-@given(larger_instances(), st.integers(0, 2**31 - 1))
-def test_swap_search_ends_where_no_exchange_pays(inst, seed):
+@given(larger_instances(), st.integers(0, 2**31 - 1), st.booleans())
+def test_swap_search_ends_where_no_exchange_pays(inst, seed, restricted):
+    """Also where `allowed` bars some trajectories from entering (the nested sweep): none
+    of them enters, not even one that was kept at the start and left."""
     from pipelines.ers._coords import make_coords
     from pipelines.ers.heuristics import swap_search
 
@@ -471,11 +473,12 @@ def test_swap_search_ends_where_no_exchange_pays(inst, seed):
     for K in range(1, C.n):
         start = np.zeros(C.n, dtype=bool)
         start[rng.choice(C.n, K, replace=False)] = True
-        found = swap_search(C, start)
-        assert found.sum() == K
+        allowed = rng.random(C.n) < 0.6 if restricted else np.ones(C.n, bool)
+        found = swap_search(C, start, allowed=allowed if restricted else None)
+        assert found.sum() == K and not (found & ~allowed & ~start).any()
         size = C.size(found)
         assert size <= C.size(start) + 1e-12
-        for i, j in itertools.product(np.flatnonzero(found), np.flatnonzero(~found)):
+        for i, j in itertools.product(np.flatnonzero(found), np.flatnonzero(~found & allowed)):
             swapped = found.copy()
             swapped[[i, j]] = [False, True]
             assert C.size(swapped) >= size - 1e-9 * max(1.0, size)

@@ -19,6 +19,35 @@ BATCH_FROM = 2000  # a peel this far from K drops several trajectories a step ..
 BATCH_PARTS = 200  # ... this share of what is left to drop
 
 
+_WALK = np.arange(WALK)[None, :]
+
+
+def _down(alive: np.ndarray, p: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Per coordinate of `cols`, the highest rank <= p whose trajectory is kept (`alive`:
+    kept flags in each coordinate's sorted order), or 0 at the bottom."""
+    while True:
+        idx = p[:, None] - _WALK
+        ok = alive[cols[:, None], np.maximum(idx, 0)] | (idx <= 0)
+        first = ok.argmax(axis=1)
+        found = ok.any(axis=1)
+        p = np.where(found, p - first, p - WALK)
+        if found.all():
+            return p
+
+
+def _up(alive: np.ndarray, p: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Per coordinate of `cols`, the lowest rank >= p whose trajectory is kept, or the top."""
+    top = alive.shape[1] - 1
+    while True:
+        idx = p[:, None] + _WALK
+        ok = alive[cols[:, None], np.minimum(idx, top)] | (idx >= top)
+        first = ok.argmax(axis=1)
+        found = ok.any(axis=1)
+        p = np.where(found, p + first, p + WALK)
+        if found.all():
+            return p
+
+
 def _drop_farthest(C: Coords, kept: np.ndarray, K: int) -> np.ndarray:
     """Keep the K kept trajectories nearest (weighted L1) to their coordinatewise median."""
     idx = np.flatnonzero(kept)
@@ -58,34 +87,19 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
                 if m <= count and record[m] is None:
                     record[m] = kept.copy()
         return kept
+    if count <= K:
+        return kept
     ar = np.arange(d)
     order, S, c = C.order, C.S, C.c
     # kept flags in each coordinate's sorted order: the pointers below jump over rejected
     # ranks WALK at a time (one at a time, pointer walks were 80% of a peel at N=20k)
     alive = kept[order]
-    walk = np.arange(WALK)[None, :]
 
     def down(p, cols=ar):
-        """The highest rank <= p of a kept trajectory, per coordinate (0 at the bottom)."""
-        while True:
-            idx = p[:, None] - walk
-            ok = alive[cols[:, None], np.maximum(idx, 0)] | (idx <= 0)
-            first = ok.argmax(axis=1)
-            found = ok.any(axis=1)
-            p = np.where(found, p - first, p - WALK)
-            if found.all():
-                return p
+        return _down(alive, p, cols)
 
     def up(p, cols=ar):
-        """The lowest rank >= p of a kept trajectory, per coordinate (n - 1 at the top)."""
-        while True:
-            idx = p[:, None] + walk
-            ok = alive[cols[:, None], np.minimum(idx, n - 1)] | (idx >= n - 1)
-            first = ok.argmax(axis=1)
-            found = ok.any(axis=1)
-            p = np.where(found, p + first, p + WALK)
-            if found.all():
-                return p
+        return _up(alive, p, cols)
 
     hi = down(np.full(d, n - 1))
     lo = up(np.zeros(d, dtype=np.int64))
@@ -208,54 +222,94 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
     """Best-improvement 1-for-1 exchanges between kept edge trajectories and rejected ones.
 
     `allowed` restricts which trajectories may enter (the nested sweep's search region).
-    A round prices every rejected trajectory against the tube once; a candidate then moves
-    only the edges it owns, so its prices are corrected on those columns alone. The units
-    charged are those of pricing each candidate on every column, as before, so budgets take
-    the same steps.
+    What a round needs is kept up to date from the last: the tube's two outer ranks per side
+    and coordinate (pointers in sorted order, as in `peel`) and how far each rejected
+    trajectory lies outside the tube, rewritten only on the coordinates whose edges the
+    exchange moved; a candidate is priced on the columns whose edges it owns. (Until session
+    16 each candidate priced every rejected trajectory on every column; until session 17
+    each round recomputed the extremes and the prices.) The units charged are still those
+    of the first way, so every budget takes the steps it took then.
     """
     kept = kept.copy()
-    if C.d == 0 or kept.all():
+    n, d = C.n, C.d
+    if d == 0 or kept.all() or (deadline is not None and _budget.now() > deadline):
         return kept
-    V, c = C.V, C.c
+    rej = np.flatnonzero(~kept if allowed is None else (~kept & allowed))
+    if len(rej) == 0 or kept.sum() < 2:
+        # nothing may enter, or one kept trajectory holds every edge alone: no exchange can
+        # gain (charged the one round that used to find that out)
+        _budget.charge_elements(3 * n * d)
+        return kept
+    V, c, S, order, rank = C.V, C.c, C.S, C.order, C.rank
+    ar = np.arange(d)
+    alive = kept[order]
+    hr = _down(alive, np.full(d, n - 1), ar)  # ranks of the max and the next kept below it
+    hr2 = _down(alive, hr - 1, ar)
+    lr = _up(alive, np.zeros(d, dtype=np.int64), ar)
+    lr2 = _up(alive, lr + 1, ar)
+    hi, lo = S[ar, hr], S[ar, lr]
+    # the trajectories that may enter, a column each (a candidate's columns are rows), and
+    # how far each lies outside the tube; an exchange puts the one leaving in the slot of
+    # the one entering (barred from entering again if `allowed` bars it)
+    Vt = np.ascontiguousarray(V[rej].T)
+    cost = widening(Vt, hi[:, None], lo[:, None])
+    base = c @ cost
     for _ in range(max_rounds):
         if deadline is not None and _budget.now() > deadline:
             break
-        _budget.charge_elements(3 * C.n * C.d)
-        hi, ti, hi2, lo, bi, lo2 = _extremes(C, kept)
-        out = ~kept if allowed is None else (~kept & allowed)
-        rej = np.flatnonzero(out)
-        if len(rej) == 0:
-            break
-        gain_hi = np.bincount(ti, weights=c * (hi - hi2), minlength=C.n)
-        gain_lo = np.bincount(bi, weights=c * (lo2 - lo), minlength=C.n)
-        gain = gain_hi + gain_lo
+        _budget.charge_elements(3 * n * d)
+        ti, bi = order[ar, hr], order[ar, lr]
+        hi2, lo2 = S[ar, hr2], S[ar, lr2]
+        gain = np.bincount(ti, weights=c * (hi - hi2), minlength=n) \
+            + np.bincount(bi, weights=c * (lo2 - lo), minlength=n)
         edge = np.flatnonzero(gain > 0)
         if len(edge) == 0:
             break
-        Vt = np.ascontiguousarray(V[rej].T)  # (D, rejected): a candidate's columns are rows
-        now = widening(Vt, hi[:, None], lo[:, None])
-        base = c @ now
         best = (1e-9 * float((c * (hi - lo)).sum()), -1, -1)
         for tried, i in enumerate(edge[np.argsort(-gain[edge])]):
             if gain[i] <= best[0]:
                 break
-            # charged as pricing it on every column (|rejected| x D), as before the
-            # correction: budgets take the same steps (docs/solver.md, "Incumbents")
-            _budget.charge_elements(3 * Vt.size)
+            _budget.charge_elements(3 * len(rej) * d)
             if deadline is not None and tried % 4 == 3 and _budget.now() > deadline:
                 break
             cols = np.flatnonzero((ti == i) | (bi == i))
             h = np.where(ti[cols] == i, hi2[cols], hi[cols])  # the tube without i: h >= lw
             lw = np.where(bi[cols] == i, lo2[cols], lo[cols])
-            add = base + c[cols] @ (widening(Vt[cols], h[:, None], lw[:, None]) - now[cols])
-            j = int(np.argmin(add))
-            delta = gain[i] - add[j]
+            add = base + c[cols] @ (widening(Vt[cols], h[:, None], lw[:, None]) - cost[cols])
+            slot = int(np.argmin(add))
+            delta = gain[i] - add[slot]
             if delta > best[0]:
-                best = (delta, int(i), int(rej[j]))
+                best = (delta, int(i), slot)
         if best[1] < 0:
             break
-        kept[best[1]] = False
-        kept[best[2]] = True
+        i, slot = best[1], best[2]
+        j = int(rej[slot])
+        kept[i], kept[j] = False, True
+        # j in first (every side then keeps two), then i out, as a peel step moves pointers
+        rj, ri = rank[j], rank[i]
+        alive[ar, rj] = True
+        hr2 = np.where(rj > hr, hr, np.maximum(hr2, rj))
+        hr = np.maximum(hr, rj)
+        lr2 = np.where(rj < lr, lr, np.minimum(lr2, rj))
+        lr = np.minimum(lr, rj)
+        alive[ar, ri] = False
+        t = np.flatnonzero((ri == hr) | (ri == hr2))
+        hr[t] = np.where(ri[t] == hr[t], hr2[t], hr[t])
+        hr2[t] = _down(alive, hr2[t] - 1, t)
+        t = np.flatnonzero((ri == lr) | (ri == lr2))
+        lr[t] = np.where(ri[t] == lr[t], lr2[t], lr[t])
+        lr2[t] = _up(alive, lr2[t] + 1, t)
+        new_hi, new_lo = S[ar, hr], S[ar, lr]
+        moved = np.flatnonzero((new_hi != hi) | (new_lo != lo))
+        hi, lo = new_hi, new_lo
+        rej[slot] = i
+        Vt[:, slot] = V[i]
+        cost[:, slot] = widening(V[i], hi, lo)
+        base[slot] = c @ cost[:, slot] if allowed is None or allowed[i] else np.inf
+        if len(moved):
+            fresh = widening(Vt[moved], hi[moved, None], lo[moved, None])
+            base += c[moved] @ (fresh - cost[moved])
+            cost[moved] = fresh
     return kept
 
 
