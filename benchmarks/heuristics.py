@@ -1,7 +1,7 @@
 """Swap search and peeling, timed one after the other with another checkout's code on the
 same instances: the sets they return and the seconds they take, each the best of
-`--repeats` after an untimed call (issue 15, session 16; docs/benchmarks-solver.md, "The same
-sets, sooner").
+`--repeats` after an untimed call (issue 15, sessions 16 and 17; docs/benchmarks-solver.md,
+"The same sets, sooner" and "Peeling and swap search keep their pointers").
 
     python benchmarks/heuristics.py [--n 4227] [--ks 3800,2100,423] [--repeats 3] \
         [--previous OLD]

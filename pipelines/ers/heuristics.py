@@ -118,7 +118,7 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
                 return _drop_farthest(C, kept, K)  # sizes in `record` not reached stay unset
         # only the owners of a tube edge can shrink it: gains over them alone (at most 2D),
         # not over all N (a bincount of length N per step made a peel O(N^2))
-        if n <= UNIQUE_FROM:  # a bincount over all N is cheaper than np.unique here
+        if n <= UNIQUE_FROM:  # a bincount over all N is cheaper than sorting the owners here
             gain = np.bincount(who, weights=w, minlength=n)
             edges = np.bincount(who, minlength=n)
             owners = np.flatnonzero(edges)
