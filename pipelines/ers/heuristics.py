@@ -196,27 +196,6 @@ def widening(V: np.ndarray, hi: np.ndarray, lo: np.ndarray, out: np.ndarray | No
     return np.maximum(out, 0.0, out=out)
 
 
-def _extremes(C: Coords, kept: np.ndarray):
-    """Per coordinate: max, its owner, second max; min, owner, second min (over kept)."""
-    idx = np.flatnonzero(kept)
-    sub = C.V[idx]
-    ar = np.arange(C.d)
-    ia = sub.argmax(axis=0)
-    ib = sub.argmin(axis=0)
-    hi = sub[ia, ar]
-    lo = sub[ib, ar]
-    if len(idx) > 1:
-        tmp = sub.copy()
-        tmp[ia, ar] = -np.inf
-        hi2 = tmp.max(axis=0)
-        tmp[ia, ar] = sub[ia, ar]
-        tmp[ib, ar] = np.inf
-        lo2 = tmp.min(axis=0)
-    else:
-        hi2, lo2 = hi.copy(), lo.copy()
-    return hi, idx[ia], hi2, lo, idx[ib], lo2
-
-
 def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = None,
                 max_rounds: int = 200, deadline: float | None = None) -> np.ndarray:
     """Best-improvement 1-for-1 exchanges between kept edge trajectories and rejected ones.
