@@ -463,7 +463,7 @@ def test_neighbourhood_search_keeps_k_and_never_gets_worse(inst):
 @given(larger_instances(), st.integers(0, 2**31 - 1), st.booleans())
 def test_swap_search_ends_where_no_exchange_pays(inst, seed, restricted):
     """Also where `allowed` bars some trajectories from entering (the nested sweep): none
-    of them enters, not even one that was kept at the start and left."""
+    of them enters, though one kept at the start may stay."""
     from pipelines.ers._coords import make_coords
     from pipelines.ers.heuristics import swap_search
 
