@@ -48,6 +48,33 @@ def _up(alive: np.ndarray, p: np.ndarray, cols: np.ndarray) -> np.ndarray:
             return p
 
 
+def _pointers(alive: np.ndarray):
+    """Per coordinate, the ranks of the kept max, the kept rank next below it, the kept min
+    and the kept rank next above it (at least two kept)."""
+    d, n = alive.shape
+    ar = np.arange(d)
+    hi = _down(alive, np.full(d, n - 1), ar)
+    lo = _up(alive, np.zeros(d, dtype=np.int64), ar)
+    return hi, _down(alive, hi - 1, ar), lo, _up(alive, lo + 1, ar)
+
+
+def _drop(alive, r, hi, hi2, lo, lo2):
+    """Move, in place, the pointers a trajectory of ranks `r` held, its flags in `alive`
+    already cleared; the coordinates whose top and bottom pointers moved. hi2 is the kept
+    rank next below hi, so when the trajectory held hi, hi2 takes its place; either way hi2
+    walks on from below itself (and likewise at the bottom). The other pointers would find
+    their rank kept where it is."""
+    top = np.flatnonzero((r == hi) | (r == hi2))
+    if len(top):  # (a step usually moves one side only: empty walks cost a tenth of it)
+        hi[top] = np.where(r[top] == hi[top], hi2[top], hi[top])
+        hi2[top] = _down(alive, hi2[top] - 1, top)
+    bottom = np.flatnonzero((r == lo) | (r == lo2))
+    if len(bottom):
+        lo[bottom] = np.where(r[bottom] == lo[bottom], lo2[bottom], lo[bottom])
+        lo2[bottom] = _up(alive, lo2[bottom] + 1, bottom)
+    return top, bottom
+
+
 def _drop_farthest(C: Coords, kept: np.ndarray, K: int) -> np.ndarray:
     """Keep the K kept trajectories nearest (weighted L1) to their coordinatewise median."""
     idx = np.flatnonzero(kept)
@@ -94,17 +121,7 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
     # kept flags in each coordinate's sorted order: the pointers below jump over rejected
     # ranks WALK at a time (one at a time, pointer walks were 80% of a peel at N=20k)
     alive = kept[order]
-
-    def down(p, cols=ar):
-        return _down(alive, p, cols)
-
-    def up(p, cols=ar):
-        return _up(alive, p, cols)
-
-    hi = down(np.full(d, n - 1))
-    lo = up(np.zeros(d, dtype=np.int64))
-    hi2 = down(hi - 1)
-    lo2 = up(lo + 1)
+    hi, hi2, lo, lo2 = _pointers(alive)
     # the tube edges' owners and what each would save alone, [top edges, bottom edges]: a
     # step rewrites only the coordinates whose pointers moved, with the same arithmetic
     who = np.concatenate([order[ar, hi], order[ar, lo]])
@@ -148,26 +165,16 @@ def peel(C: Coords, K: int, kept: np.ndarray | None = None, *,
         if count <= 1:
             continue
         if batch == 1:
-            # only where i held a pointer can one move. hi2 is the kept rank next below hi,
-            # so when i held hi, hi2 takes its place; either way hi2 walks on from below
-            # itself (and likewise for the bottom edge)
-            t = np.flatnonzero((r == hi) | (r == hi2))
-            if len(t):
-                hi[t] = np.where(r[t] == hi[t], hi2[t], hi[t])
-                hi2[t] = down(hi2[t] - 1, t)
-                who[t] = order[t, hi[t]]
-                w[t] = c[t] * (S[t, hi[t]] - S[t, hi2[t]])
-            t = np.flatnonzero((r == lo) | (r == lo2))
-            if len(t):
-                lo[t] = np.where(r[t] == lo[t], lo2[t], lo[t])
-                lo2[t] = up(lo2[t] + 1, t)
-                who[d + t] = order[t, lo[t]]
-                w[d + t] = c[t] * (S[t, lo2[t]] - S[t, lo[t]])
+            top, bottom = _drop(alive, r, hi, hi2, lo, lo2)
+            who[top] = order[top, hi[top]]
+            w[top] = c[top] * (S[top, hi[top]] - S[top, hi2[top]])
+            who[d + bottom] = order[bottom, lo[bottom]]
+            w[d + bottom] = c[bottom] * (S[bottom, lo2[bottom]] - S[bottom, lo[bottom]])
             continue
-        hi = down(hi)
-        lo = up(lo)
-        hi2 = down(np.minimum(hi2, hi - 1))
-        lo2 = up(np.maximum(lo2, lo + 1))
+        hi = _down(alive, hi, ar)
+        lo = _up(alive, lo, ar)
+        hi2 = _down(alive, np.minimum(hi2, hi - 1), ar)
+        lo2 = _up(alive, np.maximum(lo2, lo + 1), ar)
         who = np.concatenate([order[ar, hi], order[ar, lo]])
         w = np.concatenate([c * (S[ar, hi] - S[ar, hi2]), c * (S[ar, lo2] - S[ar, lo])])
     return kept
@@ -222,10 +229,7 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
     V, c, S, order, rank = C.V, C.c, C.S, C.order, C.rank
     ar = np.arange(d)
     alive = kept[order]
-    hr = _down(alive, np.full(d, n - 1), ar)  # ranks of the max and the next kept below it
-    hr2 = _down(alive, hr - 1, ar)
-    lr = _up(alive, np.zeros(d, dtype=np.int64), ar)
-    lr2 = _up(alive, lr + 1, ar)
+    hr, hr2, lr, lr2 = _pointers(alive)
     hi, lo = S[ar, hr], S[ar, lr]
     # the trajectories that may enter, a column each (a candidate's columns are rows), and
     # how far each lies outside the tube; an exchange puts the one leaving in the slot of
@@ -272,12 +276,7 @@ def swap_search(C: Coords, kept: np.ndarray, *, allowed: np.ndarray | None = Non
         lr2 = np.where(rj < lr, lr, np.minimum(lr2, rj))
         lr = np.minimum(lr, rj)
         alive[ar, ri] = False
-        t = np.flatnonzero((ri == hr) | (ri == hr2))
-        hr[t] = np.where(ri[t] == hr[t], hr2[t], hr[t])
-        hr2[t] = _down(alive, hr2[t] - 1, t)
-        t = np.flatnonzero((ri == lr) | (ri == lr2))
-        lr[t] = np.where(ri[t] == lr[t], lr2[t], lr[t])
-        lr2[t] = _up(alive, lr2[t] + 1, t)
+        _drop(alive, ri, hr, hr2, lr, lr2)
         new_hi, new_lo = S[ar, hr], S[ar, lr]
         moved = np.flatnonzero((new_hi != hi) | (new_lo != lo))
         hi, lo = new_hi, new_lo
